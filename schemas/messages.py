@@ -1,0 +1,180 @@
+"""The wire contract: one pydantic model per message on the bus.
+
+Every message is frozen, forbids unknown fields, rejects NaN and infinities, carries
+`schema_version`, and names its units in its field names (`_m`, `_rad`, `_s`, `_mps`, `_m2`).
+Frames: a RadarPlot is polar in its radar's local frame, x = range·cos(bearing),
+y = range·sin(bearing), bearing counter-clockwise from the x axis in (-π, π]. GPS and truth
+positions are Cartesian in the range's common local frame (x east, y north, metres); each radar's
+site is a point of that frame and its axes are the frame's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+SCHEMA_VERSION: Literal[1] = 1
+
+Identifier = Annotated[
+    str,
+    StringConstraints(pattern=r"^[A-Za-z0-9_.-]{1,64}$"),
+    Field(description="1-64 characters of [A-Za-z0-9_.-]: usable as a zenoh key chunk"),
+]
+TimeS = Annotated[
+    float, Field(ge=0.0, le=1.0e10, description="seconds on the common clock (e.g. Unix time, s)")
+]
+Metres = Annotated[float, Field(ge=-1.0e8, le=1.0e8)]
+RangeM = Annotated[float, Field(ge=0.0, le=1.0e8, description="slant range, m")]
+BearingRad = Annotated[
+    float, Field(gt=-math.pi, le=math.pi, description="bearing, rad, CCW from x, in (-π, π]")
+]
+SigmaM = Annotated[float, Field(gt=0.0, le=1.0e6)]
+SigmaRad = Annotated[float, Field(gt=0.0, le=math.pi)]
+SpeedMps = Annotated[float, Field(ge=-1.0e5, le=1.0e5)]
+Correlation = Annotated[float, Field(ge=0.0, le=1.0)]
+Count = Annotated[int, Field(ge=0)]
+Matrix2 = tuple[tuple[float, float], tuple[float, float]]
+Matrix4 = tuple[
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+    tuple[float, float, float, float],
+]
+
+PlotStatus = Literal["corrected", "bias_only", "uncorrected"]
+TrackSource = Literal["raw", "corrected"]
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    schema_version: Literal[1] = Field(
+        default=SCHEMA_VERSION, description="version of this schema; bumped on any breaking change"
+    )
+
+
+class RadarPlot(Message):
+    """One detection of one radar in one scan."""
+
+    sensor_id: Identifier
+    scan: Count = Field(description="scan number, increasing by one per antenna revolution")
+    plot_id: Count = Field(description="plot number, unique within the sensor's scan")
+    t_s: TimeS
+    target_id: Identifier | None = Field(
+        default=None, description="target label; only feeds that label their targets give it"
+    )
+    range_m: RangeM
+    bearing_rad: BearingRad
+    sigma_range_m: SigmaM
+    sigma_bearing_rad: SigmaRad
+
+
+class GpsFix(Message):
+    """A GPS position of a reference target, in the common local frame."""
+
+    target_id: Identifier
+    t_s: TimeS
+    x_m: Metres
+    y_m: Metres
+    sigma_m: SigmaM = Field(description="GPS error sigma in each of x and y, m")
+
+
+class TruthState(Message):
+    """A target's true state (simulation only)."""
+
+    target_id: Identifier
+    t_s: TimeS
+    x_m: Metres
+    y_m: Metres
+    vx_mps: SpeedMps
+    vy_mps: SpeedMps
+
+
+class CorrectedPlot(Message):
+    """A radar plot after error transfer and correction, eq. (13), with its covariance."""
+
+    sensor_id: Identifier
+    scan: Count
+    plot_id: Count
+    t_s: TimeS
+    target_id: Identifier | None = None
+    range_m: RangeM
+    bearing_rad: BearingRad
+    covariance: Matrix2 = Field(
+        description="covariance of (range_m, bearing_rad): [[m², m·rad], [m·rad, rad²]]"
+    )
+    systematic_range_m: float = Field(description="δ̄₂ subtracted from range, eq. (7)")
+    systematic_bearing_rad: float = Field(description="δ̄₂ subtracted from bearing, eq. (7)")
+    random_range_m: float = Field(description="ε₂ subtracted from range, eq. (11)")
+    random_bearing_rad: float = Field(description="ε₂ subtracted from bearing, eq. (11)")
+    rho_range: Correlation | None = Field(default=None, description="ρ_r used; none if no ε₂")
+    rho_bearing: Correlation | None = Field(default=None, description="ρ_θ used; none if no ε₂")
+    reference_target_id: Identifier | None = None
+    status: PlotStatus
+    reason: str | None = Field(default=None, max_length=500, description="why not `corrected`")
+
+    @model_validator(mode="after")
+    def _reason_iff_not_corrected(self) -> CorrectedPlot:
+        if (self.status == "corrected") == (self.reason is not None):
+            raise ValueError("a reason is given exactly when status is not 'corrected'")
+        return self
+
+
+class TrackState(Message):
+    """A constant-velocity track's state estimate after an update."""
+
+    sensor_id: Identifier
+    source: TrackSource = Field(description="`raw` radar plots or `corrected` plots")
+    target_id: Identifier
+    t_s: TimeS
+    x_m: Metres
+    y_m: Metres
+    vx_mps: SpeedMps
+    vy_mps: SpeedMps
+    covariance: Matrix4 = Field(description="covariance of [x_m, vx_mps, y_m, vy_mps]")
+    updates: Count
+    missed_scans: Count = 0
+
+
+class BiasState(Message):
+    """A sensor's calibration state: the systematic error estimate δ̄₁, eq. (5)."""
+
+    sensor_id: Identifier
+    calibrator: str
+    reference_target_id: Identifier | None = None
+    range_m: float
+    bearing_rad: float
+    variance_range_m2: float = Field(ge=0.0)
+    variance_bearing_rad2: float = Field(ge=0.0)
+    samples: Count
+    last_update_t_s: TimeS | None = None
+    counters: dict[str, Count] = Field(default_factory=dict, description="service counters")
+
+
+class Rejection(Message):
+    """A message a service refused, and why."""
+
+    service: Identifier
+    key: str = Field(max_length=1000, description="the key expression the message came on")
+    reason: Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,63}$")] = Field(
+        description="machine-readable reason, e.g. `invalid_json`, `schema`, `stale`"
+    )
+    detail: str = Field(max_length=2000, description="human-readable explanation")
+    payload_prefix: str = Field(max_length=1024, description="start of the payload, decoded")
+    payload_bytes: Count
+    t_s: TimeS = Field(description="receive time on the service's clock")
+
+
+MESSAGES: tuple[type[Message], ...] = (
+    RadarPlot,
+    GpsFix,
+    TruthState,
+    CorrectedPlot,
+    TrackState,
+    BiasState,
+    Rejection,
+)

@@ -1,0 +1,202 @@
+"""`Scenario`: the experiment's input, defaulting to the paper's Section 6.
+
+Two targets in parallel straight constant-velocity motion about 500 m apart, target 1 the reference;
+radar at the origin with σ_r = 100 m, σ_θ = 0.001 rad; GPS σ = 1 m in x and y; C = I; 200 scans at
+1 s; no bias. A file (JSON or TOML) gives any subset of the fields; the rest keep these defaults.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schemas.messages import Identifier
+
+Probability = Annotated[float, Field(ge=0.0, le=1.0)]
+PerChannel = Annotated[tuple[float, float], Field(description="[range channel, bearing channel]")]
+
+
+DEFAULT_RHO = 0.9
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class Site(_Model):
+    """A radar site in the common local frame, m."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+
+
+class TargetSpec(_Model):
+    """A target in straight constant-velocity motion from `start_m` at `velocity_mps`."""
+
+    id: Identifier
+    reference: bool = Field(default=False, description="carries GPS: the error reference")
+    start_m: tuple[float, float]
+    velocity_mps: tuple[float, float] = (0.0, 0.0)
+
+
+class Noise(_Model):
+    """The radar's random measurement error sigmas."""
+
+    sigma_range_m: float = Field(default=100.0, gt=0)
+    sigma_bearing_rad: float = Field(default=0.001, gt=0)
+
+
+class Bias(_Model):
+    """The radar's systematic error, common to every target."""
+
+    range_m: float = 0.0
+    bearing_rad: float = Field(default=0.0, ge=-0.5, le=0.5)
+
+
+class Gps(_Model):
+    sigma_m: float = Field(default=1.0, gt=0, description="GPS error sigma in each of x and y, m")
+
+
+class Correlation(_Model):
+    """How the targets' random errors are correlated: a fixed ρ, or ρ = exp(-α·d), eq. (1).
+
+    `model`: `variance_share` (ε₂ = √ρ·ε₁ + √(1-ρ)·w) or `coefficient` (ε₂ = ρ·ε₁ + √(1-ρ²)·w).
+    `rho` and `alpha_per_m` take one number for both channels or [range, bearing].
+    """
+
+    model: Literal["variance_share", "coefficient"] = "variance_share"
+    rho: Probability | tuple[Probability, Probability] | None = None
+    alpha_per_m: Annotated[float, Field(ge=0)] | tuple[float, float] | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self) -> Correlation:
+        if self.rho is not None and self.alpha_per_m is not None:
+            raise ValueError("give rho or alpha_per_m, not both")
+        if isinstance(self.alpha_per_m, tuple) and min(self.alpha_per_m) < 0:
+            raise ValueError(f"alpha_per_m must be >= 0, got {self.alpha_per_m}")
+        return self
+
+    @property
+    def rho_pair(self) -> tuple[float, float] | None:
+        """ρ per channel; ρ = 0.9 when neither ρ nor α is given; None when α is."""
+        if self.rho is None and self.alpha_per_m is None:
+            return (DEFAULT_RHO, DEFAULT_RHO)
+        return _pair(self.rho)
+
+    @property
+    def alpha_pair(self) -> tuple[float, float] | None:
+        return _pair(self.alpha_per_m)
+
+
+def _pair(v: float | tuple[float, float] | None) -> tuple[float, float] | None:
+    if v is None or isinstance(v, tuple):
+        return v
+    return (v, v)
+
+
+class CumulativeCalibrator(_Model):
+    """Cumulative mean of the reference error: for a constant bias."""
+
+    kind: Literal["cumulative"] = "cumulative"
+
+
+class WindowCalibrator(_Model):
+    """Mean over the last `length` scans."""
+
+    kind: Literal["window"] = "window"
+    length: int = Field(default=50, ge=1, le=100_000)
+
+
+class ForgettingCalibrator(_Model):
+    """Weighted mean with exponential forgetting: memory 1/(1 - factor) scans."""
+
+    kind: Literal["forgetting"] = "forgetting"
+    factor: float = Field(default=0.98, gt=0, le=1)
+
+
+class KalmanCalibrator(_Model):
+    """Kalman filter on a random-walk bias."""
+
+    kind: Literal["kalman"] = "kalman"
+    q_range_m2_per_s: float = Field(default=1e-2, ge=0)
+    q_bearing_rad2_per_s: float = Field(default=1e-12, ge=0)
+    initial_sigma_range_m: float = Field(default=1e3, gt=0)
+    initial_sigma_bearing_rad: float = Field(default=0.1, gt=0)
+
+
+CalibratorSpec = Annotated[
+    CumulativeCalibrator | WindowCalibrator | ForgettingCalibrator | KalmanCalibrator,
+    Field(discriminator="kind"),
+]
+
+
+class TrackerSpec(_Model):
+    """The constant-velocity Kalman filter's tuning."""
+
+    accel_sigma_mps2: float = Field(
+        default=0.3,
+        ge=0,
+        description=(
+            "white-noise acceleration, m/s²; the paper gives no tuning: 0.3 (a gentle,"
+            " non-manoeuvring aircraft) puts the filter-vs-correction crossover near ρ = 0.9,"
+            " as in its Fig. 3"
+        ),
+    )
+    initial_speed_sigma_mps: float = Field(default=300.0, gt=0)
+
+
+def _paper_targets() -> list[TargetSpec]:
+    return [
+        TargetSpec(
+            id="T1", reference=True, start_m=(20_000.0, 30_000.0), velocity_mps=(-150.0, 0.0)
+        ),
+        TargetSpec(id="T2", start_m=(20_000.0, 30_500.0), velocity_mps=(-150.0, 0.0)),
+    ]
+
+
+class Scenario(_Model):
+    """The experiment's input; every default is the paper's Section 6."""
+
+    schema_version: Literal[1] = 1
+    steps: int = Field(default=200, ge=1, le=1_000_000, description="scans per run")
+    dt_s: float = Field(default=1.0, gt=0, description="scan period, s")
+    radar: Site = Site()
+    targets: list[TargetSpec] = Field(default_factory=_paper_targets, min_length=2)
+    noise: Noise = Noise()
+    bias: Bias = Bias()
+    gps: Gps = Gps()
+    correlation: Correlation = Correlation()
+    gain: Literal["paper", "mmse"] = "paper"
+    c: PerChannel = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ), eqs. (7)-(9)")
+    calibrator: CalibratorSpec = CumulativeCalibrator()
+    tracker: TrackerSpec = TrackerSpec()
+
+    @model_validator(mode="after")
+    def _targets(self) -> Scenario:
+        refs = [t.id for t in self.targets if t.reference]
+        if len(refs) != 1:
+            raise ValueError(f"exactly one target must be the reference, got {refs}")
+        ids = [t.id for t in self.targets]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"target ids must be unique, got {ids}")
+        return self
+
+    @property
+    def reference(self) -> TargetSpec:
+        return next(t for t in self.targets if t.reference)
+
+    @property
+    def others(self) -> list[TargetSpec]:
+        return [t for t in self.targets if not t.reference]
+
+    @classmethod
+    def load(cls, path: Path) -> Scenario:
+        """Read a scenario from a JSON or TOML file (by its suffix)."""
+        text = path.read_text(encoding="utf-8")
+        if path.suffix.lower() == ".toml":
+            return cls.model_validate(tomllib.loads(text))
+        return cls.model_validate(json.loads(text))

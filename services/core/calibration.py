@@ -1,0 +1,243 @@
+"""Real-time calibration operators D of eq. (5): δ̄₁(k) = D[δ₁(1), …, δ₁(k)].
+
+Each operator estimates the reference's systematic error from its error sequence δ₁, channel by
+channel (range in m, bearing in rad, on a last axis of length 2; leading axes are a batch, e.g.
+Monte-Carlo runs). Each is a frozen parameter object with pure functions on a small frozen state:
+
+- `init(shape)` -> state with no sample;
+- `update(state, δ, var_δ, dt_s)` -> (state, Prior): takes one sample δ of stated variance var_δ,
+  `dt_s` seconds after the previous one;
+- `estimate(state)` -> (δ̄, var δ̄): the estimate and the variance of its error.
+
+Every update has the form δ̄(k) = (1 - a)·δ̄⁻ + a·δ(k), where δ̄⁻ is the estimate from the samples
+that stay in it without δ(k), of error variance P⁻. `Prior` reports (P⁻, a): the transfer needs both
+for the minimum-variance gain and for the covariance of a corrected measurement (see `transfer`).
+Variances come from the stated sample variances (known-variance formulas). Memory per channel is
+O(1), except the sliding window's O(window).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar, Generic, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Prior:
+    """What one update did: P⁻ (variance of δ̄⁻; inf with no earlier sample) and the weight a."""
+
+    variance: Array
+    weight: Array
+
+
+S = TypeVar("S")
+
+
+class Calibrator(ABC, Generic[S]):
+    """A real-time estimator D of the systematic error, eq. (5)."""
+
+    kind: ClassVar[str]
+
+    @abstractmethod
+    def init(self, shape: tuple[int, ...]) -> S: ...
+
+    @abstractmethod
+    def update(self, state: S, delta: Array, variance: Array, dt_s: float) -> tuple[S, Prior]: ...
+
+    @abstractmethod
+    def estimate(self, state: S) -> tuple[Array, Array]: ...
+
+    @abstractmethod
+    def count(self, state: S) -> int:
+        """Samples taken so far."""
+
+
+@dataclass(frozen=True, slots=True)
+class ForgettingState:
+    """Σ λ^(k-i) (A), Σ λ^(2(k-i))·var_i (B) and the weighted mean m, per channel."""
+
+    weight_sum: Array
+    variance_sum: Array
+    mean: Array
+    n: int
+
+
+@dataclass(frozen=True)
+class ExponentialForgetting(Calibrator[ForgettingState]):
+    """Weighted mean with exponential forgetting factor λ ∈ (0, 1].
+
+        δ̄(k) = Σᵢ λ^(k-i)·δ(i) / Σᵢ λ^(k-i)
+        A(k) = λ·A(k-1) + 1,   a = 1/A(k),   δ̄(k) = δ̄(k-1) + a·(δ(k) - δ̄(k-1))
+        B(k) = λ²·B(k-1) + var(k),   var δ̄(k) = B(k) / A(k)²
+
+    The effective memory is 1/(1 - λ) samples; λ = 1 is the cumulative mean.
+    """
+
+    forgetting: float = 0.98
+    kind: ClassVar[str] = "forgetting"
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError(f"forgetting factor must be in (0, 1], got {self.forgetting}")
+
+    def init(self, shape: tuple[int, ...]) -> ForgettingState:
+        z = np.zeros(shape)
+        return ForgettingState(weight_sum=z, variance_sum=z, mean=z, n=0)
+
+    def update(
+        self, state: ForgettingState, delta: Array, variance: Array, dt_s: float
+    ) -> tuple[ForgettingState, Prior]:
+        lam = self.forgetting
+        prior_var = _ratio(state.variance_sum, state.weight_sum**2)
+        a_prev = lam * state.weight_sum
+        weight_sum = a_prev + 1.0
+        weight = 1.0 / weight_sum
+        mean = state.mean + weight * (delta - state.mean)
+        variance_sum = lam**2 * state.variance_sum + variance
+        new = ForgettingState(weight_sum, variance_sum, mean, state.n + 1)
+        return new, Prior(variance=prior_var, weight=weight)
+
+    def estimate(self, state: ForgettingState) -> tuple[Array, Array]:
+        return state.mean, _ratio(state.variance_sum, state.weight_sum**2)
+
+    def count(self, state: ForgettingState) -> int:
+        return state.n
+
+
+@dataclass(frozen=True)
+class CumulativeMean(ExponentialForgetting):
+    """Cumulative mean δ̄(k) = (1/k)·Σᵢ δ(i), var δ̄(k) = Σᵢ var(i) / k²: forgetting with λ = 1.
+
+    The right operator for a constant systematic error, as in the paper's experiment.
+    """
+
+    forgetting: float = 1.0
+    kind: ClassVar[str] = "cumulative"
+
+    def __post_init__(self) -> None:
+        if self.forgetting != 1.0:
+            raise ValueError("the cumulative mean's factor must be λ = 1; use ExponentialForgetting")
+
+
+@dataclass(frozen=True, slots=True)
+class WindowState:
+    """A ring of the last `length` samples and their variances; `n` samples taken in all."""
+
+    deltas: Array
+    variances: Array
+    n: int
+
+
+@dataclass(frozen=True)
+class SlidingWindowMean(Calibrator[WindowState]):
+    """Mean of the last L samples: δ̄(k) = (1/m)·Σ δ(i) over i in the window, m = min(k, L).
+
+    var δ̄(k) = Σ var(i) / m²,   a = 1/m,   δ̄⁻ = mean of the m - 1 samples that stay.
+    """
+
+    length: int = 50
+    kind: ClassVar[str] = "window"
+
+    def __post_init__(self) -> None:
+        if self.length < 1:
+            raise ValueError(f"window length must be >= 1, got {self.length}")
+
+    def init(self, shape: tuple[int, ...]) -> WindowState:
+        z = np.zeros((self.length, *shape))
+        return WindowState(deltas=z, variances=z, n=0)
+
+    def _kept(self, n: int) -> int:
+        return min(n, self.length)
+
+    def update(
+        self, state: WindowState, delta: Array, variance: Array, dt_s: float
+    ) -> tuple[WindowState, Prior]:
+        slot = state.n % self.length
+        deltas = state.deltas.copy()
+        variances = state.variances.copy()
+        deltas[slot] = delta
+        variances[slot] = variance
+        m = self._kept(state.n + 1)
+        # The samples that stay besides the new one: the window minus the slot just overwritten.
+        stay = m - 1
+        stay_var = variances[:m].sum(axis=0) - variance
+        prior_var = stay_var / stay**2 if stay else np.full_like(variance, np.inf)
+        weight = np.full_like(variance, 1.0 / m)
+        return WindowState(deltas, variances, state.n + 1), Prior(prior_var, weight)
+
+    def estimate(self, state: WindowState) -> tuple[Array, Array]:
+        m = self._kept(state.n)
+        if m == 0:
+            shape = state.deltas.shape[1:]
+            return np.zeros(shape), np.full(shape, np.inf)
+        return state.deltas[:m].mean(axis=0), state.variances[:m].sum(axis=0) / m**2
+
+    def count(self, state: WindowState) -> int:
+        return state.n
+
+
+@dataclass(frozen=True, slots=True)
+class KalmanState:
+    """Bias estimate b, its variance P, per channel."""
+
+    bias: Array
+    variance: Array
+    n: int
+
+
+@dataclass(frozen=True)
+class RandomWalkKalman(Calibrator[KalmanState]):
+    """Kalman filter on a random-walk bias, one scalar filter per channel.
+
+        model:    b(k) = b(k-1) + w,  w ~ N(0, q·Δt);   δ(k) = b(k) + v,  v ~ N(0, var δ(k))
+        predict:  P⁻ = P + q·Δt
+        update:   a = K = P⁻ / (P⁻ + var δ),  b = b + K·(δ - b),  P = (1 - K)·P⁻
+
+    `process_noise` q is per channel, in m²/s and rad²/s; `initial_sigma` is the prior's sigma.
+    q = 0 is the constant bias, where the filter tends to the inverse-variance weighted mean.
+    """
+
+    process_noise: tuple[float, float] = (1e-2, 1e-12)
+    initial_sigma: tuple[float, float] = (1e3, 1e-1)
+    kind: ClassVar[str] = "kalman"
+
+    def __post_init__(self) -> None:
+        if min(self.process_noise) < 0 or min(self.initial_sigma) <= 0:
+            raise ValueError(
+                f"process noise must be >= 0 and initial sigma > 0, got {self.process_noise}, "
+                f"{self.initial_sigma}"
+            )
+
+    def init(self, shape: tuple[int, ...]) -> KalmanState:
+        p0 = np.broadcast_to(np.square(self.initial_sigma), shape).copy()
+        return KalmanState(bias=np.zeros(shape), variance=p0, n=0)
+
+    def update(
+        self, state: KalmanState, delta: Array, variance: Array, dt_s: float
+    ) -> tuple[KalmanState, Prior]:
+        if dt_s < 0:
+            raise ValueError(f"time step must be >= 0, got {dt_s}")
+        p_prior = state.variance + np.asarray(self.process_noise) * dt_s
+        gain = p_prior / (p_prior + variance)
+        bias = state.bias + gain * (delta - state.bias)
+        new = KalmanState(bias=bias, variance=(1.0 - gain) * p_prior, n=state.n + 1)
+        return new, Prior(variance=p_prior, weight=gain)
+
+    def estimate(self, state: KalmanState) -> tuple[Array, Array]:
+        return state.bias, state.variance
+
+    def count(self, state: KalmanState) -> int:
+        return state.n
+
+
+def _ratio(num: Array, den: Array) -> Array:
+    """num / den, inf where den is 0 (no sample yet)."""
+    out = np.full(np.broadcast(num, den).shape, np.inf)
+    np.divide(num, den, out=out, where=den > 0)
+    return out

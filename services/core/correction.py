@@ -1,0 +1,155 @@
+"""The per-scan step: state + one scan's plots + the reference -> new state + corrected plots.
+
+`step` is the one function that both the offline experiment (batched over Monte-Carlo runs) and the
+streaming correction service (one sensor, one scan) call. Arrays may carry any leading batch shape
+B: the calibration state and the reference are (*B, 2), the scan's plots (*B, N, 2).
+
+At each scan with a reference (the paper's steps 2-7):
+  δ₁ from eq. (4) -> D update, eq. (5) -> ε₁, eq. (6) -> δ̄₂ = C·δ̄₁, eq. (7)
+  -> ε₂ = G·ε₁, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
+Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
+calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂².
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.core import transfer as tr
+from services.core.calibration import Calibrator
+from services.core.geometry import polar_to_cartesian
+from services.core.reference import Reference, reference_error
+
+Array = NDArray[np.float64]
+
+
+class Status(StrEnum):
+    CORRECTED = "corrected"  # systematic and random transfer from this scan's reference
+    BIAS_ONLY = "bias_only"  # no usable reference this scan: systematic transfer only
+    UNCORRECTED = "uncorrected"  # no calibration yet: the plot as measured
+
+
+@dataclass(frozen=True)
+class TransferConfig:
+    """How errors are transferred. Exactly one of `rho` and `alpha_per_m` is given, per channel."""
+
+    calibrator: Calibrator[Any]
+    gain: tr.Gain = tr.Gain.PAPER
+    correlation: tr.CorrelationModel = tr.CorrelationModel.VARIANCE_SHARE
+    rho: tuple[float, float] | None = (0.9, 0.9)
+    alpha_per_m: tuple[float, float] | None = None
+    c: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if (self.rho is None) == (self.alpha_per_m is None):
+            raise ValueError("give exactly one of rho and alpha_per_m")
+        if self.rho is not None and not all(0.0 <= r <= 1.0 for r in self.rho):
+            raise ValueError(f"rho must be in [0, 1], got {self.rho}")
+        if self.alpha_per_m is not None and min(self.alpha_per_m) < 0:
+            raise ValueError(f"alpha must be >= 0, got {self.alpha_per_m}")
+
+    def rho_for(self, z: Array, reference: Reference) -> Array:
+        """ρ per plot and channel (*B, N, 2): fixed, or eq. (1) with d from the measurements."""
+        if self.rho is not None:
+            return np.broadcast_to(np.asarray(self.rho), z.shape).copy()
+        assert self.alpha_per_m is not None
+        d = np.linalg.norm(
+            polar_to_cartesian(z[..., 0], z[..., 1]) - reference.gps_xy_m[..., None, :], axis=-1
+        )
+        return tr.correlation_from_distance(d, self.alpha_per_m)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorState:
+    """One sensor's calibration state and the time of its last reference sample."""
+
+    calibration: Any
+    last_update_s: float | None = None
+
+
+def initial_state(config: TransferConfig, batch_shape: tuple[int, ...] = ()) -> SensorState:
+    return SensorState(calibration=config.calibrator.init((*batch_shape, 2)))
+
+
+@dataclass(frozen=True, slots=True)
+class Scan:
+    """The plots of one scan of one sensor, other than the reference's: z, sigma (*B, N, 2)."""
+
+    t_s: float
+    z: Array
+    sigma: Array
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    """Corrected plots (*B, N, 2) and what was subtracted; rho is NaN where no ρ was used."""
+
+    z: Array
+    variance: Array
+    systematic: Array
+    random: Array
+    rho: Array
+    status: Status
+    reason: str | None
+
+
+def step(
+    state: SensorState,
+    scan: Scan,
+    reference: Reference | None,
+    config: TransferConfig,
+    missing_reason: str = "no reference plot in this scan",
+) -> tuple[SensorState, Correction]:
+    """One scan: update the calibration from the reference (if any) and correct the other plots."""
+    cal = config.calibrator
+    c = np.asarray(config.c)
+    var2 = np.square(scan.sigma)
+    zeros = np.zeros_like(scan.z)
+    no_rho = np.full_like(scan.z, np.nan)
+    if reference is None:
+        if cal.count(state.calibration) == 0:
+            reason = f"not calibrated yet; {missing_reason}"
+            return state, Correction(scan.z, var2, zeros, zeros, no_rho, Status.UNCORRECTED, reason)
+        est, est_var = cal.estimate(state.calibration)
+        systematic = tr.transfer_systematic(c, est[..., None, :])
+        z = tr.correct(scan.z, systematic, zeros)
+        var = var2 + c**2 * est_var[..., None, :]
+        return state, Correction(
+            z, var, systematic, zeros, no_rho, Status.BIAS_ONLY, missing_reason
+        )
+
+    if state.last_update_s is not None and scan.t_s < state.last_update_s:
+        raise ValueError(
+            f"scan at t={scan.t_s} s is before the last update at {state.last_update_s} s"
+        )
+    dt = 0.0 if state.last_update_s is None else scan.t_s - state.last_update_s
+    delta, var_v = reference_error(reference)
+    calibration, prior = cal.update(state.calibration, delta, var_v, dt)
+    estimate, _ = cal.estimate(calibration)
+    eps1 = tr.separate(delta, estimate)
+
+    rho = config.rho_for(scan.z, reference)
+    kappa = tr.correlation_coefficient(rho, config.correlation)
+    cross = kappa * reference.sigma[..., None, :] * scan.sigma
+    var_v2, p_prior, a = (
+        var_v[..., None, :],
+        prior.variance[..., None, :],
+        prior.weight[..., None, :],
+    )
+    if config.gain is tr.Gain.PAPER:
+        gain = tr.paper_gain(rho, c)
+    else:
+        gain = tr.mmse_gain(cross, var_v2, c, p_prior, a)
+
+    systematic = tr.transfer_systematic(c, estimate[..., None, :])
+    random = tr.transfer_random(gain, eps1[..., None, :])
+    z = tr.correct(scan.z, systematic, random)
+    total = tr.total_gain(gain, c, a)
+    var = tr.corrected_variance(var2, cross, var_v2, total, c, p_prior)
+    new_state = SensorState(calibration=calibration, last_update_s=scan.t_s)
+    return new_state, Correction(z, var, systematic, random, rho, Status.CORRECTED, None)

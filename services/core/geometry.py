@@ -1,0 +1,89 @@
+"""Plane geometry of a 2-D radar: polar <-> Cartesian, angle wrapping, eq. (2), covariances.
+
+Convention (the paper's Fig. 1): a plot is (r, θ) in the radar's local frame, centred on the radar
+site, with x = r·cos θ and y = r·sin θ; θ is measured counter-clockwise from the x axis, in radians,
+and lies in (-π, π]. Every function broadcasts over leading array dimensions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(angle_rad: ArrayLike) -> Array:
+    """Wrap an angle or an angle difference to (-π, π].
+
+    a - 2π·ceil((a - π) / 2π): π stays π, and -π maps to π.
+    """
+    a = np.asarray(angle_rad, dtype=np.float64)
+    return a - TWO_PI * np.ceil((a - np.pi) / TWO_PI)
+
+
+def polar_to_cartesian(range_m: ArrayLike, bearing_rad: ArrayLike) -> Array:
+    """(r, θ) -> (x, y) = (r·cos θ, r·sin θ), stacked on a last axis of length 2."""
+    r = np.asarray(range_m, dtype=np.float64)
+    theta = np.asarray(bearing_rad, dtype=np.float64)
+    return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=-1)
+
+
+def cartesian_to_polar(xy_m: ArrayLike) -> Array:
+    """(x, y) on a last axis of length 2 -> (r, θ) = (√(x² + y²), atan2(y, x)).
+
+    The paper's eq. (4) writes θ = arcsin(y / r), which is only right for x >= 0; atan2 is right in
+    all four quadrants.
+    """
+    xy = np.asarray(xy_m, dtype=np.float64)
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([np.hypot(x, y), np.arctan2(y, x)], axis=-1)
+
+
+def cartesian_error(
+    range_m: ArrayLike,
+    bearing_rad: ArrayLike,
+    range_error_m: ArrayLike,
+    bearing_error_rad: ArrayLike,
+) -> Array:
+    """Eq. (2): the exact Cartesian error (x̃, ỹ) caused by polar errors (r̃, θ̃) at (r, θ).
+
+        x̃ = (r + r̃)·cos(θ + θ̃) - r·cos θ,    ỹ = (r + r̃)·sin(θ + θ̃) - r·sin θ
+
+    which is the paper's expanded form, r·cos θ (cos θ̃ - 1) - r̃ sin θ sin θ̃ - r sin θ sin θ̃ +
+    r̃ cos θ cos θ̃ for x̃ and likewise for ỹ, with no small-error approximation.
+    """
+    r = np.asarray(range_m, dtype=np.float64)
+    theta = np.asarray(bearing_rad, dtype=np.float64)
+    dr = np.asarray(range_error_m, dtype=np.float64)
+    dtheta = np.asarray(bearing_error_rad, dtype=np.float64)
+    return polar_to_cartesian(r + dr, theta + dtheta) - polar_to_cartesian(r, theta)
+
+
+def polar_jacobian(range_m: ArrayLike, bearing_rad: ArrayLike) -> Array:
+    """J = ∂(x, y)/∂(r, θ) = [[cos θ, -r sin θ], [sin θ, r cos θ]], shape (..., 2, 2)."""
+    r = np.asarray(range_m, dtype=np.float64)
+    theta = np.asarray(bearing_rad, dtype=np.float64)
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -r * s], axis=-1), np.stack([s, r * c], axis=-1)], axis=-2)
+
+
+def polar_to_cartesian_covariance(
+    range_m: ArrayLike, bearing_rad: ArrayLike, covariance_polar: ArrayLike
+) -> Array:
+    """Linearised conversion of a (r, θ) covariance to (x, y): P_xy = J·P_rθ·Jᵀ.
+
+    `covariance_polar` is (..., 2, 2) in [[m², m·rad], [m·rad, rad²]]. The linearisation error is
+    of order r·σ_θ²: at the paper's 36 km and 1 mrad, 0.04 m beside a 36 m cross-range sigma.
+    """
+    j = polar_jacobian(range_m, bearing_rad)
+    p = np.asarray(covariance_polar, dtype=np.float64)
+    return j @ p @ np.swapaxes(j, -1, -2)
+
+
+def diagonal_covariance(variance: ArrayLike) -> Array:
+    """Per-channel variances (..., n) -> diagonal covariance matrices (..., n, n)."""
+    v = np.asarray(variance, dtype=np.float64)
+    return v[..., :, None] * np.eye(v.shape[-1])

@@ -1,0 +1,80 @@
+import json
+
+import pytest
+
+from services.cli import main
+
+
+def test_experiment_writes_the_documented_json(tmp_path, capsys):
+    out = tmp_path / "e.json"
+    png = tmp_path / "f.png"
+    assert (
+        main(["experiment", "--runs", "10", "--seed", "3", "--json", str(out), "--plot", str(png)])
+        == 0
+    )
+    doc = json.loads(out.read_text())
+    assert doc["runs"] == 10 and doc["seed"] == 3
+    assert [r["rho"] for r in doc["results"]] == [0.2, 0.5, 0.9, 0.99]
+    for r in doc["results"]:
+        for key in ("rmse_position_m", "rmse_range_m", "rmse_bearing_rad"):
+            assert set(r[key]) == {"raw", "corrected", "kf_raw", "kf_corrected"}
+    assert doc["scenario"]["noise"]["sigma_range_m"] == 100.0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = capsys.readouterr().out
+    assert "position RMSE, m" in text and "took" in text
+
+
+def test_flags_override_the_scenario_file(tmp_path):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('steps = 20\ngain = "paper"\n[correlation]\nrho = 0.7\n')
+    out = tmp_path / "e.json"
+    assert (
+        main(
+            [
+                "experiment",
+                "--scenario",
+                str(scenario),
+                "--runs",
+                "5",
+                "--gain",
+                "mmse",
+                "--correlation",
+                "coefficient",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(out.read_text())
+    assert [r["rho"] for r in doc["results"]] == [0.7]  # the file's ρ, not the paper's sweep
+    assert doc["scenario"]["gain"] == "mmse" and doc["scenario"]["steps"] == 20
+    assert doc["scenario"]["correlation"]["model"] == "coefficient"
+    out2 = tmp_path / "e2.json"
+    assert (
+        main(
+            [
+                "experiment",
+                "--scenario",
+                str(scenario),
+                "--runs",
+                "5",
+                "--rho",
+                "0.3",
+                "--json",
+                str(out2),
+            ]
+        )
+        == 0
+    )
+    assert [r["rho"] for r in json.loads(out2.read_text())["results"]] == [0.3]
+
+
+@pytest.mark.parametrize("args", [["--runs", "0"], ["--rho", "1.5"]])
+def test_bad_flags_exit_with_a_message(args):
+    with pytest.raises(SystemExit, match="must be"):
+        main(["experiment", *args])
+
+
+def test_schema_check_passes_on_the_checked_in_files(capsys):
+    assert main(["schema", "--check"]) == 0

@@ -1,0 +1,129 @@
+import numpy as np
+import pytest
+
+from services.core.calibration import CumulativeMean, RandomWalkKalman, SlidingWindowMean
+from services.core.correction import Scan, Status, TransferConfig, initial_state, step
+from services.core.geometry import cartesian_to_polar
+from services.core.reference import Reference
+from services.core.transfer import CorrelationModel, Gain
+
+SIGMA = np.array([100.0, 0.001])
+REF_XY = np.array([20_000.0, 30_000.0])
+TGT_XY = np.array([20_000.0, 30_500.0])
+
+
+def reference(err, gps_err=(0.0, 0.0), sigma_g=1.0):
+    z = cartesian_to_polar(REF_XY) + np.asarray(err)
+    return Reference(
+        z=z, sigma=SIGMA, gps_xy_m=REF_XY + np.asarray(gps_err), gps_sigma_m=np.asarray(sigma_g)
+    )
+
+
+def scan(err, t=0.0):
+    z = cartesian_to_polar(TGT_XY) + np.asarray(err)
+    return Scan(t_s=t, z=z[None], sigma=SIGMA[None])
+
+
+def config(**kw):
+    return TransferConfig(calibrator=CumulativeMean(), **kw)
+
+
+def test_two_scans_by_hand_with_the_papers_gain():
+    cfg = config(rho=(0.81, 0.64))
+    d1, d2 = np.array([30.0, 0.002]), np.array([-10.0, 0.0])
+    state = initial_state(cfg)
+    state, c1 = step(state, scan([25.0, 0.0015]), reference(d1), cfg)
+    # Scan 1: δ̄₁ = δ₁, ε₁ = 0: the whole error is transferred as systematic.
+    np.testing.assert_allclose(c1.z[0], cartesian_to_polar(TGT_XY) + [25.0, 0.0015] - d1, atol=1e-9)
+    assert c1.status is Status.CORRECTED and c1.reason is None
+    state, c2 = step(state, scan([5.0, 0.0], t=1.0), reference(d2), cfg)
+    mean = (d1 + d2) / 2
+    eps = d2 - mean
+    want = cartesian_to_polar(TGT_XY) + [5.0, 0.0] - mean - np.sqrt([0.81, 0.64]) * eps
+    np.testing.assert_allclose(c2.z[0], want, atol=1e-9)
+    np.testing.assert_allclose(c2.systematic[0], mean, atol=1e-12)
+    np.testing.assert_allclose(c2.random[0], np.sqrt([0.81, 0.64]) * eps, atol=1e-12)
+    np.testing.assert_allclose(c2.rho[0], [0.81, 0.64])
+
+
+def test_without_reference_uncorrected_before_calibration_then_bias_only():
+    cfg = config()
+    state = initial_state(cfg)
+    state, c0 = step(state, scan([5.0, 0.0]), None, cfg, missing_reason="gps stale")
+    assert c0.status is Status.UNCORRECTED
+    assert c0.reason is not None
+    assert "gps stale" in c0.reason
+    np.testing.assert_array_equal(c0.z, scan([5.0, 0.0]).z)
+    np.testing.assert_array_equal(c0.variance, SIGMA[None] ** 2)
+    state, _ = step(state, scan([0.0, 0.0]), reference([40.0, 0.001]), cfg)
+    _, c2 = step(state, scan([5.0, 0.0], t=1.0), None, cfg, missing_reason="reference gated out")
+    assert c2.status is Status.BIAS_ONLY and c2.reason == "reference gated out"
+    np.testing.assert_allclose(
+        c2.z[0], cartesian_to_polar(TGT_XY) + [5.0, 0.0] - [40.0, 0.001], atol=1e-9
+    )
+    assert np.all(np.isnan(c2.rho))
+    # var = σ² + C²·var δ̄ with var δ̄ = σ² + GPS (one sample)
+    var_ref = SIGMA**2 + [1.0, 1.0 / np.sum(REF_XY**2)]
+    np.testing.assert_allclose(c2.variance[0], SIGMA**2 + var_ref)
+
+
+def test_rho_from_distance_uses_the_measured_separation():
+    cfg = config(rho=None, alpha_per_m=(1e-3, 2e-3))
+    _, c = step(initial_state(cfg), scan([0.0, 0.0]), reference([0.0, 0.0]), cfg)
+    d = np.linalg.norm(TGT_XY - REF_XY)
+    np.testing.assert_allclose(c.rho[0], np.exp([-1e-3 * d, -2e-3 * d]), rtol=1e-6)
+
+
+def test_a_scan_before_the_last_update_is_refused():
+    cfg = config()
+    state, _ = step(initial_state(cfg), scan([0, 0], t=5.0), reference([0, 0]), cfg)
+    with pytest.raises(ValueError, match="before the last update"):
+        step(state, scan([0, 0], t=4.0), reference([0, 0]), cfg)
+
+
+def test_config_needs_exactly_one_of_rho_and_alpha():
+    with pytest.raises(ValueError, match="exactly one"):
+        TransferConfig(calibrator=CumulativeMean(), rho=None)
+    with pytest.raises(ValueError, match="exactly one"):
+        TransferConfig(calibrator=CumulativeMean(), rho=(0.5, 0.5), alpha_per_m=(1e-3, 1e-3))
+
+
+CASES = [
+    (CumulativeMean(), Gain.PAPER, CorrelationModel.VARIANCE_SHARE, 0.9),
+    (CumulativeMean(), Gain.MMSE, CorrelationModel.COEFFICIENT, 0.5),
+    (SlidingWindowMean(length=8), Gain.PAPER, CorrelationModel.COEFFICIENT, 0.7),
+    (SlidingWindowMean(length=8), Gain.MMSE, CorrelationModel.VARIANCE_SHARE, 0.7),
+    (RandomWalkKalman(process_noise=(1.0, 1e-10)), Gain.MMSE, CorrelationModel.COEFFICIENT, 0.95),
+]
+
+
+@pytest.mark.parametrize(("calibrator", "gain", "model", "rho"), CASES)
+def test_reported_variance_is_the_error_variance(calibrator, gain, model, rho):
+    """20,000 independent runs of 12 scans with a bias and 30 m GPS: the corrected error's variance
+    per channel equals the variance `step` reports, at every scan."""
+    rng = np.random.default_rng(31)
+    runs, gps_sigma = 20_000, 30.0
+    bias = np.array([80.0, -0.002])
+    kappa = np.sqrt(rho) if model is CorrelationModel.VARIANCE_SHARE else rho
+    cfg = TransferConfig(calibrator=calibrator, gain=gain, correlation=model, rho=(rho, rho))
+    state = initial_state(cfg, (runs,))
+    truth_ref, truth_tgt = cartesian_to_polar(REF_XY), cartesian_to_polar(TGT_XY)
+    for k in range(12):
+        n1 = rng.standard_normal((runs, 2)) * SIGMA
+        n2 = kappa * n1 + np.sqrt(1 - kappa**2) * rng.standard_normal((runs, 2)) * SIGMA
+        g = rng.standard_normal((runs, 2)) * gps_sigma
+        ref = Reference(
+            z=truth_ref + bias + n1,
+            sigma=np.broadcast_to(SIGMA, (runs, 2)),
+            gps_xy_m=REF_XY + g,
+            gps_sigma_m=np.full(runs, gps_sigma),
+        )
+        sc = Scan(
+            t_s=float(k),
+            z=(truth_tgt + bias + n2)[:, None],
+            sigma=np.broadcast_to(SIGMA, (runs, 1, 2)),
+        )
+        state, corr = step(state, sc, ref, cfg)
+        err = corr.z[:, 0] - truth_tgt
+        np.testing.assert_allclose(err.var(axis=0), corr.variance[:, 0].mean(axis=0), rtol=0.05)
+        assert np.all(np.abs(err.mean(axis=0)) <= 4 * np.sqrt(corr.variance[0, 0] / runs))

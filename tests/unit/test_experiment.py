@@ -1,0 +1,97 @@
+"""The paper's claims on its own scenario (Section 6), from the Monte-Carlo the CLI runs."""
+
+import numpy as np
+import pytest
+
+from schemas import Scenario
+from services.experiment.montecarlo import sweep
+
+RHOS = (0.2, 0.5, 0.9, 0.99)
+
+
+@pytest.fixture(scope="module")
+def default():
+    return {r.rho: r for r in sweep(Scenario(), RHOS, runs=200, seed=0)}
+
+
+@pytest.fixture(scope="module")
+def biased():
+    s = Scenario.model_validate({"bias": {"range_m": 100.0, "bearing_rad": 0.002}})
+    return {r.rho: r for r in sweep(s, RHOS, runs=200, seed=0)}
+
+
+@pytest.mark.parametrize("rho", RHOS)
+def test_corrected_range_error_is_sigma_root_one_minus_rho(default, rho):
+    assert default[rho].rmse_range_m["corrected"] == pytest.approx(
+        100.0 * np.sqrt(1 - rho), rel=0.03
+    )
+
+
+@pytest.mark.parametrize("rho", RHOS)
+def test_raw_errors_are_the_radars(default, rho):
+    assert default[rho].rmse_range_m["raw"] == pytest.approx(100.0, rel=0.02)
+    assert default[rho].rmse_bearing_rad["raw"] == pytest.approx(0.001, rel=0.02)
+
+
+def test_correction_improves_at_every_rho_and_more_with_rho(default):
+    ratios = [
+        default[r].rmse_position_m["corrected"] / default[r].rmse_position_m["raw"] for r in RHOS
+    ]
+    assert all(q < 1 for q in ratios)
+    assert ratios == sorted(ratios, reverse=True)
+    assert ratios[-1] < 0.15
+
+
+def test_filtering_beats_correction_at_low_rho_and_loses_at_very_high_rho(default):
+    pos = {r: default[r].rmse_position_m for r in RHOS}
+    assert pos[0.2]["kf_raw"] < pos[0.2]["corrected"]
+    assert pos[0.5]["kf_raw"] < pos[0.5]["corrected"]
+    assert pos[0.99]["corrected"] < pos[0.99]["kf_raw"]
+    assert pos[0.9]["corrected"] == pytest.approx(pos[0.9]["kf_raw"], rel=0.05)
+
+
+def test_correcting_then_filtering_beats_both(default):
+    for r in RHOS:
+        pos = default[r].rmse_position_m
+        assert pos["kf_corrected"] < min(pos["kf_raw"], pos["corrected"])
+
+
+@pytest.mark.parametrize("rho", RHOS)
+def test_corrected_covariance_is_honest(default, rho):
+    assert default[rho].nees["corrected"] == pytest.approx(2.0, rel=0.03)
+
+
+@pytest.mark.parametrize("rho", RHOS)
+def test_with_a_bias_correction_beats_filtering_at_every_rho(biased, default, rho):
+    pos = biased[rho].rmse_position_m
+    assert pos["corrected"] < pos["kf_raw"]
+    # The correction removes the bias: its figures barely move, the filter's grow.
+    assert pos["corrected"] == pytest.approx(default[rho].rmse_position_m["corrected"], rel=0.02)
+    assert pos["kf_raw"] > 2 * default[rho].rmse_position_m["kf_raw"]
+
+
+def test_under_the_coefficient_model_the_papers_gain_overcorrects_and_mmse_does_not():
+    base = Scenario.model_validate({"correlation": {"model": "coefficient"}})
+    paper = sweep(base, [0.2], runs=200, seed=0)[0]
+    mmse = sweep(base.model_copy(update={"gain": "mmse"}), [0.2], runs=200, seed=0)[0]
+    assert paper.rmse_range_m["corrected"] > paper.rmse_range_m["raw"]
+    assert mmse.rmse_range_m["corrected"] < mmse.rmse_range_m["raw"]
+    # var ratio 1 - κ² = 0.96 under the optimal gain: RMS ratio √0.96 (plus calibration error)
+    assert mmse.rmse_range_m["corrected"] / mmse.rmse_range_m["raw"] == pytest.approx(
+        0.98, abs=0.01
+    )
+
+
+def test_same_seed_same_figures():
+    a = sweep(Scenario(), [0.5], runs=20, seed=7)[0]
+    b = sweep(Scenario(), [0.5], runs=20, seed=7)[0]
+    c = sweep(Scenario(), [0.5], runs=20, seed=8)[0]
+    assert a.rmse_position_m == b.rmse_position_m
+    assert a.rmse_position_m != c.rmse_position_m
+
+
+def test_correlation_from_distance_runs_and_uses_eq1():
+    s = Scenario.model_validate({"correlation": {"alpha_per_m": 2e-4}})  # ρ = exp(-0.1) ≈ 0.905
+    r = sweep(s, None, runs=100, seed=0)[0]
+    assert r.rho is None
+    assert r.rmse_range_m["corrected"] == pytest.approx(100 * np.sqrt(1 - np.exp(-0.1)), rel=0.04)

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from services.core import transfer as tr
+
+C = np.array([1.0, 1.0])
+
+
+def test_eq1_correlation_decays_with_distance():
+    rho = tr.correlation_from_distance(np.array([0.0, 500.0, 1000.0]), [1e-3, 2e-3])
+    np.testing.assert_allclose(rho[:, 0], np.exp([0.0, -0.5, -1.0]))
+    np.testing.assert_allclose(rho[:, 1], np.exp([0.0, -1.0, -2.0]))
+
+
+def test_eq1_refuses_negative_distance():
+    with pytest.raises(ValueError, match=">= 0"):
+        tr.correlation_from_distance(-1.0, [1e-3, 1e-3])
+
+
+def test_correlation_models():
+    m = tr.CorrelationModel
+    np.testing.assert_allclose(tr.correlation_coefficient(0.64, m.VARIANCE_SHARE), 0.8)
+    np.testing.assert_allclose(tr.correlation_coefficient(0.64, m.COEFFICIENT), 0.64)
+    with pytest.raises(ValueError, match="rho"):
+        tr.correlation_coefficient(1.2, m.COEFFICIENT)
+
+
+def test_eqs_6_7_11_13_closed_forms_with_bearing_wrap():
+    delta = np.array([120.0, np.pi - 0.001])
+    systematic = np.array([100.0, -np.pi + 0.001])
+    eps = tr.separate(delta, systematic)
+    np.testing.assert_allclose(eps, [20.0, -0.002], atol=1e-12)
+    sys2 = tr.transfer_systematic([0.5, 2.0], systematic)
+    np.testing.assert_allclose(sys2, [50.0, 2 * (-np.pi + 0.001)])
+    rand2 = tr.transfer_random([0.3, 0.5], eps)
+    np.testing.assert_allclose(rand2, [6.0, -0.001], atol=1e-12)
+    z_hat = tr.correct([1000.0, -np.pi + 0.0005], [50.0, 0.0], [6.0, -0.001])
+    np.testing.assert_allclose(z_hat, [944.0, -np.pi + 0.0015], atol=1e-12)
+    z_wrapped = tr.correct([1000.0, np.pi - 0.0005], [0.0, -0.001], [0.0, 0.0])
+    np.testing.assert_allclose(z_wrapped, [1000.0, -np.pi + 0.0005], atol=1e-12)
+
+
+def test_paper_gain_is_root_rho_times_c():
+    np.testing.assert_allclose(tr.paper_gain([0.81, 0.25], [1.0, 2.0]), [0.9, 1.0])
+
+
+def test_mmse_gain_for_a_consistent_calibrator_is_cross_cov_over_var_v():
+    """Cumulative mean of equal-variance samples, scan k: a = 1/k, P⁻ = var v/(k - 1)."""
+    var_v, cross = 101.0**2, 0.2 * 100.0 * 100.0
+    for k in (2, 5, 50):
+        g = tr.mmse_gain(cross, var_v, 1.0, var_v / (k - 1), 1.0 / k)
+        assert g == pytest.approx(cross / var_v, rel=1e-12)
+
+
+def test_mmse_total_gain_minimises_the_corrected_variance():
+    var2, cross, var_v, p = 1e4, 0.6e4, 1.01e4, 300.0
+    for a in (0.0, 0.1, 0.7):
+        g = float(tr.mmse_gain(cross, var_v, 1.0, p, a))
+        best = float(tr.corrected_variance(var2, cross, var_v, tr.total_gain(g, 1.0, a), 1.0, p))
+        for dg in (-0.05, -0.01, 0.01, 0.05):
+            other = tr.total_gain(g + dg, 1.0, a)
+            assert tr.corrected_variance(var2, cross, var_v, other, 1.0, p) > best
+
+
+def test_first_sample_transfers_everything_as_systematic():
+    """With no earlier sample (P⁻ = inf, a = 1) T* = C and the variance has no calibration term."""
+    g = tr.mmse_gain(50.0, 100.0, C, np.full(2, np.inf), np.ones(2))
+    np.testing.assert_array_equal(g, [0.0, 0.0])
+    t = tr.total_gain(g, C, np.ones(2))
+    var = tr.corrected_variance(100.0, 50.0, 101.0, t, C, np.full(2, np.inf))
+    np.testing.assert_allclose(var, [100.0 - 100.0 + 101.0] * 2)
+
+
+@pytest.mark.parametrize("kappa", [0.2, 0.9])
+def test_corrected_variance_matches_a_direct_simulation_of_the_error_model(kappa):
+    """E = n₂ - T·v + (T - C)·u⁻ drawn directly, with n₂, n₁, g, u⁻ as the model says."""
+    rng = np.random.default_rng(21)
+    n = 400_000
+    s1, s2, sg, p, a, c, g = 100.0, 80.0, 5.0, 400.0, 0.1, 0.9, 0.5
+    n1 = rng.standard_normal(n) * s1
+    n2 = kappa * s2 / s1 * n1 + np.sqrt(1 - kappa**2) * s2 * rng.standard_normal(n)
+    gps = rng.standard_normal(n) * sg
+    u = rng.standard_normal(n) * np.sqrt(p)
+    v = n1 - gps
+    t = c * a + g * (1 - a)
+    e = n2 - t * v + (t - c) * u
+    predicted = tr.corrected_variance(s2**2, kappa * s1 * s2, s1**2 + sg**2, t, c, p)
+    assert np.var(e) == pytest.approx(float(predicted), rel=0.01)
