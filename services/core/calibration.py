@@ -122,7 +122,7 @@ class CumulativeMean(ExponentialForgetting):
 
     def __post_init__(self) -> None:
         if self.forgetting != 1.0:
-            raise ValueError("the cumulative mean's factor must be λ = 1; use ExponentialForgetting")
+            raise ValueError("the cumulative mean's factor must be 1; use ExponentialForgetting")
 
 
 @dataclass(frozen=True, slots=True)
