@@ -149,6 +149,33 @@ class TrackerSpec(_Model):
     initial_speed_sigma_mps: float = Field(default=300.0, gt=0)
 
 
+class SensorSpec(_Model):
+    """One radar: its site, random error and systematic error."""
+
+    id: Identifier
+    site: Site = Site()
+    noise: Noise = Noise()
+    bias: Bias = Bias()
+
+
+class FeedSpec(_Model):
+    """How the simulator streams the scenario, the way live feeds arrive."""
+
+    labelled: bool = Field(default=True, description="radar plots carry their target_id")
+    gps_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="reference GPS fix rate")
+    gps_phase_s: float = Field(
+        default=0.05, ge=0, description="first GPS fix after the first scan: not aligned with scans"
+    )
+    clutter_per_scan: float = Field(
+        default=0.0, ge=0, le=1000, description="mean clutter plots per scan per sensor (Poisson)"
+    )
+    clutter_radius_m: float = Field(
+        default=2000.0, gt=0, description="clutter within this of a target"
+    )
+    truth: bool = Field(default=True, description="publish TruthState at each scan")
+    start_s: float = Field(default=0.0, ge=0, description="clock time of the first scan, s")
+
+
 def _paper_targets() -> list[TargetSpec]:
     return [
         TargetSpec(
@@ -174,9 +201,22 @@ class Scenario(_Model):
     c: PerChannel = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ), eqs. (7)-(9)")
     calibrator: CalibratorSpec = CumulativeCalibrator()
     tracker: TrackerSpec = TrackerSpec()
+    sensors: list[SensorSpec] | None = Field(
+        default=None,
+        min_length=1,
+        description="several radars; without it, one radar R1 from `radar`, `noise` and `bias`",
+    )
+    feed: FeedSpec = FeedSpec()
 
     @model_validator(mode="after")
     def _targets(self) -> Scenario:
+        if self.sensors is not None:
+            both = {"radar", "noise", "bias"} & self.model_fields_set
+            if both:
+                raise ValueError(f"give `sensors` or {sorted(both)}, not both")
+            ids = [s.id for s in self.sensors]
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"sensor ids must be unique, got {ids}")
         refs = [t.id for t in self.targets if t.reference]
         if len(refs) != 1:
             raise ValueError(f"exactly one target must be the reference, got {refs}")
@@ -184,6 +224,12 @@ class Scenario(_Model):
         if len(set(ids)) != len(ids):
             raise ValueError(f"target ids must be unique, got {ids}")
         return self
+
+    @property
+    def sensor_specs(self) -> list[SensorSpec]:
+        if self.sensors is not None:
+            return self.sensors
+        return [SensorSpec(id="R1", site=self.radar, noise=self.noise, bias=self.bias)]
 
     @property
     def reference(self) -> TargetSpec:

@@ -4,7 +4,7 @@
 streaming correction service (one sensor, one scan) call. Arrays may carry any leading batch shape
 B: the calibration state and the reference are (*B, 2), the scan's plots (*B, N, 2).
 
-At each scan with a reference (the paper's steps 2-7):
+At each scan with a reference (the paper's steps 2-7; `calibrate` does 2-4, `apply` 5-7):
   δ₁ from eq. (4) -> D update, eq. (5) -> ε₁, eq. (6) -> δ̄₂ = C·δ̄₁, eq. (7)
   -> ε₂ = G·ε₁, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
 Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
@@ -98,6 +98,96 @@ class Correction:
     reason: str | None
 
 
+@dataclass(frozen=True, slots=True)
+class RandomTransfer:
+    """A scan's reference, once used: ε₁ (6), var v, and the D update's P⁻ and weight a (*B, 2)."""
+
+    reference: Reference
+    eps1: Array
+    var_v: Array
+    prior_var: Array
+    weight: Array
+
+
+@dataclass(frozen=True, slots=True)
+class ScanCalibration:
+    """What one scan gives every plot of that scan: δ̄₁ and its variance after the scan's update
+    (*B, 2), and the random transfer when the scan had a reference (status `corrected`)."""
+
+    status: Status
+    reason: str | None
+    estimate: Array
+    estimate_var: Array
+    random: RandomTransfer | None = None
+
+
+def calibrate(
+    state: SensorState,
+    reference: Reference | None,
+    t_s: float,
+    config: TransferConfig,
+    missing_reason: str = "no reference plot in this scan",
+) -> tuple[SensorState, ScanCalibration]:
+    """The paper's steps 2-4 for one scan: δ₁ (4), the D update (5), ε₁ (6)."""
+    cal = config.calibrator
+    if reference is None:
+        est, est_var = cal.estimate(state.calibration)
+        if cal.count(state.calibration) == 0:
+            reason = f"not calibrated yet; {missing_reason}"
+            return state, ScanCalibration(Status.UNCORRECTED, reason, est, est_var)
+        return state, ScanCalibration(Status.BIAS_ONLY, missing_reason, est, est_var)
+
+    if state.last_update_s is not None and t_s < state.last_update_s:
+        raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
+    dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
+    delta, var_v = reference_error(reference)
+    calibration, prior = cal.update(state.calibration, delta, var_v, dt)
+    estimate, estimate_var = cal.estimate(calibration)
+    random = RandomTransfer(
+        reference=reference,
+        eps1=tr.separate(delta, estimate),
+        var_v=var_v,
+        prior_var=prior.variance,
+        weight=prior.weight,
+    )
+    scan_cal = ScanCalibration(Status.CORRECTED, None, estimate, estimate_var, random)
+    return SensorState(calibration=calibration, last_update_s=t_s), scan_cal
+
+
+def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferConfig) -> Correction:
+    """The paper's steps 5-7 for plots z, sigma (*B, N, 2) of a calibrated scan: (7), (11), (13)."""
+    c = np.asarray(config.c)
+    var2 = np.square(sigma)
+    zeros = np.zeros_like(z)
+    no_rho = np.full_like(z, np.nan)
+    rt = scan_cal.random
+    if scan_cal.status is Status.UNCORRECTED:
+        return Correction(z, var2, zeros, zeros, no_rho, scan_cal.status, scan_cal.reason)
+    systematic = np.broadcast_to(
+        tr.transfer_systematic(c, scan_cal.estimate[..., None, :]), z.shape
+    )
+    if rt is None:
+        var = var2 + c**2 * scan_cal.estimate_var[..., None, :]
+        z_hat = tr.correct(z, systematic, zeros)
+        return Correction(z_hat, var, systematic, zeros, no_rho, scan_cal.status, scan_cal.reason)
+
+    rho = config.rho_for(z, rt.reference)
+    kappa = tr.correlation_coefficient(rho, config.correlation)
+    cross = kappa * rt.reference.sigma[..., None, :] * sigma
+    var_v = rt.var_v[..., None, :]
+    p_prior = rt.prior_var[..., None, :]
+    a = rt.weight[..., None, :]
+    if config.gain is tr.Gain.PAPER:
+        gain = tr.paper_gain(rho, c)
+    else:
+        gain = tr.mmse_gain(cross, var_v, c, p_prior, a)
+    random = tr.transfer_random(gain, rt.eps1[..., None, :])
+    total = tr.total_gain(gain, c, a)
+    var = tr.corrected_variance(var2, cross, var_v, total, c, p_prior)
+    z_hat = tr.correct(z, systematic, random)
+    return Correction(z_hat, var, systematic, random, rho, Status.CORRECTED, None)
+
+
 def step(
     state: SensorState,
     scan: Scan,
@@ -105,51 +195,10 @@ def step(
     config: TransferConfig,
     missing_reason: str = "no reference plot in this scan",
 ) -> tuple[SensorState, Correction]:
-    """One scan: update the calibration from the reference (if any) and correct the other plots."""
-    cal = config.calibrator
-    c = np.asarray(config.c)
-    var2 = np.square(scan.sigma)
-    zeros = np.zeros_like(scan.z)
-    no_rho = np.full_like(scan.z, np.nan)
-    if reference is None:
-        if cal.count(state.calibration) == 0:
-            reason = f"not calibrated yet; {missing_reason}"
-            return state, Correction(scan.z, var2, zeros, zeros, no_rho, Status.UNCORRECTED, reason)
-        est, est_var = cal.estimate(state.calibration)
-        systematic = tr.transfer_systematic(c, est[..., None, :])
-        z = tr.correct(scan.z, systematic, zeros)
-        var = var2 + c**2 * est_var[..., None, :]
-        return state, Correction(
-            z, var, systematic, zeros, no_rho, Status.BIAS_ONLY, missing_reason
-        )
+    """One scan: update the calibration from the reference (if any) and correct the other plots.
 
-    if state.last_update_s is not None and scan.t_s < state.last_update_s:
-        raise ValueError(
-            f"scan at t={scan.t_s} s is before the last update at {state.last_update_s} s"
-        )
-    dt = 0.0 if state.last_update_s is None else scan.t_s - state.last_update_s
-    delta, var_v = reference_error(reference)
-    calibration, prior = cal.update(state.calibration, delta, var_v, dt)
-    estimate, _ = cal.estimate(calibration)
-    eps1 = tr.separate(delta, estimate)
-
-    rho = config.rho_for(scan.z, reference)
-    kappa = tr.correlation_coefficient(rho, config.correlation)
-    cross = kappa * reference.sigma[..., None, :] * scan.sigma
-    var_v2, p_prior, a = (
-        var_v[..., None, :],
-        prior.variance[..., None, :],
-        prior.weight[..., None, :],
-    )
-    if config.gain is tr.Gain.PAPER:
-        gain = tr.paper_gain(rho, c)
-    else:
-        gain = tr.mmse_gain(cross, var_v2, c, p_prior, a)
-
-    systematic = tr.transfer_systematic(c, estimate[..., None, :])
-    random = tr.transfer_random(gain, eps1[..., None, :])
-    z = tr.correct(scan.z, systematic, random)
-    total = tr.total_gain(gain, c, a)
-    var = tr.corrected_variance(var2, cross, var_v2, total, c, p_prior)
-    new_state = SensorState(calibration=calibration, last_update_s=scan.t_s)
-    return new_state, Correction(z, var, systematic, random, rho, Status.CORRECTED, None)
+    `calibrate` then `apply`; the streaming service calls the two halves, so that plots that
+    arrive after their scan's reference are corrected at once, with the same numbers.
+    """
+    state, scan_cal = calibrate(state, reference, scan.t_s, config, missing_reason)
+    return state, apply(scan_cal, scan.z, scan.sigma, config)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.scenario import CalibratorSpec, Scenario
+from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
 from services.core import calibration as cal
 from services.core.correction import TransferConfig
 from services.core.geometry import cartesian_to_polar
@@ -43,13 +43,17 @@ class Measurements:
 
 
 def truth_states(scenario: Scenario) -> tuple[Array, Array]:
-    """Times (K,) and states (K, T, 4): p(k) = p₀ + v·k·Δt."""
+    """Scan times (K,) from 0 and states (K, T, 4): p(k) = p₀ + v·k·Δt."""
     t = np.arange(scenario.steps, dtype=np.float64) * scenario.dt_s
+    return t, states_at(scenario, t)
+
+
+def states_at(scenario: Scenario, t_s: Array) -> Array:
+    """States (len(t), T, 4) [x, y, vx, vy] at times t from the first scan."""
     p0 = np.array([tg.start_m for tg in scenario.targets])
     v = np.array([tg.velocity_mps for tg in scenario.targets])
-    pos = p0[None] + t[:, None, None] * v[None]
-    vel = np.broadcast_to(v[None], pos.shape)
-    return t, np.concatenate([pos, vel], axis=-1)
+    pos = p0[None] + np.asarray(t_s)[:, None, None] * v[None]
+    return np.concatenate([pos, np.broadcast_to(v[None], pos.shape)], axis=-1)
 
 
 def true_rho(scenario: Scenario, truth: Array) -> Array:
@@ -69,14 +73,17 @@ def reference_index(scenario: Scenario) -> int:
     return next(i for i, t in enumerate(scenario.targets) if t.reference)
 
 
-def simulate(scenario: Scenario, runs: int, rng: np.random.Generator) -> Measurements:
-    """Draw `runs` independent realisations of the scenario's measurements."""
+def simulate(
+    scenario: Scenario, runs: int, rng: np.random.Generator, sensor: SensorSpec | None = None
+) -> Measurements:
+    """Draw `runs` independent realisations of one sensor's measurements (default: the first)."""
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
+    spec = sensor or scenario.sensor_specs[0]
     t, truth = truth_states(scenario)
-    site = np.array([scenario.radar.x_m, scenario.radar.y_m])
-    sigma = np.array([scenario.noise.sigma_range_m, scenario.noise.sigma_bearing_rad])
-    bias = np.array([scenario.bias.range_m, scenario.bias.bearing_rad])
+    site = np.array([spec.site.x_m, spec.site.y_m])
+    sigma = np.array([spec.noise.sigma_range_m, spec.noise.sigma_bearing_rad])
+    bias = np.array([spec.bias.range_m, spec.bias.bearing_rad])
     ref = reference_index(scenario)
 
     w = rng.standard_normal((runs, *truth.shape[:2], 2)) * sigma
@@ -110,14 +117,22 @@ def calibrator(spec: CalibratorSpec) -> cal.Calibrator[Any]:
 
 def transfer_config(scenario: Scenario) -> TransferConfig:
     """The correction the scenario asks for, with the scenario's own correlation."""
-    corr = scenario.correlation
+    return make_transfer_config(
+        scenario.gain, scenario.correlation, scenario.calibrator, scenario.c
+    )
+
+
+def make_transfer_config(
+    gain: str, correlation: Correlation, spec: CalibratorSpec, c: tuple[float, float]
+) -> TransferConfig:
+    """The core's transfer configuration from the wire's descriptions of it."""
     return TransferConfig(
-        calibrator=calibrator(scenario.calibrator),
-        gain=Gain(scenario.gain),
-        correlation=CorrelationModel(corr.model),
-        rho=corr.rho_pair,
-        alpha_per_m=corr.alpha_pair,
-        c=scenario.c,
+        calibrator=calibrator(spec),
+        gain=Gain(gain),
+        correlation=CorrelationModel(correlation.model),
+        rho=correlation.rho_pair,
+        alpha_per_m=correlation.alpha_pair,
+        c=c,
     )
 
 

@@ -1,0 +1,86 @@
+"""Bytes <-> messages, with a specific reason for every refusal.
+
+Payloads are UTF-8 JSON of one schema. `decode` either returns a validated, frozen message or
+raises `DecodeError(reason, detail)`; the reason is one machine-readable word for the Rejection.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import TypeVar
+
+from pydantic import TypeAdapter, ValidationError
+
+from schemas.messages import Message
+
+M = TypeVar("M", bound=Message)
+
+MAX_PAYLOAD_BYTES = 64 * 1024
+PREFIX_CHARS = 256
+
+_REASONS = {
+    "json_invalid": "invalid_json",
+    "json_type": "invalid_json",
+    "missing": "missing_field",
+    "extra_forbidden": "unknown_field",
+    "finite_number": "not_finite",
+    "greater_than": "out_of_range",
+    "greater_than_equal": "out_of_range",
+    "less_than": "out_of_range",
+    "less_than_equal": "out_of_range",
+    "string_pattern_mismatch": "bad_identifier",
+    "string_too_long": "too_long",
+    "model_type": "not_an_object",
+}
+
+
+class Refused(ValueError):
+    """A message a service will not take, with a machine-readable reason for its Rejection."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class DecodeError(Refused):
+    """A payload that is not a valid message of its key's schema."""
+
+
+@cache
+def _adapter(model: type[Message]) -> TypeAdapter[Message]:
+    return TypeAdapter(model)
+
+
+def encode(message: Message) -> bytes:
+    return message.model_dump_json().encode("utf-8")
+
+
+def encoding(model: type[Message]) -> str:
+    """The zenoh encoding text of a schema: `application/json;{SchemaName}`."""
+    return f"application/json;{model.__name__}"
+
+
+def decode(model: type[M], payload: bytes) -> M:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        message = _adapter(model).validate_json(payload)
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        loc = ".".join(str(p) for p in first["loc"])
+        if first["loc"][:1] == ("schema_version",):
+            reason = "unknown_schema_version"
+        else:
+            reason = _REASONS.get(first["type"], "schema")
+            if reason == "schema" and first["type"].endswith(("_type", "_parsing")):
+                reason = "wrong_type"
+        more = f" (+{exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+        raise DecodeError(reason, f"{model.__name__}.{loc}: {first['msg']}{more}"[:500]) from None
+    assert isinstance(message, model)
+    return message
+
+
+def prefix(payload: bytes) -> str:
+    """A bounded, printable start of a payload for a Rejection."""
+    return payload[:PREFIX_CHARS].decode("utf-8", errors="replace")

@@ -1,0 +1,104 @@
+"""The key expressions of the bus: this module alone spells them.
+
+    {root}/radar/{sensor_id}                      RadarPlot, one per detection
+    {root}/gps/{target_id}                        GpsFix
+    {root}/truth/{target_id}                      TruthState (simulation only)
+    {root}/corrected/{sensor_id}                  CorrectedPlot
+    {root}/tracks/{sensor_id}/{source}/{target}   TrackState, source `raw` or `corrected`
+    {root}/state/{sensor_id}                      queryable: the sensor's BiasState
+    {root}/rejected/{service}                     Rejection
+    {root}/alive/{service}/{instance}             liveliness tokens
+
+Payloads are the schemas' JSON, with encoding `application/json;{SchemaName}`. The viewer's Rerun
+entity paths mirror these keys.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from schemas.messages import (
+    BiasState,
+    CorrectedPlot,
+    GpsFix,
+    Message,
+    RadarPlot,
+    Rejection,
+    TrackState,
+    TruthState,
+)
+
+ROOT_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
+
+#: The message each kind of key carries, and how many chunks follow the kind.
+SCHEMAS: dict[str, tuple[type[Message], int]] = {
+    "radar": (RadarPlot, 1),
+    "gps": (GpsFix, 1),
+    "truth": (TruthState, 1),
+    "corrected": (CorrectedPlot, 1),
+    "tracks": (TrackState, 3),
+    "state": (BiasState, 1),
+    "rejected": (Rejection, 1),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Parsed:
+    kind: str
+    chunks: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under a configurable root; `*` (the default) matches any one chunk."""
+
+    root: str = "errxfer"
+
+    def __post_init__(self) -> None:
+        if not ROOT_PATTERN.match(self.root):
+            raise ValueError(
+                f"root must be chunks of [A-Za-z0-9_.-] joined by '/', got {self.root!r}"
+            )
+
+    def radar(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/radar/{sensor_id}"
+
+    def gps(self, target_id: str = "*") -> str:
+        return f"{self.root}/gps/{target_id}"
+
+    def truth(self, target_id: str = "*") -> str:
+        return f"{self.root}/truth/{target_id}"
+
+    def corrected(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/corrected/{sensor_id}"
+
+    def tracks(self, sensor_id: str = "*", source: str = "*", target_id: str = "*") -> str:
+        return f"{self.root}/tracks/{sensor_id}/{source}/{target_id}"
+
+    def state(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/state/{sensor_id}"
+
+    def rejected(self, service: str = "*") -> str:
+        return f"{self.root}/rejected/{service}"
+
+    def alive(self, service: str = "*", instance: str = "*") -> str:
+        return f"{self.root}/alive/{service}/{instance}"
+
+    def everything(self) -> str:
+        return f"{self.root}/**"
+
+    def parse(self, key: str) -> Parsed | None:
+        """The kind and chunks of a concrete key under this root, or None if it is not one."""
+        prefix = self.root + "/"
+        if not key.startswith(prefix):
+            return None
+        kind, *chunks = key[len(prefix) :].split("/")
+        expected = SCHEMAS.get(kind, (None, -1))[1] if kind != "alive" else 2
+        if len(chunks) != expected:
+            return None
+        return Parsed(kind, tuple(chunks))
+
+    def schema(self, key: str) -> type[Message] | None:
+        parsed = self.parse(key)
+        return SCHEMAS[parsed.kind][0] if parsed and parsed.kind in SCHEMAS else None

@@ -1,0 +1,1 @@
+"""The bus: the only package that imports zenoh. Settings -> session -> a service's Node."""

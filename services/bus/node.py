@@ -1,0 +1,190 @@
+"""A service's presence on the bus: one session, its liveliness token, publishers, subscriptions,
+queryables, and the rejections it answers bad input with.
+
+Use it as a context manager: everything it declared is undeclared and the session closed on exit,
+so no process hangs at exit with a callback subscriber left open.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Mapping
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from schemas import codec
+from schemas.keys import Keys
+from schemas.messages import Message, Rejection
+from services.bus.inbox import Inbox, Received
+from services.bus.session import open_session
+from services.bus.settings import BusSettings
+
+log = logging.getLogger(__name__)
+
+PUBLISHER_CACHE = 256
+
+
+class Node:
+    """One service instance on the bus, e.g. Node(settings, "correction")."""
+
+    def __init__(self, settings: BusSettings, service: str, instance: str | None = None) -> None:
+        self.settings = settings
+        self.keys = Keys(settings.root)
+        self.service = service
+        self.instance = instance or uuid.uuid4().hex[:8]
+        self.counters: Counter[str] = Counter()
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        self._encodings: dict[type[Message], zenoh.Encoding] = {}
+        self._lock = threading.Lock()
+
+    # lifetime -------------------------------------------------------------------------------
+    def __enter__(self) -> Node:
+        self._session = open_session(self.settings)
+        token = self.session.liveliness().declare_token(
+            self.keys.alive(self.service, self.instance)
+        )
+        self._declared.append(token)
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._session is None:
+            return
+        for pub in self._publishers.values():
+            _undeclare(pub)
+        self._publishers.clear()
+        for entity in reversed(self._declared):
+            _undeclare(entity)
+        self._declared.clear()
+        self._session.close()
+        self._session = None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the node is not open: use it as a context manager")
+        return self._session
+
+    # receiving -------------------------------------------------------------------------------
+    def subscribe(self, key_expr: str, inbox: Inbox) -> None:
+        """Samples on key_expr go, raw, into the inbox; the callback does nothing else."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.put(
+                Received(
+                    str(sample.key_expr),
+                    sample.payload.to_bytes(),
+                    str(sample.encoding),
+                    time.time(),
+                )
+            )
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def answer(self, key_expr: str, provide: Callable[[], Mapping[str, Message]]) -> None:
+        """A queryable on key_expr: replies with every (key, message) that `provide` returns whose
+        key the query's key expression intersects. `provide` runs on a zenoh thread."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                asked = query.key_expr
+                for key, message in provide().items():
+                    if asked.intersects(zenoh.KeyExpr(key)):
+                        query.reply(
+                            key, codec.encode(message), encoding=self._encoding(type(message))
+                        )
+            except Exception:  # a failing answer must not kill zenoh's thread
+                log.exception("answering %s failed", query.key_expr)
+
+        self._declared.append(self.session.declare_queryable(key_expr, on_query))
+
+    def query(self, selector: str, inbox: Inbox, timeout_s: float = 1.0) -> None:
+        """Ask the queryables on selector; their replies arrive in the inbox like samples."""
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                s = reply.ok
+                inbox.put(
+                    Received(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time())
+                )
+
+        self.session.get(selector, on_reply, timeout=timeout_s)
+
+    def query_now(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+        """Blocking query: the (key, payload) of every reply within the timeout."""
+        out = []
+        for reply in self.session.get(selector, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return out
+
+    def alive(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens alive on key_expr."""
+        replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+        return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+    # sending ---------------------------------------------------------------------------------
+    def publish(self, key: str, message: Message) -> None:
+        """Put one message on key, with congestion control BLOCK (nothing dropped on our side)."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key,
+                    encoding=self._encoding(type(message)),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+                self._publishers[key] = pub
+                if len(self._publishers) > PUBLISHER_CACHE:
+                    _undeclare(self._publishers.popitem(last=False)[1])
+            else:
+                self._publishers.move_to_end(key)
+        pub.put(codec.encode(message))
+        self.counters[f"published.{type(message).__name__}"] += 1
+
+    def reject(self, received: Received, reason: str, detail: str) -> Rejection:
+        """Log, count and publish a Rejection of one received sample on rejected/{service}."""
+        self.counters[f"rejected.{reason}"] += 1
+        self.counters["rejected"] += 1
+        log.warning(
+            "%s rejected a sample on %s: %s: %s", self.service, received.key, reason, detail
+        )
+        rejection = Rejection(
+            service=self.service,
+            key=received.key[:1000],
+            reason=reason,
+            detail=detail[:2000],
+            payload_prefix=codec.prefix(received.payload),
+            payload_bytes=len(received.payload),
+            t_s=received.t_recv,
+        )
+        self.publish(self.keys.rejected(self.service), rejection)
+        return rejection
+
+    def _encoding(self, model: type[Message]) -> zenoh.Encoding:
+        enc = self._encodings.get(model)
+        if enc is None:
+            enc = self._encodings[model] = zenoh.Encoding(codec.encoding(model))
+        return enc
+
+
+def _undeclare(entity: Any) -> None:
+    try:
+        entity.undeclare()
+    except Exception:  # already gone with its session: nothing left to release
+        log.debug("undeclare of %r failed", entity, exc_info=True)

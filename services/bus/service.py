@@ -1,0 +1,107 @@
+"""The one loop every subscribing service runs: inbox -> decode -> handle, with a periodic tick.
+
+A subclass names its subscriptions and inbox policy and implements `handle` (one decoded message)
+and optionally `tick`. Bad input never escapes: a payload that does not decode, or that `handle`
+refuses with `codec.Refused`, is answered with a Rejection, counted, and the loop carries on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import ClassVar
+
+from schemas import codec
+from schemas.keys import Keys, Parsed
+from schemas.messages import Message
+from services.bus.inbox import Inbox, Policy, Received
+from services.bus.node import Node
+from services.bus.settings import BusSettings
+
+log = logging.getLogger(__name__)
+
+
+class Service(ABC):
+    name: ClassVar[str]
+    policy: ClassVar[Policy]
+    tick_s: ClassVar[float] = 0.05
+
+    def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
+        self.bus = bus
+        self.keys = Keys(bus.root)
+        self.instance = instance
+        self.inbox = Inbox(inbox_capacity, self.policy)
+        self.processed = 0
+        self._progress = threading.Condition()
+        self._node: Node | None = None
+
+    @property
+    def node(self) -> Node:
+        if self._node is None:
+            raise RuntimeError(f"{self.name} is not running")
+        return self._node
+
+    @abstractmethod
+    def subscriptions(self) -> list[str]:
+        """Key expressions to subscribe to."""
+
+    def setup(self, node: Node) -> None:  # noqa: B027 (an optional hook)
+        """Declare anything else (queryables) once the node is open."""
+
+    @abstractmethod
+    def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        """Act on one decoded message; raise `Refused` to reject it."""
+
+    def tick(self, now: float) -> None:  # noqa: B027 (an optional hook)
+        """Called at least every `tick_s` seconds."""
+
+    def finish(self) -> None:  # noqa: B027 (an optional hook)
+        """Called once on shutdown, before the session closes."""
+
+    def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
+        with Node(self.bus, self.name, self.instance) as node:
+            self._node = node
+            for key_expr in self.subscriptions():
+                node.subscribe(key_expr, self.inbox)
+            self.setup(node)
+            if ready is not None:
+                ready.set()
+            try:
+                while not stop.is_set():
+                    item = self.inbox.get(self.tick_s)
+                    now = time.monotonic()
+                    if item is not None:
+                        self._take(item, now)
+                    self.tick(now)
+                    with self._progress:
+                        self.processed += item is not None
+                        self._progress.notify_all()
+                self.finish()
+            finally:
+                self.inbox.close()
+                self._node = None
+
+    def _take(self, item: Received, now: float) -> None:
+        node = self.node
+        node.counters["received"] += 1
+        parsed = self.keys.parse(item.key)
+        model = self.keys.schema(item.key)
+        if parsed is None or model is None:
+            node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
+            return
+        try:
+            message = codec.decode(model, item.payload)
+            self.handle(message, parsed, item, now)
+        except codec.Refused as exc:
+            node.reject(item, exc.reason, exc.detail)
+        except Exception as exc:  # a bug must cost one message, not the service
+            log.exception("%s failed on %s", self.name, item.key)
+            node.reject(item, "internal_error", repr(exc))
+
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait (on the loop's progress, not a sleep) until predicate() holds; False on time-out."""
+        with self._progress:
+            return self._progress.wait_for(predicate, timeout_s)

@@ -1,0 +1,35 @@
+"""The bus settings every command shares: one pydantic-settings model, env prefix ERRXFER_."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, StringConstraints
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Endpoint = Annotated[
+    str,
+    StringConstraints(pattern=r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$"),
+    Field(description="a zenoh locator, e.g. tcp/127.0.0.1:7447"),
+]
+
+
+class BusSettings(BaseSettings):
+    """Where and how a service joins the zenoh bus.
+
+    Flags (`--mode`, `--connect`, `--listen`, `--zenoh-config`, `--root`) override ERRXFER_*
+    variables, which override the defaults. With `zenoh_config`, the json5 file is the base and the
+    settings given explicitly are written over it. Multicast scouting is off unless that file turns
+    it on.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_", extra="ignore", frozen=True)
+
+    mode: Literal["peer", "client", "router"] = Field(default="client", description="zenoh mode")
+    connect: list[Endpoint] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"], description="endpoints to connect to"
+    )
+    listen: list[Endpoint] = Field(default_factory=list, description="endpoints to listen on")
+    root: str = Field(default="errxfer", description="root of every key expression")
+    zenoh_config: Path | None = Field(default=None, description="a zenoh json5 config file")

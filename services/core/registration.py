@@ -1,0 +1,101 @@
+"""Time registration of GPS fixes to a radar plot's time (the paper's Section 3 precondition).
+
+A bounded history of one reference's fixes, interpolated linearly to the plot time t:
+
+    p(t) = (1 - w)·p_i + w·p_j,   w = (t - t_i) / (t_j - t_i),   t_i <= t <= t_j
+    σ(t)² = (1 - w)²·σ_i² + w²·σ_j²                (independent fix errors)
+
+A fix is usable only within `max_age_s` of the plot on each side. The verdict says why not, so
+that the correction can say it in the `bias_only` reason.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class Verdict(StrEnum):
+    OK = "ok"
+    WAIT = "wait"  # no fix after t yet, but one may still come within max_age_s
+    STALE = "stale"  # the nearest fixes are more than max_age_s from t
+    NONE = "none"  # no fix at all, or none before t
+
+
+@dataclass(frozen=True, slots=True)
+class Registered:
+    verdict: Verdict
+    xy_m: Array | None = None
+    sigma_m: float | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    t_s: float
+    x_m: float
+    y_m: float
+    sigma_m: float
+
+
+class GpsHistory:
+    """The last `capacity` fixes of one target, in time order (memory O(capacity))."""
+
+    def __init__(self, capacity: int = 600) -> None:
+        if capacity < 2:
+            raise ValueError(f"GPS history capacity must be >= 2, got {capacity}")
+        self._fixes: deque[Fix] = deque(maxlen=capacity)
+
+    def __len__(self) -> int:
+        return len(self._fixes)
+
+    @property
+    def latest_t_s(self) -> float | None:
+        return self._fixes[-1].t_s if self._fixes else None
+
+    def add(self, fix: Fix) -> bool:
+        """Append a fix; False (and nothing kept) if it is not later than the latest."""
+        if self._fixes and fix.t_s <= self._fixes[-1].t_s:
+            return False
+        self._fixes.append(fix)
+        return True
+
+    def at(self, t_s: float, max_age_s: float) -> Registered:
+        """The reference's position at t_s, or why it cannot be had (yet)."""
+        if not self._fixes:
+            return Registered(Verdict.NONE, detail="no GPS fix received")
+        last = self._fixes[-1]
+        if t_s > last.t_s:
+            age = t_s - last.t_s
+            if age > max_age_s:
+                return Registered(
+                    Verdict.STALE,
+                    detail=f"last GPS fix {age:.3f} s before the plot (max {max_age_s} s)",
+                )
+            return Registered(
+                Verdict.WAIT, detail=f"no GPS fix after the plot yet (last {age:.3f} s before)"
+            )
+        after = len(self._fixes) - 1
+        while after > 0 and self._fixes[after - 1].t_s >= t_s:
+            after -= 1
+        fj = self._fixes[after]
+        if fj.t_s == t_s:
+            return Registered(Verdict.OK, np.array([fj.x_m, fj.y_m]), fj.sigma_m)
+        if after == 0:
+            return Registered(Verdict.NONE, detail="GPS history starts after the plot")
+        fi = self._fixes[after - 1]
+        worst = max(t_s - fi.t_s, fj.t_s - t_s)
+        if worst > max_age_s:
+            return Registered(
+                Verdict.STALE, detail=f"GPS fixes {worst:.3f} s from the plot (max {max_age_s} s)"
+            )
+        w = (t_s - fi.t_s) / (fj.t_s - fi.t_s)
+        xy = np.array([(1 - w) * fi.x_m + w * fj.x_m, (1 - w) * fi.y_m + w * fj.y_m])
+        sigma = float(np.hypot((1 - w) * fi.sigma_m, w * fj.sigma_m))
+        return Registered(Verdict.OK, xy, sigma)

@@ -1,0 +1,330 @@
+"""The correction service's logic, without IO: messages in, corrected plots out.
+
+One `SensorState` per sensor (the core's), a bounded GPS history per reference target, and the
+scans still open. For each sensor's scan:
+
+1. Find the reference's plot: by target_id when the feed labels its plots (at once), otherwise, when
+   the scan is complete, by gating the scan's plots against the reference's GPS position at the
+   plot time, with the radar covariance plus the bias estimate's (chi-square; a second plot in the
+   gate makes it ambiguous, so clutter never enters the calibration).
+2. Register the GPS to the reference plot's time (`registration`), then the core's `calibrate`.
+3. Every other plot of the scan, pending or arriving later, goes through the core's `apply`.
+
+Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
+calibration) with the reason. A scan is complete when a plot of a later scan arrives; none of its
+plots waits longer than `max_wait_s` (on the service's clock) for its reference. Scans are
+calibrated in order. Plots for a scan already closed are refused as late.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.codec import Refused
+from schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot
+from services.core.association import mahalanobis2, single_in_gate
+from services.core.correction import (
+    Correction,
+    ScanCalibration,
+    SensorState,
+    TransferConfig,
+    apply,
+    calibrate,
+    initial_state,
+)
+from services.core.geometry import cartesian_to_polar, diagonal_covariance
+from services.core.reference import Reference
+from services.core.registration import Fix, GpsHistory, Registered, Verdict
+from services.core.transfer import wrap_channels
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """What the correction needs to know; documented field by field in `CorrectionSettings`."""
+
+    references: tuple[str, ...]
+    transfer: TransferConfig
+    sites: dict[str, tuple[float, float]] = field(default_factory=dict)
+    gate_chi2: float = 13.82
+    gate_prior_sigma: tuple[float, float] = (0.0, 0.0)
+    max_gps_age_s: float = 1.0
+    max_wait_s: float = 1.0
+    gps_history: int = 600
+    max_sensors: int = 10_000
+
+    def __post_init__(self) -> None:
+        if not self.references:
+            raise ValueError("name at least one reference target")
+        if self.gate_chi2 <= 0 or self.max_gps_age_s <= 0 or self.max_wait_s < 0:
+            raise ValueError("gate, max GPS age and max wait must be positive")
+
+    def site(self, sensor_id: str) -> np.ndarray:
+        return np.asarray(self.sites.get(sensor_id, (0.0, 0.0)), dtype=np.float64)
+
+
+@dataclass
+class OpenScan:
+    scan: int
+    opened_at: float
+    pending: list[RadarPlot] = field(default_factory=list)
+    reference: RadarPlot | None = None
+    labelled: bool = False
+    complete: bool = False
+    calibration: ScanCalibration | None = None
+    reference_id: str | None = None
+
+
+@dataclass
+class SensorRecord:
+    state: SensorState
+    open: dict[int, OpenScan] = field(default_factory=dict)
+    closed_through: int = -1
+    last_reference: str | None = None
+    counters: Counter[str] = field(default_factory=Counter)
+
+
+class CorrectionEngine:
+    def __init__(self, config: EngineConfig) -> None:
+        self.config = config
+        self.sensors: dict[str, SensorRecord] = {}
+        self.gps: dict[str, GpsHistory] = {
+            r: GpsHistory(config.gps_history) for r in config.references
+        }
+
+    # inputs ----------------------------------------------------------------------------------
+    def on_gps(self, fix: GpsFix, now: float) -> list[CorrectedPlot]:
+        history = self.gps.get(fix.target_id)
+        if history is None:
+            raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
+        if not history.add(Fix(fix.t_s, fix.x_m, fix.y_m, fix.sigma_m)):
+            raise Refused(
+                "out_of_order",
+                f"GPS fix at {fix.t_s} s is not after the last one at {history.latest_t_s} s",
+            )
+        return self.on_tick(now)
+
+    def on_plot(self, plot: RadarPlot, now: float) -> list[CorrectedPlot]:
+        rec = self._sensor(plot.sensor_id)
+        if plot.scan <= rec.closed_through:
+            raise Refused(
+                "late",
+                f"scan {plot.scan} of {plot.sensor_id} is closed (through {rec.closed_through})",
+            )
+        for k, scan in rec.open.items():
+            if k < plot.scan:
+                scan.complete = True
+        if plot.scan not in rec.open:
+            rec.open[plot.scan] = OpenScan(plot.scan, opened_at=now)
+        scan = rec.open[plot.scan]
+        rec.counters["plots"] += 1
+        scan.labelled |= plot.target_id is not None
+        out: list[CorrectedPlot] = []
+        if (
+            plot.target_id in self.config.references
+            and scan.reference is None
+            and scan.calibration is None
+        ):
+            scan.reference = plot
+        elif scan.calibration is not None:
+            out += self._emit(rec, plot.sensor_id, scan, [plot])
+        else:
+            scan.pending.append(plot)
+        return out + self._advance(rec, plot.sensor_id, now)
+
+    def on_tick(self, now: float) -> list[CorrectedPlot]:
+        out: list[CorrectedPlot] = []
+        for sensor_id, rec in self.sensors.items():
+            out += self._advance(rec, sensor_id, now)
+        return out
+
+    def idle(self) -> bool:
+        """No plot is waiting for its reference."""
+        return not any(
+            s.pending or s.reference for r in self.sensors.values() for s in r.open.values()
+        )
+
+    # state for the queryable -----------------------------------------------------------------
+    def bias_state(self, sensor_id: str) -> BiasState:
+        rec = self.sensors[sensor_id]
+        cal = self.config.transfer.calibrator
+        est, var = cal.estimate(rec.state.calibration)
+        var = np.where(np.isfinite(var), var, 0.0)
+        return BiasState(
+            sensor_id=sensor_id,
+            calibrator=cal.kind,
+            reference_target_id=rec.last_reference,
+            range_m=float(est[0]),
+            bearing_rad=float(est[1]),
+            variance_range_m2=float(var[0]),
+            variance_bearing_rad2=float(var[1]),
+            samples=cal.count(rec.state.calibration),
+            last_update_t_s=rec.state.last_update_s,
+            counters=dict(rec.counters),
+        )
+
+    # the scan machine ------------------------------------------------------------------------
+    def _sensor(self, sensor_id: str) -> SensorRecord:
+        rec = self.sensors.get(sensor_id)
+        if rec is None:
+            if len(self.sensors) >= self.config.max_sensors:
+                raise Refused("too_many_sensors", f"already {len(self.sensors)} sensors")
+            rec = self.sensors[sensor_id] = SensorRecord(initial_state(self.config.transfer))
+        return rec
+
+    def _advance(self, rec: SensorRecord, sensor_id: str, now: float) -> list[CorrectedPlot]:
+        """Calibrate and flush open scans in order; stop at the first that must still wait."""
+        out: list[CorrectedPlot] = []
+        for k in sorted(rec.open):
+            scan = rec.open[k]
+            timed_out = now - scan.opened_at >= self.config.max_wait_s
+            if scan.calibration is None and not self._try_calibrate(
+                rec, sensor_id, scan, timed_out
+            ):
+                break
+            out += self._emit(rec, sensor_id, scan, scan.pending)
+            scan.pending = []
+            if scan.complete or timed_out:
+                del rec.open[k]
+                rec.closed_through = k
+        return out
+
+    def _try_calibrate(
+        self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
+    ) -> bool:
+        """Set the scan's calibration, or return False if it should wait for more data."""
+        done = scan.complete or timed_out
+        if scan.reference is not None:
+            ref_plot: RadarPlot | None = scan.reference
+            reg = self._register(scan.reference)
+            if reg.verdict is Verdict.WAIT and not timed_out:
+                return False
+            reason = f"reference {scan.reference.target_id}: {reg.detail}"
+        elif scan.labelled:
+            if not done:
+                return False
+            ref_plot, reg = None, Registered(Verdict.NONE)
+            reason = f"no plot of reference {', '.join(self.config.references)} in scan {scan.scan}"
+        else:
+            if not done:
+                return False
+            found = self._gate(rec, sensor_id, scan, timed_out)
+            if found is None:
+                return False
+            ref_plot, reg, reason = found
+        if ref_plot is not None and reg.verdict is Verdict.OK:
+            assert reg.xy_m is not None
+            assert reg.sigma_m is not None
+            reference = Reference(
+                z=np.array([ref_plot.range_m, ref_plot.bearing_rad]),
+                sigma=np.array([ref_plot.sigma_range_m, ref_plot.sigma_bearing_rad]),
+                gps_xy_m=reg.xy_m - self.config.site(sensor_id),
+                gps_sigma_m=np.asarray(reg.sigma_m),
+            )
+            try:
+                rec.state, scan.calibration = calibrate(
+                    rec.state, reference, ref_plot.t_s, self.config.transfer
+                )
+            except ValueError as exc:  # a reference earlier than the last calibration
+                rec.state, scan.calibration = calibrate(
+                    rec.state, None, ref_plot.t_s, self.config.transfer, str(exc)
+                )
+            else:
+                scan.reference_id = rec.last_reference = ref_plot.target_id
+                rec.counters["references"] += 1
+        else:
+            rec.state, scan.calibration = calibrate(
+                rec.state, None, 0.0, self.config.transfer, reason
+            )
+        return True
+
+    def _register(self, plot: RadarPlot) -> Registered:
+        assert plot.target_id is not None
+        return self.gps[plot.target_id].at(plot.t_s, self.config.max_gps_age_s)
+
+    def _gate(
+        self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
+    ) -> tuple[RadarPlot | None, Registered, str] | None:
+        """The reference among an unlabelled scan's plots; None to wait for GPS."""
+        plots = scan.pending
+        if not plots:
+            return None, Registered(Verdict.NONE), f"scan {scan.scan} has no plots to gate"
+        cal = self.config.transfer.calibrator
+        est, est_var = cal.estimate(rec.state.calibration)
+        if cal.count(rec.state.calibration) == 0:
+            est, est_var = np.zeros(2), np.square(self.config.gate_prior_sigma)
+        reasons = []
+        for ref_id in self.config.references:
+            regs = [self.gps[ref_id].at(p.t_s, self.config.max_gps_age_s) for p in plots]
+            if any(r.verdict is Verdict.WAIT for r in regs) and not timed_out:
+                return None
+            ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
+            if not ok:
+                reasons.append(f"reference {ref_id}: {regs[0].detail}")
+                continue
+            z = np.array([[plots[i].range_m, plots[i].bearing_rad] for i in ok])
+            sigma = np.array([[plots[i].sigma_range_m, plots[i].sigma_bearing_rad] for i in ok])
+            gps_xy = np.array([regs[i].xy_m for i in ok]) - self.config.site(sensor_id)
+            gps_sig = np.array([regs[i].sigma_m for i in ok])
+            predicted = cartesian_to_polar(gps_xy)
+            innovation = wrap_channels(z - predicted - est)
+            var = (
+                np.square(sigma)
+                + est_var
+                + np.stack([gps_sig**2, gps_sig**2 / predicted[:, 0] ** 2], axis=-1)
+            )
+            result = single_in_gate(
+                mahalanobis2(innovation, diagonal_covariance(var)), self.config.gate_chi2
+            )
+            if result.index is not None:
+                i = ok[result.index]
+                chosen = plots.pop(i)
+                scan.reference = chosen.model_copy(update={"target_id": ref_id})
+                return scan.reference, regs[i], ""
+            what = "ambiguous" if result.in_gate > 1 else "gated out"
+            reasons.append(f"reference {ref_id} {what}: {result.in_gate} plots in its gate")
+            rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
+        return None, Registered(Verdict.NONE), "; ".join(reasons)
+
+    def _emit(
+        self, rec: SensorRecord, sensor_id: str, scan: OpenScan, plots: Sequence[RadarPlot]
+    ) -> list[CorrectedPlot]:
+        if not plots:
+            return []
+        assert scan.calibration is not None
+        z = np.array([[p.range_m, p.bearing_rad] for p in plots])
+        sigma = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in plots])
+        corr = apply(scan.calibration, z, sigma, self.config.transfer)
+        rec.counters[str(corr.status)] += len(plots)
+        return [
+            self._corrected(p, corr, i, scan.reference_id or rec.last_reference)
+            for i, p in enumerate(plots)
+        ]
+
+    @staticmethod
+    def _corrected(
+        plot: RadarPlot, corr: Correction, i: int, reference_id: str | None
+    ) -> CorrectedPlot:
+        rho = corr.rho[i]
+        return CorrectedPlot(
+            sensor_id=plot.sensor_id,
+            scan=plot.scan,
+            plot_id=plot.plot_id,
+            t_s=plot.t_s,
+            target_id=plot.target_id,
+            range_m=max(float(corr.z[i, 0]), 0.0),
+            bearing_rad=float(corr.z[i, 1]),
+            covariance=((float(corr.variance[i, 0]), 0.0), (0.0, float(corr.variance[i, 1]))),
+            systematic_range_m=float(corr.systematic[i, 0]),
+            systematic_bearing_rad=float(corr.systematic[i, 1]),
+            random_range_m=float(corr.random[i, 0]),
+            random_bearing_rad=float(corr.random[i, 1]),
+            rho_range=None if np.isnan(rho[0]) else float(rho[0]),
+            rho_bearing=None if np.isnan(rho[1]) else float(rho[1]),
+            reference_target_id=reference_id,
+            status=corr.status.value,
+            reason=corr.reason,
+        )

@@ -1,0 +1,81 @@
+"""The correction service's settings: one pydantic-settings model, env prefix ERRXFER_CORRECT_."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from schemas.messages import Identifier
+from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
+from services.core.association import gate_threshold
+from services.core.scenario import make_transfer_config
+from services.correction.engine import EngineConfig
+
+
+class CorrectionSettings(BaseSettings):
+    """How the correction service corrects. Validated once, at start-up."""
+
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="ignore", frozen=True)
+
+    references: list[Identifier] = Field(
+        default_factory=lambda: ["T1"], min_length=1, description="reference (GPS-carrying) targets"
+    )
+    sensors: list[Identifier] = Field(
+        default_factory=list, description="sensors this instance owns; empty: every sensor"
+    )
+    gain: Literal["paper", "mmse"] = Field(default="paper", description="random-error gain")
+    correlation: Correlation = Field(default_factory=Correlation, description="ρ, or α of eq. (1)")
+    calibrator: CalibratorSpec = Field(default_factory=CumulativeCalibrator)
+    c: tuple[float, float] = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ)")
+    sites: dict[Identifier, tuple[float, float]] = Field(
+        default_factory=dict, description="radar sites in the common frame, m; others at (0, 0)"
+    )
+    gate_probability: float = Field(
+        default=0.999, gt=0, lt=1, description="chi-square gate for finding an unlabelled reference"
+    )
+    gate_prior_sigma: tuple[float, float] = Field(
+        default=(0.0, 0.0),
+        description=(
+            "bias sigma (m, rad) the gate allows before the first calibration; 0: the radar"
+            " covariance alone (widen it for a large known bias, at the cost of ambiguity)"
+        ),
+    )
+    max_gps_age_s: float = Field(
+        default=1.0, gt=0, description="GPS fixes used within this of a plot"
+    )
+    max_wait_s: float = Field(
+        default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
+    )
+    gps_history: int = Field(
+        default=600, ge=2, le=1_000_000, description="fixes kept per reference"
+    )
+    inbox_capacity: int = Field(
+        default=100_000, ge=1, description="samples buffered before pushing back"
+    )
+
+    def engine_config(self) -> EngineConfig:
+        return EngineConfig(
+            references=tuple(self.references),
+            transfer=make_transfer_config(self.gain, self.correlation, self.calibrator, self.c),
+            sites=dict(self.sites),
+            gate_chi2=gate_threshold(self.gate_probability),
+            gate_prior_sigma=self.gate_prior_sigma,
+            max_gps_age_s=self.max_gps_age_s,
+            max_wait_s=self.max_wait_s,
+            gps_history=self.gps_history,
+        )
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, **overrides: object) -> CorrectionSettings:
+        """The correction a simulated scenario calls for: its reference, transfer and sites."""
+        values: dict[str, object] = {
+            "references": [scenario.reference.id],
+            "gain": scenario.gain,
+            "correlation": scenario.correlation,
+            "calibrator": scenario.calibrator,
+            "c": scenario.c,
+            "sites": {s.id: (s.site.x_m, s.site.y_m) for s in scenario.sensor_specs},
+        }
+        return cls.model_validate(values | overrides)

@@ -1,0 +1,1 @@
+"""The simulator: a Scenario streamed the way live feeds arrive."""

@@ -1,0 +1,104 @@
+"""A Scenario as the messages live feeds would send, in time order (pure: no IO).
+
+Per sensor and scan k at t_k = start + k·Δt: one RadarPlot per target (the core's measurement
+model, `services.core.scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots without a
+target_id, uniformly within `clutter_radius_m` of a random target; the scan's plots in a random
+order. Target labels only when the feed labels them. GpsFix of the reference at its own rate and
+phase, from `start + phase` to one period past the last scan. TruthState of every target at each
+scan. One seed gives the same feed every time; each sensor has its own noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.messages import GpsFix, Message, RadarPlot, TruthState
+from schemas.scenario import Scenario
+from services.core.scenario import reference_index, simulate, states_at
+from services.core.transfer import wrap_channels
+
+ORDER = {GpsFix: 0, TruthState: 1, RadarPlot: 2}  # at equal times: GPS, truth, then plots
+
+
+def feed(scenario: Scenario, seed: int) -> list[Message]:
+    sensors = scenario.sensor_specs
+    seeds = np.random.SeedSequence(seed).spawn(2 * len(sensors) + 1)
+    start = scenario.feed.start_s
+    ref = reference_index(scenario)
+    events: list[tuple[float, int, int, Message]] = []
+
+    def add(message: RadarPlot | GpsFix | TruthState) -> None:
+        events.append((message.t_s, ORDER[type(message)], len(events), message))
+
+    for j, sensor in enumerate(sensors):
+        m = simulate(scenario, 1, np.random.default_rng(seeds[2 * j]), sensor)
+        rng = np.random.default_rng(seeds[2 * j + 1])
+        site = np.array([sensor.site.x_m, sensor.site.y_m])
+        sig = (sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad)
+        for k, t_rel in enumerate(m.t_s):
+            t = start + float(t_rel)
+            plots: list[tuple[np.ndarray, str | None]] = [
+                (m.z[0, k, i], tg.id) for i, tg in enumerate(scenario.targets)
+            ]
+            for _ in range(rng.poisson(scenario.feed.clutter_per_scan)):
+                near = m.truth[k, rng.integers(len(scenario.targets)), :2]
+                radius = scenario.feed.clutter_radius_m * np.sqrt(rng.uniform())
+                angle = rng.uniform(-np.pi, np.pi)
+                xy = near + radius * np.array([np.cos(angle), np.sin(angle)]) - site
+                polar = wrap_channels([np.hypot(*xy), np.arctan2(xy[1], xy[0])])
+                plots.append((polar, None))
+            for plot_id, i in enumerate(rng.permutation(len(plots))):
+                z, target = plots[i]
+                add(
+                    RadarPlot(
+                        sensor_id=sensor.id,
+                        scan=k,
+                        plot_id=plot_id,
+                        t_s=t,
+                        target_id=target if scenario.feed.labelled else None,
+                        range_m=float(z[0]),
+                        bearing_rad=float(z[1]),
+                        sigma_range_m=sig[0],
+                        sigma_bearing_rad=sig[1],
+                    )
+                )
+
+    t_truth = np.arange(scenario.steps, dtype=np.float64) * scenario.dt_s
+    if scenario.feed.truth:
+        states = states_at(scenario, t_truth)
+        for k, t_rel in enumerate(t_truth):
+            for i, tg in enumerate(scenario.targets):
+                x, y, vx, vy = (float(v) for v in states[k, i])
+                add(
+                    TruthState(
+                        target_id=tg.id,
+                        t_s=start + float(t_rel),
+                        x_m=x,
+                        y_m=y,
+                        vx_mps=vx,
+                        vy_mps=vy,
+                    )
+                )
+
+    period = 1.0 / scenario.feed.gps_rate_hz
+    last = float(t_truth[-1]) + period
+    t_gps: np.ndarray = scenario.feed.gps_phase_s + period * np.arange(
+        int(np.floor((last - scenario.feed.gps_phase_s) / period)) + 1
+    )
+    grng = np.random.default_rng(seeds[-1])
+    pos = (
+        states_at(scenario, t_gps)[:, ref, :2]
+        + grng.standard_normal((len(t_gps), 2)) * scenario.gps.sigma_m
+    )
+    for t_rel, (x, y) in zip(t_gps, pos, strict=True):
+        add(
+            GpsFix(
+                target_id=scenario.reference.id,
+                t_s=start + float(t_rel),
+                x_m=float(x),
+                y_m=float(y),
+                sigma_m=scenario.gps.sigma_m,
+            )
+        )
+    events.sort(key=lambda e: (e[0], e[1], e[2]))
+    return [e[3] for e in events]

@@ -1,0 +1,179 @@
+"""The correction engine against an independent offline loop over the same feed."""
+
+import numpy as np
+import pytest
+
+from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from schemas.codec import Refused
+from services.core.correction import Scan, initial_state, step
+from services.core.reference import Reference
+from services.core.registration import Fix, GpsHistory, Verdict
+from services.core.scenario import transfer_config
+from services.correction.engine import CorrectionEngine
+from services.correction.settings import CorrectionSettings
+from services.simulator.feed import feed
+
+
+def offline(scenario, messages):
+    """The core's step, scan by scan, with the reference plot found by its label."""
+    cfg = transfer_config(scenario)
+    history = GpsHistory(100_000)
+    for m in messages:
+        if isinstance(m, GpsFix):
+            history.add(Fix(m.t_s, m.x_m, m.y_m, m.sigma_m))
+    out = {}
+    for sensor in scenario.sensor_specs:
+        site = np.array([sensor.site.x_m, sensor.site.y_m])
+        state = initial_state(cfg)
+        plots = [m for m in messages if isinstance(m, RadarPlot) and m.sensor_id == sensor.id]
+        for k in sorted({p.scan for p in plots}):
+            scan = [p for p in plots if p.scan == k]
+            ref = next((p for p in scan if p.target_id == scenario.reference.id), None)
+            others = [p for p in scan if p is not ref]
+            reference = None
+            if ref is not None:
+                reg = history.at(ref.t_s, 1.0)
+                if reg.verdict is Verdict.OK:
+                    reference = Reference(
+                        z=np.array([ref.range_m, ref.bearing_rad]),
+                        sigma=np.array([ref.sigma_range_m, ref.sigma_bearing_rad]),
+                        gps_xy_m=reg.xy_m - site,
+                        gps_sigma_m=np.asarray(reg.sigma_m),
+                    )
+            z = np.array([[p.range_m, p.bearing_rad] for p in others])
+            sig = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in others])
+            state, corr = step(state, Scan(t_s=scan[0].t_s, z=z, sigma=sig), reference, cfg)
+            for i, p in enumerate(others):
+                out[(p.sensor_id, p.scan, p.plot_id)] = (
+                    corr.z[i],
+                    corr.variance[i],
+                    corr.status.value,
+                )
+    return out
+
+
+def run_engine(scenario, messages, settings=None):
+    engine = CorrectionEngine(
+        (settings or CorrectionSettings.from_scenario(scenario)).engine_config()
+    )
+    out: list[CorrectedPlot] = []
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            out += engine.on_plot(m, now=0.0)
+        elif isinstance(m, GpsFix):
+            out += engine.on_gps(m, now=0.0)
+    out += engine.on_tick(now=1e9)
+    return engine, out
+
+
+SCENARIO = Scenario.model_validate(
+    {
+        "steps": 60,
+        "bias": {"range_m": 80.0, "bearing_rad": 0.002},
+        "correlation": {"rho": 0.9},
+        "targets": [
+            {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]},
+            {"id": "T2", "start_m": [20000, 30500], "velocity_mps": [-150, 0]},
+            {"id": "T3", "start_m": [21000, 29000], "velocity_mps": [-100, 50]},
+        ],
+    }
+)
+
+
+def test_engine_equals_the_offline_core_for_a_labelled_feed():
+    messages = feed(SCENARIO, seed=5)
+    want = offline(SCENARIO, messages)
+    _, got = run_engine(SCENARIO, messages)
+    assert len(got) == len(want) == 2 * 60
+    for plot in got:
+        z, var, status = want[(plot.sensor_id, plot.scan, plot.plot_id)]
+        assert plot.status == status
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-12)
+    statuses = [p.status for p in sorted(got, key=lambda p: p.scan)]
+    assert statuses[:2] == ["uncorrected", "uncorrected"]  # GPS starts 0.05 s after scan 0
+    assert set(statuses[2:]) == {"corrected"}
+
+
+def test_unlabelled_feed_finds_the_reference_by_gating_and_gives_the_same_numbers():
+    labelled = feed(SCENARIO, seed=5)
+    unlabelled = [
+        m.model_copy(update={"target_id": None}) if isinstance(m, RadarPlot) else m
+        for m in labelled
+    ]
+    _, got_l = run_engine(SCENARIO, labelled)
+    _, got_u = run_engine(SCENARIO, unlabelled)
+    by_l = {(p.scan, p.plot_id): p for p in got_l}
+    by_u = {(p.scan, p.plot_id): p for p in got_u}
+    for key, a in by_l.items():
+        assert (a.status, a.reference_target_id) == (
+            by_u[key].status,
+            by_u[key].reference_target_id,
+        )
+        assert a.range_m == pytest.approx(by_u[key].range_m, abs=1e-9)
+        assert a.bearing_rad == pytest.approx(by_u[key].bearing_rad, abs=1e-12)
+    # Before any GPS fix the unlabelled reference cannot be told apart: its plot goes out too.
+    extra = [by_u[k] for k in set(by_u) - set(by_l)]
+    assert extra
+    assert {p.status for p in extra} == {"uncorrected"}
+
+
+def test_clutter_never_enters_the_calibration():
+    cluttered = SCENARIO.model_copy(
+        update={
+            "feed": SCENARIO.feed.model_copy(
+                update={"clutter_per_scan": 6.0, "clutter_radius_m": 3000.0, "labelled": False}
+            )
+        }
+    )
+    clean = SCENARIO.model_copy(
+        update={"feed": SCENARIO.feed.model_copy(update={"labelled": False})}
+    )
+    e_clean, _ = run_engine(clean, feed(clean, seed=5))
+    e_clutter, _ = run_engine(cluttered, feed(cluttered, seed=5))
+    b0, b1 = e_clean.bias_state("R1"), e_clutter.bias_state("R1")
+    assert b1.samples >= 0.9 * b0.samples  # few scans lost to an ambiguous gate
+    assert b1.range_m == pytest.approx(b0.range_m, abs=3 * np.sqrt(b0.variance_range_m2))
+    assert b1.bearing_rad == pytest.approx(
+        b0.bearing_rad, abs=3 * np.sqrt(b0.variance_bearing_rad2)
+    )
+    assert abs(b1.range_m - 80.0) < 4 * np.sqrt(b1.variance_range_m2)
+
+
+def test_without_gps_plots_go_out_bias_only_with_the_reason():
+    messages = feed(SCENARIO, seed=5)
+    cut = 30.0
+    no_gps_late = [m for m in messages if not (isinstance(m, GpsFix) and m.t_s > cut)]
+    _, got = run_engine(SCENARIO, no_gps_late)
+    late = [p for p in got if p.t_s > cut + 1.5]
+    assert late
+    assert {p.status for p in late} == {"bias_only"}
+    assert all("GPS" in (p.reason or "") for p in late)
+    np.testing.assert_allclose(late[0].systematic_range_m, late[-1].systematic_range_m)
+
+
+def test_no_plot_waits_longer_than_the_bound():
+    engine = CorrectionEngine(
+        CorrectionSettings.from_scenario(SCENARIO, max_wait_s=0.5).engine_config()
+    )
+    plots = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot) and m.scan == 3]
+    other = next(p for p in plots if p.target_id != "T1")
+    assert engine.on_plot(other, now=10.0) == []  # waits for the reference of scan 3
+    assert engine.on_tick(now=10.4) == []
+    (out,) = engine.on_tick(now=10.5)
+    assert out.plot_id == other.plot_id
+    assert out.status == "uncorrected"
+    assert out.reason is not None
+    assert "GPS" in out.reason
+    with pytest.raises(Refused, match="closed"):
+        engine.on_plot(other, now=10.6)
+
+
+def test_gps_of_a_non_reference_and_out_of_order_fixes_are_refused():
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+    fix = GpsFix(target_id="T1", t_s=5.0, x_m=1.0, y_m=2.0, sigma_m=1.0)
+    engine.on_gps(fix, 0.0)
+    with pytest.raises(Refused, match="not after"):
+        engine.on_gps(fix, 0.0)
+    with pytest.raises(Refused, match="not a configured reference"):
+        engine.on_gps(fix.model_copy(update={"target_id": "T9"}), 0.0)
