@@ -163,8 +163,7 @@ def test_no_plot_waits_longer_than_the_bound():
     (out,) = engine.on_tick(now=10.5)
     assert out.plot_id == other.plot_id
     assert out.status == "uncorrected"
-    assert out.reason is not None
-    assert "GPS" in out.reason
+    assert out.reason == "not calibrated yet; no plot of reference T1 in scan 3"
     with pytest.raises(Refused, match="closed"):
         engine.on_plot(other, now=10.6)
 
