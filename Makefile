@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/errxfer experiment
+	$(BIN)/errxfer demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -8,6 +8,13 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from schemas.scenario import Scenario
+    from services.bus.settings import BusSettings
+    from services.correction.settings import CorrectionSettings
+    from services.viewer.service import ViewerSettings
 
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
 
@@ -45,14 +52,255 @@ def _schema_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")
 
 
+def _bus_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (override ERRXFER_* variables)")
+    g.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (repeatable)",
+    )
+    g.add_argument(
+        "--mode", choices=["peer", "client", "router"], help="zenoh mode (default client)"
+    )
+    g.add_argument("--zenoh-config", type=Path, metavar="FILE", help="zenoh json5 config file")
+    g.add_argument("--root", help="root of the key expressions (default errxfer)")
+
+
+def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
+    """The bus settings: flags over ERRXFER_* variables over `defaults` over the model's own."""
+    from services.bus.settings import BusSettings
+
+    given = {
+        "connect": [c for c in args.connect or [] if not c.startswith("rerun")] or None,
+        "listen": args.listen,
+        "mode": args.mode,
+        "zenoh_config": args.zenoh_config,
+        "root": args.root,
+    }
+    env = BusSettings()
+    values = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
+    values |= {k: v for k, v in given.items() if v is not None}
+    return BusSettings(**values)  # type: ignore[arg-type]
+
+
+def _scenario_flags(p: argparse.ArgumentParser, speed_default: float | None) -> None:
+    p.add_argument("--scenario", type=Path, help="scenario file, JSON or TOML")
+    p.add_argument("--scans", type=int, metavar="N", help="scans to stream (the scenario's steps)")
+    p.add_argument(
+        "--rho", type=float, metavar="R", help="ρ of the simulated errors and of the correction"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument(
+        "--speed",
+        type=float,
+        default=speed_default,
+        metavar="F",
+        help=f"F times real time (default {speed_default})",
+    )
+    pace.add_argument("--fast", action="store_true", help="as fast as the bus takes it")
+
+
+def load_scenario(args: argparse.Namespace) -> Scenario:
+    from schemas.scenario import Scenario
+
+    data = Scenario.load(args.scenario).model_dump(exclude_unset=True) if args.scenario else {}
+    if args.scans is not None:
+        data["steps"] = args.scans
+    if args.rho is not None:
+        data["correlation"] = {**data.get("correlation", {}), "rho": args.rho}
+        data["correlation"].pop("alpha_per_m", None)
+    return Scenario.model_validate(data)
+
+
+def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("correct", help="the correction service (ERRXFER_CORRECT_* variables too)")
+    p.add_argument(
+        "--reference",
+        action="append",
+        metavar="TARGET",
+        help="reference target id (repeatable; default T1)",
+    )
+    p.add_argument(
+        "--sensor",
+        action="append",
+        metavar="SENSOR",
+        help="own only these sensors (repeatable; default all)",
+    )
+    p.add_argument("--gain", choices=["paper", "mmse"])
+    p.add_argument("--correlation", choices=["variance_share", "coefficient"], help="what ρ means")
+    p.add_argument("--rho", type=float, nargs="+", metavar="R", help="ρ, or ρ_r ρ_θ")
+    p.add_argument(
+        "--alpha", type=float, nargs="+", metavar="A", help="ρ = exp(-α·d): α, or α_r α_θ, 1/m"
+    )
+    p.add_argument("--calibrator", choices=["cumulative", "window", "forgetting", "kalman"])
+    p.add_argument("--window", type=int, metavar="N", help="window length, scans")
+    p.add_argument("--forgetting", type=float, metavar="F", help="forgetting factor in (0, 1]")
+    p.add_argument(
+        "--kalman-q",
+        type=float,
+        nargs=2,
+        metavar=("Q_R", "Q_THETA"),
+        help="random-walk q, m²/s and rad²/s",
+    )
+    p.add_argument(
+        "--c", type=float, nargs=2, metavar=("C_R", "C_THETA"), help="C = diag(C_r, C_θ)"
+    )
+    p.add_argument(
+        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
+    )
+    p.add_argument(
+        "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
+    )
+    p.add_argument(
+        "--max-gps-age", type=float, metavar="S", help="GPS within this of a plot, s (default 1)"
+    )
+    p.add_argument(
+        "--max-wait",
+        type=float,
+        metavar="S",
+        help="longest a plot waits for its reference, s (default 1)",
+    )
+    p.add_argument("--instance", help="instance name in alive/correction/{instance}")
+    _bus_flags(p)
+
+
+def _sites(values: list[str] | None) -> dict[str, tuple[float, float]] | None:
+    if not values:
+        return None
+    out = {}
+    for v in values:
+        try:
+            name, xy = v.split("=", 1)
+            x, y = (float(c) for c in xy.split(","))
+        except ValueError:
+            raise SystemExit(f"errxfer: --site takes ID=X,Y, got {v!r}") from None
+        out[name] = (x, y)
+    return out
+
+
+def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
+    from services.correction.settings import CorrectionSettings
+
+    given: dict[str, object] = {
+        "references": args.reference,
+        "sensors": args.sensor,
+        "gain": args.gain,
+        "c": tuple(args.c) if args.c else None,
+        "sites": _sites(args.site),
+        "gate_probability": args.gate_probability,
+        "max_gps_age_s": args.max_gps_age,
+        "max_wait_s": args.max_wait,
+    }
+    corr: dict[str, object] = {}
+    if args.correlation:
+        corr["model"] = args.correlation
+    if args.rho:
+        corr["rho"] = args.rho[0] if len(args.rho) == 1 else tuple(args.rho[:2])
+    if args.alpha:
+        corr["alpha_per_m"] = args.alpha[0] if len(args.alpha) == 1 else tuple(args.alpha[:2])
+    if corr:
+        given["correlation"] = corr
+    if args.calibrator:
+        cal: dict[str, object] = {"kind": args.calibrator}
+        if args.calibrator == "window" and args.window:
+            cal["length"] = args.window
+        if args.calibrator == "forgetting" and args.forgetting:
+            cal["factor"] = args.forgetting
+        if args.calibrator == "kalman" and args.kalman_q:
+            cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
+        given["calibrator"] = cal
+    return CorrectionSettings(**{k: v for k, v in given.items() if v is not None})  # type: ignore[arg-type]
+
+
+def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("router", help="a zenoh router for deployments without zenohd")
+    _bus_flags(p)
+
+    p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
+    _scenario_flags(p, speed_default=1.0)
+    p.add_argument(
+        "--wait-for",
+        action="append",
+        default=[],
+        metavar="SERVICE",
+        help="first wait until this service is alive (repeatable)",
+    )
+    _bus_flags(p)
+
+    _correction_parser(sub)
+
+    p = sub.add_parser("track", help="constant-velocity tracks from raw and corrected plots")
+    p.add_argument(
+        "--accel-sigma",
+        type=float,
+        metavar="A",
+        help="white-noise acceleration, m/s² (default 0.3)",
+    )
+    p.add_argument(
+        "--max-missed", type=int, metavar="N", help="scans without update before a drop (default 3)"
+    )
+    p.add_argument(
+        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
+    )
+    _bus_flags(p)
+
+    p = sub.add_parser("view", help="log everything on the bus to Rerun")
+    _viewer_flags(p)
+    _bus_flags(p)
+
+    p = sub.add_parser("demo", help="the whole pipeline on 127.0.0.1, with the RMSE table")
+    _scenario_flags(p, speed_default=20.0)
+    p.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the embedded router's endpoint (default: a free 127.0.0.1 port)",
+    )
+    p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
+    p.add_argument(
+        "--save",
+        type=Path,
+        default=Path("demo.rrd"),
+        metavar="FILE.rrd",
+        help="recording (default demo.rrd)",
+    )
+    p.add_argument("--no-save", action="store_true", help="keep no recording")
+    p.add_argument("--serve-web", action="store_true", help="serve the web viewer on 127.0.0.1")
+    p.add_argument("--spawn", action="store_true", help="start a local Rerun viewer")
+
+
+def _viewer_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording to a file")
+    p.add_argument(
+        "--serve-web",
+        action="store_true",
+        help="serve the web viewer (127.0.0.1 unless --web-bind)",
+    )
+    p.add_argument("--web-bind", help="address the web viewer binds to (default 127.0.0.1)")
+    p.add_argument("--spawn", action="store_true", help="start a local Rerun viewer")
+    p.add_argument("--log-hz", type=float, help="batches logged per second (default 10)")
+    p.add_argument(
+        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="errxfer",
         description="Error transfer and correction between radar measurements, over Eclipse Zenoh.",
     )
+    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _experiment_parser(sub)
     _schema_parser(sub)
+    _service_parsers(sub)
     return parser
 
 
@@ -116,11 +364,128 @@ def run_schema(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"experiment": run_experiment, "schema": run_schema}
+def run_router(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.bus.node import Node
+
+    bus = bus_settings(args, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
+    stop = stop_on_signals()
+    with Node(bus, "router") as node:
+        node.declare_alive()
+        print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.simulator.service import publish_feed
+
+    scenario = load_scenario(args)
+    stop = stop_on_signals()
+    counts = publish_feed(
+        scenario,
+        args.seed,
+        bus_settings(args),
+        stop,
+        None if args.fast else args.speed,
+        tuple(args.wait_for),
+    )
+    print("errxfer simulate: published " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return 0
+
+
+def run_correct(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.correction.service import CorrectionService
+
+    service = CorrectionService(correction_settings(args), bus_settings(args), args.instance)
+    service.run(stop_on_signals())
+    return 0
+
+
+def run_track(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.tracker.service import TrackerService, TrackerSettings
+
+    given = {
+        "accel_sigma_mps2": args.accel_sigma,
+        "max_missed_scans": args.max_missed,
+        "sites": _sites(args.site),
+    }
+    settings = TrackerSettings(**{k: v for k, v in given.items() if v is not None})
+    TrackerService(settings, bus_settings(args)).run(stop_on_signals())
+    return 0
+
+
+def viewer_settings(args: argparse.Namespace, **extra: object) -> ViewerSettings:
+    from services.viewer.service import ViewerSettings
+
+    rerun_urls = [c for c in getattr(args, "connect", None) or [] if c.startswith("rerun")]
+    given = {
+        "save": args.save,
+        "connect": rerun_urls[0] if rerun_urls else None,
+        "serve_web": args.serve_web or None,
+        "web_bind": getattr(args, "web_bind", None),
+        "spawn": args.spawn or None,
+        "log_hz": getattr(args, "log_hz", None),
+        "sites": _sites(getattr(args, "site", None)),
+    } | extra
+    return ViewerSettings(**{k: v for k, v in given.items() if v is not None})
+
+
+def run_view(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.viewer.service import ViewerService
+
+    ViewerService(viewer_settings(args), bus_settings(args)).run(stop_on_signals())
+    return 0
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    from services import demo
+    from services.bus.lifecycle import stop_on_signals
+
+    scenario = load_scenario(args)
+    viewer = viewer_settings(args, save=None if args.no_save else args.save)
+    stop = stop_on_signals()
+    result = demo.run_demo(
+        scenario, args.seed, None if args.fast else args.speed, args.listen, viewer, stop=stop
+    )
+    print(
+        f"errxfer demo: {result.scans} scans, {sum(result.published.values())} messages published, "
+        f"{result.rejected} rejected, {'drained' if result.drained else 'NOT drained'}"
+    )
+    print(demo.table(result))
+    print(f"\ntook {result.wall_s:.2f} s")
+    if viewer.save is not None:
+        print(f"wrote {viewer.save}")
+    if args.json:
+        demo.write_json(result, args.json)
+        print(f"wrote {args.json}")
+    return 0 if result.drained or stop.is_set() else 1
+
+
+COMMANDS = {
+    "experiment": run_experiment,
+    "schema": run_schema,
+    "router": run_router,
+    "simulate": run_simulate,
+    "correct": run_correct,
+    "track": run_track,
+    "view": run_view,
+    "demo": run_demo_command,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import logging
+
     args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     return COMMANDS[args.command](args)
 
 

@@ -33,12 +33,18 @@ PUBLISHER_CACHE = 256
 class Node:
     """One service instance on the bus, e.g. Node(settings, "correction")."""
 
-    def __init__(self, settings: BusSettings, service: str, instance: str | None = None) -> None:
+    def __init__(
+        self,
+        settings: BusSettings,
+        service: str,
+        instance: str | None = None,
+        counters: Counter[str] | None = None,
+    ) -> None:
         self.settings = settings
         self.keys = Keys(settings.root)
         self.service = service
         self.instance = instance or uuid.uuid4().hex[:8]
-        self.counters: Counter[str] = Counter()
+        self.counters: Counter[str] = counters if counters is not None else Counter()
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
@@ -48,11 +54,34 @@ class Node:
     # lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> Node:
         self._session = open_session(self.settings)
+        return self
+
+    def declare_alive(self) -> None:
+        """Declare alive/{service}/{instance}: once it has subscribed, the service is ready."""
         token = self.session.liveliness().declare_token(
             self.keys.alive(self.service, self.instance)
         )
         self._declared.append(token)
-        return self
+
+    def wait_alive(self, key_expr: str, count: int, timeout_s: float) -> bool:
+        """Wait (on liveliness events) until at least `count` tokens are alive on key_expr."""
+        alive: set[str] = set()
+        cond = threading.Condition()
+
+        def on_change(sample: zenoh.Sample) -> None:
+            with cond:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    alive.add(str(sample.key_expr))
+                else:
+                    alive.discard(str(sample.key_expr))
+                cond.notify_all()
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=True)
+        try:
+            with cond:
+                return cond.wait_for(lambda: len(alive) >= count, timeout_s)
+        finally:
+            _undeclare(sub)
 
     def __exit__(
         self,
@@ -155,7 +184,8 @@ class Node:
             else:
                 self._publishers.move_to_end(key)
         pub.put(codec.encode(message))
-        self.counters[f"published.{type(message).__name__}"] += 1
+        parsed = self.keys.parse(key)
+        self.counters[f"published.{parsed.kind if parsed else key}"] += 1
 
     def reject(self, received: Received, reason: str, detail: str) -> Rejection:
         """Log, count and publish a Rejection of one received sample on rejected/{service}."""

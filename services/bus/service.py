@@ -11,6 +11,7 @@ import logging
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import Counter
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -35,6 +36,7 @@ class Service(ABC):
         self.instance = instance
         self.inbox = Inbox(inbox_capacity, self.policy)
         self.processed = 0
+        self.counters: Counter[str] = Counter()  # the node's, kept after it closes
         self._progress = threading.Condition()
         self._node: Node | None = None
 
@@ -53,7 +55,7 @@ class Service(ABC):
 
     @abstractmethod
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
-        """Act on one decoded message; raise `Refused` to reject it."""
+        """Act on one decoded message; raise `Refused` to reject it. `now` is its arrival time."""
 
     def tick(self, now: float) -> None:  # noqa: B027 (an optional hook)
         """Called at least every `tick_s` seconds."""
@@ -62,17 +64,20 @@ class Service(ABC):
         """Called once on shutdown, before the session closes."""
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
-        with Node(self.bus, self.name, self.instance) as node:
+        with Node(self.bus, self.name, self.instance, self.counters) as node:
             self._node = node
             for key_expr in self.subscriptions():
                 node.subscribe(key_expr, self.inbox)
             self.setup(node)
+            node.declare_alive()
             if ready is not None:
                 ready.set()
             try:
                 while not stop.is_set():
                     item = self.inbox.get(self.tick_s)
-                    now = time.monotonic()
+                    # The service's clock: a sample's own arrival time, or the wall clock when
+                    # the inbox is empty, so that a backlog is not mistaken for a silence.
+                    now = item.t_recv if item is not None else time.time()
                     if item is not None:
                         self._take(item, now)
                     self.tick(now)

@@ -5,8 +5,10 @@ A bounded history of one reference's fixes, interpolated linearly to the plot ti
     p(t) = (1 - w)·p_i + w·p_j,   w = (t - t_i) / (t_j - t_i),   t_i <= t <= t_j
     σ(t)² = (1 - w)²·σ_i² + w²·σ_j²                (independent fix errors)
 
-A fix is usable only within `max_age_s` of the plot on each side. The verdict says why not, so
-that the correction can say it in the `bias_only` reason.
+A fix is usable only within `max_age_s` of the plot on each side. Without a fix at or after t the
+verdict is WAIT, whatever the age of the last one: the GPS feed may lag the radar's, and only the
+caller's own time-out decides that it will not come. Every verdict says why, so that the
+correction can say it in the `bias_only` reason.
 """
 
 from __future__ import annotations
@@ -23,9 +25,9 @@ Array = NDArray[np.float64]
 
 class Verdict(StrEnum):
     OK = "ok"
-    WAIT = "wait"  # no fix after t yet, but one may still come within max_age_s
-    STALE = "stale"  # the nearest fixes are more than max_age_s from t
-    NONE = "none"  # no fix at all, or none before t
+    WAIT = "wait"  # no fix at or after t yet: GPS may lag the radar (or have stopped)
+    STALE = "stale"  # the fixes around t are more than max_age_s from it
+    NONE = "none"  # the history starts after t
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,17 +71,12 @@ class GpsHistory:
     def at(self, t_s: float, max_age_s: float) -> Registered:
         """The reference's position at t_s, or why it cannot be had (yet)."""
         if not self._fixes:
-            return Registered(Verdict.NONE, detail="no GPS fix received")
+            return Registered(Verdict.WAIT, detail="no GPS fix received")
         last = self._fixes[-1]
         if t_s > last.t_s:
             age = t_s - last.t_s
-            if age > max_age_s:
-                return Registered(
-                    Verdict.STALE,
-                    detail=f"last GPS fix {age:.3f} s before the plot (max {max_age_s} s)",
-                )
             return Registered(
-                Verdict.WAIT, detail=f"no GPS fix after the plot yet (last {age:.3f} s before)"
+                Verdict.WAIT, detail=f"no GPS fix after the plot; the last is {age:.3f} s before it"
             )
         after = len(self._fixes) - 1
         while after > 0 and self._fixes[after - 1].t_s >= t_s:

@@ -144,7 +144,9 @@ class CorrectionEngine:
     def idle(self) -> bool:
         """No plot is waiting for its reference."""
         return not any(
-            s.pending or s.reference for r in self.sensors.values() for s in r.open.values()
+            s.pending or (s.reference is not None and s.calibration is None)
+            for r in self.sensors.values()
+            for s in r.open.values()
         )
 
     # state for the queryable -----------------------------------------------------------------

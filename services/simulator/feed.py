@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.messages import GpsFix, Message, RadarPlot, TruthState
+from schemas.messages import GpsFix, RadarPlot, TruthState
 from schemas.scenario import Scenario
 from services.core.scenario import reference_index, simulate, states_at
 from services.core.transfer import wrap_channels
@@ -20,12 +20,12 @@ from services.core.transfer import wrap_channels
 ORDER = {GpsFix: 0, TruthState: 1, RadarPlot: 2}  # at equal times: GPS, truth, then plots
 
 
-def feed(scenario: Scenario, seed: int) -> list[Message]:
+def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]:
     sensors = scenario.sensor_specs
     seeds = np.random.SeedSequence(seed).spawn(2 * len(sensors) + 1)
     start = scenario.feed.start_s
     ref = reference_index(scenario)
-    events: list[tuple[float, int, int, Message]] = []
+    events: list[tuple[float, int, int, RadarPlot | GpsFix | TruthState]] = []
 
     def add(message: RadarPlot | GpsFix | TruthState) -> None:
         events.append((message.t_s, ORDER[type(message)], len(events), message))

@@ -1,0 +1,62 @@
+"""`errxfer simulate`: a Scenario published the way live feeds arrive."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+
+from schemas.keys import Keys
+from schemas.messages import GpsFix, RadarPlot, TruthState
+from schemas.scenario import Scenario
+from services.bus.node import Node
+from services.bus.settings import BusSettings
+from services.simulator.feed import feed
+
+
+def key_of(keys: Keys, message: RadarPlot | GpsFix | TruthState) -> str:
+    if isinstance(message, RadarPlot):
+        return keys.radar(message.sensor_id)
+    if isinstance(message, GpsFix):
+        return keys.gps(message.target_id)
+    if isinstance(message, TruthState):
+        return keys.truth(message.target_id)
+    raise TypeError(f"the simulator does not publish {type(message).__name__}")
+
+
+def publish_feed(
+    scenario: Scenario,
+    seed: int,
+    bus: BusSettings,
+    stop: threading.Event,
+    speed: float | None = None,
+    wait_for: tuple[str, ...] = (),
+    wait_timeout_s: float = 30.0,
+) -> Counter[str]:
+    """Publish the scenario's feed; `speed` F paces it at F times real time, None as fast as the
+    bus takes it (congestion control BLOCK: nothing dropped). Waits first until a service of each
+    name in `wait_for` is alive. Returns the number of messages published per key kind."""
+    messages = feed(scenario, seed)
+    keys = Keys(bus.root)
+    with Node(bus, "simulator") as node:
+        node.declare_alive()
+        for service in wait_for:
+            if not node.wait_alive(keys.alive(service), 1, wait_timeout_s):
+                raise TimeoutError(f"no {service} service came alive within {wait_timeout_s} s")
+        start_wall = time.monotonic()
+        start_data = messages[0].t_s if messages else 0.0
+        for message in messages:
+            if speed is not None:
+                due = start_wall + (message.t_s - start_data) / speed
+                if stop.wait(max(0.0, due - time.monotonic())):
+                    break
+            elif stop.is_set():
+                break
+            node.publish(key_of(keys, message), message)
+        return Counter(
+            {
+                k.removeprefix("published."): v
+                for k, v in node.counters.items()
+                if k.startswith("published.")
+            }
+        )

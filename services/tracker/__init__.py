@@ -1,0 +1,1 @@
+"""The tracker: constant-velocity Kalman tracks from raw and corrected plots."""

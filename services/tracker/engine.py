@@ -1,0 +1,129 @@
+"""The tracker's logic, without IO: Cartesian measurements in, track states out.
+
+One filterpy constant-velocity filter (`services.core.tracking.CvTrack`) per (sensor, source,
+target). Association: by target_id where the plot has one; otherwise the nearest track of the
+same sensor and source within a chi-square gate on the predicted innovation, each track taking at
+most one plot per scan, and a plot no track takes starting a new track. Unlabelled tracks are
+published once confirmed (`confirm_updates`); a track is dropped after `max_missed_scans` scans
+without an update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from schemas.messages import TrackState
+from services.core.association import mahalanobis2, nearest_in_gate
+from services.core.tracking import CvModel, CvTrack, H, batch_predict
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    model: CvModel
+    gate_chi2: float = 13.82
+    max_missed_scans: int = 3
+    confirm_updates: int = 3
+
+    def __post_init__(self) -> None:
+        if self.gate_chi2 <= 0 or self.max_missed_scans < 0 or self.confirm_updates < 1:
+            raise ValueError("need gate > 0, max missed scans >= 0 and confirm updates >= 1")
+
+
+@dataclass
+class Track:
+    target_id: str
+    labelled: bool
+    filter: CvTrack
+    last_scan: int
+
+
+@dataclass
+class Picture:
+    """The tracks of one (sensor, source)."""
+
+    tracks: dict[str, Track] = field(default_factory=dict)
+    scan: int = -1
+    next_id: int = 0
+
+
+class TrackerEngine:
+    def __init__(self, config: TrackerConfig) -> None:
+        self.config = config
+        self.pictures: dict[tuple[str, str], Picture] = {}
+
+    def on_measurement(
+        self,
+        sensor_id: str,
+        source: str,
+        scan: int,
+        t_s: float,
+        target_id: str | None,
+        z_xy: Array,
+        r_xy: Array,
+    ) -> TrackState | None:
+        """Take one plot (position and covariance in the common frame); the updated track's state,
+        or None while the track is unconfirmed or the plot is out of time order."""
+        picture = self.pictures.setdefault((sensor_id, source), Picture())
+        if scan > picture.scan:
+            picture.scan = scan
+            limit = self.config.max_missed_scans
+            for tid in [t for t, trk in picture.tracks.items() if scan - trk.last_scan - 1 > limit]:
+                del picture.tracks[tid]
+        track = self._associate(picture, scan, t_s, target_id, z_xy, r_xy)
+        if track is None:
+            tid = target_id if target_id is not None else f"{sensor_id}.{source}.{picture.next_id}"
+            picture.next_id += target_id is None
+            track = Track(
+                tid, target_id is not None, CvTrack(self.config.model, z_xy, r_xy, t_s), scan
+            )
+            picture.tracks[tid] = track
+        else:
+            if t_s < track.filter.t_s:
+                return None
+            track.filter.predict_to(t_s)
+            track.filter.update(z_xy, r_xy)
+            track.last_scan = scan
+        if not track.labelled and track.filter.updates < self.config.confirm_updates:
+            return None
+        return self._state(sensor_id, source, track)
+
+    def _associate(
+        self, picture: Picture, scan: int, t_s: float, target_id: str | None, z: Array, r: Array
+    ) -> Track | None:
+        if target_id is not None:
+            return picture.tracks.get(target_id)
+        free = [trk for trk in picture.tracks.values() if not trk.labelled and trk.last_scan < scan]
+        free = [trk for trk in free if trk.filter.t_s <= t_s]
+        if not free:
+            return None
+        d2 = []
+        for trk in free:
+            x, p = batch_predict(
+                self.config.model, trk.filter.x[None], trk.filter.P[None], t_s - trk.filter.t_s
+            )
+            s = H @ p[0] @ H.T + r
+            d2.append(float(mahalanobis2(z - H @ x[0], s)))
+        i = nearest_in_gate(np.array(d2), self.config.gate_chi2)
+        return None if i is None else free[i]
+
+    @staticmethod
+    def _state(sensor_id: str, source: str, track: Track) -> TrackState:
+        x, p = track.filter.x, track.filter.P
+        return TrackState(
+            sensor_id=sensor_id,
+            source=source,
+            target_id=track.target_id,
+            t_s=track.filter.t_s,
+            x_m=float(x[0]),
+            y_m=float(x[2]),
+            vx_mps=float(x[1]),
+            vy_mps=float(x[3]),
+            covariance=tuple(tuple(float(v) for v in row) for row in p),
+            updates=track.filter.updates,
+            missed_scans=0,
+        )

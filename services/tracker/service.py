@@ -1,0 +1,105 @@
+"""`errxfer track`: raw and corrected plots in, constant-velocity tracks out."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from schemas.codec import Refused
+from schemas.keys import Parsed
+from schemas.messages import CorrectedPlot, Identifier, Message, RadarPlot
+from schemas.scenario import Scenario
+from services.bus.inbox import Received
+from services.bus.service import Service
+from services.bus.settings import BusSettings
+from services.core.association import gate_threshold
+from services.core.geometry import (
+    diagonal_covariance,
+    polar_to_cartesian,
+    polar_to_cartesian_covariance,
+)
+from services.core.tracking import CvModel
+from services.tracker.engine import TrackerConfig, TrackerEngine
+
+
+class TrackerSettings(BaseSettings):
+    """The tracker's tuning. Validated once, at start-up."""
+
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="ignore", frozen=True)
+
+    accel_sigma_mps2: float = Field(default=0.3, ge=0, description="white-noise acceleration, m/s²")
+    initial_speed_sigma_mps: float = Field(
+        default=300.0, gt=0, description="a new track's speed sigma"
+    )
+    gate_probability: float = Field(default=0.999, gt=0, lt=1, description="association gate")
+    max_missed_scans: int = Field(
+        default=3, ge=0, description="scans without an update before a drop"
+    )
+    confirm_updates: int = Field(
+        default=3, ge=1, description="updates before an unlabelled track shows"
+    )
+    sites: dict[Identifier, tuple[float, float]] = Field(
+        default_factory=dict, description="radar sites in the common frame, m; others at (0, 0)"
+    )
+    inbox_capacity: int = Field(
+        default=10_000, ge=1, description="ring size; the oldest drop first"
+    )
+
+    def engine_config(self) -> TrackerConfig:
+        return TrackerConfig(
+            model=CvModel(self.accel_sigma_mps2, self.initial_speed_sigma_mps),
+            gate_chi2=gate_threshold(self.gate_probability),
+            max_missed_scans=self.max_missed_scans,
+            confirm_updates=self.confirm_updates,
+        )
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, **overrides: object) -> TrackerSettings:
+        values: dict[str, object] = {
+            "accel_sigma_mps2": scenario.tracker.accel_sigma_mps2,
+            "initial_speed_sigma_mps": scenario.tracker.initial_speed_sigma_mps,
+            "sites": {s.id: (s.site.x_m, s.site.y_m) for s in scenario.sensor_specs},
+        }
+        return cls.model_validate(values | overrides)
+
+
+def measurement(
+    plot: RadarPlot | CorrectedPlot, site: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A plot as a position and covariance in the common frame: the radar's own covariance for a
+    raw plot, the corrected covariance for a corrected one."""
+    if isinstance(plot, RadarPlot):
+        cov = diagonal_covariance(np.square([plot.sigma_range_m, plot.sigma_bearing_rad]))
+    else:
+        cov = np.asarray(plot.covariance)
+    z = polar_to_cartesian(plot.range_m, plot.bearing_rad) + np.asarray(site)
+    return z, polar_to_cartesian_covariance(plot.range_m, plot.bearing_rad, cov)
+
+
+class TrackerService(Service):
+    """Thin adapter: subscribe -> `TrackerEngine` -> publish. Never slows the pipeline (`ring`)."""
+
+    name = "tracker"
+    policy = "ring"
+
+    def __init__(self, settings: TrackerSettings, bus: BusSettings, instance: str | None = None):
+        super().__init__(bus, settings.inbox_capacity, instance)
+        self.settings = settings
+        self.engine = TrackerEngine(settings.engine_config())
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.radar(), self.keys.corrected()]
+
+    def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        if not isinstance(message, RadarPlot | CorrectedPlot):
+            raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
+        source = "raw" if isinstance(message, RadarPlot) else "corrected"
+        z, r = measurement(message, self.settings.sites.get(message.sensor_id, (0.0, 0.0)))
+        state = self.engine.on_measurement(
+            message.sensor_id, source, message.scan, message.t_s, message.target_id, z, r
+        )
+        if state is not None:
+            self.node.publish(
+                self.keys.tracks(state.sensor_id, state.source, state.target_id), state
+            )

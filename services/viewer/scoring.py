@@ -1,0 +1,92 @@
+"""Running position RMSE of every estimate of every target, without IO.
+
+Each estimate (a raw plot, a corrected plot, a raw or corrected track) of a labelled target at
+time t is scored against the target's truth at t when truth is on the bus, otherwise against its
+GPS (for a reference target), both interpolated to t. An estimate that arrives before the truth
+that covers its time waits in a bounded queue. RMSE = √(Σ‖x̂ - x‖² / n) per (target, estimator).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.core.registration import Fix, GpsHistory, Verdict
+
+ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")
+
+
+@dataclass
+class Sum:
+    n: int = 0
+    sse: float = 0.0
+
+
+class Scoreboard:
+    def __init__(self, history: int = 2000, max_age_s: float = 5.0, pending: int = 10_000) -> None:
+        self.history = history
+        self.max_age_s = max_age_s
+        self.truth: dict[str, GpsHistory] = {}
+        self.gps: dict[str, GpsHistory] = {}
+        self.sums: dict[tuple[str, str], Sum] = {}
+        self._pending: deque[tuple[str, str, float, np.ndarray]] = deque(maxlen=pending)
+        self.changed: set[tuple[str, str]] = set()
+
+    def add_truth(self, target_id: str, t_s: float, x_m: float, y_m: float) -> None:
+        self.truth.setdefault(target_id, GpsHistory(self.history)).add(Fix(t_s, x_m, y_m, 0.0))
+        self._retry()
+
+    def add_gps(self, target_id: str, t_s: float, x_m: float, y_m: float, sigma_m: float) -> None:
+        self.gps.setdefault(target_id, GpsHistory(self.history)).add(Fix(t_s, x_m, y_m, sigma_m))
+        self._retry()
+
+    def score(self, target_id: str, estimator: str, t_s: float, xy_m: np.ndarray) -> None:
+        if not self._try(target_id, estimator, t_s, xy_m):
+            self._pending.append((target_id, estimator, t_s, xy_m))
+
+    def rmse(self, target_id: str, estimator: str) -> float | None:
+        s = self.sums.get((target_id, estimator))
+        return None if s is None or s.n == 0 else float(np.sqrt(s.sse / s.n))
+
+    def table(self) -> dict[str, dict[str, float]]:
+        out: dict[str, dict[str, float]] = {}
+        for (target, est), s in sorted(self.sums.items()):
+            out.setdefault(target, {})[est] = float(np.sqrt(s.sse / s.n))
+        return out
+
+    def pooled(self, targets: set[str]) -> dict[str, float | None]:
+        """RMSE per estimator pooled over the given targets."""
+        out: dict[str, float | None] = {}
+        for est in ESTIMATORS:
+            parts = [s for (t, e), s in self.sums.items() if e == est and t in targets]
+            n = sum(s.n for s in parts)
+            out[est] = float(np.sqrt(sum(s.sse for s in parts) / n)) if n else None
+        return out
+
+    def count(self, target_id: str, estimator: str) -> int:
+        s = self.sums.get((target_id, estimator))
+        return 0 if s is None else s.n
+
+    def _try(self, target_id: str, estimator: str, t_s: float, xy_m: np.ndarray) -> bool:
+        """Score now if the reference position at t is known; False to wait (or never: dropped)."""
+        history = self.truth.get(target_id) or self.gps.get(target_id)
+        if history is None:
+            return False
+        reg = history.at(t_s, self.max_age_s)
+        if reg.verdict is Verdict.WAIT:
+            return False
+        if reg.verdict is Verdict.OK and reg.xy_m is not None:
+            s = self.sums.setdefault((target_id, estimator), Sum())
+            s.n += 1
+            s.sse += float(np.sum((np.asarray(xy_m) - reg.xy_m) ** 2))
+            self.changed.add((target_id, estimator))
+        return True
+
+    def _retry(self) -> None:
+        waiting = list(self._pending)
+        self._pending.clear()
+        for item in waiting:
+            if not self._try(*item):
+                self._pending.append(item)
