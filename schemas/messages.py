@@ -148,8 +148,8 @@ class BiasState(Message):
     reference_target_id: Identifier | None = None
     range_m: float
     bearing_rad: float
-    variance_range_m2: float = Field(ge=0.0)
-    variance_bearing_rad2: float = Field(ge=0.0)
+    variance_range_m2: float | None = Field(ge=0.0, description="none before the first sample")
+    variance_bearing_rad2: float | None = Field(ge=0.0, description="none before the first sample")
     samples: Count
     last_update_t_s: TimeS | None = None
     counters: dict[str, Count] = Field(default_factory=dict, description="service counters")

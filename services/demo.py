@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from schemas.messages import BiasState
 from schemas.scenario import Scenario
 from services.bus.node import Node
 from services.bus.service import Service
@@ -48,6 +49,7 @@ class DemoResult:
     rmse_position_m: dict[str, float | None]
     per_target: dict[str, dict[str, float]]
     drained: bool
+    bias: dict[str, BiasState]
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -58,6 +60,7 @@ class DemoResult:
             "wall_s": round(self.wall_s, 3),
             "drained": self.drained,
             "rmse_position_m_per_target": self.per_target,
+            "bias": {s: b.model_dump(mode="json") for s, b in self.bias.items()},
         }
 
 
@@ -83,26 +86,26 @@ def run_demo(
         (viewer or ViewerSettings()).model_copy(update={"sites": sites}), client, "demo"
     )
     services: list[Service] = [correction, tracker, view]
-    halt = threading.Event()
+    halts = [threading.Event() for _ in services]
     with Node(router, "router", "demo") as hub:
         hub.declare_alive()
         threads = []
-        for service in services:
-            ready = threading.Event()
-            thread = threading.Thread(target=service.run, args=(halt, ready), name=service.name)
-            thread.start()
-            threads.append(thread)
-            if not ready.wait(20.0):
-                halt.set()
-                raise TimeoutError(f"{service.name} did not start")
         try:
+            for service, halt in zip(services, halts, strict=True):
+                ready = threading.Event()
+                thread = threading.Thread(target=service.run, args=(halt, ready), name=service.name)
+                thread.start()
+                threads.append(thread)
+                if not ready.wait(20.0):
+                    raise TimeoutError(f"{service.name} did not start")
             published = publish_feed(
                 scenario, seed, client, stop, speed, wait_for=("correction", "tracker", "viewer")
             )
             drained = _drain(correction, tracker, view, published, stop, drain_timeout_s)
         finally:
-            halt.set()
-            for thread in threads:
+            # Downstream first: the viewer asks the correction for its last state as it stops.
+            for halt, thread in reversed(list(zip(halts, threads, strict=False))):
+                halt.set()
                 thread.join(15.0)
     published.update(_published(correction) + _published(tracker) + _published(view))
     others = {t.id for t in scenario.others}
@@ -114,6 +117,7 @@ def run_demo(
         rmse_position_m=view.scores.pooled(others),
         per_target=view.scores.table(),
         drained=drained,
+        bias={s: correction.engine.bias_state(s) for s in correction.engine.sensors},
     )
 
 

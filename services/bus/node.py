@@ -63,8 +63,10 @@ class Node:
         )
         self._declared.append(token)
 
-    def wait_alive(self, key_expr: str, count: int, timeout_s: float) -> bool:
-        """Wait (on liveliness events) until at least `count` tokens are alive on key_expr."""
+    def wait_alive(
+        self, key_expr: str, count: int, timeout_s: float, exactly: bool = False
+    ) -> bool:
+        """Wait (on liveliness events) until at least (or exactly) `count` tokens are alive."""
         alive: set[str] = set()
         cond = threading.Condition()
 
@@ -79,7 +81,8 @@ class Node:
         sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=True)
         try:
             with cond:
-                return cond.wait_for(lambda: len(alive) >= count, timeout_s)
+                done = (lambda: len(alive) == count) if exactly else (lambda: len(alive) >= count)
+                return cond.wait_for(done, timeout_s)
         finally:
             _undeclare(sub)
 

@@ -154,15 +154,15 @@ class CorrectionEngine:
         rec = self.sensors[sensor_id]
         cal = self.config.transfer.calibrator
         est, var = cal.estimate(rec.state.calibration)
-        var = np.where(np.isfinite(var), var, 0.0)
+        known = cal.count(rec.state.calibration) > 0
         return BiasState(
             sensor_id=sensor_id,
             calibrator=cal.kind,
             reference_target_id=rec.last_reference,
             range_m=float(est[0]),
             bearing_rad=float(est[1]),
-            variance_range_m2=float(var[0]),
-            variance_bearing_rad2=float(var[1]),
+            variance_range_m2=float(var[0]) if known else None,
+            variance_bearing_rad2=float(var[1]) if known else None,
             samples=cal.count(rec.state.calibration),
             last_update_t_s=rec.state.last_update_s,
             counters=dict(rec.counters),

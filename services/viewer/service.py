@@ -31,6 +31,7 @@ import rerun.blueprint as rrb
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from schemas import codec
 from schemas.keys import Parsed
 from schemas.messages import (
     BiasState,
@@ -274,6 +275,8 @@ class ViewerService(Service):
                 ("range_m", b.range_m, b.variance_range_m2),
                 ("bearing_rad", b.bearing_rad, b.variance_bearing_rad2),
             ):
+                if var is None:  # not calibrated yet
+                    continue
                 rec.log(f"bias/{sensor}/{name}", rr.Scalars([value]))
                 rec.log(f"bias/{sensor}/{name}_sigma", rr.Scalars([float(np.sqrt(var))]))
         self._bias.clear()
@@ -283,6 +286,14 @@ class ViewerService(Service):
         self._events.clear()
 
     def finish(self) -> None:
+        """The last state of every sensor, what is still buffered, then the sinks."""
+        for key, payload in self.node.query_now(self.keys.state(), timeout_s=1.0):
+            try:
+                state = codec.decode(BiasState, payload)
+            except codec.Refused:
+                log.warning("a bad BiasState on %s", key)
+                continue
+            self._bias[state.sensor_id] = state
         self.flush()
         self.close_sinks()
 

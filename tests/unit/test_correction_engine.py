@@ -5,51 +5,10 @@ import pytest
 
 from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from schemas.codec import Refused
-from services.core.correction import Scan, initial_state, step
-from services.core.reference import Reference
-from services.core.registration import Fix, GpsHistory, Verdict
-from services.core.scenario import transfer_config
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
-
-
-def offline(scenario, messages):
-    """The core's step, scan by scan, with the reference plot found by its label."""
-    cfg = transfer_config(scenario)
-    history = GpsHistory(100_000)
-    for m in messages:
-        if isinstance(m, GpsFix):
-            history.add(Fix(m.t_s, m.x_m, m.y_m, m.sigma_m))
-    out = {}
-    for sensor in scenario.sensor_specs:
-        site = np.array([sensor.site.x_m, sensor.site.y_m])
-        state = initial_state(cfg)
-        plots = [m for m in messages if isinstance(m, RadarPlot) and m.sensor_id == sensor.id]
-        for k in sorted({p.scan for p in plots}):
-            scan = [p for p in plots if p.scan == k]
-            ref = next((p for p in scan if p.target_id == scenario.reference.id), None)
-            others = [p for p in scan if p is not ref]
-            reference = None
-            if ref is not None:
-                reg = history.at(ref.t_s, 1.0)
-                if reg.verdict is Verdict.OK:
-                    reference = Reference(
-                        z=np.array([ref.range_m, ref.bearing_rad]),
-                        sigma=np.array([ref.sigma_range_m, ref.sigma_bearing_rad]),
-                        gps_xy_m=reg.xy_m - site,
-                        gps_sigma_m=np.asarray(reg.sigma_m),
-                    )
-            z = np.array([[p.range_m, p.bearing_rad] for p in others])
-            sig = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in others])
-            state, corr = step(state, Scan(t_s=scan[0].t_s, z=z, sigma=sig), reference, cfg)
-            for i, p in enumerate(others):
-                out[(p.sensor_id, p.scan, p.plot_id)] = (
-                    corr.z[i],
-                    corr.variance[i],
-                    corr.status.value,
-                )
-    return out
+from tests.offline import offline_corrections
 
 
 def run_engine(scenario, messages, settings=None):
@@ -82,7 +41,7 @@ SCENARIO = Scenario.model_validate(
 
 def test_engine_equals_the_offline_core_for_a_labelled_feed():
     messages = feed(SCENARIO, seed=5)
-    want = offline(SCENARIO, messages)
+    want = offline_corrections(SCENARIO, messages)
     _, got = run_engine(SCENARIO, messages)
     assert len(got) == len(want) == 2 * 60
     for plot in got:

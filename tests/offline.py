@@ -1,0 +1,54 @@
+"""An independent offline computation of a feed's corrections: the core's `step`, scan by scan."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas import GpsFix, RadarPlot, Scenario
+from services.core.correction import Scan, initial_state, step
+from services.core.reference import Reference
+from services.core.registration import Fix, GpsHistory, Verdict
+from services.core.scenario import transfer_config
+
+Key = tuple[str, int, int]
+
+
+def offline_corrections(
+    scenario: Scenario, messages: list, max_gps_age_s: float = 1.0
+) -> dict[Key, tuple[np.ndarray, np.ndarray, str]]:
+    """(sensor, scan, plot_id) -> (corrected z, variance, status), the reference found by label."""
+    cfg = transfer_config(scenario)
+    history = GpsHistory(1_000_000)
+    for m in messages:
+        if isinstance(m, GpsFix):
+            history.add(Fix(m.t_s, m.x_m, m.y_m, m.sigma_m))
+    out: dict[Key, tuple[np.ndarray, np.ndarray, str]] = {}
+    for sensor in scenario.sensor_specs:
+        site = np.array([sensor.site.x_m, sensor.site.y_m])
+        state = initial_state(cfg)
+        plots = [m for m in messages if isinstance(m, RadarPlot) and m.sensor_id == sensor.id]
+        for k in sorted({p.scan for p in plots}):
+            scan = [p for p in plots if p.scan == k]
+            ref = next((p for p in scan if p.target_id == scenario.reference.id), None)
+            others = [p for p in scan if p is not ref]
+            reference = None
+            if ref is not None:
+                reg = history.at(ref.t_s, max_gps_age_s)
+                if reg.verdict is Verdict.OK:
+                    assert reg.xy_m is not None
+                    reference = Reference(
+                        z=np.array([ref.range_m, ref.bearing_rad]),
+                        sigma=np.array([ref.sigma_range_m, ref.sigma_bearing_rad]),
+                        gps_xy_m=reg.xy_m - site,
+                        gps_sigma_m=np.asarray(reg.sigma_m),
+                    )
+            z = np.array([[p.range_m, p.bearing_rad] for p in others])
+            sig = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in others])
+            state, corr = step(state, Scan(t_s=scan[0].t_s, z=z, sigma=sig), reference, cfg)
+            for i, p in enumerate(others):
+                out[(p.sensor_id, p.scan, p.plot_id)] = (
+                    corr.z[i],
+                    corr.variance[i],
+                    corr.status.value,
+                )
+    return out
