@@ -22,6 +22,8 @@ import shutil
 import subprocess
 import sys
 import time
+import urllib.parse
+import urllib.request
 from collections import defaultdict, deque
 from pathlib import Path
 
@@ -166,7 +168,9 @@ class ViewerService(Service):
             stderr=subprocess.DEVNULL,
         )
         grpc = f"rerun+http://{s.web_bind}:{s.grpc_port}/proxy"
-        self.web_url = f"http://{s.web_bind}:{s.web_port}/?url={grpc}"
+        self.web_url = f"http://{s.web_bind}:{s.web_port}/?url={urllib.parse.quote(grpc, safe='')}"
+        if not wait_for_web(self.web_url):
+            raise RuntimeError(f"the web viewer did not come up on {s.web_bind}:{s.web_port}")
         print(f"errxfer view: open {self.web_url}", flush=True)
         return grpc
 
@@ -311,10 +315,8 @@ class ViewerService(Service):
                 self._web.kill()
 
 
-def wait_for_web(url: str, timeout_s: float = 10.0) -> bool:
-    """Poll the web viewer's address until it answers (for `--serve-web` users and tests)."""
-    import urllib.request
-
+def wait_for_web(url: str, timeout_s: float = 15.0) -> bool:
+    """Poll the web viewer's address until it answers, for at most timeout_s."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:

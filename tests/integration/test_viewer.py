@@ -141,3 +141,24 @@ def test_rerun_verifies_the_recording(recording):
         [exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
+    import urllib.request
+
+    from services.demo import free_endpoint
+    from services.viewer.service import ViewerService
+    from tests.integration.conftest import running
+
+    web, grpc = (int(free_endpoint().rsplit(":", 1)[1]) for _ in range(2))
+    viewer = ViewerService(ViewerSettings(serve_web=True, web_port=web, grpc_port=grpc), client)
+    with running(viewer):
+        assert viewer.web_url is not None
+        assert viewer.web_url.startswith(
+            f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1"
+        )
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5) as page:
+            assert page.status == 200
+        assert viewer._web is not None
+        web_process = viewer._web
+    assert web_process.wait(timeout=10) is not None  # stopped with the viewer
