@@ -28,13 +28,23 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     else:
         conf = zenoh.Config()
         multicast = False
-        explicit = explicit | {"mode", "connect", "listen"}
+        explicit = explicit | {"mode", "connect", "listen", "connect_timeout_s"}
     if "mode" in explicit:
         conf.insert_json5("mode", json.dumps(settings.mode))
     if "connect" in explicit:
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if "listen" in explicit:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    if "connect_timeout_s" in explicit:
+        timeout_ms = (
+            -1 if settings.connect_timeout_s < 0 else int(settings.connect_timeout_s * 1000)
+        )
+        conf.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
+        conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5(
+            "connect/retry",
+            '{"period_init_ms": 100, "period_max_ms": 2000, "period_increase_factor": 2}',
+        )
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     return conf
 

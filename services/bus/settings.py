@@ -33,3 +33,9 @@ class BusSettings(BaseSettings):
     listen: list[Endpoint] = Field(default_factory=list, description="endpoints to listen on")
     root: str = Field(default="errxfer", description="root of every key expression")
     zenoh_config: Path | None = Field(default=None, description="a zenoh json5 config file")
+    connect_timeout_s: float = Field(
+        default=30.0,
+        ge=-1,
+        description="how long opening a session waits for its first connection, s (-1: forever);"
+        " after that the session reconnects by itself, e.g. across a router restart",
+    )
