@@ -35,7 +35,7 @@ def stop(proc: subprocess.Popen[str], sig: int = signal.SIGTERM) -> tuple[int, s
     except subprocess.TimeoutExpired:
         proc.kill()
         out, err = proc.communicate()
-        pytest.fail(f"{proc.args} did not end within 10 s of {sig}: {err[-2000:]}")
+        pytest.fail(f"{proc.args!r} did not end within 10 s of {sig}: {err[-2000:]}")
     return proc.returncode, out, err
 
 
