@@ -1,0 +1,54 @@
+import numpy as np
+
+from services.core.tracking import CvModel
+from services.tracker.engine import TrackerConfig, TrackerEngine
+
+R = np.eye(2) * 100.0
+CONFIG = TrackerConfig(CvModel(0.3, 300.0), gate_chi2=13.82, max_missed_scans=2, confirm_updates=3)
+
+
+def line(t):
+    return np.array([20_000.0 - 150.0 * t, 30_000.0])
+
+
+def test_labelled_plots_make_one_track_per_target_published_at_once():
+    eng = TrackerEngine(CONFIG)
+    a = b = None
+    for k in range(10):
+        a = eng.on_measurement("R1", "raw", k, float(k), "T2", line(k), R)
+        b = eng.on_measurement("R1", "raw", k, float(k), "T3", line(k) + [0, 5000], R)
+        assert a is not None
+        assert b is not None
+    assert a is not None
+    assert b is not None
+    assert (a.target_id, b.target_id, a.updates) == ("T2", "T3", 10)
+    assert abs(a.vx_mps + 150.0) < 1.0
+    assert sorted(eng.pictures[("R1", "raw")].tracks) == ["T2", "T3"]
+
+
+def test_unlabelled_plots_associate_by_nearest_in_gate_and_confirm_after_three_updates():
+    eng = TrackerEngine(CONFIG)
+    out = [eng.on_measurement("R1", "corrected", k, float(k), None, line(k), R) for k in range(5)]
+    assert out[:2] == [None, None]
+    assert all(s is not None and s.target_id == "R1.corrected.0" for s in out[2:])
+    # a far plot starts its own track instead of joining
+    assert eng.on_measurement("R1", "corrected", 5, 5.0, None, line(5) + [0, 3000], R) is None
+    assert len(eng.pictures[("R1", "corrected")].tracks) == 2
+
+
+def test_each_track_takes_at_most_one_plot_per_scan():
+    eng = TrackerEngine(CONFIG)
+    for k in range(3):
+        eng.on_measurement("R1", "raw", k, float(k), None, line(k), R)
+    eng.on_measurement("R1", "raw", 3, 3.0, None, line(3), R)
+    eng.on_measurement("R1", "raw", 3, 3.0, None, line(3) + [5, 5], R)  # same scan: a second track
+    assert len(eng.pictures[("R1", "raw")].tracks) == 2
+
+
+def test_a_track_is_dropped_after_the_configured_missed_scans():
+    eng = TrackerEngine(CONFIG)
+    eng.on_measurement("R1", "raw", 0, 0.0, "T2", line(0), R)
+    eng.on_measurement("R1", "raw", 3, 3.0, "T9", line(3) + [0, 9000], R)  # scans 1, 2 missed: kept
+    assert "T2" in eng.pictures[("R1", "raw")].tracks
+    eng.on_measurement("R1", "raw", 4, 4.0, "T9", line(4) + [0, 9000], R)  # 3 missed: dropped
+    assert "T2" not in eng.pictures[("R1", "raw")].tracks
