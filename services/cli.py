@@ -86,7 +86,7 @@ def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
     }
     env = BusSettings()
     values = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
-    values |= {k: v for k, v in given.items() if v is not None}
+    values |= _given(**given)
     return BusSettings(**values)  # type: ignore[arg-type]
 
 
@@ -153,9 +153,7 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument(
         "--c", type=float, nargs=2, metavar=("C_R", "C_THETA"), help="C = diag(C_r, C_θ)"
     )
-    p.add_argument(
-        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
-    )
+    _site_flag(p)
     p.add_argument(
         "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
     )
@@ -170,6 +168,17 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     _bus_flags(p)
+
+
+def _site_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
+    )
+
+
+def _given(**values: object) -> dict[str, object]:
+    """The settings a command line gave: flags left unset fall through to the environment."""
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def _sites(values: list[str] | None) -> dict[str, tuple[float, float]] | None:
@@ -217,7 +226,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         if args.calibrator == "kalman" and args.kalman_q:
             cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
         given["calibrator"] = cal
-    return CorrectionSettings(**{k: v for k, v in given.items() if v is not None})  # type: ignore[arg-type]
+    return CorrectionSettings(**_given(**given))  # type: ignore[arg-type]
 
 
 def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -247,9 +256,7 @@ def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument(
         "--max-missed", type=int, metavar="N", help="scans without update before a drop (default 3)"
     )
-    p.add_argument(
-        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
-    )
+    _site_flag(p)
     _bus_flags(p)
 
     p = sub.add_parser("view", help="log everything on the bus to Rerun")
@@ -286,9 +293,7 @@ def _viewer_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--web-bind", help="address the web viewer binds to (default 127.0.0.1)")
     p.add_argument("--spawn", action="store_true", help="start a local Rerun viewer")
     p.add_argument("--log-hz", type=float, help="batches logged per second (default 10)")
-    p.add_argument(
-        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
-    )
+    _site_flag(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -414,7 +419,7 @@ def run_track(args: argparse.Namespace) -> int:
         "max_missed_scans": args.max_missed,
         "sites": _sites(args.site),
     }
-    settings = TrackerSettings(**{k: v for k, v in given.items() if v is not None})
+    settings = TrackerSettings(**_given(**given))
     TrackerService(settings, bus_settings(args)).run(stop_on_signals())
     return 0
 
@@ -432,7 +437,7 @@ def viewer_settings(args: argparse.Namespace, **extra: object) -> ViewerSettings
         "log_hz": getattr(args, "log_hz", None),
         "sites": _sites(getattr(args, "site", None)),
     } | extra
-    return ViewerSettings(**{k: v for k, v in given.items() if v is not None})
+    return ViewerSettings(**_given(**given))
 
 
 def run_view(args: argparse.Namespace) -> int:
