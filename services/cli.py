@@ -8,7 +8,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from schemas.scenario import Scenario
@@ -85,9 +85,8 @@ def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
         "root": args.root,
     }
     env = BusSettings()
-    values = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
-    values |= _given(**given)
-    return BusSettings(**values)  # type: ignore[arg-type]
+    values: dict[str, Any] = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
+    return BusSettings(**values | _given(**given))
 
 
 def _scenario_flags(p: argparse.ArgumentParser, speed_default: float | None) -> None:
@@ -176,7 +175,7 @@ def _site_flag(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _given(**values: object) -> dict[str, object]:
+def _given(**values: object) -> dict[str, Any]:
     """The settings a command line gave: flags left unset fall through to the environment."""
     return {k: v for k, v in values.items() if v is not None}
 
@@ -226,7 +225,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         if args.calibrator == "kalman" and args.kalman_q:
             cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
         given["calibrator"] = cal
-    return CorrectionSettings(**_given(**given))  # type: ignore[arg-type]
+    return CorrectionSettings(**_given(**given))
 
 
 def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
