@@ -71,6 +71,21 @@ def _bus_flags(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--zenoh-config", type=Path, metavar="FILE", help="zenoh json5 config file")
     g.add_argument("--root", help="root of the key expressions (default errxfer)")
+    g.add_argument("--user", help="user name for the router (the password: ERRXFER_PASSWORD)")
+    g.add_argument("--tls-root-ca", type=Path, metavar="PEM", help="CA certificate of the router's")
+    g.add_argument(
+        "--tls-certificate",
+        type=Path,
+        metavar="PEM",
+        help="own certificate (mutual TLS; a router's)",
+    )
+    g.add_argument("--tls-private-key", type=Path, metavar="PEM", help="key of --tls-certificate")
+    g.add_argument(
+        "--zenoh-overrides",
+        type=Path,
+        metavar="FILE",
+        help="json5 object of zenoh config entries written last",
+    )
 
 
 def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
@@ -83,10 +98,26 @@ def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
         "mode": args.mode,
         "zenoh_config": args.zenoh_config,
         "root": args.root,
+        "user": args.user,
+        "tls_root_ca": args.tls_root_ca,
+        "tls_certificate": args.tls_certificate,
+        "tls_private_key": args.tls_private_key,
+        "zenoh_overrides": _overrides(args.zenoh_overrides),
     }
     env = BusSettings()
     values: dict[str, Any] = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
     return BusSettings(**values | _given(**given))
+
+
+def _overrides(path: Path | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    import json5
+
+    data = json5.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(data, dict):
+        raise SystemExit(f"errxfer: {path} must hold one json5 object of config entries")
+    return data
 
 
 def _scenario_flags(p: argparse.ArgumentParser, speed_default: float | None) -> None:
@@ -260,6 +291,27 @@ def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
 
     p = sub.add_parser("view", help="log everything on the bus to Rerun")
     _viewer_flags(p)
+    _bus_flags(p)
+
+    p = sub.add_parser("tail", help="print live messages from the bus, one JSON line each")
+    p.add_argument(
+        "key", metavar="KEY", help="key expression under the root, e.g. corrected/** or radar/R1"
+    )
+    p.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    _bus_flags(p)
+
+    p = sub.add_parser("state", help="print a sensor's bias state (a query of state/SENSOR)")
+    p.add_argument("sensor", metavar="SENSOR", help="sensor id, or * for every sensor")
+    p.add_argument(
+        "--timeout", type=float, default=2.0, metavar="S", help="query timeout (default 2 s)"
+    )
+    _bus_flags(p)
+
+    p = sub.add_parser("alive", help="exit 0 if a service is alive on the bus (health checks)")
+    p.add_argument("service", metavar="SERVICE[/INSTANCE]", help="e.g. correction or correction/a")
+    p.add_argument(
+        "--timeout", type=float, default=2.0, metavar="S", help="query timeout (default 2 s)"
+    )
     _bus_flags(p)
 
     p = sub.add_parser("demo", help="the whole pipeline on 127.0.0.1, with the RMSE table")
@@ -471,6 +523,71 @@ def run_demo_command(args: argparse.Namespace) -> int:
     return 0 if result.drained or stop.is_set() else 1
 
 
+def run_tail(args: argparse.Namespace) -> int:
+    from services.bus.inbox import Inbox
+    from services.bus.lifecycle import stop_on_signals
+    from services.bus.node import Node
+
+    bus = bus_settings(args)
+    stop = stop_on_signals()
+    inbox = Inbox(10_000, "ring")
+    shown = 0
+    with Node(bus, "tail") as node:
+        node.subscribe(f"{bus.root}/{args.key}", inbox)
+        while not stop.is_set() and (args.count is None or shown < args.count):
+            item = inbox.get(0.2)
+            if item is None:
+                continue
+            text = item.payload.decode("utf-8", errors="replace")
+            try:
+                payload: object = json.loads(text)
+            except ValueError:  # not JSON: shown as it came
+                payload = text
+            line = {
+                "key": item.key,
+                "encoding": item.encoding,
+                "t_recv": item.t_recv,
+                "payload": payload,
+            }
+            print(json.dumps(line), flush=True)
+            shown += 1
+    if inbox.dropped:
+        print(
+            f"errxfer tail: {inbox.dropped} messages dropped (printing was slower than the bus)",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def run_state(args: argparse.Namespace) -> int:
+    from schemas import codec
+    from schemas.keys import Keys
+    from schemas.messages import BiasState
+    from services.bus.node import Node
+
+    bus = bus_settings(args)
+    with Node(bus, "state") as node:
+        replies = node.query_now(Keys(bus.root).state(args.sensor), timeout_s=args.timeout)
+    for _, payload in sorted(replies):
+        print(codec.decode(BiasState, payload).model_dump_json(indent=2))
+    if not replies:
+        print(f"errxfer state: no correction service answered for {args.sensor!r}", file=sys.stderr)
+    return 0 if replies else 1
+
+
+def run_alive(args: argparse.Namespace) -> int:
+    from schemas.keys import Keys
+    from services.bus.node import Node
+
+    bus = bus_settings(args)
+    service, _, instance = args.service.partition("/")
+    with Node(bus, "health") as node:
+        alive = node.alive(Keys(bus.root).alive(service, instance or "*"), timeout_s=args.timeout)
+    for key in alive:
+        print(key)
+    return 0 if alive else 1
+
+
 COMMANDS = {
     "experiment": run_experiment,
     "schema": run_schema,
@@ -480,6 +597,9 @@ COMMANDS = {
     "track": run_track,
     "view": run_view,
     "demo": run_demo_command,
+    "tail": run_tail,
+    "state": run_state,
+    "alive": run_alive,
 }
 
 

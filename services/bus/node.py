@@ -170,6 +170,21 @@ class Node:
         replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
         return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
 
+    def wait_subscribed(self, key: str, timeout_s: float) -> bool:
+        """Wait (on zenoh's matching status) until some subscriber matches key."""
+        matched = threading.Event()
+        pub = self.session.declare_publisher(key)
+        listener = pub.declare_matching_listener(
+            lambda status: matched.set() if status.matching else None
+        )
+        try:
+            # The stub says bool; zenoh 1.10 returns a MatchingStatus.
+            status: Any = pub.matching_status
+            return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
+        finally:
+            _undeclare(listener)
+            _undeclare(pub)
+
     # sending ---------------------------------------------------------------------------------
     def publish(self, key: str, message: Message) -> None:
         """Put one message on key, with congestion control BLOCK (nothing dropped on our side)."""

@@ -45,8 +45,35 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
             "connect/retry",
             '{"period_init_ms": 100, "period_max_ms": 2000, "period_increase_factor": 2}',
         )
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    if settings.user is not None:
+        auth = {"user": settings.user}
+        if settings.password is not None:
+            auth["password"] = settings.password.get_secret_value()
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    for key, value in _tls(settings).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    for key, value in settings.zenoh_overrides.items():
+        conf.insert_json5(key, json.dumps(value))
+    if "scouting/multicast/enabled" not in settings.zenoh_overrides:
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     return conf
+
+
+def _tls(settings: BusSettings) -> dict[str, object]:
+    """TLS entries: a router listens with its certificate (and checks clients' against the CA when
+    it has one: mutual TLS); a client checks the router against the CA and, given a certificate
+    of its own, presents it (mutual TLS)."""
+    out: dict[str, object] = {}
+    if settings.tls_root_ca is not None:
+        out["root_ca_certificate"] = str(settings.tls_root_ca)
+    if (settings.tls_certificate is None) != (settings.tls_private_key is None):
+        raise ValueError("give both tls_certificate and tls_private_key, or neither")
+    if settings.tls_certificate is not None and settings.tls_private_key is not None:
+        side = "listen" if settings.mode == "router" else "connect"
+        out[f"{side}_certificate"] = str(settings.tls_certificate)
+        out[f"{side}_private_key"] = str(settings.tls_private_key)
+        out["enable_mtls"] = settings.mode != "router" or settings.tls_root_ca is not None
+    return out
 
 
 def open_session(settings: BusSettings) -> zenoh.Session:

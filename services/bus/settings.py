@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, StringConstraints
+from pydantic import Field, SecretStr, StringConstraints
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Endpoint = Annotated[
@@ -38,4 +38,18 @@ class BusSettings(BaseSettings):
         ge=-1,
         description="how long opening a session waits for its first connection, s (-1: forever);"
         " after that the session reconnects by itself, e.g. across a router restart",
+    )
+    user: str | None = Field(default=None, description="user name for the router's usrpwd auth")
+    password: SecretStr | None = Field(default=None, description="its password")
+    tls_root_ca: Path | None = Field(
+        default=None, description="CA certificate that signed the router's"
+    )
+    tls_certificate: Path | None = Field(
+        default=None,
+        description="this node's certificate: a client's for mutual TLS, a router's for tls/",
+    )
+    tls_private_key: Path | None = Field(default=None, description="the key of tls_certificate")
+    zenoh_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="zenoh config entries written last, by path: {'listen/endpoints': [...]}",
     )

@@ -71,6 +71,7 @@ class OpenScan:
     scan: int
     opened_at: float
     pending: list[RadarPlot] = field(default_factory=list)
+    seen: set[int] = field(default_factory=set)
     reference: RadarPlot | None = None
     labelled: bool = False
     complete: bool = False
@@ -120,6 +121,11 @@ class CorrectionEngine:
         if plot.scan not in rec.open:
             rec.open[plot.scan] = OpenScan(plot.scan, opened_at=now)
         scan = rec.open[plot.scan]
+        if plot.plot_id in scan.seen:
+            raise Refused(
+                "duplicate", f"plot {plot.plot_id} of scan {plot.scan} of {plot.sensor_id} again"
+            )
+        scan.seen.add(plot.plot_id)
         rec.counters["plots"] += 1
         scan.labelled |= plot.target_id is not None
         out: list[CorrectedPlot] = []

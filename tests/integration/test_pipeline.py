@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,3 +210,68 @@ def test_clutter_does_not_move_the_bias_estimate(tmp_path):
     assert abs(b.range_m - a.range_m) <= 3 * np.sqrt(a.variance_range_m2)
     assert abs(b.bearing_rad - a.bearing_rad) <= 3 * np.sqrt(a.variance_bearing_rad2)
     assert abs(b.range_m - 80.0) <= 4 * np.sqrt(b.variance_range_m2)
+
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "deploy" / "examples" / "subscribe.py"
+
+
+def test_the_readme_client_subscribes_to_a_running_pipeline(client, router):
+    """deploy/examples/subscribe.py (shown in the README), in its own process."""
+    proc = subprocess.Popen(
+        [sys.executable, str(EXAMPLE), router], stdout=subprocess.PIPE, text=True
+    )
+    stdout = proc.stdout
+    assert stdout is not None
+    lines: list[str] = []
+
+    def read() -> None:
+        lines.extend(stdout.readline() for _ in range(10))
+
+    reader = threading.Thread(target=read, daemon=True)
+    try:
+        correction = CorrectionService(CorrectionSettings.from_scenario(SCENARIO), client)
+        with running(correction), Node(client, "probe") as probe:
+            reader.start()
+            assert probe.wait_subscribed(KEYS.corrected("R1"), TIMEOUT_S)  # the example's
+            scenario = SCENARIO.model_copy(update={"steps": 6})
+            publish_feed(scenario, 1, client, threading.Event(), None)
+            reader.join(TIMEOUT_S)
+            if reader.is_alive():
+                proc.kill()
+                pytest.fail(
+                    f"the example printed {len(lines)} lines: {proc.communicate()[1][-2000:]}"
+                )
+    finally:
+        proc.kill()
+        proc.wait(10)
+    for line in lines:
+        sensor, _, target, status, rng, _ = line.split()
+        assert sensor == "R1"
+        assert target in {"T2", "T3"}
+        assert status in {"corrected", "uncorrected"}
+        assert 30_000 < float(rng) < 40_000
+
+
+def test_two_instances_on_disjoint_sensors_correct_every_plot_exactly_once(client, observe):
+    watch = observe(KEYS.corrected("**"))
+    make = CorrectionSettings.from_scenario
+    a = CorrectionService(make(TWO_SENSORS, sensors=["R1"]), client, "a")
+    b = CorrectionService(make(TWO_SENSORS, sensors=["R2"]), client, "b")
+    with running(a, b), Node(client, "probe") as probe:
+        assert probe.wait_alive(KEYS.alive("correction"), 2, TIMEOUT_S)
+        publish_feed(TWO_SENSORS, 5, client, threading.Event(), None, wait_for=("correction",))
+        n = corrected_count(TWO_SENSORS)
+        assert watch.wait_for(lambda s: len(s) >= n)
+        states = {k for k, _ in probe.query_now(KEYS.state("**"))}
+    got = watch.messages(KEYS.corrected(""), KEYS)
+    ids = [(p.sensor_id, p.scan, p.plot_id) for p in got]
+    assert len(ids) == len(set(ids)) == n
+    assert {s for s, _, _ in ids} == {"R1", "R2"}
+    assert set(a.engine.sensors) == {"R1"}
+    assert set(b.engine.sensors) == {"R2"}
+    assert states == {"errxfer/state/R1", "errxfer/state/R2"}
+    want = offline_corrections(TWO_SENSORS, feed(TWO_SENSORS, 5))
+    for p in got:
+        np.testing.assert_allclose(
+            p.range_m, want[(p.sensor_id, p.scan, p.plot_id)][0][0], atol=1e-9
+        )
