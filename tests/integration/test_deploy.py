@@ -150,3 +150,13 @@ def test_systemd_units_run_errxfer_commands():
         if "router" in words:
             assert parser.parse_args(words[words.index("router") :]).command == "router"
         assert "TimeoutStopSec" in text
+
+
+def test_the_readme_shows_the_example_client_as_it_is():
+    readme = (REPO / "README.md").read_text()
+    shown = re.search(
+        r"`deploy/examples/subscribe.py`, whole:\n\n```python\n(.*?)```", readme, re.S
+    )
+    assert shown is not None
+    body = (REPO / "deploy/examples/subscribe.py").read_text().split('"""\n\n', 1)[1]
+    assert shown.group(1) == body
