@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint tools schema clean
+.PHONY: run test lint tools schema bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,3 +37,9 @@ schema: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+
+# Benchmarks print figures; they are not tests (a few minutes, on a quiet machine if possible).
+bench: $(STAMP)
+	$(BIN)/python -m bench.experiment
+	$(BIN)/python -m bench.memory
+	$(BIN)/python -m bench.pipeline

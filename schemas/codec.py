@@ -16,6 +16,7 @@ from schemas.messages import Message
 M = TypeVar("M", bound=Message)
 
 MAX_PAYLOAD_BYTES = 64 * 1024
+MAX_BATCH_BYTES = 4 * 1024 * 1024  # RadarScan, CorrectedScan
 PREFIX_CHARS = 256
 
 _REASONS = {
@@ -62,8 +63,9 @@ def encoding(model: type[Message]) -> str:
 
 
 def decode(model: type[M], payload: bytes) -> M:
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    limit = MAX_BATCH_BYTES if "plots" in model.model_fields else MAX_PAYLOAD_BYTES
+    if len(payload) > limit:
+        raise DecodeError("too_large", f"{len(payload)} bytes > {limit}")
     try:
         message = _adapter(model).validate_json(payload)
     except ValidationError as exc:

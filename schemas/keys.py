@@ -1,9 +1,11 @@
 """The key expressions of the bus: this module alone spells them.
 
     {root}/radar/{sensor_id}                      RadarPlot, one per detection
+    {root}/radar_scan/{sensor_id}                 RadarScan, a whole scan in one message
     {root}/gps/{target_id}                        GpsFix
     {root}/truth/{target_id}                      TruthState (simulation only)
     {root}/corrected/{sensor_id}                  CorrectedPlot
+    {root}/corrected_scan/{sensor_id}             CorrectedScan (for sensors that send scans)
     {root}/tracks/{sensor_id}/{source}/{target}   TrackState, source `raw` or `corrected`
     {root}/state/{sensor_id}                      queryable: the sensor's BiasState
     {root}/rejected/{service}                     Rejection
@@ -21,9 +23,11 @@ from dataclasses import dataclass
 from schemas.messages import (
     BiasState,
     CorrectedPlot,
+    CorrectedScan,
     GpsFix,
     Message,
     RadarPlot,
+    RadarScan,
     Rejection,
     TrackState,
     TruthState,
@@ -34,9 +38,11 @@ ROOT_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 #: The message each kind of key carries, and how many chunks follow the kind.
 SCHEMAS: dict[str, tuple[type[Message], int]] = {
     "radar": (RadarPlot, 1),
+    "radar_scan": (RadarScan, 1),
     "gps": (GpsFix, 1),
     "truth": (TruthState, 1),
     "corrected": (CorrectedPlot, 1),
+    "corrected_scan": (CorrectedScan, 1),
     "tracks": (TrackState, 3),
     "state": (BiasState, 1),
     "rejected": (Rejection, 1),
@@ -63,6 +69,12 @@ class Keys:
 
     def radar(self, sensor_id: str = "*") -> str:
         return f"{self.root}/radar/{sensor_id}"
+
+    def radar_scan(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/radar_scan/{sensor_id}"
+
+    def corrected_scan(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/corrected_scan/{sensor_id}"
 
     def gps(self, target_id: str = "*") -> str:
         return f"{self.root}/gps/{target_id}"

@@ -169,11 +169,43 @@ class Rejection(Message):
     t_s: TimeS = Field(description="receive time on the service's clock")
 
 
+class RadarScan(Message):
+    """Every plot of one scan of one sensor in one message: the batched form of RadarPlot."""
+
+    sensor_id: Identifier
+    scan: Count
+    plots: list[RadarPlot] = Field(max_length=10_000)
+
+    @model_validator(mode="after")
+    def _one_scan(self) -> RadarScan:
+        wrong = [
+            p.plot_id for p in self.plots if (p.sensor_id, p.scan) != (self.sensor_id, self.scan)
+        ]
+        if wrong:
+            raise ValueError(
+                f"plots {wrong[:5]} are not of sensor {self.sensor_id} scan {self.scan}"
+            )
+        ids = [p.plot_id for p in self.plots]
+        if len(set(ids)) != len(ids):
+            raise ValueError("plot ids repeat within the scan")
+        return self
+
+
+class CorrectedScan(Message):
+    """The corrected plots of one scan of one sensor: the batched form of CorrectedPlot."""
+
+    sensor_id: Identifier
+    scan: Count
+    plots: list[CorrectedPlot] = Field(max_length=10_000)
+
+
 MESSAGES: tuple[type[Message], ...] = (
     RadarPlot,
+    RadarScan,
     GpsFix,
     TruthState,
     CorrectedPlot,
+    CorrectedScan,
     TrackState,
     BiasState,
     Rejection,

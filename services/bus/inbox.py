@@ -67,6 +67,17 @@ class Inbox:
             self._cond.notify_all()
             return item
 
+    def get_many(self, most: int, timeout: float) -> list[Received]:
+        """Up to `most` items already queued, waiting at most `timeout` seconds for the first."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            n = min(most, len(self._items))
+            items = [self._items.popleft() for _ in range(n)]
+            if items:
+                self._cond.notify_all()
+            return items
+
     def __len__(self) -> int:
         return len(self._items)
 

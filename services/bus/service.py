@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import ClassVar
 
 from schemas import codec
-from schemas.keys import Keys, Parsed
+from schemas.keys import SCHEMAS, Keys, Parsed
 from schemas.messages import Message
 from services.bus.inbox import Inbox, Policy, Received
 from services.bus.node import Node
@@ -29,6 +29,7 @@ class Service(ABC):
     name: ClassVar[str]
     policy: ClassVar[Policy]
     tick_s: ClassVar[float] = 0.05
+    batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
         self.bus = bus
@@ -58,7 +59,7 @@ class Service(ABC):
         """Act on one decoded message; raise `Refused` to reject it. `now` is its arrival time."""
 
     def tick(self, now: float) -> None:  # noqa: B027 (an optional hook)
-        """Called at least every `tick_s` seconds."""
+        """Called after each batch of samples, and at least every `tick_s` seconds."""
 
     def finish(self) -> None:  # noqa: B027 (an optional hook)
         """Called once on shutdown, before the session closes."""
@@ -74,15 +75,18 @@ class Service(ABC):
                 ready.set()
             try:
                 while not stop.is_set():
-                    item = self.inbox.get(self.tick_s)
+                    items = self.inbox.get_many(self.batch_max, self.tick_s)
                     # The service's clock: a sample's own arrival time, or the wall clock when
                     # the inbox is empty, so that a backlog is not mistaken for a silence.
-                    now = item.t_recv if item is not None else time.time()
-                    if item is not None:
-                        self._take(item, now)
-                    self.tick(now)
+                    for item in items:
+                        self._take(item, item.t_recv)
+                    try:
+                        self.tick(items[-1].t_recv if items else time.time())
+                    except Exception:  # a bug costs a tick, not the service
+                        log.exception("%s failed in its tick", self.name)
+                        node.counters["internal_error"] += 1
                     with self._progress:
-                        self.processed += item is not None
+                        self.processed += len(items)
                         self._progress.notify_all()
                 self.finish()
             finally:
@@ -93,7 +97,7 @@ class Service(ABC):
         node = self.node
         node.counters["received"] += 1
         parsed = self.keys.parse(item.key)
-        model = self.keys.schema(item.key)
+        model = SCHEMAS[parsed.kind][0] if parsed is not None and parsed.kind in SCHEMAS else None
         if parsed is None or model is None:
             node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
             return

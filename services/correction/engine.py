@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.codec import Refused
-from schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot
+from schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
 from services.core.association import mahalanobis2, single_in_gate
 from services.core.correction import (
     Correction,
@@ -40,6 +40,12 @@ from services.core.geometry import cartesian_to_polar, diagonal_covariance
 from services.core.reference import Reference
 from services.core.registration import Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
+
+
+def summary(reasons: list[str], most: int = 3) -> str:
+    """Reasons joined, the first `most` of them and a count of the rest (a reason stays short)."""
+    head = "; ".join(reasons[:most])
+    return head + (f"; and {len(reasons) - most} more" if len(reasons) > most else "")
 
 
 @dataclass(frozen=True)
@@ -97,7 +103,11 @@ class CorrectionEngine:
         }
 
     # inputs ----------------------------------------------------------------------------------
-    def on_gps(self, fix: GpsFix, now: float) -> list[CorrectedPlot]:
+    # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
+    # A service takes everything already queued, then ticks once: each scan's pending plots are
+    # then corrected together, in one vectorised `apply`. `on_*` do both, for one message.
+
+    def take_gps(self, fix: GpsFix) -> None:
         history = self.gps.get(fix.target_id)
         if history is None:
             raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
@@ -106,18 +116,52 @@ class CorrectionEngine:
                 "out_of_order",
                 f"GPS fix at {fix.t_s} s is not after the last one at {history.latest_t_s} s",
             )
+
+    def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
+        """File a whole scan (complete by definition); returns the plots refused one by one."""
+        refused = []
+        for plot in scan.plots:
+            try:
+                self.take_plot(plot, now)
+            except Refused as exc:
+                refused.append((plot, exc))
+        rec = self.sensors.get(scan.sensor_id)
+        if rec is not None and scan.scan in rec.open:
+            rec.open[scan.scan].complete = True
+        return refused
+
+    def on_gps(self, fix: GpsFix, now: float) -> list[CorrectedPlot]:
+        self.take_gps(fix)
         return self.on_tick(now)
 
     def on_plot(self, plot: RadarPlot, now: float) -> list[CorrectedPlot]:
+        self.take_plot(plot, now)
+        return self.on_tick(now)
+
+    def on_scan(
+        self, scan: RadarScan, now: float
+    ) -> tuple[list[CorrectedPlot], list[tuple[RadarPlot, Refused]]]:
+        refused = self.take_scan(scan, now)
+        return self.on_tick(now), refused
+
+    def on_tick(self, now: float) -> list[CorrectedPlot]:
+        out: list[CorrectedPlot] = []
+        for sensor_id, rec in self.sensors.items():
+            if rec.open:
+                out += self._advance(rec, sensor_id, now)
+        return out
+
+    def take_plot(self, plot: RadarPlot, now: float) -> SensorRecord:
+        """File one plot in its open scan (a later scan completes the earlier ones)."""
         rec = self._sensor(plot.sensor_id)
         if plot.scan <= rec.closed_through:
             raise Refused(
                 "late",
                 f"scan {plot.scan} of {plot.sensor_id} is closed (through {rec.closed_through})",
             )
-        for k, scan in rec.open.items():
+        for k, open_scan in rec.open.items():
             if k < plot.scan:
-                scan.complete = True
+                open_scan.complete = True
         if plot.scan not in rec.open:
             rec.open[plot.scan] = OpenScan(plot.scan, opened_at=now)
         scan = rec.open[plot.scan]
@@ -128,24 +172,12 @@ class CorrectionEngine:
         scan.seen.add(plot.plot_id)
         rec.counters["plots"] += 1
         scan.labelled |= plot.target_id is not None
-        out: list[CorrectedPlot] = []
-        if (
-            plot.target_id in self.config.references
-            and scan.reference is None
-            and scan.calibration is None
-        ):
+        is_reference = plot.target_id in self.config.references
+        if is_reference and scan.reference is None and scan.calibration is None:
             scan.reference = plot
-        elif scan.calibration is not None:
-            out += self._emit(rec, plot.sensor_id, scan, [plot])
         else:
             scan.pending.append(plot)
-        return out + self._advance(rec, plot.sensor_id, now)
-
-    def on_tick(self, now: float) -> list[CorrectedPlot]:
-        out: list[CorrectedPlot] = []
-        for sensor_id, rec in self.sensors.items():
-            out += self._advance(rec, sensor_id, now)
-        return out
+        return rec
 
     def idle(self) -> bool:
         """No plot is waiting for its reference."""
@@ -215,7 +247,9 @@ class CorrectionEngine:
             if not done:
                 return False
             ref_plot, reg = None, Registered(Verdict.NONE)
-            reason = f"no plot of reference {', '.join(self.config.references)} in scan {scan.scan}"
+            reason = summary(
+                [f"no plot of reference {r} in scan {scan.scan}" for r in self.config.references]
+            )
         else:
             if not done:
                 return False
@@ -295,7 +329,7 @@ class CorrectionEngine:
             what = "ambiguous" if result.in_gate > 1 else "gated out"
             reasons.append(f"reference {ref_id} {what}: {result.in_gate} plots in its gate")
             rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
-        return None, Registered(Verdict.NONE), "; ".join(reasons)
+        return None, Registered(Verdict.NONE), summary(reasons)
 
     def _emit(
         self, rec: SensorRecord, sensor_id: str, scan: OpenScan, plots: Sequence[RadarPlot]

@@ -6,7 +6,15 @@ import threading
 
 from schemas.codec import Refused
 from schemas.keys import Parsed
-from schemas.messages import BiasState, CorrectedPlot, GpsFix, Message, RadarPlot
+from schemas.messages import (
+    BiasState,
+    CorrectedPlot,
+    CorrectedScan,
+    GpsFix,
+    Message,
+    RadarPlot,
+    RadarScan,
+)
 from services.bus.inbox import Received
 from services.bus.node import Node
 from services.bus.service import Service
@@ -26,9 +34,11 @@ class CorrectionService(Service):
         self.settings = settings
         self.engine = CorrectionEngine(settings.engine_config())
         self._lock = threading.Lock()  # the queryable reads the engine from zenoh's thread
+        self.batched: set[str] = set()  # sensors that send RadarScan: answered with CorrectedScan
 
     def subscriptions(self) -> list[str]:
-        radar = [self.keys.radar(s) for s in self.settings.sensors] or [self.keys.radar()]
+        owned = self.settings.sensors or ["*"]
+        radar = [k for s in owned for k in (self.keys.radar(s), self.keys.radar_scan(s))]
         return [*radar, self.keys.gps()]
 
     def setup(self, node: Node) -> None:
@@ -45,18 +55,21 @@ class CorrectionService(Service):
             return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        """File one message; `tick`, after the batch, corrects what can be corrected."""
+        sender = getattr(message, "sensor_id", None) or getattr(message, "target_id", None)
+        if parsed.chunks[0] != sender:
+            raise Refused("key_mismatch", f"{type(message).__name__} of {sender} on {received.key}")
         with self._lock:
             if isinstance(message, RadarPlot):
-                if parsed.chunks[0] != message.sensor_id:
-                    raise Refused("key_mismatch", f"plot of {message.sensor_id} on {received.key}")
-                out = self.engine.on_plot(message, now)
+                self.engine.take_plot(message, now)
+            elif isinstance(message, RadarScan):
+                self.batched.add(message.sensor_id)
+                for plot, exc in self.engine.take_scan(message, now):
+                    self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             elif isinstance(message, GpsFix):
-                if parsed.chunks[0] != message.target_id:
-                    raise Refused("key_mismatch", f"fix of {message.target_id} on {received.key}")
-                out = self.engine.on_gps(message, now)
+                self.engine.take_gps(message)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
-        self._publish(out)
 
     def tick(self, now: float) -> None:
         with self._lock:
@@ -64,5 +77,13 @@ class CorrectionService(Service):
         self._publish(out)
 
     def _publish(self, plots: list[CorrectedPlot]) -> None:
+        """One CorrectedPlot each, or one CorrectedScan per scan to sensors that send scans."""
+        scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
         for plot in plots:
-            self.node.publish(self.keys.corrected(plot.sensor_id), plot)
+            if plot.sensor_id in self.batched:
+                scans.setdefault((plot.sensor_id, plot.scan), []).append(plot)
+            else:
+                self.node.publish(self.keys.corrected(plot.sensor_id), plot)
+        for (sensor, scan), group in scans.items():
+            batch = CorrectedScan(sensor_id=sensor, scan=scan, plots=group)
+            self.node.publish(self.keys.corrected_scan(sensor), batch)

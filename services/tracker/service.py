@@ -8,7 +8,14 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.codec import Refused
 from schemas.keys import Parsed
-from schemas.messages import CorrectedPlot, Identifier, Message, RadarPlot
+from schemas.messages import (
+    CorrectedPlot,
+    CorrectedScan,
+    Identifier,
+    Message,
+    RadarPlot,
+    RadarScan,
+)
 from schemas.scenario import Scenario
 from services.bus.inbox import Received
 from services.bus.service import Service
@@ -89,9 +96,14 @@ class TrackerService(Service):
         self.engine = TrackerEngine(settings.engine_config())
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.radar(), self.keys.corrected()]
+        k = self.keys
+        return [k.radar(), k.radar_scan(), k.corrected(), k.corrected_scan()]
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        if isinstance(message, RadarScan | CorrectedScan):
+            for plot in message.plots:
+                self.handle(plot, parsed, received, now)
+            return
         if not isinstance(message, RadarPlot | CorrectedPlot):
             raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
         source = "raw" if isinstance(message, RadarPlot) else "corrected"

@@ -38,10 +38,12 @@ from schemas.keys import Parsed
 from schemas.messages import (
     BiasState,
     CorrectedPlot,
+    CorrectedScan,
     GpsFix,
     Identifier,
     Message,
     RadarPlot,
+    RadarScan,
     Rejection,
     TrackState,
     TruthState,
@@ -176,6 +178,10 @@ class ViewerService(Service):
 
     # input -----------------------------------------------------------------------------------
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        if isinstance(message, RadarScan | CorrectedScan):
+            for plot in message.plots:
+                self.handle(plot, parsed, received, now)
+            return
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):

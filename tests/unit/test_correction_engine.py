@@ -135,3 +135,64 @@ def test_gps_of_a_non_reference_and_out_of_order_fixes_are_refused():
         engine.on_gps(fix, 0.0)
     with pytest.raises(Refused, match="not a configured reference"):
         engine.on_gps(fix.model_copy(update={"target_id": "T9"}), 0.0)
+
+
+def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
+    from schemas import RadarScan
+
+    messages = feed(SCENARIO, seed=5)
+    _, by_plot = run_engine(SCENARIO, messages)
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+    got: list[CorrectedPlot] = []
+    scan: list[RadarPlot] = []
+
+    def flush() -> None:
+        if scan:
+            out, refused = engine.on_scan(
+                RadarScan(sensor_id="R1", scan=scan[0].scan, plots=scan), 0.0
+            )
+            assert refused == []
+            got.extend(out)
+            scan.clear()
+
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            if scan and m.scan != scan[0].scan:
+                flush()
+            scan.append(m)
+        elif isinstance(m, GpsFix):
+            got.extend(engine.on_gps(m, 0.0))
+    flush()
+    got.extend(engine.on_tick(1e9))
+    key = lambda p: (p.scan, p.plot_id)  # noqa: E731
+    assert [p.model_dump() for p in sorted(got, key=key)] == [
+        p.model_dump() for p in sorted(by_plot, key=key)
+    ]
+    again = RadarScan(
+        sensor_id="R1",
+        scan=3,
+        plots=[m for m in messages if isinstance(m, RadarPlot) and m.scan == 3],
+    )
+    out, refused = engine.on_scan(again, 0.0)
+    assert out == []
+    assert {exc.reason for _, exc in refused} == {"late"}
+
+
+def test_a_reason_stays_short_with_many_references():
+    refs = [f"REF{i}" for i in range(50)]
+    engine = CorrectionEngine(CorrectionSettings(references=refs).engine_config())
+    plot = RadarPlot(
+        sensor_id="R1",
+        scan=0,
+        plot_id=0,
+        t_s=0.0,
+        range_m=1e4,
+        bearing_rad=0.1,
+        sigma_range_m=100.0,
+        sigma_bearing_rad=0.001,
+    )
+    engine.take_plot(plot, 0.0)
+    (out,) = engine.on_tick(1e9)
+    assert out.reason is not None
+    assert len(out.reason) < 500
+    assert out.reason.endswith("and 47 more")

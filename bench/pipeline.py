@@ -1,0 +1,338 @@
+"""Throughput and latency of the correction over zenoh on 127.0.0.1, beside a bare relay.
+
+    python -m bench.pipeline            # the figures of the performance issue (a few minutes)
+    python -m bench.pipeline --quick    # the same cases, small (seconds)
+
+Processes: a zenoh router (`errxfer router`), the system under test in its own process
+(`errxfer correct`, or `bench/relay.py`: decode, re-encode, publish, no correction), and this
+process, which publishes pre-encoded plots (congestion control BLOCK) and timestamps every
+corrected plot that arrives. Every scan: the reference's GPS fix at the scan time, then the
+reference's plot, then the others, so no plot waits for its reference; a latency figure is the
+time from a plot's put to its corrected sample's arrival, both on this process's clock.
+Each case prints medians over its runs and the ratio to the relay measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from schemas import codec
+from schemas.keys import Keys
+from schemas.messages import GpsFix, RadarPlot, RadarScan
+from services.bus.node import Node
+from services.bus.settings import BusSettings
+from services.core.geometry import cartesian_to_polar
+from services.demo import free_endpoint
+
+KEYS = Keys()
+PY = sys.executable
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Stream:
+    """Pre-encoded messages in publication order; `index[(sensor, scan, plot_id)]` numbers the
+    plots that come back corrected (all but the reference's)."""
+
+    messages: list[tuple[str, bytes, int]]  # key, payload, first plot index it carries (-1: none)
+    counts: list[int]  # plots each message carries back (0 for GPS)
+    n_out: int
+    n_plots: int
+
+
+def make_stream(scans: int, plots_per_scan: int, sensors: int, batch: bool) -> Stream:
+    """`sensors` radars at the origin, each seeing `plots_per_scan` targets (T1 the reference)."""
+    rng = np.random.default_rng(0)
+    messages: list[tuple[str, bytes, int]] = []
+    counts: list[int] = []
+    out_index = 0
+    for k in range(scans):
+        t = float(k)
+        ref_xy = np.array([20_000.0 - 150 * t, 30_000.0])
+        for s in range(sensors):
+            sensor = f"R{s + 1}"
+            if s == 0:
+                fix = GpsFix(target_id="T1", t_s=t, x_m=ref_xy[0], y_m=ref_xy[1], sigma_m=1.0)
+                messages.append((KEYS.gps("T1"), codec.encode(fix), -1))
+                counts.append(0)
+            plots = []
+            for i in range(plots_per_scan):
+                xy = ref_xy + np.array([0.0, 500.0 * i])
+                r, b = cartesian_to_polar(xy) + rng.normal(0, [100.0, 0.001])
+                plots.append(
+                    RadarPlot(
+                        sensor_id=sensor,
+                        scan=k,
+                        plot_id=i,
+                        t_s=t,
+                        target_id=f"T{i + 1}",
+                        range_m=float(r),
+                        bearing_rad=float(b),
+                        sigma_range_m=100.0,
+                        sigma_bearing_rad=0.001,
+                    )
+                )
+            if batch:
+                scan = RadarScan(sensor_id=sensor, scan=k, plots=plots)
+                messages.append((KEYS.radar_scan(sensor), codec.encode(scan), out_index))
+                counts.append(plots_per_scan - 1)
+            else:
+                for i, p in enumerate(plots):
+                    messages.append(
+                        (KEYS.radar(sensor), codec.encode(p), out_index + i - 1 if i else -1)
+                    )
+                    counts.append(1 if i else 0)
+            out_index += plots_per_scan - 1
+    n_plots = scans * plots_per_scan * sensors
+    return Stream(messages, counts, out_index, n_plots)
+
+
+def plot_index(sensor: str, scan: int, plot_id: int, plots_per_scan: int, sensors: int) -> int:
+    s = int(sensor[1:]) - 1
+    return (scan * sensors + s) * (plots_per_scan - 1) + plot_id - 1
+
+
+class Sink:
+    """Arrival times of corrected plots (and of relayed plots: the relay returns the reference's
+    too, which are not counted), on this process's perf_counter."""
+
+    def __init__(self, session: zenoh.Session, n: int, plots_per_scan: int, sensors: int) -> None:
+        self.arrived = np.full(n, np.nan)
+        self.count = 0
+        self.pps, self.sensors = plots_per_scan, sensors
+        self.done = threading.Event()
+        self.last = time.perf_counter()
+        self.subs = [
+            session.declare_subscriber(KEYS.corrected(), self._on),
+            session.declare_subscriber(KEYS.corrected_scan(), self._on),
+        ]
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        doc = json.loads(sample.payload.to_bytes())
+        for p in doc.get("plots", [doc]):
+            if p["plot_id"] == 0:
+                continue  # the reference (only the relay sends it back)
+            i = plot_index(p["sensor_id"], p["scan"], p["plot_id"], self.pps, self.sensors)
+            if np.isnan(self.arrived[i]):
+                self.arrived[i] = now
+                self.count += 1
+        self.last = now
+        if self.count >= len(self.arrived):
+            self.done.set()
+
+    def wait(self, idle_s: float = 5.0) -> None:
+        while not self.done.wait(0.2):
+            if time.perf_counter() - self.last > idle_s:
+                return
+
+
+class Pipeline:
+    """A router and one or more systems under test, each in its own process."""
+
+    def __init__(self, kind: str, instances: list[list[str]]) -> None:
+        self.endpoint = free_endpoint()
+        env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
+        self.procs = [self._spawn(["-m", "services.cli", "router", "--listen", self.endpoint], env)]
+        for sensors in instances:
+            if kind == "relay":
+                args = ["-m", "bench.relay", "--connect", self.endpoint]
+            else:
+                args = [
+                    "-m",
+                    "services.cli",
+                    "correct",
+                    "--connect",
+                    self.endpoint,
+                    "--reference",
+                    "T1",
+                    "--rho",
+                    "0.9",
+                ]
+                args += [a for s in sensors for a in ("--sensor", s)]
+            self.procs.append(self._spawn(args, env))
+        self.bus = BusSettings(mode="client", connect=[self.endpoint])
+        self.n_instances = len(instances)
+
+    @staticmethod
+    def _spawn(args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            [PY, *args], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def run_case(
+    kind: str,
+    stream: Stream,
+    plots_per_scan: int,
+    sensors: int,
+    rate: float | None,
+    instances: list[list[str]] | None = None,
+) -> dict[str, float]:
+    """Publish the stream (as fast as BLOCK allows, or at `rate` plots/s) and measure."""
+    pipe = Pipeline(kind, instances or [[]])
+    try:
+        with Node(pipe.bus, "bench") as node:
+            assert node.wait_alive(KEYS.alive("correction"), pipe.n_instances, 30.0), (
+                "no system under test"
+            )
+            sink = Sink(node.session, stream.n_out, plots_per_scan, sensors)
+            assert node.wait_subscribed(KEYS.corrected("R1"), 30.0)  # the sink, at the router
+            for sensor in {f"R{s + 1}" for s in range(sensors)}:
+                for key in (KEYS.radar(sensor), KEYS.radar_scan(sensor)):
+                    assert node.wait_subscribed(key, 30.0)
+            publishers: dict[str, zenoh.Publisher] = {}
+            sent = np.full(stream.n_out, np.nan)
+            t0 = time.perf_counter()
+            n_sent = 0
+            for (key, payload, first), count in zip(stream.messages, stream.counts, strict=True):
+                if rate is not None and count:
+                    due = t0 + n_sent / rate
+                    while (wait := due - time.perf_counter()) > 0:
+                        time.sleep(min(wait, 0.002))
+                pub = publishers.get(key)
+                if pub is None:
+                    pub = publishers[key] = node.session.declare_publisher(
+                        key, congestion_control=zenoh.CongestionControl.BLOCK
+                    )
+                pub.put(payload)
+                if count:
+                    sent[first : first + count] = time.perf_counter()
+                    n_sent += count
+            t_sent = time.perf_counter() - t0
+            sink.wait()
+            latency = (sink.arrived - sent) * 1e3
+            ok = ~np.isnan(latency)
+            t_all = np.nanmax(sink.arrived) - t0
+            return {
+                "sent_per_s": n_sent / t_sent,
+                "out_per_s": int(ok.sum()) / t_all,
+                "lost": int((~ok).sum()),
+                "p50_ms": float(np.percentile(latency[ok], 50)),
+                "p99_ms": float(np.percentile(latency[ok], 99)),
+                "max_ms": float(latency[ok].max()),
+            }
+    finally:
+        pipe.close()
+
+
+def median_of(results: list[dict[str, float]]) -> dict[str, float]:
+    return {k: statistics.median(r[k] for r in results) for k in results[0]}
+
+
+def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> None:
+    print(f"\n{title}")
+    heads = ("sent/s", "out/s", "lost", "p50 ms", "p99 ms", "max ms")
+    widths = (9, 9, 5, 7, 7, 7)
+    print(f"{'':>22} | " + " | ".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True)))
+    for name, r in rows.items():
+        ratio = (
+            f"  ({r['out_per_s'] / rows[base]['out_per_s']:.2f} x {base})"
+            if base in rows and name != base
+            else ""
+        )
+        print(
+            f"{name:>22} | {r['sent_per_s']:9.0f} | {r['out_per_s']:9.0f} | {r['lost']:5.0f} | "
+            f"{r['p50_ms']:7.2f} | {r['p99_ms']:7.2f} | {r['max_ms']:7.1f}{ratio}"
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    parser.add_argument("--runs", type=int, default=3, help="runs per throughput case (median)")
+    parser.add_argument("--plots-per-scan", type=int, default=50)
+    parser.add_argument("--steady-s", type=float, default=15.0, help="seconds at 2,000 plots/s")
+    parser.add_argument("--burst-s", type=float, default=60.0, help="seconds at 20,000 plots/s")
+    args = parser.parse_args(argv)
+    pps = args.plots_per_scan
+    scale = 0.05 if args.quick else 1.0
+    runs = 1 if args.quick else args.runs
+    print(
+        f"errxfer pipeline benchmark: {os.cpu_count()} cores, {pps} plots/scan, medians of {runs}"
+    )
+
+    n_scans = max(4, int(800 * scale))  # 40,000 plots at full size
+    rows: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
+    for _ in range(runs):
+        for kind in ("relay", "correction"):
+            rows[kind].append(run_case(kind, make_stream(n_scans, pps, 1, False), pps, 1, None))
+    show(
+        f"throughput, one plot per message, {n_scans * pps} plots as fast as BLOCK allows",
+        {k: median_of(v) for k, v in rows.items()},
+    )
+
+    batch: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
+    for _ in range(runs):
+        for kind in ("relay", "correction"):
+            batch[kind].append(run_case(kind, make_stream(n_scans, pps, 1, True), pps, 1, None))
+    show(
+        "throughput, one scan per message (RadarScan -> CorrectedScan)",
+        {k: median_of(v) for k, v in batch.items()},
+    )
+
+    for rate, seconds, label in (
+        (2_000.0, args.steady_s, "steady"),
+        (20_000.0, args.burst_s, "burst"),
+    ):
+        scans = max(4, int(rate * seconds * scale / pps))
+        lat = {
+            kind: run_case(kind, make_stream(scans, pps, 1, False), pps, 1, rate)
+            for kind in ("relay", "correction")
+        }
+        show(
+            f"latency, {label}: {rate:.0f} plots/s for {scans * pps / rate:.0f} s, per plot",
+            lat,
+        )
+
+    two = max(4, int(400 * scale))
+    scale_rows = {
+        "correction x1": median_of(
+            [
+                run_case(
+                    "correction", make_stream(two, pps, 2, False), pps, 2, None, [["R1", "R2"]]
+                )
+                for _ in range(runs)
+            ]
+        ),
+        "correction x2": median_of(
+            [
+                run_case(
+                    "correction", make_stream(two, pps, 2, False), pps, 2, None, [["R1"], ["R2"]]
+                )
+                for _ in range(runs)
+            ]
+        ),
+    }
+    show(
+        f"scale-out: two radars, {2 * two * pps} plots, one instance or two on disjoint sensors",
+        scale_rows,
+        base="correction x1",
+    )
+
+
+if __name__ == "__main__":
+    main()

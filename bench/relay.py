@@ -1,0 +1,43 @@
+"""The baseline beside the correction service: decode each plot, re-encode it, publish it on
+corrected/{sensor}, nothing else, on the same Service loop. `python -m bench.relay --connect EP`."""
+
+from __future__ import annotations
+
+import argparse
+
+from schemas.codec import Refused
+from schemas.keys import Parsed
+from schemas.messages import Message, RadarPlot, RadarScan
+from services.bus.inbox import Received
+from services.bus.lifecycle import stop_on_signals
+from services.bus.service import Service
+from services.bus.settings import BusSettings
+
+
+class Relay(Service):
+    name = "correction"  # it stands where the correction service stands: same keys, same waits
+    policy = "block"
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.radar(), self.keys.radar_scan()]
+
+    def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        if isinstance(message, RadarPlot):
+            self.node.publish(self.keys.corrected(message.sensor_id), message)
+        elif isinstance(message, RadarScan):
+            self.node.publish(self.keys.corrected_scan(message.sensor_id), message)
+        else:
+            raise Refused("unexpected_schema", type(message).__name__)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--connect", required=True)
+    args = parser.parse_args()
+    Relay(BusSettings(mode="client", connect=[args.connect]), 100_000, "relay").run(
+        stop_on_signals()
+    )
+
+
+if __name__ == "__main__":
+    main()
