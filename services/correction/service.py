@@ -59,6 +59,17 @@ class CorrectionService(Service):
         sender = getattr(message, "sensor_id", None) or getattr(message, "target_id", None)
         if parsed.chunks[0] != sender:
             raise Refused("key_mismatch", f"{type(message).__name__} of {sender} on {received.key}")
+        skew = self.settings.max_clock_skew_s
+        times = (
+            [p.t_s for p in message.plots]
+            if isinstance(message, RadarScan)
+            else [getattr(message, "t_s", now)]
+        )
+        if skew is not None and any(abs(t - received.t_recv) > skew for t in times):
+            raise Refused(
+                "clock_skew",
+                f"t_s {times[0]} is more than {skew} s from the receive time {received.t_recv:.3f}",
+            )
         with self._lock:
             if isinstance(message, RadarPlot):
                 self.engine.take_plot(message, now)

@@ -48,6 +48,12 @@ class CorrectionSettings(BaseSettings):
     max_wait_s: float = Field(
         default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
     )
+    max_clock_skew_s: float | None = Field(
+        default=None,
+        gt=0,
+        description="refuse plots and fixes whose t_s is further than this from the receive time;"
+        " off by default (simulations and replays run on their own clock)",
+    )
     gps_history: int = Field(
         default=600, ge=2, le=1_000_000, description="fixes kept per reference"
     )

@@ -1,0 +1,231 @@
+"""Property-based fuzzing of the decoders and of the correction service's handler.
+
+Over 10,000 generated payloads: every bad one gives a Rejection with a specific reason and a
+count, no exception escapes, and the good messages around them are corrected exactly as without
+them. The handler runs as in the service, behind a stand-in for its bus node that keeps what
+was published and rejected (a unit test needs no network; the integration tests use real zenoh).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import Counter
+
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
+from schemas.keys import Keys
+from schemas.messages import Message, Rejection
+from services.bus.inbox import Received
+from services.bus.settings import BusSettings
+from services.correction.service import CorrectionService
+from services.correction.settings import CorrectionSettings
+from services.simulator.feed import feed
+from services.simulator.service import key_of
+
+KEYS = Keys()
+NOW = time.time()
+SCENARIO = Scenario.model_validate({"steps": 8, "feed": {"start_s": NOW - 100.0}})
+GOOD = feed(SCENARIO, 3)
+SPECIFIC = {
+    "invalid_json",
+    "missing_field",
+    "unknown_field",
+    "not_finite",
+    "out_of_range",
+    "bad_identifier",
+    "too_long",
+    "not_an_object",
+    "unknown_schema_version",
+    "wrong_type",
+    "too_large",
+    "schema",
+    "clock_skew",
+    "key_mismatch",
+}
+
+
+class StandInNode:
+    """What CorrectionService needs of its Node, keeping what was published and rejected."""
+
+    def __init__(self) -> None:
+        self.counters: Counter[str] = Counter()
+        self.published: list[tuple[str, Message]] = []
+        self.rejections: list[Rejection] = []
+
+    def publish(self, key: str, message: Message) -> None:
+        self.published.append((key, message))
+
+    def reject(self, received: Received, reason: str, detail: str) -> Rejection:
+        self.counters["rejected"] += 1
+        self.counters[f"rejected.{reason}"] += 1
+        r = Rejection(
+            service="correction",
+            key=received.key,
+            reason=reason,
+            detail=detail[:2000],
+            payload_prefix=codec.prefix(received.payload),
+            payload_bytes=len(received.payload),
+            t_s=received.t_recv,
+        )
+        self.rejections.append(r)
+        return r
+
+
+def service() -> tuple[CorrectionService, StandInNode]:
+    svc = CorrectionService(
+        CorrectionSettings.from_scenario(SCENARIO, max_clock_skew_s=3600.0), BusSettings()
+    )
+    node = StandInNode()
+    svc._node = node  # type: ignore[assignment]
+    return svc, node
+
+
+def run(items: list[tuple[str, bytes]]) -> tuple[list[CorrectedPlot], StandInNode]:
+    svc, node = service()
+    for i, (key, payload) in enumerate(items):
+        svc._take(Received(key, payload, "", NOW + i * 1e-4), NOW + i * 1e-4)
+        svc.tick(NOW + i * 1e-4)
+    svc.tick(NOW + 1e6)
+    return [m for _, m in node.published if isinstance(m, CorrectedPlot)], node
+
+
+GOOD_ITEMS = [(key_of(KEYS, m), codec.encode(m)) for m in GOOD if isinstance(m, RadarPlot | GpsFix)]
+CLEAN, _ = run(GOOD_ITEMS)
+PLOT = next(m for m in GOOD if isinstance(m, RadarPlot)).model_dump()
+FIX = next(m for m in GOOD if isinstance(m, GpsFix)).model_dump()
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+junk = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    finite,
+    st.text(max_size=20),
+    st.lists(st.integers(), max_size=3),
+)
+
+
+@st.composite
+def bad_payload(draw: st.DrawFn) -> tuple[str, bytes]:
+    """An invalid payload on a radar or GPS key."""
+    base, key = draw(st.sampled_from([(PLOT, KEYS.radar("R1")), (FIX, KEYS.gps("T1"))]))
+    doc = dict(base)
+    kind = draw(
+        st.sampled_from(
+            [
+                "bytes",
+                "text",
+                "wrong_type",
+                "missing",
+                "extra",
+                "nan",
+                "inf",
+                "negative_range",
+                "bearing",
+                "sigma",
+                "version",
+                "oversized",
+                "future",
+                "past",
+                "id",
+                "array",
+                "key",
+            ]
+        )
+    )
+    if kind == "bytes":
+        raw = draw(st.binary(max_size=200))
+        return key, raw if not raw.startswith(b"{") else b"x" + raw
+    if kind == "text":
+        return key, draw(st.sampled_from([b"", b"{", b"null", b"[1,2", b'{"a":}', b"\xff\xfe"]))
+    field = draw(st.sampled_from(sorted(k for k in doc if k != "schema_version")))
+    if kind == "wrong_type":
+        doc[field] = draw(junk)
+    elif kind == "missing":
+        if field == "target_id" and base is PLOT:  # optional on a plot
+            field = "range_m"
+        doc.pop(field)
+    elif kind == "extra":
+        doc[draw(st.text(min_size=1, max_size=8).filter(lambda k: k not in doc))] = draw(junk)
+    elif kind in ("nan", "inf"):
+        doc[draw(st.sampled_from([k for k, v in base.items() if isinstance(v, float)]))] = (
+            math.nan if kind == "nan" else -math.inf
+        )
+    elif kind == "negative_range":
+        doc["range_m" if base is PLOT else "sigma_m"] = -draw(
+            st.floats(min_value=1e-3, max_value=1e6)
+        )
+    elif kind == "bearing":
+        if base is PLOT:
+            doc["bearing_rad"] = draw(
+                st.one_of(
+                    st.floats(min_value=3.1416, max_value=1e3),
+                    st.floats(min_value=-1e3, max_value=-3.14159266),
+                )
+            )
+        else:
+            doc["x_m"] = 1e9
+    elif kind == "sigma":
+        doc["sigma_range_m" if base is PLOT else "sigma_m"] = draw(
+            st.floats(max_value=0.0, min_value=-10.0)
+        )
+    elif kind == "version":
+        doc["schema_version"] = draw(st.integers().filter(lambda v: v != 1))
+    elif kind == "oversized":
+        doc["pad"] = "x" * 70_000
+    elif kind == "future":
+        doc["t_s"] = NOW + draw(st.floats(min_value=4000.0, max_value=1e9))
+    elif kind == "past":
+        doc["t_s"] = draw(st.floats(min_value=0.0, max_value=NOW - 4000.0))
+    elif kind == "id":
+        doc["sensor_id" if base is PLOT else "target_id"] = draw(
+            st.sampled_from(["", "a/b", "*", "x" * 65, "ü"])
+        )
+    elif kind == "array":
+        return key, json.dumps([doc]).encode()
+    elif kind == "key":  # valid message on the wrong sensor's key
+        return (KEYS.radar("R9") if base is PLOT else KEYS.gps("T9")), json.dumps(doc).encode()
+    payload = json.dumps(doc, allow_nan=True).encode()
+    if kind not in ("future", "past", "oversized"):
+        assume(not valid(RadarPlot if base is PLOT else GpsFix, payload))  # truly bad only
+    return key, payload
+
+
+def valid(model: type[Message], payload: bytes) -> bool:
+    try:
+        codec.decode(model, payload)
+    except codec.DecodeError:
+        return False
+    return True
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(st.tuples(st.integers(0, len(GOOD_ITEMS)), bad_payload()), min_size=25, max_size=25)
+)
+def test_bad_payloads_are_rejected_and_lose_nothing(bad):
+    """400 examples x 25 bad payloads = 10,000, each at a random place in a good stream."""
+    items = list(GOOD_ITEMS)
+    for position, payload in sorted(bad, key=lambda b: -b[0]):
+        items.insert(position, payload)
+    corrected, node = run(items)
+    assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
+    assert len(node.rejections) == len(bad)
+    assert {r.reason for r in node.rejections} <= SPECIFIC
+    assert node.counters["rejected"] == len(bad)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300) | st.text(max_size=300).map(str.encode))
+def test_decoders_refuse_anything_invalid_with_a_reason(payload):
+    reasons = []
+    for model in (RadarPlot, GpsFix, CorrectedPlot):
+        try:
+            codec.decode(model, payload)
+        except codec.DecodeError as exc:
+            reasons.append(exc.reason)
+    assert set(reasons) <= SPECIFIC
