@@ -197,6 +197,12 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         help="longest a plot waits for its reference, s (default 1)",
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
+    p.add_argument(
+        "--state-dir", type=Path, metavar="DIR", help="snapshot the state here; restored at start"
+    )
+    p.add_argument(
+        "--snapshot-interval", type=float, metavar="S", help="snapshot period (default 5 s)"
+    )
     _bus_flags(p)
 
 
@@ -237,6 +243,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "gate_probability": args.gate_probability,
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
+        "state_dir": args.state_dir,
+        "snapshot_interval_s": args.snapshot_interval,
     }
     corr: dict[str, object] = {}
     if args.correlation:

@@ -14,6 +14,7 @@ correction can say it in the `bias_only` reason.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -56,6 +57,9 @@ class GpsHistory:
 
     def __len__(self) -> int:
         return len(self._fixes)
+
+    def __iter__(self) -> Iterator[Fix]:
+        return iter(self._fixes)
 
     @property
     def latest_t_s(self) -> float | None:

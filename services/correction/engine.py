@@ -18,9 +18,11 @@ calibrated in order. Plots for a scan already closed are refused as late.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +42,24 @@ from services.core.geometry import cartesian_to_polar, diagonal_covariance
 from services.core.reference import Reference
 from services.core.registration import Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
+
+
+def _plain(state: Any) -> dict[str, Any]:
+    """A calibrator state (a frozen dataclass of arrays and a count) as JSON-able data."""
+    return {
+        f.name: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
+        for f in dataclasses.fields(state)
+        for v in [getattr(state, f.name)]
+    }
+
+
+def _from_plain(cls: type, data: dict[str, Any]) -> Any:
+    return cls(
+        **{
+            k: (np.asarray(v, dtype=np.float64) if isinstance(v, list) else v)
+            for k, v in data.items()
+        }
+    )
 
 
 def summary(reasons: list[str], most: int = 3) -> str:
@@ -186,6 +206,51 @@ class CorrectionEngine:
             for r in self.sensors.values()
             for s in r.open.values()
         )
+
+    # snapshots: the state worth keeping across a restart, as plain data ---------------------
+    def export_state(self) -> dict[str, Any]:
+        """Each sensor's calibration, last update, closed scans, reference and counters, and the
+        GPS histories; scans still open are not kept (a graceful stop flushes them first)."""
+        cal = self.config.transfer.calibrator
+        return {
+            "format": 1,
+            "calibrator": cal.kind,
+            "references": list(self.config.references),
+            "sensors": {
+                sid: {
+                    "calibration": _plain(rec.state.calibration),
+                    "last_update_s": rec.state.last_update_s,
+                    "closed_through": max([rec.closed_through, *rec.open]),
+                    "last_reference": rec.last_reference,
+                    "counters": dict(rec.counters),
+                }
+                for sid, rec in self.sensors.items()
+            },
+            "gps": {
+                ref: [[f.t_s, f.x_m, f.y_m, f.sigma_m] for f in h] for ref, h in self.gps.items()
+            },
+        }
+
+    def import_state(self, doc: dict[str, Any]) -> None:
+        """Restore what `export_state` gave; refuse a snapshot of another configuration."""
+        cal = self.config.transfer.calibrator
+        if doc.get("format") != 1 or doc.get("calibrator") != cal.kind:
+            raise ValueError(f"snapshot of calibrator {doc.get('calibrator')!r}, not {cal.kind!r}")
+        if sorted(doc.get("references", [])) != sorted(self.config.references):
+            got, wanted = doc.get("references"), list(self.config.references)
+            raise ValueError(f"snapshot of references {got}, not {wanted}")
+        template = type(cal.init((2,)))
+        for sid, s in doc["sensors"].items():
+            state = SensorState(_from_plain(template, s["calibration"]), s["last_update_s"])
+            rec = SensorRecord(
+                state, closed_through=s["closed_through"], last_reference=s["last_reference"]
+            )
+            rec.counters.update(s["counters"])
+            self.sensors[sid] = rec
+        for ref, fixes in doc["gps"].items():
+            history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
+            for t, x, y, sigma in fixes:
+                history.add(Fix(t, x, y, sigma))
 
     # state for the queryable -----------------------------------------------------------------
     def bias_state(self, sensor_id: str) -> BiasState:

@@ -19,6 +19,7 @@ from services.bus.inbox import Received
 from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
+from services.correction import snapshot
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 
@@ -35,6 +36,10 @@ class CorrectionService(Service):
         self.engine = CorrectionEngine(settings.engine_config())
         self._lock = threading.Lock()  # the queryable reads the engine from zenoh's thread
         self.batched: set[str] = set()  # sensors that send RadarScan: answered with CorrectedScan
+        self.snapshot_path = (
+            None if settings.state_dir is None else snapshot.path_for(settings.state_dir, instance)
+        )
+        self._next_snapshot = 0.0
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -42,6 +47,8 @@ class CorrectionService(Service):
         return [*radar, self.keys.gps()]
 
     def setup(self, node: Node) -> None:
+        if self.snapshot_path is not None:
+            snapshot.load(self.engine, self.snapshot_path)
         node.answer(self.keys.state(), self.bias_states)
 
     def bias_states(self) -> dict[str, BiasState]:
@@ -86,6 +93,19 @@ class CorrectionService(Service):
         with self._lock:
             out = self.engine.on_tick(now)
         self._publish(out)
+        if self.snapshot_path is not None and now >= self._next_snapshot:
+            self._next_snapshot = now + self.settings.snapshot_interval_s
+            with self._lock:
+                snapshot.save(self.engine, self.snapshot_path)
+
+    def finish(self) -> None:
+        """On a graceful stop: every plot still waiting goes out now, then the snapshot."""
+        with self._lock:
+            out = self.engine.on_tick(float("inf"))
+        self._publish(out)
+        if self.snapshot_path is not None:
+            with self._lock:
+                snapshot.save(self.engine, self.snapshot_path)
 
     def _publish(self, plots: list[CorrectedPlot]) -> None:
         """One CorrectedPlot each, or one CorrectedScan per scan to sensors that send scans."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -54,6 +55,10 @@ class CorrectionSettings(BaseSettings):
         description="refuse plots and fixes whose t_s is further than this from the receive time;"
         " off by default (simulations and replays run on their own clock)",
     )
+    state_dir: Path | None = Field(
+        default=None, description="keep a snapshot of the state here, restored at start-up"
+    )
+    snapshot_interval_s: float = Field(default=5.0, gt=0, description="snapshot period, s")
     gps_history: int = Field(
         default=600, ge=2, le=1_000_000, description="fixes kept per reference"
     )

@@ -7,11 +7,14 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from schemas.keys import Keys
+from schemas.messages import GpsFix, RadarPlot
 from services.bus.node import Node
 from services.bus.settings import BusSettings
 from services.demo import free_endpoint
@@ -109,3 +112,89 @@ def test_demo_command_prints_the_table_and_writes_json(tmp_path: Path):
     assert doc["published"]["radar"] == 60
     assert doc["published"]["corrected"] == 30
     assert doc["rejected"] == 0
+
+
+def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp_path: Path):
+    """Half a feed, SIGKILL, restart on the same state directory, the other half: the corrected
+    values after the restart match an uninterrupted run within the calibrator's own sigma."""
+    import threading
+
+    from schemas import Scenario, codec
+    from schemas.messages import BiasState
+    from services.simulator.feed import feed
+    from services.simulator.service import key_of
+    from tests.integration.conftest import Observer
+
+    scenario = Scenario.model_validate(
+        {"steps": 40, "bias": {"range_m": 80.0, "bearing_rad": 0.002}}
+    )
+    messages = [m for m in feed(scenario, 2) if isinstance(m, RadarPlot | GpsFix)]
+    cut = next(i for i, m in enumerate(messages) if getattr(m, "scan", -1) == 20)
+    endpoint = free_endpoint()
+    router = spawn("router", "--listen", endpoint)
+    args = (
+        "correct",
+        "--connect",
+        endpoint,
+        "--reference",
+        "T1",
+        "--rho",
+        "0.9",
+        "--instance",
+        "k",
+        "--state-dir",
+        str(tmp_path),
+        "--snapshot-interval",
+        "0.1",
+    )
+    first = second = None
+    try:
+        with Node(BusSettings(mode="client", connect=[endpoint]), "probe") as probe:
+            watch = Observer(probe, KEYS.corrected("**"))
+            first = spawn(*args)
+            assert probe.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
+            for m in messages[:cut]:
+                probe.publish(key_of(KEYS, m), m)
+            assert watch.wait_for(lambda s: len(s) >= 19)  # scans 1..19 (scan 0 precedes GPS)
+
+            def snapshot_samples() -> int:
+                path = tmp_path / "correction-k.json"
+                try:
+                    return int(json.loads(path.read_text())["sensors"]["R1"]["calibration"]["n"])
+                except (OSError, ValueError, KeyError):
+                    return -1
+
+            # The snapshot file is the event here: poll it, bounded in time.
+            give_up = time.monotonic() + TIMEOUT_S
+            while snapshot_samples() < 19:
+                assert time.monotonic() < give_up, "no snapshot with 19 samples was written"
+                threading.Event().wait(0.05)
+            first.kill()  # SIGKILL: no shutdown code runs
+            first.wait(10)
+            assert probe.wait_alive(KEYS.alive("correction"), 0, TIMEOUT_S, exactly=True)
+            second = spawn(*args)
+            assert probe.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
+            state = codec.decode(BiasState, probe.query_now(KEYS.state("R1"))[0][1])
+            assert state.samples == 19  # restored, not started afresh
+            for m in messages[cut:]:
+                probe.publish(key_of(KEYS, m), m)
+            assert watch.wait_for(lambda s: len(s) >= 39)
+            got = watch.messages(KEYS.corrected(""), KEYS)
+    finally:
+        for proc in (second, first, router):
+            if proc is not None and proc.poll() is None:
+                stop(proc)
+    from services.correction.engine import CorrectionEngine
+    from services.correction.settings import CorrectionSettings
+
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+    whole = []
+    for m in messages:
+        whole += engine.on_plot(m, 0.0) if isinstance(m, RadarPlot) else engine.on_gps(m, 0.0)
+    whole += engine.on_tick(1e9)
+    want = {(p.scan, p.plot_id): p for p in whole}
+    sigma = np.sqrt(engine.bias_state("R1").variance_range_m2 or 0.0)
+    after = [p for p in got if p.scan >= 20]
+    assert len(after) == 20
+    for p in after:
+        assert abs(p.range_m - want[(p.scan, p.plot_id)].range_m) <= 3 * sigma

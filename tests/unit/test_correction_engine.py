@@ -11,6 +11,10 @@ from services.simulator.feed import feed
 from tests.offline import offline_corrections
 
 
+def take(engine: CorrectionEngine, m: RadarPlot | GpsFix) -> list[CorrectedPlot]:
+    return engine.on_plot(m, 0.0) if isinstance(m, RadarPlot) else engine.on_gps(m, 0.0)
+
+
 def run_engine(scenario, messages, settings=None):
     engine = CorrectionEngine(
         (settings or CorrectionSettings.from_scenario(scenario)).engine_config()
@@ -196,3 +200,46 @@ def test_a_reason_stays_short_with_many_references():
     assert out.reason is not None
     assert len(out.reason) < 500
     assert out.reason.endswith("and 47 more")
+
+
+def test_a_restored_snapshot_continues_exactly_as_the_uninterrupted_engine(tmp_path):
+    import json
+
+    from services.correction import snapshot
+
+    messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.scan == 30)
+    settings = CorrectionSettings.from_scenario(SCENARIO)
+    _, whole = run_engine(SCENARIO, messages)
+
+    first = CorrectionEngine(settings.engine_config())
+    for m in messages[:cut]:
+        take(first, m)
+    first.on_tick(1e9)  # scans before the cut all closed
+    path = tmp_path / "correction-x.json"
+    snapshot.save(first, path)
+    assert not (tmp_path / "correction-x.json.tmp").exists()
+    json.loads(path.read_text())
+
+    second = CorrectionEngine(settings.engine_config())
+    assert snapshot.load(second, path)
+    after: list[CorrectedPlot] = []
+    for m in messages[cut:]:
+        after += take(second, m)
+    after += second.on_tick(1e9)
+    want = [p.model_dump() for p in whole if p.scan >= 30]
+    assert [p.model_dump() for p in after] == want
+    assert second.bias_state("R1").samples == 59  # scans 1..59 each calibrated once
+
+
+def test_a_snapshot_of_another_configuration_is_refused(tmp_path):
+    from schemas.scenario import WindowCalibrator
+    from services.correction import snapshot
+
+    engine, _ = run_engine(
+        SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    )
+    snapshot.save(engine, tmp_path / "s.json")
+    other = CorrectionSettings.from_scenario(SCENARIO, calibrator=WindowCalibrator(length=5))
+    with pytest.raises(ValueError, match="calibrator"):
+        snapshot.load(CorrectionEngine(other.engine_config()), tmp_path / "s.json")
