@@ -153,6 +153,10 @@ class BiasState(Message):
     samples: Count
     last_update_t_s: TimeS | None = None
     counters: dict[str, Count] = Field(default_factory=dict, description="service counters")
+    stale: bool = Field(default=False, description="no plot from the sensor for a while")
+    last_plot_recv_s: TimeS | None = Field(
+        default=None, description="receive time of its last plot"
+    )
 
 
 class Rejection(Message):

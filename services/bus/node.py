@@ -63,6 +63,18 @@ class Node:
         )
         self._declared.append(token)
 
+    def token(self, key: str) -> zenoh.LivelinessToken:
+        """A liveliness token on key, undeclared with the node or by `drop`."""
+        token = self.session.liveliness().declare_token(key)
+        self._declared.append(token)
+        return token
+
+    def drop(self, entity: Any) -> None:
+        """Undeclare something this node declared (a token, a subscriber)."""
+        if entity in self._declared:
+            self._declared.remove(entity)
+        _undeclare(entity)
+
     def wait_alive(
         self, key_expr: str, count: int, timeout_s: float, exactly: bool = False
     ) -> bool:

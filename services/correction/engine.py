@@ -39,7 +39,7 @@ from services.core.correction import (
     initial_state,
 )
 from services.core.geometry import cartesian_to_polar, diagonal_covariance
-from services.core.reference import Reference
+from services.core.reference import Reference, reference_error
 from services.core.registration import Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
 
@@ -81,6 +81,8 @@ class EngineConfig:
     max_wait_s: float = 1.0
     gps_history: int = 600
     max_sensors: int = 10_000
+    trust_after: int = 10  # reference samples before a sample outside the gate is refused
+    stale_after_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not self.references:
@@ -109,6 +111,7 @@ class OpenScan:
 class SensorRecord:
     state: SensorState
     open: dict[int, OpenScan] = field(default_factory=dict)
+    last_plot_recv_s: float | None = None
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
@@ -191,6 +194,7 @@ class CorrectionEngine:
             )
         scan.seen.add(plot.plot_id)
         rec.counters["plots"] += 1
+        rec.last_plot_recv_s = now
         scan.labelled |= plot.target_id is not None
         is_reference = plot.target_id in self.config.references
         if is_reference and scan.reference is None and scan.calibration is None:
@@ -253,7 +257,12 @@ class CorrectionEngine:
                 history.add(Fix(t, x, y, sigma))
 
     # state for the queryable -----------------------------------------------------------------
-    def bias_state(self, sensor_id: str) -> BiasState:
+    def stale(self, sensor_id: str, now: float) -> bool:
+        """No plot of the sensor for `stale_after_s` (its state is kept all the same)."""
+        last = self.sensors[sensor_id].last_plot_recv_s
+        return last is None or now - last > self.config.stale_after_s
+
+    def bias_state(self, sensor_id: str, now: float | None = None) -> BiasState:
         rec = self.sensors[sensor_id]
         cal = self.config.transfer.calibrator
         est, var = cal.estimate(rec.state.calibration)
@@ -269,6 +278,8 @@ class CorrectionEngine:
             samples=cal.count(rec.state.calibration),
             last_update_t_s=rec.state.last_update_s,
             counters=dict(rec.counters),
+            stale=now is not None and self.stale(sensor_id, now),
+            last_plot_recv_s=rec.last_plot_recv_s,
         )
 
     # the scan machine ------------------------------------------------------------------------
@@ -331,6 +342,13 @@ class CorrectionEngine:
                 gps_xy_m=reg.xy_m - self.config.site(sensor_id),
                 gps_sigma_m=np.asarray(reg.sigma_m),
             )
+            untrusted = self._outside_gate(rec, reference)
+            if untrusted is not None:
+                rec.counters["reference_untrusted"] += 1
+                rec.state, scan.calibration = calibrate(
+                    rec.state, None, 0.0, self.config.transfer, untrusted
+                )
+                return True
             try:
                 rec.state, scan.calibration = calibrate(
                     rec.state, reference, ref_plot.t_s, self.config.transfer
@@ -347,6 +365,20 @@ class CorrectionEngine:
                 rec.state, None, 0.0, self.config.transfer, reason
             )
         return True
+
+    def _outside_gate(self, rec: SensorRecord, reference: Reference) -> str | None:
+        """Why a calibrated sensor's reference sample is not trusted (its error is outside the
+        chi-square gate around the bias estimate: a GPS jump, a wrong label), or None."""
+        cal = self.config.transfer.calibrator
+        if cal.count(rec.state.calibration) < self.config.trust_after:
+            return None
+        est, est_var = cal.estimate(rec.state.calibration)
+        delta, var_v = reference_error(reference)
+        d2 = float(mahalanobis2(wrap_channels(delta - est), diagonal_covariance(var_v + est_var)))
+        if d2 <= self.config.gate_chi2:
+            return None
+        gate = self.config.gate_chi2
+        return f"reference error outside its gate (d2 {d2:.1f} > {gate:.1f}): GPS jump? not used"
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None

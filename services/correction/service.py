@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import threading
+import time
+from typing import Any
 
 from schemas.codec import Refused
 from schemas.keys import Parsed
@@ -40,6 +42,7 @@ class CorrectionService(Service):
             None if settings.state_dir is None else snapshot.path_for(settings.state_dir, instance)
         )
         self._next_snapshot = 0.0
+        self._tokens: dict[str, Any] = {}
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -55,8 +58,9 @@ class CorrectionService(Service):
         with self._lock:
             counters = dict(self.node.counters)
             states = {}
+            now = time.time()
             for sensor_id in list(self.engine.sensors):
-                state = self.engine.bias_state(sensor_id)
+                state = self.engine.bias_state(sensor_id, now)
                 merged = {**counters, **state.counters}
                 states[self.keys.state(sensor_id)] = state.model_copy(update={"counters": merged})
             return states
@@ -92,11 +96,20 @@ class CorrectionService(Service):
     def tick(self, now: float) -> None:
         with self._lock:
             out = self.engine.on_tick(now)
+            fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
         self._publish(out)
+        self._sensor_liveliness(fresh)
         if self.snapshot_path is not None and now >= self._next_snapshot:
             self._next_snapshot = now + self.settings.snapshot_interval_s
             with self._lock:
                 snapshot.save(self.engine, self.snapshot_path)
+
+    def _sensor_liveliness(self, fresh: set[str]) -> None:
+        """alive/sensor/{id} while the sensor sends plots; gone while it is stale."""
+        for sensor in fresh - self._tokens.keys():
+            self._tokens[sensor] = self.node.token(self.keys.alive("sensor", sensor))
+        for sensor in self._tokens.keys() - fresh:
+            self.node.drop(self._tokens.pop(sensor))
 
     def finish(self) -> None:
         """On a graceful stop: every plot still waiting goes out now, then the snapshot."""

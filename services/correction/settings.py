@@ -49,6 +49,14 @@ class CorrectionSettings(BaseSettings):
     max_wait_s: float = Field(
         default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
     )
+    stale_after_s: float = Field(
+        default=5.0, gt=0, description="a sensor without plots this long is stale (state kept)"
+    )
+    trust_after: int = Field(
+        default=10,
+        ge=1,
+        description="reference samples after which one outside the gate is not trusted (GPS jump)",
+    )
     max_clock_skew_s: float | None = Field(
         default=None,
         gt=0,
@@ -76,6 +84,8 @@ class CorrectionSettings(BaseSettings):
             max_gps_age_s=self.max_gps_age_s,
             max_wait_s=self.max_wait_s,
             gps_history=self.gps_history,
+            trust_after=self.trust_after,
+            stale_after_s=self.stale_after_s,
         )
 
     @classmethod

@@ -275,3 +275,19 @@ def test_two_instances_on_disjoint_sensors_correct_every_plot_exactly_once(clien
         np.testing.assert_allclose(
             p.range_m, want[(p.sensor_id, p.scan, p.plot_id)][0][0], atol=1e-9
         )
+
+
+def test_a_silent_sensor_loses_its_liveliness_and_the_state_says_stale(client):
+    settings = CorrectionSettings.from_scenario(SCENARIO, stale_after_s=0.5)
+    correction = CorrectionService(settings, client, "st")
+    with running(correction), Node(client, "probe") as probe:
+        publish_feed(SCENARIO.model_copy(update={"steps": 5}), 1, client, threading.Event(), None)
+        assert probe.wait_alive(KEYS.alive("sensor", "R1"), 1, TIMEOUT_S)
+        assert probe.wait_alive(KEYS.alive("sensor", "R1"), 0, TIMEOUT_S, exactly=True)  # silence
+        state = codec.decode(BiasState, probe.query_now(KEYS.state("R1"))[0][1])
+        assert state.stale
+        assert state.samples == 4  # kept
+        publish_feed(SCENARIO.model_copy(update={"steps": 8}), 1, client, threading.Event(), None)
+        assert probe.wait_alive(
+            KEYS.alive("sensor", "R1"), 1, TIMEOUT_S
+        )  # plots again (late ones too)

@@ -155,7 +155,7 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
             assert probe.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
             for m in messages[:cut]:
                 probe.publish(key_of(KEYS, m), m)
-            assert watch.wait_for(lambda s: len(s) >= 19)  # scans 1..19 (scan 0 precedes GPS)
+            assert watch.wait_for(lambda s: len(s) >= 20)  # scans 0..19 (0 uncorrected: no GPS yet)
 
             def snapshot_samples() -> int:
                 path = tmp_path / "correction-k.json"
@@ -178,7 +178,7 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
             assert state.samples == 19  # restored, not started afresh
             for m in messages[cut:]:
                 probe.publish(key_of(KEYS, m), m)
-            assert watch.wait_for(lambda s: len(s) >= 39)
+            assert watch.wait_for(lambda s: len(s) >= 40)
             got = watch.messages(KEYS.corrected(""), KEYS)
     finally:
         for proc in (second, first, router):
@@ -198,3 +198,68 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
     assert len(after) == 20
     for p in after:
         assert abs(p.range_m - want[(p.scan, p.plot_id)].range_m) <= 3 * sigma
+
+
+def test_sigterm_under_load_ends_the_service_within_seconds_with_its_snapshot(tmp_path: Path):
+    import threading
+
+    from schemas import Scenario
+    from services.simulator.feed import feed
+    from services.simulator.service import key_of
+
+    targets = [
+        {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]}
+    ] + [
+        {"id": f"T{i}", "start_m": [20000 + 200 * i, 31000], "velocity_mps": [-150, 0]}
+        for i in range(2, 40)
+    ]
+    scenario = Scenario.model_validate({"steps": 400, "targets": targets})
+    messages = [m for m in feed(scenario, 1) if isinstance(m, RadarPlot | GpsFix)]
+    endpoint = free_endpoint()
+    router = spawn("router", "--listen", endpoint)
+    service = None
+    try:
+        with Node(BusSettings(mode="client", connect=[endpoint]), "probe") as probe:
+            service = spawn(
+                "correct",
+                "--connect",
+                endpoint,
+                "--reference",
+                "T1",
+                "--instance",
+                "load",
+                "--state-dir",
+                str(tmp_path),
+                "--snapshot-interval",
+                "60",
+            )
+            assert probe.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
+            stop_feeding = threading.Event()
+
+            def flood() -> None:
+                for m in messages:
+                    if stop_feeding.is_set():
+                        return
+                    probe.publish(key_of(KEYS, m), m)
+
+            feeder = threading.Thread(target=flood)
+            feeder.start()
+            assert probe.wait_alive(KEYS.alive("sensor", "R1"), 1, TIMEOUT_S)  # plots are flowing
+            give_up = time.monotonic() + TIMEOUT_S
+            while not any(
+                json.loads(p)["samples"] >= 5 for _, p in probe.query_now(KEYS.state("R1"))
+            ):
+                assert time.monotonic() < give_up, "the service calibrated nothing"
+            t0 = time.monotonic()
+            code, _, err = stop(service)  # SIGTERM, at most 10 s
+            elapsed = time.monotonic() - t0
+            stop_feeding.set()
+            feeder.join(TIMEOUT_S)
+        assert code == 0, err[-2000:]
+        assert elapsed < 5.0
+        doc = json.loads((tmp_path / "correction-load.json").read_text())
+        assert doc["sensors"]["R1"]["calibration"]["n"] >= 5
+    finally:
+        for proc in (service, router):
+            if proc is not None and proc.poll() is None:
+                stop(proc)

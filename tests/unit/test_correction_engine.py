@@ -243,3 +243,37 @@ def test_a_snapshot_of_another_configuration_is_refused(tmp_path):
     other = CorrectionSettings.from_scenario(SCENARIO, calibrator=WindowCalibrator(length=5))
     with pytest.raises(ValueError, match="calibrator"):
         snapshot.load(CorrectionEngine(other.engine_config()), tmp_path / "s.json")
+
+
+def test_a_gps_jump_is_not_trusted_and_corrections_resume_after_a_dropout():
+    messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    jumped = [
+        m.model_copy(update={"x_m": m.x_m + 400.0})
+        if isinstance(m, GpsFix) and 24.9 < m.t_s < 25.1
+        else m
+        for m in messages
+    ]
+    gap = [m for m in messages if not (isinstance(m, GpsFix) and 35.0 < m.t_s < 45.0)]
+    engine, out = run_engine(SCENARIO, jumped)
+    scan25 = [p for p in out if p.scan == 25]
+    assert {p.status for p in scan25} == {"bias_only"}
+    assert "GPS jump" in (scan25[0].reason or "")
+    assert engine.bias_state("R1").counters["reference_untrusted"] == 1
+    clean, _ = run_engine(SCENARIO, messages)
+    assert engine.bias_state("R1").range_m == pytest.approx(clean.bias_state("R1").range_m, abs=5.0)
+    _, out_gap = run_engine(SCENARIO, gap)
+    status = {p.scan: p.status for p in out_gap}
+    assert all(status[k] == "bias_only" for k in range(36, 45))
+    assert all(status[k] == "corrected" for k in range(46, 60))
+
+
+def test_a_silent_sensor_is_stale_and_keeps_its_state():
+    engine, _ = run_engine(
+        SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    )
+    # run_engine gave every plot the receive time 0
+    assert not engine.stale("R1", 1.0)
+    state = engine.bias_state("R1", 100.0)
+    assert state.stale
+    assert state.samples == 59
+    assert state.last_plot_recv_s == 0.0
