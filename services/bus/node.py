@@ -14,7 +14,7 @@ import uuid
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -39,6 +39,7 @@ class Node:
         service: str,
         instance: str | None = None,
         counters: Counter[str] | None = None,
+        outputs: Literal["block", "drop"] = "block",
     ) -> None:
         self.settings = settings
         self.keys = Keys(settings.root)
@@ -50,6 +51,9 @@ class Node:
         self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._encodings: dict[type[Message], zenoh.Encoding] = {}
         self._lock = threading.Lock()
+        self._congestion = (
+            zenoh.CongestionControl.BLOCK if outputs == "block" else zenoh.CongestionControl.DROP
+        )
 
     # lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -199,14 +203,17 @@ class Node:
 
     # sending ---------------------------------------------------------------------------------
     def publish(self, key: str, message: Message) -> None:
-        """Put one message on key, with congestion control BLOCK (nothing dropped on our side)."""
+        """Put one message on key, with the node's congestion control for its outputs.
+
+        `block` (feeds, the default): nothing is dropped, and a congested path slows the sender.
+        `drop` (a service's outputs): a slow consumer loses its own samples at its own link and
+        never slows the service; the service's own rate is far below what the router moves.
+        """
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
                 pub = self.session.declare_publisher(
-                    key,
-                    encoding=self._encoding(type(message)),
-                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    key, encoding=self._encoding(type(message)), congestion_control=self._congestion
                 )
                 self._publishers[key] = pub
                 if len(self._publishers) > PUBLISHER_CACHE:

@@ -13,7 +13,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from schemas import codec
 from schemas.keys import SCHEMAS, Keys, Parsed
@@ -30,6 +30,7 @@ class Service(ABC):
     policy: ClassVar[Policy]
     tick_s: ClassVar[float] = 0.05
     batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
+    outputs: ClassVar[Literal["block", "drop"]] = "drop"  # a slow consumer never slows a service
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
         self.bus = bus
@@ -65,7 +66,7 @@ class Service(ABC):
         """Called once on shutdown, before the session closes."""
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
-        with Node(self.bus, self.name, self.instance, self.counters) as node:
+        with Node(self.bus, self.name, self.instance, self.counters, self.outputs) as node:
             self._node = node
             for key_expr in self.subscriptions():
                 node.subscribe(key_expr, self.inbox)

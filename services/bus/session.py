@@ -10,6 +10,14 @@ import zenoh
 
 from services.bus.settings import BusSettings
 
+#: Transmission queues deep enough for a service's bursts (a batch of corrected plots), so that
+#: data sent with congestion control DROP is dropped only for a consumer that stays slow, never for
+#: a burst: 16 batches of up to 64 KiB, and 20 ms of waiting before a sample is dropped.
+QUEUES = {
+    "transport/link/tx/queue/size/data": 16,
+    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 20_000,
+}
+
 
 def file_enables_multicast(path: Path) -> bool:
     """True only when the json5 file itself sets scouting.multicast.enabled to true."""
@@ -52,6 +60,8 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     for key, value in _tls(settings).items():
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    for key, value in QUEUES.items():
+        conf.insert_json5(key, json.dumps(value))
     for key, value in settings.zenoh_overrides.items():
         conf.insert_json5(key, json.dumps(value))
     if "scouting/multicast/enabled" not in settings.zenoh_overrides:

@@ -291,3 +291,44 @@ def test_a_silent_sensor_loses_its_liveliness_and_the_state_says_stale(client):
         assert probe.wait_alive(
             KEYS.alive("sensor", "R1"), 1, TIMEOUT_S
         )  # plots again (late ones too)
+
+
+SLOW_CLIENT = """
+import json, sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+with zenoh.open(conf) as session:
+    sub = session.declare_subscriber("errxfer/corrected/**", lambda sample: time.sleep(0.01))
+    print("ready", flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_a_slow_consumer_never_slows_the_correction(client, router, observe):
+    """A consumer taking 10 ms a sample would need ~98 s for these 9,800 corrected plots; the
+    others get every one, far sooner: its own queue drops, the pipeline does not wait for it."""
+    from bench.pipeline import make_stream
+
+    slow = subprocess.Popen(
+        [sys.executable, "-c", SLOW_CLIENT, router],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert slow.stdout is not None
+        assert slow.stdout.readline().strip() == "ready"
+        watch = observe(KEYS.corrected("**"))
+        correction = CorrectionService(CorrectionSettings(references=["T1"]), client)
+        stream = make_stream(200, 50, 1, False)
+        with running(correction), Node(client, "feeder") as feeder:
+            assert feeder.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+            for key, payload, _ in stream.messages:
+                feeder.session.put(key, payload)
+            assert watch.wait_for(lambda s: len(s) >= stream.n_out, timeout_s=TIMEOUT_S)
+        assert len(watch.samples) == stream.n_out
+    finally:
+        slow.kill()
+        slow.wait(10)

@@ -59,6 +59,12 @@ class StandInNode:
     def publish(self, key: str, message: Message) -> None:
         self.published.append((key, message))
 
+    def token(self, key: str) -> str:
+        return key
+
+    def drop(self, entity: object) -> None:
+        pass
+
     def reject(self, received: Received, reason: str, detail: str) -> Rejection:
         self.counters["rejected"] += 1
         self.counters[f"rejected.{reason}"] += 1
