@@ -438,32 +438,45 @@ class CorrectionEngine:
         sigma = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in plots])
         corr = apply(scan.calibration, z, sigma, self.config.transfer)
         rec.counters[str(corr.status)] += len(plots)
-        return [
-            self._corrected(p, corr, i, scan.reference_id or rec.last_reference)
-            for i, p in enumerate(plots)
-        ]
+        return corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
 
-    @staticmethod
-    def _corrected(
-        plot: RadarPlot, corr: Correction, i: int, reference_id: str | None
-    ) -> CorrectedPlot:
-        rho = corr.rho[i]
-        return CorrectedPlot(
-            sensor_id=plot.sensor_id,
-            scan=plot.scan,
-            plot_id=plot.plot_id,
-            t_s=plot.t_s,
-            target_id=plot.target_id,
-            range_m=max(float(corr.z[i, 0]), 0.0),
-            bearing_rad=float(corr.z[i, 1]),
-            covariance=((float(corr.variance[i, 0]), 0.0), (0.0, float(corr.variance[i, 1]))),
-            systematic_range_m=float(corr.systematic[i, 0]),
-            systematic_bearing_rad=float(corr.systematic[i, 1]),
-            random_range_m=float(corr.random[i, 0]),
-            random_bearing_rad=float(corr.random[i, 1]),
-            rho_range=None if np.isnan(rho[0]) else float(rho[0]),
-            rho_bearing=None if np.isnan(rho[1]) else float(rho[1]),
-            reference_target_id=reference_id,
-            status=corr.status.value,
-            reason=corr.reason,
+
+def corrected_plots(
+    plots: Sequence[RadarPlot], corr: Correction, reference_id: str | None
+) -> list[CorrectedPlot]:
+    """The wire messages of a scan's corrections, validated as they are built (pydantic's
+    validator is faster than `model_construct`, and it is the guard against a bad number)."""
+    z = corr.z.copy()
+    z[:, 0] = np.maximum(z[:, 0], 0.0)
+    zl, vl, sl, rl = (
+        z.tolist(),
+        corr.variance.tolist(),
+        corr.systematic.tolist(),
+        corr.random.tolist(),
+    )
+    rhol = corr.rho.tolist()
+    out = []
+    for i, p in enumerate(plots):
+        rho_r, rho_b = rhol[i]
+        out.append(
+            CorrectedPlot(
+                sensor_id=p.sensor_id,
+                scan=p.scan,
+                plot_id=p.plot_id,
+                t_s=p.t_s,
+                target_id=p.target_id,
+                range_m=zl[i][0],
+                bearing_rad=zl[i][1],
+                covariance=((vl[i][0], 0.0), (0.0, vl[i][1])),
+                systematic_range_m=sl[i][0],
+                systematic_bearing_rad=sl[i][1],
+                random_range_m=rl[i][0],
+                random_bearing_rad=rl[i][1],
+                rho_range=None if rho_r != rho_r else rho_r,  # NaN: no ρ was used
+                rho_bearing=None if rho_b != rho_b else rho_b,
+                reference_target_id=reference_id,
+                status=corr.status.value,
+                reason=corr.reason,
+            )
         )
+    return out

@@ -277,3 +277,32 @@ def test_a_silent_sensor_is_stale_and_keeps_its_state():
     assert state.stale
     assert state.samples == 59
     assert state.last_plot_recv_s == 0.0
+
+
+def test_corrected_messages_are_valid_and_bad_numbers_raise():
+    from pydantic import ValidationError
+
+    from services.core.correction import Correction, Status
+    from services.correction.engine import corrected_plots
+
+    _, out = run_engine(
+        SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    )
+    for plot in out:
+        assert CorrectedPlot.model_validate_json(plot.model_dump_json()) == plot
+    plots = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot)][:2]
+    good = np.array([[30_000.0, 0.5], [31_000.0, 0.6]])
+    for bad in (np.nan, np.inf):
+        z = good.copy()
+        z[1, 0] = bad
+        corr = Correction(
+            z,
+            np.ones((2, 2)),
+            np.zeros((2, 2)),
+            np.zeros((2, 2)),
+            np.full((2, 2), 0.9),
+            Status.CORRECTED,
+            None,
+        )
+        with pytest.raises(ValidationError):
+            corrected_plots(plots, corr, "T1")
