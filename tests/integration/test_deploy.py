@@ -122,7 +122,9 @@ def test_env_files_build_valid_settings_with_known_credentials(monkeypatch, env,
     assert bus.password is not None
     assert credentials[bus.user] == bus.password.get_secret_value()
     if model is not None:
-        model()
+        settings = model()
+        if model is CorrectionSettings:
+            assert str(settings.state_dir) == "/var/lib/errxfer"  # the correction-state volume
 
 
 def test_every_acl_subject_has_credentials_and_multicast_is_off():

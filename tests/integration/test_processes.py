@@ -57,6 +57,8 @@ def test_services_run_as_processes_and_stop_cleanly_on_signals(tmp_path: Path, s
             ]
             for name in ("correction", "tracker", "viewer"):
                 assert probe.wait_alive(KEYS.alive(name), 1, TIMEOUT_S), name
+            tail = spawn("tail", "corrected/**", "--count", "3", "--connect", endpoint)
+            assert probe.wait_subscribed(KEYS.corrected("R1"), TIMEOUT_S)  # the tail's
             sim = spawn(
                 "simulate",
                 "--connect",
@@ -76,6 +78,28 @@ def test_services_run_as_processes_and_stop_cleanly_on_signals(tmp_path: Path, s
             replies = probe.query_now(KEYS.state("R1"))
             assert [k for k, _ in replies] == ["errxfer/state/R1"]
             assert json.loads(replies[0][1])["samples"] >= 10
+            out, err = tail.communicate(timeout=TIMEOUT_S)
+            lines = [json.loads(line) for line in out.splitlines()]
+            assert len(lines) == 3, err
+            assert all(
+                x["key"] == "errxfer/corrected/R1" and x["payload"]["sensor_id"] == "R1"
+                for x in lines
+            )
+            state = subprocess.run(
+                [*ERRXFER, "state", "R1", "--connect", endpoint],
+                capture_output=True,
+                text=True,
+                timeout=TIMEOUT_S,
+            )
+            assert state.returncode == 0, state.stderr
+            assert json.loads(state.stdout)["sensor_id"] == "R1"
+            none = subprocess.run(
+                [*ERRXFER, "state", "R9", "--connect", endpoint, "--timeout", "0.5"],
+                capture_output=True,
+                text=True,
+                timeout=TIMEOUT_S,
+            )
+            assert none.returncode == 1
         for proc in services:
             code, _, err = stop(proc, sig)
             assert code == 0, err[-2000:]
