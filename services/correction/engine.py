@@ -11,9 +11,13 @@ scans still open. For each sensor's scan:
 3. Every other plot of the scan, pending or arriving later, goes through the core's `apply`.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
-calibration) with the reason. A scan is complete when a plot of a later scan arrives; none of its
+calibration) with the reason; so does a scan whose reference error falls outside the chi-square
+gate around the bias estimate, once `trust_after` samples are in (a GPS jump is not trusted). A
+scan is complete when a plot of a later scan arrives, or at once for a `RadarScan`; none of its
 plots waits longer than `max_wait_s` (on the service's clock) for its reference. Scans are
-calibrated in order. Plots for a scan already closed are refused as late.
+calibrated in order. A plot for a scan already closed is refused as late, a repeated one as a
+duplicate. A sensor without plots for `stale_after_s` is stale; its state is kept. The state
+worth keeping across a restart goes in and out through `export_state` and `import_state`.
 """
 
 from __future__ import annotations
