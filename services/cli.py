@@ -198,6 +198,12 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     p.add_argument(
+        "--max-clock-skew",
+        type=float,
+        metavar="S",
+        help="refuse t_s further than S from receive time",
+    )
+    p.add_argument(
         "--state-dir", type=Path, metavar="DIR", help="snapshot the state here; restored at start"
     )
     p.add_argument(
@@ -244,6 +250,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
         "state_dir": args.state_dir,
+        "max_clock_skew_s": args.max_clock_skew,
         "snapshot_interval_s": args.snapshot_interval,
     }
     corr: dict[str, object] = {}
