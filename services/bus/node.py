@@ -17,6 +17,7 @@ from types import TracebackType
 from typing import Any, Literal
 
 import zenoh
+import zenoh.ext as zx
 
 from schemas import codec
 from schemas.keys import Keys
@@ -48,7 +49,7 @@ class Node:
         self.counters: Counter[str] = counters if counters is not None else Counter()
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
-        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        self._publishers: OrderedDict[str, Any] = OrderedDict()  # Publisher or AdvancedPublisher
         self._encodings: dict[type[Message], zenoh.Encoding] = {}
         self._lock = threading.Lock()
         self._congestion = (
@@ -142,7 +143,23 @@ class Node:
                 )
             )
 
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        if not self.settings.recovery:
+            self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+            return
+        sub = zx.declare_advanced_subscriber(
+            self.session,
+            key_expr,
+            on_sample,
+            recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+            subscriber_detection=True,
+        )
+        self._declared.append(sub)
+        self._declared.append(sub.sample_miss_listener(self._on_miss))
+
+    def _on_miss(self, miss: zx.Miss) -> None:
+        """A gap that recovery could not fill: counted and logged, never silent."""
+        self.counters["missed"] += miss.nb
+        log.warning("%s missed %d samples from %s", self.service, miss.nb, miss.source)
 
     def answer(self, key_expr: str, provide: Callable[[], Mapping[str, Message]]) -> None:
         """A queryable on key_expr: replies with every (key, message) that `provide` returns whose
@@ -212,9 +229,7 @@ class Node:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self.session.declare_publisher(
-                    key, encoding=self._encoding(type(message)), congestion_control=self._congestion
-                )
+                pub = self._declare_publisher(key, self._encoding(type(message)))
                 self._publishers[key] = pub
                 if len(self._publishers) > PUBLISHER_CACHE:
                     _undeclare(self._publishers.popitem(last=False)[1])
@@ -223,6 +238,23 @@ class Node:
         pub.put(codec.encode(message))
         parsed = self.keys.parse(key)
         self.counters[f"published.{parsed.kind if parsed else key}"] += 1
+
+    def _declare_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
+        if not self.settings.recovery:
+            return self.session.declare_publisher(
+                key, encoding=encoding, congestion_control=self._congestion
+            )
+        return zx.declare_advanced_publisher(
+            self.session,
+            key,
+            encoding=encoding,
+            congestion_control=self._congestion,
+            cache=zx.CacheConfig(max_samples=self.settings.recovery_cache),
+            sample_miss_detection=zx.MissDetectionConfig(
+                heartbeat=self.settings.heartbeat_s, sporadic_heartbeat=None
+            ),
+            publisher_detection=True,
+        )
 
     def reject(self, received: Received, reason: str, detail: str) -> Rejection:
         """Log, count and publish a Rejection of one received sample on rejected/{service}."""

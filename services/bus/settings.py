@@ -39,6 +39,14 @@ class BusSettings(BaseSettings):
         description="how long opening a session waits for its first connection, s (-1: forever);"
         " after that the session reconnects by itself, e.g. across a router restart",
     )
+    recovery: bool = Field(
+        default=True,
+        description="publish and subscribe with zenoh's advanced publishers and subscribers: a"
+        " publisher caches its last samples and sends heartbeats, a subscriber recovers what it"
+        " missed (e.g. across a router restart) and counts what it could not recover",
+    )
+    recovery_cache: int = Field(default=20_000, ge=1, description="samples cached per key")
+    heartbeat_s: float = Field(default=0.5, gt=0, description="publishers' heartbeat period, s")
     user: str | None = Field(default=None, description="user name for the router's usrpwd auth")
     password: SecretStr | None = Field(default=None, description="its password")
     tls_root_ca: Path | None = Field(

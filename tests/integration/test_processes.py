@@ -287,3 +287,45 @@ def test_sigterm_under_load_ends_the_service_within_seconds_with_its_snapshot(tm
         for proc in (service, router):
             if proc is not None and proc.poll() is None:
                 stop(proc)
+
+
+def test_a_router_restart_mid_stream_loses_no_plot():
+    """The router is killed (SIGKILL) and restarted on its port 1.5 s later while plots flow:
+    the services reconnect on their own and recovery (advanced publishers and subscribers)
+    brings back every plot published in the outage; nothing is reported missed."""
+    from schemas import Scenario
+    from services.correction.service import CorrectionService
+    from services.correction.settings import CorrectionSettings
+    from services.simulator.feed import feed
+    from services.simulator.service import key_of
+    from tests.integration.conftest import Observer, running
+
+    scenario = Scenario.model_validate({"steps": 60})
+    messages = [m for m in feed(scenario, 4) if isinstance(m, RadarPlot | GpsFix)]
+    endpoint = free_endpoint()
+    router = spawn("router", "--listen", endpoint)
+    bus = BusSettings(mode="client", connect=[endpoint])
+    correction = CorrectionService(CorrectionSettings.from_scenario(scenario), bus)
+    try:
+        with Node(bus, "feeder") as feeder, Node(bus, "observer") as watcher, running(correction):
+            watch = Observer(watcher, KEYS.corrected("**"))
+            assert feeder.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
+            assert feeder.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+            third = len(messages) // 3
+            for i, m in enumerate(messages):
+                if i == third:
+                    router.kill()
+                    router.wait(10)
+                    restart_at = time.monotonic() + 1.5
+                if i == 2 * third:
+                    time.sleep(max(0.0, restart_at - time.monotonic()))  # the outage lasts 1.5 s
+                    router = spawn("router", "--listen", endpoint)
+                feeder.publish(key_of(KEYS, m), m)
+                time.sleep(0.002)
+            assert watch.wait_for(lambda s: len(s) >= 60, timeout_s=TIMEOUT_S), len(watch.samples)
+            got = watch.messages(KEYS.corrected(""), KEYS)
+        assert sorted(p.scan for p in got) == list(range(60))  # every plot, once
+        assert correction.counters["missed"] == 0
+    finally:
+        if router.poll() is None:
+            stop(router)
