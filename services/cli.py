@@ -204,6 +204,9 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         help="refuse t_s further than S from receive time",
     )
     p.add_argument(
+        "--reorder-scans", type=int, metavar="N", help="scans a late plot may trail by (default 0)"
+    )
+    p.add_argument(
         "--state-dir", type=Path, metavar="DIR", help="snapshot the state here; restored at start"
     )
     p.add_argument(
@@ -251,6 +254,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "max_wait_s": args.max_wait,
         "state_dir": args.state_dir,
         "max_clock_skew_s": args.max_clock_skew,
+        "reorder_scans": args.reorder_scans,
         "snapshot_interval_s": args.snapshot_interval,
     }
     corr: dict[str, object] = {}

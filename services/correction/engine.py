@@ -13,7 +13,9 @@ scans still open. For each sensor's scan:
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
 calibration) with the reason; so does a scan whose reference error falls outside the chi-square
 gate around the bias estimate, once `trust_after` samples are in (a GPS jump is not trusted). A
-scan is complete when a plot of a later scan arrives, or at once for a `RadarScan`; none of its
+scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots of a scan that
+arrive after later scans began, within that window, are corrected as if in order), or at once
+for a `RadarScan`; none of its
 plots waits longer than `max_wait_s` (on the service's clock) for its reference. Scans are
 calibrated in order. A plot for a scan already closed is refused as late, a repeated one as a
 duplicate. A sensor without plots for `stale_after_s` is stale; its state is kept. The state
@@ -87,6 +89,7 @@ class EngineConfig:
     max_sensors: int = 10_000
     trust_after: int = 10  # reference samples before a sample outside the gate is refused
     stale_after_s: float = 5.0
+    reorder_scans: int = 0  # later scans that may start before a scan's last plot arrives
 
     def __post_init__(self) -> None:
         if not self.references:
@@ -187,7 +190,7 @@ class CorrectionEngine:
                 f"scan {plot.scan} of {plot.sensor_id} is closed (through {rec.closed_through})",
             )
         for k, open_scan in rec.open.items():
-            if k < plot.scan:
+            if k < plot.scan - self.config.reorder_scans:
                 open_scan.complete = True
         if plot.scan not in rec.open:
             rec.open[plot.scan] = OpenScan(plot.scan, opened_at=now)

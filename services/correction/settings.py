@@ -49,6 +49,14 @@ class CorrectionSettings(BaseSettings):
     max_wait_s: float = Field(
         default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
     )
+    reorder_scans: int = Field(
+        default=0,
+        ge=0,
+        le=100,
+        description="plots of a scan arriving after up to this many later scans began are still"
+        " corrected as if in order; later ones are refused as late (a wider window delays the"
+        " decisions that wait for a scan's end)",
+    )
     stale_after_s: float = Field(
         default=5.0, gt=0, description="a sensor without plots this long is stale (state kept)"
     )
@@ -86,6 +94,7 @@ class CorrectionSettings(BaseSettings):
             gps_history=self.gps_history,
             trust_after=self.trust_after,
             stale_after_s=self.stale_after_s,
+            reorder_scans=self.reorder_scans,
         )
 
     @classmethod

@@ -9,10 +9,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("args", [["bench.memory", "--count", "20"], ["bench.pipeline", "--quick"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["bench.memory", "--count", "20"],
+        ["bench.pipeline", "--quick"],
+        ["bench.reliability", "--quick"],
+    ],
+)
 def test_benchmark_runs(args):
     done = subprocess.run(
         [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "lost" in done.stdout or "KiB" in done.stdout
+    assert "never" not in done.stdout  # every fault recovered

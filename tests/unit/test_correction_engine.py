@@ -306,3 +306,35 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
         )
         with pytest.raises(ValidationError):
             corrected_plots(plots, corr, "T1")
+
+
+def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():
+    messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    _, in_order = run_engine(SCENARIO, messages)
+    # the T3 plot of every scan arrives after the next scan's first plot
+    late = [m for m in messages if isinstance(m, RadarPlot) and m.target_id == "T3"]
+    rest = [m for m in messages if not (isinstance(m, RadarPlot) and m.target_id == "T3")]
+    shuffled: list[RadarPlot | GpsFix] = []
+    pending: dict[int, RadarPlot] = {p.scan: p for p in late}
+    for m in rest:
+        shuffled.append(m)
+        if isinstance(m, RadarPlot) and m.scan - 1 in pending:
+            shuffled.append(pending.pop(m.scan - 1))
+    shuffled += pending.values()
+    windowed = CorrectionSettings.from_scenario(SCENARIO, reorder_scans=1)
+    _, got = run_engine(SCENARIO, shuffled, windowed)
+    key = lambda p: (p.scan, p.plot_id)  # noqa: E731
+    assert [p.model_dump() for p in sorted(got, key=key)] == [
+        p.model_dump() for p in sorted(in_order, key=key)
+    ]
+    engine = CorrectionEngine(
+        CorrectionSettings.from_scenario(SCENARIO).engine_config()
+    )  # no window
+    refused = []
+    for m in shuffled:
+        try:
+            take(engine, m)
+        except Refused as exc:
+            refused.append(exc.reason)
+    assert refused
+    assert set(refused) == {"late"}
