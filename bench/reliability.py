@@ -34,7 +34,7 @@ from schemas.messages import GpsFix, RadarPlot
 from services.bus.inbox import Inbox, Received
 from services.bus.node import Node
 from services.bus.settings import BusSettings
-from services.core.geometry import cartesian_to_polar
+from services.core.geometry import cartesian_to_polar, wrap_angle
 from services.demo import free_endpoint
 
 KEYS = Keys()
@@ -133,10 +133,11 @@ class Rig:
 
 def plots(scan: int) -> list[RadarPlot]:
     rng = np.random.default_rng(scan)
-    ref = np.array([20_000.0 - 150.0 * scan, 30_000.0])
+    ref = np.array([20_000.0 - 150.0 * (scan % 200), 30_000.0])  # the same pass, over and over
     out = []
     for i in range(PER_SCAN):
         r, b = cartesian_to_polar(ref + np.array([0.0, 400.0 * i])) + rng.normal(0, [100.0, 0.001])
+        b = float(wrap_angle(b))
         out.append(
             RadarPlot(
                 sensor_id="R1",
@@ -154,9 +155,8 @@ def plots(scan: int) -> list[RadarPlot]:
 
 
 def fix(scan: int) -> GpsFix:
-    return GpsFix(
-        target_id="T1", t_s=float(scan), x_m=20_000.0 - 150.0 * scan, y_m=30_000.0, sigma_m=1.0
-    )
+    x = 20_000.0 - 150.0 * (scan % 200)
+    return GpsFix(target_id="T1", t_s=float(scan), x_m=x, y_m=30_000.0, sigma_m=1.0)
 
 
 Hook = Callable[[Rig, int], None]

@@ -95,9 +95,13 @@ class Node:
                     alive.discard(str(sample.key_expr))
                 cond.notify_all()
 
-        sub = self.session.liveliness().declare_subscriber(key_expr, on_change, history=True)
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_change)
         try:
+            # Seed with a query of the tokens alive now: history through the subscriber comes
+            # asynchronously, and "none yet" must not pass for "none".
+            current = self.alive(key_expr, timeout_s=min(timeout_s, 2.0))
             with cond:
+                alive.update(current)
                 done = (lambda: len(alive) == count) if exactly else (lambda: len(alive) >= count)
                 return cond.wait_for(done, timeout_s)
         finally:
@@ -151,6 +155,11 @@ class Node:
             key_expr,
             on_sample,
             recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+            history=(
+                zx.HistoryConfig(detect_late_publishers=True, max_age=self.settings.history_s)
+                if self.settings.history_s > 0
+                else None
+            ),
             subscriber_detection=True,
         )
         self._declared.append(sub)

@@ -46,6 +46,12 @@ class BusSettings(BaseSettings):
         " missed (e.g. across a router restart) and counts what it could not recover",
     )
     recovery_cache: int = Field(default=20_000, ge=1, description="samples cached per key")
+    history_s: float = Field(
+        default=10.0,
+        ge=0,
+        description="a starting subscriber fetches the publishers' cached samples of the last"
+        " this many seconds (0: none): a restarted service catches up on what it missed",
+    )
     heartbeat_s: float = Field(default=0.5, gt=0, description="publishers' heartbeat period, s")
     user: str | None = Field(default=None, description="user name for the router's usrpwd auth")
     password: SecretStr | None = Field(default=None, description="its password")
