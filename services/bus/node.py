@@ -85,23 +85,27 @@ class Node:
     ) -> bool:
         """Wait (on liveliness events) until at least (or exactly) `count` tokens are alive."""
         alive: set[str] = set()
+        changed: set[str] = set()  # tokens an event spoke of: events win over the seed
         cond = threading.Condition()
 
         def on_change(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
             with cond:
+                changed.add(key)
                 if sample.kind == zenoh.SampleKind.PUT:
-                    alive.add(str(sample.key_expr))
+                    alive.add(key)
                 else:
-                    alive.discard(str(sample.key_expr))
+                    alive.discard(key)
                 cond.notify_all()
 
         sub = self.session.liveliness().declare_subscriber(key_expr, on_change)
         try:
-            # Seed with a query of the tokens alive now: history through the subscriber comes
-            # asynchronously, and "none yet" must not pass for "none".
+            # Seed with a query of the tokens alive now (a subscriber's history comes
+            # asynchronously, and "none yet" must not pass for "none"); a token that an event
+            # has already spoken of keeps the event's word.
             current = self.alive(key_expr, timeout_s=min(timeout_s, 2.0))
             with cond:
-                alive.update(current)
+                alive.update(k for k in current if k not in changed)
                 done = (lambda: len(alive) == count) if exactly else (lambda: len(alive) >= count)
                 return cond.wait_for(done, timeout_s)
         finally:

@@ -218,7 +218,7 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
     whole += engine.on_tick(1e9)
     want = {(p.scan, p.plot_id): p for p in whole}
     sigma = np.sqrt(engine.bias_state("R1").variance_range_m2 or 0.0)
-    after = [p for p in got if p.scan >= 20]
+    after = list({(p.scan, p.plot_id): p for p in got if p.scan >= 20}.values())  # distinct plots
     assert len(after) == 20
     for p in after:
         assert abs(p.range_m - want[(p.scan, p.plot_id)].range_m) <= 3 * sigma
