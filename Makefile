@@ -43,3 +43,4 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.experiment
 	$(BIN)/python -m bench.memory
 	$(BIN)/python -m bench.pipeline
+	$(BIN)/python -m bench.reliability
