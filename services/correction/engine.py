@@ -76,20 +76,21 @@ def summary(reasons: list[str], most: int = 3) -> str:
 
 @dataclass(frozen=True)
 class EngineConfig:
-    """What the correction needs to know; documented field by field in `CorrectionSettings`."""
+    """What the correction needs to know. Its defaults live in one place, `CorrectionSettings`
+    (which documents every field and builds this with `engine_config`)."""
 
     references: tuple[str, ...]
     transfer: TransferConfig
-    sites: dict[str, tuple[float, float]] = field(default_factory=dict)
-    gate_chi2: float = 13.82
-    gate_prior_sigma: tuple[float, float] = (0.0, 0.0)
-    max_gps_age_s: float = 1.0
-    max_wait_s: float = 1.0
-    gps_history: int = 600
+    sites: dict[str, tuple[float, float]]
+    gate_chi2: float
+    gate_prior_sigma: tuple[float, float]
+    max_gps_age_s: float
+    max_wait_s: float
+    gps_history: int
+    trust_after: int
+    stale_after_s: float
+    reorder_scans: int
     max_sensors: int = 10_000
-    trust_after: int = 10  # reference samples before a sample outside the gate is refused
-    stale_after_s: float = 5.0
-    reorder_scans: int = 0  # later scans that may start before a scan's last plot arrives
 
     def __post_init__(self) -> None:
         if not self.references:

@@ -24,10 +24,12 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class TrackerConfig:
+    """The tracker's tuning; its defaults live in `TrackerSettings`."""
+
     model: CvModel
-    gate_chi2: float = 13.82
-    max_missed_scans: int = 3
-    confirm_updates: int = 3
+    gate_chi2: float
+    max_missed_scans: int
+    confirm_updates: int
 
     def __post_init__(self) -> None:
         if self.gate_chi2 <= 0 or self.max_missed_scans < 0 or self.confirm_updates < 1:
