@@ -8,8 +8,9 @@ The router and the correction service run as processes (`errxfer router`, `errxf
 so that they can be killed and restarted and their memory read; this process feeds the plots
 (labelled, 10 per scan, GPS at every scan) and watches corrected/** and rejected/**. `lost` is
 the plots never corrected and never rejected; `missed` is what zenoh's recovery reported as
-unrecoverable (the state's counters); recovery time is from the fault's end to the next plot
-corrected with status `corrected`.
+unrecoverable, and `gaps` the scan numbers the correction never saw (both from the state's
+counters); recovery time is from the fault's end to the next plot corrected with status
+`corrected`. Nothing may be lost that `missed` or `gaps` does not report.
 """
 
 from __future__ import annotations
@@ -77,11 +78,11 @@ class Watch(Inbox):
 class Rig:
     """A router and a correction service as processes, a feeder and a watcher here."""
 
-    def __init__(self, state_dir: str, extra: tuple[str, ...] = ()) -> None:
+    def __init__(self, state_dir: str, env: dict[str, str] | None = None) -> None:
         self.endpoint = free_endpoint()
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
+        self.env.update(env or {})
         self.state_dir = state_dir
-        self.extra = extra
         self.router = self.spawn("router", "--listen", self.endpoint)
         self.correction = self.start_correction()
         self.bus = BusSettings(mode="client", connect=[self.endpoint])
@@ -114,7 +115,6 @@ class Rig:
             self.state_dir,
             "--snapshot-interval",
             "0.5",
-            *self.extra,
         )
 
     def counters(self) -> dict[str, int]:
@@ -202,7 +202,8 @@ def report(
     reasons = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())) or "-"
     print(
         f"{name:>24} | {sent:7d} | {len(got):9d} | {corrected:9d} | {max(lost, 0):5d} | "
-        f"{counters.get('missed', 0):6d} | {recovery:>8} | {reasons}",
+        f"{counters.get('missed', 0):6d} | {counters.get('scans_skipped', 0):4d} | "
+        f"{recovery:>8} | {reasons}",
         flush=True,
     )
 
@@ -221,15 +222,17 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(
         f"{'case':>24} | {'sent':>7} | {'delivered':>9} | {'corrected':>9} | {'lost':>5} | "
-        f"{'missed':>6} | "
+        f"{'missed':>6} | {'gaps':>4} | "
         f"{'recovery':>8} | rejected, by reason"
     )
 
     def case(
-        name: str, run: Callable[[Rig], tuple[int, int, float | None]], extra: tuple[str, ...] = ()
+        name: str,
+        run: Callable[[Rig], tuple[int, int, float | None]],
+        env: dict[str, str] | None = None,
     ) -> None:
         with tempfile.TemporaryDirectory() as state:
-            rig = Rig(state, extra)
+            rig = Rig(state, env=env)
             try:
                 expected, sent, fault_end = run(rig)
                 report(name, rig, expected, sent, fault_end)
@@ -304,6 +307,8 @@ def main(argv: list[str] | None = None) -> None:
         return n, n, ends.get("kill")
 
     case("correction SIGKILL", sigkill)
+    # A restart that outlasts the publishers' history: what is lost must show as gaps.
+    case("SIGKILL, 0.3 s history", sigkill, env={"ERRXFER_HISTORY_S": "0.3"})
 
     soak = max(args.soak_plots // (100 if args.quick else 1), 10_000)
     with tempfile.TemporaryDirectory() as state:

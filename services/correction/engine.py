@@ -15,11 +15,11 @@ calibration) with the reason; so does a scan whose reference error falls outside
 gate around the bias estimate, once `trust_after` samples are in (a GPS jump is not trusted). A
 scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots of a scan that
 arrive after later scans began, within that window, are corrected as if in order), or at once
-for a `RadarScan`; none of its
-plots waits longer than `max_wait_s` (on the service's clock) for its reference. Scans are
-calibrated in order. A plot for a scan already closed is refused as late, a repeated one as a
-duplicate. A sensor without plots for `stale_after_s` is stale; its state is kept. The state
-worth keeping across a restart goes in and out through `export_state` and `import_state`.
+for a `RadarScan`; none of its plots waits longer than `max_wait_s` (on the service's clock)
+for its reference. Scans are calibrated in order. A plot for a scan already closed is refused as
+late, a repeated one as a duplicate; scan numbers skipped between two closed scans are counted
+(`scans_skipped`). A sensor without plots for `stale_after_s` is stale; its state is kept. The
+state worth keeping across a restart goes in and out through `export_state` and `import_state`.
 """
 
 from __future__ import annotations
@@ -313,6 +313,10 @@ class CorrectionEngine:
             scan.pending = []
             if scan.complete or timed_out:
                 del rec.open[k]
+                if rec.closed_through >= 0 and k > rec.closed_through + 1:
+                    # Scan numbers never seen: lost in transit (e.g. beyond the publishers'
+                    # history across a restart), or scans without a plot. Reported, never silent.
+                    rec.counters["scans_skipped"] += k - rec.closed_through - 1
                 rec.closed_through = k
         return out
 

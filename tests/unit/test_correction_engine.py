@@ -338,3 +338,14 @@ def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():
             refused.append(exc.reason)
     assert refused
     assert set(refused) == {"late"}
+
+
+def test_scans_lost_in_transit_are_counted_not_silent():
+    messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    lost = {20, 21, 22, 40}
+    kept = [m for m in messages if not (isinstance(m, RadarPlot) and m.scan in lost)]
+    engine, out = run_engine(SCENARIO, kept)
+    assert engine.bias_state("R1").counters["scans_skipped"] == len(lost)
+    assert {p.scan for p in out}.isdisjoint(lost)
+    whole, _ = run_engine(SCENARIO, messages)
+    assert "scans_skipped" not in whole.bias_state("R1").counters
