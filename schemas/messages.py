@@ -140,6 +140,16 @@ class TrackState(Message):
     missed_scans: Count = 0
 
 
+class BiasParameter(BaseModel):
+    """One parameter of a declared bias vector."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    value: float = Field(description="the estimate; held at 0 while not observable")
+    variance: float = Field(ge=0.0)
+    observable: bool = Field(description="the reference's trajectory so far determines it")
+
+
 class BiasState(Message):
     """A sensor's calibration state: the systematic error estimate δ̄₁, eq. (5)."""
 
@@ -156,6 +166,13 @@ class BiasState(Message):
     stale: bool = Field(default=False, description="no plot from the sensor for a while")
     last_plot_recv_s: TimeS | None = Field(
         default=None, description="receive time of its last plot"
+    )
+    parameters: dict[str, BiasParameter] | None = Field(
+        default=None,
+        description=(
+            "a declared bias vector (calibrator `bias_model`): range_offset_m, "
+            "bearing_offset_rad, range_gain, time_offset_s"
+        ),
     )
 
 

@@ -55,6 +55,15 @@ class Bias(_Model):
 
     range_m: float = 0.0
     bearing_rad: float = Field(default=0.0, ge=-0.5, le=0.5)
+    range_gain: float = Field(
+        default=0.0, ge=-0.1, le=0.1, description="range error proportional to range: δr = g·r"
+    )
+    time_offset_s: float = Field(
+        default=0.0,
+        ge=-10.0,
+        le=10.0,
+        description="the radar clock's lead over GPS time, s: a plot stamped t is of t - τ",
+    )
 
 
 class Gps(_Model):
@@ -128,8 +137,42 @@ class KalmanCalibrator(_Model):
     initial_sigma_bearing_rad: float = Field(default=0.1, gt=0)
 
 
+BiasParameter = Literal["range_offset_m", "bearing_offset_rad", "range_gain", "time_offset_s"]
+
+
+class BiasModelCalibrator(_Model):
+    """Least squares of a declared bias vector: both offsets (the paper's model), and a range
+    gain and a time offset if declared, each used once the reference's trajectory makes it
+    observable (its variance below `observable_ratio` of its prior's)."""
+
+    kind: Literal["bias_model"] = "bias_model"
+    parameters: list[BiasParameter] = Field(
+        default=["range_offset_m", "bearing_offset_rad", "range_gain", "time_offset_s"],
+        min_length=2,
+    )
+    initial_sigma: list[Annotated[float, Field(gt=0)]] | None = Field(
+        default=None, description="per parameter; defaults 1000 m, 0.1 rad, 0.05, 5 s"
+    )
+    forgetting: float = Field(
+        default=1.0, gt=0, le=1, description="memory 1/(1 - forgetting) scans; 1: constant biases"
+    )
+    observable_ratio: float = Field(default=0.1, gt=0, lt=1)
+
+    @model_validator(mode="after")
+    def _offsets(self) -> BiasModelCalibrator:
+        if not {"range_offset_m", "bearing_offset_rad"} <= set(self.parameters):
+            raise ValueError("a bias model declares both offsets (and any other parameters)")
+        if self.initial_sigma is not None and len(self.initial_sigma) != len(self.parameters):
+            raise ValueError("initial_sigma needs one value per parameter")
+        return self
+
+
 CalibratorSpec = Annotated[
-    CumulativeCalibrator | WindowCalibrator | ForgettingCalibrator | KalmanCalibrator,
+    CumulativeCalibrator
+    | WindowCalibrator
+    | ForgettingCalibrator
+    | KalmanCalibrator
+    | BiasModelCalibrator,
     Field(discriminator="kind"),
 ]
 

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.core import transfer as tr
+from services.core.biasmodel import BiasModel, jacobian
 from services.core.calibration import Calibrator
 from services.core.geometry import polar_to_cartesian
 from services.core.reference import Reference, reference_error
@@ -64,6 +65,46 @@ class TransferConfig:
         return tr.correlation_from_distance(d, self.alpha_per_m)
 
 
+def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[Array, Array]:
+    """δ̄₂, the systematic error the calibration gives plots z (..., 2), and its variance.
+
+    The paper's offsets: δ̄₂ = C·δ̄₁ with C = diag(c), the same for every plot. A declared bias
+    vector (`BiasModel`): C·b with C the Jacobian at each plot's own geometry (a target's time
+    offset is removed from its stamp instead: `time_offset_s`)."""
+    cal = config.calibrator
+    if isinstance(cal, BiasModel):
+        return cal.at(calibration, jacobian(cal.parameters, z, None))
+    est, var = _broadcast(*cal.estimate(calibration), z)
+    c = np.asarray(config.c)
+    return c * est, c**2 * var
+
+
+def at_reference(
+    config: TransferConfig, calibration: Any, z: Array, rate: Array | None
+) -> tuple[Array, Array]:
+    """δ̄₁, the systematic error at reference plots z (..., 2) moving at polar rates `rate`."""
+    cal = config.calibrator
+    if isinstance(cal, BiasModel):
+        return cal.at(calibration, jacobian(cal.parameters, z, rate))
+    return _broadcast(*cal.estimate(calibration), z)
+
+
+def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
+    """Per-channel estimates (*B, 2) over plots z (*B, *M, 2)."""
+    lead = (1,) * (np.ndim(z) - est.ndim)
+    est, var = est.reshape(*est.shape[:-1], *lead, 2), var.reshape(*var.shape[:-1], *lead, 2)
+    shape = np.broadcast_shapes(np.shape(z), est.shape)
+    return np.broadcast_to(est, shape).copy(), np.broadcast_to(var, shape).copy()
+
+
+def time_offset_s(config: TransferConfig, calibration: Any) -> Array:
+    """The radar clock's offset in use, s: removed from every corrected plot's stamp."""
+    cal = config.calibrator
+    if isinstance(cal, BiasModel):
+        return cal.time_offset_s(calibration)
+    return np.zeros(cal.estimate(calibration)[0].shape[:-1])
+
+
 @dataclass(frozen=True, slots=True)
 class SensorState:
     """One sensor's calibration state and the time of its last reference sample."""
@@ -96,6 +137,7 @@ class Correction:
     rho: Array
     status: Status
     reason: str | None
+    time_offset_s: Array | float = 0.0  # the radar clock's offset: subtract it from the stamps
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,13 +153,15 @@ class RandomTransfer:
 
 @dataclass(frozen=True, slots=True)
 class ScanCalibration:
-    """What one scan gives every plot of that scan: δ̄₁ and its variance after the scan's update
-    (*B, 2), and the random transfer when the scan had a reference (status `corrected`)."""
+    """What one scan gives every plot of that scan: the calibration after the scan's update, δ̄₁
+    at the reference and its variance (*B, 2), and the random transfer when the scan had a
+    reference (status `corrected`)."""
 
     status: Status
     reason: str | None
-    estimate: Array
-    estimate_var: Array
+    calibration: Any
+    estimate: Array | None = None
+    estimate_var: Array | None = None
     random: RandomTransfer | None = None
 
 
@@ -131,18 +175,21 @@ def calibrate(
     """The paper's steps 2-4 for one scan: δ₁ (4), the D update (5), ε₁ (6)."""
     cal = config.calibrator
     if reference is None:
-        est, est_var = cal.estimate(state.calibration)
         if cal.count(state.calibration) == 0:
             reason = f"not calibrated yet; {missing_reason}"
-            return state, ScanCalibration(Status.UNCORRECTED, reason, est, est_var)
-        return state, ScanCalibration(Status.BIAS_ONLY, missing_reason, est, est_var)
+            return state, ScanCalibration(Status.UNCORRECTED, reason, state.calibration)
+        return state, ScanCalibration(Status.BIAS_ONLY, missing_reason, state.calibration)
 
     if state.last_update_s is not None and t_s < state.last_update_s:
         raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
     dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
     delta, var_v = reference_error(reference)
-    calibration, prior = cal.update(state.calibration, delta, var_v, dt)
-    estimate, estimate_var = cal.estimate(calibration)
+    if isinstance(cal, BiasModel):
+        h = jacobian(cal.parameters, reference.z, reference.rate)
+        calibration, prior = cal.update(state.calibration, delta, var_v, dt, jacobian=h)
+    else:
+        calibration, prior = cal.update(state.calibration, delta, var_v, dt)
+    estimate, estimate_var = at_reference(config, calibration, reference.z, reference.rate)
     random = RandomTransfer(
         reference=reference,
         eps1=tr.separate(delta, estimate),
@@ -150,27 +197,40 @@ def calibrate(
         prior_var=prior.variance,
         weight=prior.weight,
     )
-    scan_cal = ScanCalibration(Status.CORRECTED, None, estimate, estimate_var, random)
+    scan_cal = ScanCalibration(Status.CORRECTED, None, calibration, estimate, estimate_var, random)
     return SensorState(calibration=calibration, last_update_s=t_s), scan_cal
 
 
 def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferConfig) -> Correction:
-    """The paper's steps 5-7 for plots z, sigma (*B, N, 2) of a calibrated scan: (7), (11), (13)."""
-    c = np.asarray(config.c)
+    """The paper's steps 5-7 for plots z, sigma (*B, N, 2) of a calibrated scan: (7), (11), (13).
+
+    With a declared bias vector, δ̄₂ = C₂·b at each plot's geometry, and the random transfer is
+    the paper's with C = 1 per channel; the corrected variance adds what C₂ ≠ C₁ adds to the
+    calibration error, diag(C₂PC₂ᵀ) - diag(C₁PC₁ᵀ) (0 for the offsets, first order otherwise).
+    """
     var2 = np.square(sigma)
     zeros = np.zeros_like(z)
     no_rho = np.full_like(z, np.nan)
     rt = scan_cal.random
+    tau = time_offset_s(config, scan_cal.calibration)
     if scan_cal.status is Status.UNCORRECTED:
-        return Correction(z, var2, zeros, zeros, no_rho, scan_cal.status, scan_cal.reason)
-    systematic = np.broadcast_to(
-        tr.transfer_systematic(c, scan_cal.estimate[..., None, :]), z.shape
-    )
+        return Correction(z, var2, zeros, zeros, no_rho, scan_cal.status, scan_cal.reason, tau)
+    systematic, systematic_var = systematic_at(config, scan_cal.calibration, z)
     if rt is None:
-        var = var2 + c**2 * scan_cal.estimate_var[..., None, :]
         z_hat = tr.correct(z, systematic, zeros)
-        return Correction(z_hat, var, systematic, zeros, no_rho, scan_cal.status, scan_cal.reason)
+        return Correction(
+            z_hat,
+            var2 + systematic_var,
+            systematic,
+            zeros,
+            no_rho,
+            scan_cal.status,
+            scan_cal.reason,
+            tau,
+        )
 
+    model = isinstance(config.calibrator, BiasModel)
+    c = np.ones(2) if model else np.asarray(config.c)
     rho = config.rho_for(z, rt.reference)
     kappa = tr.correlation_coefficient(rho, config.correlation)
     cross = kappa * rt.reference.sigma[..., None, :] * sigma
@@ -184,8 +244,11 @@ def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferCon
     random = tr.transfer_random(gain, rt.eps1[..., None, :])
     total = tr.total_gain(gain, c, a)
     var = tr.corrected_variance(var2, cross, var_v, total, c, p_prior)
+    if model:
+        assert scan_cal.estimate_var is not None
+        var = var + np.maximum(systematic_var - scan_cal.estimate_var[..., None, :], 0.0)
     z_hat = tr.correct(z, systematic, random)
-    return Correction(z_hat, var, systematic, random, rho, Status.CORRECTED, None)
+    return Correction(z_hat, var, systematic, random, rho, Status.CORRECTED, None, tau)
 
 
 def step(

@@ -19,13 +19,25 @@ class Reference:
 
     z: (..., 2) plot (range m, bearing rad); sigma: (..., 2) the plot's stated sigmas;
     gps_xy_m: (..., 2) GPS position in the radar's frame (site subtracted), at the plot's time;
-    gps_sigma_m: (...) GPS sigma per axis (isotropic in x and y).
+    gps_sigma_m: (...) GPS sigma per axis (isotropic in x and y);
+    rate: (..., 2) the reference's polar rates (ṙ, θ̇) from its GPS velocity, or None (needed
+    only to estimate a time offset).
     """
 
     z: Array
     sigma: Array
     gps_xy_m: Array
     gps_sigma_m: Array
+    rate: Array | None = None
+
+
+def polar_rate(xy_m: Array, v_mps: Array) -> Array:
+    """(ṙ, θ̇) of a point at (x, y) moving at (vx, vy): ṙ = (x·vx + y·vy)/r,
+    θ̇ = (x·vy - y·vx)/r²."""
+    x, y = xy_m[..., 0], xy_m[..., 1]
+    vx, vy = v_mps[..., 0], v_mps[..., 1]
+    r2 = x * x + y * y
+    return np.stack([(x * vx + y * vy) / np.sqrt(r2), (x * vy - y * vx) / r2], axis=-1)
 
 
 def reference_error(ref: Reference) -> tuple[Array, Array]:

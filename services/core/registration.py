@@ -5,7 +5,9 @@ A bounded history of one reference's fixes, interpolated linearly to the plot ti
     p(t) = (1 - w)·p_i + w·p_j,   w = (t - t_i) / (t_j - t_i),   t_i <= t <= t_j
     σ(t)² = (1 - w)²·σ_i² + w²·σ_j²                (independent fix errors)
 
-A fix is usable only within `max_age_s` of the plot on each side. Without a fix at or after t the
+The velocity is the least-squares slope of the fixes within 1 s of t (for a time offset's
+Jacobian). A fix is
+usable only within `max_age_s` of the plot on each side. Without a fix at or after t the
 verdict is WAIT, whatever the age of the last one: the GPS feed may lag the radar's, and only the
 caller's own time-out decides that it will not come. Every verdict says why, so that the
 correction can say it in the `bias_only` reason.
@@ -24,6 +26,9 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 
+VELOCITY_SPAN_S = 1.0  # the reference's velocity: from its fixes within this of the plot time
+
+
 class Verdict(StrEnum):
     OK = "ok"
     WAIT = "wait"  # no fix at or after t yet: GPS may lag the radar (or have stopped)
@@ -37,6 +42,7 @@ class Registered:
     xy_m: Array | None = None
     sigma_m: float | None = None
     detail: str = ""
+    v_mps: Array | None = None  # the velocity between the fixes around t (none from one fix)
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,6 +78,21 @@ class GpsHistory:
         self._fixes.append(fix)
         return True
 
+    def _velocity(self, after: int, t_s: float) -> Array:
+        """Least-squares slope of the fixes within `VELOCITY_SPAN_S` of t (at least the two
+        around it): differencing two fixes 0.1 s apart would give σ_v = √2·σ/0.1, 14 m/s at 1 m,
+        enough to bias a time offset estimated from it (errors in variables)."""
+        lo, hi = after - 1, after
+        while lo > 0 and t_s - self._fixes[lo - 1].t_s <= VELOCITY_SPAN_S:
+            lo -= 1
+        while hi < len(self._fixes) - 1 and self._fixes[hi + 1].t_s - t_s <= VELOCITY_SPAN_S:
+            hi += 1
+        fixes = [self._fixes[i] for i in range(lo, hi + 1)]
+        t = np.array([f.t_s for f in fixes])
+        xy = np.array([[f.x_m, f.y_m] for f in fixes])
+        dt = t - t.mean()
+        return np.asarray((dt @ (xy - xy.mean(axis=0))) / (dt @ dt))
+
     def at(self, t_s: float, max_age_s: float) -> Registered:
         """The reference's position at t_s, or why it cannot be had (yet)."""
         if not self._fixes:
@@ -86,11 +107,14 @@ class GpsHistory:
         while after > 0 and self._fixes[after - 1].t_s >= t_s:
             after -= 1
         fj = self._fixes[after]
-        if fj.t_s == t_s:
+        if fj.t_s == t_s and after == 0:
             return Registered(Verdict.OK, np.array([fj.x_m, fj.y_m]), fj.sigma_m)
         if after == 0:
             return Registered(Verdict.NONE, detail="GPS history starts after the plot")
         fi = self._fixes[after - 1]
+        v = self._velocity(after, t_s)
+        if fj.t_s == t_s:
+            return Registered(Verdict.OK, np.array([fj.x_m, fj.y_m]), fj.sigma_m, v_mps=v)
         worst = max(t_s - fi.t_s, fj.t_s - t_s)
         if worst > max_age_s:
             return Registered(
@@ -99,4 +123,4 @@ class GpsHistory:
         w = (t_s - fi.t_s) / (fj.t_s - fi.t_s)
         xy = np.array([(1 - w) * fi.x_m + w * fj.x_m, (1 - w) * fi.y_m + w * fj.y_m])
         sigma = float(np.hypot((1 - w) * fi.sigma_m, w * fj.sigma_m))
-        return Registered(Verdict.OK, xy, sigma)
+        return Registered(Verdict.OK, xy, sigma, v_mps=v)

@@ -3,6 +3,8 @@
 Measurement model (per radar channel, per scan k, per run):
 
     z_i(k) = polar(p_i(k) - site) + b + n_i(k)          b the scenario's bias, common to all targets
+
+(with a range gain g, the range is r·(1 + g); with a time offset τ, p_i is taken at t_k - τ);
     n_ref ~ N(0, σ²);  n_i = κ_i·n_ref + √(1 - κ_i²)·w_i,  w_i ~ N(0, σ²) independent
 
 so that corr(n_i, n_ref) = κ_i, where κ_i = √ρ_i (`variance_share`) or ρ_i (`coefficient`), and ρ_i
@@ -23,6 +25,7 @@ from numpy.typing import NDArray
 
 from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
 from services.core import calibration as cal
+from services.core.biasmodel import BiasModel, Parameter
 from services.core.correction import TransferConfig
 from services.core.geometry import cartesian_to_polar
 from services.core.tracking import CvModel
@@ -96,7 +99,11 @@ def simulate(
     noise = kappa * n_ref + np.sqrt(1.0 - kappa**2) * w
     noise[:, :, ref, :] = w[:, :, ref, :]
 
-    polar = cartesian_to_polar(truth[:, :, :2] - site)
+    # The radar's clock runs τ ahead: the plot stamped t is of the target at t - τ; its range is
+    # off by g·r besides the offsets.
+    seen = states_at(scenario, t - spec.bias.time_offset_s) if spec.bias.time_offset_s else truth
+    polar = cartesian_to_polar(seen[:, :, :2] - site)
+    polar[..., 0] *= 1.0 + spec.bias.range_gain
     z = wrap_channels(polar[None] + bias + noise)
     return Measurements(t_s=t, truth=truth, z=z, gps_xy=truth[None, :, ref, :2] + g)
 
@@ -109,6 +116,13 @@ def calibrator(spec: CalibratorSpec) -> cal.Calibrator[Any]:
         return cal.SlidingWindowMean(length=spec.length)
     if spec.kind == "forgetting":
         return cal.ExponentialForgetting(forgetting=spec.factor)
+    if spec.kind == "bias_model":
+        return BiasModel(
+            parameters=tuple(Parameter(p) for p in spec.parameters),
+            initial_sigma=None if spec.initial_sigma is None else tuple(spec.initial_sigma),
+            forgetting=spec.forgetting,
+            observable_ratio=spec.observable_ratio,
+        )
     return cal.RandomWalkKalman(
         process_noise=(spec.q_range_m2_per_s, spec.q_bearing_rad2_per_s),
         initial_sigma=(spec.initial_sigma_range_m, spec.initial_sigma_bearing_rad),

@@ -33,19 +33,28 @@ from typing import Any
 import numpy as np
 
 from schemas.codec import Refused
-from schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
+from schemas.messages import (
+    BiasParameter,
+    BiasState,
+    CorrectedPlot,
+    GpsFix,
+    RadarPlot,
+    RadarScan,
+)
 from services.core.association import mahalanobis2, single_in_gate
+from services.core.biasmodel import OFFSETS, BiasModel
 from services.core.correction import (
     Correction,
     ScanCalibration,
     SensorState,
     TransferConfig,
     apply,
+    at_reference,
     calibrate,
     initial_state,
 )
 from services.core.geometry import cartesian_to_polar, diagonal_covariance
-from services.core.reference import Reference, reference_error
+from services.core.reference import Reference, polar_rate, reference_error
 from services.core.registration import Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
 
@@ -275,6 +284,17 @@ class CorrectionEngine:
         cal = self.config.transfer.calibrator
         est, var = cal.estimate(rec.state.calibration)
         known = cal.count(rec.state.calibration) > 0
+        parameters = None
+        if isinstance(cal, BiasModel):
+            in_use = rec.state.calibration.in_use
+            parameters = {
+                str(p): BiasParameter(
+                    value=float(est[i]), variance=float(var[i]), observable=bool(in_use[i])
+                )
+                for i, p in enumerate(cal.parameters)
+            }
+            offsets = [cal.parameters.index(p) for p in OFFSETS]
+            est, var = est[offsets], var[offsets]
         return BiasState(
             sensor_id=sensor_id,
             calibrator=cal.kind,
@@ -288,6 +308,7 @@ class CorrectionEngine:
             counters=dict(rec.counters),
             stale=now is not None and self.stale(sensor_id, now),
             last_plot_recv_s=rec.last_plot_recv_s,
+            parameters=parameters,
         )
 
     # the scan machine ------------------------------------------------------------------------
@@ -348,11 +369,13 @@ class CorrectionEngine:
         if ref_plot is not None and reg.verdict is Verdict.OK:
             assert reg.xy_m is not None
             assert reg.sigma_m is not None
+            gps_xy = reg.xy_m - self.config.site(sensor_id)
             reference = Reference(
                 z=np.array([ref_plot.range_m, ref_plot.bearing_rad]),
                 sigma=np.array([ref_plot.sigma_range_m, ref_plot.sigma_bearing_rad]),
-                gps_xy_m=reg.xy_m - self.config.site(sensor_id),
+                gps_xy_m=gps_xy,
                 gps_sigma_m=np.asarray(reg.sigma_m),
+                rate=None if reg.v_mps is None else polar_rate(gps_xy, reg.v_mps),
             )
             untrusted = self._outside_gate(rec, reference)
             if untrusted is not None:
@@ -384,7 +407,9 @@ class CorrectionEngine:
         cal = self.config.transfer.calibrator
         if cal.count(rec.state.calibration) < self.config.trust_after:
             return None
-        est, est_var = cal.estimate(rec.state.calibration)
+        est, est_var = at_reference(
+            self.config.transfer, rec.state.calibration, reference.z, reference.rate
+        )
         delta, var_v = reference_error(reference)
         d2 = float(mahalanobis2(wrap_channels(delta - est), diagonal_covariance(var_v + est_var)))
         if d2 <= self.config.gate_chi2:
@@ -404,9 +429,7 @@ class CorrectionEngine:
         if not plots:
             return None, Registered(Verdict.NONE), f"scan {scan.scan} has no plots to gate"
         cal = self.config.transfer.calibrator
-        est, est_var = cal.estimate(rec.state.calibration)
-        if cal.count(rec.state.calibration) == 0:
-            est, est_var = np.zeros(2), np.square(self.config.gate_prior_sigma)
+        calibrated = cal.count(rec.state.calibration) > 0
         reasons = []
         for ref_id in self.config.references:
             regs = [self.gps[ref_id].at(p.t_s, self.config.max_gps_age_s) for p in plots]
@@ -421,6 +444,12 @@ class CorrectionEngine:
             gps_xy = np.array([regs[i].xy_m for i in ok]) - self.config.site(sensor_id)
             gps_sig = np.array([regs[i].sigma_m for i in ok])
             predicted = cartesian_to_polar(gps_xy)
+            if calibrated:
+                v = [regs[i].v_mps for i in ok]
+                rate = np.array([_rate(xy, vi) for xy, vi in zip(gps_xy, v, strict=True)])
+                est, est_var = at_reference(self.config.transfer, rec.state.calibration, z, rate)
+            else:
+                est, est_var = np.zeros(2), np.square(self.config.gate_prior_sigma)
             innovation = wrap_channels(z - predicted - est)
             var = (
                 np.square(sigma)
@@ -467,6 +496,7 @@ def corrected_plots(
         corr.random.tolist(),
     )
     rhol = corr.rho.tolist()
+    tau = float(corr.time_offset_s)
     out = []
     for i, p in enumerate(plots):
         rho_r, rho_b = rhol[i]
@@ -475,7 +505,7 @@ def corrected_plots(
                 sensor_id=p.sensor_id,
                 scan=p.scan,
                 plot_id=p.plot_id,
-                t_s=p.t_s,
+                t_s=p.t_s - tau,
                 target_id=p.target_id,
                 range_m=zl[i][0],
                 bearing_rad=zl[i][1],
@@ -492,3 +522,8 @@ def corrected_plots(
             )
         )
     return out
+
+
+def _rate(xy_m: np.ndarray, v_mps: np.ndarray | None) -> np.ndarray:
+    """Polar rates at xy for velocity v; 0 without a velocity (one fix)."""
+    return np.zeros(2) if v_mps is None else polar_rate(xy_m, v_mps)

@@ -1,0 +1,208 @@
+"""A declared bias vector per sensor, beyond the paper's offsets: its Jacobian C and its estimator.
+
+The paper's model is an offset per channel, with C = I. The biases that radar registration
+tools estimate also include a range gain and a clock offset; a subset of
+
+    range_offset_m    δr += b                       column [1, 0]
+    bearing_offset_rad δθ += b                      column [0, 1]
+    range_gain        δr += g·r                     column [r, 0]
+    time_offset_s     the radar stamps a plot τ late: z(t) = h(x(t - τ)) ≈ h(x(t)) - τ·ḣ,
+                      column -ḣ = -(ṙ, θ̇), the target's polar rates
+
+gives a plot's systematic error C(z, ż)·b, where C is the Jacobian of the plot's error with respect
+to b at the plot's own geometry. A range gain measured on the reference at one range therefore
+transfers to a target at another range as g·r₂, not as the reference's g·r₁; a time offset is
+removed from every plot's stamp (t - τ), which is right at any target speed, unknown as it is.
+
+`BiasModel` estimates b from the reference's errors δ₁ = C₁·b + v by weighted least squares
+(with forgetting, for a slowly changing b). A parameter is used only once the
+reference's trajectory so far makes it observable: with the parameters already in use held, the
+data alone (Fisher information Σ C₁ᵀ·W·C₁) must bring its variance below `observable_ratio` of
+its prior's. Until then it is held at its prior value (0): a range gain needs a spread in range
+(at one range, gain and offset are one number), a time offset needs motion. The offsets are always
+in use. Leading axes are a batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.core.calibration import Calibrator, Prior
+
+Array = NDArray[np.float64]
+
+
+class Parameter(StrEnum):
+    RANGE_OFFSET = "range_offset_m"
+    BEARING_OFFSET = "bearing_offset_rad"
+    RANGE_GAIN = "range_gain"
+    TIME_OFFSET = "time_offset_s"
+
+
+OFFSETS = (Parameter.RANGE_OFFSET, Parameter.BEARING_OFFSET)
+DEFAULT_SIGMA = {
+    Parameter.RANGE_OFFSET: 1e3,
+    Parameter.BEARING_OFFSET: 0.1,
+    Parameter.RANGE_GAIN: 0.05,
+    Parameter.TIME_OFFSET: 5.0,
+}
+
+
+def jacobian(parameters: tuple[Parameter, ...], z: Array, rate: Array | None) -> Array:
+    """C = ∂(plot error)/∂b at plots z (..., 2) with polar rates ż (..., 2): (..., 2, p).
+
+    Without rates (a target other than the reference) the time offset's column is 0: its share
+    is removed from the stamp instead."""
+    z = np.asarray(z, dtype=np.float64)
+    cols = []
+    for p in parameters:
+        col = np.zeros_like(z)
+        if p is Parameter.RANGE_OFFSET:
+            col[..., 0] = 1.0
+        elif p is Parameter.BEARING_OFFSET:
+            col[..., 1] = 1.0
+        elif p is Parameter.RANGE_GAIN:
+            col[..., 0] = z[..., 0]
+        elif rate is not None:
+            col = -np.broadcast_to(np.asarray(rate, dtype=np.float64), z.shape)
+        cols.append(col)
+    return np.stack(cols, axis=-1)
+
+
+@dataclass(frozen=True, slots=True)
+class BiasModelState:
+    """The data's information Σ λ^(k-i)·Cᵢᵀ·Wᵢ·Cᵢ (..., p, p) and Σ λ^(k-i)·Cᵢᵀ·Wᵢ·δᵢ (..., p),
+    the parameters in use (..., p) and the samples taken."""
+
+    information: Array
+    weighted: Array
+    in_use: NDArray[np.bool_]
+    n: int
+
+
+@dataclass(frozen=True)
+class BiasModel(Calibrator[BiasModelState]):
+    """Weighted least squares of the declared bias vector over the reference's errors, with
+    exponential forgetting λ and a zero-mean prior of `initial_sigma` (module docstring).
+
+    In information form, so that a parameter that becomes observable takes its share of the
+    samples taken before (a held gain's share of the range error is not left in the offset):
+
+        J = λ·J + Cᵀ·W·C,  y = λ·y + Cᵀ·W·δ,  P = (J_SS + P₀⁻¹)⁻¹,  b_S = P·y_S
+
+    over the parameters S in use, the others held at 0. `estimate` is in parameter space,
+    `at(state, C)` in a plot's channels."""
+
+    parameters: tuple[Parameter, ...] = OFFSETS
+    initial_sigma: tuple[float, ...] | None = None  # per parameter; DEFAULT_SIGMA by default
+    forgetting: float = 1.0
+    observable_ratio: float = 0.1
+    kind: ClassVar[str] = "bias_model"
+    _sigma: Array = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        params = tuple(Parameter(p) for p in self.parameters)
+        object.__setattr__(self, "parameters", params)
+        if not set(OFFSETS) <= set(params) or len(set(params)) != len(params):
+            raise ValueError(f"declare both offsets, once each, and any others: got {params}")
+        sigma = self.initial_sigma or tuple(DEFAULT_SIGMA[q] for q in params)
+        if len(sigma) != len(params) or min(sigma) <= 0:
+            raise ValueError(f"give {len(params)} initial sigmas > 0, got {sigma}")
+        if not 0 < self.forgetting <= 1 or not 0 < self.observable_ratio < 1:
+            raise ValueError("forgetting must be in (0, 1] and observable_ratio in (0, 1)")
+        object.__setattr__(self, "_sigma", np.asarray(sigma, dtype=np.float64))
+
+    def index(self, parameter: Parameter) -> int | None:
+        return self.parameters.index(parameter) if parameter in self.parameters else None
+
+    def init(self, shape: tuple[int, ...]) -> BiasModelState:
+        batch, p = shape[:-1], len(self.parameters)
+        in_use = np.array([q in OFFSETS for q in self.parameters])
+        return BiasModelState(
+            information=np.zeros((*batch, p, p)),
+            weighted=np.zeros((*batch, p)),
+            in_use=np.broadcast_to(in_use, (*batch, p)).copy(),
+            n=0,
+        )
+
+    def _covariance(self, information: Array, in_use: NDArray[np.bool_]) -> Array:
+        """(J_SS + P₀⁻¹)⁻¹, with the held parameters known exactly (variance 0)."""
+        prior = 1.0 / self._sigma**2
+        both = in_use[..., :, None] & in_use[..., None, :]
+        precision = np.where(in_use, prior, 1e30)
+        cov = np.linalg.inv(information * both + precision[..., :, None] * np.eye(len(prior)))
+        return cov * both
+
+    def observable(self, information: Array, in_use: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Parameters in use after adding, one by one in declared order, each that the data
+        make observable with the others in use held (module docstring)."""
+        use = np.array(in_use, dtype=bool)
+        for i in range(len(self.parameters)):
+            trial = use.copy()
+            trial[..., i] = True
+            var = self._covariance(information, trial)[..., i, i]
+            use = use | (trial & (var < self.observable_ratio * self._sigma[i] ** 2))
+        return use
+
+    def update(
+        self,
+        state: BiasModelState,
+        delta: Array,
+        variance: Array,
+        dt_s: float,
+        jacobian: Array | None = None,
+    ) -> tuple[BiasModelState, Prior]:
+        if jacobian is None:
+            raise ValueError("the bias model's update needs the reference's Jacobian C")
+        h = np.asarray(jacobian, dtype=np.float64)
+        w = 1.0 / np.asarray(variance, dtype=np.float64)
+        ht_w = np.swapaxes(h, -1, -2) * w[..., None, :]
+        lam = self.forgetting
+        information = lam * state.information + ht_w @ h
+        weighted = lam * state.weighted + (ht_w @ np.asarray(delta)[..., None])[..., 0]
+        in_use = self.observable(information, state.in_use)
+        # In the reference's channels: δ̄₁ = C₁·b, of prior variance diag(C₁·P⁻·C₁ᵀ) from the
+        # earlier samples and the prior (finite: the prior is part of the estimate), and weight
+        # diag(C₁·P·C₁ᵀ·W) on this one.
+        p_prior = self._covariance(lam * state.information, in_use)
+        p_post = self._covariance(information, in_use)
+        ht = np.swapaxes(h, -1, -2)
+        prior = Prior(
+            variance=np.diagonal(h @ p_prior @ ht, axis1=-2, axis2=-1) / lam,
+            weight=np.diagonal(h @ p_post @ ht, axis1=-2, axis2=-1) * w,
+        )
+        return BiasModelState(information, weighted, in_use, state.n + 1), prior
+
+    def estimate(self, state: BiasModelState) -> tuple[Array, Array]:
+        """b and the variance of each parameter (held ones: 0, and their prior's variance)."""
+        cov = self._covariance(state.information, state.in_use)
+        bias = (cov @ state.weighted[..., None])[..., 0]
+        var = np.where(state.in_use, np.diagonal(cov, axis1=-2, axis2=-1), self._sigma**2)
+        return bias, var
+
+    def at(self, state: BiasModelState, c: Array) -> tuple[Array, Array]:
+        """The systematic error C·b at plots of Jacobian C (*B, *M, 2, p), and its variance
+        diag(C·P·Cᵀ), over the parameters in use; B is the state's batch shape."""
+        cov = self._covariance(state.information, state.in_use)
+        bias = (cov @ state.weighted[..., None])[..., 0]
+        extra = (1,) * (c.ndim - 2 - (bias.ndim - 1))
+        b = bias.reshape(*bias.shape[:-1], *extra, bias.shape[-1])
+        p = cov.reshape(*cov.shape[:-2], *extra, *cov.shape[-2:])
+        offset = (c @ b[..., None])[..., 0]
+        var = np.diagonal(c @ p @ np.swapaxes(c, -1, -2), axis1=-2, axis2=-1)
+        return offset, var.copy()
+
+    def time_offset_s(self, state: BiasModelState) -> Array:
+        """τ in use (0 while held or undeclared)."""
+        i = self.index(Parameter.TIME_OFFSET)
+        if i is None:
+            return np.zeros(state.weighted.shape[:-1])
+        return np.asarray(self.estimate(state)[0][..., i])
+
+    def count(self, state: BiasModelState) -> int:
+        return state.n

@@ -1,0 +1,116 @@
+"""The declared bias vector: its Jacobian, its observability, and what it buys on a scenario."""
+
+import numpy as np
+import pytest
+
+from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from services.core.biasmodel import BiasModel, Parameter, jacobian
+from services.core.geometry import cartesian_to_polar, polar_to_cartesian
+from services.core.scenario import states_at
+from services.correction.engine import CorrectionEngine
+from services.correction.settings import CorrectionSettings
+from services.simulator.feed import feed
+
+ALL = (
+    Parameter.RANGE_OFFSET,
+    Parameter.BEARING_OFFSET,
+    Parameter.RANGE_GAIN,
+    Parameter.TIME_OFFSET,
+)
+
+
+def measure(b: np.ndarray, p: np.ndarray, v: np.ndarray, t: float) -> np.ndarray:
+    """The model written out, independently of `jacobian`: a plot stamped t of a target at
+    p + v·t, with range offset, bearing offset, range gain and a clock τ ahead."""
+    r, theta = cartesian_to_polar(p + v * (t - b[3]))
+    return np.array([r * (1 + b[2]) + b[0], theta + b[1]])
+
+
+def test_the_jacobian_is_the_derivative_of_the_measurement():
+    p, v = np.array([-30_000.0, 20_000.0]), np.array([200.0, -50.0])
+    z = measure(np.zeros(4), p, v, 0.0)
+    rate = (measure(np.zeros(4), p, v, 1e-3) - measure(np.zeros(4), p, v, -1e-3)) / 2e-3
+    c = jacobian(ALL, z, rate)
+    for i in range(4):
+        step = np.zeros(4)
+        step[i] = 1e-6
+        numeric = (measure(step, p, v, 0.0) - measure(-step, p, v, 0.0)) / 2e-6
+        np.testing.assert_allclose(c[:, i], numeric, rtol=1e-5, atol=1e-12)
+
+
+def test_a_gain_at_one_range_is_held_and_used_once_the_range_spreads():
+    params = ALL[:3]
+    model = BiasModel(parameters=params)
+    state = model.init((2,))
+    var = np.array([30.0**2, 1e-6])
+
+    def take(state, r):
+        z = np.array([r, 0.5])
+        return model.update(
+            state, np.array([50.0 + 0.002 * r, 0.0]), var, 1.0, jacobian(params, z, None)
+        )[0]
+
+    for _ in range(50):  # one range: the gain and the offset are one number
+        state = take(state, 30_000.0)
+    b, _ = model.estimate(state)
+    assert list(state.in_use) == [True, True, False]
+    assert b[2] == 0.0
+    assert b[0] == pytest.approx(110.0, abs=1.0)  # all of it in the offset, while the gain is held
+    for r in np.linspace(20_000.0, 50_000.0, 50):
+        state = take(state, r)
+    b, _ = model.estimate(state)
+    assert list(state.in_use) == [True, True, True]
+    # exact data: least squares over every sample, the early ones included, gives the truth
+    assert b[2] == pytest.approx(0.002, rel=1e-3)
+    assert b[0] == pytest.approx(50.0, abs=1.0)
+
+
+CROSSING = {
+    "steps": 300,
+    "noise": {"sigma_range_m": 30.0, "sigma_bearing_rad": 0.0005},
+    "bias": {"range_m": 50.0, "bearing_rad": 0.002, "range_gain": 0.01, "time_offset_s": 0.5},
+    "correlation": {"rho": 0.9},
+    "targets": [
+        {"id": "T1", "reference": True, "start_m": [-40000, 20000], "velocity_mps": [200, 0]},
+        {"id": "T2", "start_m": [-10000, 45000], "velocity_mps": [0, -150]},
+        {"id": "T3", "start_m": [30000, 5000], "velocity_mps": [-100, 100]},
+    ],
+}
+
+
+def corrected_run(calibrator: dict) -> tuple[CorrectionEngine, list[CorrectedPlot]]:
+    scenario = Scenario.model_validate({**CROSSING, "calibrator": calibrator})
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+    out: list[CorrectedPlot] = []
+    for m in feed(scenario, seed=3):
+        if isinstance(m, RadarPlot):
+            out += engine.on_plot(m, 0.0)
+        elif isinstance(m, GpsFix):
+            out += engine.on_gps(m, 0.0)
+    return engine, out + engine.on_tick(1e9)
+
+
+def position_rmse(plots: list[CorrectedPlot]) -> float:
+    """Against the truth at each corrected plot's own (corrected) time."""
+    scenario = Scenario.model_validate(CROSSING)
+    ids = [t.id for t in scenario.targets]
+    err = []
+    for p in plots:
+        truth = states_at(scenario, np.array([p.t_s]))[0, ids.index(p.target_id), :2]
+        err.append(polar_to_cartesian(p.range_m, p.bearing_rad) - truth)
+    return float(np.sqrt(np.mean(np.sum(np.square(err), axis=-1))))
+
+
+def test_range_gain_and_time_offset_are_estimated_and_beat_the_offsets_only_model():
+    engine, extended = corrected_run({"kind": "bias_model"})
+    params = engine.bias_state("R1").parameters
+    assert params is not None
+    injected = {"range_gain": 0.01, "time_offset_s": 0.5, "bearing_offset_rad": 0.002}
+    for name, value in injected.items():
+        assert params[name].observable
+        assert params[name].value == pytest.approx(value, rel=0.1), name
+    _, offsets = corrected_run({"kind": "cumulative"})
+    settled = lambda plots: [p for p in plots if p.scan >= 50]  # noqa: E731
+    ext, off = position_rmse(settled(extended)), position_rmse(settled(offsets))
+    print(f"position RMSE: bias model {ext:.1f} m, offsets only {off:.1f} m")
+    assert ext < 0.7 * off
