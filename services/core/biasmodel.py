@@ -136,7 +136,7 @@ class BiasModel(Calibrator[BiasModelState]):
         both = in_use[..., :, None] & in_use[..., None, :]
         precision = np.where(in_use, prior, 1e30)
         cov = np.linalg.inv(information * both + precision[..., :, None] * np.eye(len(prior)))
-        return cov * both
+        return np.asarray(cov * both, dtype=np.float64)
 
     def observable(self, information: Array, in_use: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """Parameters in use after adding, one by one in declared order, each that the data

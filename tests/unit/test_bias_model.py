@@ -96,7 +96,8 @@ def position_rmse(plots: list[CorrectedPlot]) -> float:
     ids = [t.id for t in scenario.targets]
     err = []
     for p in plots:
-        truth = states_at(scenario, np.array([p.t_s]))[0, ids.index(p.target_id), :2]
+        assert p.target_id is not None
+        truth = states_at(scenario, np.array([p.t_s]))[0][ids.index(p.target_id)][:2]
         err.append(polar_to_cartesian(p.range_m, p.bearing_rad) - truth)
     return float(np.sqrt(np.mean(np.sum(np.square(err), axis=-1))))
 
