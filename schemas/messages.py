@@ -2,10 +2,14 @@
 
 Every message is frozen, forbids unknown fields, rejects NaN and infinities, carries
 `schema_version`, and names its units in its field names (`_m`, `_rad`, `_s`, `_mps`, `_m2`).
-Frames: a RadarPlot is polar in its radar's local frame, x = range·cos(bearing),
-y = range·sin(bearing), bearing counter-clockwise from the x axis in (-π, π]. GPS and truth
-positions are Cartesian in the range's common local frame (x east, y north, metres); each radar's
-site is a point of that frame and its axes are the frame's.
+Frames: a RadarPlot is polar in its radar's local east-north-up frame, x = range·cos(bearing),
+y = range·sin(bearing), bearing counter-clockwise from east (the x axis) in (-π, π]; a 3-D
+radar's plot adds the elevation above the horizontal plane, and its range is then the slant
+range (x = r·cos(el)·cos(bearing), z = r·sin(el)). Feeds that count azimuth clockwise from north,
+or in degrees, are converted where they enter (`errxfer import`). GPS and truth positions are
+Cartesian in the range's common local frame (x east, y north, z up, metres), each radar's site a
+point of that frame; or, for GPS, WGS-84 latitude, longitude and height, which the correction
+converts to each radar site's own east-north-up frame.
 """
 
 from __future__ import annotations
@@ -32,10 +36,14 @@ BearingRad = Annotated[
 ]
 SigmaM = Annotated[float, Field(gt=0.0, le=1.0e6)]
 SigmaRad = Annotated[float, Field(gt=0.0, le=math.pi)]
+ElevationRad = Annotated[
+    float, Field(ge=-math.pi / 2, le=math.pi / 2, description="elevation, rad, up from horizontal")
+]
 SpeedMps = Annotated[float, Field(ge=-1.0e5, le=1.0e5)]
 Correlation = Annotated[float, Field(ge=0.0, le=1.0)]
 Count = Annotated[int, Field(ge=0)]
 Matrix2 = tuple[tuple[float, float], tuple[float, float]]
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 Matrix4 = tuple[
     tuple[float, float, float, float],
     tuple[float, float, float, float],
@@ -71,16 +79,46 @@ class RadarPlot(Message):
     bearing_rad: BearingRad
     sigma_range_m: SigmaM
     sigma_bearing_rad: SigmaRad
+    elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
+    sigma_elevation_rad: SigmaRad | None = None
+
+    @model_validator(mode="after")
+    def _elevation_with_sigma(self) -> RadarPlot:
+        if (self.elevation_rad is None) != (self.sigma_elevation_rad is None):
+            raise ValueError("give elevation_rad and sigma_elevation_rad together, or neither")
+        return self
 
 
 class GpsFix(Message):
-    """A GPS position of a reference target, in the common local frame."""
+    """A GPS position of a reference target: local (x, y[, z]) in the common frame, or WGS-84
+    (lat, lon, alt)."""
 
     target_id: Identifier
     t_s: TimeS
-    x_m: Metres
-    y_m: Metres
-    sigma_m: SigmaM = Field(description="GPS error sigma in each of x and y, m")
+    x_m: Metres | None = None
+    y_m: Metres | None = None
+    z_m: Metres | None = Field(default=None, description="height in the common frame (3-D)")
+    lat_deg: Annotated[float, Field(ge=-90.0, le=90.0)] | None = None
+    lon_deg: Annotated[float, Field(gt=-180.0, le=180.0)] | None = None
+    alt_m: Annotated[float, Field(ge=-1.0e4, le=1.0e6)] | None = Field(
+        default=None, description="height above the WGS-84 ellipsoid, m"
+    )
+    sigma_m: SigmaM = Field(description="GPS error sigma in each horizontal axis, m")
+    sigma_z_m: SigmaM | None = Field(default=None, description="vertical sigma; default sigma_m")
+
+    @model_validator(mode="after")
+    def _one_frame(self) -> GpsFix:
+        local = (self.x_m, self.y_m)
+        geodetic = (self.lat_deg, self.lon_deg, self.alt_m)
+        if all(v is not None for v in local) and all(v is None for v in geodetic):
+            return self
+        if all(v is not None for v in geodetic) and all(v is None for v in (*local, self.z_m)):
+            return self
+        raise ValueError("give x_m and y_m (and z_m), or lat_deg, lon_deg and alt_m: one frame")
+
+    @property
+    def geodetic(self) -> bool:
+        return self.lat_deg is not None
 
 
 class TruthState(Message):
@@ -104,15 +142,24 @@ class CorrectedPlot(Message):
     target_id: Identifier | None = None
     range_m: RangeM
     bearing_rad: BearingRad
-    covariance: Matrix2 = Field(
-        description="covariance of (range_m, bearing_rad): [[m², m·rad], [m·rad, rad²]]"
+    elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
+    covariance: Matrix2 | Matrix3 = Field(
+        description=(
+            "covariance of (range_m, bearing_rad[, elevation_rad]): [[m², m·rad], [m·rad, rad²]]"
+        )
     )
     systematic_range_m: float = Field(description="δ̄₂ subtracted from range, eq. (7)")
     systematic_bearing_rad: float = Field(description="δ̄₂ subtracted from bearing, eq. (7)")
+    systematic_elevation_rad: float | None = None
+    systematic_time_s: float = Field(
+        default=0.0, description="the radar clock's offset subtracted from t_s (bias model only)"
+    )
     random_range_m: float = Field(description="ε₂ subtracted from range, eq. (11)")
     random_bearing_rad: float = Field(description="ε₂ subtracted from bearing, eq. (11)")
+    random_elevation_rad: float | None = None
     rho_range: Correlation | None = Field(default=None, description="ρ_r used; none if no ε₂")
     rho_bearing: Correlation | None = Field(default=None, description="ρ_θ used; none if no ε₂")
+    rho_elevation: Correlation | None = None
     reference_target_id: Identifier | None = None
     status: PlotStatus
     reason: str | None = Field(default=None, max_length=500, description="why not `corrected`")
@@ -160,6 +207,8 @@ class BiasState(Message):
     bearing_rad: float
     variance_range_m2: float | None = Field(ge=0.0, description="none before the first sample")
     variance_bearing_rad2: float | None = Field(ge=0.0, description="none before the first sample")
+    elevation_rad: float | None = Field(default=None, description="3-D radars only")
+    variance_elevation_rad2: float | None = Field(default=None, ge=0.0)
     samples: Count
     last_update_t_s: TimeS | None = None
     counters: dict[str, Count] = Field(default_factory=dict, description="service counters")

@@ -28,10 +28,11 @@ class _Model(BaseModel):
 
 
 class Site(_Model):
-    """A radar site in the common local frame, m."""
+    """A radar site in the common local frame (x east, y north, z up), m."""
 
     x_m: float = 0.0
     y_m: float = 0.0
+    z_m: float = 0.0
 
 
 class TargetSpec(_Model):
@@ -41,6 +42,8 @@ class TargetSpec(_Model):
     reference: bool = Field(default=False, description="carries GPS: the error reference")
     start_m: tuple[float, float]
     velocity_mps: tuple[float, float] = (0.0, 0.0)
+    altitude_m: float = Field(default=0.0, description="height at the first scan (3-D radars)")
+    climb_mps: float = 0.0
 
 
 class Noise(_Model):
@@ -48,6 +51,7 @@ class Noise(_Model):
 
     sigma_range_m: float = Field(default=100.0, gt=0)
     sigma_bearing_rad: float = Field(default=0.001, gt=0)
+    sigma_elevation_rad: float = Field(default=0.001, gt=0, description="3-D radars only")
 
 
 class Bias(_Model):
@@ -55,6 +59,7 @@ class Bias(_Model):
 
     range_m: float = 0.0
     bearing_rad: float = Field(default=0.0, ge=-0.5, le=0.5)
+    elevation_rad: float = Field(default=0.0, ge=-0.5, le=0.5, description="3-D radars only")
     range_gain: float = Field(
         default=0.0, ge=-0.1, le=0.1, description="range error proportional to range: δr = g·r"
     )
@@ -137,7 +142,9 @@ class KalmanCalibrator(_Model):
     initial_sigma_bearing_rad: float = Field(default=0.1, gt=0)
 
 
-BiasParameter = Literal["range_offset_m", "bearing_offset_rad", "range_gain", "time_offset_s"]
+BiasParameter = Literal[
+    "range_offset_m", "bearing_offset_rad", "elevation_offset_rad", "range_gain", "time_offset_s"
+]
 
 
 class BiasModelCalibrator(_Model):
@@ -151,7 +158,7 @@ class BiasModelCalibrator(_Model):
         min_length=2,
     )
     initial_sigma: list[Annotated[float, Field(gt=0)]] | None = Field(
-        default=None, description="per parameter; defaults 1000 m, 0.1 rad, 0.05, 5 s"
+        default=None, description="per parameter; defaults 1000 m, 0.1 rad, 0.1 rad, 0.05, 5 s"
     )
     forgetting: float = Field(
         default=1.0, gt=0, le=1, description="memory 1/(1 - forgetting) scans; 1: constant biases"
@@ -199,6 +206,7 @@ class SensorSpec(_Model):
     site: Site = Site()
     noise: Noise = Noise()
     bias: Bias = Bias()
+    elevation: bool = Field(default=False, description="a 3-D radar: plots carry elevation")
 
 
 class FeedSpec(_Model):
@@ -217,6 +225,19 @@ class FeedSpec(_Model):
     )
     truth: bool = Field(default=True, description="publish TruthState at each scan")
     start_s: float = Field(default=0.0, ge=0, description="clock time of the first scan, s")
+    gps_origin: (
+        tuple[
+            Annotated[float, Field(ge=-90, le=90)], Annotated[float, Field(ge=-180, le=180)], float
+        ]
+        | None
+    ) = Field(
+        default=None,
+        description=(
+            "WGS-84 (lat_deg, lon_deg, alt_m) of the common frame's origin: GPS fixes are then"
+            " sent geodetically, each radar measures in its own east-north-up frame, and its site"
+            " is given to the correction geodetically"
+        ),
+    )
 
 
 def _paper_targets() -> list[TargetSpec]:

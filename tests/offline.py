@@ -21,6 +21,7 @@ def offline_corrections(
     history = GpsHistory(1_000_000)
     for m in messages:
         if isinstance(m, GpsFix):
+            assert m.x_m is not None and m.y_m is not None
             history.add(Fix(m.t_s, m.x_m, m.y_m, m.sigma_m))
     out: dict[Key, tuple[np.ndarray, np.ndarray, str]] = {}
     for sensor in scenario.sensor_specs:
@@ -39,7 +40,7 @@ def offline_corrections(
                     reference = Reference(
                         z=np.array([ref.range_m, ref.bearing_rad]),
                         sigma=np.array([ref.sigma_range_m, ref.sigma_bearing_rad]),
-                        gps_xy_m=reg.xy_m - site,
+                        gps_m=reg.xy_m - site,
                         gps_sigma_m=np.asarray(reg.sigma_m),
                     )
             z = np.array([[p.range_m, p.bearing_rad] for p in others])

@@ -3,11 +3,12 @@
 The paper's model is an offset per channel, with C = I. The biases that radar registration
 tools estimate also include a range gain and a clock offset; a subset of
 
-    range_offset_m    δr += b                       column [1, 0]
-    bearing_offset_rad δθ += b                      column [0, 1]
-    range_gain        δr += g·r                     column [r, 0]
+    range_offset_m     δr += b                      column [1, 0(, 0)]
+    bearing_offset_rad δθ += b                      column [0, 1(, 0)]
+    elevation_offset_rad δφ += b (3-D radars)       column [0, 0, 1]
+    range_gain         δr += g·r                    column [r, 0(, 0)]
     time_offset_s     the radar stamps a plot τ late: z(t) = h(x(t - τ)) ≈ h(x(t)) - τ·ḣ,
-                      column -ḣ = -(ṙ, θ̇), the target's polar rates
+                      column -ḣ = -(ṙ, θ̇(, φ̇)), the target's polar rates
 
 gives a plot's systematic error C(z, ż)·b, where C is the Jacobian of the plot's error with respect
 to b at the plot's own geometry. A range gain measured on the reference at one range therefore
@@ -40,6 +41,7 @@ Array = NDArray[np.float64]
 class Parameter(StrEnum):
     RANGE_OFFSET = "range_offset_m"
     BEARING_OFFSET = "bearing_offset_rad"
+    ELEVATION_OFFSET = "elevation_offset_rad"
     RANGE_GAIN = "range_gain"
     TIME_OFFSET = "time_offset_s"
 
@@ -48,13 +50,16 @@ OFFSETS = (Parameter.RANGE_OFFSET, Parameter.BEARING_OFFSET)
 DEFAULT_SIGMA = {
     Parameter.RANGE_OFFSET: 1e3,
     Parameter.BEARING_OFFSET: 0.1,
+    Parameter.ELEVATION_OFFSET: 0.1,
     Parameter.RANGE_GAIN: 0.05,
     Parameter.TIME_OFFSET: 5.0,
 }
 
 
 def jacobian(parameters: tuple[Parameter, ...], z: Array, rate: Array | None) -> Array:
-    """C = ∂(plot error)/∂b at plots z (..., 2) with polar rates ż (..., 2): (..., 2, p).
+    """C = ∂(plot error)/∂b at plots z (..., n) with polar rates ż (..., n): (..., n, p).
+
+    An elevation offset's column is 0 for a 2-D radar (never observable there: it stays held).
 
     Without rates (a target other than the reference) the time offset's column is 0: its share
     is removed from the stamp instead."""
@@ -66,6 +71,9 @@ def jacobian(parameters: tuple[Parameter, ...], z: Array, rate: Array | None) ->
             col[..., 0] = 1.0
         elif p is Parameter.BEARING_OFFSET:
             col[..., 1] = 1.0
+        elif p is Parameter.ELEVATION_OFFSET:
+            if z.shape[-1] == 3:
+                col[..., 2] = 1.0
         elif p is Parameter.RANGE_GAIN:
             col[..., 0] = z[..., 0]
         elif rate is not None:

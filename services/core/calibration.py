@@ -25,6 +25,8 @@ from typing import ClassVar, Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from services.core.geometry import per_channel
+
 Array = NDArray[np.float64]
 
 
@@ -199,7 +201,8 @@ class RandomWalkKalman(Calibrator[KalmanState]):
         predict:  P⁻ = P + q·Δt
         update:   a = K = P⁻ / (P⁻ + var δ),  b = b + K·(δ - b),  P = (1 - K)·P⁻
 
-    `process_noise` q is per channel, in m²/s and rad²/s; `initial_sigma` is the prior's sigma.
+    `process_noise` q is per channel, in m²/s and rad²/s; `initial_sigma` is the prior's sigma
+    (a 3-D radar's elevation takes the bearing's values).
     q = 0 is the constant bias, where the filter tends to the inverse-variance weighted mean.
     """
 
@@ -215,7 +218,7 @@ class RandomWalkKalman(Calibrator[KalmanState]):
             )
 
     def init(self, shape: tuple[int, ...]) -> KalmanState:
-        p0 = np.broadcast_to(np.square(self.initial_sigma), shape).copy()
+        p0 = np.broadcast_to(np.square(per_channel(self.initial_sigma, shape[-1])), shape).copy()
         return KalmanState(bias=np.zeros(shape), variance=p0, n=0)
 
     def update(
@@ -223,7 +226,8 @@ class RandomWalkKalman(Calibrator[KalmanState]):
     ) -> tuple[KalmanState, Prior]:
         if dt_s < 0:
             raise ValueError(f"time step must be >= 0, got {dt_s}")
-        p_prior = state.variance + np.asarray(self.process_noise) * dt_s
+        q = per_channel(self.process_noise, state.variance.shape[-1])
+        p_prior = state.variance + q * dt_s
         gain = p_prior / (p_prior + variance)
         bias = state.bias + gain * (delta - state.bias)
         new = KalmanState(bias=bias, variance=(1.0 - gain) * p_prior, n=state.n + 1)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from services.core import transfer as tr
 from services.core.biasmodel import BiasModel, jacobian
 from services.core.calibration import Calibrator
-from services.core.geometry import polar_to_cartesian
+from services.core.geometry import per_channel, plot_to_cartesian
 from services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
@@ -56,13 +56,12 @@ class TransferConfig:
 
     def rho_for(self, z: Array, reference: Reference) -> Array:
         """ρ per plot and channel (*B, N, 2): fixed, or eq. (1) with d from the measurements."""
+        n = z.shape[-1]
         if self.rho is not None:
-            return np.broadcast_to(np.asarray(self.rho), z.shape).copy()
+            return np.broadcast_to(per_channel(self.rho, n), z.shape).copy()
         assert self.alpha_per_m is not None
-        d = np.linalg.norm(
-            polar_to_cartesian(z[..., 0], z[..., 1]) - reference.gps_xy_m[..., None, :], axis=-1
-        )
-        return tr.correlation_from_distance(d, self.alpha_per_m)
+        d = np.linalg.norm(plot_to_cartesian(z) - reference.gps_m[..., None, :], axis=-1)
+        return tr.correlation_from_distance(d, per_channel(self.alpha_per_m, n))
 
 
 def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[Array, Array]:
@@ -75,7 +74,7 @@ def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[A
     if isinstance(cal, BiasModel):
         return cal.at(calibration, jacobian(cal.parameters, z, None))
     est, var = _broadcast(*cal.estimate(calibration), z)
-    c = np.asarray(config.c)
+    c = per_channel(config.c, np.shape(z)[-1])
     return c * est, c**2 * var
 
 
@@ -91,8 +90,8 @@ def at_reference(
 
 def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
     """Per-channel estimates (*B, 2) over plots z (*B, *M, 2)."""
-    lead = (1,) * (np.ndim(z) - est.ndim)
-    est, var = est.reshape(*est.shape[:-1], *lead, 2), var.reshape(*var.shape[:-1], *lead, 2)
+    lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
+    est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
     shape = np.broadcast_shapes(np.shape(z), est.shape)
     return np.broadcast_to(est, shape).copy(), np.broadcast_to(var, shape).copy()
 
@@ -113,8 +112,11 @@ class SensorState:
     last_update_s: float | None = None
 
 
-def initial_state(config: TransferConfig, batch_shape: tuple[int, ...] = ()) -> SensorState:
-    return SensorState(calibration=config.calibrator.init((*batch_shape, 2)))
+def initial_state(
+    config: TransferConfig, batch_shape: tuple[int, ...] = (), channels: int = 2
+) -> SensorState:
+    """No sample yet, for a 2-D (range, bearing) or 3-D (and elevation) radar."""
+    return SensorState(calibration=config.calibrator.init((*batch_shape, channels)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -230,7 +232,7 @@ def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferCon
         )
 
     model = isinstance(config.calibrator, BiasModel)
-    c = np.ones(2) if model else np.asarray(config.c)
+    c = np.ones(z.shape[-1]) if model else per_channel(config.c, z.shape[-1])
     rho = config.rho_for(z, rt.reference)
     kappa = tr.correlation_coefficient(rho, config.correlation)
     cross = kappa * rt.reference.sigma[..., None, :] * sigma

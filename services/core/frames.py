@@ -35,6 +35,13 @@ def geodetic_to_ecef(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -
     return np.stack(pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m), axis=-1).astype(np.float64)
 
 
+def local_to_geodetic(enu_m: ArrayLike, origin: tuple[float, float, float]) -> Array:
+    """East-north-up (..., 3) of the tangent plane at a geodetic origin -> (lat, lon, alt)."""
+    p = np.asarray(enu_m, dtype=np.float64)
+    out = pymap3d.enu2geodetic(p[..., 0], p[..., 1], p[..., 2], *origin)
+    return np.stack(out, axis=-1).astype(np.float64)
+
+
 @dataclass(frozen=True)
 class Site:
     """Where a radar stands: in the common local frame, geodetically, or both.
@@ -66,6 +73,20 @@ class Site:
         origin = np.zeros(3)
         origin[: len(self.local_m)] = self.local_m
         return p - origin
+
+    def local_velocity(self, v: ArrayLike, frame: Frame) -> Array:
+        """A velocity (..., 3) in `frame` -> the site's ENU axes."""
+        u = np.asarray(v, dtype=np.float64)
+        if frame is not Frame.ECEF:
+            return u
+        if self.geodetic is None:
+            raise ValueError("a geodetic fix needs the site's geodetic position")
+        lat, lon, _ = self.geodetic
+        enu = pymap3d.ecef2enuv(u[..., 0], u[..., 1], u[..., 2], lat, lon)
+        return np.stack(enu, axis=-1).astype(np.float64)
+
+
+ORIGIN = Site()  # a radar at the common frame's origin
 
 
 class AzimuthConvention(StrEnum):

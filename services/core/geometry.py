@@ -1,8 +1,10 @@
-"""Plane geometry of a 2-D radar: polar <-> Cartesian, angle wrapping, eq. (2), covariances.
+"""Radar geometry: polar <-> Cartesian, angle wrapping, eq. (2), covariances.
 
-Convention (the paper's Fig. 1): a plot is (r, θ) in the radar's local frame, centred on the radar
-site, with x = r·cos θ and y = r·sin θ; θ is measured counter-clockwise from the x axis, in radians,
-and lies in (-π, π]. Every function broadcasts over leading array dimensions.
+Convention (the paper's Fig. 1): a 2-D plot is (r, θ) in the radar's local frame, centred on the
+radar site, with x = r·cos θ and y = r·sin θ; θ is measured counter-clockwise from the x axis
+(east), in radians, and lies in (-π, π]. A 3-D plot adds the elevation φ above the horizontal
+plane, r is then the slant range: x = r·cos φ·cos θ, y = r·cos φ·sin θ, z = r·sin φ. Every
+function broadcasts over leading array dimensions.
 """
 
 from __future__ import annotations
@@ -24,22 +26,51 @@ def wrap_angle(angle_rad: ArrayLike) -> Array:
     return a - TWO_PI * np.ceil((a - np.pi) / TWO_PI)
 
 
-def polar_to_cartesian(range_m: ArrayLike, bearing_rad: ArrayLike) -> Array:
-    """(r, θ) -> (x, y) = (r·cos θ, r·sin θ), stacked on a last axis of length 2."""
+def polar_to_cartesian(
+    range_m: ArrayLike, bearing_rad: ArrayLike, elevation_rad: ArrayLike | None = None
+) -> Array:
+    """(r, θ) -> (x, y) = (r·cos θ, r·sin θ), or with φ, (r·cos φ·cos θ, r·cos φ·sin θ,
+    r·sin φ); stacked on a last axis of length 2 or 3."""
     r = np.asarray(range_m, dtype=np.float64)
     theta = np.asarray(bearing_rad, dtype=np.float64)
-    return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=-1)
+    if elevation_rad is None:
+        return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=-1)
+    phi = np.asarray(elevation_rad, dtype=np.float64)
+    h = r * np.cos(phi)
+    return np.stack([h * np.cos(theta), h * np.sin(theta), r * np.sin(phi)], axis=-1)
 
 
 def cartesian_to_polar(xy_m: ArrayLike) -> Array:
-    """(x, y) on a last axis of length 2 -> (r, θ) = (√(x² + y²), atan2(y, x)).
+    """(x, y) on a last axis of length 2 -> (r, θ) = (√(x² + y²), atan2(y, x)); (x, y, z) ->
+    (slant range, θ, φ = atan2(z, √(x² + y²))).
 
     The paper's eq. (4) writes θ = arcsin(y / r), which is only right for x >= 0; atan2 is right in
     all four quadrants.
     """
     xy = np.asarray(xy_m, dtype=np.float64)
     x, y = xy[..., 0], xy[..., 1]
-    return np.stack([np.hypot(x, y), np.arctan2(y, x)], axis=-1)
+    ground = np.hypot(x, y)
+    if xy.shape[-1] == 2:
+        return np.stack([ground, np.arctan2(y, x)], axis=-1)
+    z = xy[..., 2]
+    return np.stack([np.hypot(ground, z), np.arctan2(y, x), np.arctan2(z, ground)], axis=-1)
+
+
+def plot_to_cartesian(z: ArrayLike) -> Array:
+    """Plots (..., n), n = 2 (r, θ) or 3 (r, θ, φ) -> (..., n) Cartesian."""
+    p = np.asarray(z, dtype=np.float64)
+    return polar_to_cartesian(p[..., 0], p[..., 1], p[..., 2] if p.shape[-1] == 3 else None)
+
+
+def per_channel(values: ArrayLike, n: int) -> Array:
+    """A configured [range, bearing] pair for n channels: in 3-D the elevation, an angle too,
+    takes the bearing's value."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape[-1] == n:
+        return v
+    if v.shape[-1] == 2 and n == 3:
+        return np.concatenate([v, v[..., 1:2]], axis=-1)
+    raise ValueError(f"{v.shape[-1]} values for {n} channels")
 
 
 def cartesian_error(

@@ -17,40 +17,60 @@ Array = NDArray[np.float64]
 class Reference:
     """The reference target in one scan: its radar plot and its GPS fix, time- and space-registered.
 
-    z: (..., 2) plot (range m, bearing rad); sigma: (..., 2) the plot's stated sigmas;
-    gps_xy_m: (..., 2) GPS position in the radar's frame (site subtracted), at the plot's time;
-    gps_sigma_m: (...) GPS sigma per axis (isotropic in x and y);
-    rate: (..., 2) the reference's polar rates (ṙ, θ̇) from its GPS velocity, or None (needed
-    only to estimate a time offset).
+    z: (..., n) plot (range m, bearing rad[, elevation rad]), n = 2 or 3; sigma: (..., n) the
+    plot's stated sigmas; gps_m: (..., n) GPS position in the radar's frame (x, y[, z], site
+    subtracted), at the plot's time; gps_sigma_m: (...) GPS sigma per horizontal axis;
+    gps_sigma_z_m: (...) vertical (default: the horizontal); rate: (..., n) the reference's polar
+    rates from its GPS velocity, or None (needed only to estimate a time offset).
     """
 
     z: Array
     sigma: Array
-    gps_xy_m: Array
+    gps_m: Array
     gps_sigma_m: Array
     rate: Array | None = None
+    gps_sigma_z_m: Array | None = None
 
 
-def polar_rate(xy_m: Array, v_mps: Array) -> Array:
-    """(ṙ, θ̇) of a point at (x, y) moving at (vx, vy): ṙ = (x·vx + y·vy)/r,
-    θ̇ = (x·vy - y·vx)/r²."""
-    x, y = xy_m[..., 0], xy_m[..., 1]
+def polar_rate(p_m: Array, v_mps: Array) -> Array:
+    """Polar rates of a point at p moving at v: ṙ = p·v/r, θ̇ = (x·vy - y·vx)/ρ² (ρ the ground
+    range), and in 3-D φ̇ = (ρ·vz - z·ρ̇)/r² with ρ̇ = (x·vx + y·vy)/ρ."""
+    x, y = p_m[..., 0], p_m[..., 1]
     vx, vy = v_mps[..., 0], v_mps[..., 1]
-    r2 = x * x + y * y
-    return np.stack([(x * vx + y * vy) / np.sqrt(r2), (x * vy - y * vx) / r2], axis=-1)
+    rho2 = x * x + y * y
+    bearing = (x * vy - y * vx) / rho2
+    if p_m.shape[-1] == 2:
+        return np.stack([(x * vx + y * vy) / np.sqrt(rho2), bearing], axis=-1)
+    z, vz = p_m[..., 2], v_mps[..., 2]
+    rho = np.sqrt(rho2)
+    r2 = rho2 + z * z
+    rho_dot = (x * vx + y * vy) / rho
+    range_dot = (x * vx + y * vy + z * vz) / np.sqrt(r2)
+    return np.stack([range_dot, bearing, (rho * vz - z * rho_dot) / r2], axis=-1)
 
 
 def reference_error(ref: Reference) -> tuple[Array, Array]:
-    """Eq. (4) with atan2: δ_r1 = r₁ - √(x₁² + y₁²), δ_θ1 = wrap(θ₁ - atan2(y₁, x₁)).
+    """Eq. (4) with atan2: δ_r1 = r₁ - |p₁|, δ_θ1 = wrap(θ₁ - atan2(y₁, x₁)), and in 3-D
+    δ_φ1 = φ₁ - atan2(z₁, ρ₁) (ρ the ground range).
 
-    Returns δ₁ (..., 2) and var v (..., 2): the plot's variance plus the GPS error seen in each
-    channel, σ_g² in range and σ_g²/r² in bearing (an isotropic GPS error projects to independent
-    radial and tangential parts).
+    Returns δ₁ (..., n) and var v (..., n): the plot's variance plus the GPS error seen in each
+    channel. In 2-D an isotropic σ_g gives σ_g² in range and σ_g²/r² in bearing; in 3-D, with
+    vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/ρ² in bearing and
+    (σ_g²·sin²φ + σ_z²·cos²φ)/r² in elevation.
     """
-    polar = cartesian_to_polar(ref.gps_xy_m)
+    polar = cartesian_to_polar(ref.gps_m)
     if np.any(polar[..., 0] <= 0):
-        raise ValueError(f"GPS position at the radar site: {ref.gps_xy_m}")
+        raise ValueError(f"GPS position at the radar site: {ref.gps_m}")
     delta = wrap_channels(ref.z - polar)
-    g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64))
-    gps_var = np.stack([g2 * np.ones_like(polar[..., 0]), g2 / polar[..., 0] ** 2], axis=-1)
+    g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64)) * np.ones_like(polar[..., 0])
+    r = polar[..., 0]
+    if polar.shape[-1] == 2:
+        gps_var = np.stack([g2, g2 / r**2], axis=-1)
+    else:
+        sz = ref.gps_sigma_m if ref.gps_sigma_z_m is None else ref.gps_sigma_z_m
+        z2 = np.square(np.asarray(sz, dtype=np.float64)) * np.ones_like(r)
+        c2, s2 = np.cos(polar[..., 2]) ** 2, np.sin(polar[..., 2]) ** 2
+        gps_var = np.stack(
+            [g2 * c2 + z2 * s2, g2 / (r**2 * c2), (g2 * s2 + z2 * c2) / r**2], axis=-1
+        )
     return delta, np.square(ref.sigma) + gps_var

@@ -23,6 +23,8 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from services.core.frames import Frame
+
 Array = NDArray[np.float64]
 
 
@@ -38,19 +40,41 @@ class Verdict(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class Registered:
+    """A position (3,) in the fixes' frame (z NaN when they had none), its horizontal and
+    vertical sigmas, and the velocity (3,) around t (none from a single fix)."""
+
     verdict: Verdict
-    xy_m: Array | None = None
+    position_m: Array | None = None
     sigma_m: float | None = None
     detail: str = ""
-    v_mps: Array | None = None  # the velocity between the fixes around t (none from one fix)
+    v_mps: Array | None = None
+    sigma_z_m: float | None = None
+    frame: Frame = Frame.LOCAL
+
+    @property
+    def xy_m(self) -> Array | None:
+        return None if self.position_m is None else self.position_m[:2]
 
 
 @dataclass(frozen=True, slots=True)
 class Fix:
+    """One fix: x, y, z in its frame (local, or ECEF for a geodetic fix; z NaN if unknown)."""
+
     t_s: float
     x_m: float
     y_m: float
     sigma_m: float
+    z_m: float = float("nan")
+    sigma_z_m: float | None = None
+    frame: Frame = Frame.LOCAL
+
+    @property
+    def position(self) -> Array:
+        return np.array([self.x_m, self.y_m, self.z_m])
+
+    @property
+    def vertical_sigma_m(self) -> float:
+        return self.sigma_m if self.sigma_z_m is None else self.sigma_z_m
 
 
 class GpsHistory:
@@ -71,8 +95,15 @@ class GpsHistory:
     def latest_t_s(self) -> float | None:
         return self._fixes[-1].t_s if self._fixes else None
 
+    @property
+    def frame(self) -> Frame | None:
+        return self._fixes[-1].frame if self._fixes else None
+
     def add(self, fix: Fix) -> bool:
-        """Append a fix; False (and nothing kept) if it is not later than the latest."""
+        """Append a fix; False (and nothing kept) if it is not later than the latest. Every fix
+        of a history is in one frame (ValueError otherwise)."""
+        if self._fixes and fix.frame is not self._fixes[-1].frame:
+            raise ValueError(f"a fix in frame {fix.frame}, after fixes in {self._fixes[-1].frame}")
         if self._fixes and fix.t_s <= self._fixes[-1].t_s:
             return False
         self._fixes.append(fix)
@@ -89,7 +120,7 @@ class GpsHistory:
             hi += 1
         fixes = [self._fixes[i] for i in range(lo, hi + 1)]
         t = np.array([f.t_s for f in fixes])
-        xy = np.array([[f.x_m, f.y_m] for f in fixes])
+        xy = np.array([f.position for f in fixes])
         dt = t - t.mean()
         return np.asarray((dt @ (xy - xy.mean(axis=0))) / (dt @ dt))
 
@@ -108,19 +139,26 @@ class GpsHistory:
             after -= 1
         fj = self._fixes[after]
         if fj.t_s == t_s and after == 0:
-            return Registered(Verdict.OK, np.array([fj.x_m, fj.y_m]), fj.sigma_m)
+            return self._registered(fj.position, fj.sigma_m, fj.vertical_sigma_m, None)
         if after == 0:
             return Registered(Verdict.NONE, detail="GPS history starts after the plot")
         fi = self._fixes[after - 1]
         v = self._velocity(after, t_s)
         if fj.t_s == t_s:
-            return Registered(Verdict.OK, np.array([fj.x_m, fj.y_m]), fj.sigma_m, v_mps=v)
+            return self._registered(fj.position, fj.sigma_m, fj.vertical_sigma_m, v)
         worst = max(t_s - fi.t_s, fj.t_s - t_s)
         if worst > max_age_s:
             return Registered(
                 Verdict.STALE, detail=f"GPS fixes {worst:.3f} s from the plot (max {max_age_s} s)"
             )
         w = (t_s - fi.t_s) / (fj.t_s - fi.t_s)
-        xy = np.array([(1 - w) * fi.x_m + w * fj.x_m, (1 - w) * fi.y_m + w * fj.y_m])
+        position = (1 - w) * fi.position + w * fj.position
         sigma = float(np.hypot((1 - w) * fi.sigma_m, w * fj.sigma_m))
-        return Registered(Verdict.OK, xy, sigma, v_mps=v)
+        sigma_z = float(np.hypot((1 - w) * fi.vertical_sigma_m, w * fj.vertical_sigma_m))
+        return self._registered(position, sigma, sigma_z, v)
+
+    def _registered(
+        self, position: Array, sigma: float, sigma_z: float, v: Array | None
+    ) -> Registered:
+        frame = self._fixes[-1].frame
+        return Registered(Verdict.OK, position, sigma, v_mps=v, sigma_z_m=sigma_z, frame=frame)

@@ -27,7 +27,8 @@ from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
 from services.core import calibration as cal
 from services.core.biasmodel import BiasModel, Parameter
 from services.core.correction import TransferConfig
-from services.core.geometry import cartesian_to_polar
+from services.core.frames import Frame, Site, geodetic_to_ecef, local_to_geodetic
+from services.core.geometry import cartesian_to_polar, per_channel
 from services.core.tracking import CvModel
 from services.core.transfer import CorrelationModel, Gain, correlation_coefficient, wrap_channels
 
@@ -36,13 +37,16 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True)
 class Measurements:
-    """t_s (K,); truth (K, T, 4) [x, y, vx, vy] in the common frame; z (runs, K, T, 2) polar from
-    the radar site; gps_xy (runs, K, 2) the reference's fix in the common frame."""
+    """t_s (K,); truth (K, T, 4) [x, y, vx, vy] in the common frame; z (runs, K, T, n) polar in
+    the radar's frame (n = 3 with elevation); gps_xy (runs, K, 2) the reference's fix in the
+    common frame, gps_z (runs, K) its height; height (K, T) the targets' true heights."""
 
     t_s: Array
     truth: Array
     z: Array
     gps_xy: Array
+    gps_z: Array | None = None
+    height: Array | None = None
 
 
 def truth_states(scenario: Scenario) -> tuple[Array, Array]:
@@ -57,6 +61,13 @@ def states_at(scenario: Scenario, t_s: Array) -> Array:
     v = np.array([tg.velocity_mps for tg in scenario.targets])
     pos = p0[None] + np.asarray(t_s)[:, None, None] * v[None]
     return np.concatenate([pos, np.broadcast_to(v[None], pos.shape)], axis=-1)
+
+
+def heights_at(scenario: Scenario, t_s: Array) -> Array:
+    """Heights (len(t), T) at times t from the first scan: h = h₀ + climb·t."""
+    h0 = np.array([tg.altitude_m for tg in scenario.targets])
+    climb = np.array([tg.climb_mps for tg in scenario.targets])
+    return h0[None] + np.asarray(t_s)[:, None] * climb[None]
 
 
 def true_rho(scenario: Scenario, truth: Array) -> Array:
@@ -84,16 +95,20 @@ def simulate(
         raise ValueError(f"runs must be >= 1, got {runs}")
     spec = sensor or scenario.sensor_specs[0]
     t, truth = truth_states(scenario)
-    site = np.array([spec.site.x_m, spec.site.y_m])
+    n = 3 if spec.elevation else 2
     sigma = np.array([spec.noise.sigma_range_m, spec.noise.sigma_bearing_rad])
     bias = np.array([spec.bias.range_m, spec.bias.bearing_rad])
+    if n == 3:
+        sigma = np.append(sigma, spec.noise.sigma_elevation_rad)
+        bias = np.append(bias, spec.bias.elevation_rad)
     ref = reference_index(scenario)
 
-    w = rng.standard_normal((runs, *truth.shape[:2], 2)) * sigma
+    w = rng.standard_normal((runs, *truth.shape[:2], n)) * sigma
     g = rng.standard_normal((runs, truth.shape[0], 2)) * scenario.gps.sigma_m
+    g_z = rng.standard_normal((runs, truth.shape[0])) * scenario.gps.sigma_m if n == 3 else None
 
     kappa = correlation_coefficient(
-        true_rho(scenario, truth), CorrelationModel(scenario.correlation.model)
+        per_channel(true_rho(scenario, truth), n), CorrelationModel(scenario.correlation.model)
     )
     n_ref = w[:, :, ref : ref + 1, :]
     noise = kappa * n_ref + np.sqrt(1.0 - kappa**2) * w
@@ -101,11 +116,40 @@ def simulate(
 
     # The radar's clock runs τ ahead: the plot stamped t is of the target at t - τ; its range is
     # off by g·r besides the offsets.
-    seen = states_at(scenario, t - spec.bias.time_offset_s) if spec.bias.time_offset_s else truth
-    polar = cartesian_to_polar(seen[:, :, :2] - site)
+    t_seen = t - spec.bias.time_offset_s
+    seen = np.concatenate(
+        [states_at(scenario, t_seen)[..., :2], heights_at(scenario, t_seen)[..., None]], axis=-1
+    )
+    polar = cartesian_to_polar(relative_to_site(scenario, spec, seen)[..., :n])
     polar[..., 0] *= 1.0 + spec.bias.range_gain
     z = wrap_channels(polar[None] + bias + noise)
-    return Measurements(t_s=t, truth=truth, z=z, gps_xy=truth[None, :, ref, :2] + g)
+    height = heights_at(scenario, t)
+    return Measurements(
+        t_s=t,
+        truth=truth,
+        z=z,
+        gps_xy=truth[None, :, ref, :2] + g,
+        gps_z=None if g_z is None else height[None, :, ref] + g_z,
+        height=height,
+    )
+
+
+def geodetic_site(scenario: Scenario, sensor: SensorSpec) -> tuple[float, float, float]:
+    """A radar's WGS-84 position, its local site placed on the tangent plane at `gps_origin`."""
+    assert scenario.feed.gps_origin is not None
+    s = sensor.site
+    lat, lon, alt = local_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
+    return (lat, lon, alt)
+
+
+def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Array:
+    """Common-frame positions (..., 3) in the radar's own east-north-up frame: the site
+    subtracted, or, with a geodetic origin, through WGS-84 into the site's tangent plane."""
+    s = sensor.site
+    if scenario.feed.gps_origin is None:
+        return p_m - np.array([s.x_m, s.y_m, s.z_m])
+    ecef = geodetic_to_ecef(*np.moveaxis(local_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0))
+    return Site(geodetic=geodetic_site(scenario, sensor)).local(ecef, Frame.ECEF)
 
 
 def calibrator(spec: CalibratorSpec) -> cal.Calibrator[Any]:

@@ -42,7 +42,7 @@ from schemas.messages import (
     RadarScan,
 )
 from services.core.association import mahalanobis2, single_in_gate
-from services.core.biasmodel import OFFSETS, BiasModel
+from services.core.biasmodel import OFFSETS, BiasModel, Parameter
 from services.core.correction import (
     Correction,
     ScanCalibration,
@@ -53,7 +53,8 @@ from services.core.correction import (
     calibrate,
     initial_state,
 )
-from services.core.geometry import cartesian_to_polar, diagonal_covariance
+from services.core.frames import ORIGIN, Frame, Site, geodetic_to_ecef
+from services.core.geometry import diagonal_covariance, per_channel
 from services.core.reference import Reference, polar_rate, reference_error
 from services.core.registration import Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
@@ -69,12 +70,11 @@ def _plain(state: Any) -> dict[str, Any]:
 
 
 def _from_plain(cls: type, data: dict[str, Any]) -> Any:
-    return cls(
-        **{
-            k: (np.asarray(v, dtype=np.float64) if isinstance(v, list) else v)
-            for k, v in data.items()
-        }
-    )
+    def array(v: list[Any]) -> np.ndarray:
+        a = np.asarray(v)
+        return a if a.dtype == np.bool_ else a.astype(np.float64)
+
+    return cls(**{k: (array(v) if isinstance(v, list) else v) for k, v in data.items()})
 
 
 def summary(reasons: list[str], most: int = 3) -> str:
@@ -90,7 +90,7 @@ class EngineConfig:
 
     references: tuple[str, ...]
     transfer: TransferConfig
-    sites: dict[str, tuple[float, float]]
+    sites: dict[str, Site]
     gate_chi2: float
     gate_prior_sigma: tuple[float, float]
     max_gps_age_s: float
@@ -107,8 +107,8 @@ class EngineConfig:
         if self.gate_chi2 <= 0 or self.max_gps_age_s <= 0 or self.max_wait_s < 0:
             raise ValueError("gate, max GPS age and max wait must be positive")
 
-    def site(self, sensor_id: str) -> np.ndarray:
-        return np.asarray(self.sites.get(sensor_id, (0.0, 0.0)), dtype=np.float64)
+    def site(self, sensor_id: str) -> Site:
+        return self.sites.get(sensor_id, ORIGIN)
 
 
 @dataclass
@@ -127,6 +127,7 @@ class OpenScan:
 @dataclass
 class SensorRecord:
     state: SensorState
+    channels: int = 2  # 3 for a radar whose plots carry elevation
     open: dict[int, OpenScan] = field(default_factory=dict)
     last_plot_recv_s: float | None = None
     closed_through: int = -1
@@ -151,7 +152,22 @@ class CorrectionEngine:
         history = self.gps.get(fix.target_id)
         if history is None:
             raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
-        if not history.add(Fix(fix.t_s, fix.x_m, fix.y_m, fix.sigma_m)):
+        if fix.geodetic:
+            assert fix.lat_deg is not None
+            assert fix.lon_deg is not None
+            assert fix.alt_m is not None
+            x, y, z = geodetic_to_ecef(fix.lat_deg, fix.lon_deg, fix.alt_m).tolist()
+            frame = Frame.ECEF
+        else:
+            assert fix.x_m is not None
+            assert fix.y_m is not None
+            x, y, z = fix.x_m, fix.y_m, float("nan") if fix.z_m is None else fix.z_m
+            frame = Frame.LOCAL
+        try:
+            added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
+        except ValueError as exc:
+            raise Refused("frame_mismatch", str(exc)) from None
+        if not added:
             raise Refused(
                 "out_of_order",
                 f"GPS fix at {fix.t_s} s is not after the last one at {history.latest_t_s} s",
@@ -193,7 +209,7 @@ class CorrectionEngine:
 
     def take_plot(self, plot: RadarPlot, now: float) -> SensorRecord:
         """File one plot in its open scan (a later scan completes the earlier ones)."""
-        rec = self._sensor(plot.sensor_id)
+        rec = self._sensor(plot.sensor_id, 2 if plot.elevation_rad is None else 3)
         if plot.scan <= rec.closed_through:
             raise Refused(
                 "late",
@@ -241,15 +257,14 @@ class CorrectionEngine:
                 sid: {
                     "calibration": _plain(rec.state.calibration),
                     "last_update_s": rec.state.last_update_s,
+                    "channels": rec.channels,
                     "closed_through": max([rec.closed_through, *rec.open]),
                     "last_reference": rec.last_reference,
                     "counters": dict(rec.counters),
                 }
                 for sid, rec in self.sensors.items()
             },
-            "gps": {
-                ref: [[f.t_s, f.x_m, f.y_m, f.sigma_m] for f in h] for ref, h in self.gps.items()
-            },
+            "gps": {ref: [dataclasses.asdict(f) for f in h] for ref, h in self.gps.items()},
         }
 
     def import_state(self, doc: dict[str, Any]) -> None:
@@ -264,14 +279,17 @@ class CorrectionEngine:
         for sid, s in doc["sensors"].items():
             state = SensorState(_from_plain(template, s["calibration"]), s["last_update_s"])
             rec = SensorRecord(
-                state, closed_through=s["closed_through"], last_reference=s["last_reference"]
+                state,
+                channels=s["channels"],
+                closed_through=s["closed_through"],
+                last_reference=s["last_reference"],
             )
             rec.counters.update(s["counters"])
             self.sensors[sid] = rec
         for ref, fixes in doc["gps"].items():
             history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
-            for t, x, y, sigma in fixes:
-                history.add(Fix(t, x, y, sigma))
+            for f in fixes:
+                history.add(Fix(**{**f, "frame": Frame(f["frame"])}))
 
     # state for the queryable -----------------------------------------------------------------
     def stale(self, sensor_id: str, now: float) -> bool:
@@ -294,6 +312,8 @@ class CorrectionEngine:
                 for i, p in enumerate(cal.parameters)
             }
             offsets = [cal.parameters.index(p) for p in OFFSETS]
+            if Parameter.ELEVATION_OFFSET in cal.parameters:
+                offsets.append(cal.parameters.index(Parameter.ELEVATION_OFFSET))
             est, var = est[offsets], var[offsets]
         return BiasState(
             sensor_id=sensor_id,
@@ -303,6 +323,10 @@ class CorrectionEngine:
             bearing_rad=float(est[1]),
             variance_range_m2=float(var[0]) if known else None,
             variance_bearing_rad2=float(var[1]) if known else None,
+            elevation_rad=float(est[2]) if rec.channels == 3 and len(est) > 2 else None,
+            variance_elevation_rad2=(
+                float(var[2]) if known and rec.channels == 3 and len(var) > 2 else None
+            ),
             samples=cal.count(rec.state.calibration),
             last_update_t_s=rec.state.last_update_s,
             counters=dict(rec.counters),
@@ -312,12 +336,19 @@ class CorrectionEngine:
         )
 
     # the scan machine ------------------------------------------------------------------------
-    def _sensor(self, sensor_id: str) -> SensorRecord:
+    def _sensor(self, sensor_id: str, channels: int) -> SensorRecord:
         rec = self.sensors.get(sensor_id)
         if rec is None:
             if len(self.sensors) >= self.config.max_sensors:
                 raise Refused("too_many_sensors", f"already {len(self.sensors)} sensors")
-            rec = self.sensors[sensor_id] = SensorRecord(initial_state(self.config.transfer))
+            state = initial_state(self.config.transfer, channels=channels)
+            rec = self.sensors[sensor_id] = SensorRecord(state, channels)
+        elif rec.channels != channels:
+            kind = {2: "2-D", 3: "3-D"}
+            raise Refused(
+                "dimension_mismatch",
+                f"a {kind[channels]} plot of {sensor_id}, a {kind[rec.channels]} radar",
+            )
         return rec
 
     def _advance(self, rec: SensorRecord, sensor_id: str, now: float) -> list[CorrectedPlot]:
@@ -366,17 +397,14 @@ class CorrectionEngine:
             if found is None:
                 return False
             ref_plot, reg, reason = found
+        reference = None
         if ref_plot is not None and reg.verdict is Verdict.OK:
-            assert reg.xy_m is not None
-            assert reg.sigma_m is not None
-            gps_xy = reg.xy_m - self.config.site(sensor_id)
-            reference = Reference(
-                z=np.array([ref_plot.range_m, ref_plot.bearing_rad]),
-                sigma=np.array([ref_plot.sigma_range_m, ref_plot.sigma_bearing_rad]),
-                gps_xy_m=gps_xy,
-                gps_sigma_m=np.asarray(reg.sigma_m),
-                rate=None if reg.v_mps is None else polar_rate(gps_xy, reg.v_mps),
-            )
+            built = self._reference(sensor_id, rec.channels, ref_plot, reg)
+            if isinstance(built, str):
+                reason = f"reference {ref_plot.target_id}: {built}"
+            else:
+                reference = built
+        if ref_plot is not None and reference is not None:
             untrusted = self._outside_gate(rec, reference)
             if untrusted is not None:
                 rec.counters["reference_untrusted"] += 1
@@ -421,6 +449,30 @@ class CorrectionEngine:
         assert plot.target_id is not None
         return self.gps[plot.target_id].at(plot.t_s, self.config.max_gps_age_s)
 
+    def _reference(
+        self, sensor_id: str, channels: int, plot: RadarPlot, reg: Registered
+    ) -> Reference | str:
+        """The reference's plot and its registered GPS fix in the radar's own east-north-up
+        frame (site subtracted, or the geodetic fix converted), or why that cannot be."""
+        assert reg.position_m is not None
+        assert reg.sigma_m is not None
+        site = self.config.site(sensor_id)
+        try:
+            p = site.local(reg.position_m, reg.frame)[:channels]
+            v = None if reg.v_mps is None else site.local_velocity(reg.v_mps, reg.frame)
+        except ValueError as exc:
+            return str(exc)
+        if channels == 3 and not np.isfinite(p[2]):
+            return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
+        return Reference(
+            z=plot_z(plot),
+            sigma=plot_sigma(plot),
+            gps_m=p,
+            gps_sigma_m=np.asarray(reg.sigma_m),
+            rate=None if v is None else polar_rate(p, v[:channels]),
+            gps_sigma_z_m=None if reg.sigma_z_m is None else np.asarray(reg.sigma_z_m),
+        )
+
     def _gate(
         self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
     ) -> tuple[RadarPlot | None, Registered, str] | None:
@@ -436,26 +488,24 @@ class CorrectionEngine:
             if any(r.verdict is Verdict.WAIT for r in regs) and not timed_out:
                 return None
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
-            if not ok:
-                reasons.append(f"reference {ref_id}: {regs[0].detail}")
+            found = [self._reference(sensor_id, rec.channels, plots[i], regs[i]) for i in ok]
+            usable = [(i, f) for i, f in zip(ok, found, strict=True) if isinstance(f, Reference)]
+            if not usable:
+                detail = next((f for f in found if isinstance(f, str)), regs[0].detail)
+                reasons.append(f"reference {ref_id}: {detail}")
                 continue
-            z = np.array([[plots[i].range_m, plots[i].bearing_rad] for i in ok])
-            sigma = np.array([[plots[i].sigma_range_m, plots[i].sigma_bearing_rad] for i in ok])
-            gps_xy = np.array([regs[i].xy_m for i in ok]) - self.config.site(sensor_id)
-            gps_sig = np.array([regs[i].sigma_m for i in ok])
-            predicted = cartesian_to_polar(gps_xy)
+            ok = [i for i, _ in usable]
+            candidates = stack_references([f for _, f in usable])
+            delta, var_v = reference_error(candidates)
             if calibrated:
-                v = [regs[i].v_mps for i in ok]
-                rate = np.array([_rate(xy, vi) for xy, vi in zip(gps_xy, v, strict=True)])
-                est, est_var = at_reference(self.config.transfer, rec.state.calibration, z, rate)
+                est, est_var = at_reference(
+                    self.config.transfer, rec.state.calibration, candidates.z, candidates.rate
+                )
             else:
-                est, est_var = np.zeros(2), np.square(self.config.gate_prior_sigma)
-            innovation = wrap_channels(z - predicted - est)
-            var = (
-                np.square(sigma)
-                + est_var
-                + np.stack([gps_sig**2, gps_sig**2 / predicted[:, 0] ** 2], axis=-1)
-            )
+                prior = per_channel(self.config.gate_prior_sigma, rec.channels)
+                est, est_var = np.zeros(rec.channels), np.square(prior)
+            innovation = wrap_channels(delta - est)
+            var = var_v + est_var
             result = single_in_gate(
                 mahalanobis2(innovation, diagonal_covariance(var)), self.config.gate_chi2
             )
@@ -475,8 +525,8 @@ class CorrectionEngine:
         if not plots:
             return []
         assert scan.calibration is not None
-        z = np.array([[p.range_m, p.bearing_rad] for p in plots])
-        sigma = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in plots])
+        z = np.array([plot_z(p) for p in plots])
+        sigma = np.array([plot_sigma(p) for p in plots])
         corr = apply(scan.calibration, z, sigma, self.config.transfer)
         rec.counters[str(corr.status)] += len(plots)
         return corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
@@ -497,9 +547,22 @@ def corrected_plots(
     )
     rhol = corr.rho.tolist()
     tau = float(corr.time_offset_s)
+    three = z.shape[-1] == 3
     out = []
     for i, p in enumerate(plots):
-        rho_r, rho_b = rhol[i]
+        rho = [None if r != r else r for r in rhol[i]]  # NaN: no ρ was used
+        v = vl[i]
+        extra: dict[str, Any] = {}
+        if three:
+            covariance: Any = ((v[0], 0.0, 0.0), (0.0, v[1], 0.0), (0.0, 0.0, v[2]))
+            extra = {
+                "elevation_rad": zl[i][2],
+                "systematic_elevation_rad": sl[i][2],
+                "random_elevation_rad": rl[i][2],
+                "rho_elevation": rho[2],
+            }
+        else:
+            covariance = ((v[0], 0.0), (0.0, v[1]))
         out.append(
             CorrectedPlot(
                 sensor_id=p.sensor_id,
@@ -509,21 +572,45 @@ def corrected_plots(
                 target_id=p.target_id,
                 range_m=zl[i][0],
                 bearing_rad=zl[i][1],
-                covariance=((vl[i][0], 0.0), (0.0, vl[i][1])),
+                covariance=covariance,
                 systematic_range_m=sl[i][0],
                 systematic_bearing_rad=sl[i][1],
+                systematic_time_s=tau,
                 random_range_m=rl[i][0],
                 random_bearing_rad=rl[i][1],
-                rho_range=None if rho_r != rho_r else rho_r,  # NaN: no ρ was used
-                rho_bearing=None if rho_b != rho_b else rho_b,
+                rho_range=rho[0],
+                rho_bearing=rho[1],
                 reference_target_id=reference_id,
                 status=corr.status.value,
                 reason=corr.reason,
+                **extra,
             )
         )
     return out
 
 
-def _rate(xy_m: np.ndarray, v_mps: np.ndarray | None) -> np.ndarray:
-    """Polar rates at xy for velocity v; 0 without a velocity (one fix)."""
-    return np.zeros(2) if v_mps is None else polar_rate(xy_m, v_mps)
+def plot_z(plot: RadarPlot) -> np.ndarray:
+    """(range, bearing[, elevation]) of a plot."""
+    if plot.elevation_rad is None:
+        return np.array([plot.range_m, plot.bearing_rad])
+    return np.array([plot.range_m, plot.bearing_rad, plot.elevation_rad])
+
+
+def plot_sigma(plot: RadarPlot) -> np.ndarray:
+    if plot.sigma_elevation_rad is None:
+        return np.array([plot.sigma_range_m, plot.sigma_bearing_rad])
+    return np.array([plot.sigma_range_m, plot.sigma_bearing_rad, plot.sigma_elevation_rad])
+
+
+def stack_references(refs: Sequence[Reference]) -> Reference:
+    """Candidate references (N of them) as one batch; a missing rate is 0."""
+    rate = [np.zeros_like(r.z) if r.rate is None else r.rate for r in refs]
+    sigma_z = [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs]
+    return Reference(
+        z=np.array([r.z for r in refs]),
+        sigma=np.array([r.sigma for r in refs]),
+        gps_m=np.array([r.gps_m for r in refs]),
+        gps_sigma_m=np.array([r.gps_sigma_m for r in refs]),
+        rate=np.array(rate),
+        gps_sigma_z_m=np.array(sigma_z),
+    )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -11,7 +11,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from schemas.messages import Identifier
 from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
 from services.core.association import gate_threshold
-from services.core.scenario import make_transfer_config
+from services.core.frames import Site
+from services.core.scenario import geodetic_site, make_transfer_config
 from services.correction.engine import EngineConfig
 
 
@@ -30,8 +31,21 @@ class CorrectionSettings(BaseSettings):
     correlation: Correlation = Field(default_factory=Correlation, description="ρ, or α of eq. (1)")
     calibrator: CalibratorSpec = Field(default_factory=CumulativeCalibrator)
     c: tuple[float, float] = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ)")
-    sites: dict[Identifier, tuple[float, float]] = Field(
-        default_factory=dict, description="radar sites in the common frame, m; others at (0, 0)"
+    sites: dict[Identifier, tuple[float, float] | tuple[float, float, float]] = Field(
+        default_factory=dict,
+        description="radar sites (x, y[, z]) in the common frame, m; others at (0, 0, 0)",
+    )
+    geodetic_sites: dict[
+        Identifier,
+        tuple[
+            Annotated[float, Field(ge=-90, le=90)], Annotated[float, Field(ge=-180, le=180)], float
+        ],
+    ] = Field(
+        default_factory=dict,
+        description=(
+            "radar sites (lat_deg, lon_deg, alt_m), WGS-84: GPS fixes given geodetically are"
+            " converted to each site's own east-north-up frame"
+        ),
     )
     gate_probability: float = Field(
         default=0.999, gt=0, lt=1, description="chi-square gate for finding an unlabelled reference"
@@ -86,7 +100,10 @@ class CorrectionSettings(BaseSettings):
         return EngineConfig(
             references=tuple(self.references),
             transfer=make_transfer_config(self.gain, self.correlation, self.calibrator, self.c),
-            sites=dict(self.sites),
+            sites={
+                s: Site(local_m=self.sites.get(s), geodetic=self.geodetic_sites.get(s))
+                for s in self.sites.keys() | self.geodetic_sites.keys()
+            },
             gate_chi2=gate_threshold(self.gate_probability),
             gate_prior_sigma=self.gate_prior_sigma,
             max_gps_age_s=self.max_gps_age_s,
@@ -106,6 +123,9 @@ class CorrectionSettings(BaseSettings):
             "correlation": scenario.correlation,
             "calibrator": scenario.calibrator,
             "c": scenario.c,
-            "sites": {s.id: (s.site.x_m, s.site.y_m) for s in scenario.sensor_specs},
+            "sites": {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs},
+            "geodetic_sites": {s.id: geodetic_site(scenario, s) for s in scenario.sensor_specs}
+            if scenario.feed.gps_origin is not None
+            else {},
         }
         return cls.model_validate(values | overrides)

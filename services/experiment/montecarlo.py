@@ -95,7 +95,7 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     state = initial_state(cfg, (runs,))
     for k in range(steps):
         reference = Reference(
-            z=m.z[:, k, ref], sigma=ref_sigma, gps_xy_m=m.gps_xy[:, k] - site, gps_sigma_m=gps_sigma
+            z=m.z[:, k, ref], sigma=ref_sigma, gps_m=m.gps_xy[:, k] - site, gps_sigma_m=gps_sigma
         )
         state, corr = step(
             state, Scan(t_s=float(m.t_s[k]), z=z_raw[:, k], sigma=scan_sigma), reference, cfg

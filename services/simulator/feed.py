@@ -14,7 +14,15 @@ import numpy as np
 
 from schemas.messages import GpsFix, RadarPlot, TruthState
 from schemas.scenario import Scenario
-from services.core.scenario import reference_index, simulate, states_at
+from services.core.frames import local_to_geodetic
+from services.core.geometry import cartesian_to_polar
+from services.core.scenario import (
+    heights_at,
+    reference_index,
+    relative_to_site,
+    simulate,
+    states_at,
+)
 from services.core.transfer import wrap_channels
 
 ORDER = {GpsFix: 0, TruthState: 1, RadarPlot: 2}  # at equal times: GPS, truth, then plots
@@ -33,20 +41,23 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     for j, sensor in enumerate(sensors):
         m = simulate(scenario, 1, np.random.default_rng(seeds[2 * j]), sensor)
         rng = np.random.default_rng(seeds[2 * j + 1])
-        site = np.array([sensor.site.x_m, sensor.site.y_m])
         sig = (sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad)
+        sig_el = sensor.noise.sigma_elevation_rad if sensor.elevation else None
+        n = 3 if sensor.elevation else 2
         for k, t_rel in enumerate(m.t_s):
             t = start + float(t_rel)
             plots: list[tuple[np.ndarray, str | None]] = [
                 (m.z[0, k, i], tg.id) for i, tg in enumerate(scenario.targets)
             ]
             for _ in range(rng.poisson(scenario.feed.clutter_per_scan)):
-                near = m.truth[k, rng.integers(len(scenario.targets)), :2]
+                near_id = rng.integers(len(scenario.targets))
+                assert m.height is not None
+                near = np.append(m.truth[k, near_id, :2], m.height[k, near_id])
                 radius = scenario.feed.clutter_radius_m * np.sqrt(rng.uniform())
                 angle = rng.uniform(-np.pi, np.pi)
-                xy = near + radius * np.array([np.cos(angle), np.sin(angle)]) - site
-                polar = wrap_channels([np.hypot(*xy), np.arctan2(xy[1], xy[0])])
-                plots.append((polar, None))
+                p = near + radius * np.array([np.cos(angle), np.sin(angle), 0.0])
+                rel = relative_to_site(scenario, sensor, p)[:n]
+                plots.append((wrap_channels(cartesian_to_polar(rel)), None))
             for plot_id, i in enumerate(rng.permutation(len(plots))):
                 z, target = plots[i]
                 add(
@@ -60,6 +71,8 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
                         bearing_rad=float(z[1]),
                         sigma_range_m=sig[0],
                         sigma_bearing_rad=sig[1],
+                        elevation_rad=float(z[2]) if n == 3 else None,
+                        sigma_elevation_rad=sig_el,
                     )
                 )
 
@@ -90,14 +103,25 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         states_at(scenario, t_gps)[:, ref, :2]
         + grng.standard_normal((len(t_gps), 2)) * scenario.gps.sigma_m
     )
-    for t_rel, (x, y) in zip(t_gps, pos, strict=True):
+    heights = heights_at(scenario, t_gps)[:, ref]
+    three_d = any(s.elevation for s in sensors)
+    if three_d:  # drawn after the horizontal noise: a 2-D scenario's fixes stay as they were
+        heights = heights + grng.standard_normal(len(t_gps)) * scenario.gps.sigma_m
+    origin = scenario.feed.gps_origin
+    geodetic = None if origin is None else local_to_geodetic(np.c_[pos, heights], origin)
+    for i, (t_rel, (x, y)) in enumerate(zip(t_gps, pos, strict=True)):
+        where: dict[str, float] = {"x_m": float(x), "y_m": float(y)}
+        if geodetic is not None:
+            lat, lon, alt = geodetic[i].tolist()
+            where = {"lat_deg": lat, "lon_deg": lon, "alt_m": alt}
+        elif three_d:
+            where["z_m"] = float(heights[i])
         add(
             GpsFix(
                 target_id=scenario.reference.id,
                 t_s=start + float(t_rel),
-                x_m=float(x),
-                y_m=float(y),
                 sigma_m=scenario.gps.sigma_m,
+                **where,
             )
         )
     events.sort(key=lambda e: (e[0], e[1], e[2]))

@@ -34,6 +34,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas import codec
+from schemas.codec import Refused
 from schemas.keys import Parsed
 from schemas.messages import (
     BiasState,
@@ -52,6 +53,7 @@ from services.bus.inbox import Received
 from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
+from services.core.frames import Frame, Site, geodetic_to_ecef
 from services.core.geometry import polar_to_cartesian
 from services.viewer.scoring import Scoreboard
 
@@ -84,6 +86,10 @@ class ViewerSettings(BaseSettings):
     state_hz: float = Field(default=2.0, gt=0, le=100, description="bias state queries per second")
     trail: int = Field(default=300, ge=2, description="points kept in a track's trail")
     sites: dict[Identifier, tuple[float, float]] = Field(default_factory=dict)
+    gps_origin: tuple[float, float, float] | None = Field(
+        default=None,
+        description="WGS-84 (lat, lon, alt) of the map's origin, to draw geodetic GPS fixes",
+    )
     inbox_capacity: int = Field(
         default=20_000, ge=1, description="ring size; the oldest drop first"
     )
@@ -187,23 +193,24 @@ class ViewerService(Service):
         if isinstance(t, float):
             self._latest_t = max(self._latest_t, t)
         if isinstance(message, RadarPlot):
-            xy = self._xy(message.sensor_id, message.range_m, message.bearing_rad)
+            xy = self._xy(
+                message.sensor_id, message.range_m, message.bearing_rad, message.elevation_rad
+            )
             self._points[f"world/radar/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "raw", message.t_s, xy)
         elif isinstance(message, CorrectedPlot):
-            xy = self._xy(message.sensor_id, message.range_m, message.bearing_rad)
+            xy = self._xy(
+                message.sensor_id, message.range_m, message.bearing_rad, message.elevation_rad
+            )
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "corrected", message.t_s, xy)
             self._status_change(message)
         elif isinstance(message, GpsFix):
-            self._points[f"world/gps/{message.target_id}"].append(
-                (message.t_s, message.x_m, message.y_m)
-            )
-            self.scores.add_gps(
-                message.target_id, message.t_s, message.x_m, message.y_m, message.sigma_m
-            )
+            x, y = self._gps_xy(message)
+            self._points[f"world/gps/{message.target_id}"].append((message.t_s, x, y))
+            self.scores.add_gps(message.target_id, message.t_s, x, y, message.sigma_m)
         elif isinstance(message, TruthState):
             self._points[f"world/truth/{message.target_id}"].append(
                 (message.t_s, message.x_m, message.y_m)
@@ -228,9 +235,23 @@ class ViewerService(Service):
                 )
             )
 
-    def _xy(self, sensor_id: str, range_m: float, bearing_rad: float) -> np.ndarray:
-        site = np.asarray(self.settings.sites.get(sensor_id, (0.0, 0.0)))
-        return polar_to_cartesian(range_m, bearing_rad) + site
+    def _xy(self, plot: RadarPlot | CorrectedPlot) -> np.ndarray:
+        """A plot on the map: its horizontal position in the common frame."""
+        site = np.asarray(self.settings.sites.get(plot.sensor_id, (0.0, 0.0)))
+        return polar_to_cartesian(plot.range_m, plot.bearing_rad, plot.elevation_rad)[:2] + site
+
+    def _gps_xy(self, fix: GpsFix) -> tuple[float, float]:
+        """A fix on the map; a geodetic one through `gps_origin` (refused without it)."""
+        if fix.x_m is not None and fix.y_m is not None:
+            return fix.x_m, fix.y_m
+        if self.settings.gps_origin is None:
+            raise Refused("no_origin", "a geodetic GPS fix, and no gps_origin to draw it from")
+        assert fix.lat_deg is not None
+        assert fix.lon_deg is not None
+        assert fix.alt_m is not None
+        ecef = geodetic_to_ecef(fix.lat_deg, fix.lon_deg, fix.alt_m)
+        east, north, _ = Site(geodetic=self.settings.gps_origin).local(ecef, Frame.ECEF)
+        return float(east), float(north)
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)

@@ -15,7 +15,7 @@ TGT_XY = np.array([20_000.0, 30_500.0])
 def reference(err, gps_err=(0.0, 0.0), sigma_g=1.0):
     z = cartesian_to_polar(REF_XY) + np.asarray(err)
     return Reference(
-        z=z, sigma=SIGMA, gps_xy_m=REF_XY + np.asarray(gps_err), gps_sigma_m=np.asarray(sigma_g)
+        z=z, sigma=SIGMA, gps_m=REF_XY + np.asarray(gps_err), gps_sigma_m=np.asarray(sigma_g)
     )
 
 
@@ -115,7 +115,7 @@ def test_reported_variance_is_the_error_variance(calibrator, gain, model, rho):
         ref = Reference(
             z=truth_ref + bias + n1,
             sigma=np.broadcast_to(SIGMA, (runs, 2)),
-            gps_xy_m=REF_XY + g,
+            gps_m=REF_XY + g,
             gps_sigma_m=np.full(runs, gps_sigma),
         )
         sc = Scan(

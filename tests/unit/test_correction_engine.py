@@ -248,7 +248,7 @@ def test_a_snapshot_of_another_configuration_is_refused(tmp_path):
 def test_a_gps_jump_is_not_trusted_and_corrections_resume_after_a_dropout():
     messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
     jumped = [
-        m.model_copy(update={"x_m": m.x_m + 400.0})
+        m.model_copy(update={"x_m": (m.x_m or 0.0) + 400.0})
         if isinstance(m, GpsFix) and 24.9 < m.t_s < 25.1
         else m
         for m in messages

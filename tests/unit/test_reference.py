@@ -9,7 +9,7 @@ def make(gps_xy, z, sigma=(100.0, 0.001), gps_sigma=1.0):
     return Reference(
         z=np.asarray(z, float),
         sigma=np.asarray(sigma),
-        gps_xy_m=np.asarray(gps_xy, float),
+        gps_m=np.asarray(gps_xy, float),
         gps_sigma_m=np.asarray(gps_sigma),
     )
 
