@@ -193,16 +193,12 @@ class ViewerService(Service):
         if isinstance(t, float):
             self._latest_t = max(self._latest_t, t)
         if isinstance(message, RadarPlot):
-            xy = self._xy(
-                message.sensor_id, message.range_m, message.bearing_rad, message.elevation_rad
-            )
+            xy = self._xy(message)
             self._points[f"world/radar/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "raw", message.t_s, xy)
         elif isinstance(message, CorrectedPlot):
-            xy = self._xy(
-                message.sensor_id, message.range_m, message.bearing_rad, message.elevation_rad
-            )
+            xy = self._xy(message)
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "corrected", message.t_s, xy)
