@@ -54,7 +54,7 @@ SITES = [(51.47, -0.45, 25.0), (-33.95, 151.18, 6.0), (64.13, -21.94, 50.0), (0.
 @pytest.mark.parametrize("site", SITES)
 def test_geodetic_fixes_reach_the_site_frame_as_an_independent_computation_says(site):
     rng = np.random.default_rng(7)
-    lat0, lon0, h0 = site
+    lat0, lon0, _ = site
     for _ in range(20):
         lat = lat0 + rng.uniform(-0.5, 0.5)
         lon = lon0 + rng.uniform(-0.5, 0.5)
