@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -170,7 +171,17 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument(
         "--alpha", type=float, nargs="+", metavar="A", help="ρ = exp(-α·d): α, or α_r α_θ, 1/m"
     )
-    p.add_argument("--calibrator", choices=["cumulative", "window", "forgetting", "kalman"])
+    p.add_argument(
+        "--calibrator", choices=["cumulative", "window", "forgetting", "kalman", "bias_model"]
+    )
+    p.add_argument(
+        "--bias-parameters",
+        metavar="P,P,...",
+        help=(
+            "bias_model: range_offset_m,bearing_offset_rad (always) and any of"
+            " elevation_offset_rad, range_gain, time_offset_s (default all but elevation)"
+        ),
+    )
     p.add_argument("--window", type=int, metavar="N", help="window length, scans")
     p.add_argument("--forgetting", type=float, metavar="F", help="forgetting factor in (0, 1]")
     p.add_argument(
@@ -183,7 +194,18 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument(
         "--c", type=float, nargs=2, metavar=("C_R", "C_THETA"), help="C = diag(C_r, C_θ)"
     )
-    _site_flag(p)
+    p.add_argument(
+        "--site",
+        action="append",
+        metavar="ID=X,Y[,Z]",
+        help="a radar site in the common frame, m (repeatable)",
+    )
+    p.add_argument(
+        "--geodetic-site",
+        action="append",
+        metavar="ID=LAT,LON,ALT",
+        help="a radar site, WGS-84 degrees and m, for geodetic GPS fixes (repeatable)",
+    )
     p.add_argument(
         "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
     )
@@ -226,17 +248,25 @@ def _given(**values: object) -> dict[str, Any]:
     return {k: v for k, v in values.items() if v is not None}
 
 
-def _sites(values: list[str] | None) -> dict[str, tuple[float, float]] | None:
+def _sites(
+    values: list[str] | None, flag: str = "--site", sizes: tuple[int, ...] = (2,)
+) -> dict[str, tuple[float, ...]] | None:
+    """ID=A,B[,C] flags as {ID: (A, B[, C])}."""
     if not values:
         return None
     out = {}
     for v in values:
         try:
-            name, xy = v.split("=", 1)
-            x, y = (float(c) for c in xy.split(","))
+            name, numbers = v.split("=", 1)
+            point = tuple(float(c) for c in numbers.split(","))
+            if len(point) not in sizes:
+                raise ValueError(point)
         except ValueError:
-            raise SystemExit(f"errxfer: --site takes ID=X,Y, got {v!r}") from None
-        out[name] = (x, y)
+            forms = " or ".join(f"ID={','.join('XYZ'[:n])}" for n in sizes)
+            if flag == "--geodetic-site":
+                forms = "ID=LAT,LON,ALT"
+            raise SystemExit(f"errxfer: {flag} takes {forms}, got {v!r}") from None
+        out[name] = point
     return out
 
 
@@ -248,7 +278,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "sensors": args.sensor,
         "gain": args.gain,
         "c": tuple(args.c) if args.c else None,
-        "sites": _sites(args.site),
+        "sites": _sites(args.site, sizes=(2, 3)),
+        "geodetic_sites": _sites(args.geodetic_site, "--geodetic-site", (3,)),
         "gate_probability": args.gate_probability,
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
@@ -272,6 +303,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
             cal["length"] = args.window
         if args.calibrator == "forgetting" and args.forgetting:
             cal["factor"] = args.forgetting
+        if args.calibrator == "bias_model" and args.bias_parameters:
+            cal["parameters"] = args.bias_parameters.split(",")
         if args.calibrator == "kalman" and args.kalman_q:
             cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
         given["calibrator"] = cal
@@ -333,6 +366,8 @@ def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     _bus_flags(p)
 
+    _recording_parsers(sub)
+
     p = sub.add_parser("demo", help="the whole pipeline on 127.0.0.1, with the RMSE table")
     _scenario_flags(p, speed_default=20.0)
     p.add_argument(
@@ -351,6 +386,66 @@ def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
     p.add_argument("--no-save", action="store_true", help="keep no recording")
     p.add_argument("--serve-web", action="store_true", help="serve the web viewer on 127.0.0.1")
     p.add_argument("--spawn", action="store_true", help="start a local Rerun viewer")
+
+
+def _recording_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("record", help="write everything on the bus to a file, one sample a line")
+    p.add_argument("file", type=Path, metavar="FILE", help="the recording (JSON lines)")
+    p.add_argument("--count", type=int, metavar="N", help="stop after N samples")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    _bus_flags(p)
+
+    p = sub.add_parser("replay", help="publish a recording with its timing, or faster")
+    p.add_argument("file", type=Path, metavar="FILE", help="a recording (record or import)")
+    p.add_argument(
+        "--speed", type=float, default=1.0, metavar="F", help="F times the recorded pace"
+    )
+    p.add_argument("--fast", action="store_true", help="as fast as the bus takes it")
+    p.add_argument(
+        "--all", action="store_true", help="every kind, not only the feeds (radar, GPS, truth)"
+    )
+    p.add_argument(
+        "--wait-for",
+        action="append",
+        default=[],
+        metavar="SERVICE",
+        help="first wait until this service is alive (repeatable)",
+    )
+    _bus_flags(p)
+
+    p = sub.add_parser(
+        "import",
+        help="radar plots and GPS fixes from CSV files, as a recording to replay",
+        description=(
+            "Columns are documented in services/recording/csvimport.py and the README; an"
+            " example is deploy/examples/feed/."
+        ),
+    )
+    p.add_argument("--radar", type=Path, action="append", default=[], metavar="CSV")
+    p.add_argument("--gps", type=Path, action="append", default=[], metavar="CSV")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the recording")
+    p.add_argument("--sensor", help="sensor id of radar files without a sensor column")
+    p.add_argument("--target", help="target id of GPS files without a target column")
+    p.add_argument(
+        "--azimuth",
+        action="append",
+        default=[],
+        metavar="[SENSOR=]CONVENTION",
+        help="east_ccw_rad (default), east_ccw_deg, north_cw_rad or north_cw_deg; per sensor",
+    )
+    p.add_argument("--scan-period", type=float, metavar="S", help="scans from plot times")
+    p.add_argument("--sigma-range", type=float, metavar="M", help="default range sigma, m")
+    p.add_argument("--sigma-azimuth", type=float, metavar="A", help="in the azimuth's unit")
+    p.add_argument("--sigma-elevation", type=float, metavar="A", help="in the azimuth's unit")
+    p.add_argument("--gps-sigma", type=float, metavar="M", help="default GPS sigma, m")
+    p.add_argument(
+        "--column",
+        action="append",
+        default=[],
+        metavar="NAME=HEADER",
+        help="the file's header for a column (repeatable), e.g. time_s=Time",
+    )
+    p.add_argument("--root", default="errxfer", help="root of the keys (default errxfer)")
 
 
 def _viewer_flags(p: argparse.ArgumentParser) -> None:
@@ -607,6 +702,84 @@ def run_alive(args: argparse.Namespace) -> int:
     return 0 if alive else 1
 
 
+def run_record(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.recording.service import RecorderService
+
+    stop = stop_on_signals()
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    with args.file.open("w", encoding="utf-8") as out:
+        recorder = RecorderService(out, bus_settings(args), stop, args.count)
+        recorder.run(stop)
+    print(f"errxfer record: {recorder.written} samples to {args.file}", file=sys.stderr)
+    return 0
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.recording.format import RecordingError
+    from services.recording.service import FEEDS, replay
+
+    try:
+        counts = replay(
+            args.file,
+            bus_settings(args),
+            stop_on_signals(),
+            None if args.fast else args.speed,
+            None if args.all else FEEDS,
+            tuple(args.wait_for),
+        )
+    except RecordingError as exc:
+        print(f"errxfer replay: {exc}", file=sys.stderr)
+        return 2
+    print("errxfer replay: published " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from schemas.keys import Keys
+    from services.core.frames import AzimuthConvention
+    from services.recording import csvimport, format
+
+    try:
+        per_sensor = dict(a.split("=", 1) for a in args.azimuth if "=" in a)
+        default = [a for a in args.azimuth if "=" not in a]
+        mapping = csvimport.CsvMapping(
+            columns=dict(c.split("=", 1) for c in args.column),
+            azimuth={k: AzimuthConvention(v) for k, v in per_sensor.items()},
+            default_azimuth=AzimuthConvention(default[-1] if default else "east_ccw_rad"),
+            sensor=args.sensor,
+            target=args.target,
+            scan_period_s=args.scan_period,
+            sigma_range_m=args.sigma_range,
+            sigma_azimuth=args.sigma_azimuth,
+            sigma_elevation=args.sigma_elevation,
+            gps_sigma_m=args.gps_sigma,
+        )
+    except ValueError as exc:
+        print(f"errxfer import: {exc}", file=sys.stderr)
+        return 2
+    plots, errors = csvimport.radar_plots(
+        [row for path in args.radar for row in csvimport.read_rows(path)], mapping
+    )
+    fixes, gps_errors = csvimport.gps_fixes(
+        [row for path in args.gps for row in csvimport.read_rows(path)], mapping
+    )
+    for error in errors + gps_errors:
+        print(f"errxfer import: skipped {error}", file=sys.stderr)
+    with args.out.open("w", encoding="utf-8") as out:
+        n = format.write(out, args.root, csvimport.records(plots, fixes, Keys(args.root)))
+    skipped = len(errors) + len(gps_errors)
+    print(
+        f"errxfer import: {len(plots)} plots and {len(fixes)} GPS fixes ({n} samples) to "
+        f"{args.out}; {skipped} rows skipped"
+    )
+    return 1 if skipped else 0
+
+
 COMMANDS = {
     "experiment": run_experiment,
     "schema": run_schema,
@@ -619,6 +792,9 @@ COMMANDS = {
     "tail": run_tail,
     "state": run_state,
     "alive": run_alive,
+    "record": run_record,
+    "replay": run_replay,
+    "import": run_import,
 }
 
 

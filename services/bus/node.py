@@ -239,16 +239,29 @@ class Node:
         `drop` (a service's outputs): a slow consumer loses its own samples at its own link and
         never slows the service; the service's own rate is far below what the router moves.
         """
+        self._publisher(key, self._encoding(type(message))).put(codec.encode(message))
+        self._count_published(key)
+
+    def publish_raw(self, key: str, payload: bytes, encoding: str) -> None:
+        """Put a payload as it is (a recording's), with its own encoding."""
+        pub = self._publisher(key, zenoh.Encoding(encoding))
+        pub.put(payload, encoding=zenoh.Encoding(encoding))
+        self._count_published(key)
+
+    def _publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
+        """The key's publisher, declared on first use; the least recently used go first."""
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self._declare_publisher(key, self._encoding(type(message)))
+                pub = self._declare_publisher(key, encoding)
                 self._publishers[key] = pub
                 if len(self._publishers) > PUBLISHER_CACHE:
                     _undeclare(self._publishers.popitem(last=False)[1])
             else:
                 self._publishers.move_to_end(key)
-        pub.put(codec.encode(message))
+            return pub
+
+    def _count_published(self, key: str) -> None:
         parsed = self.keys.parse(key)
         self.counters[f"published.{parsed.kind if parsed else key}"] += 1
 

@@ -80,7 +80,7 @@ class Service(ABC):
                     # The service's clock: a sample's own arrival time, or the wall clock when
                     # the inbox is empty, so that a backlog is not mistaken for a silence.
                     for item in items:
-                        self._take(item, item.t_recv)
+                        self.take(item, item.t_recv)
                     try:
                         self.tick(items[-1].t_recv if items else time.time())
                     except Exception:  # a bug costs a tick, not the service
@@ -94,7 +94,8 @@ class Service(ABC):
                 self.inbox.close()
                 self._node = None
 
-    def _take(self, item: Received, now: float) -> None:
+    def take(self, item: Received, now: float) -> None:
+        """One raw sample: decoded by its key's schema, then `handle`d; refused ones rejected."""
         node = self.node
         node.counters["received"] += 1
         parsed = self.keys.parse(item.key)

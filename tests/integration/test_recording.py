@@ -1,0 +1,187 @@
+"""Record, replay and import, over real zenoh on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from schemas import CorrectedPlot, Scenario, codec
+from schemas.keys import Keys
+from services.correction.service import CorrectionService
+from services.correction.settings import CorrectionSettings
+from services.recording import format as fmt
+from services.recording.service import RecorderService, replay
+from services.simulator.service import publish_feed
+from tests.integration.conftest import TIMEOUT_S, running
+
+KEYS = Keys()
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = Scenario.model_validate(
+    {
+        "steps": 40,
+        "bias": {"range_m": 60.0, "bearing_rad": 0.0015},
+        "correlation": {"rho": 0.9},
+        "feed": {"clutter_per_scan": 1.0, "labelled": False},
+        "targets": [
+            {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]},
+            {"id": "T2", "start_m": [20000, 30500], "velocity_mps": [-150, 0]},
+            {"id": "T3", "start_m": [19000, 31000], "velocity_mps": [-120, 30]},
+        ],
+    }
+)
+
+
+def by_plot(payloads: list[bytes]) -> dict[tuple[int, int], bytes]:
+    plots = [codec.decode(CorrectedPlot, p) for p in payloads]
+    return {(p.scan, p.plot_id): raw for p, raw in zip(plots, payloads, strict=True)}
+
+
+def test_replaying_a_recording_of_a_live_run_reproduces_its_corrected_stream(
+    client, observe, tmp_path
+):
+    path = tmp_path / "live.jsonl"
+    settings = CorrectionSettings.from_scenario(SCENARIO)
+    stop = threading.Event()
+    with path.open("w", encoding="utf-8") as out:
+        recorder = RecorderService(out, client, stop)
+        live = CorrectionService(settings, client)
+        with running(recorder, live):
+            counts = publish_feed(
+                SCENARIO, 5, client, threading.Event(), speed=40.0, wait_for=("correction",)
+            )
+            plots = counts["radar"]
+            assert live.wait_until(lambda: live.engine.idle(), TIMEOUT_S)
+            n = live.counters["published.corrected"]
+            assert recorder.wait_until(
+                lambda: recorder.written >= sum(counts.values()) + n, TIMEOUT_S
+            )
+    _, records = fmt.read(path)
+    recorded = [r for r in records if KEYS.parse(r.key) is not None]
+    kinds = {KEYS.parse(r.key).kind for r in recorded}  # type: ignore[union-attr]
+    assert {"radar", "gps", "truth", "corrected"} <= kinds
+    original = by_plot([r.payload for r in recorded if r.key.startswith(KEYS.corrected(""))])
+    assert len(original) == n > 0.6 * plots  # clutter is corrected too, bias_only or not
+
+    watch = observe(KEYS.corrected("**"))
+    again = CorrectionService(settings, client)
+    with running(again):
+        replayed = replay(path, client, threading.Event(), speed=40.0, wait_for=("correction",))
+        assert set(replayed) == {"radar", "gps", "truth"}
+        assert watch.wait_for(lambda s: len(s) >= n), f"{len(watch.samples)} of {n}"
+    reproduced = by_plot([s.payload for s in watch.samples])
+    assert reproduced.keys() == original.keys()
+    assert reproduced == original  # byte for byte
+
+
+def test_the_example_csv_feed_imports_and_replays_to_the_radar_s_biases(client, tmp_path):
+    feed_dir = ROOT / "deploy" / "examples" / "feed"
+    out = tmp_path / "feed.jsonl"
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "import",
+        "--radar",
+        str(feed_dir / "radar.csv"),
+        "--gps",
+        str(feed_dir / "gps.csv"),
+        "--azimuth",
+        "KEF=north_cw_deg",
+        "--scan-period",
+        "4",
+        "--out",
+        str(out),
+    ]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 0, done.stderr
+    assert "270 plots and 357 GPS fixes" in done.stdout
+    settings = CorrectionSettings(
+        references=["TFI101"], geodetic_sites={"KEF": (63.985, -22.605, 50.0)}
+    )
+    correction = CorrectionService(settings, client)
+    with running(correction):
+        replay(out, client, threading.Event(), speed=None, wait_for=("correction",))
+        assert correction.wait_until(
+            lambda: correction.counters["published.corrected"] >= 180, TIMEOUT_S
+        )
+    state = correction.engine.bias_state("KEF")
+    assert state.range_m == pytest.approx(120.0, abs=20.0)  # ±3σ, σ 6.4 m
+    assert state.bearing_rad == pytest.approx(0.004, abs=5e-4)
+    assert state.elevation_rad == pytest.approx(-0.002, abs=5e-4)
+    assert state.counters["corrected"] == 178  # scan 0 is before the first GPS fix
+
+
+def test_a_bad_csv_row_is_reported_with_its_line_and_the_rest_kept(tmp_path):
+    radar = tmp_path / "radar.csv"
+    radar.write_text(
+        "Time,range_m,azimuth,target\n"
+        "0.0,30000,45.0,T1\n"
+        "1.0,-5,45.0,T1\n"
+        "2.0,30000,banana,T1\n"
+        "3.0,30100,45.1,T1\n"
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "import",
+        "--radar",
+        str(radar),
+        "--sensor",
+        "R1",
+        "--azimuth",
+        "north_cw_deg",
+        "--scan-period",
+        "1",
+        "--sigma-range",
+        "50",
+        "--sigma-azimuth",
+        "0.05",
+        "--column",
+        "time_s=Time",
+        "--out",
+        str(tmp_path / "out.jsonl"),
+    ]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 1
+    assert f"{radar}:3: range_m:" in done.stderr
+    assert f"{radar}:4: 'azimuth' is not a number" in done.stderr
+    _, records = fmt.read(tmp_path / "out.jsonl")
+    plots = [json.loads(r.payload) for r in records]
+    assert [p["scan"] for p in plots] == [0, 3]
+    assert plots[0]["bearing_rad"] == pytest.approx(0.7853981633974483)  # 45° from north
+
+
+def test_record_from_the_command_line_stops_after_its_count(client, router, tmp_path):
+    out = tmp_path / "rec.jsonl"
+    recorder = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "record",
+            str(out),
+            "--count",
+            "25",
+            "--connect",
+            router,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        publish_feed(SCENARIO, 1, client, threading.Event(), speed=None, wait_for=("recorder",))
+        _, err = recorder.communicate(timeout=TIMEOUT_S)
+    finally:
+        recorder.kill()
+    assert recorder.returncode == 0, err
+    root, records = fmt.read(out)
+    assert root == "errxfer"
+    assert len(list(records)) == 25
