@@ -114,6 +114,23 @@ def polar_to_cartesian_covariance(
     return j @ p @ np.swapaxes(j, -1, -2)
 
 
+def ground_position(
+    range_m: float, bearing_rad: float, elevation_rad: float | None, covariance: ArrayLike
+) -> tuple[Array, Array]:
+    """A plot's horizontal position (x, y) and its linearised covariance, from (r, θ) with a
+    2x2 covariance or (r, θ, φ) with a 3x3 one: x = r·cos φ·cos θ, y = r·cos φ·sin θ."""
+    if elevation_rad is None:
+        return (
+            polar_to_cartesian(range_m, bearing_rad),
+            polar_to_cartesian_covariance(range_m, bearing_rad, covariance),
+        )
+    r, c, s = range_m, np.cos(bearing_rad), np.sin(bearing_rad)
+    ce, se = np.cos(elevation_rad), np.sin(elevation_rad)
+    j = np.array([[ce * c, -r * ce * s, -r * se * c], [ce * s, r * ce * c, -r * se * s]])
+    xy = polar_to_cartesian(range_m, bearing_rad, elevation_rad)[:2]
+    return xy, j @ np.asarray(covariance, dtype=np.float64) @ j.T
+
+
 def diagonal_covariance(variance: ArrayLike) -> Array:
     """Per-channel variances (..., n) -> diagonal covariance matrices (..., n, n)."""
     v = np.asarray(variance, dtype=np.float64)

@@ -21,11 +21,7 @@ from services.bus.inbox import Received
 from services.bus.service import Service
 from services.bus.settings import BusSettings
 from services.core.association import gate_threshold
-from services.core.geometry import (
-    diagonal_covariance,
-    polar_to_cartesian,
-    polar_to_cartesian_covariance,
-)
+from services.core.geometry import diagonal_covariance, ground_position
 from services.core.tracking import CvModel
 from services.tracker.engine import TrackerConfig, TrackerEngine
 
@@ -77,11 +73,14 @@ def measurement(
     """A plot as a position and covariance in the common frame: the radar's own covariance for a
     raw plot, the corrected covariance for a corrected one."""
     if isinstance(plot, RadarPlot):
-        cov = diagonal_covariance(np.square([plot.sigma_range_m, plot.sigma_bearing_rad]))
+        sigmas = [plot.sigma_range_m, plot.sigma_bearing_rad]
+        if plot.sigma_elevation_rad is not None:
+            sigmas.append(plot.sigma_elevation_rad)
+        cov = diagonal_covariance(np.square(sigmas))
     else:
         cov = np.asarray(plot.covariance)
-    z = polar_to_cartesian(plot.range_m, plot.bearing_rad) + np.asarray(site)
-    return z, polar_to_cartesian_covariance(plot.range_m, plot.bearing_rad, cov)
+    xy, cov_xy = ground_position(plot.range_m, plot.bearing_rad, plot.elevation_rad, cov)
+    return xy + np.asarray(site), cov_xy
 
 
 class TrackerService(Service):

@@ -185,3 +185,12 @@ def test_record_from_the_command_line_stops_after_its_count(client, router, tmp_
     root, records = fmt.read(out)
     assert root == "errxfer"
     assert len(list(records)) == 25
+
+
+def test_the_example_feed_is_what_its_script_and_scenario_make(tmp_path):
+    import runpy
+
+    feed_dir = ROOT / "deploy" / "examples" / "feed"
+    runpy.run_path(str(feed_dir / "make_example.py"))["main"](tmp_path)
+    for name in ("radar.csv", "gps.csv"):
+        assert (tmp_path / name).read_text() == (feed_dir / name).read_text(), name

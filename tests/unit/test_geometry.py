@@ -100,3 +100,19 @@ def test_covariance_matches_monte_carlo_of_the_exact_conversion():
     empirical = np.cov(xy.T)
     predicted = polar_to_cartesian_covariance(r, th, np.diag([sr**2, st_**2]))
     np.testing.assert_allclose(empirical, predicted, rtol=0.02, atol=20.0)
+
+
+def test_a_3d_plot_projects_to_the_ground_with_its_covariance():
+    from services.core.geometry import ground_position
+
+    r, b, e = 40_000.0, 0.7, 0.2
+    cov = np.diag([50.0**2, 0.001**2, 0.002**2])
+    xy, cov_xy = ground_position(r, b, e, cov)
+    np.testing.assert_allclose(xy, r * np.cos(e) * np.array([np.cos(b), np.sin(b)]))
+    rng = np.random.default_rng(2)
+    draws = rng.multivariate_normal([r, b, e], cov, 200_000)
+    ground = polar_to_cartesian(draws[:, 0], draws[:, 1], draws[:, 2])[:, :2]
+    np.testing.assert_allclose(np.cov(ground.T), cov_xy, rtol=0.02, atol=1.0)
+    flat_xy, flat_cov = ground_position(r, b, None, cov[:2, :2])
+    np.testing.assert_allclose(flat_xy, polar_to_cartesian(r, b))
+    assert flat_cov.shape == (2, 2)

@@ -36,11 +36,11 @@ RADAR = (
 GPS = ("time_s", "target", "lat_deg", "lon_deg", "alt_m", "sigma_m")
 
 
-def main() -> None:
+def main(out: Path = HERE) -> None:
     scenario = Scenario.load(HERE / "scenario.json")
     messages = feed(scenario, seed=11)
     deg = AzimuthConvention.NORTH_CW_DEG
-    with (HERE / "radar.csv").open("w", newline="") as f:
+    with (out / "radar.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(RADAR)
         for m in messages:
@@ -60,7 +60,7 @@ def main() -> None:
                         f"{math.degrees(m.sigma_elevation_rad):.5f}",
                     ]
                 )
-    with (HERE / "gps.csv").open("w", newline="") as f:
+    with (out / "gps.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(GPS)
         for m in messages:
