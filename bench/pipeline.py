@@ -267,7 +267,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plots-per-scan", type=int, default=50)
     parser.add_argument("--steady-s", type=float, default=15.0, help="seconds at 2,000 plots/s")
     parser.add_argument("--burst-s", type=float, default=60.0, help="seconds at 20,000 plots/s")
+    parser.add_argument(
+        "--only",
+        action="append",
+        choices=["throughput", "batch", "steady", "burst", "scale-out"],
+        help="run only these cases (repeatable; default all)",
+    )
     args = parser.parse_args(argv)
+    cases = set(args.only or ["throughput", "batch", "steady", "burst", "scale-out"])
     pps = args.plots_per_scan
     scale = 0.05 if args.quick else 1.0
     runs = 1 if args.quick else args.runs
@@ -276,28 +283,29 @@ def main(argv: list[str] | None = None) -> None:
     )
 
     n_scans = max(4, int(800 * scale))  # 40,000 plots at full size
-    rows: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
-    for _ in range(runs):
-        for kind in ("relay", "correction"):
-            rows[kind].append(run_case(kind, make_stream(n_scans, pps, 1, False), pps, 1, None))
-    show(
-        f"throughput, one plot per message, {n_scans * pps} plots as fast as BLOCK allows",
-        {k: median_of(v) for k, v in rows.items()},
-    )
-
-    batch: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
-    for _ in range(runs):
-        for kind in ("relay", "correction"):
-            batch[kind].append(run_case(kind, make_stream(n_scans, pps, 1, True), pps, 1, None))
-    show(
-        "throughput, one scan per message (RadarScan -> CorrectedScan)",
-        {k: median_of(v) for k, v in batch.items()},
-    )
+    for case, batched, title in (
+        (
+            "throughput",
+            False,
+            f"throughput, one plot per message, {n_scans * pps} plots as fast as BLOCK allows",
+        ),
+        ("batch", True, "throughput, one scan per message (RadarScan -> CorrectedScan)"),
+    ):
+        if case not in cases:
+            continue
+        rows: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
+        for _ in range(runs):
+            for kind in ("relay", "correction"):
+                stream = make_stream(n_scans, pps, 1, batched)
+                rows[kind].append(run_case(kind, stream, pps, 1, None))
+        show(title, {k: median_of(v) for k, v in rows.items()})
 
     for rate, seconds, label in (
         (2_000.0, args.steady_s, "steady"),
         (20_000.0, args.burst_s, "burst"),
     ):
+        if label not in cases:
+            continue
         scans = max(4, int(rate * seconds * scale / pps))
         lat = {
             kind: run_case(kind, make_stream(scans, pps, 1, False), pps, 1, rate)
@@ -308,6 +316,8 @@ def main(argv: list[str] | None = None) -> None:
             lat,
         )
 
+    if "scale-out" not in cases:
+        return
     two = max(4, int(400 * scale))
     scale_rows = {
         "correction x1": median_of(

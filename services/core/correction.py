@@ -92,8 +92,8 @@ def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
     """Per-channel estimates (*B, 2) over plots z (*B, *M, 2)."""
     lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
     est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
-    shape = np.broadcast_shapes(np.shape(z), est.shape)
-    return np.broadcast_to(est, shape).copy(), np.broadcast_to(var, shape).copy()
+    zeros = np.zeros(np.broadcast_shapes(np.shape(z), est.shape))
+    return zeros + est, zeros + var
 
 
 def time_offset_s(config: TransferConfig, calibration: Any) -> Array:

@@ -49,11 +49,16 @@ def cartesian_to_polar(xy_m: ArrayLike) -> Array:
     """
     xy = np.asarray(xy_m, dtype=np.float64)
     x, y = xy[..., 0], xy[..., 1]
+    out = np.empty(xy.shape)
     ground = np.hypot(x, y)
+    out[..., 1] = np.arctan2(y, x)
     if xy.shape[-1] == 2:
-        return np.stack([ground, np.arctan2(y, x)], axis=-1)
+        out[..., 0] = ground
+        return out
     z = xy[..., 2]
-    return np.stack([np.hypot(ground, z), np.arctan2(y, x), np.arctan2(z, ground)], axis=-1)
+    out[..., 0] = np.hypot(ground, z)
+    out[..., 2] = np.arctan2(z, ground)
+    return out
 
 
 def plot_to_cartesian(z: ArrayLike) -> Array:

@@ -62,11 +62,14 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
     if np.any(polar[..., 0] <= 0):
         raise ValueError(f"GPS position at the radar site: {ref.gps_m}")
     delta = wrap_channels(ref.z - polar)
-    g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64)) * np.ones_like(polar[..., 0])
+    g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64))
     r = polar[..., 0]
     if polar.shape[-1] == 2:
-        gps_var = np.stack([g2, g2 / r**2], axis=-1)
+        gps_var = np.empty(polar.shape)
+        gps_var[..., 0] = g2
+        gps_var[..., 1] = g2 / r**2
     else:
+        g2 = g2 * np.ones_like(r)
         sz = ref.gps_sigma_m if ref.gps_sigma_z_m is None else ref.gps_sigma_z_m
         z2 = np.square(np.asarray(sz, dtype=np.float64)) * np.ones_like(r)
         c2, s2 = np.cos(polar[..., 2]) ** 2, np.sin(polar[..., 2]) ** 2

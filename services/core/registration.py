@@ -124,8 +124,9 @@ class GpsHistory:
         dt = t - t.mean()
         return np.asarray((dt @ (xy - xy.mean(axis=0))) / (dt @ dt))
 
-    def at(self, t_s: float, max_age_s: float) -> Registered:
-        """The reference's position at t_s, or why it cannot be had (yet)."""
+    def at(self, t_s: float, max_age_s: float, velocity: bool = False) -> Registered:
+        """The reference's position at t_s (and its velocity, if asked), or why it cannot be
+        had (yet)."""
         if not self._fixes:
             return Registered(Verdict.WAIT, detail="no GPS fix received")
         last = self._fixes[-1]
@@ -143,7 +144,7 @@ class GpsHistory:
         if after == 0:
             return Registered(Verdict.NONE, detail="GPS history starts after the plot")
         fi = self._fixes[after - 1]
-        v = self._velocity(after, t_s)
+        v = self._velocity(after, t_s) if velocity else None
         if fj.t_s == t_s:
             return self._registered(fj.position, fj.sigma_m, fj.vertical_sigma_m, v)
         worst = max(t_s - fi.t_s, fj.t_s - t_s)

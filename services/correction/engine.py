@@ -142,6 +142,9 @@ class CorrectionEngine:
         self.gps: dict[str, GpsHistory] = {
             r: GpsHistory(config.gps_history) for r in config.references
         }
+        cal = config.transfer.calibrator
+        # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
+        self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
@@ -439,7 +442,7 @@ class CorrectionEngine:
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
         delta, var_v = reference_error(reference)
-        d2 = float(mahalanobis2(wrap_channels(delta - est), diagonal_covariance(var_v + est_var)))
+        d2 = float(np.sum(np.square(wrap_channels(delta - est)) / (var_v + est_var)))
         if d2 <= self.config.gate_chi2:
             return None
         gate = self.config.gate_chi2
@@ -447,7 +450,7 @@ class CorrectionEngine:
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None
-        return self.gps[plot.target_id].at(plot.t_s, self.config.max_gps_age_s)
+        return self.gps[plot.target_id].at(plot.t_s, self.config.max_gps_age_s, self._rates)
 
     def _reference(
         self, sensor_id: str, channels: int, plot: RadarPlot, reg: Registered
@@ -484,7 +487,8 @@ class CorrectionEngine:
         calibrated = cal.count(rec.state.calibration) > 0
         reasons = []
         for ref_id in self.config.references:
-            regs = [self.gps[ref_id].at(p.t_s, self.config.max_gps_age_s) for p in plots]
+            history, age = self.gps[ref_id], self.config.max_gps_age_s
+            regs = [history.at(p.t_s, age, self._rates) for p in plots]
             if any(r.verdict is Verdict.WAIT for r in regs) and not timed_out:
                 return None
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
@@ -525,8 +529,7 @@ class CorrectionEngine:
         if not plots:
             return []
         assert scan.calibration is not None
-        z = np.array([plot_z(p) for p in plots])
-        sigma = np.array([plot_sigma(p) for p in plots])
+        z, sigma = plot_arrays(plots, rec.channels)
         corr = apply(scan.calibration, z, sigma, self.config.transfer)
         rec.counters[str(corr.status)] += len(plots)
         return corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
@@ -587,6 +590,17 @@ def corrected_plots(
             )
         )
     return out
+
+
+def plot_arrays(plots: Sequence[RadarPlot], channels: int) -> tuple[np.ndarray, np.ndarray]:
+    """z and sigma (N, channels) of plots, built from plain lists (one array each)."""
+    if channels == 2:
+        z = [[p.range_m, p.bearing_rad] for p in plots]
+        sigma = [[p.sigma_range_m, p.sigma_bearing_rad] for p in plots]
+    else:
+        z = [[p.range_m, p.bearing_rad, p.elevation_rad] for p in plots]
+        sigma = [[p.sigma_range_m, p.sigma_bearing_rad, p.sigma_elevation_rad] for p in plots]
+    return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
 
 
 def plot_z(plot: RadarPlot) -> np.ndarray:
