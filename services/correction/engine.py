@@ -467,9 +467,10 @@ class CorrectionEngine:
             return str(exc)
         if channels == 3 and not np.isfinite(p[2]):
             return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
+        z, sigma = plot_arrays([plot], channels)
         return Reference(
-            z=plot_z(plot),
-            sigma=plot_sigma(plot),
+            z=z[0],
+            sigma=sigma[0],
             gps_m=p,
             gps_sigma_m=np.asarray(reg.sigma_m),
             rate=None if v is None else polar_rate(p, v[:channels]),
@@ -594,6 +595,8 @@ def corrected_plots(
 
 def plot_arrays(plots: Sequence[RadarPlot], channels: int) -> tuple[np.ndarray, np.ndarray]:
     """z and sigma (N, channels) of plots, built from plain lists (one array each)."""
+    z: list[list[Any]]
+    sigma: list[list[Any]]
     if channels == 2:
         z = [[p.range_m, p.bearing_rad] for p in plots]
         sigma = [[p.sigma_range_m, p.sigma_bearing_rad] for p in plots]
@@ -601,19 +604,6 @@ def plot_arrays(plots: Sequence[RadarPlot], channels: int) -> tuple[np.ndarray, 
         z = [[p.range_m, p.bearing_rad, p.elevation_rad] for p in plots]
         sigma = [[p.sigma_range_m, p.sigma_bearing_rad, p.sigma_elevation_rad] for p in plots]
     return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
-
-
-def plot_z(plot: RadarPlot) -> np.ndarray:
-    """(range, bearing[, elevation]) of a plot."""
-    if plot.elevation_rad is None:
-        return np.array([plot.range_m, plot.bearing_rad])
-    return np.array([plot.range_m, plot.bearing_rad, plot.elevation_rad])
-
-
-def plot_sigma(plot: RadarPlot) -> np.ndarray:
-    if plot.sigma_elevation_rad is None:
-        return np.array([plot.sigma_range_m, plot.sigma_bearing_rad])
-    return np.array([plot.sigma_range_m, plot.sigma_bearing_rad, plot.sigma_elevation_rad])
 
 
 def stack_references(refs: Sequence[Reference]) -> Reference:
