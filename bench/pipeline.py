@@ -9,7 +9,9 @@ process, which publishes pre-encoded plots (congestion control BLOCK) and timest
 corrected plot that arrives. Every scan: the reference's GPS fix at the scan time, then the
 reference's plot, then the others, so no plot waits for its reference; a latency figure is the
 time from a plot's put to its corrected sample's arrival, both on this process's clock.
-Each case prints medians over its runs and the ratio to the relay measured in the same run.
+Each case prints medians over its runs and the ratio to the relay measured in the same run;
+`CPU µs` is the CPU time (user + system) the system under test spent per plot delivered, a
+figure that the machine's other load disturbs far less than a rate.
 """
 
 from __future__ import annotations
@@ -172,6 +174,15 @@ class Pipeline:
             [PY, *args], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
 
+    def cpu_s(self) -> float:
+        """CPU time (user + system) used so far by the systems under test, not the router."""
+        tick = os.sysconf("SC_CLK_TCK")
+        total = 0.0
+        for p in self.procs[1:]:
+            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        return total
+
     def close(self) -> None:
         for p in reversed(self.procs):
             p.terminate()
@@ -204,6 +215,7 @@ def run_case(
                     assert node.wait_subscribed(key, 30.0)
             publishers: dict[str, zenoh.Publisher] = {}
             sent = np.full(stream.n_out, np.nan)
+            cpu0 = pipe.cpu_s()
             t0 = time.perf_counter()
             n_sent = 0
             for (key, payload, first), count in zip(stream.messages, stream.counts, strict=True):
@@ -222,6 +234,7 @@ def run_case(
                     n_sent += count
             t_sent = time.perf_counter() - t0
             sink.wait()
+            cpu = pipe.cpu_s() - cpu0
             latency = (sink.arrived - sent) * 1e3
             ok = ~np.isnan(latency)
             t_all = np.nanmax(sink.arrived) - t0
@@ -232,6 +245,7 @@ def run_case(
                 "p50_ms": float(np.percentile(latency[ok], 50)),
                 "p99_ms": float(np.percentile(latency[ok], 99)),
                 "max_ms": float(latency[ok].max()),
+                "cpu_us": cpu / max(int(ok.sum()), 1) * 1e6,
             }
     finally:
         pipe.close()
@@ -243,8 +257,8 @@ def median_of(results: list[dict[str, float]]) -> dict[str, float]:
 
 def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> None:
     print(f"\n{title}")
-    heads = ("sent/s", "out/s", "lost", "p50 ms", "p99 ms", "max ms")
-    widths = (9, 9, 5, 7, 7, 7)
+    heads = ("sent/s", "out/s", "lost", "p50 ms", "p99 ms", "max ms", "CPU µs")
+    widths = (9, 9, 5, 7, 7, 7, 6)
     print(f"{'':>22} | " + " | ".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True)))
     for name, r in rows.items():
         ratio = (
@@ -254,7 +268,8 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
         )
         print(
             f"{name:>22} | {r['sent_per_s']:9.0f} | {r['out_per_s']:9.0f} | {r['lost']:5.0f} | "
-            f"{r['p50_ms']:7.2f} | {r['p99_ms']:7.2f} | {r['max_ms']:7.1f}{ratio}"
+            f"{r['p50_ms']:7.2f} | {r['p99_ms']:7.2f} | {r['max_ms']:7.1f} | "
+            f"{r['cpu_us']:6.1f}{ratio}"
         )
 
 

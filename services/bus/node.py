@@ -49,7 +49,8 @@ class Node:
         self.counters: Counter[str] = counters if counters is not None else Counter()
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
-        self._publishers: OrderedDict[str, Any] = OrderedDict()  # Publisher or AdvancedPublisher
+        # key -> (Publisher or AdvancedPublisher, its counter)
+        self._publishers: OrderedDict[str, tuple[Any, str]] = OrderedDict()
         self._encodings: dict[type[Message], zenoh.Encoding] = {}
         self._lock = threading.Lock()
         self._congestion = (
@@ -122,7 +123,7 @@ class Node:
     def close(self) -> None:
         if self._session is None:
             return
-        for pub in self._publishers.values():
+        for pub, _ in self._publishers.values():
             _undeclare(pub)
         self._publishers.clear()
         for entity in reversed(self._declared):
@@ -239,31 +240,30 @@ class Node:
         `drop` (a service's outputs): a slow consumer loses its own samples at its own link and
         never slows the service; the service's own rate is far below what the router moves.
         """
-        self._publisher(key, self._encoding(type(message))).put(codec.encode(message))
-        self._count_published(key)
+        pub, counter = self._publisher(key, self._encoding(type(message)))
+        pub.put(codec.encode(message))
+        self.counters[counter] += 1
 
     def publish_raw(self, key: str, payload: bytes, encoding: str) -> None:
         """Put a payload as it is (a recording's), with its own encoding."""
-        pub = self._publisher(key, zenoh.Encoding(encoding))
+        pub, counter = self._publisher(key, zenoh.Encoding(encoding))
         pub.put(payload, encoding=zenoh.Encoding(encoding))
-        self._count_published(key)
+        self.counters[counter] += 1
 
-    def _publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
-        """The key's publisher, declared on first use; the least recently used go first."""
+    def _publisher(self, key: str, encoding: zenoh.Encoding) -> tuple[Any, str]:
+        """The key's publisher, declared on first use (the least recently used go first), and
+        the counter of what it publishes."""
         with self._lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._declare_publisher(key, encoding)
-                self._publishers[key] = pub
+            entry = self._publishers.get(key)
+            if entry is None:
+                parsed = self.keys.parse(key)
+                counter = f"published.{parsed.kind if parsed else key}"
+                entry = self._publishers[key] = (self._declare_publisher(key, encoding), counter)
                 if len(self._publishers) > PUBLISHER_CACHE:
-                    _undeclare(self._publishers.popitem(last=False)[1])
+                    _undeclare(self._publishers.popitem(last=False)[1][0])
             else:
                 self._publishers.move_to_end(key)
-            return pub
-
-    def _count_published(self, key: str) -> None:
-        parsed = self.keys.parse(key)
-        self.counters[f"published.{parsed.kind if parsed else key}"] += 1
+            return entry
 
     def _declare_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
         if not self.settings.recovery:

@@ -24,6 +24,8 @@ from services.bus.settings import BusSettings
 
 log = logging.getLogger(__name__)
 
+KEY_CACHE = 4096  # keys whose parse and schema a service remembers
+
 
 class Service(ABC):
     name: ClassVar[str]
@@ -41,6 +43,7 @@ class Service(ABC):
         self.counters: Counter[str] = Counter()  # the node's, kept after it closes
         self._progress = threading.Condition()
         self._node: Node | None = None
+        self._keys: dict[str, tuple[Parsed | None, type[Message] | None]] = {}  # parse, schema
 
     @property
     def node(self) -> Node:
@@ -98,8 +101,15 @@ class Service(ABC):
         """One raw sample: decoded by its key's schema, then `handle`d; refused ones rejected."""
         node = self.node
         node.counters["received"] += 1
-        parsed = self.keys.parse(item.key)
-        model = SCHEMAS[parsed.kind][0] if parsed is not None and parsed.kind in SCHEMAS else None
+        known = self._keys.get(item.key)
+        if known is None:
+            parsed = self.keys.parse(item.key)
+            kind = parsed.kind if parsed is not None else None
+            known = (parsed, SCHEMAS[kind][0] if kind in SCHEMAS else None)
+            if len(self._keys) >= KEY_CACHE:  # bounded, whatever keys arrive
+                self._keys.clear()
+            self._keys[item.key] = known
+        parsed, model = known
         if parsed is None or model is None:
             node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
             return

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter
 
 from schemas.codec import Refused
 from schemas.messages import (
@@ -536,11 +537,15 @@ class CorrectionEngine:
         return corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
 
 
+CORRECTED_PLOTS = TypeAdapter(list[CorrectedPlot])
+
+
 def corrected_plots(
     plots: Sequence[RadarPlot], corr: Correction, reference_id: str | None
 ) -> list[CorrectedPlot]:
-    """The wire messages of a scan's corrections, validated as they are built (pydantic's
-    validator is faster than `model_construct`, and it is the guard against a bad number)."""
+    """The wire messages of a scan's corrections, validated as they are built: the guard against
+    a bad number (a list validated in one call is faster than one model at a time, which is
+    faster than `model_construct`)."""
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
     zl, vl, sl, rl = (
@@ -552,7 +557,7 @@ def corrected_plots(
     rhol = corr.rho.tolist()
     tau = float(corr.time_offset_s)
     three = z.shape[-1] == 3
-    out = []
+    out: list[dict[str, Any]] = []
     for i, p in enumerate(plots):
         rho = [None if r != r else r for r in rhol[i]]  # NaN: no ρ was used
         v = vl[i]
@@ -568,29 +573,29 @@ def corrected_plots(
         else:
             covariance = ((v[0], 0.0), (0.0, v[1]))
         out.append(
-            CorrectedPlot(
-                sensor_id=p.sensor_id,
-                scan=p.scan,
-                plot_id=p.plot_id,
-                t_s=p.t_s - tau,
-                target_id=p.target_id,
-                range_m=zl[i][0],
-                bearing_rad=zl[i][1],
-                covariance=covariance,
-                systematic_range_m=sl[i][0],
-                systematic_bearing_rad=sl[i][1],
-                systematic_time_s=tau,
-                random_range_m=rl[i][0],
-                random_bearing_rad=rl[i][1],
-                rho_range=rho[0],
-                rho_bearing=rho[1],
-                reference_target_id=reference_id,
-                status=corr.status.value,
-                reason=corr.reason,
+            {
+                "sensor_id": p.sensor_id,
+                "scan": p.scan,
+                "plot_id": p.plot_id,
+                "t_s": p.t_s - tau,
+                "target_id": p.target_id,
+                "range_m": zl[i][0],
+                "bearing_rad": zl[i][1],
+                "covariance": covariance,
+                "systematic_range_m": sl[i][0],
+                "systematic_bearing_rad": sl[i][1],
+                "systematic_time_s": tau,
+                "random_range_m": rl[i][0],
+                "random_bearing_rad": rl[i][1],
+                "rho_range": rho[0],
+                "rho_bearing": rho[1],
+                "reference_target_id": reference_id,
+                "status": corr.status.value,
+                "reason": corr.reason,
                 **extra,
-            )
+            }
         )
-    return out
+    return CORRECTED_PLOTS.validate_python(out)  # one call for the scan
 
 
 def plot_arrays(plots: Sequence[RadarPlot], channels: int) -> tuple[np.ndarray, np.ndarray]:
