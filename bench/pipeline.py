@@ -285,11 +285,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--only",
         action="append",
-        choices=["throughput", "batch", "steady", "burst", "scale-out"],
+        choices=["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"],
         help="run only these cases (repeatable; default all)",
     )
     args = parser.parse_args(argv)
-    cases = set(args.only or ["throughput", "batch", "steady", "burst", "scale-out"])
+    cases = set(
+        args.only or ["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"]
+    )
     pps = args.plots_per_scan
     scale = 0.05 if args.quick else 1.0
     runs = 1 if args.quick else args.runs
@@ -315,19 +317,21 @@ def main(argv: list[str] | None = None) -> None:
                 rows[kind].append(run_case(kind, stream, pps, 1, None))
         show(title, {k: median_of(v) for k, v in rows.items()})
 
-    for rate, seconds, label in (
-        (2_000.0, args.steady_s, "steady"),
-        (20_000.0, args.burst_s, "burst"),
+    for rate, seconds, label, batched in (
+        (2_000.0, args.steady_s, "steady", False),
+        (20_000.0, args.burst_s, "burst", False),
+        (20_000.0, args.burst_s, "burst-batch", True),
     ):
         if label not in cases:
             continue
         scans = max(4, int(rate * seconds * scale / pps))
         lat = {
-            kind: run_case(kind, make_stream(scans, pps, 1, False), pps, 1, rate)
+            kind: run_case(kind, make_stream(scans, pps, 1, batched), pps, 1, rate)
             for kind in ("relay", "correction")
         }
+        form = "one scan per message" if batched else "one plot per message"
         show(
-            f"latency, {label}: {rate:.0f} plots/s for {scans * pps / rate:.0f} s, per plot",
+            f"latency, {label}: {rate:.0f} plots/s for {scans * pps / rate:.0f} s, {form}",
             lat,
         )
 

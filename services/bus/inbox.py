@@ -13,6 +13,7 @@ can also notice shutdown and time-outs. Two policies, chosen per service on purp
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
@@ -67,11 +68,17 @@ class Inbox:
             self._cond.notify_all()
             return item
 
-    def get_many(self, most: int, timeout: float) -> list[Received]:
-        """Up to `most` items already queued, waiting at most `timeout` seconds for the first."""
+    def get_many(self, most: int, timeout: float, linger: float = 0.0) -> list[Received]:
+        """Up to `most` items already queued, waiting at most `timeout` seconds for the first;
+        with `linger`, once one is there and fewer than `most`, `linger` seconds more for others
+        to join it (one sleep, not a wake-up per item): fewer, larger batches downstream."""
         with self._cond:
             if not self._items:
                 self._cond.wait(timeout)
+            short = 0 < len(self._items) < most
+        if linger > 0 and short:
+            time.sleep(linger)
+        with self._cond:
             n = min(most, len(self._items))
             items = [self._items.popleft() for _ in range(n)]
             if items:

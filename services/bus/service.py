@@ -33,6 +33,7 @@ class Service(ABC):
     tick_s: ClassVar[float] = 0.05
     batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
     outputs: ClassVar[Literal["block", "drop"]] = "drop"  # a slow consumer never slows a service
+    linger_s: float = 0.0  # once a sample is in, wait this long for more (`Inbox.get_many`)
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
         self.bus = bus
@@ -79,7 +80,7 @@ class Service(ABC):
                 ready.set()
             try:
                 while not stop.is_set():
-                    items = self.inbox.get_many(self.batch_max, self.tick_s)
+                    items = self.inbox.get_many(self.batch_max, self.tick_s, self.linger_s)
                     # The service's clock: a sample's own arrival time, or the wall clock when
                     # the inbox is empty, so that a backlog is not mistaken for a silence.
                     for item in items:

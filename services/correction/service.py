@@ -35,6 +35,7 @@ class CorrectionService(Service):
     def __init__(self, settings: CorrectionSettings, bus: BusSettings, instance: str | None = None):
         super().__init__(bus, settings.inbox_capacity, instance)
         self.settings = settings
+        self.linger_s = settings.batch_linger_s
         self.engine = CorrectionEngine(settings.engine_config())
         self._lock = threading.Lock()  # the queryable reads the engine from zenoh's thread
         self.batched: set[str] = set()  # sensors that send RadarScan: answered with CorrectedScan

@@ -92,6 +92,15 @@ class CorrectionSettings(BaseSettings):
     gps_history: int = Field(
         default=600, ge=2, le=1_000_000, description="fixes kept per reference"
     )
+    batch_linger_s: float = Field(
+        default=0.001,
+        ge=0,
+        le=0.1,
+        description=(
+            "once a sample arrives, wait this long for more before correcting: larger"
+            " vectorised batches, at most this much added latency (0: none)"
+        ),
+    )
     inbox_capacity: int = Field(
         default=100_000, ge=1, description="samples buffered before pushing back"
     )
