@@ -289,9 +289,7 @@ def main(argv: list[str] | None = None) -> None:
         help="run only these cases (repeatable; default all)",
     )
     args = parser.parse_args(argv)
-    cases = set(
-        args.only or ["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"]
-    )
+    cases = set(args.only or ["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"])
     pps = args.plots_per_scan
     scale = 0.05 if args.quick else 1.0
     runs = 1 if args.quick else args.runs
