@@ -500,7 +500,10 @@ def run_experiment(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     total = scenario.steps * (len(rhos) if rhos is not None else 1)
     with tqdm(total=total, desc="experiment", unit="scan", disable=None, leave=False) as bar:
-        results = sweep(scenario, rhos, args.runs, args.seed, progress=bar.update)
+        try:
+            results = sweep(scenario, rhos, args.runs, args.seed, progress=bar.update)
+        except ValueError as exc:
+            raise SystemExit(f"errxfer experiment: {exc}") from None
     elapsed = time.perf_counter() - start
 
     print(

@@ -154,7 +154,7 @@ class BiasModel(Calibrator[BiasModelState]):
             trial = use.copy()
             trial[..., i] = True
             var = self._covariance(information, trial)[..., i, i]
-            use = use | (trial & (var < self.observable_ratio * self._sigma[i] ** 2))
+            use[..., i] |= var < self.observable_ratio * self._sigma[i] ** 2
         return use
 
     def update(

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.scenario import Scenario
+from schemas.scenario import Correlation, Scenario
 from services.core import tracking
 from services.core.correction import Scan, initial_state, step
 from services.core.geometry import (
@@ -66,8 +66,9 @@ class Result:
 
 def with_rho(scenario: Scenario, rho: float) -> Scenario:
     """The scenario with a fixed ρ in both channels, its correlation model kept."""
-    corr = {"model": scenario.correlation.model, "rho": rho}
-    return Scenario.model_validate({**scenario.model_dump(), "correlation": corr})
+    return scenario.model_copy(
+        update={"correlation": Correlation(model=scenario.correlation.model, rho=rho)}
+    )
 
 
 def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = None) -> Result:
@@ -79,8 +80,11 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     ref = reference_index(scenario)
     others = [i for i in range(len(scenario.targets)) if i != ref]
     n, steps = len(others), scenario.steps
-    site = np.array([scenario.radar.x_m, scenario.radar.y_m])
-    sigma = np.array([scenario.noise.sigma_range_m, scenario.noise.sigma_bearing_rad])
+    sensor = scenario.sensor_specs[0]
+    if sensor.elevation:
+        raise ValueError("the experiment is the paper's 2-D one: give it a 2-D radar")
+    site = np.array([sensor.site.x_m, sensor.site.y_m])
+    sigma = np.array([sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad])
     ref_sigma = np.broadcast_to(sigma, (runs, 2))
     scan_sigma = np.broadcast_to(sigma, (runs, n, 2))
     raw_cov_polar = diagonal_covariance(np.square(scan_sigma))

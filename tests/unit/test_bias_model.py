@@ -115,3 +115,27 @@ def test_range_gain_and_time_offset_are_estimated_and_beat_the_offsets_only_mode
     ext, off = position_rmse(settled(extended)), position_rmse(settled(offsets))
     print(f"position RMSE: bias model {ext:.1f} m, offsets only {off:.1f} m")
     assert ext < 0.7 * off
+
+
+def test_a_batch_of_runs_gives_what_each_run_gives_alone():
+    params = ALL[:3]
+    model = BiasModel(parameters=params)
+    rng = np.random.default_rng(5)
+    ranges = np.stack([np.full(30, 30_000.0), np.linspace(20_000.0, 50_000.0, 30)])  # 2 runs
+    var = np.array([30.0**2, 1e-6])
+    batch = model.init((2, 2))
+    alone = [model.init((2,)), model.init((2,))]
+    for k in range(30):
+        z = np.stack([ranges[:, k], np.full(2, 0.5)], axis=-1)
+        delta = np.stack([50.0 + 0.002 * ranges[:, k], np.zeros(2)], axis=-1)
+        delta += rng.normal(0.0, [30.0, 1e-3], (2, 2))
+        batch, prior = model.update(batch, delta, var, 1.0, jacobian(params, z, None))
+        for run in range(2):
+            alone[run], p = model.update(
+                alone[run], delta[run], var, 1.0, jacobian(params, z[run], None)
+            )
+            np.testing.assert_allclose(prior.weight[run], p.weight)
+    assert list(batch.in_use[0]) == [True, True, False]  # one range: the gain held
+    assert list(batch.in_use[1]) == [True, True, True]
+    for run in range(2):
+        np.testing.assert_allclose(model.estimate(batch)[0][run], model.estimate(alone[run])[0])

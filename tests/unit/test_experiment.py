@@ -95,3 +95,20 @@ def test_correlation_from_distance_runs_and_uses_eq1():
     r = sweep(s, None, runs=100, seed=0)[0]
     assert r.rho is None
     assert r.rmse_range_m["corrected"] == pytest.approx(100 * np.sqrt(1 - np.exp(-0.1)), rel=0.04)
+
+
+def test_the_experiment_takes_a_scenario_of_sensors_and_refuses_a_3d_radar():
+
+    base = {
+        "steps": 20,
+        "targets": [
+            {"id": "T1", "reference": True, "start_m": [20000, 30000]},
+            {"id": "T2", "start_m": [20000, 30500]},
+        ],
+    }
+    flat = Scenario.model_validate({**base, "sensors": [{"id": "R1", "bias": {"range_m": 80}}]})
+    (result,) = sweep(flat, [0.9], 5, 0)
+    assert result.rho == 0.9
+    tall = Scenario.model_validate({**base, "sensors": [{"id": "R1", "elevation": True}]})
+    with pytest.raises(ValueError, match="2-D"):
+        sweep(tall, [0.9], 5, 0)
