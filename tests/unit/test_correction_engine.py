@@ -202,15 +202,39 @@ def test_a_reason_stays_short_with_many_references():
     assert out.reason.endswith("and 47 more")
 
 
-def test_a_restored_snapshot_continues_exactly_as_the_uninterrupted_engine(tmp_path):
+GEODETIC_3D = Scenario.model_validate(
+    {
+        **SCENARIO.model_dump(exclude={"radar", "noise", "bias", "targets"}),
+        "targets": [
+            {**t.model_dump(), "altitude_m": 5000.0 + 500.0 * i}
+            for i, t in enumerate(SCENARIO.targets)
+        ],
+        "sensors": [{"id": "R1", "elevation": True, "bias": {"range_m": 80, "range_gain": 0.01}}],
+        "calibrator": {
+            "kind": "bias_model",
+            "parameters": [
+                "range_offset_m",
+                "bearing_offset_rad",
+                "elevation_offset_rad",
+                "range_gain",
+                "time_offset_s",
+            ],
+        },
+        "feed": {"gps_origin": (48.0, 11.0, 500.0)},
+    }
+)
+
+
+@pytest.mark.parametrize("scenario", [SCENARIO, GEODETIC_3D], ids=["paper", "3d-geodetic-bias"])
+def test_a_restored_snapshot_continues_exactly_as_the_uninterrupted_engine(tmp_path, scenario):
     import json
 
     from services.correction import snapshot
 
-    messages = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    messages = [m for m in feed(scenario, seed=5) if isinstance(m, RadarPlot | GpsFix)]
     cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.scan == 30)
-    settings = CorrectionSettings.from_scenario(SCENARIO)
-    _, whole = run_engine(SCENARIO, messages)
+    settings = CorrectionSettings.from_scenario(scenario)
+    _, whole = run_engine(scenario, messages, settings)
 
     first = CorrectionEngine(settings.engine_config())
     for m in messages[:cut]:
