@@ -130,5 +130,6 @@ class CorrectionService(Service):
             else:
                 self.node.publish(self.keys.corrected(plot.sensor_id), plot)
         for (sensor, scan), group in scans.items():
-            batch = CorrectedScan(sensor_id=sensor, scan=scan, plots=group)
+            # the plots are validated already (`corrected_plots`), and sensor and scan are theirs
+            batch = CorrectedScan.model_construct(sensor_id=sensor, scan=scan, plots=group)
             self.node.publish(self.keys.corrected_scan(sensor), batch)
