@@ -29,6 +29,7 @@ from services.bus.settings import BusSettings
 log = logging.getLogger(__name__)
 
 PUBLISHER_CACHE = 256
+BATCH_KINDS = frozenset({"radar_scan", "corrected_scan"})  # one sample holds a whole scan
 
 
 class Node:
@@ -275,12 +276,18 @@ class Node:
             key,
             encoding=encoding,
             congestion_control=self._congestion,
-            cache=zx.CacheConfig(max_samples=self.settings.recovery_cache),
+            cache=zx.CacheConfig(max_samples=self._cache_size(key)),
             sample_miss_detection=zx.MissDetectionConfig(
                 heartbeat=self.settings.heartbeat_s, sporadic_heartbeat=None
             ),
             publisher_detection=True,
         )
+
+    def _cache_size(self, key: str) -> int:
+        parsed = self.keys.parse(key)
+        if parsed is not None and parsed.kind in BATCH_KINDS:
+            return self.settings.recovery_cache_batches
+        return self.settings.recovery_cache
 
     def reject(self, received: Received, reason: str, detail: str) -> Rejection:
         """Log, count and publish a Rejection of one received sample on rejected/{service}."""

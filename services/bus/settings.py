@@ -46,6 +46,12 @@ class BusSettings(BaseSettings):
         " missed (e.g. across a router restart) and counts what it could not recover",
     )
     recovery_cache: int = Field(default=20_000, ge=1, description="samples cached per key")
+    recovery_cache_batches: int = Field(
+        default=1_000,
+        ge=1,
+        description="samples cached per key of a batch kind (RadarScan, CorrectedScan): one holds"
+        " a whole scan, so fewer are kept (memory stays bounded)",
+    )
     history_s: float = Field(
         default=10.0,
         ge=0,
