@@ -314,16 +314,23 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as state:
         rig = Rig(state)
         try:
-            rss0 = rss_mib(rig.correction.pid)
+            rss = [rss_mib(rig.correction.pid)]
             soak_scans = soak // PER_SCAN
+            tenth = max(soak_scans // 10, 1)
+
+            def sample(r: Rig, k: int) -> None:
+                if k and k % tenth == 0:
+                    rss.append(rss_mib(r.correction.pid))
+
             t = time.monotonic()
-            n = stream(rig, soak_scans, 1e9)
+            n = stream(rig, soak_scans, 1e9, sample)
             report(f"soak {soak:,} plots", rig, n, n, None, wait_s=120.0)
+            rss.append(rss_mib(rig.correction.pid))
             print(
-                f"{'':>24}   correction RSS {rss0:.1f} MiB at start, "
-                f"{rss_mib(rig.correction.pid):.1f} MiB "
-                f"at end; {soak / (time.monotonic() - t):.0f} plots/s"
+                f"{'':>24}   correction RSS {rss[0]:.1f} MiB at start, {rss[-1]:.1f} MiB at end;"
+                f" {soak / (time.monotonic() - t):.0f} plots/s"
             )
+            print(f"{'':>24}   RSS at each tenth, MiB: " + " ".join(f"{v:.0f}" for v in rss))
         finally:
             rig.close()
 

@@ -15,6 +15,7 @@ correction can say it in the `bias_only` reason.
 
 from __future__ import annotations
 
+import bisect
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,6 +30,12 @@ Array = NDArray[np.float64]
 
 
 VELOCITY_SPAN_S = 1.0  # the reference's velocity: from its fixes within this of the plot time
+
+
+class Added(StrEnum):
+    KEPT = "kept"
+    DUPLICATE = "duplicate"  # a fix of this time is there already
+    TOO_OLD = "too_old"  # older than every fix of a full history
 
 
 class Verdict(StrEnum):
@@ -99,15 +106,27 @@ class GpsHistory:
     def frame(self) -> Frame | None:
         return self._fixes[-1].frame if self._fixes else None
 
-    def add(self, fix: Fix) -> bool:
-        """Append a fix; False (and nothing kept) if it is not later than the latest. Every fix
-        of a history is in one frame (ValueError otherwise)."""
-        if self._fixes and fix.frame is not self._fixes[-1].frame:
-            raise ValueError(f"a fix in frame {fix.frame}, after fixes in {self._fixes[-1].frame}")
-        if self._fixes and fix.t_s <= self._fixes[-1].t_s:
-            return False
-        self._fixes.append(fix)
-        return True
+    def add(self, fix: Fix) -> Added:
+        """Keep a fix in time order: appended, or inserted if it arrives late (a feed's history
+        replayed after a restart, a lagging receiver); a repeated time, or one older than the
+        whole history when it is full, is not kept. Every fix of a history is in one frame
+        (ValueError otherwise)."""
+        fixes = self._fixes
+        if fixes and fix.frame is not fixes[-1].frame:
+            raise ValueError(f"a fix in frame {fix.frame}, after fixes in {fixes[-1].frame}")
+        if not fixes or fix.t_s > fixes[-1].t_s:
+            fixes.append(fix)
+            return Added.KEPT
+        i = bisect.bisect_left(fixes, fix.t_s, key=lambda f: f.t_s)
+        if fixes[i].t_s == fix.t_s:
+            return Added.DUPLICATE
+        if len(fixes) == fixes.maxlen:
+            if i == 0:
+                return Added.TOO_OLD
+            fixes.popleft()
+            i -= 1
+        fixes.insert(i, fix)
+        return Added.KEPT
 
     def _velocity(self, after: int, t_s: float) -> Array:
         """Least-squares slope of the fixes within `VELOCITY_SPAN_S` of t (at least the two

@@ -57,7 +57,7 @@ from services.core.correction import (
 from services.core.frames import ORIGIN, Frame, Site, geodetic_to_ecef
 from services.core.geometry import diagonal_covariance, per_channel
 from services.core.reference import Reference, polar_rate, reference_error
-from services.core.registration import Fix, GpsHistory, Registered, Verdict
+from services.core.registration import Added, Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
 
 
@@ -171,11 +171,10 @@ class CorrectionEngine:
             added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         except ValueError as exc:
             raise Refused("frame_mismatch", str(exc)) from None
-        if not added:
-            raise Refused(
-                "out_of_order",
-                f"GPS fix at {fix.t_s} s is not after the last one at {history.latest_t_s} s",
-            )
+        if added is Added.DUPLICATE:
+            raise Refused("duplicate", f"GPS fix of {fix.target_id} at {fix.t_s} s again")
+        if added is Added.TOO_OLD:
+            raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
 
     def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
         """File a whole scan (complete by definition); returns the plots refused one by one."""

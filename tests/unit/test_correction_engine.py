@@ -131,14 +131,26 @@ def test_no_plot_waits_longer_than_the_bound():
         engine.on_plot(other, now=10.6)
 
 
-def test_gps_of_a_non_reference_and_out_of_order_fixes_are_refused():
-    engine = CorrectionEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kept_in_order():
+    settings = CorrectionSettings.from_scenario(SCENARIO, gps_history=3)
+    engine = CorrectionEngine(settings.engine_config())
     fix = GpsFix(target_id="T1", t_s=5.0, x_m=1.0, y_m=2.0, sigma_m=1.0)
     engine.on_gps(fix, 0.0)
-    with pytest.raises(Refused, match="not after"):
+    with pytest.raises(Refused, match="again") as exc:
         engine.on_gps(fix, 0.0)
+    assert exc.value.reason == "duplicate"
     with pytest.raises(Refused, match="not a configured reference"):
         engine.on_gps(fix.model_copy(update={"target_id": "T9"}), 0.0)
+    for t in (7.0, 6.0):  # 6 arrives late: kept, in its place
+        engine.on_gps(fix.model_copy(update={"t_s": t, "x_m": t}), 0.0)
+    history = engine.gps["T1"]
+    assert [f.t_s for f in history] == [5.0, 6.0, 7.0]
+    assert history.at(6.5, 1.0).xy_m.tolist() == [6.5, 2.0]  # type: ignore[union-attr]
+    engine.on_gps(fix.model_copy(update={"t_s": 5.5}), 0.0)  # full: the oldest goes
+    assert [f.t_s for f in history] == [5.5, 6.0, 7.0]
+    with pytest.raises(Refused, match="older than the history") as exc:
+        engine.on_gps(fix.model_copy(update={"t_s": 1.0}), 0.0)
+    assert exc.value.reason == "out_of_order"
 
 
 def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
