@@ -2,13 +2,18 @@
 
 `step` is the one function that both the offline experiment (batched over Monte-Carlo runs) and the
 streaming correction service (one sensor, one scan) call. Arrays may carry any leading batch shape
-B: the calibration state and the reference are (*B, 2), the scan's plots (*B, N, 2).
+B: the reference is (*B, n), the scan's plots (*B, N, n), with n = 2 channels (range, bearing)
+or 3 (and elevation, for a 3-D radar).
 
 At each scan with a reference (the paper's steps 2-7; `calibrate` does 2-4, `apply` 5-7):
   δ₁ from eq. (4) -> D update, eq. (5) -> ε₁, eq. (6) -> δ̄₂ = C·δ̄₁, eq. (7)
   -> ε₂ = G·ε₁, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
 Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
 calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂².
+
+The calibrator is one of the paper's per-channel operators D (`calibration`), or a declared bias
+vector (`biasmodel.BiasModel`), for which C is the Jacobian at each plot's geometry rather than a
+constant: `systematic_at` and `at_reference` are the two places that tell them apart.
 """
 
 from __future__ import annotations
@@ -65,7 +70,7 @@ class TransferConfig:
 
 
 def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[Array, Array]:
-    """δ̄₂, the systematic error the calibration gives plots z (..., 2), and its variance.
+    """δ̄₂, the systematic error the calibration gives plots z (..., n), and its variance.
 
     The paper's offsets: δ̄₂ = C·δ̄₁ with C = diag(c), the same for every plot. A declared bias
     vector (`BiasModel`): C·b with C the Jacobian at each plot's own geometry (a target's time
@@ -81,7 +86,7 @@ def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[A
 def at_reference(
     config: TransferConfig, calibration: Any, z: Array, rate: Array | None
 ) -> tuple[Array, Array]:
-    """δ̄₁, the systematic error at reference plots z (..., 2) moving at polar rates `rate`."""
+    """δ̄₁, the systematic error at reference plots z (..., n) moving at polar rates `rate`."""
     cal = config.calibrator
     if isinstance(cal, BiasModel):
         return cal.at(calibration, jacobian(cal.parameters, z, rate))
@@ -89,7 +94,7 @@ def at_reference(
 
 
 def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
-    """Per-channel estimates (*B, 2) over plots z (*B, *M, 2)."""
+    """Per-channel estimates (*B, n) over plots z (*B, *M, n)."""
     lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
     est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
     zeros = np.zeros(np.broadcast_shapes(np.shape(z), est.shape))
