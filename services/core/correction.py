@@ -13,7 +13,9 @@ calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂².
 
 The calibrator is one of the paper's per-channel operators D (`calibration`), or a declared bias
 vector (`biasmodel.BiasModel`), for which C is the Jacobian at each plot's geometry rather than a
-constant: `systematic_at` and `at_reference` are the two places that tell them apart.
+constant: `calibrate` gives the bias model the reference's Jacobian, `systematic_at`,
+`at_reference` and `time_offset_s` read either, and `apply` transfers the bias model's random part
+with C = 1.
 """
 
 from __future__ import annotations
