@@ -144,9 +144,12 @@ class Sink:
 class Pipeline:
     """A router and one or more systems under test, each in its own process."""
 
-    def __init__(self, kind: str, instances: list[list[str]]) -> None:
+    def __init__(
+        self, kind: str, instances: list[list[str]], env_extra: dict[str, str] | None = None
+    ) -> None:
         self.endpoint = free_endpoint()
         env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
+        env.update(env_extra or {})
         self.procs = [self._spawn(["-m", "services.cli", "router", "--listen", self.endpoint], env)]
         for sensors in instances:
             if kind == "relay":
@@ -200,9 +203,10 @@ def run_case(
     sensors: int,
     rate: float | None,
     instances: list[list[str]] | None = None,
+    env_extra: dict[str, str] | None = None,
 ) -> dict[str, float]:
     """Publish the stream (as fast as BLOCK allows, or at `rate` plots/s) and measure."""
-    pipe = Pipeline(kind, instances or [[]])
+    pipe = Pipeline(kind, instances or [[]], env_extra)
     try:
         with Node(pipe.bus, "bench") as node:
             assert node.wait_alive(KEYS.alive("correction"), pipe.n_instances, 30.0), (
@@ -273,6 +277,9 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
         )
 
 
+CASES = ["throughput", "batch", "steady", "burst", "burst-scan-out", "burst-batch", "scale-out"]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -285,11 +292,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--only",
         action="append",
-        choices=["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"],
+        choices=CASES,
         help="run only these cases (repeatable; default all)",
     )
     args = parser.parse_args(argv)
-    cases = set(args.only or ["throughput", "batch", "steady", "burst", "burst-batch", "scale-out"])
+    cases = set(args.only or CASES)
     pps = args.plots_per_scan
     scale = 0.05 if args.quick else 1.0
     runs = 1 if args.quick else args.runs
@@ -315,19 +322,24 @@ def main(argv: list[str] | None = None) -> None:
                 rows[kind].append(run_case(kind, stream, pps, 1, None))
         show(title, {k: median_of(v) for k, v in rows.items()})
 
-    for rate, seconds, label, batched in (
-        (2_000.0, args.steady_s, "steady", False),
-        (20_000.0, args.burst_s, "burst", False),
-        (20_000.0, args.burst_s, "burst-batch", True),
+    scan_out = {"ERRXFER_CORRECT_SCAN_OUTPUTS": "true"}
+    for rate, seconds, label, batched, env in (
+        (2_000.0, args.steady_s, "steady", False, None),
+        (20_000.0, args.burst_s, "burst", False, None),
+        (20_000.0, args.burst_s, "burst-scan-out", False, scan_out),
+        (20_000.0, args.burst_s, "burst-batch", True, None),
     ):
         if label not in cases:
             continue
         scans = max(4, int(rate * seconds * scale / pps))
         lat = {
-            kind: run_case(kind, make_stream(scans, pps, 1, batched), pps, 1, rate)
+            kind: run_case(kind, make_stream(scans, pps, 1, batched), pps, 1, rate, None, env)
             for kind in ("relay", "correction")
         }
-        form = "one scan per message" if batched else "one plot per message"
+        form = {
+            "burst-batch": "one scan per message",
+            "burst-scan-out": "plots in, the correction's scan_outputs out",
+        }.get(label, "one plot per message")
         show(
             f"latency, {label}: {rate:.0f} plots/s for {scans * pps / rate:.0f} s, {form}",
             lat,

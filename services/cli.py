@@ -229,6 +229,12 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         "--reorder-scans", type=int, metavar="N", help="scans a late plot may trail by (default 0)"
     )
     p.add_argument(
+        "--scan-outputs",
+        action="store_true",
+        default=None,
+        help="publish CorrectedScan for every sensor (cheaper at high rates than CorrectedPlot)",
+    )
+    p.add_argument(
         "--state-dir", type=Path, metavar="DIR", help="snapshot the state here; restored at start"
     )
     p.add_argument(
@@ -286,6 +292,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "state_dir": args.state_dir,
         "max_clock_skew_s": args.max_clock_skew,
         "reorder_scans": args.reorder_scans,
+        "scan_outputs": args.scan_outputs,
         "snapshot_interval_s": args.snapshot_interval,
     }
     corr: dict[str, object] = {}

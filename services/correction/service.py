@@ -122,10 +122,11 @@ class CorrectionService(Service):
                 snapshot.save(self.engine, self.snapshot_path)
 
     def _publish(self, plots: list[CorrectedPlot]) -> None:
-        """One CorrectedPlot each, or one CorrectedScan per scan to sensors that send scans."""
+        """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)
+        to sensors that send scans, and to every sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
         for plot in plots:
-            if plot.sensor_id in self.batched:
+            if self.settings.scan_outputs or plot.sensor_id in self.batched:
                 scans.setdefault((plot.sensor_id, plot.scan), []).append(plot)
             else:
                 self.node.publish(self.keys.corrected(plot.sensor_id), plot)

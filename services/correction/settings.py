@@ -92,6 +92,14 @@ class CorrectionSettings(BaseSettings):
     gps_history: int = Field(
         default=600, ge=2, le=1_000_000, description="fixes kept per reference"
     )
+    scan_outputs: bool = Field(
+        default=False,
+        description=(
+            "publish CorrectedScan on corrected_scan/{sensor} for every sensor, not CorrectedPlot"
+            " for those that send plots one by one: a message per scan (or part of a scan: a scan"
+            " may come in more than one) is far cheaper than one per plot at high rates"
+        ),
+    )
     batch_linger_s: float = Field(
         default=0.001,
         ge=0,

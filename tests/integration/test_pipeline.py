@@ -332,3 +332,27 @@ def test_a_slow_consumer_never_slows_the_correction(client, router, observe):
     finally:
         slow.kill()
         slow.wait(10)
+
+
+def test_scan_outputs_carry_every_plot_once_with_the_corrections_of_plot_outputs(client, observe):
+    from schemas import CorrectedScan
+
+    seed = 3
+    watch = observe(KEYS.corrected_scan("**"), KEYS.corrected("**"))
+    settings = CorrectionSettings.from_scenario(SCENARIO, scan_outputs=True)
+    with running(CorrectionService(settings, client)):
+        publish_feed(SCENARIO, seed, client, threading.Event(), wait_for=("correction",))
+        n = corrected_count(SCENARIO)
+
+        def plots(samples) -> int:
+            return sum(len(codec.decode(CorrectedScan, s.payload).plots) for s in samples)
+
+        assert watch.wait_for(lambda s: plots(s) >= n), f"got {plots(watch.samples)} of {n}"
+    assert not watch.on(KEYS.corrected(""))  # no CorrectedPlot messages
+    got = [p for m in watch.messages(KEYS.corrected_scan(""), KEYS) for p in m.plots]
+    want = offline_corrections(SCENARIO, feed(SCENARIO, seed))
+    assert sorted((p.scan, p.plot_id) for p in got) == sorted((k[1], k[2]) for k in want)
+    for plot in got:
+        z, _, status = want[(plot.sensor_id, plot.scan, plot.plot_id)]
+        assert plot.status == status
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
