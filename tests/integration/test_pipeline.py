@@ -283,10 +283,15 @@ def test_a_silent_sensor_loses_its_liveliness_and_the_state_says_stale(client):
     with running(correction), Node(client, "probe") as probe:
         publish_feed(SCENARIO.model_copy(update={"steps": 5}), 1, client, threading.Event(), None)
         assert probe.wait_alive(KEYS.alive("sensor", "R1"), 1, TIMEOUT_S)
-        assert probe.wait_alive(KEYS.alive("sensor", "R1"), 0, TIMEOUT_S, exactly=True)  # silence
+        # silence: the state says stale, on the correction's own progress (its ticks) ...
+        assert correction.wait_until(
+            lambda: correction.bias_states()[KEYS.state("R1")].stale, TIMEOUT_S
+        )
         state = codec.decode(BiasState, probe.query_now(KEYS.state("R1"))[0][1])
         assert state.stale
         assert state.samples == 4  # kept
+        # ... and the sensor's liveliness token is gone
+        assert probe.wait_alive(KEYS.alive("sensor", "R1"), 0, TIMEOUT_S, exactly=True)
         publish_feed(SCENARIO.model_copy(update={"steps": 8}), 1, client, threading.Event(), None)
         assert probe.wait_alive(
             KEYS.alive("sensor", "R1"), 1, TIMEOUT_S
