@@ -249,6 +249,16 @@ def _site_flag(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _wait_for_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--wait-for",
+        action="append",
+        default=[],
+        metavar="SERVICE",
+        help="first wait until this service is alive (repeatable)",
+    )
+
+
 def _given(**values: object) -> dict[str, Any]:
     """The settings a command line gave: flags left unset fall through to the environment."""
     return {k: v for k, v in values.items() if v is not None}
@@ -324,13 +334,7 @@ def _service_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
 
     p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
     _scenario_flags(p, speed_default=1.0)
-    p.add_argument(
-        "--wait-for",
-        action="append",
-        default=[],
-        metavar="SERVICE",
-        help="first wait until this service is alive (repeatable)",
-    )
+    _wait_for_flag(p)
     _bus_flags(p)
 
     _correction_parser(sub)
@@ -411,13 +415,7 @@ def _recording_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument(
         "--all", action="store_true", help="every kind, not only the feeds (radar, GPS, truth)"
     )
-    p.add_argument(
-        "--wait-for",
-        action="append",
-        default=[],
-        metavar="SERVICE",
-        help="first wait until this service is alive (repeatable)",
-    )
+    _wait_for_flag(p)
     _bus_flags(p)
 
     p = sub.add_parser(

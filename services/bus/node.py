@@ -113,6 +113,12 @@ class Node:
         finally:
             _undeclare(sub)
 
+    def wait_for_services(self, names: tuple[str, ...], timeout_s: float) -> None:
+        """Wait until a service of each name is alive; TimeoutError if one is not in time."""
+        for name in names:
+            if not self.wait_alive(self.keys.alive(name), 1, timeout_s):
+                raise TimeoutError(f"no {name} service came alive within {timeout_s} s")
+
     def __exit__(
         self,
         exc_type: type[BaseException] | None,

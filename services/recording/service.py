@@ -83,13 +83,11 @@ def replay(
     bus takes it (BLOCK: nothing dropped); `kinds` None replays every kind. Waits first until a
     service of each name in `wait_for` is alive. Returns the samples published per kind."""
     root, records = fmt.read(path)
-    source, keys = Keys(root), Keys(bus.root)
+    source = Keys(root)
     published: Counter[str] = Counter()
     with Node(bus, "replay") as node:
         node.declare_alive()
-        for service in wait_for:
-            if not node.wait_alive(keys.alive(service), 1, wait_timeout_s):
-                raise TimeoutError(f"no {service} service came alive within {wait_timeout_s} s")
+        node.wait_for_services(wait_for, wait_timeout_s)
         start: tuple[float, float] | None = None
         for record in records:
             parsed = source.parse(record.key)

@@ -40,9 +40,7 @@ def publish_feed(
     keys = Keys(bus.root)
     with Node(bus, "simulator") as node:
         node.declare_alive()
-        for service in wait_for:
-            if not node.wait_alive(keys.alive(service), 1, wait_timeout_s):
-                raise TimeoutError(f"no {service} service came alive within {wait_timeout_s} s")
+        node.wait_for_services(wait_for, wait_timeout_s)
         start_wall = time.monotonic()
         start_data = messages[0].t_s if messages else 0.0
         for message in messages:

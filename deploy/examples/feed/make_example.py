@@ -20,20 +20,12 @@ sys.path.insert(0, str(HERE.parents[2]))
 
 from schemas import GpsFix, RadarPlot, Scenario  # noqa: E402
 from services.core.frames import AzimuthConvention, from_bearing  # noqa: E402
+from services.recording.csvimport import GPS_COLUMNS, RADAR_COLUMNS  # noqa: E402
 from services.simulator.feed import feed  # noqa: E402
 
-RADAR = (
-    "time_s",
-    "sensor",
-    "range_m",
-    "azimuth",
-    "elevation",
-    "target",
-    "sigma_range_m",
-    "sigma_azimuth",
-    "sigma_elevation",
-)
-GPS = ("time_s", "target", "lat_deg", "lon_deg", "alt_m", "sigma_m")
+# the importer's columns, less those it can derive (scan, plot_id) or this feed does not use
+RADAR = tuple(c for c in RADAR_COLUMNS if c not in ("scan", "plot_id"))
+GPS = tuple(c for c in GPS_COLUMNS if c not in ("x_m", "y_m", "z_m", "sigma_z_m"))
 
 
 def main(out: Path = HERE) -> None:
