@@ -98,14 +98,6 @@ class GpsHistory:
     def __iter__(self) -> Iterator[Fix]:
         return iter(self._fixes)
 
-    @property
-    def latest_t_s(self) -> float | None:
-        return self._fixes[-1].t_s if self._fixes else None
-
-    @property
-    def frame(self) -> Frame | None:
-        return self._fixes[-1].frame if self._fixes else None
-
     def add(self, fix: Fix) -> Added:
         """Keep a fix in time order: appended, or inserted if it arrives late (a feed's history
         replayed after a restart, a lagging receiver); a repeated time, or one older than the

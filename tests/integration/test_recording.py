@@ -36,6 +36,12 @@ SCENARIO = Scenario.model_validate(
 )
 
 
+def errxfer_import(*args: str) -> subprocess.CompletedProcess[str]:
+    """`errxfer import ARGS` as a process: its exit status, stdout and stderr."""
+    cmd = [sys.executable, "-m", "services.cli", "import", *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+
+
 def by_plot(payloads: list[bytes]) -> dict[tuple[int, int], bytes]:
     plots = [codec.decode(CorrectedPlot, p) for p in payloads]
     return {(p.scan, p.plot_id): raw for p, raw in zip(plots, payloads, strict=True)}
@@ -81,11 +87,7 @@ def test_replaying_a_recording_of_a_live_run_reproduces_its_corrected_stream(
 def test_the_example_csv_feed_imports_and_replays_to_the_radar_s_biases(client, tmp_path):
     feed_dir = ROOT / "deploy" / "examples" / "feed"
     out = tmp_path / "feed.jsonl"
-    cmd = [
-        sys.executable,
-        "-m",
-        "services.cli",
-        "import",
+    done = errxfer_import(
         "--radar",
         str(feed_dir / "radar.csv"),
         "--gps",
@@ -96,8 +98,7 @@ def test_the_example_csv_feed_imports_and_replays_to_the_radar_s_biases(client, 
         "4",
         "--out",
         str(out),
-    ]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    )
     assert done.returncode == 0, done.stderr
     assert "270 plots and 357 GPS fixes" in done.stdout
     settings = CorrectionSettings(
@@ -125,11 +126,7 @@ def test_a_bad_csv_row_is_reported_with_its_line_and_the_rest_kept(tmp_path):
         "2.0,30000,banana,T1\n"
         "3.0,30100,45.1,T1\n"
     )
-    cmd = [
-        sys.executable,
-        "-m",
-        "services.cli",
-        "import",
+    done = errxfer_import(
         "--radar",
         str(radar),
         "--sensor",
@@ -146,8 +143,7 @@ def test_a_bad_csv_row_is_reported_with_its_line_and_the_rest_kept(tmp_path):
         "time_s=Time",
         "--out",
         str(tmp_path / "out.jsonl"),
-    ]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    )
     assert done.returncode == 1
     assert f"{radar}:3: range_m:" in done.stderr
     assert f"{radar}:4: 'azimuth' is not a number" in done.stderr
