@@ -39,6 +39,10 @@ SigmaRad = Annotated[float, Field(gt=0.0, le=math.pi)]
 ElevationRad = Annotated[
     float, Field(ge=-math.pi / 2, le=math.pi / 2, description="elevation, rad, up from horizontal")
 ]
+AltitudeM = Annotated[
+    float, Field(ge=-1.0e4, le=1.0e5, description="height in the common frame (z up), m")
+]
+AzimuthConventionName = Literal["east_ccw_rad", "east_ccw_deg", "north_cw_rad", "north_cw_deg"]
 SpeedMps = Annotated[float, Field(ge=-1.0e5, le=1.0e5)]
 Correlation = Annotated[float, Field(ge=0.0, le=1.0)]
 Count = Annotated[int, Field(ge=0)]
@@ -81,6 +85,13 @@ class RadarPlot(Message):
     sigma_bearing_rad: SigmaRad
     elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
     sigma_elevation_rad: SigmaRad | None = None
+    altitude_m: AltitudeM | None = Field(
+        default=None,
+        description=(
+            "the target's own altitude report (SSR Mode C), m in the common frame's height: a"
+            " 2-D radar's slant range is projected to the ground with it"
+        ),
+    )
 
     @model_validator(mode="after")
     def _elevation_with_sigma(self) -> RadarPlot:
@@ -143,6 +154,9 @@ class CorrectedPlot(Message):
     range_m: RangeM
     bearing_rad: BearingRad
     elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
+    altitude_m: AltitudeM | None = Field(
+        default=None, description="the plot's altitude report (Mode C), carried through"
+    )
     covariance: Matrix2 | Matrix3 = Field(
         description=(
             "covariance of (range_m, bearing_rad[, elevation_rad]): [[m², m·rad], [m·rad, rad²]]"
@@ -215,6 +229,23 @@ class BiasState(Message):
     stale: bool = Field(default=False, description="no plot from the sensor for a while")
     last_plot_recv_s: TimeS | None = Field(
         default=None, description="receive time of its last plot"
+    )
+    azimuth_convention: AzimuthConventionName = Field(
+        default="east_ccw_rad",
+        description=(
+            "the sensor's own azimuth convention (as its operator configured the feed); the"
+            " bus's, and bearing_rad's, is east_ccw_rad"
+        ),
+    )
+    azimuth_offset: float = Field(
+        default=0.0,
+        description=(
+            "bearing_rad in azimuth_convention: the sign flipped for a clockwise convention, in"
+            " degrees for a _deg one"
+        ),
+    )
+    sigma_azimuth_offset: float | None = Field(
+        default=None, ge=0.0, description="1σ of azimuth_offset, its unit; none before a sample"
     )
     parameters: dict[str, BiasParameter] | None = Field(
         default=None,

@@ -42,7 +42,10 @@ class TargetSpec(_Model):
     reference: bool = Field(default=False, description="carries GPS: the error reference")
     start_m: tuple[float, float]
     velocity_mps: tuple[float, float] = (0.0, 0.0)
-    altitude_m: float = Field(default=0.0, description="height at the first scan (3-D radars)")
+    altitude_m: float = Field(
+        default=0.0,
+        description="height at the first scan, m: a 2-D radar then measures slant range",
+    )
     climb_mps: float = 0.0
 
 
@@ -224,6 +227,13 @@ class FeedSpec(_Model):
         default=2000.0, gt=0, description="clutter within this of a target"
     )
     truth: bool = Field(default=True, description="publish TruthState at each scan")
+    mode_c: bool = Field(
+        default=False,
+        description=(
+            "a 2-D radar's target plots carry the target's altitude (SSR Mode C; here its true"
+            " height), for the projection of their slant range to the ground"
+        ),
+    )
     start_s: float = Field(default=0.0, ge=0, description="clock time of the first scan, s")
     gps_origin: (
         tuple[

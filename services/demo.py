@@ -81,7 +81,7 @@ def run_demo(
     start = time.monotonic()
     correction = CorrectionService(CorrectionSettings.from_scenario(scenario), client, "demo")
     tracker = TrackerService(TrackerSettings.from_scenario(scenario), client, "demo")
-    sites = {s.id: (s.site.x_m, s.site.y_m) for s in scenario.sensor_specs}
+    sites = {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs}
     view = ViewerService(
         (viewer or ViewerSettings()).model_copy(update={"sites": sites}), client, "demo"
     )

@@ -67,7 +67,7 @@ class TransferConfig:
         if self.rho is not None:
             return np.broadcast_to(per_channel(self.rho, n), z.shape).copy()
         assert self.alpha_per_m is not None
-        d = np.linalg.norm(plot_to_cartesian(z) - reference.gps_m[..., None, :], axis=-1)
+        d = np.linalg.norm(plot_to_cartesian(z) - reference.gps_m[..., None, :n], axis=-1)
         return tr.correlation_from_distance(d, per_channel(self.alpha_per_m, n))
 
 

@@ -120,20 +120,48 @@ def polar_to_cartesian_covariance(
 
 
 def ground_position(
-    range_m: float, bearing_rad: float, elevation_rad: float | None, covariance: ArrayLike
+    range_m: float,
+    bearing_rad: float,
+    elevation_rad: float | None,
+    covariance: ArrayLike,
+    height_m: float = 0.0,
+    sigma_height_m: float = 0.0,
+    slant: bool = True,
 ) -> tuple[Array, Array]:
-    """A plot's horizontal position (x, y) and its linearised covariance, from (r, θ) with a
-    2x2 covariance or (r, θ, φ) with a 3x3 one: x = r·cos φ·cos θ, y = r·cos φ·sin θ."""
-    if elevation_rad is None:
-        return (
-            polar_to_cartesian(range_m, bearing_rad),
-            polar_to_cartesian_covariance(range_m, bearing_rad, covariance),
-        )
-    r, c, s = range_m, np.cos(bearing_rad), np.sin(bearing_rad)
-    ce, se = np.cos(elevation_rad), np.sin(elevation_rad)
-    j = np.array([[ce * c, -r * ce * s, -r * se * c], [ce * s, r * ce * c, -r * se * s]])
-    xy = polar_to_cartesian(range_m, bearing_rad, elevation_rad)[:2]
-    return xy, j @ np.asarray(covariance, dtype=np.float64) @ j.T
+    """A plot's horizontal position (x, y) in its radar's frame and its linearised covariance:
+    the one plot -> map projection (the tracker's and the viewer's).
+
+    - 3-D, (r, θ, φ) with a 3x3 covariance: x = r·cos φ·cos θ, y = r·cos φ·sin θ, P = J·P·Jᵀ.
+    - 2-D with a ground range (`slant` False), (r, θ) with a 2x2 covariance: x = r·cos θ.
+    - 2-D with a slant range (a real 2-D radar's): the ground range is ρ = √(r² - Δh²), with
+      Δh = `height_m` the target's height above the antenna (its Mode C altitude, or a default,
+      minus the site's height), known to `sigma_height_m`. Then ∂ρ/∂r = r/ρ, ∂ρ/∂h = -Δh/ρ, and
+
+          var ρ = (r/ρ)²·σ_r² + (Δh/ρ)²·σ_h² + σ_h⁴/(2ρ²),   cov(ρ, θ) = (r/ρ)·σ_rθ,
+
+      the last term the second order of ρ in h (Var[a·e + b·e²] = a²σ² + 2b²σ⁴ for e ~ N(0, σ²),
+      b = -1/(2ρ)): it is what remains when Δh = 0 and the height is unknown. (ρ, θ) then map to
+      (x, y) as a ground-range plot. A slant range shorter than |Δh| raises ValueError.
+    """
+    p = np.asarray(covariance, dtype=np.float64)
+    if elevation_rad is not None:
+        r, c, s = range_m, np.cos(bearing_rad), np.sin(bearing_rad)
+        ce, se = np.cos(elevation_rad), np.sin(elevation_rad)
+        j = np.array([[ce * c, -r * ce * s, -r * se * c], [ce * s, r * ce * c, -r * se * s]])
+        xy = polar_to_cartesian(range_m, bearing_rad, elevation_rad)[:2]
+        return xy, j @ p @ j.T
+    ground, p_ground = range_m, p
+    if slant and (height_m != 0.0 or sigma_height_m != 0.0):
+        if range_m <= abs(height_m):
+            raise ValueError(f"slant range {range_m} m is not longer than the height {height_m} m")
+        ground = float(np.sqrt((range_m - height_m) * (range_m + height_m)))
+        k, s2 = range_m / ground, sigma_height_m**2
+        var = k * k * p[0, 0] + (height_m / ground) ** 2 * s2 + s2 * s2 / (2.0 * ground**2)
+        p_ground = np.array([[var, k * p[0, 1]], [k * p[1, 0], p[1, 1]]])
+    return (
+        polar_to_cartesian(ground, bearing_rad),
+        polar_to_cartesian_covariance(ground, bearing_rad, p_ground),
+    )
 
 
 def diagonal_covariance(variance: ArrayLike) -> Array:

@@ -18,10 +18,11 @@ class Reference:
     """The reference target in one scan: its radar plot and its GPS fix, time- and space-registered.
 
     z: (..., n) plot (range m, bearing rad[, elevation rad]), n = 2 or 3; sigma: (..., n) the
-    plot's stated sigmas; gps_m: (..., n) GPS position in the radar's frame (x, y[, z], site
-    subtracted), at the plot's time; gps_sigma_m: (...) GPS sigma per horizontal axis;
-    gps_sigma_z_m: (...) vertical (default: the horizontal); rate: (..., n) the reference's polar
-    rates from its GPS velocity, or None (needed only to estimate a time offset).
+    plot's stated sigmas; gps_m: (..., m) GPS position in the radar's frame (x, y[, z], site
+    subtracted), at the plot's time, m = n, or m = 3 for a 2-D radar whose range is the slant
+    range (its height then makes the slant excess); gps_sigma_m: (...) GPS sigma per horizontal
+    axis; gps_sigma_z_m: (...) vertical (default: the horizontal); rate: (..., n) the
+    reference's polar rates from its GPS velocity, or None (needed only for a time offset).
     """
 
     z: Array
@@ -51,17 +52,19 @@ def polar_rate(p_m: Array, v_mps: Array) -> Array:
 
 def reference_error(ref: Reference) -> tuple[Array, Array]:
     """Eq. (4) with atan2: δ_r1 = r₁ - |p₁|, δ_θ1 = wrap(θ₁ - atan2(y₁, x₁)), and in 3-D
-    δ_φ1 = φ₁ - atan2(z₁, ρ₁) (ρ the ground range).
+    δ_φ1 = φ₁ - atan2(z₁, ρ₁) (ρ the ground range). A 2-D radar given a 3-D GPS position
+    measures slant range: δ_r1 = r₁ - √(x₁² + y₁² + z₁²), and its bearing as above.
 
     Returns δ₁ (..., n) and var v (..., n): the plot's variance plus the GPS error seen in each
-    channel. In 2-D an isotropic σ_g gives σ_g² in range and σ_g²/r² in bearing; in 3-D, with
-    vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/ρ² in bearing and
+    channel. With a 2-D position an isotropic σ_g gives σ_g² in range and σ_g²/r² in bearing;
+    with a 3-D one, with vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/ρ² in bearing and
     (σ_g²·sin²φ + σ_z²·cos²φ)/r² in elevation.
     """
     polar = cartesian_to_polar(ref.gps_m)
     if np.any(polar[..., 0] <= 0):
         raise ValueError(f"GPS position at the radar site: {ref.gps_m}")
-    delta = wrap_channels(ref.z - polar)
+    n = ref.z.shape[-1]
+    delta = wrap_channels(ref.z - polar[..., :n])
     g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64))
     r = polar[..., 0]
     if polar.shape[-1] == 2:
@@ -76,4 +79,4 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
         gps_var = np.stack(
             [g2 * c2 + z2 * s2, g2 / (r**2 * c2), (g2 * s2 + z2 * c2) / r**2], axis=-1
         )
-    return delta, np.square(ref.sigma) + gps_var
+    return delta, np.square(ref.sigma) + gps_var[..., :n]

@@ -39,7 +39,8 @@ Array = NDArray[np.float64]
 class Measurements:
     """t_s (K,); truth (K, T, 4) [x, y, vx, vy] in the common frame; z (runs, K, T, n) polar in
     the radar's frame (n = 3 with elevation); gps_xy (runs, K, 2) the reference's fix in the
-    common frame, gps_z (runs, K) its height; height (K, T) the targets' true heights."""
+    common frame, gps_z (runs, K) its height (3-D, or heights); height (K, T) the targets' true
+    heights."""
 
     t_s: Array
     truth: Array
@@ -70,6 +71,20 @@ def heights_at(scenario: Scenario, t_s: Array) -> Array:
     return h0[None] + np.asarray(t_s)[:, None] * climb[None]
 
 
+def has_height(scenario: Scenario) -> bool:
+    """Whether any target flies at a height or any site stands at one: a 2-D radar's slant
+    range then differs from the ground range, and GPS fixes carry a height."""
+    targets = any(t.altitude_m != 0.0 or t.climb_mps != 0.0 for t in scenario.targets)
+    return targets or any(s.site.z_m != 0.0 for s in scenario.sensor_specs)
+
+
+def radar_polar(rel_m: Array, channels: int, slant: bool) -> Array:
+    """What a radar measures of positions (..., 3) in its east-north-up frame: (r, θ[, φ]),
+    r the slant range |p| for a 3-D radar and for a 2-D one when `slant`, else the ground range
+    √(x² + y²)."""
+    return cartesian_to_polar(rel_m if channels == 3 or slant else rel_m[..., :2])[..., :channels]
+
+
 def true_rho(scenario: Scenario, truth: Array) -> Array:
     """ρ (K, T, 2) of each target with the reference (the reference's own entry is 1)."""
     corr = scenario.correlation
@@ -90,7 +105,10 @@ def reference_index(scenario: Scenario) -> int:
 def simulate(
     scenario: Scenario, runs: int, rng: np.random.Generator, sensor: SensorSpec | None = None
 ) -> Measurements:
-    """Draw `runs` independent realisations of one sensor's measurements (default: the first)."""
+    """Draw `runs` independent realisations of one sensor's measurements (default: the first).
+
+    A 2-D radar's range is the slant range when the scenario has heights (`has_height`), and
+    the reference's GPS fixes then carry a height (`gps_z`), as a 3-D radar's always do."""
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     spec = sensor or scenario.sensor_specs[0]
@@ -103,9 +121,11 @@ def simulate(
         bias = np.append(bias, spec.bias.elevation_rad)
     ref = reference_index(scenario)
 
+    slant = has_height(scenario)  # a 2-D radar then measures slant range
     w = rng.standard_normal((runs, *truth.shape[:2], n)) * sigma
     g = rng.standard_normal((runs, truth.shape[0], 2)) * scenario.gps.sigma_m
-    g_z = rng.standard_normal((runs, truth.shape[0])) * scenario.gps.sigma_m if n == 3 else None
+    heights = n == 3 or slant
+    g_z = rng.standard_normal((runs, truth.shape[0])) * scenario.gps.sigma_m if heights else None
 
     kappa = correlation_coefficient(
         per_channel(true_rho(scenario, truth), n), CorrelationModel(scenario.correlation.model)
@@ -120,7 +140,7 @@ def simulate(
     seen = np.concatenate(
         [states_at(scenario, t_seen)[..., :2], heights_at(scenario, t_seen)[..., None]], axis=-1
     )
-    polar = cartesian_to_polar(relative_to_site(scenario, spec, seen)[..., :n])
+    polar = radar_polar(relative_to_site(scenario, spec, seen), n, slant)
     polar[..., 0] *= 1.0 + spec.bias.range_gain
     z = wrap_channels(polar[None] + bias + noise)
     height = heights_at(scenario, t)

@@ -27,7 +27,13 @@ from services.core.geometry import (
 )
 from services.core.metrics import nees, rmse
 from services.core.reference import Reference
-from services.core.scenario import cv_model, reference_index, simulate, transfer_config
+from services.core.scenario import (
+    cv_model,
+    has_height,
+    reference_index,
+    simulate,
+    transfer_config,
+)
 from services.core.transfer import wrap_channels
 
 Array = NDArray[np.float64]
@@ -83,6 +89,8 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     sensor = scenario.sensor_specs[0]
     if sensor.elevation:
         raise ValueError("the experiment is the paper's 2-D one: give it a 2-D radar")
+    if has_height(scenario):
+        raise ValueError("the experiment is the paper's flat one: give every height as 0")
     site = np.array([sensor.site.x_m, sensor.site.y_m])
     sigma = np.array([sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad])
     ref_sigma = np.broadcast_to(sigma, (runs, 2))

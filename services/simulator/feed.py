@@ -3,7 +3,9 @@
 Per sensor and scan k at t_k = start + k·Δt: one RadarPlot per target (the core's measurement
 model, `services.core.scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots without a
 target_id, uniformly within `clutter_radius_m` of a random target; the scan's plots in a random
-order. Target labels only when the feed labels them. GpsFix of the reference at its own rate and
+order. A 2-D radar's range is the slant range when the scenario has heights (the GPS fixes then
+carry one), and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C).
+Target labels only when the feed labels them. GpsFix of the reference at its own rate and
 phase, from `start + phase` to one period past the last scan. TruthState of every target at each
 scan. One seed gives the same feed every time; each sensor has its own noise.
 """
@@ -15,9 +17,10 @@ import numpy as np
 from schemas.messages import GpsFix, RadarPlot, TruthState
 from schemas.scenario import Scenario
 from services.core.frames import local_to_geodetic
-from services.core.geometry import cartesian_to_polar
 from services.core.scenario import (
+    has_height,
     heights_at,
+    radar_polar,
     reference_index,
     relative_to_site,
     simulate,
@@ -34,6 +37,7 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     start = scenario.feed.start_s
     ref = reference_index(scenario)
     events: list[tuple[float, int, int, RadarPlot | GpsFix | TruthState]] = []
+    slant = has_height(scenario)
 
     def add(message: RadarPlot | GpsFix | TruthState) -> None:
         events.append((message.t_s, ORDER[type(message)], len(events), message))
@@ -44,22 +48,24 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         sig = (sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad)
         sig_el = sensor.noise.sigma_elevation_rad if sensor.elevation else None
         n = 3 if sensor.elevation else 2
+        mode_c = scenario.feed.mode_c and n == 2
+        assert m.height is not None
         for k, t_rel in enumerate(m.t_s):
             t = start + float(t_rel)
-            plots: list[tuple[np.ndarray, str | None]] = [
-                (m.z[0, k, i], tg.id) for i, tg in enumerate(scenario.targets)
+            plots: list[tuple[np.ndarray, str | None, float | None]] = [
+                (m.z[0, k, i], tg.id, float(m.height[k, i]) if mode_c else None)
+                for i, tg in enumerate(scenario.targets)
             ]
             for _ in range(rng.poisson(scenario.feed.clutter_per_scan)):
                 near_id = rng.integers(len(scenario.targets))
-                assert m.height is not None
                 near = np.append(m.truth[k, near_id, :2], m.height[k, near_id])
                 radius = scenario.feed.clutter_radius_m * np.sqrt(rng.uniform())
                 angle = rng.uniform(-np.pi, np.pi)
                 p = near + radius * np.array([np.cos(angle), np.sin(angle), 0.0])
-                rel = relative_to_site(scenario, sensor, p)[:n]
-                plots.append((wrap_channels(cartesian_to_polar(rel)), None))
+                rel = relative_to_site(scenario, sensor, p)
+                plots.append((wrap_channels(radar_polar(rel, n, slant)), None, None))
             for plot_id, i in enumerate(rng.permutation(len(plots))):
-                z, target = plots[i]
+                z, target, altitude = plots[i]
                 add(
                     RadarPlot(
                         sensor_id=sensor.id,
@@ -73,6 +79,7 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
                         sigma_bearing_rad=sig[1],
                         elevation_rad=float(z[2]) if n == 3 else None,
                         sigma_elevation_rad=sig_el,
+                        altitude_m=altitude,
                     )
                 )
 
@@ -104,8 +111,8 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         + grng.standard_normal((len(t_gps), 2)) * scenario.gps.sigma_m
     )
     heights = heights_at(scenario, t_gps)[:, ref]
-    three_d = any(s.elevation for s in sensors)
-    if three_d:  # drawn after the horizontal noise: a 2-D scenario's fixes stay as they were
+    three_d = any(s.elevation for s in sensors) or slant
+    if three_d:  # drawn after the horizontal noise: a flat 2-D scenario's fixes stay as they were
         heights = heights + grng.standard_normal(len(t_gps)) * scenario.gps.sigma_m
     origin = scenario.feed.gps_origin
     geodetic = None if origin is None else local_to_geodetic(np.c_[pos, heights], origin)

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import numpy as np
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from schemas.codec import Refused
 from schemas.keys import Parsed
 from schemas.messages import (
     CorrectedPlot,
     CorrectedScan,
-    Identifier,
     Message,
     RadarPlot,
     RadarScan,
@@ -21,12 +19,12 @@ from services.bus.inbox import Received
 from services.bus.service import Service
 from services.bus.settings import BusSettings
 from services.core.association import gate_threshold
-from services.core.geometry import diagonal_covariance, ground_position
 from services.core.tracking import CvModel
 from services.tracker.engine import TrackerConfig, TrackerEngine
+from services.tracker.projection import MapSettings
 
 
-class TrackerSettings(BaseSettings):
+class TrackerSettings(MapSettings):
     """The tracker's tuning. Validated once, at start-up."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="ignore", frozen=True)
@@ -41,9 +39,6 @@ class TrackerSettings(BaseSettings):
     )
     confirm_updates: int = Field(
         default=3, ge=1, description="updates before an unlabelled track shows"
-    )
-    sites: dict[Identifier, tuple[float, float]] = Field(
-        default_factory=dict, description="radar sites in the common frame, m; others at (0, 0)"
     )
     inbox_capacity: int = Field(
         default=10_000, ge=1, description="ring size; the oldest drop first"
@@ -62,25 +57,9 @@ class TrackerSettings(BaseSettings):
         values: dict[str, object] = {
             "accel_sigma_mps2": scenario.tracker.accel_sigma_mps2,
             "initial_speed_sigma_mps": scenario.tracker.initial_speed_sigma_mps,
-            "sites": {s.id: (s.site.x_m, s.site.y_m) for s in scenario.sensor_specs},
+            "sites": {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs},
         }
         return cls.model_validate(values | overrides)
-
-
-def measurement(
-    plot: RadarPlot | CorrectedPlot, site: tuple[float, float]
-) -> tuple[np.ndarray, np.ndarray]:
-    """A plot as a position and covariance in the common frame: the radar's own covariance for a
-    raw plot, the corrected covariance for a corrected one."""
-    if isinstance(plot, RadarPlot):
-        sigmas = [plot.sigma_range_m, plot.sigma_bearing_rad]
-        if plot.sigma_elevation_rad is not None:
-            sigmas.append(plot.sigma_elevation_rad)
-        cov = diagonal_covariance(np.square(sigmas))
-    else:
-        cov = np.asarray(plot.covariance)
-    xy, cov_xy = ground_position(plot.range_m, plot.bearing_rad, plot.elevation_rad, cov)
-    return xy + np.asarray(site), cov_xy
 
 
 class TrackerService(Service):
@@ -106,7 +85,7 @@ class TrackerService(Service):
         if not isinstance(message, RadarPlot | CorrectedPlot):
             raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
         source = "raw" if isinstance(message, RadarPlot) else "corrected"
-        z, r = measurement(message, self.settings.sites.get(message.sensor_id, (0.0, 0.0)))
+        z, r = self.settings.measurement(message)
         state = self.engine.on_measurement(
             message.sensor_id, source, message.scan, message.t_s, message.target_id, z, r
         )

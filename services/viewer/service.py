@@ -31,7 +31,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from schemas import codec
 from schemas.codec import Refused
@@ -41,7 +41,6 @@ from schemas.messages import (
     CorrectedPlot,
     CorrectedScan,
     GpsFix,
-    Identifier,
     Message,
     RadarPlot,
     RadarScan,
@@ -54,7 +53,7 @@ from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
 from services.core.frames import Frame, Site, geodetic_to_ecef
-from services.core.geometry import polar_to_cartesian
+from services.tracker.projection import MapSettings
 from services.viewer.scoring import Scoreboard
 
 log = logging.getLogger(__name__)
@@ -68,7 +67,7 @@ COLOURS = {
 }
 
 
-class ViewerSettings(BaseSettings):
+class ViewerSettings(MapSettings):
     """Where the viewer logs and how often. Sinks combine freely; with none, nothing is kept."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_VIEW_", extra="ignore", frozen=True)
@@ -85,7 +84,6 @@ class ViewerSettings(BaseSettings):
     log_hz: float = Field(default=10.0, gt=0, le=1000, description="batches logged per second")
     state_hz: float = Field(default=2.0, gt=0, le=100, description="bias state queries per second")
     trail: int = Field(default=300, ge=2, description="points kept in a track's trail")
-    sites: dict[Identifier, tuple[float, float]] = Field(default_factory=dict)
     gps_origin: tuple[float, float, float] | None = Field(
         default=None,
         description="WGS-84 (lat, lon, alt) of the map's origin, to draw geodetic GPS fixes",
@@ -232,9 +230,8 @@ class ViewerService(Service):
             )
 
     def _xy(self, plot: RadarPlot | CorrectedPlot) -> np.ndarray:
-        """A plot on the map: its horizontal position in the common frame."""
-        site = np.asarray(self.settings.sites.get(plot.sensor_id, (0.0, 0.0)))
-        return polar_to_cartesian(plot.range_m, plot.bearing_rad, plot.elevation_rad)[:2] + site
+        """A plot on the map: its horizontal position in the common frame (`MapSettings`)."""
+        return self.settings.measurement(plot)[0]
 
     def _gps_xy(self, fix: GpsFix) -> tuple[float, float]:
         """A fix on the map; a geodetic one through `gps_origin` (refused without it)."""
