@@ -54,7 +54,14 @@ from services.core.correction import (
     calibrate,
     initial_state,
 )
-from services.core.frames import ORIGIN, Frame, Site, geodetic_to_ecef
+from services.core.frames import (
+    ORIGIN,
+    AzimuthConvention,
+    Frame,
+    Site,
+    geodetic_to_ecef,
+    offset_from_bearing,
+)
 from services.core.geometry import diagonal_covariance, per_channel
 from services.core.reference import Reference, polar_rate, reference_error
 from services.core.registration import Added, Fix, GpsHistory, Registered, Verdict
@@ -101,6 +108,10 @@ class EngineConfig:
     stale_after_s: float
     reorder_scans: int
     max_sensors: int = 10_000
+    ground_range: frozenset[str] = frozenset()  # 2-D sensors whose range is not slant range
+    default_altitude_m: float = 0.0  # the reference's height when its GPS fix has none
+    sigma_default_altitude_m: float = 0.0
+    azimuth: dict[str, AzimuthConvention] = field(default_factory=dict)  # sensor -> its own
 
     def __post_init__(self) -> None:
         if not self.references:
@@ -110,6 +121,9 @@ class EngineConfig:
 
     def site(self, sensor_id: str) -> Site:
         return self.sites.get(sensor_id, ORIGIN)
+
+    def convention(self, sensor_id: str) -> AzimuthConvention:
+        return self.azimuth.get(sensor_id, AzimuthConvention.EAST_CCW_RAD)
 
 
 @dataclass
@@ -318,9 +332,15 @@ class CorrectionEngine:
             if Parameter.ELEVATION_OFFSET in cal.parameters:
                 offsets.append(cal.parameters.index(Parameter.ELEVATION_OFFSET))
             est, var = est[offsets], var[offsets]
+        convention = self.config.convention(sensor_id)
         return BiasState(
             sensor_id=sensor_id,
             calibrator=cal.kind,
+            azimuth_convention=convention.value,
+            azimuth_offset=float(offset_from_bearing(est[1], convention)),
+            sigma_azimuth_offset=(
+                float(abs(offset_from_bearing(np.sqrt(var[1]), convention))) if known else None
+            ),
             reference_target_id=rec.last_reference,
             range_m=float(est[0]),
             bearing_rad=float(est[1]),
@@ -456,25 +476,37 @@ class CorrectionEngine:
         self, sensor_id: str, channels: int, plot: RadarPlot, reg: Registered
     ) -> Reference | str:
         """The reference's plot and its registered GPS fix in the radar's own east-north-up
-        frame (site subtracted, or the geodetic fix converted), or why that cannot be."""
+        frame (site subtracted, or the geodetic fix converted), or why that cannot be.
+
+        A 3-D radar, and a 2-D one whose range is slant range (unless in `ground_range`), get
+        the fix's 3-D position: the reference's slant range then comes from its height against
+        the site's. A local fix without a height takes `default_altitude_m` (its sigma
+        `sigma_default_altitude_m`, its climb 0); a 3-D radar needs the fix's own."""
         assert reg.position_m is not None
         assert reg.sigma_m is not None
-        site = self.config.site(sensor_id)
+        cfg = self.config
+        dims = 2 if channels == 2 and sensor_id in cfg.ground_range else 3
+        position, v_mps, sigma_z = reg.position_m, reg.v_mps, reg.sigma_z_m
+        if dims == 3 and not np.isfinite(position[2]):
+            if channels == 3:
+                return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
+            position = np.array([position[0], position[1], cfg.default_altitude_m])
+            v_mps = None if v_mps is None else np.array([v_mps[0], v_mps[1], 0.0])
+            sigma_z = cfg.sigma_default_altitude_m
+        site = cfg.site(sensor_id)
         try:
-            p = site.local(reg.position_m, reg.frame)[:channels]
-            v = None if reg.v_mps is None else site.local_velocity(reg.v_mps, reg.frame)
+            p = site.local(position, reg.frame)[:dims]
+            v = None if v_mps is None else site.local_velocity(v_mps, reg.frame)[:dims]
         except ValueError as exc:
             return str(exc)
-        if channels == 3 and not np.isfinite(p[2]):
-            return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
         z, sigma = plot_arrays([plot], channels)
         return Reference(
             z=z[0],
             sigma=sigma[0],
             gps_m=p,
             gps_sigma_m=np.asarray(reg.sigma_m),
-            rate=None if v is None else polar_rate(p, v[:channels]),
-            gps_sigma_z_m=None if reg.sigma_z_m is None else np.asarray(reg.sigma_z_m),
+            rate=None if v is None else polar_rate(p, v)[:channels],
+            gps_sigma_z_m=None if sigma_z is None else np.asarray(sigma_z),
         )
 
     def _gate(
@@ -589,6 +621,7 @@ def corrected_plots(
                 "rho_range": rho[0],
                 "rho_bearing": rho[1],
                 "reference_target_id": reference_id,
+                "altitude_m": p.altitude_m,
                 "status": corr.status.value,
                 "reason": corr.reason,
                 **extra,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any
@@ -24,6 +25,8 @@ from services.bus.settings import BusSettings
 from services.correction import snapshot
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
+
+log = logging.getLogger(__name__)
 
 
 class CorrectionService(Service):
@@ -51,6 +54,11 @@ class CorrectionService(Service):
         return [*radar, self.keys.gps()]
 
     def setup(self, node: Node) -> None:
+        if not self.settings.transfers_random_error:
+            log.warning(
+                "rho = 0: no random-error transfer, bias correction only (one reference cannot"
+                " measure rho; set --rho or --alpha only for plot errors known to be correlated)"
+            )
         if self.snapshot_path is not None:
             snapshot.load(self.engine, self.snapshot_path)
         node.answer(self.keys.state(), self.bias_states)

@@ -5,15 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.messages import Identifier
 from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
 from services.core.association import gate_threshold
-from services.core.frames import Site
+from services.core.frames import AzimuthConvention, Site
 from services.core.scenario import geodetic_site, make_transfer_config
 from services.correction.engine import EngineConfig
+
+LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
 
 
 class CorrectionSettings(BaseSettings):
@@ -28,7 +30,15 @@ class CorrectionSettings(BaseSettings):
         default_factory=list, description="sensors this instance owns; empty: every sensor"
     )
     gain: Literal["paper", "mmse"] = Field(default="paper", description="random-error gain")
-    correlation: Correlation = Field(default_factory=Correlation, description="ρ, or α of eq. (1)")
+    correlation: Correlation = Field(
+        default_factory=lambda: Correlation(rho=LIVE_RHO),
+        description=(
+            "ρ, or α of eq. (1). Live, ρ defaults to 0: no random-error transfer, bias correction"
+            " only (with one reference ρ cannot be measured, and a ρ the radar does not have"
+            " moves the reference's own noise onto every target). A correlation that gives"
+            " neither ρ nor α keeps ρ = 0"
+        ),
+    )
     calibrator: CalibratorSpec = Field(default_factory=CumulativeCalibrator)
     c: tuple[float, float] = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ)")
     sites: dict[Identifier, tuple[float, float] | tuple[float, float, float]] = Field(
@@ -45,6 +55,33 @@ class CorrectionSettings(BaseSettings):
         description=(
             "radar sites (lat_deg, lon_deg, alt_m), WGS-84: GPS fixes given geodetically are"
             " converted to each site's own east-north-up frame"
+        ),
+    )
+    ground_range: list[Identifier] = Field(
+        default_factory=list,
+        description=(
+            "2-D sensors whose range is ground (horizontal) range; every other 2-D sensor's is"
+            " slant range, as a real 2-D radar measures it: the reference's from its GPS height"
+            " against the site's height"
+        ),
+    )
+    default_altitude_m: float = Field(
+        default=0.0,
+        ge=-1.0e4,
+        le=1.0e5,
+        description=(
+            "height (common frame, m) of a reference whose local GPS fix has no z_m, for a 2-D"
+            " radar's slant range"
+        ),
+    )
+    sigma_default_altitude_m: float = Field(
+        default=0.0, ge=0, le=1.0e5, description="sigma of default_altitude_m, m"
+    )
+    azimuth: dict[Identifier, AzimuthConvention] = Field(
+        default_factory=dict,
+        description=(
+            "each sensor's own azimuth convention (east_ccw_rad, the bus's, unless given):"
+            " BiasState reports the bearing offset in it too"
         ),
     )
     gate_probability: float = Field(
@@ -129,7 +166,25 @@ class CorrectionSettings(BaseSettings):
             trust_after=self.trust_after,
             stale_after_s=self.stale_after_s,
             reorder_scans=self.reorder_scans,
+            ground_range=frozenset(self.ground_range),
+            default_altitude_m=self.default_altitude_m,
+            sigma_default_altitude_m=self.sigma_default_altitude_m,
+            azimuth=dict(self.azimuth),
         )
+
+    @field_validator("correlation")
+    @classmethod
+    def _live_rho(cls, correlation: Correlation) -> Correlation:
+        """A correlation without ρ or α means no random-error transfer live (the paper's
+        scenario default of 0.9 is for its experiment, `from_scenario`)."""
+        if correlation.rho is None and correlation.alpha_per_m is None:
+            return correlation.model_copy(update={"rho": LIVE_RHO})
+        return correlation
+
+    @property
+    def transfers_random_error(self) -> bool:
+        pair = self.correlation.rho_pair
+        return pair is None or any(r > 0 for r in pair)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, **overrides: object) -> CorrectionSettings:
@@ -137,7 +192,9 @@ class CorrectionSettings(BaseSettings):
         values: dict[str, object] = {
             "references": [scenario.reference.id],
             "gain": scenario.gain,
-            "correlation": scenario.correlation,
+            "correlation": scenario.correlation.model_copy(
+                update={"rho": scenario.correlation.rho_pair}
+            ),
             "calibrator": scenario.calibrator,
             "c": scenario.c,
             "sites": {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs},
