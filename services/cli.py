@@ -207,6 +207,16 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         help="a radar site, WGS-84 degrees and m, for geodetic GPS fixes (repeatable)",
     )
     p.add_argument(
+        "--azimuth",
+        action="append",
+        metavar="SENSOR=CONVENTION",
+        help=(
+            "the sensor's own azimuth convention, for its bias state (repeatable): east_ccw_rad"
+            " (the bus's, the default), east_ccw_deg, north_cw_rad or north_cw_deg"
+        ),
+    )
+    _height_flags(p)
+    p.add_argument(
         "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
     )
     p.add_argument(
@@ -245,8 +255,38 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
 
 def _site_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--site", action="append", metavar="ID=X,Y", help="a radar site in the common frame, m"
+        "--site",
+        action="append",
+        metavar="ID=X,Y[,Z]",
+        help="a radar site in the common frame, m (repeatable)",
     )
+    _height_flags(p)
+
+
+def _height_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--ground-range",
+        action="append",
+        metavar="SENSOR",
+        help="a 2-D sensor whose range is ground range (repeatable; default: slant range)",
+    )
+    p.add_argument(
+        "--default-altitude",
+        type=float,
+        metavar="M",
+        help="height of a target (or GPS fix) that gives none, for slant range (default 0)",
+    )
+    p.add_argument(
+        "--sigma-default-altitude", type=float, metavar="M", help="its sigma, m (default 0)"
+    )
+
+
+def _height_given(args: argparse.Namespace) -> dict[str, object]:
+    return {
+        "ground_range": getattr(args, "ground_range", None),
+        "default_altitude_m": getattr(args, "default_altitude", None),
+        "sigma_default_altitude_m": getattr(args, "sigma_default_altitude", None),
+    }
 
 
 def _wait_for_flag(p: argparse.ArgumentParser) -> None:
@@ -286,6 +326,16 @@ def _sites(
     return out
 
 
+def _pairs(values: list[str] | None, flag: str, form: str) -> dict[str, str] | None:
+    """NAME=VALUE flags as {NAME: VALUE}."""
+    if not values:
+        return None
+    bad = [v for v in values if "=" not in v]
+    if bad:
+        raise SystemExit(f"errxfer: {flag} takes {form}, got {bad[0]!r}")
+    return dict(v.split("=", 1) for v in values)
+
+
 def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
     from services.correction.settings import CorrectionSettings
 
@@ -296,6 +346,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "c": tuple(args.c) if args.c else None,
         "sites": _sites(args.site, sizes=(2, 3)),
         "geodetic_sites": _sites(args.geodetic_site, "--geodetic-site", (3,)),
+        "azimuth": _pairs(args.azimuth, "--azimuth", "SENSOR=CONVENTION"),
+        **_height_given(args),
         "gate_probability": args.gate_probability,
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
@@ -448,7 +500,21 @@ def _recording_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         action="append",
         default=[],
         metavar="NAME=HEADER",
-        help="the file's header for a column (repeatable), e.g. time_s=Time",
+        help="the files' header for a column, radar and GPS alike (repeatable), e.g. time_s=Time",
+    )
+    p.add_argument(
+        "--radar-column",
+        action="append",
+        default=[],
+        metavar="NAME=HEADER",
+        help="the radar files' header for a column (repeatable; over --column)",
+    )
+    p.add_argument(
+        "--gps-column",
+        action="append",
+        default=[],
+        metavar="NAME=HEADER",
+        help="the GPS files' header for a column (repeatable; over --column)",
     )
     p.add_argument("--root", default="errxfer", help="root of the keys (default errxfer)")
 
@@ -590,7 +656,8 @@ def run_track(args: argparse.Namespace) -> int:
     given = {
         "accel_sigma_mps2": args.accel_sigma,
         "max_missed_scans": args.max_missed,
-        "sites": _sites(args.site),
+        "sites": _sites(args.site, sizes=(2, 3)),
+        **_height_given(args),
     }
     settings = TrackerSettings(**_given(**given))
     TrackerService(settings, bus_settings(args)).run(stop_on_signals())
@@ -608,7 +675,8 @@ def viewer_settings(args: argparse.Namespace, **extra: object) -> ViewerSettings
         "web_bind": getattr(args, "web_bind", None),
         "spawn": args.spawn or None,
         "log_hz": getattr(args, "log_hz", None),
-        "sites": _sites(getattr(args, "site", None)),
+        "sites": _sites(getattr(args, "site", None), sizes=(2, 3)),
+        **_height_given(args),
     } | extra
     return ViewerSettings(**_given(**given))
 
@@ -681,6 +749,18 @@ def run_tail(args: argparse.Namespace) -> int:
     return 0
 
 
+def bearing_summary(state: Any) -> str:
+    """A BiasState's bearing offset in the sensor's own azimuth convention, beside the bus's."""
+    sigma = state.sigma_azimuth_offset
+    unit = "deg" if state.azimuth_convention.endswith("_deg") else "rad"
+    pm = "" if sigma is None else f" ± {sigma:.4g}"
+    return (
+        f"{state.sensor_id}: azimuth offset {state.azimuth_offset:+.4g}{pm} {unit}"
+        f" ({state.azimuth_convention}); bus bearing offset {state.bearing_rad:+.4g} rad"
+        " (east_ccw_rad)"
+    )
+
+
 def run_state(args: argparse.Namespace) -> int:
     from schemas import codec
     from schemas.keys import Keys
@@ -691,7 +771,9 @@ def run_state(args: argparse.Namespace) -> int:
     with Node(bus, "state") as node:
         replies = node.query_now(Keys(bus.root).state(args.sensor), timeout_s=args.timeout)
     for _, payload in sorted(replies):
-        print(codec.decode(BiasState, payload).model_dump_json(indent=2))
+        state = codec.decode(BiasState, payload)
+        print(state.model_dump_json(indent=2))
+        print(bearing_summary(state), file=sys.stderr)
     if not replies:
         print(f"errxfer state: no correction service answered for {args.sensor!r}", file=sys.stderr)
     return 0 if replies else 1
@@ -755,8 +837,14 @@ def run_import(args: argparse.Namespace) -> int:
     try:
         per_sensor = dict(a.split("=", 1) for a in args.azimuth if "=" in a)
         default = [a for a in args.azimuth if "=" not in a]
+        radar_columns, gps_columns = csvimport.column_maps(
+            _pairs(args.column, "--column", "NAME=HEADER") or {},
+            _pairs(args.radar_column, "--radar-column", "NAME=HEADER") or {},
+            _pairs(args.gps_column, "--gps-column", "NAME=HEADER") or {},
+        )
         mapping = csvimport.CsvMapping(
-            columns=dict(c.split("=", 1) for c in args.column),
+            radar_columns=radar_columns,
+            gps_columns=gps_columns,
             azimuth={k: AzimuthConvention(v) for k, v in per_sensor.items()},
             default_azimuth=AzimuthConvention(default[-1] if default else "east_ccw_rad"),
             sensor=args.sensor,
