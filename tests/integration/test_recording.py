@@ -190,3 +190,52 @@ def test_the_example_feed_is_what_its_script_and_scenario_make(tmp_path):
     runpy.run_path(str(feed_dir / "make_example.py"))["main"](tmp_path)
     for name in ("radar.csv", "gps.csv"):
         assert (tmp_path / name).read_text() == (feed_dir / name).read_text(), name
+
+
+def test_import_maps_the_radar_and_the_gps_file_s_headers_separately(tmp_path):
+    """Two systems name the same column differently: `--radar-column` and `--gps-column` map
+    each file's own, `--column` both."""
+    from services import cli
+
+    radar, gps = tmp_path / "radar.csv", tmp_path / "gps.csv"
+    radar.write_text("Time,Who,range_m,azimuth\n0.0,T1,30000,45.0\n1.0,T1,30100,45.5\n")
+    gps.write_text("UTC,Who,x_m,y_m\n0.0,T1,21213.2,21213.2\n1.0,T1,21283.9,21142.5\n")
+    code = cli.main(
+        [
+            "import",
+            "--radar",
+            str(radar),
+            "--gps",
+            str(gps),
+            "--sensor",
+            "R1",
+            "--azimuth",
+            "north_cw_deg",
+            "--scan-period",
+            "1",
+            "--sigma-range",
+            "50",
+            "--sigma-azimuth",
+            "0.05",
+            "--gps-sigma",
+            "2",
+            "--column",
+            "target=Who",
+            "--radar-column",
+            "time_s=Time",
+            "--gps-column",
+            "time_s=UTC",
+            "--out",
+            str(tmp_path / "out.jsonl"),
+        ]
+    )
+    assert code == 0
+    _, records = fmt.read(tmp_path / "out.jsonl")
+    messages = [(r.key, json.loads(r.payload)) for r in records]
+    fixes = [m for k, m in messages if k == KEYS.gps("T1")]
+    plots = [m for k, m in messages if k == KEYS.radar("R1")]
+    assert [f["t_s"] for f in fixes] == [0.0, 1.0]
+    assert [p["t_s"] for p in plots] == [0.0, 1.0]
+    assert {p["target_id"] for p in plots} == {f["target_id"] for f in fixes} == {"T1"}
+    bad = cli.main(["import", "--gps-column", "azimuth=Az", "--out", str(tmp_path / "x.jsonl")])
+    assert bad == 2  # not a GPS column
