@@ -122,3 +122,12 @@ def sigma_to_rad(sigma: ArrayLike, convention: AzimuthConvention) -> Array:
     """An azimuth sigma in the feed's unit -> radians (the direction does not matter)."""
     s = np.asarray(sigma, dtype=np.float64)
     return np.radians(s) if convention.degrees else s
+
+
+def offset_from_bearing(offset_rad: ArrayLike, convention: AzimuthConvention) -> Array:
+    """A bearing offset (or its sigma, with `abs`) -> the same offset in a feed's convention: a
+    difference of angles, so only the direction and the unit change (-δθ clockwise from north,
+    in degrees for a _deg convention), not the origin: +0.08° clockwise is -0.0014 rad."""
+    d = np.asarray(offset_rad, dtype=np.float64)
+    d = -d if convention.from_north else d
+    return np.degrees(d) if convention.degrees else d
