@@ -7,7 +7,8 @@ Entity paths mirror the keys:
     world/corrected/{sensor}              corrected plots
     world/tracks/{sensor}/{source}/{target}        track position; .../trail its recent path
     metrics/rmse/{target}/{raw|corrected|kf_raw|kf_corrected}   running RMSE, m
-    bias/{sensor}/range_m, bias/{sensor}/range_m_sigma, bias/{sensor}/bearing_rad, ..._sigma
+    bias/{sensor}/range_m, bias/{sensor}/range_m_sigma, bias/{sensor}/bearing_rad, ..._sigma,
+    bias/{sensor}/azimuth_{convention}[_sigma]     the bearing offset in the sensor's convention
     log/events                            rejections and status changes
 
 The bus is read through a bounded ring (a slow viewer drops its own oldest samples, never slows
@@ -92,6 +93,10 @@ class ViewerSettings(MapSettings):
         default=20_000, ge=1, description="ring size; the oldest drop first"
     )
     application_id: str = "errxfer"
+
+
+def _sqrt(variance: float | None) -> float | None:
+    return None if variance is None else float(np.sqrt(variance))
 
 
 def blueprint() -> rrb.Blueprint:
@@ -295,14 +300,21 @@ class ViewerService(Service):
             rec.set_time(
                 "t", duration=b.last_update_t_s if b.last_update_t_s is not None else self._latest_t
             )
-            for name, value, var in (
-                ("range_m", b.range_m, b.variance_range_m2),
-                ("bearing_rad", b.bearing_rad, b.variance_bearing_rad2),
+            own = b.sigma_azimuth_offset
+            for name, value, sigma in (
+                ("range_m", b.range_m, _sqrt(b.variance_range_m2)),
+                ("bearing_rad", b.bearing_rad, _sqrt(b.variance_bearing_rad2)),
+                # the sensor's own convention, beside the bus's, when it has another
+                *(
+                    [(f"azimuth_{b.azimuth_convention}", b.azimuth_offset, own)]
+                    if b.azimuth_convention != "east_ccw_rad"
+                    else []
+                ),
             ):
-                if var is None:  # not calibrated yet
+                if sigma is None:  # not calibrated yet
                     continue
                 rec.log(f"bias/{sensor}/{name}", rr.Scalars([value]))
-                rec.log(f"bias/{sensor}/{name}_sigma", rr.Scalars([float(np.sqrt(var))]))
+                rec.log(f"bias/{sensor}/{name}_sigma", rr.Scalars([sigma]))
         self._bias.clear()
         for t, text, level in self._events:
             rec.set_time("t", duration=t)
