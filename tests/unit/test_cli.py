@@ -78,3 +78,36 @@ def test_bad_flags_exit_with_a_message(args):
 
 def test_schema_check_passes_on_the_checked_in_files(capsys):
     assert main(["schema", "--check"]) == 0
+
+
+def test_correct_track_and_view_flags_name_slant_range_heights_and_conventions():
+    from services.cli import build_parser, correction_settings, viewer_settings
+
+    args = build_parser().parse_args(
+        [
+            "correct",
+            "--ground-range",
+            "R2",
+            "--default-altitude",
+            "9000",
+            "--sigma-default-altitude",
+            "2000",
+            "--azimuth",
+            "R1=north_cw_deg",
+            "--site",
+            "R1=0,0,120",
+        ]
+    )
+    settings = correction_settings(args)
+    assert settings.ground_range == ["R2"]
+    assert (settings.default_altitude_m, settings.sigma_default_altitude_m) == (9000.0, 2000.0)
+    assert settings.azimuth == {"R1": "north_cw_deg"}
+    assert settings.correlation.rho_pair == (0.0, 0.0)  # the live default
+    engine = settings.engine_config()
+    assert engine.ground_range == {"R2"} and engine.convention("R1").from_north
+    view = viewer_settings(
+        build_parser().parse_args(["view", "--site", "R1=5,6,70", "--ground-range", "R2"])
+    )
+    assert view.site("R1").tolist() == [5.0, 6.0, 70.0] and view.ground_range == ["R2"]
+    with pytest.raises(SystemExit, match="SENSOR=CONVENTION"):
+        correction_settings(build_parser().parse_args(["correct", "--azimuth", "north_cw_deg"]))

@@ -24,7 +24,7 @@ from services.recording.csvimport import GPS_COLUMNS, RADAR_COLUMNS  # noqa: E40
 from services.simulator.feed import feed  # noqa: E402
 
 # the importer's columns, less those it can derive (scan, plot_id) or this feed does not use
-RADAR = tuple(c for c in RADAR_COLUMNS if c not in ("scan", "plot_id"))
+RADAR = tuple(c for c in RADAR_COLUMNS if c not in ("scan", "plot_id", "altitude_m"))
 GPS = tuple(c for c in GPS_COLUMNS if c not in ("x_m", "y_m", "z_m", "sigma_z_m"))
 
 
