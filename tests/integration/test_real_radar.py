@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 
-from schemas import BiasState, CorrectedPlot, RadarPlot, Scenario, TrackState, codec
+from schemas import BiasState, CorrectedPlot, RadarPlot, Rejection, Scenario, TrackState, codec
 from schemas.keys import Keys
 from services import cli
 from services.bus.node import Node
@@ -114,6 +114,7 @@ def test_the_tracker_puts_a_mode_c_plot_at_its_ground_range(client, observe):
     sigma_r, sigma_theta, sigma_h = 50.0, 0.001, 30.0
     settings = TrackerSettings(sites={"R1": site}, sigma_altitude_m=sigma_h)
     watch = observe(KEYS.tracks())
+    refused = observe(KEYS.rejected("tracker"))
     plot = RadarPlot(
         sensor_id="R1",
         scan=0,
@@ -126,9 +127,14 @@ def test_the_tracker_puts_a_mode_c_plot_at_its_ground_range(client, observe):
         sigma_bearing_rad=sigma_theta,
         altitude_m=altitude,
     )
+    overhead = plot.model_copy(update={"target_id": "A2", "plot_id": 1, "range_m": 9_000.0})
     with running(TrackerService(settings, client)), Node(client, "feed") as node:
+        node.publish(KEYS.radar("R1"), overhead)  # shorter than its height: refused, said why
         node.publish(KEYS.radar("R1"), plot)
         assert watch.wait_for(lambda s: len(s) >= 1)
+        assert refused.wait_for(lambda s: len(s) >= 1)
+    rejection = codec.decode(Rejection, refused.samples[0].payload)
+    assert rejection.reason == "out_of_range" and "height" in rejection.detail
     track: TrackState = watch.messages(f"{KEYS.root}/tracks/", KEYS)[0]
     dh = altitude - site[2]
     rho = np.sqrt(r**2 - dh**2)  # 119,583.7 m: the slant excess is 416 m
