@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import Field
-from pydantic_settings import BaseSettings
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.codec import Refused
 from schemas.messages import CorrectedPlot, Identifier, RadarPlot
@@ -21,7 +21,10 @@ from services.core.geometry import diagonal_covariance, ground_position
 
 
 class MapSettings(BaseSettings):
-    """Where each radar stands and what its range means: the fields every map consumer shares."""
+    """Where each radar stands and what its range means: the fields every map consumer shares
+    (each consumer's settings add their own env prefix)."""
+
+    model_config = SettingsConfigDict(extra="ignore", frozen=True)
 
     sites: dict[Identifier, tuple[float, float] | tuple[float, float, float]] = Field(
         default_factory=dict,

@@ -3,10 +3,13 @@ and the settings that name it; the bearing offset in a feed's convention; the li
 
 from __future__ import annotations
 
+from typing import get_args
+
 import numpy as np
 import pytest
 
 from schemas import GpsFix, RadarPlot, Scenario
+from schemas.messages import AzimuthConventionName
 from services.core.frames import AzimuthConvention, offset_from_bearing
 from services.core.geometry import ground_position, polar_to_cartesian
 from services.core.reference import Reference, reference_error
@@ -132,6 +135,10 @@ def test_a_bearing_offset_in_a_feed_s_convention_flips_and_scales_but_does_not_s
     assert offset_from_bearing(np.radians(-0.08), AzimuthConvention.NORTH_CW_DEG) == (
         pytest.approx(0.08)
     )
+
+
+def test_the_wire_names_the_core_s_azimuth_conventions():
+    assert set(get_args(AzimuthConventionName)) == {c.value for c in AzimuthConvention}
 
 
 def test_a_live_correction_defaults_to_no_random_transfer_and_a_scenario_keeps_its_rho():
