@@ -163,37 +163,39 @@ def test_a_default_live_correction_does_not_move_the_reference_s_noise_onto_targ
     client, observe
 ):
     """Independent plot errors (ρ = 0 in the radar): the default service corrects the bias
-    alone, no worse than subtracting the true bias; ρ = 0.9 makes it worse."""
-    scenario = airliners(steps=80, mode_c=False)
+    alone, its targets' horizontal RMSE no worse than the raw plots' with the true bias
+    subtracted (and the calibration's own error, σ²/k at scan k); ρ = 0.9 makes it worse."""
+    scenario = airliners(steps=80, mode_c=True)
     site = {"R1": (0.0, 0.0, 0.0)}
     default, _ = stream(client, observe, scenario, CorrectionSettings(sites=site))
     # the same feed through a service told ρ = 0.9, as the default was before
     rho09, _ = stream(
         client, observe, scenario, CorrectionSettings(sites=site, correlation={"rho": 0.9})
     )
-    raw = {
-        (m.scan, m.plot_id): m
+    unbiased = {
+        (m.scan, m.plot_id): m.model_copy(
+            update={
+                "range_m": m.range_m - BIAS_RANGE_M,
+                "bearing_rad": m.bearing_rad + BIAS_BEARING_RAD,
+            }
+        )
         for m in feed(scenario, 5)
         if isinstance(m, RadarPlot) and m.target_id != "T1"
     }
+    project = TrackerSettings.from_scenario(scenario).measurement
 
-    def rmse(plots: list[CorrectedPlot]) -> float:
-        return float(np.sqrt(np.mean([(p.range_m - truth_at(scenario, p)[1]) ** 2 for p in plots])))
+    def rmse(plots: list) -> float:
+        errors = []
+        for p in plots:
+            i = [t.id for t in scenario.targets].index(str(p.target_id))
+            truth = states_at(scenario, np.array([p.t_s]))[0, i, :2]
+            errors.append(np.sum(np.square(project(p)[0] - truth)))
+        return float(np.sqrt(np.mean(errors)))
 
     later = [p for p in default if p.scan >= 10]  # past the calibration's first scans
-    raw_minus_bias = float(
-        np.sqrt(
-            np.mean(
-                [
-                    (raw[(p.scan, p.plot_id)].range_m - BIAS_RANGE_M - truth_at(scenario, p)[1])
-                    ** 2
-                    for p in later
-                ]
-            )
-        )
-    )
+    raw_minus_bias = rmse([unbiased[(p.scan, p.plot_id)] for p in later])
     got = rmse(later)
-    assert got <= raw_minus_bias * np.sqrt(1 + 1 / 10) * 1.02
+    assert got <= raw_minus_bias * np.sqrt(1 + 1 / 10)
     assert got < 0.85 * rmse([p for p in rho09 if p.scan >= 10])
 
 
