@@ -217,3 +217,31 @@ def test_errxfer_state_gives_the_bearing_offset_in_the_sensor_s_convention(
     assert state["azimuth_offset"] == pytest.approx(-np.degrees(state["bearing_rad"]), rel=1e-12)
     assert abs(state["azimuth_offset"] - 0.08) < 3 * state["sigma_azimuth_offset"]
     assert "(north_cw_deg); bus bearing offset" in err
+
+
+def test_the_viewer_plots_the_bias_in_the_sensor_s_convention_beside_the_bus_s(
+    client, observe, tmp_path
+):
+    from services.viewer.service import ViewerService, ViewerSettings
+    from tests.integration.test_viewer import read
+
+    scenario = airliners(steps=30, mode_c=True)
+    settings = CorrectionSettings.from_scenario(scenario, azimuth={"R1": "north_cw_deg"})
+    path = tmp_path / "v.rrd"
+    watch = observe(KEYS.corrected("**"))
+    # the viewer stops first, and its last state query is answered by the correction
+    correction, viewer = (
+        CorrectionService(settings, client),
+        ViewerService(ViewerSettings(save=path), client),
+    )
+    with running(correction), running(viewer):
+        publish_feed(scenario, 5, client, threading.Event(), wait_for=("correction",))
+        assert watch.wait_for(lambda s: len(s) >= 2 * scenario.steps)
+    data = read(path)
+
+    def last(entity: str) -> float:
+        return data[entity]["Scalars:scalars"][-1][1][0]
+
+    own = last("bias/R1/azimuth_north_cw_deg")
+    assert own == pytest.approx(-np.degrees(last("bias/R1/bearing_rad")), rel=1e-9)
+    assert abs(own - 0.08) < 3 * last("bias/R1/azimuth_north_cw_deg_sigma")
