@@ -149,8 +149,8 @@ BiasParameter = Literal[
 
 class BiasModelCalibrator(_Model):
     """Least squares of a declared bias vector: both offsets (the paper's model), and a range
-    gain and a time offset if declared, each used once the reference's trajectory makes it
-    observable (its variance below `observable_ratio` of its prior's)."""
+    gain and a time offset if declared, each used once the data resolve it (the variance its
+    samples alone leave it, given the others in use, below `observable_ratio` of its prior's)."""
 
     kind: Literal["bias_model"] = "bias_model"
     parameters: list[BiasParameter] = Field(
@@ -163,7 +163,15 @@ class BiasModelCalibrator(_Model):
     forgetting: float = Field(
         default=1.0, gt=0, le=1, description="memory 1/(1 - forgetting) scans; 1: constant biases"
     )
-    observable_ratio: float = Field(default=0.1, gt=0, lt=1)
+    observable_ratio: float = Field(
+        default=4e-4,
+        gt=0,
+        lt=1,
+        description=(
+            "a parameter is used once the data alone bring its variance below this share of its"
+            " prior's: 4e-4, a sigma 1/50 of the prior's (a gain to 0.001, a clock offset to 0.1 s)"
+        ),
+    )
 
     @model_validator(mode="after")
     def _offsets(self) -> BiasModelCalibrator:

@@ -210,6 +210,40 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
     )
     p.add_argument(
+        "--gate-prior-sigma",
+        type=float,
+        nargs=2,
+        metavar=("M", "RAD"),
+        help="bias sigma the unlabelled gate allows before the first calibration, range m and"
+        " bearing rad (elevation takes the bearing's; default 300 m, 0.3° = 0.00524 rad)",
+    )
+    p.add_argument(
+        "--gate-margin",
+        type=float,
+        metavar="D2",
+        help="the nearest plot in the gate is the reference when every other one's d² exceeds"
+        " its own by D2 (default 9.21 = 2·ln 100; inf: only a plot alone in the gate)",
+    )
+    p.add_argument(
+        "--trust-gate-probability",
+        type=float,
+        metavar="P",
+        help="gate on a reference sample's step from the last one used (default 0.99999)",
+    )
+    p.add_argument(
+        "--trust-after",
+        type=int,
+        metavar="N",
+        help="reference samples before the trust gate applies (default 10)",
+    )
+    p.add_argument(
+        "--observable-ratio",
+        type=float,
+        metavar="R",
+        help="bias_model: use a parameter once the data bring its variance below R of its"
+        " prior's (default 4e-4)",
+    )
+    p.add_argument(
         "--max-gps-age", type=float, metavar="S", help="GPS within this of a plot, s (default 1)"
     )
     p.add_argument(
@@ -297,6 +331,10 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "sites": _sites(args.site, sizes=(2, 3)),
         "geodetic_sites": _sites(args.geodetic_site, "--geodetic-site", (3,)),
         "gate_probability": args.gate_probability,
+        "gate_prior_sigma": tuple(args.gate_prior_sigma) if args.gate_prior_sigma else None,
+        "gate_margin": args.gate_margin,
+        "trust_gate_probability": args.trust_gate_probability,
+        "trust_after": args.trust_after,
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
         "state_dir": args.state_dir,
@@ -322,6 +360,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
             cal["factor"] = args.forgetting
         if args.calibrator == "bias_model" and args.bias_parameters:
             cal["parameters"] = args.bias_parameters.split(",")
+        if args.calibrator == "bias_model" and args.observable_ratio:
+            cal["observable_ratio"] = args.observable_ratio
         if args.calibrator == "kalman" and args.kalman_q:
             cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
         given["calibrator"] = cal

@@ -16,11 +16,13 @@ transfers to a target at another range as g·r₂, not as the reference's g·r�
 removed from every plot's stamp (t - τ), which is right at any target speed, unknown as it is.
 
 `BiasModel` estimates b from the reference's errors δ₁ = C₁·b + v by weighted least squares
-(with forgetting, for a slowly changing b). A parameter is used only once the
-reference's trajectory so far makes it observable: with the parameters already in use held, the
-data alone (Fisher information Σ C₁ᵀ·W·C₁) must bring its variance below `observable_ratio` of
-its prior's. Until then it is held at its prior value (0): a range gain needs a spread in range
-(at one range, gain and offset are one number), a time offset needs motion. The offsets are always
+(with forgetting, for a slowly changing b). A parameter is used only once the data resolve it:
+its conditional Fisher information given the parameters already in use (the Schur complement of
+the data's information Σ C₁ᵀ·W·C₁, without the priors) must bring its variance below
+`observable_ratio` of its prior's. Until then it is held at its prior value (0): a range gain
+needs a spread in range (at one range, gain and offset are one number), a time offset a change in
+the reference's polar rates (flying straight at a constant rate, τ·ḣ is one more offset). One scan
+resolves neither, whatever the priors. The offsets are always
 in use. Leading axes are a batch.
 """
 
@@ -109,7 +111,7 @@ class BiasModel(Calibrator[BiasModelState]):
     parameters: tuple[Parameter, ...] = OFFSETS
     initial_sigma: tuple[float, ...] | None = None  # per parameter; DEFAULT_SIGMA by default
     forgetting: float = 1.0
-    observable_ratio: float = 0.1
+    observable_ratio: float = 4e-4
     kind: ClassVar[str] = "bias_model"
     _sigma: Array = field(init=False, repr=False, compare=False)
 
@@ -148,13 +150,30 @@ class BiasModel(Calibrator[BiasModelState]):
 
     def observable(self, information: Array, in_use: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """Parameters in use after adding, one by one in declared order, each that the data
-        make observable with the others in use held (module docstring)."""
+        resolve with the others in use estimated beside it.
+
+        Parameter i's conditional Fisher information given the set S in use is the Schur
+        complement of the data's information J (no prior: a wide prior on an offset must not
+        make a gain look resolved), I_i|S = J_ii - J_iS·J_SS⁻¹·J_Si, and 1/I_i|S is the variance
+        the samples alone leave it; it is used once that is below `observable_ratio` of its
+        prior's. A column that the others' span (a gain at one range, or a clock offset whose
+        rates stay constant) gives I_i|S = 0: held for ever, whatever the prior. J is scaled by
+        the prior sigmas first, so that the test is in prior units and well conditioned."""
+        sigma = self._sigma
+        scaled = information * sigma[:, None] * sigma[None, :]
+        eye = np.eye(len(sigma), dtype=bool)
         use = np.array(in_use, dtype=bool)
         for i in range(len(self.parameters)):
-            trial = use.copy()
-            trial[..., i] = True
-            var = self._covariance(information, trial)[..., i, i]
-            use[..., i] |= var < self.observable_ratio * self._sigma[i] ** 2
+            others = use.copy()
+            others[..., i] = False
+            both = others[..., :, None] & others[..., None, :]
+            j_ss = np.where(both, scaled, 0.0) + (eye & ~others[..., None, :])
+            j_si = np.where(others, scaled[..., :, i], 0.0)
+            explained = np.einsum(
+                "...i,...i->...", j_si, (np.linalg.pinv(j_ss) @ j_si[..., None])[..., 0]
+            )
+            resolved = (scaled[..., i, i] - explained) * self.observable_ratio > 1.0
+            use[..., i] |= resolved
         return use
 
     def update(

@@ -59,6 +59,11 @@ class Calibrator(ABC, Generic[S]):
     def count(self, state: S) -> int:
         """Samples taken so far."""
 
+    def process_variance(self, dt_s: float, channels: int) -> Array:
+        """How far, in variance per channel, the modelled bias may move in dt_s: the process
+        noise q·Δt of a random-walk bias, 0 for the constant bias the others assume."""
+        return np.zeros(channels)
+
 
 @dataclass(frozen=True, slots=True)
 class ForgettingState:
@@ -235,6 +240,9 @@ class RandomWalkKalman(Calibrator[KalmanState]):
 
     def estimate(self, state: KalmanState) -> tuple[Array, Array]:
         return state.bias, state.variance
+
+    def process_variance(self, dt_s: float, channels: int) -> Array:
+        return per_channel(self.process_noise, channels) * dt_s
 
     def count(self, state: KalmanState) -> int:
         return state.n

@@ -5,14 +5,16 @@ scans still open. For each sensor's scan:
 
 1. Find the reference's plot: by target_id when the feed labels its plots (at once), otherwise, when
    the scan is complete, by gating the scan's plots against the reference's GPS position at the
-   plot time, with the radar covariance plus the bias estimate's (chi-square; a second plot in the
-   gate makes it ambiguous, so clutter never enters the calibration).
+   plot time, with the radar covariance plus the bias estimate's, or the configured bias prior
+   before the first calibration (chi-square; a second plot in the gate that is not clearly
+   farther makes it ambiguous, so clutter never enters the calibration).
 2. Register the GPS to the reference plot's time (`registration`), then the core's `calibrate`.
 3. Every other plot of the scan, pending or arriving later, goes through the core's `apply`.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
-calibration) with the reason; so does a scan whose reference error falls outside the chi-square
-gate around the bias estimate, once `trust_after` samples are in (a GPS jump is not trusted). A
+calibration) with the reason; so does a scan whose reference error steps outside the chi-square
+gate around the last sample used, once `trust_after` samples are in (a GPS jump is not trusted;
+a slow drift is tracked). A
 scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots of a scan that
 arrive after later scans began, within that window, are corrected as if in order), or at once
 for a `RadarScan`; none of its plots waits longer than `max_wait_s` (on the service's clock)
@@ -42,7 +44,7 @@ from schemas.messages import (
     RadarPlot,
     RadarScan,
 )
-from services.core.association import mahalanobis2, single_in_gate
+from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from services.core.biasmodel import OFFSETS, BiasModel, Parameter
 from services.core.correction import (
     Correction,
@@ -92,8 +94,10 @@ class EngineConfig:
     references: tuple[str, ...]
     transfer: TransferConfig
     sites: dict[str, Site]
-    gate_chi2: float
+    gate_probability: float
     gate_prior_sigma: tuple[float, float]
+    gate_margin: float
+    trust_gate_probability: float
     max_gps_age_s: float
     max_wait_s: float
     gps_history: int
@@ -105,8 +109,12 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if not self.references:
             raise ValueError("name at least one reference target")
-        if self.gate_chi2 <= 0 or self.max_gps_age_s <= 0 or self.max_wait_s < 0:
-            raise ValueError("gate, max GPS age and max wait must be positive")
+        if self.max_gps_age_s <= 0 or self.max_wait_s < 0:
+            raise ValueError("max GPS age and max wait must be positive")
+        for p in (self.gate_probability, self.trust_gate_probability):
+            gate_threshold(p, 2)  # a probability in (0, 1)
+        if self.gate_margin <= 0 or min(self.gate_prior_sigma) < 0:
+            raise ValueError("the gate's margin must be > 0 and its prior sigmas >= 0")
 
     def site(self, sensor_id: str) -> Site:
         return self.sites.get(sensor_id, ORIGIN)
@@ -125,6 +133,16 @@ class OpenScan:
     reference_id: str | None = None
 
 
+@dataclass(frozen=True)
+class Trusted:
+    """The last reference sample the calibration took: its residual ε = δ - δ̄ after the
+    update (n,), its error variance var v (n,) and its time."""
+
+    residual: np.ndarray
+    variance: np.ndarray
+    t_s: float
+
+
 @dataclass
 class SensorRecord:
     state: SensorState
@@ -134,6 +152,7 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
+    trusted: Trusted | None = None  # the last reference sample used, for the trust gate
 
 
 class CorrectionEngine:
@@ -264,6 +283,7 @@ class CorrectionEngine:
                     "closed_through": max([rec.closed_through, *rec.open]),
                     "last_reference": rec.last_reference,
                     "counters": dict(rec.counters),
+                    "trusted": None if rec.trusted is None else _plain(rec.trusted),
                 }
                 for sid, rec in self.sensors.items()
             },
@@ -288,6 +308,8 @@ class CorrectionEngine:
                 last_reference=s["last_reference"],
             )
             rec.counters.update(s["counters"])
+            if s.get("trusted") is not None:
+                rec.trusted = _from_plain(Trusted, s["trusted"])
             self.sensors[sid] = rec
         for ref, fixes in doc["gps"].items():
             history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
@@ -408,7 +430,7 @@ class CorrectionEngine:
             else:
                 reference = built
         if ref_plot is not None and reference is not None:
-            untrusted = self._outside_gate(rec, reference)
+            untrusted = self._outside_gate(rec, reference, ref_plot.t_s)
             if untrusted is not None:
                 rec.counters["reference_untrusted"] += 1
                 rec.state, scan.calibration = calibrate(
@@ -426,27 +448,53 @@ class CorrectionEngine:
             else:
                 scan.reference_id = rec.last_reference = ref_plot.target_id
                 rec.counters["references"] += 1
+                rec.trusted = self._trusted(scan.calibration, ref_plot.t_s)
         else:
             rec.state, scan.calibration = calibrate(
                 rec.state, None, 0.0, self.config.transfer, reason
             )
         return True
 
-    def _outside_gate(self, rec: SensorRecord, reference: Reference) -> str | None:
-        """Why a calibrated sensor's reference sample is not trusted (its error is outside the
-        chi-square gate around the bias estimate: a GPS jump, a wrong label), or None."""
+    def _outside_gate(self, rec: SensorRecord, reference: Reference, t_s: float) -> str | None:
+        """Why a calibrated sensor's reference sample is not trusted (a GPS jump, a wrong label),
+        or None.
+
+        The gate is on the step between this sample's innovation ν = δ - δ̄ (the estimate before
+        the update, at this plot's geometry) and the residual ε_j = δ_j - δ̄_j of the last sample
+        used, j. Whatever the estimate's error e, and whatever bias the calibrator does not model
+        (a gain, a clock offset, a drift: d(t)), ν - ε_j = (d_k - d_j) + v - v_j: the estimate
+        cancels, and a slow drift leaves only its change since j. So the step's variance is
+
+            S = var v + var v_j + var δ̄ + q·Δt
+
+        (var δ̄ the estimate's own variance at this geometry, which the geometry's change since j
+        may bring in; q·Δt the calibrator's process noise over the gap), and a jump of many σ
+        between consecutive samples is caught while a drift of the bias is tracked. A sample
+        after an untrusted one is judged against the same j, so a jump that persists stays out.
+        """
         cal = self.config.transfer.calibrator
-        if cal.count(rec.state.calibration) < self.config.trust_after:
+        last = rec.trusted
+        if last is None or cal.count(rec.state.calibration) < self.config.trust_after:
             return None
         est, est_var = at_reference(
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
         delta, var_v = reference_error(reference)
-        d2 = float(np.sum(np.square(wrap_channels(delta - est)) / (var_v + est_var)))
-        if d2 <= self.config.gate_chi2:
+        step = wrap_channels(delta - est) - last.residual
+        drift = cal.process_variance(max(t_s - last.t_s, 0.0), rec.channels)
+        d2 = float(np.sum(np.square(step) / (var_v + last.variance + est_var + drift)))
+        gate = gate_threshold(self.config.trust_gate_probability, rec.channels)
+        if d2 <= gate:
             return None
-        gate = self.config.gate_chi2
-        return f"reference error outside its gate (d2 {d2:.1f} > {gate:.1f}): GPS jump? not used"
+        return (
+            f"reference error {d2:.1f} > {gate:.1f} (d2) off the last one used: GPS jump? not used"
+        )
+
+    @staticmethod
+    def _trusted(calibration: ScanCalibration, t_s: float) -> Trusted:
+        """The sample a calibrated scan took, as the trust gate's next point of comparison."""
+        assert calibration.random is not None
+        return Trusted(calibration.random.eps1, calibration.random.var_v, t_s)
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None
@@ -480,7 +528,15 @@ class CorrectionEngine:
     def _gate(
         self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
     ) -> tuple[RadarPlot | None, Registered, str] | None:
-        """The reference among an unlabelled scan's plots; None to wait for GPS."""
+        """The reference among an unlabelled scan's plots; None to wait for GPS.
+
+        Each plot's innovation is its error against the reference's GPS position, less the bias
+        estimate δ̄ at its geometry, of variance var v + var δ̄; before the first calibration δ̄ = 0
+        with the configured bias prior (`gate_prior_sigma`) as its variance, so that a large bias
+        at a radar's first start is found, and the gate narrows as the estimate converges. The
+        reference is the plot in the chi-square gate that is clearly the nearest
+        (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
+        not wrong."""
         plots = scan.pending
         if not plots:
             return None, Registered(Verdict.NONE), f"scan {scan.scan} has no plots to gate"
@@ -511,8 +567,10 @@ class CorrectionEngine:
                 est, est_var = np.zeros(rec.channels), np.square(prior)
             innovation = wrap_channels(delta - est)
             var = var_v + est_var
-            result = single_in_gate(
-                mahalanobis2(innovation, diagonal_covariance(var)), self.config.gate_chi2
+            result = clearly_nearest(
+                mahalanobis2(innovation, diagonal_covariance(var)),
+                gate_threshold(self.config.gate_probability, rec.channels),
+                self.config.gate_margin,
             )
             if result.index is not None:
                 i = ok[result.index]
@@ -520,7 +578,12 @@ class CorrectionEngine:
                 scan.reference = chosen.model_copy(update={"target_id": ref_id})
                 return scan.reference, regs[i], ""
             what = "ambiguous" if result.in_gate > 1 else "gated out"
-            reasons.append(f"reference {ref_id} {what}: {result.in_gate} plots in its gate")
+            reasons.append(
+                f"reference {ref_id} {what}: {result.in_gate} plots in its gate, none clearly"
+                " the nearest"
+                if result.in_gate > 1
+                else f"reference {ref_id} {what}: 0 plots in its gate"
+            )
             rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
         return None, Registered(Verdict.NONE), summary(reasons)
 

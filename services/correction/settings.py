@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -10,7 +11,6 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.messages import Identifier
 from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
-from services.core.association import gate_threshold
 from services.core.frames import Site
 from services.core.scenario import geodetic_site, make_transfer_config
 from services.correction.engine import EngineConfig
@@ -50,11 +50,32 @@ class CorrectionSettings(BaseSettings):
     gate_probability: float = Field(
         default=0.999, gt=0, lt=1, description="chi-square gate for finding an unlabelled reference"
     )
-    gate_prior_sigma: tuple[float, float] = Field(
-        default=(0.0, 0.0),
+    gate_prior_sigma: tuple[
+        Annotated[float, Field(ge=0, le=1e4)], Annotated[float, Field(ge=0, le=0.2)]
+    ] = Field(
+        default=(300.0, 0.3 * math.pi / 180),
         description=(
-            "bias sigma (m, rad) the gate allows before the first calibration; 0: the radar"
-            " covariance alone (widen it for a large known bias, at the cost of ambiguity)"
+            "bias sigma (range m, bearing rad; elevation takes the bearing's) the gate allows"
+            " before the first calibration: a real radar's first start may be off by a few hundred"
+            " metres and a few tenths of a degree (0: the radar covariance alone)"
+        ),
+    )
+    gate_margin: float = Field(
+        default=2 * math.log(100.0),
+        gt=0,
+        description=(
+            "an unlabelled reference is the nearest plot in its gate when every other one's d²"
+            " exceeds its own by this (2·ln of a likelihood ratio: 9.2 for 100); inf: only a plot"
+            " alone in the gate"
+        ),
+    )
+    trust_gate_probability: float = Field(
+        default=0.99999,
+        gt=0,
+        lt=1,
+        description=(
+            "chi-square gate on a reference sample's step from the last one used: outside, a GPS"
+            " jump or a wrong label, not used"
         ),
     )
     max_gps_age_s: float = Field(
@@ -121,8 +142,10 @@ class CorrectionSettings(BaseSettings):
                 s: Site(local_m=self.sites.get(s), geodetic=self.geodetic_sites.get(s))
                 for s in self.sites.keys() | self.geodetic_sites.keys()
             },
-            gate_chi2=gate_threshold(self.gate_probability),
+            gate_probability=self.gate_probability,
             gate_prior_sigma=self.gate_prior_sigma,
+            gate_margin=self.gate_margin,
+            trust_gate_probability=self.trust_gate_probability,
             max_gps_age_s=self.max_gps_age_s,
             max_wait_s=self.max_wait_s,
             gps_history=self.gps_history,

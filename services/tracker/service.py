@@ -52,7 +52,7 @@ class TrackerSettings(BaseSettings):
     def engine_config(self) -> TrackerConfig:
         return TrackerConfig(
             model=CvModel(self.accel_sigma_mps2, self.initial_speed_sigma_mps),
-            gate_chi2=gate_threshold(self.gate_probability),
+            gate_chi2=gate_threshold(self.gate_probability, 2),  # x, y
             max_missed_scans=self.max_missed_scans,
             confirm_updates=self.confirm_updates,
         )

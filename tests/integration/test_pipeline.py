@@ -189,9 +189,7 @@ def _key(m) -> str:
     return key_of(KEYS, m)
 
 
-def test_clutter_does_not_move_the_bias_estimate(tmp_path):
-    from services.demo import run_demo
-
+def test_clutter_does_not_move_the_bias_estimate(client):
     base = {
         "steps": 60,
         "bias": {"range_m": 80.0, "bearing_rad": 0.002},
@@ -201,8 +199,25 @@ def test_clutter_does_not_move_the_bias_estimate(tmp_path):
     cluttered = Scenario.model_validate(
         {**base, "feed": {"labelled": False, "clutter_per_scan": 5, "clutter_radius_m": 3000}}
     )
-    a = run_demo(clean, seed=1, speed=None).bias["R1"]
-    b = run_demo(cluttered, seed=1, speed=None).bias["R1"]
+
+    def bias(scenario: Scenario) -> BiasState:
+        # The paper's formation flies T2 500 m from the reference, which a first-start bias
+        # prior cannot tell apart: the bias is known to be small here.
+        settings = CorrectionSettings.from_scenario(scenario, gate_prior_sigma=(0.0, 0.0))
+        correction = CorrectionService(settings, client)
+        with running(correction):
+            publish_feed(scenario, 1, client, threading.Event(), None, wait_for=("correction",))
+            assert correction.wait_until(
+                lambda: (
+                    "R1" in correction.engine.sensors
+                    and correction.engine.idle()
+                    and correction.engine.sensors["R1"].closed_through >= scenario.steps - 2
+                ),
+                TIMEOUT_S,
+            )
+            return correction.engine.bias_state("R1")
+
+    a, b = bias(clean), bias(cluttered)
     assert b.samples >= 0.9 * a.samples
     assert a.variance_range_m2 is not None
     assert a.variance_bearing_rad2 is not None

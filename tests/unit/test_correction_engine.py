@@ -43,6 +43,13 @@ SCENARIO = Scenario.model_validate(
 )
 
 
+def known_small_bias(scenario: Scenario) -> CorrectionSettings:
+    """The paper's formation flies T2 500 m from the reference: a first-start bias prior of
+    a few hundred metres cannot tell them apart (ambiguous, rightly), so these unlabelled runs
+    say the bias is known to be small (the gate holds the radar covariance alone)."""
+    return CorrectionSettings.from_scenario(scenario, gate_prior_sigma=(0.0, 0.0))
+
+
 def test_engine_equals_the_offline_core_for_a_labelled_feed():
     messages = feed(SCENARIO, seed=5)
     want = offline_corrections(SCENARIO, messages)
@@ -65,7 +72,7 @@ def test_unlabelled_feed_finds_the_reference_by_gating_and_gives_the_same_number
         for m in labelled
     ]
     _, got_l = run_engine(SCENARIO, labelled)
-    _, got_u = run_engine(SCENARIO, unlabelled)
+    _, got_u = run_engine(SCENARIO, unlabelled, known_small_bias(SCENARIO))
     by_l = {(p.scan, p.plot_id): p for p in got_l}
     by_u = {(p.scan, p.plot_id): p for p in got_u}
     for key, a in by_l.items():
@@ -92,8 +99,8 @@ def test_clutter_never_enters_the_calibration():
     clean = SCENARIO.model_copy(
         update={"feed": SCENARIO.feed.model_copy(update={"labelled": False})}
     )
-    e_clean, _ = run_engine(clean, feed(clean, seed=5))
-    e_clutter, _ = run_engine(cluttered, feed(cluttered, seed=5))
+    e_clean, _ = run_engine(clean, feed(clean, seed=5), known_small_bias(clean))
+    e_clutter, _ = run_engine(cluttered, feed(cluttered, seed=5), known_small_bias(cluttered))
     b0, b1 = e_clean.bias_state("R1"), e_clutter.bias_state("R1")
     assert b1.samples >= 0.9 * b0.samples  # few scans lost to an ambiguous gate
     assert b1.range_m == pytest.approx(b0.range_m, abs=3 * np.sqrt(b0.variance_range_m2))
