@@ -13,8 +13,8 @@ scans still open. For each sensor's scan:
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
 calibration) with the reason; so does a scan whose reference error steps outside the chi-square
-gate around the last sample used, once `trust_after` samples are in (a GPS jump is not trusted;
-a slow drift is tracked). A
+gate around the recent samples' level, once `trust_after` samples are in (a GPS jump is not
+trusted; a slow drift is tracked). A
 scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots of a scan that
 arrive after later scans began, within that window, are corrected as if in order), or at once
 for a `RadarScan`; none of its plots waits longer than `max_wait_s` (on the service's clock)
@@ -46,6 +46,7 @@ from schemas.messages import (
 )
 from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from services.core.biasmodel import OFFSETS, BiasModel, Parameter
+from services.core.calibration import ExponentialForgetting, ForgettingState
 from services.core.correction import (
     Correction,
     ScanCalibration,
@@ -98,6 +99,7 @@ class EngineConfig:
     gate_prior_sigma: tuple[float, float]
     gate_margin: float
     trust_gate_probability: float
+    trust_memory: float
     max_gps_age_s: float
     max_wait_s: float
     gps_history: int
@@ -134,13 +136,12 @@ class OpenScan:
 
 
 @dataclass(frozen=True)
-class Trusted:
-    """The last reference sample the calibration took: its residual ε = δ - δ̄ after the
-    update (n,), its error variance var v (n,) and its time."""
+class Trust:
+    """The trust gate's verdict on a reference sample: why it is not used (None: it is), and the
+    level of the innovations with it taken in (kept only if the sample is used)."""
 
-    residual: np.ndarray
-    variance: np.ndarray
-    t_s: float
+    reason: str | None
+    level: ForgettingState
 
 
 @dataclass
@@ -152,7 +153,7 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
-    trusted: Trusted | None = None  # the last reference sample used, for the trust gate
+    trust: ForgettingState | None = None  # the level of the innovations used, for the trust gate
 
 
 class CorrectionEngine:
@@ -163,6 +164,7 @@ class CorrectionEngine:
             r: GpsHistory(config.gps_history) for r in config.references
         }
         cal = config.transfer.calibrator
+        self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
 
@@ -283,7 +285,7 @@ class CorrectionEngine:
                     "closed_through": max([rec.closed_through, *rec.open]),
                     "last_reference": rec.last_reference,
                     "counters": dict(rec.counters),
-                    "trusted": None if rec.trusted is None else _plain(rec.trusted),
+                    "trust": None if rec.trust is None else _plain(rec.trust),
                 }
                 for sid, rec in self.sensors.items()
             },
@@ -308,8 +310,8 @@ class CorrectionEngine:
                 last_reference=s["last_reference"],
             )
             rec.counters.update(s["counters"])
-            if s.get("trusted") is not None:
-                rec.trusted = _from_plain(Trusted, s["trusted"])
+            if s.get("trust") is not None:
+                rec.trust = _from_plain(ForgettingState, s["trust"])
             self.sensors[sid] = rec
         for ref, fixes in doc["gps"].items():
             history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
@@ -430,11 +432,11 @@ class CorrectionEngine:
             else:
                 reference = built
         if ref_plot is not None and reference is not None:
-            untrusted = self._outside_gate(rec, reference, ref_plot.t_s)
-            if untrusted is not None:
+            trust = self._outside_gate(rec, reference, ref_plot.t_s)
+            if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
                 rec.state, scan.calibration = calibrate(
-                    rec.state, None, 0.0, self.config.transfer, untrusted
+                    rec.state, None, 0.0, self.config.transfer, trust.reason
                 )
                 return True
             try:
@@ -448,53 +450,49 @@ class CorrectionEngine:
             else:
                 scan.reference_id = rec.last_reference = ref_plot.target_id
                 rec.counters["references"] += 1
-                rec.trusted = self._trusted(scan.calibration, ref_plot.t_s)
+                rec.trust = trust.level
         else:
             rec.state, scan.calibration = calibrate(
                 rec.state, None, 0.0, self.config.transfer, reason
             )
         return True
 
-    def _outside_gate(self, rec: SensorRecord, reference: Reference, t_s: float) -> str | None:
-        """Why a calibrated sensor's reference sample is not trusted (a GPS jump, a wrong label),
-        or None.
+    def _outside_gate(self, rec: SensorRecord, reference: Reference, t_s: float) -> Trust:
+        """Whether a reference sample is trusted, or why not (a GPS jump, a wrong label).
 
-        The gate is on the step between this sample's innovation ν = δ - δ̄ (the estimate before
-        the update, at this plot's geometry) and the residual ε_j = δ_j - δ̄_j of the last sample
-        used, j. Whatever the estimate's error e, and whatever bias the calibrator does not model
-        (a gain, a clock offset, a drift: d(t)), ν - ε_j = (d_k - d_j) + v - v_j: the estimate
-        cancels, and a slow drift leaves only its change since j. So the step's variance is
+        The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
+        geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
+        the samples used lately: their mean with exponential forgetting over `trust_memory`
+        samples, of variance var m. Whatever bias the calibrator leaves unmodelled (a gain, a
+        clock offset: a drift d(t)) moves ν slowly, and m follows it; a GPS jump is a step of
+        many σ between consecutive samples. So the gate is
 
-            S = var v + var v_j + var δ̄ + q·Δt
+            d² = Σ (ν - m)² / (var v + var δ̄ + var m + q·Δt) <= γ
 
-        (var δ̄ the estimate's own variance at this geometry, which the geometry's change since j
-        may bring in; q·Δt the calibrator's process noise over the gap), and a jump of many σ
-        between consecutive samples is caught while a drift of the bias is tracked. A sample
-        after an untrusted one is judged against the same j, so a jump that persists stays out.
-        """
-        cal = self.config.transfer.calibrator
-        last = rec.trusted
-        if last is None or cal.count(rec.state.calibration) < self.config.trust_after:
-            return None
+        with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
+        quantile of `trust_gate_probability`. A sample not used leaves m as it was, so a jump
+        that persists stays out; the gate applies once `trust_after` samples are in."""
         est, est_var = at_reference(
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
         delta, var_v = reference_error(reference)
-        step = wrap_channels(delta - est) - last.residual
-        drift = cal.process_variance(max(t_s - last.t_s, 0.0), rec.channels)
-        d2 = float(np.sum(np.square(step) / (var_v + last.variance + est_var + drift)))
+        innovation, var = wrap_channels(delta - est), var_v + est_var
+        level = rec.trust or self._trust_level.init((rec.channels,))
+        cal = self.config.transfer.calibrator
+        if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
+            return Trust(None, level)
+        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0])
+        if cal.count(rec.state.calibration) < self.config.trust_after or rec.trust is None:
+            return taken
+        m, var_m = self._trust_level.estimate(level)
+        last = rec.state.last_update_s
+        drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
+        d2 = float(np.sum(np.square(innovation - m) / (var + var_m + drift)))
         gate = gate_threshold(self.config.trust_gate_probability, rec.channels)
         if d2 <= gate:
-            return None
-        return (
-            f"reference error {d2:.1f} > {gate:.1f} (d2) off the last one used: GPS jump? not used"
-        )
-
-    @staticmethod
-    def _trusted(calibration: ScanCalibration, t_s: float) -> Trusted:
-        """The sample a calibrated scan took, as the trust gate's next point of comparison."""
-        assert calibration.random is not None
-        return Trusted(calibration.random.eps1, calibration.random.var_v, t_s)
+            return taken
+        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
+        return Trust(f"{reason} not used", level)
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None

@@ -74,8 +74,17 @@ class CorrectionSettings(BaseSettings):
         gt=0,
         lt=1,
         description=(
-            "chi-square gate on a reference sample's step from the last one used: outside, a GPS"
-            " jump or a wrong label, not used"
+            "chi-square gate on a reference sample's innovation against the recent ones' level:"
+            " outside, a GPS jump or a wrong label, not used"
+        ),
+    )
+    trust_memory: float = Field(
+        default=10.0,
+        ge=1,
+        le=10_000,
+        description=(
+            "reference samples the trust gate's level of the innovations remembers (forgetting"
+            " 1 - 1/N): short enough to follow an unmodelled drift, long enough to average noise"
         ),
     )
     max_gps_age_s: float = Field(
@@ -146,6 +155,7 @@ class CorrectionSettings(BaseSettings):
             gate_prior_sigma=self.gate_prior_sigma,
             gate_margin=self.gate_margin,
             trust_gate_probability=self.trust_gate_probability,
+            trust_memory=self.trust_memory,
             max_gps_age_s=self.max_gps_age_s,
             max_wait_s=self.max_wait_s,
             gps_history=self.gps_history,
