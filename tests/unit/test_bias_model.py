@@ -139,3 +139,50 @@ def test_a_batch_of_runs_gives_what_each_run_gives_alone():
     assert list(batch.in_use[1]) == [True, True, True]
     for run in range(2):
         np.testing.assert_allclose(model.estimate(batch)[0][run], model.estimate(alone[run])[0])
+
+
+def take_leg(model: BiasModel, p0: np.ndarray, v: np.ndarray, scans: int, dt_s: float):
+    """A reference flying straight and level from p0 at v, seen with exact offsets (50 m,
+    2 mrad) and no gain or clock offset: the bias model's state after each scan."""
+    state = model.init((2,))
+    var = np.array([30.0**2, 5e-4**2])
+    states = []
+    for k in range(scans):
+        p = p0 + v * k * dt_s
+        z = cartesian_to_polar(p)
+        rate = (cartesian_to_polar(p + v * 1e-3) - cartesian_to_polar(p - v * 1e-3)) / 2e-3
+        delta = np.array([50.0, 0.002])
+        state = model.update(state, delta, var, dt_s, jacobian(ALL, z, rate))[0]
+        states.append(state)
+    return states
+
+
+@pytest.mark.parametrize("offset_sigma", [1.0, 1e3, 1e5])
+def test_one_scan_never_switches_on_a_range_gain_or_a_clock_offset(offset_sigma):
+    """At one range and one rate, gain and clock offset are more offsets: the data give them no
+    information of their own, however wide the offsets' prior (the old test counted the prior:
+    a 1 km offset prior made a gain look resolved to ±1 km after one scan)."""
+    model = BiasModel(parameters=ALL, initial_sigma=(offset_sigma, 0.1, 0.05, 5.0))
+    (state,) = take_leg(model, np.array([30_000.0, 120_000.0]), np.array([220.0, 0.0]), 1, 4.0)
+    assert list(state.in_use) == [True, True, False, False]
+
+
+@pytest.mark.parametrize("offset_sigma", [1.0, 1e3])
+def test_a_radial_leg_never_switches_on_a_clock_offset(offset_sigma):
+    """Flying straight at the radar, ṙ = -|v| and θ̇ = 0 all along: τ·ṙ is one more range offset,
+    so its conditional information is 0, even when a tight prior on the offset would pin τ
+    (the gain, with the range spreading, is resolved)."""
+    model = BiasModel(parameters=ALL, initial_sigma=(offset_sigma, 0.1, 0.05, 5.0))
+    v = -250.0 * np.array([0.6, 0.8])
+    states = take_leg(model, np.array([90_000.0, 120_000.0]), v, 150, 4.0)
+    assert all(not s.in_use[3] for s in states)
+    assert states[-1].in_use[2]
+
+
+def test_a_short_straight_level_leg_across_the_line_of_sight_resolves_neither():
+    """The first minute of a leg across the line of sight at 120 km: the range spreads by
+    100 m and the range rate turns by 27 m/s, too little to resolve a gain or a clock offset
+    to a fiftieth of their prior sigmas."""
+    model = BiasModel(parameters=ALL)
+    states = take_leg(model, np.array([-7_000.0, 120_000.0]), np.array([220.0, 0.0]), 15, 4.0)
+    assert all(list(s.in_use) == [True, True, False, False] for s in states)
