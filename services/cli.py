@@ -231,6 +231,12 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         help="gate on a reference sample's step from the last one used (default 0.99999)",
     )
     p.add_argument(
+        "--trust-memory",
+        type=float,
+        metavar="N",
+        help="reference samples the trust gate's level of the innovations remembers (default 10)",
+    )
+    p.add_argument(
         "--trust-after",
         type=int,
         metavar="N",
@@ -334,6 +340,7 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "gate_prior_sigma": tuple(args.gate_prior_sigma) if args.gate_prior_sigma else None,
         "gate_margin": args.gate_margin,
         "trust_gate_probability": args.trust_gate_probability,
+        "trust_memory": args.trust_memory,
         "trust_after": args.trust_after,
         "max_gps_age_s": args.max_gps_age,
         "max_wait_s": args.max_wait,
