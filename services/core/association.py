@@ -9,6 +9,7 @@ with probability P is γ = F⁻¹_χ²(n)(P): for P = 0.999, 13.82 with n = 2 (w
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -17,6 +18,7 @@ from scipy.stats import chi2
 Array = NDArray[np.float64]
 
 
+@cache
 def gate_threshold(probability: float, dof: int) -> float:
     """γ for a `dof`-channel gate that keeps a true measurement with the given probability."""
     if not 0.0 < probability < 1.0:

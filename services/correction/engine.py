@@ -137,11 +137,20 @@ class OpenScan:
 
 @dataclass(frozen=True)
 class Trust:
-    """The trust gate's verdict on a reference sample: why it is not used (None: it is), and the
-    level of the innovations with it taken in (kept only if the sample is used)."""
+    """The trust gate's verdict on a reference sample: why it is not used (None: it is), the
+    level of the innovations with it taken in, and the estimate δ̄ its innovation was taken from."""
 
     reason: str | None
     level: ForgettingState
+    estimate: np.ndarray
+
+    def after(self, calibration: ScanCalibration) -> ForgettingState:
+        """The level once the sample is used: shifted by what the update moved the estimate at
+        this geometry, so that it stays the level of the innovations against the estimate in
+        use (a parameter switched on moves the estimate at once; the level moves with it)."""
+        assert calibration.estimate is not None
+        shift = calibration.estimate - self.estimate
+        return dataclasses.replace(self.level, mean=self.level.mean - shift)
 
 
 @dataclass
@@ -450,7 +459,7 @@ class CorrectionEngine:
             else:
                 scan.reference_id = rec.last_reference = ref_plot.target_id
                 rec.counters["references"] += 1
-                rec.trust = trust.level
+                rec.trust = trust.after(scan.calibration)
         else:
             rec.state, scan.calibration = calibrate(
                 rec.state, None, 0.0, self.config.transfer, reason
@@ -470,8 +479,9 @@ class CorrectionEngine:
             d² = Σ (ν - m)² / (var v + var δ̄ + var m + q·Δt) <= γ
 
         with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
-        quantile of `trust_gate_probability`. A sample not used leaves m as it was, so a jump
-        that persists stays out; the gate applies once `trust_after` samples are in."""
+        quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
+        (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
+        The gate applies once `trust_after` samples are in."""
         est, est_var = at_reference(
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
@@ -480,8 +490,8 @@ class CorrectionEngine:
         level = rec.trust or self._trust_level.init((rec.channels,))
         cal = self.config.transfer.calibrator
         if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
-            return Trust(None, level)
-        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0])
+            return Trust(None, level, est)
+        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0], est)
         if cal.count(rec.state.calibration) < self.config.trust_after or rec.trust is None:
             return taken
         m, var_m = self._trust_level.estimate(level)
@@ -492,7 +502,7 @@ class CorrectionEngine:
         if d2 <= gate:
             return taken
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
-        return Trust(f"{reason} not used", level)
+        return Trust(f"{reason} not used", level, est)
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None
