@@ -175,3 +175,19 @@ def test_kalman_refuses_a_negative_time_step():
     cal = RandomWalkKalman()
     with pytest.raises(ValueError, match="time step"):
         cal.update(cal.init((2,)), np.zeros(2), np.ones(2), -1.0)
+
+
+@pytest.mark.parametrize("channels", [2, 3])
+def test_process_variance_is_what_a_gap_adds_to_the_prior(channels):
+    """The trust gate widens by the calibrator's own process noise over a gap: for the random
+    walk, the P⁻ - P its update reports; for the constant-bias operators, nothing."""
+    kalman = RandomWalkKalman(process_noise=(0.05, 1e-11), initial_sigma=(1e3, 0.1))
+    state = kalman.init((channels,))
+    var = np.full(channels, 1e-6)
+    var[0] = 100.0**2
+    state, _ = kalman.update(state, np.zeros(channels), var, 0.0)
+    _, prior = kalman.update(state, np.zeros(channels), var, 7.0)
+    added = prior.variance - kalman.estimate(state)[1]
+    np.testing.assert_allclose(kalman.process_variance(7.0, channels), added, rtol=1e-9)
+    for constant in ALL[:3]:
+        assert not np.any(constant.process_variance(7.0, channels))
