@@ -48,7 +48,10 @@ class CorrectionSettings(BaseSettings):
         ),
     )
     gate_probability: float = Field(
-        default=0.999, gt=0, lt=1, description="chi-square gate for finding an unlabelled reference"
+        default=0.999,
+        gt=0,
+        lt=1,
+        description="chi-square gate for finding an unlabelled reference (for its 2 or 3 channels)",
     )
     gate_prior_sigma: tuple[
         Annotated[float, Field(ge=0, le=1e4)], Annotated[float, Field(ge=0, le=0.2)]
@@ -80,7 +83,7 @@ class CorrectionSettings(BaseSettings):
     )
     trust_memory: float = Field(
         default=10.0,
-        ge=1,
+        ge=2,
         le=10_000,
         description=(
             "reference samples the trust gate's level of the innovations remembers (forgetting"
