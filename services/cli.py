@@ -228,7 +228,7 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         "--trust-gate-probability",
         type=float,
         metavar="P",
-        help="gate on a reference sample's step from the last one used (default 0.99999)",
+        help="gate on a reference sample's innovation against its recent level (default 0.99999)",
     )
     p.add_argument(
         "--trust-memory",
