@@ -5,14 +5,16 @@ scans still open. For each sensor's scan:
 
 1. Find the reference's plot: by target_id when the feed labels its plots (at once), otherwise, when
    the scan is complete, by gating the scan's plots against the reference's GPS position at the
-   plot time, with the radar covariance plus the bias estimate's (chi-square; a second plot in the
-   gate makes it ambiguous, so clutter never enters the calibration).
+   plot time, with the radar covariance plus the bias estimate's, or the configured bias prior
+   before the first calibration (chi-square; a second plot in the gate that is not clearly
+   farther makes it ambiguous, so clutter never enters the calibration).
 2. Register the GPS to the reference plot's time (`registration`), then the core's `calibrate`.
 3. Every other plot of the scan, pending or arriving later, goes through the core's `apply`.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
-calibration) with the reason; so does a scan whose reference error falls outside the chi-square
-gate around the bias estimate, once `trust_after` samples are in (a GPS jump is not trusted). A
+calibration) with the reason; so does a scan whose reference error steps outside the chi-square
+gate around the recent samples' level, once `trust_after` samples are in (a GPS jump is not
+trusted; a slow drift is tracked). A
 scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots of a scan that
 arrive after later scans began, within that window, are corrected as if in order), or at once
 for a `RadarScan`; none of its plots waits longer than `max_wait_s` (on the service's clock)
@@ -42,8 +44,9 @@ from schemas.messages import (
     RadarPlot,
     RadarScan,
 )
-from services.core.association import mahalanobis2, single_in_gate
+from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from services.core.biasmodel import OFFSETS, BiasModel, Parameter
+from services.core.calibration import ExponentialForgetting, ForgettingState
 from services.core.correction import (
     Correction,
     ScanCalibration,
@@ -99,8 +102,11 @@ class EngineConfig:
     references: tuple[str, ...]
     transfer: TransferConfig
     sites: dict[str, Site]
-    gate_chi2: float
+    gate_probability: float
     gate_prior_sigma: tuple[float, float]
+    gate_margin: float
+    trust_gate_probability: float
+    trust_memory: float
     max_gps_age_s: float
     max_wait_s: float
     gps_history: int
@@ -116,8 +122,12 @@ class EngineConfig:
     def __post_init__(self) -> None:
         if not self.references:
             raise ValueError("name at least one reference target")
-        if self.gate_chi2 <= 0 or self.max_gps_age_s <= 0 or self.max_wait_s < 0:
-            raise ValueError("gate, max GPS age and max wait must be positive")
+        if self.max_gps_age_s <= 0 or self.max_wait_s < 0:
+            raise ValueError("max GPS age and max wait must be positive")
+        for p in (self.gate_probability, self.trust_gate_probability):
+            gate_threshold(p, 2)  # a probability in (0, 1)
+        if self.gate_margin <= 0 or min(self.gate_prior_sigma) < 0:
+            raise ValueError("the gate's margin must be > 0 and its prior sigmas >= 0")
 
     def site(self, sensor_id: str) -> Site:
         return self.sites.get(sensor_id, ORIGIN)
@@ -139,6 +149,24 @@ class OpenScan:
     reference_id: str | None = None
 
 
+@dataclass(frozen=True)
+class Trust:
+    """The trust gate's verdict on a reference sample: why it is not used (None: it is), the
+    level of the innovations with it taken in, and the estimate δ̄ its innovation was taken from."""
+
+    reason: str | None
+    level: ForgettingState
+    estimate: np.ndarray
+
+    def after(self, calibration: ScanCalibration) -> ForgettingState:
+        """The level once the sample is used: shifted by what the update moved the estimate at
+        this geometry, so that it stays the level of the innovations against the estimate in
+        use (a parameter switched on moves the estimate at once; the level moves with it)."""
+        assert calibration.estimate is not None
+        shift = calibration.estimate - self.estimate
+        return dataclasses.replace(self.level, mean=self.level.mean - shift)
+
+
 @dataclass
 class SensorRecord:
     state: SensorState
@@ -148,6 +176,7 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
+    trust: ForgettingState | None = None  # the level of the innovations used, for the trust gate
 
 
 class CorrectionEngine:
@@ -158,6 +187,7 @@ class CorrectionEngine:
             r: GpsHistory(config.gps_history) for r in config.references
         }
         cal = config.transfer.calibrator
+        self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
 
@@ -278,6 +308,7 @@ class CorrectionEngine:
                     "closed_through": max([rec.closed_through, *rec.open]),
                     "last_reference": rec.last_reference,
                     "counters": dict(rec.counters),
+                    "trust": None if rec.trust is None else _plain(rec.trust),
                 }
                 for sid, rec in self.sensors.items()
             },
@@ -302,6 +333,8 @@ class CorrectionEngine:
                 last_reference=s["last_reference"],
             )
             rec.counters.update(s["counters"])
+            if s.get("trust") is not None:
+                rec.trust = _from_plain(ForgettingState, s["trust"])
             self.sensors[sid] = rec
         for ref, fixes in doc["gps"].items():
             history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
@@ -428,11 +461,11 @@ class CorrectionEngine:
             else:
                 reference = built
         if ref_plot is not None and reference is not None:
-            untrusted = self._outside_gate(rec, reference)
-            if untrusted is not None:
+            trust = self._outside_gate(rec, reference, ref_plot.t_s)
+            if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
                 rec.state, scan.calibration = calibrate(
-                    rec.state, None, 0.0, self.config.transfer, untrusted
+                    rec.state, None, 0.0, self.config.transfer, trust.reason
                 )
                 return True
             try:
@@ -446,27 +479,50 @@ class CorrectionEngine:
             else:
                 scan.reference_id = rec.last_reference = ref_plot.target_id
                 rec.counters["references"] += 1
+                rec.trust = trust.after(scan.calibration)
         else:
             rec.state, scan.calibration = calibrate(
                 rec.state, None, 0.0, self.config.transfer, reason
             )
         return True
 
-    def _outside_gate(self, rec: SensorRecord, reference: Reference) -> str | None:
-        """Why a calibrated sensor's reference sample is not trusted (its error is outside the
-        chi-square gate around the bias estimate: a GPS jump, a wrong label), or None."""
-        cal = self.config.transfer.calibrator
-        if cal.count(rec.state.calibration) < self.config.trust_after:
-            return None
+    def _outside_gate(self, rec: SensorRecord, reference: Reference, t_s: float) -> Trust:
+        """Whether a reference sample is trusted, or why not (a GPS jump, a wrong label).
+
+        The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
+        geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
+        the samples used lately: their mean with exponential forgetting over `trust_memory`
+        samples, of variance var m. Whatever bias the calibrator leaves unmodelled (a gain, a
+        clock offset: a drift d(t)) moves ν slowly, and m follows it; a GPS jump is a step of
+        many σ between consecutive samples. So the gate is
+
+            d² = Σ (ν - m)² / (var v + var δ̄ + var m + q·Δt) <= γ
+
+        with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
+        quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
+        (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
+        The gate applies once `trust_after` samples are in."""
         est, est_var = at_reference(
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
         delta, var_v = reference_error(reference)
-        d2 = float(np.sum(np.square(wrap_channels(delta - est)) / (var_v + est_var)))
-        if d2 <= self.config.gate_chi2:
-            return None
-        gate = self.config.gate_chi2
-        return f"reference error outside its gate (d2 {d2:.1f} > {gate:.1f}): GPS jump? not used"
+        innovation, var = wrap_channels(delta - est), var_v + est_var
+        level = rec.trust or self._trust_level.init((rec.channels,))
+        cal = self.config.transfer.calibrator
+        if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
+            return Trust(None, level, est)
+        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0], est)
+        if cal.count(rec.state.calibration) < self.config.trust_after or rec.trust is None:
+            return taken
+        m, var_m = self._trust_level.estimate(level)
+        last = rec.state.last_update_s
+        drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
+        d2 = float(np.sum(np.square(innovation - m) / (var + var_m + drift)))
+        gate = gate_threshold(self.config.trust_gate_probability, rec.channels)
+        if d2 <= gate:
+            return taken
+        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
+        return Trust(f"{reason} not used", level, est)
 
     def _register(self, plot: RadarPlot) -> Registered:
         assert plot.target_id is not None
@@ -512,7 +568,15 @@ class CorrectionEngine:
     def _gate(
         self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
     ) -> tuple[RadarPlot | None, Registered, str] | None:
-        """The reference among an unlabelled scan's plots; None to wait for GPS."""
+        """The reference among an unlabelled scan's plots; None to wait for GPS.
+
+        Each plot's innovation is its error against the reference's GPS position, less the bias
+        estimate δ̄ at its geometry, of variance var v + var δ̄; before the first calibration δ̄ = 0
+        with the configured bias prior (`gate_prior_sigma`) as its variance, so that a large bias
+        at a radar's first start is found, and the gate narrows as the estimate converges. The
+        reference is the plot in the chi-square gate that is clearly the nearest
+        (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
+        not wrong."""
         plots = scan.pending
         if not plots:
             return None, Registered(Verdict.NONE), f"scan {scan.scan} has no plots to gate"
@@ -543,8 +607,10 @@ class CorrectionEngine:
                 est, est_var = np.zeros(rec.channels), np.square(prior)
             innovation = wrap_channels(delta - est)
             var = var_v + est_var
-            result = single_in_gate(
-                mahalanobis2(innovation, diagonal_covariance(var)), self.config.gate_chi2
+            result = clearly_nearest(
+                mahalanobis2(innovation, diagonal_covariance(var)),
+                gate_threshold(self.config.gate_probability, rec.channels),
+                self.config.gate_margin,
             )
             if result.index is not None:
                 i = ok[result.index]
@@ -552,7 +618,12 @@ class CorrectionEngine:
                 scan.reference = chosen.model_copy(update={"target_id": ref_id})
                 return scan.reference, regs[i], ""
             what = "ambiguous" if result.in_gate > 1 else "gated out"
-            reasons.append(f"reference {ref_id} {what}: {result.in_gate} plots in its gate")
+            reasons.append(
+                f"reference {ref_id} {what}: {result.in_gate} plots in its gate, none clearly"
+                " the nearest"
+                if result.in_gate > 1
+                else f"reference {ref_id} {what}: 0 plots in its gate"
+            )
             rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
         return None, Registered(Verdict.NONE), summary(reasons)
 
