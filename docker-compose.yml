@@ -1,8 +1,10 @@
-# errxfer beside live sensor feeds: a zenoh router with access control, two correction instances
-# (one per radar), the tracker and the viewer. `docker-compose --profile sim up` adds the
-# simulator; `--profile tls` adds a TLS router on 7448 (certificates: deploy/tls/make-certs.sh
-# deploy/tls). Credentials are deploy/zenoh/credentials.txt and deploy/env/*.env: change them.
-version: "3.9"
+# errxfer beside live sensor feeds: a zenoh router (TLS, one identity per feed and service, access
+# control), two correction instances (one per radar), the tracker and the viewer;
+# `docker-compose --profile sim up` adds the simulator. Set-up first (deploy/README.md):
+#   errxfer deploy-config deploy/deployment.toml --out deploy   # credentials, env files
+#   deploy/tls/make-certs.sh deploy/secrets/tls                  # CA, router certificate
+# Both write into deploy/secrets/ (git-ignored); the router gets only its own certificate, its
+# key and the CA certificate, each service only the CA certificate.
 
 x-errxfer: &errxfer
   build:
@@ -14,13 +16,17 @@ x-errxfer: &errxfer
     - router
   stop_grace_period: 10s
 
+x-ca: &ca ./deploy/secrets/tls/ca.pem:/etc/errxfer/ca.pem:ro
+
 services:
   router:
     # Pinned to the eclipse-zenoh version in pyproject.toml (1.10).
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
-      - ./deploy/zenoh:/etc/zenoh:ro
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./deploy/secrets/credentials.txt:/etc/zenoh/credentials.txt:ro
+      - ./deploy/secrets/tls/router:/etc/zenoh/tls:ro
     ports:
       - "7447:7447"
     restart: unless-stopped
@@ -30,29 +36,13 @@ services:
       timeout: 3s
       retries: 5
 
-  router-tls:
-    image: eclipse/zenoh:1.10.2
-    profiles: ["tls"]
-    command:
-      - "-c"
-      - "/etc/zenoh/router.json5"
-      - "--cfg"
-      - 'listen/endpoints:["tls/0.0.0.0:7448"]'
-      - "--cfg"
-      - 'transport/link/tls:{"listen_certificate":"/etc/zenoh/tls/router.pem","listen_private_key":"/etc/zenoh/tls/router-key.pem","root_ca_certificate":"/etc/zenoh/tls/ca.pem","enable_mtls":false}'
-    volumes:
-      - ./deploy/zenoh:/etc/zenoh:ro
-      - ./deploy/tls:/etc/zenoh/tls:ro
-    ports:
-      - "7448:7448"
-    restart: unless-stopped
-
   correction-a:
     <<: *errxfer
     command: ["correct", "--sensor", "R1", "--instance", "a"]
-    env_file: [deploy/env/common.env, deploy/env/correction.env]
+    env_file: [deploy/env/common.env, deploy/env/correction.env, deploy/secrets/env/correction-a.env]
     volumes:
       - correction-state:/var/lib/errxfer
+      - *ca
     healthcheck:
       test: ["CMD", "errxfer", "alive", "correction/a"]
       interval: 15s
@@ -62,9 +52,10 @@ services:
   correction-b:
     <<: *errxfer
     command: ["correct", "--sensor", "R2", "--instance", "b"]
-    env_file: [deploy/env/common.env, deploy/env/correction.env]
+    env_file: [deploy/env/common.env, deploy/env/correction.env, deploy/secrets/env/correction-b.env]
     volumes:
       - correction-state:/var/lib/errxfer
+      - *ca
     healthcheck:
       test: ["CMD", "errxfer", "alive", "correction/b"]
       interval: 15s
@@ -74,7 +65,9 @@ services:
   tracker:
     <<: *errxfer
     command: ["track"]
-    env_file: [deploy/env/common.env, deploy/env/tracker.env]
+    env_file: [deploy/env/common.env, deploy/env/tracker.env, deploy/secrets/env/tracker.env]
+    volumes:
+      - *ca
     healthcheck:
       test: ["CMD", "errxfer", "alive", "tracker"]
       interval: 15s
@@ -84,12 +77,13 @@ services:
   viewer:
     <<: *errxfer
     command: ["view", "--serve-web", "--web-bind", "0.0.0.0", "--save", "/data/live.rrd"]
-    env_file: [deploy/env/common.env, deploy/env/viewer.env]
+    env_file: [deploy/env/common.env, deploy/env/viewer.env, deploy/secrets/env/viewer.env]
     ports:
       - "127.0.0.1:9090:9090"
       - "127.0.0.1:9876:9876"
     volumes:
       - viewer-data:/data
+      - *ca
     healthcheck:
       test: ["CMD", "errxfer", "alive", "viewer"]
       interval: 15s
@@ -102,7 +96,9 @@ services:
     restart: "no"
     command: ["simulate", "--scenario", "/app/deploy/scenarios/two-radars.toml", "--speed", "1",
               "--wait-for", "correction"]
-    env_file: [deploy/env/common.env, deploy/env/simulator.env]
+    env_file: [deploy/env/common.env, deploy/secrets/env/simulator.env]
+    volumes:
+      - *ca
 
 volumes:
   correction-state:

@@ -53,6 +53,26 @@ def _schema_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")
 
 
+def _deploy_config_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "deploy-config",
+        help="a deployment file -> the router config (ACL), credentials and one env file per"
+        " identity",
+    )
+    p.add_argument("deployment", type=Path, help="the deployment, TOML (deploy/deployment.toml)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("deploy"),
+        help="writes OUT/zenoh/router.json5 and OUT/secrets/ (default deploy)",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="only compare OUT/zenoh/router.json5 with the deployment; exit 1 if it differs",
+    )
+
+
 def _bus_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bus (override ERRXFER_* variables)")
     g.add_argument(
@@ -87,6 +107,19 @@ def _bus_flags(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="json5 object of zenoh config entries written last",
     )
+    g.add_argument(
+        "--plain-tcp",
+        action="store_const",
+        const=True,
+        help="allow unencrypted tcp/ endpoints beyond loopback (ERRXFER_ALLOW_PLAIN_TCP)",
+    )
+    g.add_argument(
+        "--insecure-test-credentials",
+        action="store_const",
+        const=True,
+        help="tests only: accept *-example-password credentials"
+        " (ERRXFER_ALLOW_EXAMPLE_CREDENTIALS)",
+    )
 
 
 def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
@@ -104,6 +137,8 @@ def bus_settings(args: argparse.Namespace, **defaults: object) -> BusSettings:
         "tls_certificate": args.tls_certificate,
         "tls_private_key": args.tls_private_key,
         "zenoh_overrides": _overrides(args.zenoh_overrides),
+        "allow_plain_tcp": args.plain_tcp,
+        "allow_example_credentials": args.insecure_test_credentials,
     }
     env = BusSettings()
     values: dict[str, Any] = {k: v for k, v in defaults.items() if k not in env.model_fields_set}
@@ -475,6 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _experiment_parser(sub)
     _schema_parser(sub)
+    _deploy_config_parser(sub)
     _service_parsers(sub)
     return parser
 
@@ -538,6 +574,22 @@ def run_schema(args: argparse.Namespace) -> int:
             print(f"schemas/json/{name} differs from its model; run `errxfer schema`")
         return 1 if stale else 0
     for path in jsonschema.write():
+        print(f"wrote {path}")
+    return 0
+
+
+def run_deploy_config(args: argparse.Namespace) -> int:
+    from services.deploy import files
+    from services.deploy.plan import router_json5
+
+    deployment = files.load(args.deployment)
+    if args.check:
+        router = args.out / "zenoh" / "router.json5"
+        if router.read_text(encoding="utf-8") != router_json5(deployment, str(args.deployment)):
+            print(f"{router} differs from {args.deployment}; run errxfer deploy-config")
+            return 1
+        return 0
+    for path in files.write(deployment, str(args.deployment), args.out):
         print(f"wrote {path}")
     return 0
 
@@ -791,6 +843,7 @@ def run_import(args: argparse.Namespace) -> int:
 COMMANDS = {
     "experiment": run_experiment,
     "schema": run_schema,
+    "deploy-config": run_deploy_config,
     "router": run_router,
     "simulate": run_simulate,
     "correct": run_correct,
@@ -813,7 +866,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    return COMMANDS[args.command](args)
+    from services.bus.settings import InsecureBus
+
+    try:
+        return COMMANDS[args.command](args)
+    except InsecureBus as e:
+        print(f"errxfer: refusing to start: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

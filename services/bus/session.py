@@ -8,15 +8,7 @@ from pathlib import Path
 import json5
 import zenoh
 
-from services.bus.settings import BusSettings
-
-#: Transmission queues deep enough for a service's bursts (a batch of corrected plots), so that
-#: data sent with congestion control DROP is dropped only for a consumer that stays slow, never for
-#: a burst: 16 batches of up to 64 KiB, and 20 ms of waiting before a sample is dropped.
-QUEUES = {
-    "transport/link/tx/queue/size/data": 16,
-    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 20_000,
-}
+from services.bus.settings import QUEUES, BusSettings, check_endpoints, check_passwords
 
 
 def file_enables_multicast(path: Path) -> bool:
@@ -66,7 +58,27 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         conf.insert_json5(key, json.dumps(value))
     if "scouting/multicast/enabled" not in settings.zenoh_overrides:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    _refuse_insecure(settings, conf)
     return conf
+
+
+def _refuse_insecure(settings: BusSettings, conf: zenoh.Config) -> None:
+    """InsecureBus for what the final configuration (files, overrides, settings) would expose:
+    plain endpoints beyond loopback, an example password, a credentials file holding one."""
+    if not settings.allow_plain_tcp:
+        endpoints: list[str] = []
+        for path in ("connect/endpoints", "listen/endpoints"):
+            value = json.loads(conf.get_json(path))
+            endpoints += value.get(settings.mode, []) if isinstance(value, dict) else value
+        check_endpoints(endpoints)
+    if settings.allow_example_credentials:
+        return
+    if settings.password is not None:
+        check_passwords([settings.password.get_secret_value()], "ERRXFER_PASSWORD")
+    dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+    if dictionary:
+        lines = Path(dictionary).read_text(encoding="utf-8").split()
+        check_passwords((line.split(":", 1)[-1] for line in lines), dictionary)
 
 
 def _tls(settings: BusSettings) -> dict[str, object]:

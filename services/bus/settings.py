@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ipaddress
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -13,6 +15,59 @@ Endpoint = Annotated[
     StringConstraints(pattern=r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$"),
     Field(description="a zenoh locator, e.g. tcp/127.0.0.1:7447"),
 ]
+
+#: Transmission queues deep enough for a service's bursts (a batch of corrected plots), so that
+#: data sent with congestion control DROP is dropped only for a consumer that stays slow, never for
+#: a burst: 16 batches of up to 64 KiB, and 20 ms of waiting before a sample is dropped.
+QUEUES = {
+    "transport/link/tx/queue/size/data": 16,
+    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 20_000,
+}
+
+#: A password of this form, or one of the passwords once shipped, is an example, not a secret.
+EXAMPLE_PASSWORD_SUFFIX = "-example-password"
+PLAIN_PROTOCOLS = frozenset({"tcp", "udp", "ws"})  # readable on the wire
+
+
+class InsecureBus(ValueError):
+    """A bus configuration that would expose the deployment: refused at start-up."""
+
+
+def is_example_password(password: str) -> bool:
+    return password.endswith(EXAMPLE_PASSWORD_SUFFIX)
+
+
+def check_passwords(passwords: Iterable[str], where: str) -> None:
+    """InsecureBus if any password is a shipped example."""
+    if any(is_example_password(p) for p in passwords):
+        raise InsecureBus(
+            f"{where} holds an example password (*{EXAMPLE_PASSWORD_SUFFIX}): generate"
+            " credentials with `errxfer deploy-config`, or set ERRXFER_ALLOW_EXAMPLE_CREDENTIALS=1"
+            " (--insecure-test-credentials) for a test"
+        )
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for an endpoint on this host only: 127.0.0.0/8, ::1 or localhost."""
+    address = endpoint.split("/", 1)[1].split("#", 1)[0]
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_endpoints(endpoints: Iterable[str]) -> None:
+    """InsecureBus if an endpoint is plain (tcp, udp, ws) and reaches beyond this host."""
+    plain = [e for e in endpoints if e.split("/", 1)[0] in PLAIN_PROTOCOLS and not is_loopback(e)]
+    if plain:
+        raise InsecureBus(
+            f"plain endpoint(s) {', '.join(plain)} beyond loopback: user names, passwords and"
+            " data would be readable on the wire; use tls/ (ERRXFER_TLS_ROOT_CA), or set"
+            " ERRXFER_ALLOW_PLAIN_TCP=1 (--plain-tcp)"
+        )
 
 
 class BusSettings(BaseSettings):
@@ -69,6 +124,16 @@ class BusSettings(BaseSettings):
         description="this node's certificate: a client's for mutual TLS, a router's for tls/",
     )
     tls_private_key: Path | None = Field(default=None, description="the key of tls_certificate")
+    allow_plain_tcp: bool = Field(
+        default=False,
+        description="allow plain tcp/, udp/ or ws/ endpoints beyond loopback (unencrypted: only"
+        " on a network that is private by other means)",
+    )
+    allow_example_credentials: bool = Field(
+        default=False,
+        description="tests only: allow a password ending in -example-password (a router: in its"
+        " credentials file)",
+    )
     zenoh_overrides: dict[str, Any] = Field(
         default_factory=dict,
         description="zenoh config entries written last, by path: {'listen/endpoints': [...]}",

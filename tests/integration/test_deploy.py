@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import importlib.metadata
+import os
 import re
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import json5
@@ -17,6 +19,7 @@ from schemas import Scenario
 from services.bus.settings import BusSettings
 from services.cli import build_parser
 from services.correction.settings import CorrectionSettings
+from services.deploy import files
 from services.tracker.service import TrackerSettings
 from services.viewer.service import ViewerSettings
 
@@ -29,33 +32,54 @@ def compose() -> dict:
     return yaml.safe_load(COMPOSE.read_text())
 
 
-def test_docker_compose_validates_the_file():
+@pytest.fixture(scope="module")
+def set_up(tmp_path_factory) -> Path:
+    """The compose file and deploy/ copied into a temporary directory and set up there as
+    deploy/README.md says: `errxfer deploy-config` and `make-certs.sh` (nothing is written into
+    the repository)."""
+    root = tmp_path_factory.mktemp("compose")
+    shutil.copy(COMPOSE, root / COMPOSE.name)
+    shutil.copytree(REPO / "deploy", root / "deploy", ignore=shutil.ignore_patterns("secrets"))
+    for command in (
+        [sys.executable, "-m", "services.cli", "deploy-config", "deploy/deployment.toml"],
+        ["bash", "deploy/tls/make-certs.sh", "deploy/secrets/tls"],
+    ):
+        subprocess.run(command, cwd=root, check=True, capture_output=True, timeout=60)
+    return root
+
+
+def test_docker_compose_validates_the_file(set_up):
     exe = shutil.which("docker-compose")
     assert exe is not None, "install Debian's docker-compose (make test does, as root)"
     done = subprocess.run(
-        [exe, "-f", str(COMPOSE), "--profile", "sim", "--profile", "tls", "config", "-q"],
+        [exe, "-f", COMPOSE.name, "--profile", "sim", "config", "-q"],
         capture_output=True,
         text=True,
-        cwd=REPO,
+        cwd=set_up,
         timeout=60,
     )
     assert done.returncode == 0, done.stderr
 
 
-def test_every_file_directory_and_volume_the_compose_file_names_exists(compose):
+def test_every_file_directory_and_volume_the_compose_file_names_exists(compose, set_up):
+    assert "version" not in compose  # obsolete in the compose specification
     named = set(compose.get("volumes") or {})
     for name, svc in compose["services"].items():
         for volume in svc.get("volumes", []):
             source = volume.split(":")[0]
             if source.startswith("."):
-                assert (REPO / source).exists(), f"{name}: {source}"
+                assert (set_up / source).exists(), f"{name}: {source}"
+                assert "ca/" not in source and "key" not in source, f"{name}: {source}"
             else:
                 assert source in named, f"{name}: volume {source} is not declared"
         for env_file in svc.get("env_file", []):
-            assert (REPO / env_file).is_file(), f"{name}: {env_file}"
+            assert (set_up / env_file).is_file(), f"{name}: {env_file}"
         build = svc.get("build")
         if build:
             assert (REPO / build["context"] / build["dockerfile"]).is_file()
+    mounted = [v.split(":")[0] for v in compose["services"]["router"]["volumes"]]
+    tls = next(set_up / m for m in mounted if m.endswith("tls/router"))
+    assert sorted(p.name for p in tls.iterdir()) == ["ca.pem", "router-key.pem", "router.pem"]
     dockerfile = (REPO / "deploy" / "Dockerfile").read_text()
     for copied in re.findall(r"^COPY (\S+)", dockerfile, re.M):
         assert (REPO / copied).exists(), copied
@@ -68,8 +92,7 @@ def test_host_ports_are_distinct(compose):
 
 def test_the_router_image_matches_the_zenoh_library(compose):
     version = importlib.metadata.version("eclipse-zenoh")
-    for name in ("router", "router-tls"):
-        assert compose["services"][name]["image"] == f"eclipse/zenoh:{version}"
+    assert compose["services"]["router"]["image"] == f"eclipse/zenoh:{version}"
     command = compose["services"]["router"]["command"]
     assert command[:2] == ["-c", "/etc/zenoh/router.json5"]
     assert (REPO / "deploy" / "zenoh" / "router.json5").is_file()
@@ -89,49 +112,60 @@ def test_every_service_command_is_an_errxfer_command(compose):
             assert parser.parse_args(svc["healthcheck"]["test"][2:]).command == "alive"
 
 
-def load_env(*names: str) -> dict[str, str]:
+def load_env(root: Path, *names: str) -> dict[str, str]:
     out = {}
     for name in names:
-        for line in (REPO / "deploy" / "env" / name).read_text().splitlines():
+        for line in (root / name).read_text().splitlines():
             if line.strip() and not line.startswith("#"):
                 key, value = line.split("=", 1)
                 out[key] = value
     return out
 
 
+MODELS = {"correct": CorrectionSettings, "track": TrackerSettings, "view": ViewerSettings}
+
+
 @pytest.mark.parametrize(
-    ("env", "model"),
-    [
-        ("correction.env", CorrectionSettings),
-        ("tracker.env", TrackerSettings),
-        ("viewer.env", ViewerSettings),
-        ("simulator.env", None),
-    ],
+    "service", ["correction-a", "correction-b", "tracker", "viewer", "simulator"]
 )
-def test_env_files_build_valid_settings_with_known_credentials(monkeypatch, env, model):
-    values = load_env("common.env", env)
-    for key, value in values.items():
+def test_env_files_build_valid_settings_with_generated_credentials(
+    monkeypatch, compose, set_up, service
+):
+    svc = compose["services"][service]
+    for key, value in load_env(set_up, *svc["env_file"]).items():
         monkeypatch.setenv(key, value)
     bus = BusSettings()
-    assert bus.connect == ["tcp/router:7447"]
-    assert bus.connect_timeout_s == -1
-    credentials = dict(
-        line.split(":", 1) for line in (REPO / "deploy/zenoh/credentials.txt").read_text().split()
+    assert bus.connect == ["tls/router:7447"]  # TLS, with the CA that every service mounts
+    assert f"{bus.tls_root_ca}:/etc/errxfer/ca.pem:ro".endswith(
+        next(v for v in svc["volumes"] if "ca.pem" in v).split(":", 1)[1]
     )
-    assert bus.user is not None
+    assert bus.connect_timeout_s == -1
+    credentials = files.read_credentials(set_up / "deploy/secrets/credentials.txt")
+    assert bus.user == service
     assert bus.password is not None
     assert credentials[bus.user] == bus.password.get_secret_value()
-    if model is not None:
-        settings = model()
-        if model is CorrectionSettings:
+    command = build_parser().parse_args(svc["command"])
+    if command.command in MODELS:
+        settings = MODELS[command.command]()
+        if command.command == "correct":
             assert str(settings.state_dir) == "/var/lib/errxfer"  # the correction-state volume
+            owned = files.load(set_up / "deploy/deployment.toml").corrections[command.instance]
+            assert command.sensor == owned
 
 
-def test_every_acl_subject_has_credentials_and_multicast_is_off():
+def test_a_service_refuses_to_start_with_an_example_password():
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
+    env["ERRXFER_PASSWORD"] = "tracker-example-password"
+    args = [sys.executable, "-m", "services.cli", "alive", "tracker", "--user", "tracker"]
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith("errxfer: refusing to start:") and "example password" in line
+
+
+def test_every_acl_subject_has_credentials_and_multicast_is_off(set_up):
     router = json5.loads((REPO / "deploy/zenoh/router.json5").read_text())
-    users = {
-        line.split(":")[0] for line in (REPO / "deploy/zenoh/credentials.txt").read_text().split()
-    }
+    users = set(files.read_credentials(set_up / "deploy/secrets/credentials.txt"))
     acl = router["access_control"]
     assert acl["default_permission"] == "deny"
     subjects = {u for s in acl["subjects"] for u in s["usernames"]}

@@ -1,48 +1,107 @@
-"""The router's security from deploy/zenoh/, shown from the receiving side.
+"""The router's security from deploy/, shown from the receiving side.
 
-A Python router loads deploy/zenoh/router.json5 itself, with only its listen endpoint (a free
-127.0.0.1 port) and the credentials file's path written over it; the TLS case adds the entries of
-deploy/zenoh/tls-overrides.json5, with certificates made by deploy/tls/make-certs.sh.
+A Python router loads the shipped deploy/zenoh/router.json5 (generated from
+deploy/deployment.toml by `errxfer deploy-config`) itself, with only its listen endpoint (a free
+127.0.0.1 port) and its files' paths written over it: the credentials that deploy-config
+generates into a temporary directory, and the certificates deploy/tls/make-certs.sh makes there.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import subprocess
+import sys
 import threading
+import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import json5
 import pytest
 import zenoh
 
+from schemas import Scenario
+from schemas.keys import Keys
+from schemas.messages import GpsFix, RadarPlot
 from services.bus.node import Node
 from services.bus.session import open_session
-from services.bus.settings import BusSettings
+from services.bus.settings import BusSettings, InsecureBus
 from services.demo import free_endpoint
+from services.deploy import files
+from services.deploy.plan import Deployment, router_json5
+from services.simulator.feed import feed
+from services.simulator.service import key_of
+from tests.integration.conftest import TIMEOUT_S, Observer, running
 
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
 ROUTER = DEPLOY / "zenoh" / "router.json5"
-CREDENTIALS = DEPLOY / "zenoh" / "credentials.txt"
-PASSWORDS = dict(line.split(":", 1) for line in CREDENTIALS.read_text().split())
+DEPLOYMENT = DEPLOY / "deployment.toml"
+KEYS = Keys()
 
 
-def router_settings(endpoint: str, **overrides: object) -> BusSettings:
+@dataclass(frozen=True)
+class Deployed:
+    """A deployment's generated secrets (and certificates) in a temporary directory."""
+
+    router: Path  # the router config the router loads
+    out: Path
+    certs: Path | None = None
+
+    @property
+    def credentials(self) -> Path:
+        return self.out / "secrets" / "credentials.txt"
+
+    @property
+    def passwords(self) -> dict[str, str]:
+        return files.read_credentials(self.credentials)
+
+    def router_overrides(self, endpoint: str) -> dict[str, object]:
+        """The router's listen endpoint and its files' paths: all that a test rewrites."""
+        out: dict[str, object] = {
+            "listen/endpoints": [endpoint],
+            "transport/auth/usrpwd/dictionary_file": str(self.credentials),
+        }
+        if self.certs is not None:
+            tls = json5.loads(self.router.read_text())["transport"]["link"]["tls"]
+            for key, value in tls.items():
+                if isinstance(value, str):
+                    out[f"transport/link/tls/{key}"] = str(self.certs / "router" / Path(value).name)
+        return out
+
+
+def deploy(out: Path, deployment: Path | Deployment = DEPLOYMENT, certs: Path | None = None):
+    """Generate a deployment's secrets into `out`: the shipped one, or another (whose router
+    config is then generated there too)."""
+    if isinstance(deployment, Path):
+        files.write(files.load(deployment), str(deployment), out)
+        return Deployed(ROUTER, out, certs)
+    files.write(deployment, "test", out)
+    return Deployed(out / "zenoh" / "router.json5", out, certs)
+
+
+@pytest.fixture(scope="module")
+def deployed(tmp_path_factory) -> Deployed:
+    return deploy(tmp_path_factory.mktemp("deploy"))
+
+
+def router_settings(deployed: Deployed, endpoint: str, **overrides: object) -> BusSettings:
     return BusSettings(
         mode="router",
-        zenoh_config=ROUTER,
-        zenoh_overrides={
-            "listen/endpoints": [endpoint],
-            "transport/auth/usrpwd/dictionary_file": str(CREDENTIALS),
-            **overrides,
-        },
+        zenoh_config=deployed.router,
+        zenoh_overrides={**deployed.router_overrides(endpoint), **overrides},
     )
 
 
 def client(
-    endpoint: str, user: str | None, password: str | None = None, **tls: Path
+    deployed: Deployed, endpoint: str, user: str | None, password: str | None = None, **tls: Path
 ) -> BusSettings:
-    pw = PASSWORDS.get(user or "") if password is None else password
+    pw = deployed.passwords.get(user or "") if password is None else password
+    if deployed.certs is not None and "tls_root_ca" not in tls:
+        tls["tls_root_ca"] = deployed.certs / "ca.pem"
     return BusSettings(
         mode="client",
         connect=[endpoint],
@@ -53,11 +112,22 @@ def client(
     )
 
 
+@dataclass(frozen=True)
+class Bus:
+    """A running router of a deployment."""
+
+    deployed: Deployed
+    endpoint: str
+
+    def client(self, user: str | None, password: str | None = None, **tls: Path) -> BusSettings:
+        return client(self.deployed, self.endpoint, user, password, **tls)
+
+
 @pytest.fixture(scope="module")
-def secured() -> Iterator[str]:
+def secured(deployed) -> Iterator[Bus]:
     endpoint = free_endpoint()
-    with Node(router_settings(endpoint), "router", "secured"):
-        yield endpoint
+    with Node(router_settings(deployed, endpoint), "router", "secured"):
+        yield Bus(deployed, endpoint)
 
 
 class Catch:
@@ -79,24 +149,25 @@ class Catch:
         return [k for k, _ in self.got]
 
 
-def put_and_check(endpoint: str, writer: str, key: str, marker: bytes) -> bool:
-    """Does a put by `writer` on `key` reach a subscribed viewer?
+def put_and_check(bus: Bus, writer: str, key: str, marker: bytes) -> bool:
+    """Does a put by `writer` on `key` reach a subscribed reader?
 
-    First the viewer's subscription is shown to work end to end (puts of the correction service,
-    which may write corrected/**, until one arrives). Then the writer puts; a delivered put is
-    waited for, and an absent one is judged after a later put of the correction service has
-    arrived, plus a margin."""
-    with open_session(client(endpoint, "viewer")) as viewer_session:
-        catch = Catch(viewer_session, "errxfer/**")
+    First the reader's subscription is shown to work end to end (puts of a correction instance
+    on its own corrected/ key, until one arrives). Then the writer puts; a delivered put is
+    waited for, and an absent one is judged after a later put of the correction has arrived,
+    plus a margin."""
+    fence_key = KEYS.corrected(_owned(bus))
+    with open_session(bus.client("remote")) as reader_session:
+        catch = Catch(reader_session, f"{KEYS.root}/**")
         with (
-            Node(client(endpoint, "correction"), "probe") as ok,
-            Node(client(endpoint, writer), "w") as w,
+            Node(bus.client(_correction(bus)), "probe") as ok,
+            Node(bus.client(writer), "w") as w,
         ):
             for _ in range(100):
-                ok.session.put("errxfer/corrected/FENCE", b"ready")
+                ok.session.put(fence_key, b"ready")
                 if catch.event.wait(0.1):
                     break
-            assert catch.got, "the viewer's subscription never worked"
+            assert catch.got, "the reader's subscription never worked"
 
             def seen(payload: bytes) -> threading.Event:
                 event = threading.Event()
@@ -109,60 +180,376 @@ def put_and_check(endpoint: str, writer: str, key: str, marker: bytes) -> bool:
             if arrived.wait(2.0):
                 return True
             fence = seen(b"fence")
-            ok.session.put("errxfer/corrected/FENCE", b"fence")
+            ok.session.put(fence_key, b"fence")
             assert fence.wait(5.0)
             return arrived.wait(0.5)
 
 
-def test_a_sensor_may_put_plots(secured):
-    assert put_and_check(secured, "sensor", "errxfer/radar/R1", b"plot")
+def _correction(bus: Bus) -> str:
+    return min(u for u in bus.deployed.passwords if u.startswith("correction-"))
 
 
-def test_a_sensor_cannot_put_corrected_plots(secured):
-    assert not put_and_check(secured, "sensor", "errxfer/corrected/R1", b"forged-by-sensor")
+def _owned(bus: Bus) -> str:
+    deployment = json5.loads(bus.deployed.router.read_text())["access_control"]
+    (rule,) = [r for r in deployment["rules"] if r["id"] == f"{_correction(bus)}/write"]
+    return rule["key_exprs"][0].rsplit("/", 1)[1]  # its first corrected/{sensor}
 
 
-def test_a_read_only_client_cannot_put_corrected_plots(secured):
-    assert not put_and_check(secured, "remote", "errxfer/corrected/R1", b"forged-by-remote")
+# who may write what ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("writer", "key", "allowed"),
+    [
+        ("radar-R1", "radar/R1", True),
+        ("radar-R1", "radar_scan/R1", True),
+        ("radar-R1", "radar/R2", False),
+        ("radar-R1", "gps/T1", False),
+        ("radar-R1", "corrected/R1", False),
+        ("gps-T1", "gps/T1", True),
+        ("gps-T1", "gps/T2", False),
+        ("gps-T1", "radar/R1", False),
+        ("correction-a", "corrected/R1", True),
+        ("correction-a", "corrected/R2", False),  # b's sensor
+        ("correction-b", "corrected/R2", True),
+        ("tracker", "corrected/R1", False),
+        ("simulator", "corrected/R1", False),
+        ("viewer", "corrected/R1", False),
+        ("remote", "corrected/R1", False),
+        ("remote", "radar/R1", False),
+        ("tracker", "tracks/R1/corrected/T2", True),
+    ],
+)
+def test_each_identity_writes_only_its_own_keys(secured, writer, key, allowed):
+    marker = f"{writer} on {key}".encode()
+    assert put_and_check(secured, writer, f"{KEYS.root}/{key}", marker) is allowed
 
 
-def test_the_correction_service_may_put_corrected_plots(secured):
-    assert put_and_check(secured, "correction", "errxfer/corrected/R1", b"genuine")
+@pytest.fixture(scope="module")
+def thirty(tmp_path_factory) -> Iterator[Bus]:
+    """A generated deployment of 30 radars, 5 references and 3 correction instances."""
+    sensors = [f"R{i}" for i in range(1, 31)]
+    deployment = Deployment(
+        listen=["tcp/127.0.0.1:7447"],
+        sensors=sensors,
+        references=[f"T{i}" for i in range(1, 6)],
+        corrections={"a": sensors[:10], "b": sensors[10:20], "c": sensors[20:]},
+        readers=["remote"],
+    )
+    deployed = deploy(tmp_path_factory.mktemp("thirty"), deployment)
+    endpoint = free_endpoint()
+    with Node(router_settings(deployed, endpoint), "router", "thirty"):
+        yield Bus(deployed, endpoint)
 
 
-def test_only_the_correction_service_answers_state_queries(secured):
+@pytest.mark.parametrize(
+    ("writer", "key", "allowed"),
+    [
+        ("radar-R17", "radar/R17", True),
+        ("radar-R17", "radar/R7", False),
+        ("radar-R17", "radar/R1", False),  # a prefix of R17's own name
+        ("radar-R1", "radar/R17", False),
+        ("radar-R30", "radar_scan/R30", True),
+        ("gps-T4", "gps/T4", True),
+        ("gps-T4", "gps/T5", False),
+        ("correction-b", "corrected/R11", True),
+        ("correction-b", "corrected/R21", False),
+        ("correction-c", "corrected_scan/R30", True),
+    ],
+)
+def test_a_generated_thirty_radar_deployment_confines_every_feed(thirty, writer, key, allowed):
+    marker = f"{writer} on {key}".encode()
+    assert put_and_check(thirty, writer, f"{KEYS.root}/{key}", marker) is allowed
+
+
+def test_the_shipped_router_config_is_the_generated_one():
+    """deploy/zenoh/router.json5 is what `errxfer deploy-config deploy/deployment.toml` writes."""
+    expected = router_json5(files.load(DEPLOYMENT), "deploy/deployment.toml")
+    assert ROUTER.read_text() == expected
+
+
+# liveliness -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("faker", ["tracker", "viewer", "simulator", "remote", "radar-R1"])
+def test_liveliness_cannot_be_faked(secured, faker):
+    """A correction instance's token is seen by a reader; the same token declared by another
+    identity is not."""
     with (
-        Node(client(secured, "correction"), "correction") as corr,
-        Node(client(secured, "tracker"), "t") as trk,
+        Node(secured.client("remote"), "reader") as reader,
+        Node(secured.client("correction-a"), "correction", "a") as genuine,
     ):
-        from schemas.messages import BiasState
+        genuine.declare_alive()
+        assert reader.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
+        with Node(secured.client(faker), "correction", "x") as fake:
+            fake.declare_alive()
+            fake.token(KEYS.alive("correction", "b"))
+            fake.token(KEYS.alive("sensor", "R2"))
+            # The fake's tokens, if the router let them through, arrive before this genuine one.
+            genuine.token(KEYS.alive("sensor", "R1"))
+            assert reader.wait_alive(KEYS.alive("sensor", "R1"), 1, TIMEOUT_S)
+            assert reader.alive(KEYS.alive("correction")) == ["errxfer/alive/correction/a"]
+            assert reader.alive(KEYS.alive("sensor")) == ["errxfer/alive/sensor/R1"]
 
-        state = BiasState(
-            sensor_id="R1",
-            calibrator="cumulative",
-            range_m=1.0,
-            bearing_rad=0.0,
-            variance_range_m2=1.0,
-            variance_bearing_rad2=1e-8,
-            samples=3,
-        )
-        corr.answer("errxfer/state/**", lambda: {"errxfer/state/R1": state})
-        trk.answer("errxfer/state/**", lambda: {"errxfer/state/R9": state})
-        with Node(client(secured, "remote"), "remote") as remote:
-            keys = []
+
+def test_only_the_owning_correction_answers_state_queries(secured):
+    from schemas.messages import BiasState
+
+    state = BiasState(
+        sensor_id="R1",
+        calibrator="cumulative",
+        range_m=1.0,
+        bearing_rad=0.0,
+        variance_range_m2=1.0,
+        variance_bearing_rad2=1e-8,
+        samples=3,
+    )
+    with (
+        Node(secured.client("correction-a"), "correction") as corr,
+        Node(secured.client("correction-b"), "correction") as other,
+        Node(secured.client("tracker"), "t") as trk,
+    ):
+        corr.answer(KEYS.state(), lambda: {KEYS.state("R1"): state})
+        other.answer(KEYS.state(), lambda: {KEYS.state("R1"): state, KEYS.state("R5"): state})
+        trk.answer(KEYS.state(), lambda: {KEYS.state("R9"): state})
+        with Node(secured.client("remote"), "remote") as remote:
+            keys: list[str] = []
             for _ in range(20):
-                keys = [k for k, _ in remote.query_now("errxfer/state/**", timeout_s=0.5)]
+                keys = [k for k, _ in remote.query_now(f"{KEYS.root}/state/**", timeout_s=0.5)]
                 if keys:
                     break
-            assert keys == ["errxfer/state/R1"]
+            assert keys == ["errxfer/state/R1"]  # once: b's forgery of R1 and R5 is denied
 
 
-@pytest.mark.parametrize(("user", "password"), [("sensor", "wrong"), ("nobody", "x"), (None, None)])
+@pytest.mark.parametrize(
+    ("user", "password"), [("radar-R1", "wrong"), ("nobody", "x"), (None, None)]
+)
 def test_a_wrong_or_missing_password_cannot_open_a_session(secured, user, password):
     with pytest.raises(zenoh.ZError):
-        open_session(client(secured, user, password or ""))
+        open_session(secured.client(user, password or ""))
 
 
+# example credentials ----------------------------------------------------------------------------
+def test_nothing_shipped_holds_a_password():
+    tracked = subprocess.run(
+        ["git", "ls-files", "deploy", "docker-compose.yml"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    for name in tracked:
+        text = (REPO / name).read_text(errors="replace")
+        assert "ERRXFER_PASSWORD=" not in text, name
+        assert "-example-password" not in text, name
+    assert not (DEPLOY / "zenoh" / "credentials.txt").exists()
+
+
+def test_a_service_refuses_an_example_password_unless_told_it_is_a_test(secured):
+    settings = secured.client("radar-R1", "radar-example-password")
+    with pytest.raises(InsecureBus, match="example password"):
+        open_session(settings)
+    allowed = settings.model_copy(update={"allow_example_credentials": True})
+    with pytest.raises(zenoh.ZError):  # allowed to try; the router does not know it
+        open_session(allowed)
+
+
+def test_the_router_refuses_a_credentials_file_with_an_example_password(tmp_path, deployed):
+    example = tmp_path / "credentials.txt"
+    example.write_text("radar-R1:sensor-example-password\nremote:Zq9x7Q2p\n")
+    endpoint = free_endpoint()
+    settings = router_settings(
+        deployed, endpoint, **{"transport/auth/usrpwd/dictionary_file": str(example)}
+    )
+    with pytest.raises(InsecureBus, match="example password"):
+        open_session(settings)
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", "router", "--zenoh-config", str(ROUTER)]
+        + ["--zenoh-overrides", str(_overrides_file(tmp_path, deployed, endpoint, example))],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT_S,
+        env=_env(),
+    )
+    assert done.returncode == 2
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith("errxfer: refusing to start:") and "example password" in line
+    allowed = settings.model_copy(update={"allow_example_credentials": True})
+    with (
+        Node(allowed, "router", "test"),
+        open_session(client(deployed, endpoint, "remote", "Zq9x7Q2p")) as s,
+    ):
+        assert s.info.routers_zid()
+
+
+def test_plain_tcp_beyond_loopback_is_refused_unless_allowed(tmp_path):
+    bare = tmp_path / "bare.json5"
+    bare.write_text('{mode: "router"}')
+    with pytest.raises(InsecureBus, match="plain endpoint"):
+        open_session(BusSettings(connect=["tcp/192.0.2.1:7447"]))
+    with pytest.raises(InsecureBus, match="plain endpoint"):
+        open_session(BusSettings(mode="router", listen=["tcp/0.0.0.0:7447"], connect=[]))
+    with pytest.raises(InsecureBus, match="plain endpoint"):  # zenoh's own default: [::]
+        open_session(BusSettings(mode="router", zenoh_config=bare))
+    # Allowed, the session opens (and waits for nobody).
+    allowed = BusSettings(connect=["tcp/192.0.2.1:7447"], connect_timeout_s=0, allow_plain_tcp=True)
+    with pytest.raises(zenoh.ZError):
+        open_session(allowed)
+
+
+# recovery under the shipped ACL ------------------------------------------------------------------
+ERRXFER = [sys.executable, "-m", "services.cli"]
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
+    return env | extra
+
+
+def _overrides_file(tmp: Path, deployed: Deployed, endpoint: str, credentials: Path | None = None):
+    path = tmp / f"overrides-{endpoint.rsplit(':', 1)[1]}.json5"
+    overrides = deployed.router_overrides(endpoint)
+    if credentials is not None:
+        overrides["transport/auth/usrpwd/dictionary_file"] = str(credentials)
+    path.write_text(json.dumps(overrides))
+    return path
+
+
+def spawn_router(tmp: Path, deployed: Deployed, endpoint: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [*ERRXFER, "router", "--zenoh-config", str(deployed.router)]
+        + ["--zenoh-overrides", str(_overrides_file(tmp, deployed, endpoint))],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
+
+
+def stop(proc: subprocess.Popen[str]) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class Feeds:
+    """The feeds of a scenario, each under its own identity (radar-{id}, gps-{id})."""
+
+    def __init__(self, bus: Bus, messages: list[RadarPlot | GpsFix]) -> None:
+        self.messages = messages
+        names = sorted(
+            {
+                f"radar-{m.sensor_id}" if isinstance(m, RadarPlot) else f"gps-{m.target_id}"
+                for m in messages
+            }
+        )
+        self.nodes = {name: Node(bus.client(name), "feed", name) for name in names}
+
+    def __enter__(self) -> Feeds:
+        for node in self.nodes.values():
+            node.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for node in self.nodes.values():
+            node.close()
+
+    def publish(self, m: RadarPlot | GpsFix) -> None:
+        name = f"radar-{m.sensor_id}" if isinstance(m, RadarPlot) else f"gps-{m.target_id}"
+        self.nodes[name].publish(key_of(KEYS, m), m)
+
+
+def _messages(steps: int, seed: int) -> list[RadarPlot | GpsFix]:
+    scenario = Scenario.model_validate({"steps": steps})
+    return [m for m in feed(scenario, seed) if isinstance(m, RadarPlot | GpsFix)]
+
+
+def test_a_router_restart_under_the_shipped_acl_loses_no_plot(tmp_path, deployed):
+    """The router (the shipped config) is killed mid-stream and restarted on its port 1.5 s later
+    while R1's and T1's feeds publish under their own identities: recovery brings back every plot
+    published in the outage, and every one is corrected once."""
+    from services.correction.service import CorrectionService
+    from services.correction.settings import CorrectionSettings
+
+    scenario = Scenario.model_validate({"steps": 60})
+    messages = _messages(60, 4)
+    endpoint = free_endpoint()
+    bus = Bus(deployed, endpoint)
+    router = spawn_router(tmp_path, deployed, endpoint)
+    correction = CorrectionService(
+        CorrectionSettings.from_scenario(scenario), bus.client("correction-a"), instance="a"
+    )
+    try:
+        with (
+            Feeds(bus, messages) as feeds,
+            Node(bus.client("remote"), "observer") as watcher,
+            running(correction),
+        ):
+            watch = Observer(watcher, KEYS.corrected("**"))
+            radar = feeds.nodes["radar-R1"]
+            assert radar.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+            assert watcher.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
+            third = len(messages) // 3
+            for i, m in enumerate(messages):
+                if i == third:
+                    router.kill()
+                    router.wait(10)
+                    restart_at = time.monotonic() + 1.5
+                if i == 2 * third:
+                    time.sleep(max(0.0, restart_at - time.monotonic()))  # the outage lasts 1.5 s
+                    router = spawn_router(tmp_path, deployed, endpoint)
+                feeds.publish(m)
+                time.sleep(0.002)
+            assert watch.wait_for(lambda s: len(s) >= 60), len(watch.samples)
+            got = watch.messages(KEYS.corrected(""), KEYS)
+        assert sorted(p.scan for p in got) == list(range(60))  # every plot, once
+        assert correction.counters["missed"] == 0
+    finally:
+        stop(router)
+
+
+def test_a_correction_killed_with_sigkill_catches_up_under_the_shipped_acl(tmp_path, deployed):
+    """`errxfer correct` (identity correction-a, --state-dir) is killed with SIGKILL while the
+    feeds go on; restarted, it fetches what it missed from the feeds' caches (history): every
+    plot is corrected, none lost."""
+    messages = _messages(40, 2)
+    endpoint = free_endpoint()
+    bus = Bus(deployed, endpoint)
+    router = spawn_router(tmp_path, deployed, endpoint)
+    args = [*ERRXFER, "correct", "--connect", endpoint, "--user", "correction-a"]
+    args += ["--reference", "T1", "--rho", "0.9", "--instance", "a", "--state-dir", str(tmp_path)]
+    env = _env(ERRXFER_PASSWORD=deployed.passwords["correction-a"])
+    procs = []
+    try:
+        with Feeds(bus, messages) as feeds, Node(bus.client("remote"), "observer") as watcher:
+            watch = Observer(watcher, KEYS.corrected("**"))
+            restart_at = 0.0
+            for step, part in enumerate((messages[:15], messages[15:45], messages[45:])):
+                if step == 2:
+                    time.sleep(max(0.0, restart_at - time.monotonic()))  # down for 1.5 s
+                if step != 1:
+                    procs.append(
+                        subprocess.Popen(args, env=env, stderr=subprocess.DEVNULL, text=True)
+                    )
+                    assert watcher.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
+                    assert feeds.nodes["radar-R1"].wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+                for m in part:
+                    feeds.publish(m)
+                if step == 0:
+                    assert watch.wait_for(lambda s: len(s) >= 2)  # scans 0 and 1
+                    procs[0].kill()  # SIGKILL: no shutdown code runs; the feeds go on
+                    procs[0].wait(10)
+                    restart_at = time.monotonic() + 1.5
+                    assert watcher.wait_alive(KEYS.alive("correction"), 0, TIMEOUT_S, exactly=True)
+            assert watch.wait_for(lambda s: len({(x.key, x.payload) for x in s}) >= 40)
+            got = watch.messages(KEYS.corrected(""), KEYS)
+        assert {p.scan for p in got} == set(range(40))  # nothing lost
+    finally:
+        for proc in [*procs, router]:
+            stop(proc)
+
+
+# TLS ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tls")
@@ -172,63 +559,77 @@ def certs(tmp_path_factory) -> Path:
     return out
 
 
-def tls_router(endpoint: str, certs: Path, mtls: bool) -> BusSettings:
-    overrides = json5.loads((DEPLOY / "zenoh" / "tls-overrides.json5").read_text())
-    overrides = {
-        k: str(certs / Path(v).name) if isinstance(v, str) and v.endswith(".pem") else v
-        for k, v in overrides.items()
-    }
-    overrides["listen/endpoints"] = [endpoint]
-    overrides["transport/link/tls/enable_mtls"] = mtls
-    return router_settings(endpoint, **overrides)
+def test_make_certs_keeps_the_ca_key_apart_from_what_the_router_mounts(certs):
+    assert sorted(p.name for p in (certs / "router").iterdir()) == [
+        "ca.pem",
+        "router-key.pem",
+        "router.pem",
+    ]
+    assert (certs / "ca" / "ca-key.pem").is_file()
+    assert not list(certs.glob("*key*"))  # no key beside the public ca.pem
+
+
+@pytest.fixture(scope="module")
+def tls_bus(tmp_path_factory, certs) -> Iterator[Bus]:
+    deployed = deploy(tmp_path_factory.mktemp("deploy-tls"), certs=certs)
+    endpoint = free_endpoint().replace("tcp/", "tls/")
+    with Node(router_settings(deployed, endpoint), "router", "tls"):
+        yield Bus(deployed, endpoint)
+
+
+def test_tls_clients_need_the_ca(tls_bus, certs):
+    with open_session(tls_bus.client("remote")) as s:
+        assert s.info.routers_zid()  # connected to the router
+    with pytest.raises(zenoh.ZError):  # no CA: the router is not trusted
+        open_session(tls_bus.client("remote", tls_root_ca=certs / "router" / "router.pem"))
 
 
 @pytest.mark.parametrize("mtls", [False, True], ids=["server-auth", "mutual"])
-def test_tls_clients_need_the_ca_and_with_mutual_tls_their_own_certificate(certs, mtls):
+def test_with_mutual_tls_clients_need_their_own_certificate(tmp_path, certs, mtls):
+    deployed = deploy(tmp_path, certs=certs)
     endpoint = free_endpoint().replace("tcp/", "tls/")
-    with Node(tls_router(endpoint, certs, mtls), "router", "tls"):
-        with_ca = {"tls_root_ca": certs / "ca.pem"}
-        own = {"tls_certificate": certs / "client.pem", "tls_private_key": certs / "client-key.pem"}
-        with open_session(client(endpoint, "remote", **with_ca, **own)) as s:
-            assert s.info.routers_zid()  # connected to the router
-        with pytest.raises(zenoh.ZError):
-            open_session(client(endpoint, "remote", **own))  # no CA: the router is not trusted
+    settings = router_settings(deployed, endpoint, **{"transport/link/tls/enable_mtls": mtls})
+    with Node(settings, "router", "tls"):
+        own = {
+            "tls_certificate": certs / "client" / "client.pem",
+            "tls_private_key": certs / "client" / "client-key.pem",
+        }
+        with open_session(client(deployed, endpoint, "remote", **own)) as s:
+            assert s.info.routers_zid()
         if mtls:
             with pytest.raises(zenoh.ZError):
-                open_session(client(endpoint, "remote", **with_ca))  # no certificate of its own
+                open_session(client(deployed, endpoint, "remote"))  # no certificate of its own
         else:
-            with open_session(client(endpoint, "remote", **with_ca)) as s:
+            with open_session(client(deployed, endpoint, "remote")) as s:
                 assert s.info.routers_zid()
 
 
-def test_the_whole_pipeline_runs_through_the_secured_router_with_its_own_identities(secured):
-    """The ACL lets every service do its job: feeds in, corrections, tracks, state, liveliness."""
-    from schemas import Scenario
-    from schemas.keys import Keys
+def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus, certs):
+    """The shipped router config over tls/127.0.0.1, each service and feed under its generated
+    identity: feeds in, corrections, tracks, state, liveliness; a client without the CA sees
+    nothing."""
     from services.correction.service import CorrectionService
     from services.correction.settings import CorrectionSettings
-    from services.simulator.service import publish_feed
     from services.tracker.service import TrackerService, TrackerSettings
-    from tests.integration.conftest import TIMEOUT_S, Observer, running
 
-    keys = Keys()
     scenario = Scenario.model_validate({"steps": 15})
     correction = CorrectionService(
-        CorrectionSettings.from_scenario(scenario), client(secured, "correction")
+        CorrectionSettings.from_scenario(scenario), tls_bus.client("correction-a"), instance="a"
     )
-    tracker = TrackerService(TrackerSettings.from_scenario(scenario), client(secured, "tracker"))
-    with Node(client(secured, "remote"), "remote") as remote, running(correction, tracker):
-        watch = Observer(remote, keys.corrected("**"), "errxfer/tracks/**")
-        assert remote.wait_alive(keys.alive("correction"), 1, TIMEOUT_S)
-        assert remote.wait_alive(keys.alive("tracker"), 1, TIMEOUT_S)
-        publish_feed(
-            scenario,
-            1,
-            client(secured, "simulator"),
-            threading.Event(),
-            None,
-            wait_for=("correction", "tracker"),
-        )
+    tracker = TrackerService(TrackerSettings.from_scenario(scenario), tls_bus.client("tracker"))
+    with (
+        Node(tls_bus.client("remote"), "remote") as remote,
+        running(correction, tracker),
+        Feeds(tls_bus, _messages(15, 1)) as feeds,
+    ):
+        watch = Observer(remote, KEYS.corrected("**"), f"{KEYS.root}/tracks/**")
+        assert remote.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
+        assert remote.wait_alive(KEYS.alive("tracker"), 1, TIMEOUT_S)
+        assert feeds.nodes["radar-R1"].wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+        for m in feeds.messages:
+            feeds.publish(m)
         assert watch.wait_for(lambda s: sum("/corrected/" in x.key for x in s) >= 15)
         assert watch.wait_for(lambda s: sum("/tracks/R1/corrected/" in x.key for x in s) >= 10)
-        assert [k for k, _ in remote.query_now(keys.state("R1"))] == ["errxfer/state/R1"]
+        assert [k for k, _ in remote.query_now(KEYS.state("R1"))] == ["errxfer/state/R1"]
+        with pytest.raises(zenoh.ZError):
+            open_session(tls_bus.client("remote", tls_root_ca=certs / "client" / "client.pem"))

@@ -1,0 +1,1 @@
+"""`errxfer deploy-config`: a deployment file -> router config, credentials, env files."""
