@@ -136,14 +136,13 @@ def test_env_files_build_valid_settings_with_generated_credentials(
         monkeypatch.setenv(key, value)
     bus = BusSettings()
     assert bus.connect == ["tls/router:7447"]  # TLS, with the CA that every service mounts
-    assert f"{bus.tls_root_ca}:/etc/errxfer/ca.pem:ro".endswith(
-        next(v for v in svc["volumes"] if "ca.pem" in v).split(":", 1)[1]
-    )
+    assert str(bus.tls_root_ca) == "/etc/errxfer/ca.pem"
+    assert any(v == f"./deploy/secrets/tls/ca.pem:{bus.tls_root_ca}:ro" for v in svc["volumes"])
     assert bus.connect_timeout_s == -1
     credentials = files.read_credentials(set_up / "deploy/secrets/credentials.txt")
     assert bus.user == service
     assert bus.password is not None
-    assert credentials[bus.user] == bus.password.get_secret_value()
+    assert credentials[service] == bus.password.get_secret_value()
     command = build_parser().parse_args(svc["command"])
     if command.command in MODELS:
         settings = MODELS[command.command]()
