@@ -72,6 +72,9 @@ class Deployment(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> Deployment:
         Keys(self.root)  # validates the root
+        idle = sorted(i for i, sensors in self.corrections.items() if not sensors)
+        if idle:
+            raise ValueError(f"correction instances that own no sensor: {idle}")
         owned = [s for sensors in self.corrections.values() for s in sensors]
         unknown = sorted(set(owned) - set(self.sensors))
         if unknown:

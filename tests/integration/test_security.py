@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -152,15 +153,15 @@ class Catch:
 def put_and_check(bus: Bus, writer: str, key: str, marker: bytes) -> bool:
     """Does a put by `writer` on `key` reach a subscribed reader?
 
-    First the reader's subscription is shown to work end to end (puts of a correction instance
-    on its own corrected/ key, until one arrives). Then the writer puts; a delivered put is
-    waited for, and an absent one is judged after a later put of the correction has arrived,
-    plus a margin."""
-    fence_key = KEYS.corrected(_owned(bus))
+    First the reader's subscription is shown to work end to end (puts of correction-a on its
+    own corrected/R1, until one arrives). Then the writer puts; a delivered put is waited for,
+    and an absent one is judged after a later put of the correction has arrived, plus a
+    margin."""
+    fence_key = KEYS.corrected("R1")
     with open_session(bus.client("remote")) as reader_session:
         catch = Catch(reader_session, f"{KEYS.root}/**")
         with (
-            Node(bus.client(_correction(bus)), "probe") as ok,
+            Node(bus.client("correction-a"), "probe") as ok,
             Node(bus.client(writer), "w") as w,
         ):
             for _ in range(100):
@@ -183,16 +184,6 @@ def put_and_check(bus: Bus, writer: str, key: str, marker: bytes) -> bool:
             ok.session.put(fence_key, b"fence")
             assert fence.wait(5.0)
             return arrived.wait(0.5)
-
-
-def _correction(bus: Bus) -> str:
-    return min(u for u in bus.deployed.passwords if u.startswith("correction-"))
-
-
-def _owned(bus: Bus) -> str:
-    deployment = json5.loads(bus.deployed.router.read_text())["access_control"]
-    (rule,) = [r for r in deployment["rules"] if r["id"] == f"{_correction(bus)}/write"]
-    return rule["key_exprs"][0].rsplit("/", 1)[1]  # its first corrected/{sensor}
 
 
 # who may write what ------------------------------------------------------------------------
@@ -228,7 +219,6 @@ def thirty(tmp_path_factory) -> Iterator[Bus]:
     """A generated deployment of 30 radars, 5 references and 3 correction instances."""
     sensors = [f"R{i}" for i in range(1, 31)]
     deployment = Deployment(
-        listen=["tcp/127.0.0.1:7447"],
         sensors=sensors,
         references=[f"T{i}" for i in range(1, 6)],
         corrections={"a": sensors[:10], "b": sensors[10:20], "c": sensors[20:]},
@@ -327,17 +317,14 @@ def test_a_wrong_or_missing_password_cannot_open_a_session(secured, user, passwo
 
 # example credentials ----------------------------------------------------------------------------
 def test_nothing_shipped_holds_a_password():
-    tracked = subprocess.run(
-        ["git", "ls-files", "deploy", "docker-compose.yml"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.split()
-    for name in tracked:
-        text = (REPO / name).read_text(errors="replace")
-        assert "ERRXFER_PASSWORD=" not in text, name
-        assert "-example-password" not in text, name
+    shipped = [REPO / "docker-compose.yml"] + [
+        p for p in DEPLOY.rglob("*") if p.is_file() and "secrets" not in p.parts
+    ]
+    for path in shipped:
+        text = path.read_text(errors="replace")
+        assert "ERRXFER_PASSWORD=" not in text, path
+        assert not re.search(r"\w-example-password", text), path  # a password, not the rule
+        assert "PRIVATE KEY" not in text, path
     assert not (DEPLOY / "zenoh" / "credentials.txt").exists()
 
 

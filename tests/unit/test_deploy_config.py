@@ -81,6 +81,7 @@ def test_a_correction_instance_writes_and_declares_only_for_its_sensors():
     [
         ({"sensors": ["R1"], "corrections": {"a": ["R2"]}}, "not in `sensors`"),
         ({"sensors": ["R1"], "corrections": {"a": ["R1"], "b": ["R1"]}}, "more than one"),
+        ({"sensors": ["R1"], "corrections": {"a": []}}, "own no sensor"),
         ({"readers": ["tracker"]}, "identities named twice"),
         ({"sensors": ["R/1"]}, "pattern"),
         ({"root": "a//b"}, "root"),
