@@ -195,3 +195,23 @@ def test_the_readme_shows_the_example_client_as_it_is():
     assert shown is not None
     body = (REPO / "deploy/examples/subscribe.py").read_text().split('"""\n\n', 1)[1]
     assert shown.group(1) == body
+
+
+def test_the_deployment_file_names_what_the_compose_services_run(compose, set_up):
+    """deploy/deployment.toml, the compose file, the env files and the simulator's scenario agree:
+    every correction instance runs with the sensors it owns, every feed the scenario sends has
+    its identity, and the correction's references are the deployment's."""
+    deployment = files.load(REPO / "deploy" / "deployment.toml")
+    parser = build_parser()
+    instances = {}
+    for svc in compose["services"].values():
+        if "build" in svc and svc["command"][0] == "correct":
+            args = parser.parse_args(svc["command"])
+            instances[args.instance] = args.sensor
+    assert instances == deployment.corrections
+    sim = parser.parse_args(compose["services"]["simulator"]["command"])
+    scenario = Scenario.load(REPO / sim.scenario.relative_to("/app"))
+    assert {s.id for s in scenario.sensor_specs} <= set(deployment.sensors)
+    assert [t.id for t in scenario.targets if t.reference] == deployment.references
+    env = load_env(set_up, "deploy/env/correction.env")
+    assert json5.loads(env["ERRXFER_CORRECT_REFERENCES"]) == deployment.references

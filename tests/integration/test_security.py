@@ -593,8 +593,8 @@ def test_with_mutual_tls_clients_need_their_own_certificate(tmp_path, certs, mtl
 
 def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus, certs):
     """The shipped router config over tls/127.0.0.1, each service and feed under its generated
-    identity: feeds in, corrections, tracks, state, liveliness; a client without the CA sees
-    nothing."""
+    identity: feeds in, corrections, tracks, state, liveliness; the shipped example client
+    follows as the `remote` reader with the CA; a client without the CA sees nothing."""
     from services.correction.service import CorrectionService
     from services.correction.settings import CorrectionSettings
     from services.tracker.service import TrackerService, TrackerSettings
@@ -604,19 +604,45 @@ def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus,
         CorrectionSettings.from_scenario(scenario), tls_bus.client("correction-a"), instance="a"
     )
     tracker = TrackerService(TrackerSettings.from_scenario(scenario), tls_bus.client("tracker"))
-    with (
-        Node(tls_bus.client("remote"), "remote") as remote,
-        running(correction, tracker),
-        Feeds(tls_bus, _messages(15, 1)) as feeds,
-    ):
-        watch = Observer(remote, KEYS.corrected("**"), f"{KEYS.root}/tracks/**")
-        assert remote.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
-        assert remote.wait_alive(KEYS.alive("tracker"), 1, TIMEOUT_S)
-        assert feeds.nodes["radar-R1"].wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
-        for m in feeds.messages:
-            feeds.publish(m)
-        assert watch.wait_for(lambda s: sum("/corrected/" in x.key for x in s) >= 15)
-        assert watch.wait_for(lambda s: sum("/tracks/R1/corrected/" in x.key for x in s) >= 10)
-        assert [k for k, _ in remote.query_now(KEYS.state("R1"))] == ["errxfer/state/R1"]
+    example = subprocess.Popen(
+        [sys.executable, str(DEPLOY / "examples" / "subscribe.py"), tls_bus.endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=_env(
+            ERRXFER_USER="remote",
+            ERRXFER_PASSWORD=tls_bus.deployed.passwords["remote"],
+            ERRXFER_TLS_ROOT_CA=str(certs / "ca.pem"),
+        ),
+    )
+    assert example.stdout is not None
+    printed: list[str] = []
+    reader = threading.Thread(
+        target=lambda: printed.extend(example.stdout.readline() for _ in range(3)),  # type: ignore[union-attr]
+        daemon=True,
+    )
+    try:
+        with Node(tls_bus.client("correction-a"), "probe") as probe:
+            assert probe.wait_subscribed(KEYS.corrected("R1"), TIMEOUT_S)  # the example's
+        reader.start()
+        with (
+            Node(tls_bus.client("remote"), "remote") as remote,
+            running(correction, tracker),
+            Feeds(tls_bus, _messages(15, 1)) as feeds,
+        ):
+            watch = Observer(remote, KEYS.corrected("**"), f"{KEYS.root}/tracks/**")
+            assert remote.wait_alive(KEYS.alive("correction", "a"), 1, TIMEOUT_S)
+            assert remote.wait_alive(KEYS.alive("tracker"), 1, TIMEOUT_S)
+            assert feeds.nodes["radar-R1"].wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+            for m in feeds.messages:
+                feeds.publish(m)
+            assert watch.wait_for(lambda s: sum("/corrected/" in x.key for x in s) >= 15)
+            assert watch.wait_for(lambda s: sum("/tracks/R1/corrected/" in x.key for x in s) >= 10)
+            assert [k for k, _ in remote.query_now(KEYS.state("R1"))] == ["errxfer/state/R1"]
+            reader.join(TIMEOUT_S)
+            assert [line.split()[0] for line in printed] == ["R1"] * 3
         with pytest.raises(zenoh.ZError):
             open_session(tls_bus.client("remote", tls_root_ca=certs / "client" / "client.pem"))
+    finally:
+        example.kill()
+        example.wait(10)
