@@ -585,7 +585,8 @@ def run_deploy_config(args: argparse.Namespace) -> int:
     deployment = files.load(args.deployment)
     if args.check:
         router = args.out / "zenoh" / "router.json5"
-        if router.read_text(encoding="utf-8") != router_json5(deployment, str(args.deployment)):
+        expected = router_json5(deployment, str(args.deployment))
+        if not router.is_file() or router.read_text(encoding="utf-8") != expected:
             print(f"{router} differs from {args.deployment}; run errxfer deploy-config")
             return 1
         return 0

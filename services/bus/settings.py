@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -24,7 +25,7 @@ QUEUES = {
     "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 20_000,
 }
 
-#: A password of this form, or one of the passwords once shipped, is an example, not a secret.
+#: A password of this form is an example, not a secret (every password once shipped ended so).
 EXAMPLE_PASSWORD_SUFFIX = "-example-password"
 PLAIN_PROTOCOLS = frozenset({"tcp", "udp", "ws"})  # readable on the wire
 
@@ -49,7 +50,7 @@ def check_passwords(passwords: Iterable[str], where: str) -> None:
 
 def is_loopback(endpoint: str) -> bool:
     """True for an endpoint on this host only: 127.0.0.0/8, ::1 or localhost."""
-    address = endpoint.split("/", 1)[1].split("#", 1)[0]
+    address = re.split(r"[?#]", endpoint.split("/", 1)[1], maxsplit=1)[0]  # no metadata, config
     host = address.rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
