@@ -271,7 +271,8 @@ def test_liveliness_cannot_be_faked(secured, faker):
             fake.declare_alive()
             fake.token(KEYS.alive("correction", "b"))
             fake.token(KEYS.alive("sensor", "R2"))
-            # The fake's tokens, if the router let them through, arrive before this genuine one.
+            # A token let through would arrive within milliseconds: a second of margin.
+            assert not reader.wait_alive(KEYS.alive("correction"), 2, 1.0)
             genuine.token(KEYS.alive("sensor", "R1"))
             assert reader.wait_alive(KEYS.alive("sensor", "R1"), 1, TIMEOUT_S)
             assert reader.alive(KEYS.alive("correction")) == ["errxfer/alive/correction/a"]
