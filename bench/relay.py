@@ -16,7 +16,7 @@ from services.bus.settings import BusSettings
 
 class Relay(Service):
     name = "correction"  # it stands where the correction service stands: same keys, same waits
-    policy = "block"
+    policy = "shed"
 
     def subscriptions(self) -> list[str]:
         return [self.keys.radar(), self.keys.radar_scan()]

@@ -9,6 +9,7 @@
     {root}/tracks/{sensor_id}/{source}/{target}   TrackState, source `raw` or `corrected`
     {root}/state/{sensor_id}                      queryable: the sensor's BiasState
     {root}/rejected/{service}                     Rejection
+    {root}/missed/{service}                       Loss: samples or scans lost for good
     {root}/alive/{service}/{instance}             liveliness tokens
 
 Payloads are the schemas' JSON, with encoding `application/json;{SchemaName}`. The viewer's Rerun
@@ -25,6 +26,7 @@ from schemas.messages import (
     CorrectedPlot,
     CorrectedScan,
     GpsFix,
+    Loss,
     Message,
     RadarPlot,
     RadarScan,
@@ -46,6 +48,7 @@ SCHEMAS: dict[str, tuple[type[Message], int]] = {
     "tracks": (TrackState, 3),
     "state": (BiasState, 1),
     "rejected": (Rejection, 1),
+    "missed": (Loss, 1),
 }
 
 
@@ -93,6 +96,9 @@ class Keys:
 
     def rejected(self, service: str = "*") -> str:
         return f"{self.root}/rejected/{service}"
+
+    def missed(self, service: str = "*") -> str:
+        return f"{self.root}/missed/{service}"
 
     def alive(self, service: str = "*", instance: str = "*") -> str:
         return f"{self.root}/alive/{service}/{instance}"

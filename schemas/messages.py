@@ -237,6 +237,10 @@ class Rejection(Message):
     payload_prefix: str = Field(max_length=1024, description="start of the payload, decoded")
     payload_bytes: Count
     t_s: TimeS = Field(description="receive time on the service's clock")
+    suppressed: Count = Field(
+        default=0,
+        description="rejections of the same key and reason not published since the previous one",
+    )
 
 
 class RadarScan(Message):
@@ -280,3 +284,35 @@ MESSAGES: tuple[type[Message], ...] = (
     BiasState,
     Rejection,
 )
+
+
+# Loss: what a service will never see, announced ------------------------------------------------
+LossCause = Literal["unrecovered", "shed", "scans_skipped"]
+
+
+class Loss(Message):
+    """Samples or scans a service lost for good, announced on `missed/{service}` when found.
+
+    `unrecovered`: a gap in a publisher's samples that zenoh's recovery could not fill (`source`
+    is that publisher); `shed`: samples the service's inbox gave up because their key sent more
+    than its share; `scans_skipped`: scan numbers `first_scan`..`last_scan` of a sensor that never
+    reached the correction.
+    """
+
+    service: Identifier
+    instance: str = Field(max_length=200, description="the service instance")
+    cause: LossCause
+    key: str = Field(
+        max_length=1000,
+        description="the key the samples were on (the subscription's key expression if unknown)",
+    )
+    samples: Count = Field(description="samples lost (`scans_skipped`: scans)")
+    first_scan: Count | None = Field(default=None, description="`scans_skipped`: the first")
+    last_scan: Count | None = Field(default=None, description="`scans_skipped`: the last")
+    source: str | None = Field(
+        default=None, max_length=200, description="`unrecovered`: the publisher's zenoh id"
+    )
+    t_s: TimeS = Field(description="when the service found the loss, on its clock")
+
+
+MESSAGES = (*MESSAGES, Loss)

@@ -1,24 +1,31 @@
-"""A bounded hand-off from zenoh's callback threads to a service's own thread.
+"""A bounded, fair hand-off from zenoh's callback threads to a service's own thread.
 
-Zenoh runs subscriber callbacks on its threads; a slow callback stalls the session. The callback
-therefore only appends the raw sample here, and the service thread takes it with a timeout, so it
-can also notice shutdown and time-outs. Two policies, chosen per service on purpose:
+Zenoh runs a session's subscriber callbacks on the thread that reads the link, one sample after
+another, whatever the key (measured with zenoh 1.10: a callback that waits on `radar/R1` holds
+`radar/R2`'s samples behind it). The callback therefore never waits here: it only appends the raw
+sample to its key's queue, and the service thread takes from the queues round-robin, one sample
+per key in turn, so one key's backlog never sits in front of another key's samples.
 
-- `block`: lossless; when full, the callback waits, which pushes back on zenoh (and with congestion
-  control BLOCK, on the publishers). For the correction service, which must lose nothing.
-- `ring`: bounded latency; when full, the oldest sample is dropped and counted. For consumers that
-  must never slow the pipeline (tracker, viewer).
+The inbox holds at most `capacity` samples over all keys. When it is full, the key with the
+longest queue gives a sample up (longest-queue drop): a key that floods loses its own excess, and
+a key within its share (capacity / keys with samples queued) never loses one to another key. What
+is given up is counted per key (`take_shed`, for the service to announce) and in `dropped`. Which
+sample goes is the policy, chosen per service on purpose:
+
+- `shed`: the newest, so that what is kept is each key's stream without holes up to the point
+  of overload. For the correction service: its good data is never lost to another feed's flood.
+- `ring`: the oldest, for bounded latency. For consumers that want the latest (tracker, viewer).
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Literal
 
-Policy = Literal["block", "ring"]
+Policy = Literal["shed", "ring"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,56 +44,88 @@ class Inbox:
             raise ValueError(f"inbox capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.policy = policy
-        self._items: deque[Received] = deque()
+        self._queues: dict[str, deque[Received]] = {}  # keys with samples queued
+        self._turn: deque[str] = deque()  # those keys, in round-robin order
+        self._size = 0
         self._cond = threading.Condition()
         self._closed = False
+        self._shed: Counter[str] = Counter()  # per key, since the last `take_shed`
         self.dropped = 0
         self.accepted = 0
 
     def put(self, item: Received) -> None:
+        """Queue a sample under its key, never waiting; when full, the longest queue sheds."""
         with self._cond:
-            if self.policy == "block":
-                while len(self._items) >= self.capacity and not self._closed:
-                    self._cond.wait(0.1)
-            elif len(self._items) >= self.capacity:
-                self._items.popleft()
-                self.dropped += 1
             if self._closed:
                 return
-            self._items.append(item)
+            queue = self._queues.get(item.key)
+            if queue is None:
+                queue = self._queues[item.key] = deque()
+                self._turn.append(item.key)
+            queue.append(item)
+            self._size += 1
             self.accepted += 1
-            self._cond.notify_all()
+            if self._size > self.capacity:
+                # The new sample's key first among the longest: a flood pays for itself.
+                victim = item.key
+                for key, q in self._queues.items():
+                    if len(q) > len(self._queues[victim]):
+                        victim = key
+                self._give_up(victim)
+            self._cond.notify()
+
+    def _give_up(self, key: str) -> None:
+        queue = self._queues[key]
+        if self.policy == "shed":
+            queue.pop()
+        else:
+            queue.popleft()
+        self._size -= 1
+        self.accepted -= 1
+        self.dropped += 1
+        self._shed[key] += 1
+        if not queue:
+            del self._queues[key]
+            self._turn.remove(key)
 
     def get(self, timeout: float) -> Received | None:
-        """The oldest item, waiting at most `timeout` seconds; None if there is none."""
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            if not self._items:
-                return None
-            item = self._items.popleft()
-            self._cond.notify_all()
-            return item
+        """The next sample in turn, waiting at most `timeout` seconds; None if there is none."""
+        items = self.get_many(1, timeout)
+        return items[0] if items else None
 
     def get_many(self, most: int, timeout: float, linger: float = 0.0) -> list[Received]:
-        """Up to `most` items already queued, waiting at most `timeout` seconds for the first;
-        with `linger`, once one is there and fewer than `most`, `linger` seconds more for others
-        to join it (one sleep, not a wake-up per item): fewer, larger batches downstream."""
+        """Up to `most` samples already queued, one per key in turn (round-robin), waiting at most
+        `timeout` seconds for the first; with `linger`, once one is there and fewer than `most`,
+        `linger` seconds more for others to join it (one sleep, not a wake-up per sample): fewer,
+        larger batches downstream."""
         with self._cond:
-            if not self._items:
+            if not self._size:
                 self._cond.wait(timeout)
-            short = 0 < len(self._items) < most
+            short = 0 < self._size < most
         if linger > 0 and short:
             time.sleep(linger)
+        items: list[Received] = []
         with self._cond:
-            n = min(most, len(self._items))
-            items = [self._items.popleft() for _ in range(n)]
-            if items:
-                self._cond.notify_all()
-            return items
+            while len(items) < most and self._size:
+                key = self._turn[0]
+                queue = self._queues[key]
+                items.append(queue.popleft())
+                self._size -= 1
+                if queue:
+                    self._turn.rotate(-1)
+                else:
+                    self._turn.popleft()
+                    del self._queues[key]
+        return items
+
+    def take_shed(self) -> dict[str, int]:
+        """Samples given up per key since the last call (and forgets them)."""
+        with self._cond:
+            shed, self._shed = dict(self._shed), Counter()
+            return shed
 
     def __len__(self) -> int:
-        return len(self._items)
+        return self._size
 
     def close(self) -> None:
         with self._cond:

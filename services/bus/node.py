@@ -1,5 +1,12 @@
 """A service's presence on the bus: one session, its liveliness token, publishers, subscriptions,
-queryables, and the rejections it answers bad input with.
+queryables, the rejections it answers bad input with, and the losses it announces.
+
+What bad input makes a node say is bounded (`services.bus.ratelimit`): per reason, the first
+LOG_BURST log lines in each LOG_INTERVAL_S seconds, then one summary line with the count; per key
+and reason, the first REJECTION_BURST Rejections in each REJECTION_INTERVAL_S seconds, then one
+Rejection carrying the count of those `suppressed`. Every loss is announced as a `Loss` on
+missed/{service} (`lost`, published by `flush`, which the service loop calls), at most one per
+cause, key and source each FLUSH_S seconds.
 
 Use it as a context manager: everything it declared is undeclared and the session closed on exit,
 so no process hangs at exit with a callback subscriber left open.
@@ -13,6 +20,7 @@ import time
 import uuid
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Literal
 
@@ -21,8 +29,9 @@ import zenoh.ext as zx
 
 from schemas import codec
 from schemas.keys import Keys
-from schemas.messages import Message, Rejection
+from schemas.messages import Loss, LossCause, Message, Rejection
 from services.bus.inbox import Inbox, Received
+from services.bus.ratelimit import Bounded
 from services.bus.session import open_session
 from services.bus.settings import BusSettings
 
@@ -30,6 +39,18 @@ log = logging.getLogger(__name__)
 
 PUBLISHER_CACHE = 256
 BATCH_KINDS = frozenset({"radar_scan", "corrected_scan"})  # one sample holds a whole scan
+LOG_BURST, LOG_INTERVAL_S = 5, 10.0  # log lines per reason per interval, then a summary
+REJECTION_BURST, REJECTION_INTERVAL_S = 5, 1.0  # Rejections per key and reason per interval
+FLUSH_S = 0.25  # how often summaries and losses go out
+SOURCES = 4096  # publishers whose key a node remembers (to name the key of a gap)
+CHANNEL = 16_384  # samples zenoh holds per subscription for its drain thread (then the link waits)
+
+
+@dataclass(frozen=True, slots=True)
+class _Refusal:
+    received: Received
+    reason: str
+    detail: str
 
 
 class Node:
@@ -57,6 +78,18 @@ class Node:
         self._congestion = (
             zenoh.CongestionControl.BLOCK if outputs == "block" else zenoh.CongestionControl.DROP
         )
+        self._logs: Bounded[str, None] = Bounded(LOG_BURST, LOG_INTERVAL_S, "other")
+        self._rejections: Bounded[tuple[str, str], _Refusal] = Bounded(
+            REJECTION_BURST, REJECTION_INTERVAL_S, ("other", "other")
+        )
+        self._next_log_check = 0.0
+        self._next_flush = 0.0
+        self._inboxes: list[Inbox] = []
+        self._drains: list[threading.Thread] = []
+        self._sources: dict[str, str] = {}  # publisher id -> the key its samples came on
+        # (cause, key, source) -> samples, and the scan ranges, waiting for `flush`
+        self._losses: Counter[tuple[LossCause, str, str | None]] = Counter()
+        self._scan_losses: list[tuple[str, int, int]] = []
 
     # lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> Node:
@@ -136,6 +169,9 @@ class Node:
         for entity in reversed(self._declared):
             _undeclare(entity)
         self._declared.clear()
+        for drain in self._drains:
+            drain.join(5.0)
+        self._drains.clear()
         self._session.close()
         self._session = None
 
@@ -147,40 +183,157 @@ class Node:
 
     # receiving -------------------------------------------------------------------------------
     def subscribe(self, key_expr: str, inbox: Inbox) -> None:
-        """Samples on key_expr go, raw, into the inbox; the callback does nothing else."""
+        """Samples on key_expr go, raw, into the inbox, and nothing else happens to them here.
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            inbox.put(
-                Received(
-                    str(sample.key_expr),
-                    sample.payload.to_bytes(),
-                    str(sample.encoding),
-                    time.time(),
-                )
+        Zenoh calls a subscriber's Python callback on the thread that reads the link, one sample
+        after another whatever the key, and each call must take the GIL from the service's own
+        thread: under a flood the link is then read a few thousand samples a second, and every
+        key's samples queue in the transport behind the flood's. So zenoh puts the samples in
+        its own channel (no Python on its thread), and a drain thread per subscription moves
+        whatever has arrived, in one go, into the inbox, which never waits (it sheds, per key,
+        and `flush` announces what it shed)."""
+        if inbox not in self._inboxes:
+            self._inboxes.append(inbox)
+        channel: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(CHANNEL)
+        if not self.settings.recovery:
+            sub: Any = self.session.declare_subscriber(key_expr, channel)
+        else:
+            sub = zx.declare_advanced_subscriber(
+                self.session,
+                key_expr,
+                channel,
+                recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
+                history=(
+                    zx.HistoryConfig(detect_late_publishers=True, max_age=self.settings.history_s)
+                    if self.settings.history_s > 0
+                    else None
+                ),
+                subscriber_detection=True,
+            )
+            self._declared.append(
+                sub.sample_miss_listener(lambda miss: self._on_miss(miss, key_expr))
+            )
+        self._declared.append(sub)
+        drain = threading.Thread(
+            target=self._drain, args=(sub.handler, inbox), name=f"drain {key_expr}", daemon=True
+        )
+        drain.start()
+        self._drains.append(drain)
+
+    def _drain(self, channel: Any, inbox: Inbox) -> None:
+        """Until the subscriber is undeclared: wait for a sample, then take all that are there."""
+        sources = self._sources
+        try:
+            while True:
+                sample = channel.recv()
+                while sample is not None:
+                    key = str(sample.key_expr)
+                    inbox.put(
+                        Received(key, sample.payload.to_bytes(), str(sample.encoding), time.time())
+                    )
+                    info = sample.source_info
+                    if info is not None:  # the publisher's id, to name the key of a gap
+                        if len(sources) >= SOURCES:
+                            sources.clear()
+                        sources[str(info.source_id)] = key
+                    sample = channel.try_recv()
+        except zenoh.ZError:  # the channel is closed: its subscriber is gone
+            return
+
+    def _on_miss(self, miss: zx.Miss, key_expr: str) -> None:
+        """A gap that recovery could not fill: counted, logged and announced, never silent."""
+        self.counters["missed"] += miss.nb
+        source = str(miss.source)
+        key = self._sources.get(source, key_expr)
+        self.say(
+            "missed", logging.WARNING, "%s missed %d samples on %s", self.service, miss.nb, key
+        )
+        self.lost("unrecovered", key, miss.nb, source=source)
+
+    # losses, and what bad input makes a node say ---------------------------------------------
+    def lost(self, cause: LossCause, key: str, samples: int, source: str | None = None) -> None:
+        """Announce (at the next `flush`) samples lost for good on key. Any thread."""
+        with self._lock:
+            self._losses[(cause, key, source)] += samples
+
+    def lost_scans(self, key: str, first_scan: int, last_scan: int) -> None:
+        """Announce (at the next `flush`) scans first..last of key's sensor, never seen."""
+        with self._lock:
+            self._scan_losses.append((key, first_scan, last_scan))
+
+    def say(self, topic: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
+        """Log, at a bounded rate per topic (e.g. a rejection reason); the rest are counted and
+        summarised in one line when the interval ends."""
+        now = time.time()
+        self._log_summaries(now)
+        if self._logs.allow(topic, now):
+            log.log(level, msg, *args, exc_info=exc_info)
+
+    def _log_summaries(self, now: float) -> None:
+        if now < self._next_log_check:
+            return
+        self._next_log_check = now + FLUSH_S
+        for summary in self._logs.closed(now):
+            log.warning(
+                "%s: %d more %s messages in %g s, not logged",
+                self.service,
+                summary.suppressed,
+                summary.key,
+                LOG_INTERVAL_S,
             )
 
-        if not self.settings.recovery:
-            self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+    def flush(self) -> None:
+        """Publish what is due (every FLUSH_S seconds): the losses found, what the inboxes shed,
+        the Rejections held back (one per key and reason, with their count), log summaries.
+        Called by the service loop; publishes on the calling thread."""
+        now = time.time()
+        if now < self._next_flush:
             return
-        sub = zx.declare_advanced_subscriber(
-            self.session,
-            key_expr,
-            on_sample,
-            recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
-            history=(
-                zx.HistoryConfig(detect_late_publishers=True, max_age=self.settings.history_s)
-                if self.settings.history_s > 0
-                else None
-            ),
-            subscriber_detection=True,
-        )
-        self._declared.append(sub)
-        self._declared.append(sub.sample_miss_listener(self._on_miss))
+        self._next_flush = now + FLUSH_S
+        for inbox in self._inboxes:
+            for key, n in inbox.take_shed().items():
+                self.counters["shed"] += n
+                self.say("shed", logging.WARNING, "%s shed %d samples of %s", self.service, n, key)
+                self.lost("shed", key, n)
+        with self._lock:
+            losses, self._losses = self._losses, Counter()
+            scans, self._scan_losses = self._scan_losses, []
+        where = self.keys.missed(self.service)
+        for (cause, key, source), n in losses.items():
+            self.publish(where, self._loss(cause, key, n, now, source=source))
+        for key, first, last in scans:
+            loss = self._loss("scans_skipped", key, last - first + 1, now, first, last)
+            self.publish(where, loss)
+        for summary in self._rejections.closed(now):
+            if summary.last is not None:
+                refusal = summary.last
+                self._publish_rejection(
+                    refusal.received, refusal.reason, refusal.detail, summary.suppressed - 1
+                )
+        self._log_summaries(now)
 
-    def _on_miss(self, miss: zx.Miss) -> None:
-        """A gap that recovery could not fill: counted and logged, never silent."""
-        self.counters["missed"] += miss.nb
-        log.warning("%s missed %d samples from %s", self.service, miss.nb, miss.source)
+    def _loss(
+        self,
+        cause: LossCause,
+        key: str,
+        samples: int,
+        now: float,
+        first_scan: int | None = None,
+        last_scan: int | None = None,
+        source: str | None = None,
+    ) -> Loss:
+        self.counters[f"announced.{cause}"] += samples
+        return Loss(
+            service=self.service,
+            instance=self.instance,
+            cause=cause,
+            key=key[:1000],
+            samples=samples,
+            first_scan=first_scan,
+            last_scan=last_scan,
+            source=source,
+            t_s=now,
+        )
 
     def answer(self, key_expr: str, provide: Callable[[], Mapping[str, Message]]) -> None:
         """A queryable on key_expr: replies with every (key, message) that `provide` returns whose
@@ -295,13 +448,28 @@ class Node:
             return self.settings.recovery_cache_batches
         return self.settings.recovery_cache
 
-    def reject(self, received: Received, reason: str, detail: str) -> Rejection:
-        """Log, count and publish a Rejection of one received sample on rejected/{service}."""
+    def reject(self, received: Received, reason: str, detail: str, exc_info: bool = False) -> None:
+        """Count, log and publish a Rejection of one received sample on rejected/{service}; the
+        log and the Rejections at a bounded rate (`exc_info`: with the traceback being handled)."""
         self.counters[f"rejected.{reason}"] += 1
         self.counters["rejected"] += 1
-        log.warning(
-            "%s rejected a sample on %s: %s: %s", self.service, received.key, reason, detail
+        self.say(
+            reason,
+            logging.WARNING,
+            "%s rejected a sample on %s: %s: %s",
+            self.service,
+            received.key,
+            reason,
+            detail,
+            exc_info=exc_info,
         )
+        refusal = _Refusal(received, reason, detail)
+        if self._rejections.allow((received.key, reason), time.time(), refusal):
+            self._publish_rejection(received, reason, detail, 0)
+
+    def _publish_rejection(
+        self, received: Received, reason: str, detail: str, suppressed: int
+    ) -> None:
         rejection = Rejection(
             service=self.service,
             key=received.key[:1000],
@@ -310,9 +478,9 @@ class Node:
             payload_prefix=codec.prefix(received.payload),
             payload_bytes=len(received.payload),
             t_s=received.t_recv,
+            suppressed=suppressed,
         )
         self.publish(self.keys.rejected(self.service), rejection)
-        return rejection
 
     def _encoding(self, model: type[Message]) -> zenoh.Encoding:
         enc = self._encodings.get(model)

@@ -2,7 +2,11 @@
 
 A subclass names its subscriptions and inbox policy and implements `handle` (one decoded message)
 and optionally `tick`. Bad input never escapes: a payload that does not decode, or that `handle`
-refuses with `codec.Refused`, is answered with a Rejection, counted, and the loop carries on.
+refuses with `codec.Refused`, is answered with a Rejection, counted, and the loop carries on; an
+exception in `handle` or `tick` costs that message or that tick, logged with its traceback. What
+all this says is bounded (`Node.say`, `Node.reject`), and what is lost is announced (`Node.flush`,
+after each batch). The inbox is fair (`services.bus.inbox`): samples are taken one key at a time
+in turn, so a flood on one key delays that key, not the others.
 """
 
 from __future__ import annotations
@@ -21,8 +25,6 @@ from schemas.messages import Message
 from services.bus.inbox import Inbox, Policy, Received
 from services.bus.node import Node
 from services.bus.settings import BusSettings
-
-log = logging.getLogger(__name__)
 
 KEY_CACHE = 4096  # keys whose parse and schema a service remembers
 
@@ -88,8 +90,11 @@ class Service(ABC):
                     try:
                         self.tick(items[-1].t_recv if items else time.time())
                     except Exception:  # a bug costs a tick, not the service
-                        log.exception("%s failed in its tick", self.name)
+                        node.say(
+                            "tick", logging.ERROR, "%s failed in its tick", self.name, exc_info=True
+                        )
                         node.counters["internal_error"] += 1
+                    node.flush()
                     with self._progress:
                         self.processed += len(items)
                         self._progress.notify_all()
@@ -120,8 +125,7 @@ class Service(ABC):
         except codec.Refused as exc:
             node.reject(item, exc.reason, exc.detail)
         except Exception as exc:  # a bug must cost one message, not the service
-            log.exception("%s failed on %s", self.name, item.key)
-            node.reject(item, "internal_error", repr(exc))
+            node.reject(item, "internal_error", repr(exc), exc_info=True)
 
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Wait (on the loop's progress, not a sleep) until predicate() holds; False on time-out."""

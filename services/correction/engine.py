@@ -143,6 +143,8 @@ class CorrectionEngine:
         self.gps: dict[str, GpsHistory] = {
             r: GpsHistory(config.gps_history) for r in config.references
         }
+        # (sensor, first, last) of scan numbers skipped, for the service to announce and clear
+        self.skipped: list[tuple[str, int, int]] = []
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
@@ -372,6 +374,7 @@ class CorrectionEngine:
                     # Scan numbers never seen: lost in transit (e.g. beyond the publishers'
                     # history across a restart), or scans without a plot. Reported, never silent.
                     rec.counters["scans_skipped"] += k - rec.closed_through - 1
+                    self.skipped.append((sensor_id, rec.closed_through + 1, k - 1))
                 rec.closed_through = k
         return out
 

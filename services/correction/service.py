@@ -27,10 +27,11 @@ from services.correction.settings import CorrectionSettings
 
 
 class CorrectionService(Service):
-    """Thin adapter: subscribe -> `CorrectionEngine` -> publish. Loses nothing (`block` inbox)."""
+    """Thin adapter: subscribe -> `CorrectionEngine` -> publish. A feed that floods sheds its own
+    excess (`shed` inbox), never another feed's samples."""
 
     name = "correction"
-    policy = "block"
+    policy = "shed"
 
     def __init__(self, settings: CorrectionSettings, bus: BusSettings, instance: str | None = None):
         super().__init__(bus, settings.inbox_capacity, instance)
@@ -98,7 +99,10 @@ class CorrectionService(Service):
         with self._lock:
             out = self.engine.on_tick(now)
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
+            skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
+        for sensor, first, last in skipped:
+            self.node.lost_scans(self.keys.radar(sensor), first, last)
         self._sensor_liveliness(fresh)
         if self.snapshot_path is not None and now >= self._next_snapshot:
             self._next_snapshot = now + self.settings.snapshot_interval_s

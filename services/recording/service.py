@@ -31,7 +31,7 @@ class RecorderService(Service):
     """Everything under the root, raw, one line each, into `out`."""
 
     name = "recorder"
-    policy = "block"
+    policy = "shed"
 
     def __init__(
         self,

@@ -1,13 +1,13 @@
 """The bus's configuration, keys and inbox, without a network."""
 
 import json
-import threading
 
 import pytest
 
 from schemas.keys import Keys
 from schemas.messages import CorrectedPlot, TrackState
 from services.bus.inbox import Inbox, Received
+from services.bus.ratelimit import Bounded, Summary
 from services.bus.session import zenoh_config
 from services.bus.settings import BusSettings
 
@@ -57,8 +57,12 @@ def test_keys_build_and_parse():
         Keys("bad root/*")
 
 
-def item(i: int) -> Received:
-    return Received(key=f"k/{i}", payload=b"", encoding="", t_recv=0.0)
+def item(i: int, key: str = "k") -> Received:
+    return Received(key=key, payload=str(i).encode(), encoding="", t_recv=0.0)
+
+
+def payloads(items: list[Received]) -> list[tuple[str, int]]:
+    return [(it.key, int(it.payload)) for it in items]
 
 
 def test_ring_inbox_drops_the_oldest_and_counts():
@@ -67,25 +71,43 @@ def test_ring_inbox_drops_the_oldest_and_counts():
         inbox.put(item(i))
     assert inbox.dropped == 2
     got = [inbox.get(0) for _ in range(3)]
-    assert [g.key if g else None for g in got] == ["k/2", "k/3", "k/4"]
+    assert [int(g.payload) if g else None for g in got] == [2, 3, 4]
     assert inbox.get(0.01) is None
+    assert inbox.take_shed() == {"k": 2}
+    assert inbox.take_shed() == {}
 
 
-def test_block_inbox_loses_nothing_and_waits_for_room():
-    inbox = Inbox(2, "block")
-    done = threading.Event()
+def test_inbox_takes_one_sample_per_key_in_turn():
+    inbox = Inbox(100, "shed")
+    for key, n in (("a", 5), ("b", 2), ("c", 1)):
+        for i in range(n):
+            inbox.put(item(i, key))
+    got = payloads(inbox.get_many(6, 0))
+    assert got == [("a", 0), ("b", 0), ("c", 0), ("a", 1), ("b", 1), ("a", 2)]
+    inbox.put(item(9, "c"))  # the turn goes on where it stopped
+    assert payloads(inbox.get_many(10, 0)) == [("a", 3), ("c", 9), ("a", 4)]
 
-    def produce():
-        for i in range(6):
-            inbox.put(item(i))
-        done.set()
 
-    threading.Thread(target=produce).start()
-    got: list[str] = []
-    while len(got) < 6:
-        it = inbox.get(5.0)
-        assert it is not None
-        got.append(it.key)
-    assert done.wait(5.0)
-    assert got == [f"k/{i}" for i in range(6)]
-    assert inbox.dropped == 0
+def test_a_flooding_key_sheds_its_own_newest_never_another_keys_sample():
+    inbox = Inbox(10, "shed")
+    for i in range(100):
+        inbox.put(item(i, "flood"))  # never waits
+        if i % 20 == 0:
+            inbox.put(item(i, "good"))
+    assert len(inbox) == 10
+    assert inbox.take_shed() == {"flood": 100 - 5}  # 5 good ones kept: the flood holds 5
+    got = payloads(inbox.get_many(10, 0))
+    assert [i for k, i in got if k == "good"] == [0, 20, 40, 60, 80]
+    assert [i for k, i in got if k == "flood"] == [0, 1, 2, 3, 4]  # its stream up to overload
+    assert inbox.dropped == 95
+
+
+def test_bounded_lets_a_burst_through_per_window_and_summarises_the_rest():
+    bounded: Bounded[str, int] = Bounded(3, 1.0, "other")
+    allowed = [bounded.allow("invalid_json", 0.01 * i, i) for i in range(10)]
+    assert allowed == [True] * 3 + [False] * 7
+    assert bounded.allow("schema", 0.2, 0)  # each key its own window
+    assert bounded.closed(0.5) == []
+    assert bounded.closed(1.0) == [Summary("invalid_json", 7, 9)]
+    assert bounded.closed(1.3) == []  # "schema" had nothing held back: forgotten silently
+    assert bounded.allow("invalid_json", 1.5, 10)  # a new window

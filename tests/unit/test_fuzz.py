@@ -65,7 +65,12 @@ class StandInNode:
     def drop(self, entity: object) -> None:
         pass
 
-    def reject(self, received: Received, reason: str, detail: str) -> Rejection:
+    def lost_scans(self, key: str, first_scan: int, last_scan: int) -> None:
+        self.counters["announced.scans_skipped"] += last_scan - first_scan + 1
+
+    def reject(
+        self, received: Received, reason: str, detail: str, exc_info: bool = False
+    ) -> Rejection:
         self.counters["rejected"] += 1
         self.counters[f"rejected.{reason}"] += 1
         r = Rejection(
