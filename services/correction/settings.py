@@ -110,7 +110,10 @@ class CorrectionSettings(BaseSettings):
         ),
     )
     inbox_capacity: int = Field(
-        default=100_000, ge=1, description="samples buffered before pushing back"
+        default=100_000,
+        ge=1,
+        description="samples buffered over every key; when full, the key with the longest queue"
+        " sheds its newest (announced as a Loss)",
     )
 
     def engine_config(self) -> EngineConfig:

@@ -12,10 +12,11 @@ from contextlib import contextmanager
 import numpy as np
 
 from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import CorrectedPlot, GpsFix, Loss, RadarPlot, Rejection
+from schemas.keys import Keys, Parsed
+from schemas.messages import CorrectedPlot, GpsFix, Loss, Message, RadarPlot, Rejection
 from services.bus.inbox import Received
-from services.bus.node import REJECTION_BURST, REJECTION_INTERVAL_S, Node
+from services.bus.node import LOG_BURST, LOG_INTERVAL_S, REJECTION_BURST, REJECTION_INTERVAL_S, Node
+from services.bus.service import Service
 from services.bus.settings import BusSettings
 from services.core.geometry import cartesian_to_polar, wrap_angle
 from services.correction.service import CorrectionService
@@ -106,10 +107,12 @@ class Lines(logging.Handler):
         super().__init__(logging.DEBUG)
         self.count = 0
         self.chars = 0
+        self.tracebacks = 0
 
     def emit(self, record: logging.LogRecord) -> None:
         self.count += 1
         self.chars += len(self.format(record))
+        self.tracebacks += record.exc_info is not None
 
 
 @contextmanager
@@ -189,3 +192,47 @@ def test_a_flood_on_one_radar_costs_only_that_radar(router: str, client: BusSett
         logged = lines.count - logged_before
         print(f"{logged} log lines, {lines.chars} characters; {dict(correction.counters)}")
         assert logged < 100, f"{logged} lines logged"
+
+
+class Broken(Service):
+    """Fails on every message and in every tick: a bug, as seen from the outside."""
+
+    name = "broken"
+    policy = "shed"
+
+    def subscriptions(self) -> list[str]:
+        return [KEYS.radar("R9")]
+
+    def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        raise RuntimeError(f"a bug on {received.key}")
+
+    def tick(self, now: float) -> None:
+        raise RuntimeError("a bug in the tick")
+
+
+def test_tracebacks_are_logged_at_a_bounded_rate_and_every_failure_is_told(client, observe):
+    broken = Broken(client, inbox_capacity=10_000)
+    watch = observe(KEYS.rejected("broken"))
+    n = 300
+    with Node(client, "feed") as node, running(broken), log_lines() as lines:
+        assert node.wait_subscribed(KEYS.radar("R9"), TIMEOUT_S)
+        t0 = time.monotonic()
+        for k in range(n):
+            node.publish(KEYS.radar("R9"), plot("R9", k, 0, time.time()))
+
+        def told(samples: list[Received]) -> bool:
+            rejections = [codec.decode(Rejection, s.payload) for s in samples]
+            return len(rejections) + sum(r.suppressed for r in rejections) == n
+
+        assert watch.wait_for(told)
+        elapsed = time.monotonic() - t0
+    rejections = watch.messages(KEYS.rejected(""), KEYS)
+    assert {r.reason for r in rejections} == {"internal_error"}
+    assert broken.counters["rejected.internal_error"] == n
+    assert broken.counters["internal_error"] > 0  # the ticks failed too
+    windows = elapsed // LOG_INTERVAL_S + 1
+    # per topic (the message's failure, the tick's): a burst of tracebacks per window, and
+    # summaries, however many failures
+    assert lines.tracebacks <= 2 * LOG_BURST * windows
+    assert lines.count <= 2 * (LOG_BURST + 1) * windows
+    assert len(rejections) <= (REJECTION_BURST + 1) * (elapsed // REJECTION_INTERVAL_S + 2)
