@@ -46,7 +46,9 @@ class TrackerSettings(BaseSettings):
         default_factory=dict, description="radar sites in the common frame, m; others at (0, 0)"
     )
     inbox_capacity: int = Field(
-        default=10_000, ge=1, description="ring size; the oldest drop first"
+        default=10_000,
+        ge=1,
+        description="samples queued; when full, the oldest of the longest key drop",
     )
 
     def engine_config(self) -> TrackerConfig:

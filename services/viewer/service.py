@@ -91,7 +91,9 @@ class ViewerSettings(BaseSettings):
         description="WGS-84 (lat, lon, alt) of the map's origin, to draw geodetic GPS fixes",
     )
     inbox_capacity: int = Field(
-        default=20_000, ge=1, description="ring size; the oldest drop first"
+        default=20_000,
+        ge=1,
+        description="samples queued; when full, the oldest of the longest key drop",
     )
     application_id: str = "errxfer"
 

@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
+import pytest
 
 from schemas import codec
 from schemas.keys import Keys, Parsed
@@ -90,6 +91,10 @@ def stream(node: Node, sent: dict[tuple[int, int], float], first: int, scans: in
         time.sleep(max(0.0, t0 + (k - first + 1) / RATE_SCANS - time.monotonic()))
 
 
+def unique(watch: Observer, key_prefix: str) -> set[bytes]:
+    return {s.payload for s in watch.on(key_prefix)}
+
+
 def latencies(
     watch: Observer, sent: dict[tuple[int, int], float], scans: range
 ) -> dict[tuple[int, int], tuple[str, float]]:
@@ -129,8 +134,15 @@ def log_lines() -> Iterator[Lines]:
         root.setLevel(level)
 
 
-def test_a_flood_on_one_radar_costs_only_that_radar(router: str, client: BusSettings, observe):
-    settings = CorrectionSettings(references=["T1"], inbox_capacity=20_000, max_clock_skew_s=3600.0)
+@pytest.mark.parametrize(
+    "capacity", [20_000, 64], ids=["refused as fast as it comes", "its excess shed"]
+)
+def test_a_flood_on_one_radar_costs_only_that_radar(
+    router: str, client: BusSettings, observe, capacity: int
+):
+    settings = CorrectionSettings(
+        references=["T1"], inbox_capacity=capacity, max_clock_skew_s=3600.0
+    )
     correction = CorrectionService(settings, client)
     watch = observe(KEYS.corrected("R2"), KEYS.rejected("correction"), KEYS.missed("correction"))
     sent: dict[tuple[int, int], float] = {}
@@ -174,17 +186,21 @@ def test_a_flood_on_one_radar_costs_only_that_radar(router: str, client: BusSett
 
         # Every flood sample is refused or shed, and both are told on the bus: Rejections bounded
         # per key and reason, each counting those held back since the last; Losses for the shed.
+        # (a message can arrive twice, live and from the publisher's cache: each counts once)
         def told(samples: list[Received]) -> bool:
-            rejections = [codec.decode(Rejection, s.payload) for s in watch.on(KEYS.rejected(""))]
-            losses = [codec.decode(Loss, s.payload) for s in watch.on(KEYS.missed(""))]
+            rejections = [codec.decode(Rejection, p) for p in unique(watch, KEYS.rejected(""))]
+            losses = [codec.decode(Loss, p) for p in unique(watch, KEYS.missed(""))]
             refused = len(rejections) + sum(r.suppressed for r in rejections)
-            shed = sum(x.samples for x in losses if x.key == KEYS.radar("R1"))
-            return (
-                refused == correction.counters["rejected"] and shed == correction.counters["shed"]
-            )
+            shed = sum(x.samples for x in losses if x.cause == "shed")
+            counters = correction.counters
+            return refused == counters["rejected"] and shed == counters["shed"]
 
         assert watch.wait_for(told), "a rejection or a loss was not told"
-        assert correction.counters["rejected"] + correction.counters["shed"] >= flood
+        # (the flooder puts with congestion control DROP: zenoh may drop some on the way)
+        assert correction.counters["rejected"] + correction.counters["shed"] >= 0.9 * flood
+        assert (correction.counters["shed"] > 0) == (capacity < 1000)  # 64: shorter than a burst
+        lost = {codec.decode(Loss, p).key for p in unique(watch, KEYS.missed(""))}
+        assert lost <= {KEYS.radar("R1")}  # only the flood's key lost anything
         rejections = watch.on(KEYS.rejected(""))
         windows = FLOOD_S / REJECTION_INTERVAL_S + 3
         assert len(rejections) <= 2 * (REJECTION_BURST + 1) * windows  # 2 reasons
