@@ -48,7 +48,7 @@ PER_SCAN = 10  # T1 (the reference) and 9 others
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
 CREDENTIALS = ROOT / "deploy" / "zenoh" / "credentials.txt"
 EPOCH = time.time()  # the reference's pass starts here
-FLOOD_RATE = 20_000.0  # samples/s of the flood row: 1 KB junk and repeats, 20 MB/s
+FLOOD_RATE = 100_000.0  # samples/s of the flood row: 1 KB junk and repeats, 100 MB/s
 
 
 def passwords() -> dict[str, str]:
@@ -108,6 +108,7 @@ class Rig:
         self.env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
         self.env.update(env or {})
         self.state_dir = state_dir
+        self.log = Path(state_dir) / "correction.log"  # its stderr, over its restarts
         self.overrides = Path(state_dir) / "router-overrides.json5"
         self.overrides.write_text(
             json.dumps({"transport/auth/usrpwd/dictionary_file": str(CREDENTIALS)})
@@ -130,17 +131,20 @@ class Rig:
             mode="client", connect=[self.endpoint], user=user, password=passwords()[user]
         )
 
-    def spawn(self, *args: str, user: str | None = None) -> subprocess.Popen[bytes]:
+    def spawn(
+        self, *args: str, user: str | None = None, log: Path | None = None
+    ) -> subprocess.Popen[bytes]:
         env = dict(self.env)
         if user is not None and self.acl:
             env.update(ERRXFER_USER=user, ERRXFER_PASSWORD=passwords()[user])
-        return subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args],
-            cwd=ROOT,
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        with open(log or os.devnull, "ab") as stderr:
+            return subprocess.Popen(
+                [sys.executable, "-m", "services.cli", *args],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=stderr,
+            )
 
     def start_router(self) -> subprocess.Popen[bytes]:
         if not self.acl:
@@ -169,6 +173,7 @@ class Rig:
             "--snapshot-interval",
             "0.5",
             user="correction",
+            log=self.log,
         )
 
     def close(self) -> None:
@@ -462,8 +467,12 @@ def main(argv: list[str] | None = None) -> None:
         r2 = [p for p in rig.sent if p[0] == "R2"]
         calm = p99_ms(rig, {p for p in r2 if p[1] < start})
         flooded = p99_ms(rig, {p for p in r2 if p[1] >= start})
-        note = f"R2's p99: {calm:.1f} ms before the flood, {flooded:.1f} ms during it"
-        return sent + int(out), None, note + f" ({int(out)} samples on radar/R1)"
+        note = (
+            f"R2's p99: {calm:.1f} ms before the flood, {flooded:.1f} ms during it"
+            f" ({int(out)} samples on radar/R1); the correction logged"
+            f" {rig.log.stat().st_size:,} bytes"
+        )
+        return sent + int(out), None, note
 
     case("flood on R1, R2 beside it", flooding)
 
