@@ -48,9 +48,26 @@ CHANNEL = 16_384  # samples zenoh holds per subscription for its drain thread (t
 
 @dataclass(frozen=True, slots=True)
 class _Refusal:
-    received: Received
+    """What a Rejection says of one sample (its payload's start, not the payload: memory)."""
+
+    key: str
     reason: str
     detail: str
+    payload_prefix: str
+    payload_bytes: int
+    t_recv: float
+
+    def rejection(self, service: str, suppressed: int) -> Rejection:
+        return Rejection(
+            service=service,
+            key=self.key[:1000],
+            reason=self.reason,
+            detail=self.detail[:2000],
+            payload_prefix=self.payload_prefix,
+            payload_bytes=self.payload_bytes,
+            t_s=self.t_recv,
+            suppressed=suppressed,
+        )
 
 
 class Node:
@@ -305,11 +322,9 @@ class Node:
             loss = self._loss("scans_skipped", key, last - first + 1, now, first, last)
             self.publish(where, loss)
         for summary in self._rejections.closed(now):
-            if summary.last is not None:
-                refusal = summary.last
-                self._publish_rejection(
-                    refusal.received, refusal.reason, refusal.detail, summary.suppressed - 1
-                )
+            if summary.last is not None:  # the last held back stands for the others
+                rejection = summary.last.rejection(self.service, summary.suppressed - 1)
+                self.publish(self.keys.rejected(self.service), rejection)
         self._log_summaries(now)
 
     def _loss(
@@ -463,24 +478,16 @@ class Node:
             detail,
             exc_info=exc_info,
         )
-        refusal = _Refusal(received, reason, detail)
-        if self._rejections.allow((received.key, reason), time.time(), refusal):
-            self._publish_rejection(received, reason, detail, 0)
-
-    def _publish_rejection(
-        self, received: Received, reason: str, detail: str, suppressed: int
-    ) -> None:
-        rejection = Rejection(
-            service=self.service,
-            key=received.key[:1000],
-            reason=reason,
-            detail=detail[:2000],
-            payload_prefix=codec.prefix(received.payload),
-            payload_bytes=len(received.payload),
-            t_s=received.t_recv,
-            suppressed=suppressed,
+        refusal = _Refusal(
+            received.key,
+            reason,
+            detail,
+            codec.prefix(received.payload),
+            len(received.payload),
+            received.t_recv,
         )
-        self.publish(self.keys.rejected(self.service), rejection)
+        if self._rejections.allow((received.key, reason), time.time(), refusal):
+            self.publish(self.keys.rejected(self.service), refusal.rejection(self.service, 0))
 
     def _encoding(self, model: type[Message]) -> zenoh.Encoding:
         enc = self._encodings.get(model)
