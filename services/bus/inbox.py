@@ -46,6 +46,8 @@ class Inbox:
         self.policy = policy
         self._queues: dict[str, deque[Received]] = {}  # keys with samples queued
         self._turn: deque[str] = deque()  # those keys, in round-robin order
+        self._by_length: dict[int, set[str]] = {}  # keys by queue length: the longest in O(1)
+        self._longest = 0
         self._size = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -63,16 +65,29 @@ class Inbox:
                 queue = self._queues[item.key] = deque()
                 self._turn.append(item.key)
             queue.append(item)
+            self._resized(item.key, len(queue) - 1)
             self._size += 1
             self.accepted += 1
             if self._size > self.capacity:
                 # The new sample's key first among the longest: a flood pays for itself.
-                victim = item.key
-                for key, q in self._queues.items():
-                    if len(q) > len(self._queues[victim]):
-                        victim = key
+                longest = self._by_length[self._longest]
+                victim = item.key if item.key in longest else next(iter(longest))
                 self._give_up(victim)
             self._cond.notify()
+
+    def _resized(self, key: str, was: int) -> None:
+        """Move key from the keys of queue length `was` to those of its length now."""
+        now = len(self._queues[key]) if key in self._queues else 0
+        if was:
+            self._by_length[was].discard(key)
+            if not self._by_length[was]:
+                del self._by_length[was]
+        if now:
+            self._by_length.setdefault(now, set()).add(key)
+        if now > self._longest:
+            self._longest = now
+        while self._longest and self._longest not in self._by_length:
+            self._longest -= 1
 
     def _give_up(self, key: str) -> None:
         queue = self._queues[key]
@@ -84,9 +99,13 @@ class Inbox:
         self.accepted -= 1
         self.dropped += 1
         self._shed[key] += 1
-        if not queue:
+        if not queue:  # a queue of one: the new sample's own key, last in turn
             del self._queues[key]
-            self._turn.remove(key)
+            if self._turn[-1] == key:
+                self._turn.pop()
+            else:
+                self._turn.remove(key)
+        self._resized(key, len(queue) + 1)
 
     def get(self, timeout: float) -> Received | None:
         """The next sample in turn, waiting at most `timeout` seconds; None if there is none."""
@@ -116,6 +135,7 @@ class Inbox:
                 else:
                     self._turn.popleft()
                     del self._queues[key]
+                self._resized(key, len(queue) + 1)
         return items
 
     def take_shed(self) -> dict[str, int]:

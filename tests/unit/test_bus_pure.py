@@ -1,7 +1,9 @@
 """The bus's configuration, keys and inbox, without a network."""
 
 import json
+from collections import Counter
 
+import numpy as np
 import pytest
 
 from schemas.keys import Keys
@@ -111,3 +113,48 @@ def test_bounded_lets_a_burst_through_per_window_and_summarises_the_rest():
     assert bounded.closed(1.0) == [Summary("invalid_json", 7, 9)]
     assert bounded.closed(1.3) == []  # "schema" had nothing held back: forgotten silently
     assert bounded.allow("invalid_json", 1.5, 10)  # a new window
+
+
+@pytest.mark.parametrize("policy", ["shed", "ring"])
+def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
+    """Seeded random puts and takes over five keys against a plain model: per-key lists, a
+    round-robin turn, and when full, one of the longest keys (the new sample's, if it is one)
+    gives up its newest (`shed`) or oldest (`ring`)."""
+    rng = np.random.default_rng(11)
+    inbox = Inbox(7, policy)
+    queues: dict[str, list[int]] = {}
+    turn: list[str] = []
+    shed: Counter[str] = Counter()
+    for i in range(3000):
+        if rng.random() < 0.6:
+            key = f"k{int(rng.integers(5)) if rng.random() < 0.5 else 0}"  # k0 floods
+            inbox.put(item(i, key))
+            if key not in queues:
+                queues[key], turn = [], [*turn, key]
+            queues[key].append(i)
+            given_up = inbox.take_shed()
+            if sum(map(len, queues.values())) > 7:
+                most = max(map(len, queues.values()))
+                longest = {k for k in queues if len(queues[k]) == most}
+                [(victim, n)] = given_up.items()
+                assert n == 1 and victim in longest and (victim == key or key not in longest)
+                queues[victim].pop(-1 if policy == "shed" else 0)
+                shed[victim] += 1
+                if not queues[victim]:
+                    del queues[victim]
+                    turn.remove(victim)
+        else:
+            most = int(rng.integers(1, 4))
+            want: list[tuple[str, int]] = []
+            while len(want) < most and turn:
+                key = turn.pop(0)
+                want.append((key, queues[key].pop(0)))
+                if queues[key]:
+                    turn.append(key)
+                else:
+                    del queues[key]
+            got = payloads(inbox.get_many(most, 0))
+            assert got == want
+        assert len(inbox) == sum(map(len, queues.values()))
+    assert sum(shed.values()) == inbox.dropped > 0
+    assert shed.most_common(1)[0][0] == "k0"  # the key that floods pays most
