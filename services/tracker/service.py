@@ -41,7 +41,9 @@ class TrackerSettings(MapSettings):
         default=3, ge=1, description="updates before an unlabelled track shows"
     )
     inbox_capacity: int = Field(
-        default=10_000, ge=1, description="ring size; the oldest drop first"
+        default=10_000,
+        ge=1,
+        description="samples queued; when full, the oldest of the longest key drop",
     )
 
     def engine_config(self) -> TrackerConfig:
