@@ -41,18 +41,15 @@ from services.bus.node import Node
 from services.bus.settings import BusSettings
 from services.core.geometry import cartesian_to_polar, wrap_angle
 from services.demo import free_endpoint
+from services.deploy import files
 
 KEYS = Keys()
 ROOT = Path(__file__).resolve().parents[1]
 PER_SCAN = 10  # T1 (the reference) and 9 others
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "router.json5"
-CREDENTIALS = ROOT / "deploy" / "zenoh" / "credentials.txt"
+DEPLOYMENT = ROOT / "deploy" / "deployment.toml"
 EPOCH = time.time()  # the reference's pass starts here
 FLOOD_RATE = 100_000.0  # samples/s of the flood row: 1 KB junk and repeats, 100 MB/s
-
-
-def passwords() -> dict[str, str]:
-    return dict(line.split(":", 1) for line in CREDENTIALS.read_text().split())
 
 
 def rss_mib(pid: int) -> float:
@@ -99,8 +96,10 @@ class Rig:
     """A router and a correction service as processes, a feed and a watcher here.
 
     With `acl`, the router loads the shipped deploy/zenoh/router.json5 (only its listen endpoint
-    and the credentials file's path written over it) and every session has its identity: the
-    feed `sensor`, the correction `correction`, the watcher `remote`."""
+    and the credentials file's path written over it), the credentials are generated from
+    deploy/deployment.toml as `errxfer deploy-config` makes them, and every session has its
+    identity: the feeds `radar-R1` and `gps-T1`, the correction `correction-a`, the watcher
+    `remote`."""
 
     def __init__(self, state_dir: str, env: dict[str, str] | None = None, acl: bool = False):
         self.endpoint = free_endpoint()
@@ -109,13 +108,18 @@ class Rig:
         self.env.update(env or {})
         self.state_dir = state_dir
         self.log = Path(state_dir) / "correction.log"  # its stderr, over its restarts
+        secrets = Path(state_dir) / "deploy"
+        files.write(files.load(DEPLOYMENT), str(DEPLOYMENT), secrets)
+        credentials = secrets / "secrets" / "credentials.txt"
+        self.passwords = files.read_credentials(credentials)
         self.overrides = Path(state_dir) / "router-overrides.json5"
         self.overrides.write_text(
-            json.dumps({"transport/auth/usrpwd/dictionary_file": str(CREDENTIALS)})
+            json.dumps({"transport/auth/usrpwd/dictionary_file": str(credentials)})
         )
         self.router = self.start_router()
         self.correction = self.start_correction()
-        self.feed = Node(self.client("sensor"), "reliability").__enter__()
+        self.feed = Node(self.client("radar-R1"), "reliability").__enter__()
+        self.gps = Node(self.client("gps-T1"), "reliability").__enter__()
         self.watcher = Node(self.client("remote"), "reliability").__enter__()
         self.watch = Watch()
         for key_expr in (KEYS.corrected("**"), KEYS.rejected("**"), KEYS.missed("**")):
@@ -128,7 +132,7 @@ class Rig:
         if not self.acl:
             return BusSettings(mode="client", connect=[self.endpoint])
         return BusSettings(
-            mode="client", connect=[self.endpoint], user=user, password=passwords()[user]
+            mode="client", connect=[self.endpoint], user=user, password=self.passwords[user]
         )
 
     def spawn(
@@ -136,7 +140,7 @@ class Rig:
     ) -> subprocess.Popen[bytes]:
         env = dict(self.env)
         if user is not None and self.acl:
-            env.update(ERRXFER_USER=user, ERRXFER_PASSWORD=passwords()[user])
+            env.update(ERRXFER_USER=user, ERRXFER_PASSWORD=self.passwords[user])
         with open(log or os.devnull, "ab") as stderr:
             return subprocess.Popen(
                 [sys.executable, "-m", "services.cli", *args],
@@ -164,6 +168,8 @@ class Rig:
             "correct",
             "--connect",
             self.endpoint,
+            "--instance",  # correction-a's own liveliness key, R1 its sensor
+            "a",
             "--reference",
             "T1",
             "--rho",
@@ -172,12 +178,13 @@ class Rig:
             self.state_dir,
             "--snapshot-interval",
             "0.5",
-            user="correction",
+            user="correction-a",
             log=self.log,
         )
 
     def close(self) -> None:
         self.feed.close()
+        self.gps.close()
         self.watcher.close()
         for p in (self.correction, self.router):
             p.terminate()
@@ -242,7 +249,7 @@ def stream(
             hook(rig, k)
         t_s = time.time()
         for gps_fix in gps(k, t_s) if gps else [fix(t_s)]:
-            rig.feed.publish(KEYS.gps("T1"), gps_fix)
+            rig.gps.publish(KEYS.gps("T1"), gps_fix)
             sent += 1
         for sensor in sensors:
             for p in plots(k, t_s, sensor):

@@ -6,11 +6,11 @@ its own policy, `default_permission: deny`. What each may do:
 
     radar-{sensor}      put radar/{sensor}, radar_scan/{sensor}          (one per radar feed)
     gps-{reference}     put gps/{reference}                              (one per GPS feed)
-    correction-{inst}   put corrected/{s}, corrected_scan/{s} for the sensors s it owns and
-                        rejected/correction; answer state/{s}; alive/correction/{inst} and
-                        alive/sensor/{s}; read everything
-    tracker             put tracks/**, rejected/tracker; alive/tracker/*; read everything
-    viewer              put rejected/viewer; alive/viewer/*; read everything
+    correction-{inst}   put corrected/{s}, corrected_scan/{s} for the sensors s it owns,
+                        rejected/correction and missed/correction; answer state/{s};
+                        alive/correction/{inst} and alive/sensor/{s}; read everything
+    tracker             put tracks/**, rejected/tracker, missed/tracker; alive/tracker/*; read
+    viewer              put rejected/viewer, missed/viewer; alive/viewer/*; read everything
     simulator           put every feed of the deployment and truth/*; alive/simulator/*; read
     {reader}            read everything, write nothing
 
@@ -116,7 +116,7 @@ def identities(d: Deployment) -> list[Identity]:
         out.append(
             Identity(
                 f"correction-{instance}",
-                writes=(*corrected, k.rejected("correction")),
+                writes=(*corrected, k.rejected("correction"), k.missed("correction")),
                 answers=(k.state(),),
                 replies=tuple(k.state(s) for s in sensors),
                 tokens=(k.alive("correction", instance), *(k.alive("sensor", s) for s in sensors)),
@@ -125,10 +125,10 @@ def identities(d: Deployment) -> list[Identity]:
         )
     writes: tuple[str, ...]
     if d.tracker:
-        writes = (f"{d.root}/tracks/**", k.rejected("tracker"))
+        writes = (f"{d.root}/tracks/**", k.rejected("tracker"), k.missed("tracker"))
         out.append(Identity("tracker", writes=writes, tokens=(k.alive("tracker"),), reads=True))
     if d.viewer:
-        writes = (k.rejected("viewer"),)
+        writes = (k.rejected("viewer"), k.missed("viewer"))
         out.append(Identity("viewer", writes=writes, tokens=(k.alive("viewer"),), reads=True))
     if d.simulator:
         writes = (*feeds(d.sensors, d.references), k.truth())
