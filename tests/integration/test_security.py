@@ -207,6 +207,10 @@ def put_and_check(bus: Bus, writer: str, key: str, marker: bytes) -> bool:
         ("remote", "corrected/R1", False),
         ("remote", "radar/R1", False),
         ("tracker", "tracks/R1/corrected/T2", True),
+        ("correction-a", "missed/correction", True),  # its losses, announced
+        ("tracker", "missed/tracker", True),
+        ("tracker", "missed/correction", False),
+        ("radar-R1", "missed/correction", False),
     ],
 )
 def test_each_identity_writes_only_its_own_keys(secured, writer, key, allowed):
