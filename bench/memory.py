@@ -58,7 +58,8 @@ def histories(n: int) -> CorrectionEngine:
     for i in range(n):
         for j in range(600):
             engine.take_gps(
-                GpsFix(target_id=f"T{i}", t_s=j * 0.1, x_m=1000.0 + i, y_m=2000.0, sigma_m=1.0)
+                GpsFix(target_id=f"T{i}", t_s=j * 0.1, x_m=1000.0 + i, y_m=2000.0, sigma_m=1.0),
+                j * 0.1,
             )
     return engine
 

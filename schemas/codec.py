@@ -1,7 +1,11 @@
 """Bytes <-> messages, with a specific reason for every refusal.
 
-Payloads are UTF-8 JSON of one schema. `decode` either returns a validated, frozen message or
-raises `DecodeError(reason, detail)`; the reason is one machine-readable word for the Rejection.
+Payloads are UTF-8 JSON of one schema, declared with zenoh encoding `application/json;{Schema}`
+(or plain `application/json`, or nothing: zenoh's default `zenoh/bytes`). `decode` either returns
+a validated, frozen message or raises `DecodeError(reason, detail)`; the reason is one
+machine-readable word for the Rejection. Types are strict: an integer field takes a JSON integer
+only (not "902", not 903.0), a string field a JSON string, a boolean true or false; a float field
+takes any JSON number.
 """
 
 from __future__ import annotations
@@ -62,12 +66,25 @@ def encoding(model: type[Message]) -> str:
     return f"application/json;{model.__name__}"
 
 
-def decode(model: type[M], payload: bytes) -> M:
+DEFAULT_ENCODING = "zenoh/bytes"  # what a sender that declares no encoding sends
+
+
+def decode(model: type[M], payload: bytes, encoding_text: str | None = None) -> M:
+    """The message in payload; with `encoding_text` (a sample's, from the bus), refused unless
+    it is JSON of this schema, plain JSON, or undeclared."""
+    if encoding_text is not None and encoding_text not in (
+        encoding(model),
+        "application/json",
+        DEFAULT_ENCODING,
+    ):
+        raise DecodeError(
+            "wrong_encoding", f"encoding {encoding_text[:100]!r}, not {encoding(model)!r}"
+        )
     limit = MAX_BATCH_BYTES if "plots" in model.model_fields else MAX_PAYLOAD_BYTES
     if len(payload) > limit:
         raise DecodeError("too_large", f"{len(payload)} bytes > {limit}")
     try:
-        message = _adapter(model).validate_json(payload)
+        message = _adapter(model).validate_json(payload, strict=True)
     except ValidationError as exc:
         first = exc.errors(include_url=False)[0]
         loc = ".".join(str(p) for p in first["loc"])

@@ -221,9 +221,9 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     p.add_argument(
         "--max-clock-skew",
-        type=float,
-        metavar="S",
-        help="refuse t_s further than S from receive time",
+        metavar="S|off",
+        help="refuse t_s further than S from the receive time (default 180); off for data on"
+        " its own clock (a replay of an old recording)",
     )
     p.add_argument(
         "--reorder-scans", type=int, metavar="N", help="scans a late plot may trail by (default 0)"
@@ -561,6 +561,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     from services.simulator.service import publish_feed
 
     scenario = load_scenario(args)
+    if "start_s" not in scenario.feed.model_fields_set:
+        scenario = near_wall_clock(scenario, None if args.fast else args.speed)
     stop = stop_on_signals()
     counts = publish_feed(
         scenario,
@@ -572,6 +574,15 @@ def run_simulate(args: argparse.Namespace) -> int:
     )
     print("errxfer simulate: published " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     return 0
+
+
+def near_wall_clock(scenario: Scenario, speed: float | None) -> Scenario:
+    """The scenario stamped as a live feed would be: its data time runs at `speed` times the
+    wall clock (None: as fast as the bus takes it), and is nearest it half-way, so that a
+    correction checking the clock (`max_clock_skew_s`) takes it."""
+    ahead_s = scenario.steps * scenario.dt_s * (1.0 - 1.0 / speed if speed else 1.0)
+    feed = scenario.feed.model_copy(update={"start_s": max(0.0, time.time() - ahead_s / 2)})
+    return scenario.model_copy(update={"feed": feed})
 
 
 def run_correct(args: argparse.Namespace) -> int:

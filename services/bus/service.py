@@ -115,7 +115,7 @@ class Service(ABC):
             node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
             return
         try:
-            message = codec.decode(model, item.payload)
+            message = codec.decode(model, item.payload, item.encoding)
             self.handle(message, parsed, item, now)
         except codec.Refused as exc:
             node.reject(item, exc.reason, exc.detail)

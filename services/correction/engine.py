@@ -59,6 +59,7 @@ from services.core.geometry import diagonal_covariance, per_channel
 from services.core.reference import Reference, polar_rate, reference_error
 from services.core.registration import Added, Fix, GpsHistory, Registered, Verdict
 from services.core.transfer import wrap_channels
+from services.correction.plausibility import UNBOUNDED, Bounds, Sample, Source
 
 
 def _plain(state: Any) -> dict[str, Any]:
@@ -101,6 +102,8 @@ class EngineConfig:
     stale_after_s: float
     reorder_scans: int
     max_sensors: int = 10_000
+    plausibility: Bounds = UNBOUNDED
+    min_site_range_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.references:
@@ -134,6 +137,12 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
+    source: Source = field(default_factory=Source)  # its recent clock and scan counter
+
+    @property
+    def next_scan(self) -> int:
+        """The service's number for a scan after every scan the sensor has had."""
+        return max([self.closed_through, *self.open]) + 1
 
 
 class CorrectionEngine:
@@ -143,6 +152,9 @@ class CorrectionEngine:
         self.gps: dict[str, GpsHistory] = {
             r: GpsHistory(config.gps_history) for r in config.references
         }
+        self.gps_sources: dict[str, Source] = {r: Source() for r in config.references}
+        # plots refused only when their scan was calibrated (the reference that made it fail)
+        self.rejected: list[tuple[RadarPlot, Refused]] = []
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
@@ -152,7 +164,9 @@ class CorrectionEngine:
     # A service takes everything already queued, then ticks once: each scan's pending plots are
     # then corrected together, in one vectorised `apply`. `on_*` do both, for one message.
 
-    def take_gps(self, fix: GpsFix) -> None:
+    def take_gps(self, fix: GpsFix, now: float) -> None:
+        """File a fix of a reference; refused at a radar site, or when its time or the speed it
+        implies does not fit the reference's recent fixes (`plausibility`)."""
         history = self.gps.get(fix.target_id)
         if history is None:
             raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
@@ -167,30 +181,47 @@ class CorrectionEngine:
             assert fix.y_m is not None
             x, y, z = fix.x_m, fix.y_m, float("nan") if fix.z_m is None else fix.z_m
             frame = Frame.LOCAL
-        try:
-            added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
-        except ValueError as exc:
-            raise Refused("frame_mismatch", str(exc)) from None
+        first = next(iter(history), None)
+        if first is not None and first.frame is not frame:
+            raise Refused("frame_mismatch", f"a fix in frame {frame}, after fixes in {first.frame}")
+        near = self._at_site(np.array([x, y, z]), frame, self._sites_in_use())
+        if near is not None:
+            raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
+        source = self.gps_sources[fix.target_id]
+        admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), self._bounds)
+        added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         if added is Added.DUPLICATE:
             raise Refused("duplicate", f"GPS fix of {fix.target_id} at {fix.t_s} s again")
         if added is Added.TOO_OLD:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
+        source.commit(admission)
+        if admission.index != 0 and len(source.epochs) > 1:
+            # The reference switched epochs (a confirmed clock change, or back from one): fixes
+            # ahead of this one belong to the other and would stop plots waiting for theirs.
+            horizon = fix.t_s + self._bounds.max_time_jump_s
+            kept = GpsHistory(self.config.gps_history)
+            for f in history:
+                if f.t_s <= horizon:
+                    kept.add(f)
+            self.gps[fix.target_id] = kept
 
     def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
         """File a whole scan (complete by definition); returns the plots refused one by one."""
         refused = []
+        filed = set()
         for plot in scan.plots:
             try:
-                self.take_plot(plot, now)
+                filed.add(self.take_plot(plot, now))
             except Refused as exc:
                 refused.append((plot, exc))
         rec = self.sensors.get(scan.sensor_id)
-        if rec is not None and scan.scan in rec.open:
-            rec.open[scan.scan].complete = True
+        for k in filed:
+            if rec is not None and k in rec.open:
+                rec.open[k].complete = True
         return refused
 
     def on_gps(self, fix: GpsFix, now: float) -> list[CorrectedPlot]:
-        self.take_gps(fix)
+        self.take_gps(fix, now)
         return self.on_tick(now)
 
     def on_plot(self, plot: RadarPlot, now: float) -> list[CorrectedPlot]:
@@ -210,24 +241,30 @@ class CorrectionEngine:
                 out += self._advance(rec, sensor_id, now)
         return out
 
-    def take_plot(self, plot: RadarPlot, now: float) -> SensorRecord:
-        """File one plot in its open scan (a later scan completes the earlier ones)."""
+    def take_plot(self, plot: RadarPlot, now: float) -> int:
+        """File one plot in its open scan (a later scan completes the earlier ones); refused when
+        its time or scan number does not fit the sensor's recent plots (`plausibility`).
+        Returns the service's number of its scan (the plot's own, unless the radar's counter
+        was reset or jumped)."""
         rec = self._sensor(plot.sensor_id, 2 if plot.elevation_rad is None else 3)
-        if plot.scan <= rec.closed_through:
+        admission = rec.source.admit(Sample(plot.t_s, now, plot.scan), self._bounds, rec.next_scan)
+        k = rec.source.scan_of(admission)
+        if k <= rec.closed_through:
             raise Refused(
                 "late",
                 f"scan {plot.scan} of {plot.sensor_id} is closed (through {rec.closed_through})",
             )
-        for k, open_scan in rec.open.items():
-            if k < plot.scan - self.config.reorder_scans:
-                open_scan.complete = True
-        if plot.scan not in rec.open:
-            rec.open[plot.scan] = OpenScan(plot.scan, opened_at=now)
-        scan = rec.open[plot.scan]
-        if plot.plot_id in scan.seen:
+        scan = rec.open.get(k)
+        if scan is not None and plot.plot_id in scan.seen:
             raise Refused(
                 "duplicate", f"plot {plot.plot_id} of scan {plot.scan} of {plot.sensor_id} again"
             )
+        rec.source.commit(admission)
+        for j, open_scan in rec.open.items():
+            if j < k - self.config.reorder_scans:
+                open_scan.complete = True
+        if scan is None:
+            scan = rec.open[k] = OpenScan(k, opened_at=now)
         scan.seen.add(plot.plot_id)
         rec.counters["plots"] += 1
         rec.last_plot_recv_s = now
@@ -237,7 +274,7 @@ class CorrectionEngine:
             scan.reference = plot
         else:
             scan.pending.append(plot)
-        return rec
+        return k
 
     def idle(self) -> bool:
         """No plot is waiting for its reference."""
@@ -264,10 +301,12 @@ class CorrectionEngine:
                     "closed_through": max([rec.closed_through, *rec.open]),
                     "last_reference": rec.last_reference,
                     "counters": dict(rec.counters),
+                    "epochs": rec.source.export(),
                 }
                 for sid, rec in self.sensors.items()
             },
             "gps": {ref: [dataclasses.asdict(f) for f in h] for ref, h in self.gps.items()},
+            "gps_epochs": {ref: source.export() for ref, source in self.gps_sources.items()},
         }
 
     def import_state(self, doc: dict[str, Any]) -> None:
@@ -286,6 +325,7 @@ class CorrectionEngine:
                 channels=s["channels"],
                 closed_through=s["closed_through"],
                 last_reference=s["last_reference"],
+                source=Source.restore(s.get("epochs", [])),
             )
             rec.counters.update(s["counters"])
             self.sensors[sid] = rec
@@ -293,6 +333,8 @@ class CorrectionEngine:
             history = self.gps.setdefault(ref, GpsHistory(self.config.gps_history))
             for f in fixes:
                 history.add(Fix(**{**f, "frame": Frame(f["frame"])}))
+        for ref, epochs in doc.get("gps_epochs", {}).items():
+            self.gps_sources[ref] = Source.restore(epochs)
 
     # state for the queryable -----------------------------------------------------------------
     def stale(self, sensor_id: str, now: float) -> bool:
@@ -354,17 +396,51 @@ class CorrectionEngine:
             )
         return rec
 
+    @property
+    def _bounds(self) -> Bounds:
+        return self.config.plausibility
+
+    def _sites_in_use(self) -> list[tuple[str, Site]]:
+        """The configured sites, and the origin while some radar has none (or none is given)."""
+        sites = list(self.config.sites.items())
+        if not sites or any(s not in self.config.sites for s in self.sensors):
+            sites.append(("a radar at the origin", ORIGIN))
+        return sites
+
+    def _at_site(
+        self, position_m: np.ndarray, frame: Frame, sites: list[tuple[str, Site]]
+    ) -> str | None:
+        """Where a position (x, y, z; z NaN if unknown) in `frame` lies within
+        `min_site_range_m` of one of the sites (a receiver's fix at (0, 0) or at the antenna:
+        no reference error can be had there), or None. Sites not given in that frame are
+        skipped."""
+        for name, site in sites:
+            try:
+                p = site.local(position_m, frame)
+            except ValueError:
+                continue
+            r = float(np.hypot(p[0], p[1]) if np.isnan(p[2]) else np.linalg.norm(p))
+            if r < self.config.min_site_range_m:
+                return f"{r:.1f} m from {name} (within {self.config.min_site_range_m:g} m)"
+        return None
+
     def _advance(self, rec: SensorRecord, sensor_id: str, now: float) -> list[CorrectedPlot]:
-        """Calibrate and flush open scans in order; stop at the first that must still wait."""
+        """Calibrate and flush open scans in order; stop at the first that must still wait.
+        A scan that fails (any exception: a bug, an input no check foresaw) is contained: its
+        plots go out with the reason, or are rejected, and it is closed, so later scans flow."""
         out: list[CorrectedPlot] = []
         for k in sorted(rec.open):
             scan = rec.open[k]
             timed_out = now - scan.opened_at >= self.config.max_wait_s
-            if scan.calibration is None and not self._try_calibrate(
-                rec, sensor_id, scan, timed_out
-            ):
-                break
-            out += self._emit(rec, sensor_id, scan, scan.pending)
+            try:
+                if scan.calibration is None and not self._try_calibrate(
+                    rec, sensor_id, scan, timed_out
+                ):
+                    break
+                out += self._emit(rec, sensor_id, scan, scan.pending)
+            except Exception as exc:
+                out += self._contain(rec, sensor_id, scan, exc)
+                timed_out = True
             scan.pending = []
             if scan.complete or timed_out:
                 del rec.open[k]
@@ -374,6 +450,27 @@ class CorrectionEngine:
                     rec.counters["scans_skipped"] += k - rec.closed_through - 1
                 rec.closed_through = k
         return out
+
+    def _contain(
+        self, rec: SensorRecord, sensor_id: str, scan: OpenScan, exc: Exception
+    ) -> list[CorrectedPlot]:
+        """A scan whose calibration or correction raised: counted; its plots go out
+        `bias_only` (or `uncorrected`) with the reason, its reference plot is rejected, and if
+        even that fails, every plot of it is rejected."""
+        rec.counters["internal_error"] += 1
+        reason = f"internal error in scan {scan.scan}: {exc!r}"[:400]
+        refusal = Refused("internal_error", reason)
+        if scan.reference is not None and scan.calibration is None:
+            self.rejected.append((scan.reference, refusal))
+        try:
+            if scan.calibration is None:
+                rec.state, scan.calibration = calibrate(
+                    rec.state, None, 0.0, self.config.transfer, reason
+                )
+            return self._emit(rec, sensor_id, scan, scan.pending)
+        except Exception:
+            self.rejected += [(p, refusal) for p in scan.pending]
+            return []
 
     def _try_calibrate(
         self, rec: SensorRecord, sensor_id: str, scan: OpenScan, timed_out: bool
@@ -401,7 +498,15 @@ class CorrectionEngine:
                 return False
             ref_plot, reg, reason = found
         reference = None
+        near = None
         if ref_plot is not None and reg.verdict is Verdict.OK:
+            assert reg.position_m is not None
+            site = [(f"the site of {sensor_id}", self.config.site(sensor_id))]
+            near = self._at_site(reg.position_m, reg.frame, site)
+        if ref_plot is not None and near is not None:  # defended at intake too (`take_gps`)
+            reason = f"reference {ref_plot.target_id}: GPS {near}"
+            self.rejected.append((ref_plot, Refused("at_site", reason)))
+        elif ref_plot is not None and reg.verdict is Verdict.OK:
             built = self._reference(sensor_id, rec.channels, ref_plot, reg)
             if isinstance(built, str):
                 reason = f"reference {ref_plot.target_id}: {built}"

@@ -6,6 +6,7 @@ import threading
 import time
 from typing import Any
 
+from schemas import codec
 from schemas.codec import Refused
 from schemas.keys import Parsed
 from schemas.messages import (
@@ -24,6 +25,8 @@ from services.bus.settings import BusSettings
 from services.correction import snapshot
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
+
+RADAR_ENCODING = codec.encoding(RadarPlot)
 
 
 class CorrectionService(Service):
@@ -90,7 +93,7 @@ class CorrectionService(Service):
                 for plot, exc in self.engine.take_scan(message, now):
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             elif isinstance(message, GpsFix):
-                self.engine.take_gps(message)
+                self.engine.take_gps(message, now)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
 
@@ -99,6 +102,7 @@ class CorrectionService(Service):
             out = self.engine.on_tick(now)
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
         self._publish(out)
+        self._reject_refused(now)
         self._sensor_liveliness(fresh)
         if self.snapshot_path is not None and now >= self._next_snapshot:
             self._next_snapshot = now + self.settings.snapshot_interval_s
@@ -117,9 +121,20 @@ class CorrectionService(Service):
         with self._lock:
             out = self.engine.on_tick(float("inf"))
         self._publish(out)
+        self._reject_refused(time.time())
         if self.snapshot_path is not None:
             with self._lock:
                 snapshot.save(self.engine, self.snapshot_path)
+
+    def _reject_refused(self, now: float) -> None:
+        """Rejections of the plots the engine refused only when their scan was calibrated (a
+        reference at the radar site, a scan that failed): each as it came on its key."""
+        with self._lock:
+            refused, self.engine.rejected = self.engine.rejected, []
+        for plot, exc in refused:
+            payload = codec.encode(plot)
+            received = Received(self.keys.radar(plot.sensor_id), payload, RADAR_ENCODING, now)
+            self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
 
     def _publish(self, plots: list[CorrectedPlot]) -> None:
         """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.messages import Identifier
@@ -14,6 +14,7 @@ from services.core.association import gate_threshold
 from services.core.frames import Site
 from services.core.scenario import geodetic_site, make_transfer_config
 from services.correction.engine import EngineConfig
+from services.correction.plausibility import Bounds
 
 
 class CorrectionSettings(BaseSettings):
@@ -80,10 +81,11 @@ class CorrectionSettings(BaseSettings):
         description="reference samples after which one outside the gate is not trusted (GPS jump)",
     )
     max_clock_skew_s: float | None = Field(
-        default=None,
+        default=180.0,
         gt=0,
-        description="refuse plots and fixes whose t_s is further than this from the receive time;"
-        " off by default (simulations and replays run on their own clock)",
+        description="refuse plots and fixes whose t_s is further than this from the receive time"
+        " (the service's clock), s; None (`--max-clock-skew off`) for data on its own clock:"
+        " simulations (`from_scenario`) and replays of old recordings",
     )
     state_dir: Path | None = Field(
         default=None, description="keep a snapshot of the state here, restored at start-up"
@@ -112,6 +114,52 @@ class CorrectionSettings(BaseSettings):
     inbox_capacity: int = Field(
         default=100_000, ge=1, description="samples buffered before pushing back"
     )
+    max_time_jump_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=86_400,
+        description="a plot or fix whose t_s steps further than this from its source's latest"
+        " (plus the time the source was silent) is refused (`time_jump`), unless"
+        " `confirm_samples` in a row confirm a clock change, s",
+    )
+    max_scan_jump: int = Field(
+        default=10,
+        ge=1,
+        le=1_000_000,
+        description="a plot's scan may run this many scans ahead of its sensor's latest, beyond"
+        " what the time since then at the sensor's scan period allows; further is refused"
+        " (`scan_jump`), as is a scan number that goes back while time goes on, unless"
+        " `confirm_samples` in a row confirm a counter reset",
+    )
+    max_speed_mps: float = Field(
+        default=1500.0,
+        gt=0,
+        le=1.0e5,
+        description="a reference's fix implying a faster move from its latest (plus 5 GPS"
+        " sigmas) is refused (`implausible_speed`), m/s",
+    )
+    confirm_samples: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description="consecutive refused samples of a source that agree with each other and"
+        " make it a new epoch (a restart, a clock change, a counter reset, a relocation)",
+    )
+    min_site_range_m: float = Field(
+        default=100.0,
+        ge=0,
+        le=1.0e5,
+        description="a GPS fix within this of a radar site (in the fix's frame; the origin"
+        " while some radar has no site) is refused (`at_site`): no reference error there, m",
+    )
+
+    @field_validator("max_clock_skew_s", mode="before")
+    @classmethod
+    def _off(cls, value: object) -> object:
+        """`off` (a flag's or a variable's word for None) turns the clock-skew check off."""
+        return (
+            None if isinstance(value, str) and value.strip().lower() in ("off", "none") else value
+        )
 
     def engine_config(self) -> EngineConfig:
         return EngineConfig(
@@ -129,12 +177,21 @@ class CorrectionSettings(BaseSettings):
             trust_after=self.trust_after,
             stale_after_s=self.stale_after_s,
             reorder_scans=self.reorder_scans,
+            plausibility=Bounds(
+                max_time_jump_s=self.max_time_jump_s,
+                max_scan_jump=self.max_scan_jump,
+                max_speed_mps=self.max_speed_mps,
+                confirm=self.confirm_samples,
+            ),
+            min_site_range_m=self.min_site_range_m,
         )
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, **overrides: object) -> CorrectionSettings:
-        """The correction a simulated scenario calls for: its reference, transfer and sites."""
+        """The correction a simulated scenario calls for: its reference, transfer and sites, on
+        the scenario's own clock (no clock-skew check)."""
         values: dict[str, object] = {
+            "max_clock_skew_s": None,
             "references": [scenario.reference.id],
             "gain": scenario.gain,
             "correlation": scenario.correlation,

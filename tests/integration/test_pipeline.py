@@ -326,7 +326,8 @@ def test_a_slow_consumer_never_slows_the_correction(client, router, observe):
         assert slow.stdout is not None
         assert slow.stdout.readline().strip() == "ready"
         watch = observe(KEYS.corrected("**"))
-        correction = CorrectionService(CorrectionSettings(references=["T1"]), client)
+        settings = CorrectionSettings(references=["T1"], max_clock_skew_s=None)  # t_s from 0
+        correction = CorrectionService(settings, client)
         stream = make_stream(200, 50, 1, False)
         with running(correction), Node(client, "feeder") as feeder:
             assert feeder.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)

@@ -170,6 +170,8 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
         str(tmp_path),
         "--snapshot-interval",
         "0.1",
+        "--max-clock-skew",
+        "off",  # the feed runs on the scenario's clock, from 0 s
     )
     first = second = None
     try:
@@ -256,6 +258,8 @@ def test_sigterm_under_load_ends_the_service_within_seconds_with_its_snapshot(tm
                 str(tmp_path),
                 "--snapshot-interval",
                 "60",
+                "--max-clock-skew",
+                "off",
             )
             assert probe.wait_alive(KEYS.alive("correction"), 1, TIMEOUT_S)
             stop_feeding = threading.Event()

@@ -101,8 +101,10 @@ def test_the_example_csv_feed_imports_and_replays_to_the_radar_s_biases(client, 
     )
     assert done.returncode == 0, done.stderr
     assert "270 plots and 357 GPS fixes" in done.stdout
-    settings = CorrectionSettings(
-        references=["TFI101"], geodetic_sites={"KEF": (63.985, -22.605, 50.0)}
+    settings = CorrectionSettings(  # a recording of the past: off the service's clock
+        references=["TFI101"],
+        geodetic_sites={"KEF": (63.985, -22.605, 50.0)},
+        max_clock_skew_s=None,
     )
     correction = CorrectionService(settings, client)
     with running(correction):

@@ -134,7 +134,7 @@ def test_no_plot_waits_longer_than_the_bound():
 def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kept_in_order():
     settings = CorrectionSettings.from_scenario(SCENARIO, gps_history=3)
     engine = CorrectionEngine(settings.engine_config())
-    fix = GpsFix(target_id="T1", t_s=5.0, x_m=1.0, y_m=2.0, sigma_m=1.0)
+    fix = GpsFix(target_id="T1", t_s=5.0, x_m=1.0, y_m=2000.0, sigma_m=1.0)
     engine.on_gps(fix, 0.0)
     with pytest.raises(Refused, match="again") as exc:
         engine.on_gps(fix, 0.0)
@@ -145,7 +145,7 @@ def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kep
         engine.on_gps(fix.model_copy(update={"t_s": t, "x_m": t}), 0.0)
     history = engine.gps["T1"]
     assert [f.t_s for f in history] == [5.0, 6.0, 7.0]
-    assert history.at(6.5, 1.0).xy_m.tolist() == [6.5, 2.0]  # type: ignore[union-attr]
+    assert history.at(6.5, 1.0).xy_m.tolist() == [6.5, 2000.0]  # type: ignore[union-attr]
     engine.on_gps(fix.model_copy(update={"t_s": 5.5}), 0.0)  # full: the oldest goes
     assert [f.t_s for f in history] == [5.5, 6.0, 7.0]
     with pytest.raises(Refused, match="older than the history") as exc:
@@ -184,10 +184,10 @@ def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
     assert [p.model_dump() for p in sorted(got, key=key)] == [
         p.model_dump() for p in sorted(by_plot, key=key)
     ]
-    again = RadarScan(
+    again = RadarScan(  # 15 s old: late (a minute old would be a time jump)
         sensor_id="R1",
-        scan=3,
-        plots=[m for m in messages if isinstance(m, RadarPlot) and m.scan == 3],
+        scan=45,
+        plots=[m for m in messages if isinstance(m, RadarPlot) and m.scan == 45],
     )
     out, refused = engine.on_scan(again, 0.0)
     assert out == []
@@ -290,7 +290,10 @@ def test_a_gps_jump_is_not_trusted_and_corrections_resume_after_a_dropout():
         for m in messages
     ]
     gap = [m for m in messages if not (isinstance(m, GpsFix) and 35.0 < m.t_s < 45.0)]
-    engine, out = run_engine(SCENARIO, jumped)
+    # the speed bound would refuse the jump at intake (test_plausibility): the gate's own test
+    engine, out = run_engine(
+        SCENARIO, jumped, CorrectionSettings.from_scenario(SCENARIO, max_speed_mps=1e5)
+    )
     scan25 = [p for p in out if p.scan == 25]
     assert {p.status for p in scan25} == {"bias_only"}
     assert "GPS jump" in (scan25[0].reason or "")

@@ -93,7 +93,7 @@ def service() -> tuple[CorrectionService, StandInNode]:
 def run(items: list[tuple[str, bytes]]) -> tuple[list[CorrectedPlot], StandInNode]:
     svc, node = service()
     for i, (key, payload) in enumerate(items):
-        svc.take(Received(key, payload, "", NOW + i * 1e-4), NOW + i * 1e-4)
+        svc.take(Received(key, payload, codec.DEFAULT_ENCODING, NOW + i * 1e-4), NOW + i * 1e-4)
         svc.tick(NOW + i * 1e-4)
     svc.tick(NOW + 1e6)
     return [m for _, m in node.published if isinstance(m, CorrectedPlot)], node
