@@ -196,12 +196,13 @@ class CorrectionEngine:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
         if admission.index != 0 and len(source.epochs) > 1:
-            # The reference switched epochs (a confirmed clock change, or back from one): fixes
-            # ahead of this one belong to the other and would stop plots waiting for theirs.
-            horizon = fix.t_s + self._bounds.max_time_jump_s
-            kept = GpsHistory(self.config.gps_history)
+            # The reference switched epochs (a confirmed clock change or relocation, or back
+            # from one): the fixes that do not fit this one are the other's, and no plot of
+            # this one may be registered to them.
+            epoch, kept = source.epochs[0], GpsHistory(self.config.gps_history)
             for f in history:
-                if f.t_s <= horizon:
+                s = Sample(f.t_s, epoch.recv_s, None, (f.x_m, f.y_m, f.z_m), f.sigma_m)
+                if epoch.misfit(s, self._bounds) is None:
                     kept.add(f)
             self.gps[fix.target_id] = kept
 
