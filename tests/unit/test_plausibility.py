@@ -9,6 +9,7 @@ the service, tests/integration/test_plausible.py).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 
 import pytest
 
@@ -36,7 +37,7 @@ LAG_S = 0.05
 Timed = list[tuple[RadarPlot | GpsFix, float]]  # a message and its receive time
 
 
-def live(messages: list[RadarPlot | GpsFix]) -> Timed:
+def live(messages: Sequence[RadarPlot | GpsFix]) -> Timed:
     return [(m, m.t_s + LAG_S) for m in messages]
 
 
@@ -64,11 +65,11 @@ def dumps(plots: list[CorrectedPlot]) -> list[dict]:
     return sorted((p.model_dump() for p in plots), key=lambda d: (d["scan"], d["plot_id"]))
 
 
-_, CLEAN, _ = run(live(GOOD))
+CLEAN = run(live(GOOD))[1]
 
 
 def insert_after(
-    t_s: float, bad: list[RadarPlot | GpsFix], good: list[RadarPlot | GpsFix] = GOOD
+    t_s: float, bad: Sequence[RadarPlot | GpsFix], good: Sequence[RadarPlot | GpsFix] = GOOD
 ) -> Timed:
     """The good stream, received live, with the bad messages received right after time t_s."""
     timed = live(good)
@@ -117,15 +118,15 @@ def test_a_reference_at_the_site_found_when_calibrating_is_rejected_and_its_scan
 class FailingEngine(CorrectionEngine):
     """A stand-in for a bug no check foresaw: building scan 20's reference raises."""
 
-    def _reference(self, sensor_id, channels, plot, reg):  # type: ignore[no-untyped-def]
+    def _reference(self, sensor_id, channels, plot, reg):
         if plot.scan == 20:
             raise RuntimeError("a bug")
         return super()._reference(sensor_id, channels, plot, reg)
 
 
 def test_an_exception_in_a_scan_is_contained_to_that_scan():
-    eng = FailingEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
-    eng, out, refused = run(live(GOOD), eng)
+    failing = FailingEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+    eng, out, refused = run(live(GOOD), failing)
     assert refused == []
     (rejected,) = eng.rejected
     assert (rejected[0].scan, rejected[0].target_id, rejected[1].reason) == (
@@ -202,7 +203,7 @@ def test_a_scan_counter_reset_is_adopted_after_three_scans_and_counts_no_gap():
         for m in GOOD
     ]
     eng, out, refused = run(live(reset))
-    assert {m.scan for m, _ in refused} == {0, 1}  # type: ignore[attr-defined]
+    assert {m.scan for m, _ in refused if isinstance(m, RadarPlot)} == {0, 1}
     assert {r for _, r in refused} == {"scan_jump"}
     after = [p for p in out if p.t_s >= 32.0]
     assert len(after) == 2 * 28
@@ -238,7 +239,7 @@ def test_a_relocation_confirmed_by_three_fixes_is_adopted():
 # -- the snapshot -------------------------------------------------------------------------------
 def test_the_snapshot_after_attacks_holds_nothing_refused_and_restores_to_correct():
     plot = next(m for m in GOOD if isinstance(m, RadarPlot) and m.scan == 20)
-    attacks = [
+    attacks: list[RadarPlot | GpsFix] = [
         fix_at(9.9e9, 17000.0, 30000.0),
         fix_at(20.01, 0.0, 0.0),
         plot.model_copy(update={"scan": 10**15}),
