@@ -158,3 +158,121 @@ def test_scenario_loads_from_json_and_toml(tmp_path):
 def test_bad_scenarios_are_refused(data):
     with pytest.raises(ValidationError):
         Scenario.model_validate(data)
+
+
+# -- strict types and the declared encoding, at the codec -----------------------------------------
+from schemas import codec  # noqa: E402
+from schemas.messages import (  # noqa: E402
+    MESSAGES,
+    BiasState,
+    CorrectedScan,
+    Message,
+    RadarScan,
+    TrackState,
+    TruthState,
+)
+
+_P = RadarPlot(**PLOT)
+_C = CorrectedPlot(**CORRECTED, status="corrected")
+EXAMPLES: dict[type[Message], Message] = {
+    RadarPlot: _P,
+    RadarScan: RadarScan(sensor_id="R1", scan=3, plots=[_P]),
+    GpsFix: GpsFix(target_id="T1", t_s=1.0, x_m=1.0, y_m=2.0, sigma_m=1.0),
+    TruthState: TruthState(target_id="T1", t_s=1.0, x_m=1.0, y_m=2.0, vx_mps=0.0, vy_mps=1.0),
+    CorrectedPlot: _C,
+    CorrectedScan: CorrectedScan(sensor_id="R1", scan=3, plots=[_C]),
+    TrackState: TrackState(
+        sensor_id="R1",
+        source="raw",
+        target_id="T2",
+        t_s=1.0,
+        x_m=1.0,
+        y_m=2.0,
+        vx_mps=0.0,
+        vy_mps=0.0,
+        covariance=tuple(tuple(float(i == j) for j in range(4)) for i in range(4)),
+        updates=3,
+    ),
+    BiasState: BiasState(
+        sensor_id="R1",
+        calibrator="cumulative",
+        range_m=1.0,
+        bearing_rad=0.0,
+        variance_range_m2=1.0,
+        variance_bearing_rad2=1e-8,
+        samples=4,
+        stale=False,
+    ),
+    Rejection: Rejection(
+        service="correction",
+        key="errxfer/radar/R1",
+        reason="late",
+        detail="d",
+        payload_prefix="{",
+        payload_bytes=1,
+        t_s=1.0,
+    ),
+}
+
+
+def _coercions(value: object) -> list[object]:
+    """What a lax decoder would coerce to the value's type, and must not."""
+    if isinstance(value, bool):
+        return [int(value), str(value).lower()]
+    if isinstance(value, int):
+        return [str(value), float(value)]
+    if isinstance(value, str):
+        return [7] if not value.isdigit() else [int(value)]
+    return []
+
+
+def test_every_message_is_an_example():
+    assert set(EXAMPLES) == set(MESSAGES)
+
+
+@pytest.mark.parametrize("model", MESSAGES, ids=lambda m: m.__name__)
+def test_no_field_of_any_message_is_coerced_on_the_wire(model):
+    """ "902" or 903.0 for an integer, 7 for a string, 1 or "true" for a boolean: wrong_type."""
+    doc = json.loads(codec.encode(EXAMPLES[model]))
+    assert codec.decode(model, json.dumps(doc).encode()) == EXAMPLES[model]
+    tried = 0
+    for name, value in doc.items():
+        if name in ("schema_version", "status", "source"):  # literals: a value, not a type
+            continue
+        for bad in _coercions(value):
+            with pytest.raises(codec.DecodeError) as exc:
+                codec.decode(model, json.dumps({**doc, name: bad}).encode())
+            assert exc.value.reason == "wrong_type", (name, bad, exc.value.detail)
+            tried += 1
+    assert tried > 0
+
+
+def test_a_float_field_still_takes_a_json_integer():
+    doc = {**PLOT, "range_m": 36000, "t_s": 12}
+    plot = codec.decode(RadarPlot, json.dumps(doc).encode())
+    assert (plot.range_m, plot.t_s) == (36000.0, 12.0)
+    with pytest.raises(codec.DecodeError, match="number") as exc:
+        codec.decode(RadarPlot, json.dumps({**PLOT, "range_m": "36000"}).encode())
+    assert exc.value.reason == "wrong_type"
+
+
+@pytest.mark.parametrize(
+    ("encoding", "ok"),
+    [
+        ("application/json;RadarPlot", True),
+        ("application/json", True),
+        ("zenoh/bytes", True),  # declared nothing
+        ("text/plain", False),
+        ("application/json;GpsFix", False),
+        ("application/octet-stream", False),
+        ("", False),
+    ],
+)
+def test_the_declared_encoding_is_checked(encoding, ok):
+    payload = codec.encode(_P)
+    if ok:
+        assert codec.decode(RadarPlot, payload, encoding) == _P
+    else:
+        with pytest.raises(codec.DecodeError) as exc:
+            codec.decode(RadarPlot, payload, encoding)
+        assert exc.value.reason == "wrong_encoding"
