@@ -25,6 +25,7 @@ from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
 from services.simulator.service import key_of
+from tests import attacks
 
 KEYS = Keys()
 NOW = time.time()
@@ -235,3 +236,68 @@ def test_decoders_refuse_anything_invalid_with_a_reason(payload):
         except codec.DecodeError as exc:
             reasons.append(exc.reason)
     assert set(reasons) <= SPECIFIC
+
+
+# -- schema-valid but implausible messages: none is adopted, nothing good is lost ------------------
+ATTACK_START = NOW - 40.0  # a live range: stamps near the wall clock
+ATTACK_STREAM = attacks.good_stream(ATTACK_START, 36)
+PART1 = [m for m in ATTACK_STREAM if m.t_s < ATTACK_START + 12]  # attacked
+PART2 = [m for m in ATTACK_STREAM if ATTACK_START + 12 <= m.t_s < ATTACK_START + 24]  # after it
+PART3 = [m for m in ATTACK_STREAM if m.t_s >= ATTACK_START + 24]  # into a restored service
+LAG_S = 0.02
+
+
+def attacked_service() -> tuple[CorrectionService, StandInNode]:
+    svc = CorrectionService(attacks.settings(), BusSettings())
+    node = StandInNode()
+    svc._node = node  # type: ignore[assignment]
+    return svc, node
+
+
+def feed_through(svc: CorrectionService, items: list[tuple[str, bytes, bool]]) -> None:
+    """Received live: a good message at its own time (+20 ms), an attack with the one before."""
+    now = NOW
+    for key, payload, good in items:
+        if good:
+            now = json.loads(payload)["t_s"] + LAG_S
+        svc.take(Received(key, payload, codec.DEFAULT_ENCODING, now), now)
+        svc.tick(now)
+
+
+def good_plots(messages: list) -> dict[tuple[str, int, int, float], RadarPlot]:
+    return {(m.sensor_id, m.scan, m.plot_id, m.t_s): m for m in messages if m.target_id == "T2"}
+
+
+def answered(node: StandInNode) -> dict[tuple[str, int, int, float], CorrectedPlot]:
+    return {
+        (m.sensor_id, m.scan, m.plot_id, m.t_s): m
+        for _, m in node.published
+        if isinstance(m, CorrectedPlot)
+    }
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(attacks.recipes(PART1), min_size=1, max_size=60))
+def test_implausible_messages_are_refused_and_correction_resumes(recipes):
+    """Any mix of implausible messages in the first 12 scans: every good plot is answered, none
+    is rejected, from two scans after the attack all are `corrected`, and the snapshot taken
+    then restores into a fresh service that corrects the rest at once."""
+    svc, node = attacked_service()
+    feed_through(svc, attacks.interleave(PART1, recipes, KEYS))
+    feed_through(svc, attacks.interleave(PART2, [], KEYS))
+    svc.tick(PART2[-1].t_s + 10.0)
+    got = answered(node)
+    good = good_plots(PART1 + PART2)
+    assert set(good) <= set(got)  # none lost
+    good_prefixes = {codec.prefix(codec.encode(m)) for m in PART1 + PART2}
+    assert not [r for r in node.rejections if r.payload_prefix in good_prefixes]
+    resumed = [got[k] for k in good if k[3] >= ATTACK_START + 14]
+    assert {p.status for p in resumed} == {"corrected"}
+    doc = json.loads(json.dumps(svc.engine.export_state()))
+    fresh, fresh_node = attacked_service()
+    fresh.engine.import_state(doc)
+    feed_through(fresh, attacks.interleave(PART3, [], KEYS))
+    fresh.tick(PART3[-1].t_s + 10.0)
+    after = answered(fresh_node)
+    assert fresh_node.rejections == []
+    assert {after[k].status for k in good_plots(PART3)} == {"corrected"}
