@@ -20,8 +20,10 @@ and for a GPS fix at p (σ its sigma), against the epoch's latest fix p_e, σ_e,
 
 A sample that fits no epoch is refused (`time_jump`, `scan_jump`, `implausible_speed`), and
 nothing of it is kept but a candidate epoch: `confirm` consecutive refused samples, at as many
-increasing times, that fit each other (a restart, a clock change, a counter reset) make it an
-epoch, the least recently used of two being forgotten (a whole scan at one time counts once).
+increasing times and received over at least `confirm_s`, that fit each other (a restart, a
+clock change, a counter reset) make it an epoch, the least recently used of two being
+forgotten (a whole scan at one time counts once; a burst, however long, never does, and one
+good sample of the source among them starts the count again).
 A single forged stamp is refused, and a source that returns to its old epoch after a burst that
 was adopted is taken back at once: nothing good is lost to the burst.
 
@@ -51,9 +53,10 @@ class Bounds:
     max_scan_jump: int
     max_speed_mps: float
     confirm: int
+    confirm_s: float = 0.0
 
 
-UNBOUNDED = Bounds(math.inf, 2**62, math.inf, 1)
+UNBOUNDED = Bounds(math.inf, 2**62, math.inf, 1, 0.0)
 
 
 @dataclass(frozen=True)
@@ -77,11 +80,12 @@ class Epoch:
     position_m: tuple[float, float, float] | None = None
     sigma_m: float = 0.0
     count: int = 1
+    first_recv_s: float = 0.0  # a candidate's first sample's receive time
 
     @classmethod
     def of(cls, s: Sample) -> Epoch:
         scan = -1 if s.scan is None else s.scan
-        return cls(s.t_s, s.recv_s, scan, 0, (), s.position_m, s.sigma_m)
+        return cls(s.t_s, s.recv_s, scan, 0, (), s.position_m, s.sigma_m, 1, s.recv_s)
 
     def misfit(self, s: Sample, b: Bounds) -> tuple[str, str] | None:
         """Why s does not fit this epoch (reason, detail), or None."""
@@ -161,8 +165,9 @@ class Source:
             misfits.append(why)
         c = self.candidate
         self.candidate = Epoch.of(s) if c is None or c.misfit(s, b) is not None else c.after(s)
-        if self.candidate.count >= b.confirm:
-            made = _renumbered(dataclasses.replace(self.candidate, count=1), s, next_scan)
+        c = self.candidate
+        if c.count >= b.confirm and c.recv_s - c.first_recv_s >= b.confirm_s:
+            made = _renumbered(dataclasses.replace(c, count=1), s, next_scan)
             return Admission(-1, made, s)
         reason, detail = misfits[0]
         raise Refused(reason, f"{detail}; not confirmed ({self.candidate.count}/{b.confirm})")

@@ -145,6 +145,13 @@ class CorrectionSettings(BaseSettings):
         description="consecutive refused samples of a source that agree with each other and"
         " make it a new epoch (a restart, a clock change, a counter reset, a relocation)",
     )
+    confirm_s: float = Field(
+        default=1.0,
+        ge=0,
+        le=3600,
+        description="the samples confirming a new epoch must arrive over at least this long, s:"
+        " a burst of forged samples is never taken for a clock change",
+    )
     min_site_range_m: float = Field(
         default=100.0,
         ge=0,
@@ -182,6 +189,7 @@ class CorrectionSettings(BaseSettings):
                 max_scan_jump=self.max_scan_jump,
                 max_speed_mps=self.max_speed_mps,
                 confirm=self.confirm_samples,
+                confirm_s=self.confirm_s,
             ),
             min_site_range_m=self.min_site_range_m,
         )

@@ -148,11 +148,20 @@ def test_a_fix_far_in_the_future_is_refused_and_nothing_else_changes():
     assert dumps(out) == dumps(CLEAN)
 
 
-def test_a_burst_of_600_future_fixes_costs_at_most_a_scan():
-    """Three agreeing fixes make a new epoch (a clock change), so the burst is taken, but the
-    first good fix after it switches back and drops the burst's fixes from the history."""
+def test_a_burst_of_600_future_fixes_is_refused_whole_and_nothing_else_changes():
+    """600 agreeing fixes, but all at once: never taken for a clock change (`confirm_s`)."""
     burst = [fix_at(1e6 + 0.1 * i, 17000.0, 30000.0) for i in range(600)]
     eng, out, refused = run(insert_after(20.0, burst))
+    assert [r for _, r in refused] == ["time_jump"] * 600
+    assert dumps(out) == dumps(CLEAN)
+    assert all(f.t_s < 1e6 for f in eng.gps["T1"])
+
+
+def test_a_burst_taken_for_a_clock_change_is_undone_by_the_next_good_fix():
+    """Without `confirm_s`, three agreeing fixes make a new epoch and the burst is taken; the
+    first good fix after it switches back and drops the burst's fixes from the history."""
+    burst = [fix_at(1e6 + 0.1 * i, 17000.0, 30000.0) for i in range(600)]
+    eng, out, refused = run(insert_after(20.0, burst), engine(confirm_s=0.0))
     assert [r for _, r in refused] == ["time_jump", "time_jump"]
     assert all(status(out)[k] == {"corrected"} for k in range(22, 60))
     assert all(f.t_s < 1e6 for f in eng.gps["T1"])
@@ -170,7 +179,8 @@ def test_a_plot_stamped_an_hour_ago_is_refused():
 
 def test_a_real_clock_change_is_adopted_after_three_samples():
     """From 30 s on every clock of the range reads 100,000 s more: the radar's first two scans
-    and the reference's first two fixes after it are refused, then corrections resume."""
+    and the reference's fixes of the first second after it are refused (three samples, over
+    `confirm_s`), then corrections resume."""
     shift = 1e5
     changed = [
         (m.model_copy(update={"t_s": m.t_s + shift}) if m.t_s >= 30.0 else m, now)
@@ -180,7 +190,9 @@ def test_a_real_clock_change_is_adopted_after_three_samples():
     plots = [m for m, _ in refused if isinstance(m, RadarPlot)]
     fixes = [m for m, _ in refused if isinstance(m, GpsFix)]
     assert {p.scan for p in plots} == {30, 31}
-    assert len(fixes) == 2
+    assert [round(f.t_s - shift, 2) for f in fixes] == [
+        round(30.05 + 0.1 * i, 2) for i in range(10)
+    ]
     assert {r for _, r in refused} == {"time_jump"}
     assert all(status(out)[k] == {"corrected"} for k in range(33, 60))
 
@@ -222,17 +234,19 @@ def test_a_fix_implying_an_implausible_speed_is_refused_without_poisoning_the_ne
 
 
 def test_a_relocation_confirmed_by_three_fixes_is_adopted():
-    bounds = Bounds(max_time_jump_s=30.0, max_scan_jump=10, max_speed_mps=1500.0, confirm=3)
+    bounds = Bounds(
+        max_time_jump_s=30.0, max_scan_jump=10, max_speed_mps=1500.0, confirm=3, confirm_s=1.0
+    )
     source = Source()
     source.commit(source.admit(Sample(0.0, 0.0, None, (0.0, 0.0, float("nan")), 1.0), bounds))
-    far = [Sample(0.1 * i, 0.1 * i, None, (50_000.0 + i, 0.0, float("nan")), 1.0) for i in (1, 2)]
-    for s in far:
+    far = [Sample(0.6 * i, 0.6 * i, None, (50_000.0 + i, 0.0, float("nan")), 1.0) for i in (1, 2)]
+    for s in far:  # the second is the second of three, but 0.6 s after the first, not 1 s
         with pytest.raises(Refused, match="m/s"):
             source.admit(s, bounds)
-    third = Sample(0.3, 0.3, None, (50_003.0, 0.0, float("nan")), 1.0)
+    third = Sample(1.8, 1.8, None, (50_003.0, 0.0, float("nan")), 1.0)
     source.commit(source.admit(third, bounds))
     assert source.epochs[0].position_m == third.position_m
-    back = Sample(0.4, 0.4, None, (1.0, 0.0, float("nan")), 1.0)  # the old one still fits
+    back = Sample(1.9, 1.9, None, (1.0, 0.0, float("nan")), 1.0)  # the old one still fits
     assert source.admit(back, bounds).index == 1
 
 
