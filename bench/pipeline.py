@@ -165,6 +165,8 @@ class Pipeline:
                     "T1",
                     "--rho",
                     "0.9",
+                    "--max-clock-skew",
+                    "off",  # a stream made in advance, replayed at the rate of the case
                 ]
                 args += [a for s in sensors for a in ("--sensor", s)]
             self.procs.append(self._spawn(args, env))

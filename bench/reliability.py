@@ -41,6 +41,8 @@ from services.demo import free_endpoint
 KEYS = Keys()
 ROOT = Path(__file__).resolve().parents[1]
 PER_SCAN = 10  # T1 (the reference) and 9 others
+SCAN_S = 1 / 50.0  # the scan period the feed stamps: the rate it streams at, so that its
+T0_S = time.time()  # times stay near the wall clock, as a live feed's (the correction checks)
 
 
 def rss_mib(pid: int) -> float:
@@ -131,9 +133,15 @@ class Rig:
                 p.kill()
 
 
+def reference_x_m(scan: int) -> float:
+    """Back and forth along one pass at 150 m/s (a plausible speed, and no jump at the turn)."""
+    k = scan % 4000
+    return 20_000.0 - 150.0 * SCAN_S * (k if k < 2000 else 4000 - k)
+
+
 def plots(scan: int) -> list[RadarPlot]:
     rng = np.random.default_rng(scan)
-    ref = np.array([20_000.0 - 150.0 * (scan % 200), 30_000.0])  # the same pass, over and over
+    ref = np.array([reference_x_m(scan), 30_000.0])
     out = []
     for i in range(PER_SCAN):
         r, b = cartesian_to_polar(ref + np.array([0.0, 400.0 * i])) + rng.normal(0, [100.0, 0.001])
@@ -143,7 +151,7 @@ def plots(scan: int) -> list[RadarPlot]:
                 sensor_id="R1",
                 scan=scan,
                 plot_id=i,
-                t_s=float(scan),
+                t_s=T0_S + scan * SCAN_S,
                 target_id=f"T{i + 1}",
                 range_m=float(r),
                 bearing_rad=float(b),
@@ -155,8 +163,8 @@ def plots(scan: int) -> list[RadarPlot]:
 
 
 def fix(scan: int) -> GpsFix:
-    x = 20_000.0 - 150.0 * (scan % 200)
-    return GpsFix(target_id="T1", t_s=float(scan), x_m=x, y_m=30_000.0, sigma_m=1.0)
+    x = reference_x_m(scan)
+    return GpsFix(target_id="T1", t_s=T0_S + scan * SCAN_S, x_m=x, y_m=30_000.0, sigma_m=1.0)
 
 
 Hook = Callable[[Rig, int], None]
@@ -216,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--soak-plots", type=int, default=1_000_000)
     args = parser.parse_args(argv)
     scans = 60 if args.quick else 500
-    rate = 50.0
+    rate = 1 / SCAN_S
     print(
         f"errxfer reliability: {scans} scans of {PER_SCAN} plots, {rate:.0f} scans/s, on 127.0.0.1"
     )
