@@ -20,6 +20,12 @@ for its reference. Scans are calibrated in order. A plot for a scan already clos
 late, a repeated one as a duplicate; scan numbers skipped between two closed scans are counted
 (`scans_skipped`). A sensor without plots for `stale_after_s` is stale; its state is kept. The
 state worth keeping across a restart goes in and out through `export_state` and `import_state`.
+
+What enters is plausible first (`plausibility`): a plot's time and scan number against its
+radar's recent plots, a fix's time and the speed it implies against its reference's recent
+fixes, and no fix at a radar site; only what is accepted enters the state and its snapshot. A
+scan whose calibration or correction raises is contained: its plots go out with the reason, the
+plot that caused it is rejected (`rejected`, for the service to answer), and later scans flow.
 """
 
 from __future__ import annotations

@@ -78,3 +78,31 @@ def test_bad_flags_exit_with_a_message(args):
 
 def test_schema_check_passes_on_the_checked_in_files(capsys):
     assert main(["schema", "--check"]) == 0
+
+
+def test_the_clock_check_is_on_by_default_and_off_by_the_word(monkeypatch):
+    from services.cli import build_parser, correction_settings
+
+    monkeypatch.delenv("ERRXFER_CORRECT_MAX_CLOCK_SKEW_S", raising=False)
+    parse = build_parser().parse_args
+    assert correction_settings(parse(["correct"])).max_clock_skew_s == 180.0
+    assert correction_settings(parse(["correct", "--max-clock-skew", "5"])).max_clock_skew_s == 5.0
+    assert (
+        correction_settings(parse(["correct", "--max-clock-skew", "off"])).max_clock_skew_s is None
+    )
+    monkeypatch.setenv("ERRXFER_CORRECT_MAX_CLOCK_SKEW_S", "off")
+    assert correction_settings(parse(["correct"])).max_clock_skew_s is None
+
+
+@pytest.mark.parametrize(("speed", "centre_s"), [(1.0, 0.0), (None, 100.0), (5.0, 80.0)])
+def test_a_live_simulation_is_stamped_near_the_wall_clock(speed, centre_s):
+    """Its data time runs at `speed` times the clock and is nearest it half-way: a 200 s
+    scenario streamed as fast as the bus takes it starts 100 s ago and ends 100 s ahead."""
+    import time
+
+    from schemas import Scenario
+    from services.cli import near_wall_clock
+
+    before = time.time()
+    start = near_wall_clock(Scenario(), speed).feed.start_s
+    assert before - centre_s - 1.0 <= start <= time.time() - centre_s
