@@ -434,11 +434,14 @@ class CorrectionEngine:
     def _advance(self, rec: SensorRecord, sensor_id: str, now: float) -> list[CorrectedPlot]:
         """Calibrate and flush open scans in order; stop at the first that must still wait.
         A scan that fails (any exception: a bug, an input no check foresaw) is contained: its
-        plots go out with the reason, or are rejected, and it is closed, so later scans flow."""
+        plots go out with the reason, or are rejected, and it is closed, so later scans flow.
+        Scans time out and close in order: a scan number ahead of the others (forged, or a plot
+        early) never closes before them, which would make their plots late."""
         out: list[CorrectedPlot] = []
+        earlier_open = False
         for k in sorted(rec.open):
             scan = rec.open[k]
-            timed_out = now - scan.opened_at >= self.config.max_wait_s
+            timed_out = not earlier_open and now - scan.opened_at >= self.config.max_wait_s
             try:
                 if scan.calibration is None and not self._try_calibrate(
                     rec, sensor_id, scan, timed_out
@@ -449,7 +452,8 @@ class CorrectionEngine:
                 out += self._contain(rec, sensor_id, scan, exc)
                 timed_out = True
             scan.pending = []
-            if scan.complete or timed_out:
+            earlier_open |= not (scan.complete or timed_out)
+            if not earlier_open:
                 del rec.open[k]
                 if rec.closed_through >= 0 and k > rec.closed_through + 1:
                     # Scan numbers never seen: lost in transit (e.g. beyond the publishers'

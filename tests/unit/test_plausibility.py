@@ -271,3 +271,17 @@ def test_the_snapshot_after_attacks_holds_nothing_refused_and_restores_to_correc
     _, out, refused = run(live([m for m in GOOD if m.t_s >= 40.0]), restored)
     assert refused == []
     assert [p for p in dumps(out)] == [p for p in dumps(CLEAN) if p["scan"] >= 40]
+
+
+@pytest.mark.parametrize("ahead", [5, 12, 25])
+def test_a_plot_ahead_in_scan_and_time_alike_costs_at_most_its_own_scan(ahead):
+    """Plausible in time and scan number alike (t + n s, scan + n), so it is taken; scans still
+    time out and close in order, so it makes no scan before it late and counts no gap."""
+    plot = next(m for m in GOOD if isinstance(m, RadarPlot) and m.scan == 20 and m.target_id)
+    forged = plot.model_copy(update={"scan": 20 + ahead, "t_s": plot.t_s + ahead, "plot_id": 50})
+    eng, out, refused = run(insert_after(20.0, [forged]))
+    got = {(p.scan, p.plot_id) for p in out}
+    lost = {(p.scan, p.plot_id) for p in CLEAN} - got
+    assert {scan for scan, _ in lost} <= {20 + ahead}
+    assert {m.scan for m, _ in refused if isinstance(m, RadarPlot)} <= {20 + ahead}
+    assert "scans_skipped" not in eng.bias_state("R1").counters
