@@ -195,8 +195,10 @@ class Rig:
 
 
 def position(t_s: float) -> np.ndarray:
-    """T1's position at t_s: a pass at 150 m/s, over and over (every 200 s)."""
-    return np.array([20_000.0 - 150.0 * ((t_s - EPOCH) % 200.0), 30_000.0])
+    """T1's position at t_s: back and forth along one pass at 150 m/s (a plausible speed, and
+    no jump where it turns, every 200 s)."""
+    k = (t_s - EPOCH) % 400.0
+    return np.array([20_000.0 - 150.0 * (k if k < 200.0 else 400.0 - k), 30_000.0])
 
 
 def plots(scan: int, t_s: float, sensor: str = "R1") -> list[RadarPlot]:

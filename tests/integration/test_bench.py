@@ -23,12 +23,6 @@ def test_benchmark_runs(args):
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert "lost" in done.stdout or "KiB" in done.stdout
-    # Every fault recovered; the rows under the shipped ACL and the poisoning row only once the
-    # ACL lets zenoh's recovery through and the engine refuses implausible input (issue 11).
-    pending = ("ACL", "poisoning")
-    unrecovered = [
-        line
-        for line in done.stdout.splitlines()
-        if "never" in line and not any(p in line for p in pending)
-    ]
+    # Every fault recovered, under the shipped ACL and after a poisoning attack too.
+    unrecovered = [line for line in done.stdout.splitlines() if "never" in line]
     assert not unrecovered
