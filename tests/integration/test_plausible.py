@@ -60,18 +60,27 @@ def wait_subscribed(node: Node, keys: Keys) -> None:
         assert node.wait_subscribed(key, TIMEOUT_S)
 
 
+def rejected(observer: Observer, keys: Keys) -> Counter[str]:
+    """Rejections by reason, each with the ones its bounded rate suppressed before it."""
+    out: Counter[str] = Counter()
+    for s in observer.on(keys.rejected("")):
+        doc = json.loads(s.payload)
+        out[doc["reason"]] += 1 + doc["suppressed"]
+    return out
+
+
 def wait_answered(
     observer: Observer, keys: Keys, wanted: set, rejections: int = 0, timeout_s: float = TIMEOUT_S
 ) -> None:
     def done(_: object) -> bool:
         return wanted <= set(corrected(observer, keys)) and (
-            len(observer.on(keys.rejected(""))) >= rejections
+            rejected(observer, keys).total() >= rejections
         )
 
     assert observer.wait_for(done, timeout_s), (
         f"{len(wanted - set(corrected(observer, keys)))} good plots never answered: "
         f"{sorted(wanted - set(corrected(observer, keys)))[:5]}; rejections "
-        f"{Counter(json.loads(s.payload)['reason'] for s in observer.on(keys.rejected('')))}"
+        f"{rejected(observer, keys)}"
     )
 
 
@@ -141,7 +150,7 @@ def test_each_finding_is_rejected_on_the_bus_and_no_sensor_stops(client: BusSett
             publish(feeder, good[at:])
             wait_answered(watch, keys, good_keys(stream), sum(expected.values()))
         got = corrected(watch, keys)
-        reasons = Counter(json.loads(s.payload)["reason"] for s in watch.on(keys.rejected("")))
+        reasons = rejected(watch, keys)
     finally:
         observer_node.close()
     assert reasons == expected
