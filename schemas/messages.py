@@ -304,19 +304,6 @@ class CorrectedScan(Message):
     plots: list[CorrectedPlot] = Field(max_length=10_000)
 
 
-MESSAGES: tuple[type[Message], ...] = (
-    RadarPlot,
-    RadarScan,
-    GpsFix,
-    TruthState,
-    CorrectedPlot,
-    CorrectedScan,
-    TrackState,
-    BiasState,
-    Rejection,
-)
-
-
 # Loss: what a service will never see, announced ------------------------------------------------
 LossCause = Literal["unrecovered", "shed", "scans_skipped"]
 
@@ -346,4 +333,15 @@ class Loss(Message):
     t_s: TimeS = Field(description="when the service found the loss, on its clock")
 
 
-MESSAGES = (*MESSAGES, Loss)
+MESSAGES: tuple[type[Message], ...] = (
+    RadarPlot,
+    RadarScan,
+    GpsFix,
+    TruthState,
+    CorrectedPlot,
+    CorrectedScan,
+    TrackState,
+    BiasState,
+    Rejection,
+    Loss,
+)

@@ -61,6 +61,7 @@ def test_a_correction_instance_writes_and_declares_only_for_its_sensors():
         "errxfer/corrected/R3",
         "errxfer/corrected_scan/R3",
         "errxfer/rejected/correction",
+        "errxfer/missed/correction",
         "errxfer/state/R1",
         "errxfer/state/R3",
     }

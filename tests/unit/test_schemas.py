@@ -166,6 +166,7 @@ from schemas.messages import (  # noqa: E402
     MESSAGES,
     BiasState,
     CorrectedScan,
+    Loss,
     Message,
     RadarScan,
     TrackState,
@@ -212,6 +213,16 @@ EXAMPLES: dict[type[Message], Message] = {
         payload_bytes=1,
         t_s=1.0,
     ),
+    Loss: Loss(
+        service="correction",
+        instance="a",
+        cause="scans_skipped",
+        key="errxfer/radar/R1",
+        samples=10,
+        first_scan=10,
+        last_scan=19,
+        t_s=1.0,
+    ),
 }
 
 
@@ -235,9 +246,15 @@ def test_no_field_of_any_message_is_coerced_on_the_wire(model):
     """ "902" or 903.0 for an integer, 7 for a string, 1 or "true" for a boolean: wrong_type."""
     doc = json.loads(codec.encode(EXAMPLES[model]))
     assert codec.decode(model, json.dumps(doc).encode()) == EXAMPLES[model]
+    schema = model.model_json_schema()
+    literals = {  # one of some values (a Literal, an enum): a value, not a type
+        name
+        for name, prop in schema["properties"].items()
+        if "enum" in prop or "const" in prop or "$ref" in prop
+    }
     tried = 0
     for name, value in doc.items():
-        if name in ("schema_version", "status", "source"):  # literals: a value, not a type
+        if name in literals:
             continue
         for bad in _coercions(value):
             with pytest.raises(codec.DecodeError) as exc:
