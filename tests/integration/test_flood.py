@@ -181,7 +181,9 @@ def test_a_flood_on_one_radar_costs_only_that_radar(
         assert all(status == "corrected" for status, _ in got.values())
         before = np.percentile([t for _, t in latencies(watch, sent, calm).values()], 99)
         during = np.percentile([t for _, t in got.values()], 99)
-        assert during < before + 0.5, f"R2's p99 latency {before:.3f} s -> {during:.3f} s"
+        # Before the fair inbox the same flood put R2 5.6 s behind; a shared 2-core machine may
+        # add a second of scheduling, never that.
+        assert during < before + 1.5, f"R2's p99 latency {before:.3f} s -> {during:.3f} s"
         print(f"R2 p99 {before * 1e3:.1f} ms calm, {during * 1e3:.1f} ms under a flood of {flood}")
 
         # Every flood sample is refused or shed, and both are told on the bus: Rejections bounded

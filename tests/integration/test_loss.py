@@ -47,8 +47,9 @@ def test_scans_the_correction_never_saw_are_announced(client, observe):
     correction = CorrectionService(CorrectionSettings(references=["T1"]), client)
     with Node(client, "feed") as feed, running(correction):
         assert feed.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
+        t0 = time.time()
         for scan in [*range(10), *range(20, 30)]:
-            t_s = time.time()
+            t_s = t0 + 0.1 * scan  # stamped as a radar of 0.1 s scans: the gap is 1 s long
             feed.publish(
                 KEYS.gps("T1"), GpsFix(target_id="T1", t_s=t_s, x_m=20e3, y_m=30e3, sigma_m=1.0)
             )

@@ -161,11 +161,22 @@ def test_each_finding_is_rejected_on_the_bus_and_no_sensor_stops(client: BusSett
     assert ("R1", text.scan, 904, text.t_s) not in got
 
 
-START = time.time() - 40.0
-STREAM = attacks.good_stream(START, 36)
-PART1 = [m for m in STREAM if m.t_s < START + 12]  # attacked
-PART2 = [m for m in STREAM if START + 12 <= m.t_s < START + 24]  # after the attack
-PART3 = [m for m in STREAM if m.t_s >= START + 24]  # into a fresh service, from the snapshot
+Stream = list[RadarPlot | GpsFix]
+
+
+def parts(start: float) -> tuple[Stream, Stream, Stream]:
+    """The good stream from `start`: the scans attacked, those after, and those a fresh service
+    started from the snapshot gets. Stamped when the example runs, not when this module is
+    imported: the service checks them against its clock."""
+    stream = attacks.good_stream(start, 36)
+    return (
+        [m for m in stream if m.t_s < start + 12],
+        [m for m in stream if start + 12 <= m.t_s < start + 24],
+        [m for m in stream if m.t_s >= start + 24],
+    )
+
+
+SHAPE = parts(0.0)[0]  # what the attacks are drawn over: positions, the same at any start
 EXAMPLE = iter(range(1_000_000))
 
 
@@ -175,13 +186,16 @@ EXAMPLE = iter(range(1_000_000))
     phases=[Phase.explicit, Phase.reuse, Phase.generate],  # a failure is shown, not shrunk
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
-@given(st.lists(attacks.recipes(PART1), min_size=1, max_size=80))
+@given(st.lists(attacks.recipes(SHAPE), min_size=1, max_size=80))
 def test_after_implausible_messages_the_real_service_corrects_and_its_snapshot_restores(
     router: str, recipes: list[attacks.Recipe]
 ):
     """Any mix of implausible messages in the first 12 scans, through real sessions: afterwards
     every good plot was answered (none lost), from two scans after the attack all are
     `corrected`, and a fresh service started on the snapshot corrects the next ones at once."""
+    start = time.time() - 40.0
+    part1, part2, part3 = parts(start)
+    assert len(part1) == len(SHAPE)
     bus = BusSettings(mode="client", connect=[router], root=f"plausible{next(EXAMPLE)}")
     keys = Keys(bus.root)
     state_dir = Path(tempfile.mkdtemp(prefix="errxfer-plausible-"))
@@ -193,21 +207,21 @@ def test_after_implausible_messages_the_real_service_corrects_and_its_snapshot_r
         first = CorrectionService(attacks.settings(state_dir=state_dir), bus, "a")
         with running(first):
             wait_subscribed(feeder, keys)
-            publish(feeder, attacks.interleave(PART1, recipes, keys), cached=False)
-            publish(feeder, attacks.interleave(PART2, [], keys))
-            wait_answered(watch, keys, good_keys(PART1 + PART2), timeout_s=10.0)
+            publish(feeder, attacks.interleave(part1, recipes, keys), cached=False)
+            publish(feeder, attacks.interleave(part2, [], keys))
+            wait_answered(watch, keys, good_keys(part1 + part2), timeout_s=10.0)
         got = corrected(watch, keys)
-        for key in good_keys(PART2):
-            if key[3] >= START + 14:
+        for key in good_keys(part2):
+            if key[3] >= start + 14:
                 assert got[key]["status"] == "corrected", (got[key]["scan"], got[key]["reason"])
         second = CorrectionService(attacks.settings(state_dir=state_dir), bus, "a")
         with running(second):
             assert second.engine.sensors.keys() >= {"R1", "R2"}  # restored
             wait_subscribed(feeder, keys)
-            publish(feeder, attacks.interleave(PART3, [], keys))
-            wait_answered(watch, keys, good_keys(PART3), timeout_s=10.0)
+            publish(feeder, attacks.interleave(part3, [], keys))
+            wait_answered(watch, keys, good_keys(part3), timeout_s=10.0)
         got = corrected(watch, keys)
         rejected = {json.loads(s.payload)["payload_prefix"] for s in watch.on(keys.rejected(""))}
-    statuses = {(got[k]["status"], got[k]["reason"]) for k in good_keys(PART3)}
+    statuses = {(got[k]["status"], got[k]["reason"]) for k in good_keys(part3)}
     assert statuses == {("corrected", None)}, sorted(statuses, key=str)[:3]
-    assert not rejected & {codec.prefix(codec.encode(m)) for m in PART3}
+    assert not rejected & {codec.prefix(codec.encode(m)) for m in part3}

@@ -11,6 +11,7 @@ import pytest
 
 from schemas import BiasState, CorrectedPlot, RadarPlot, Rejection, Scenario, TrackState, codec
 from schemas.keys import Keys
+from schemas.scenario import Correlation
 from services import cli
 from services.bus.node import Node
 from services.core.scenario import heights_at, states_at
@@ -166,12 +167,12 @@ def test_a_default_live_correction_does_not_move_the_reference_s_noise_onto_targ
     alone, its targets' horizontal RMSE no worse than the raw plots' with the true bias
     subtracted (and the calibration's own error, σ²/k at scan k); ρ = 0.9 makes it worse."""
     scenario = airliners(steps=80, mode_c=True)
-    site = {"R1": (0.0, 0.0, 0.0)}
-    default, _ = stream(client, observe, scenario, CorrectionSettings(sites=site))
+    # the live defaults but for the clock check: the feed is a prepared stream, stamped from 0
+    live = CorrectionSettings(sites={"R1": (0.0, 0.0, 0.0)}, max_clock_skew_s=None)
+    default, _ = stream(client, observe, scenario, live)
     # the same feed through a service told ρ = 0.9, as the default was before
-    rho09, _ = stream(
-        client, observe, scenario, CorrectionSettings(sites=site, correlation={"rho": 0.9})
-    )
+    rho09 = live.model_copy(update={"correlation": Correlation(rho=0.9)})
+    rho09_out, _ = stream(client, observe, scenario, rho09)
     unbiased = {
         (m.scan, m.plot_id): m.model_copy(
             update={
@@ -196,7 +197,7 @@ def test_a_default_live_correction_does_not_move_the_reference_s_noise_onto_targ
     raw_minus_bias = rmse([unbiased[(p.scan, p.plot_id)] for p in later])
     got = rmse(later)
     assert got <= raw_minus_bias * np.sqrt(1 + 1 / 10)
-    assert got < 0.85 * rmse([p for p in rho09 if p.scan >= 10])
+    assert got < 0.85 * rmse([p for p in rho09_out if p.scan >= 10])
 
 
 def test_errxfer_state_gives_the_bearing_offset_in_the_sensor_s_convention(

@@ -510,6 +510,7 @@ def test_a_correction_killed_with_sigkill_catches_up_under_the_shipped_acl(tmp_p
     router = spawn_router(tmp_path, deployed, endpoint)
     args = [*ERRXFER, "correct", "--connect", endpoint, "--user", "correction-a"]
     args += ["--reference", "T1", "--rho", "0.9", "--instance", "a", "--state-dir", str(tmp_path)]
+    args += ["--max-clock-skew", "off"]  # a prepared stream, stamped from 0
     env = _env(ERRXFER_PASSWORD=deployed.passwords["correction-a"])
     procs = []
     try:
