@@ -15,6 +15,7 @@ import numpy as np
 
 from schemas import Scenario
 from services.cli import PAPER_RHOS
+from services.config import cv_model, transfer_config
 from services.core import tracking
 from services.core.correction import Scan, initial_state, step
 from services.core.geometry import (
@@ -23,8 +24,8 @@ from services.core.geometry import (
     polar_to_cartesian_covariance,
 )
 from services.core.reference import Reference
-from services.core.scenario import cv_model, simulate, transfer_config
 from services.experiment.montecarlo import sweep, with_rho
+from services.simulator.scenario import simulate
 
 
 def run_by_run(scenario: Scenario, runs: int, seed: int) -> None:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from schemas import GpsFix, RadarPlot, Scenario
+from services.config import transfer_config
 from services.core.correction import Scan, initial_state, step
 from services.core.reference import Reference
 from services.core.registration import Fix, GpsHistory, Verdict
-from services.core.scenario import transfer_config
 
 Key = tuple[str, int, int]
 

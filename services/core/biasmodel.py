@@ -35,7 +35,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core.calibration import Calibrator, Prior
+from services.core.calibration import Calibrator, Geometry, ParameterEstimate, Prior
 
 Array = NDArray[np.float64]
 
@@ -106,7 +106,7 @@ class BiasModel(Calibrator[BiasModelState]):
         J = λ·J + Cᵀ·W·C,  y = λ·y + Cᵀ·W·δ,  P = (J_SS + P₀⁻¹)⁻¹,  b_S = P·y_S
 
     over the parameters S in use, the others held at 0. `estimate` is in parameter space,
-    `at(state, C)` in a plot's channels."""
+    `at(state, geometry)` in a plot's channels, through the Jacobian C at the plot's geometry."""
 
     parameters: tuple[Parameter, ...] = OFFSETS
     initial_sigma: tuple[float, ...] | None = None  # per parameter; DEFAULT_SIGMA by default
@@ -118,6 +118,8 @@ class BiasModel(Calibrator[BiasModelState]):
     def __post_init__(self) -> None:
         params = tuple(Parameter(p) for p in self.parameters)
         object.__setattr__(self, "parameters", params)
+        if self.initial_sigma is not None:
+            object.__setattr__(self, "initial_sigma", tuple(self.initial_sigma))
         if not set(OFFSETS) <= set(params) or len(set(params)) != len(params):
             raise ValueError(f"declare both offsets, once each, and any others: got {params}")
         sigma = self.initial_sigma or tuple(DEFAULT_SIGMA[q] for q in params)
@@ -126,6 +128,11 @@ class BiasModel(Calibrator[BiasModelState]):
         if not 0 < self.forgetting <= 1 or not 0 < self.observable_ratio < 1:
             raise ValueError("forgetting must be in (0, 1] and observable_ratio in (0, 1)")
         object.__setattr__(self, "_sigma", np.asarray(sigma, dtype=np.float64))
+
+    @property
+    def needs_rates(self) -> bool:
+        """A time offset's column is the reference's polar rates."""
+        return Parameter.TIME_OFFSET in self.parameters
 
     def index(self, parameter: Parameter) -> int | None:
         return self.parameters.index(parameter) if parameter in self.parameters else None
@@ -182,11 +189,10 @@ class BiasModel(Calibrator[BiasModelState]):
         delta: Array,
         variance: Array,
         dt_s: float,
-        jacobian: Array | None = None,
+        geometry: Geometry,
     ) -> tuple[BiasModelState, Prior]:
-        if jacobian is None:
-            raise ValueError("the bias model's update needs the reference's Jacobian C")
-        h = np.asarray(jacobian, dtype=np.float64)
+        """One sample δ at the reference's geometry, of Jacobian C₁ = `jacobian(z₁, ż₁)`."""
+        h = jacobian(self.parameters, geometry.z, geometry.rate)
         w = 1.0 / np.asarray(variance, dtype=np.float64)
         ht_w = np.swapaxes(h, -1, -2) * w[..., None, :]
         lam = self.forgetting
@@ -212,9 +218,12 @@ class BiasModel(Calibrator[BiasModelState]):
         var = np.where(state.in_use, np.diagonal(cov, axis1=-2, axis2=-1), self._sigma**2)
         return bias, var
 
-    def at(self, state: BiasModelState, c: Array) -> tuple[Array, Array]:
-        """The systematic error C·b at plots of Jacobian C (*B, *M, 2, p), and its variance
-        diag(C·P·Cᵀ), over the parameters in use; B is the state's batch shape."""
+    def at(self, state: BiasModelState, geometry: Geometry) -> tuple[Array, Array]:
+        """The systematic error C·b at plots z (*B, *M, n) of Jacobian C (*B, *M, n, p), and its
+        variance diag(C·P·Cᵀ), over the parameters in use; B is the state's batch shape. Without
+        rates (a target other than the reference) the time offset's share is 0: it is removed
+        from the plot's stamp instead (`time_offset_s`)."""
+        c = jacobian(self.parameters, geometry.z, geometry.rate)
         cov = self._covariance(state.information, state.in_use)
         bias = (cov @ state.weighted[..., None])[..., 0]
         extra = (1,) * (c.ndim - 2 - (bias.ndim - 1))
@@ -223,6 +232,22 @@ class BiasModel(Calibrator[BiasModelState]):
         offset = (c @ b[..., None])[..., 0]
         var = np.diagonal(c @ p @ np.swapaxes(c, -1, -2), axis1=-2, axis2=-1)
         return offset, var.copy()
+
+    def offsets(self, state: BiasModelState) -> tuple[Array, Array]:
+        """The range and bearing offsets (and the elevation's, if declared) and their variances."""
+        est, var = self.estimate(state)
+        i = [self.parameters.index(p) for p in OFFSETS]
+        if Parameter.ELEVATION_OFFSET in self.parameters:
+            i.append(self.parameters.index(Parameter.ELEVATION_OFFSET))
+        return est[..., i], var[..., i]
+
+    def parameters_state(self, state: BiasModelState) -> dict[str, ParameterEstimate]:
+        """Each declared parameter's value, variance and whether it is in use (unbatched)."""
+        est, var = self.estimate(state)
+        return {
+            str(p): ParameterEstimate(float(est[i]), float(var[i]), bool(state.in_use[i]))
+            for i, p in enumerate(self.parameters)
+        }
 
     def time_offset_s(self, state: BiasModelState) -> Array:
         """τ in use (0 while held or undeclared)."""

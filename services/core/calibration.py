@@ -1,13 +1,19 @@
 """Real-time calibration operators D of eq. (5): δ̄₁(k) = D[δ₁(1), …, δ₁(k)].
 
-Each operator estimates the reference's systematic error from its error sequence δ₁, channel by
-channel (range in m, bearing in rad, on a last axis of length 2; leading axes are a batch, e.g.
-Monte-Carlo runs). Each is a frozen parameter object with pure functions on a small frozen state:
+Each operator estimates the reference's systematic error from its error sequence δ₁ (range in m,
+bearing in rad(, elevation in rad) on a last axis; leading axes are a batch, e.g. Monte-Carlo
+runs). Each is a frozen parameter object, its fields named as in a scenario's `[calibrator]`
+entry, with pure functions on a small frozen state S (`Calibrator[S]`, the one interface):
 
 - `init(shape)` -> state with no sample;
-- `update(state, δ, var_δ, dt_s)` -> (state, Prior): takes one sample δ of stated variance var_δ,
-  `dt_s` seconds after the previous one;
-- `estimate(state)` -> (δ̄, var δ̄): the estimate and the variance of its error.
+- `update(state, δ, var_δ, dt_s, geometry)` -> (state, Prior): takes one sample δ of stated
+  variance var_δ, `dt_s` seconds after the previous one, at the reference plot's `Geometry`;
+- `at(state, geometry)` -> (C·b, diag(C·P·Cᵀ)): the systematic error and its variance at plots of
+  the given geometry; the per-channel operators here have C = I and ignore the geometry (the
+  transfer's C = diag(c) of eqs. (7)-(9) is applied by the caller), a declared bias vector
+  (`biasmodel.BiasModel`) has C its Jacobian at each plot;
+- `estimate(state)` -> (b, var b) in the calibrator's own parameters (here: per channel);
+- `time_offset_s(state)`: the radar clock's offset in use (0 here).
 
 Every update has the form δ̄(k) = (1 - a)·δ̄⁻ + a·δ(k), where δ̄⁻ is the estimate from the samples
 that stay in it without δ(k), of error variance P⁻. `Prior` reports (P⁻, a): the transfer needs both
@@ -19,7 +25,7 @@ O(1), except the sliding window's O(window).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
@@ -38,11 +44,29 @@ class Prior:
     weight: Array
 
 
+@dataclass(frozen=True, slots=True)
+class Geometry:
+    """Where plots are: z (..., n) polar, and their polar rates ż (..., n) when known (the
+    reference's, from its GPS velocity; None for other targets)."""
+
+    z: Array
+    rate: Array | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ParameterEstimate:
+    """One declared bias parameter: its value, its variance, and whether it is in use."""
+
+    value: float
+    variance: float
+    observable: bool
+
+
 S = TypeVar("S")
 
 
 class Calibrator(ABC, Generic[S]):
-    """A real-time estimator D of the systematic error, eq. (5)."""
+    """A real-time estimator D of the systematic error, eq. (5): the one calibrator interface."""
 
     kind: ClassVar[str]
 
@@ -50,7 +74,9 @@ class Calibrator(ABC, Generic[S]):
     def init(self, shape: tuple[int, ...]) -> S: ...
 
     @abstractmethod
-    def update(self, state: S, delta: Array, variance: Array, dt_s: float) -> tuple[S, Prior]: ...
+    def update(
+        self, state: S, delta: Array, variance: Array, dt_s: float, geometry: Geometry
+    ) -> tuple[S, Prior]: ...
 
     @abstractmethod
     def estimate(self, state: S) -> tuple[Array, Array]: ...
@@ -58,6 +84,27 @@ class Calibrator(ABC, Generic[S]):
     @abstractmethod
     def count(self, state: S) -> int:
         """Samples taken so far."""
+
+    @property
+    def needs_rates(self) -> bool:
+        """Whether `update` uses the reference's polar rates (else `Geometry.rate` may be None)."""
+        return False
+
+    def at(self, state: S, geometry: Geometry) -> tuple[Array, Array]:
+        """δ̄ and var δ̄ at plots z (*B, *M, n): the per-channel estimate (*B, n), C = I."""
+        return _broadcast(*self.estimate(state), geometry.z)
+
+    def offsets(self, state: S) -> tuple[Array, Array]:
+        """The constant offset per channel (range, bearing(, elevation)) and its variance."""
+        return self.estimate(state)
+
+    def parameters_state(self, state: S) -> dict[str, ParameterEstimate]:
+        """Each declared bias parameter by name (none for the per-channel operators)."""
+        return {}
+
+    def time_offset_s(self, state: S) -> Array:
+        """The radar clock's offset in use, s, per batch entry: 0 unless modelled."""
+        return np.zeros(self.estimate(state)[0].shape[:-1])
 
     def process_variance(self, dt_s: float, channels: int) -> Array:
         """How far, in variance per channel, the modelled bias may move in dt_s: the process
@@ -86,21 +133,26 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
     The effective memory is 1/(1 - λ) samples; λ = 1 is the cumulative mean.
     """
 
-    forgetting: float = 0.98
+    factor: float = 0.98
     kind: ClassVar[str] = "forgetting"
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError(f"forgetting factor must be in (0, 1], got {self.forgetting}")
+        if not 0.0 < self.factor <= 1.0:
+            raise ValueError(f"forgetting factor must be in (0, 1], got {self.factor}")
 
     def init(self, shape: tuple[int, ...]) -> ForgettingState:
         z = np.zeros(shape)
         return ForgettingState(weight_sum=z, variance_sum=z, mean=z, n=0)
 
     def update(
-        self, state: ForgettingState, delta: Array, variance: Array, dt_s: float
+        self,
+        state: ForgettingState,
+        delta: Array,
+        variance: Array,
+        dt_s: float,
+        geometry: Geometry | None = None,
     ) -> tuple[ForgettingState, Prior]:
-        lam = self.forgetting
+        lam = self.factor
         prior_var = _ratio(state.variance_sum, state.weight_sum**2)
         a_prev = lam * state.weight_sum
         weight_sum = a_prev + 1.0
@@ -124,12 +176,8 @@ class CumulativeMean(ExponentialForgetting):
     The right operator for a constant systematic error, as in the paper's experiment.
     """
 
-    forgetting: float = 1.0
+    factor: float = field(default=1.0, init=False)
     kind: ClassVar[str] = "cumulative"
-
-    def __post_init__(self) -> None:
-        if self.forgetting != 1.0:
-            raise ValueError("the cumulative mean's factor must be 1; use ExponentialForgetting")
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,7 +211,12 @@ class SlidingWindowMean(Calibrator[WindowState]):
         return min(n, self.length)
 
     def update(
-        self, state: WindowState, delta: Array, variance: Array, dt_s: float
+        self,
+        state: WindowState,
+        delta: Array,
+        variance: Array,
+        dt_s: float,
+        geometry: Geometry | None = None,
     ) -> tuple[WindowState, Prior]:
         slot = state.n % self.length
         deltas = state.deltas.copy()
@@ -206,13 +259,16 @@ class RandomWalkKalman(Calibrator[KalmanState]):
         predict:  P⁻ = P + q·Δt
         update:   a = K = P⁻ / (P⁻ + var δ),  b = b + K·(δ - b),  P = (1 - K)·P⁻
 
-    `process_noise` q is per channel, in m²/s and rad²/s; `initial_sigma` is the prior's sigma
-    (a 3-D radar's elevation takes the bearing's values).
-    q = 0 is the constant bias, where the filter tends to the inverse-variance weighted mean.
+    The process noise q is per channel, `q_range_m2_per_s` and `q_bearing_rad2_per_s`; the prior's
+    sigmas are `initial_sigma_range_m` and `initial_sigma_bearing_rad` (a 3-D radar's elevation
+    takes the bearing's values). q = 0 is the constant bias, where the filter tends to the
+    inverse-variance weighted mean.
     """
 
-    process_noise: tuple[float, float] = (1e-2, 1e-12)
-    initial_sigma: tuple[float, float] = (1e3, 1e-1)
+    q_range_m2_per_s: float = 1e-2
+    q_bearing_rad2_per_s: float = 1e-12
+    initial_sigma_range_m: float = 1e3
+    initial_sigma_bearing_rad: float = 1e-1
     kind: ClassVar[str] = "kalman"
 
     def __post_init__(self) -> None:
@@ -222,12 +278,27 @@ class RandomWalkKalman(Calibrator[KalmanState]):
                 f"{self.initial_sigma}"
             )
 
+    @property
+    def process_noise(self) -> tuple[float, float]:
+        """q per channel (range, bearing), m²/s and rad²/s."""
+        return (self.q_range_m2_per_s, self.q_bearing_rad2_per_s)
+
+    @property
+    def initial_sigma(self) -> tuple[float, float]:
+        """The prior's sigma per channel (range, bearing), m and rad."""
+        return (self.initial_sigma_range_m, self.initial_sigma_bearing_rad)
+
     def init(self, shape: tuple[int, ...]) -> KalmanState:
         p0 = np.broadcast_to(np.square(per_channel(self.initial_sigma, shape[-1])), shape).copy()
         return KalmanState(bias=np.zeros(shape), variance=p0, n=0)
 
     def update(
-        self, state: KalmanState, delta: Array, variance: Array, dt_s: float
+        self,
+        state: KalmanState,
+        delta: Array,
+        variance: Array,
+        dt_s: float,
+        geometry: Geometry | None = None,
     ) -> tuple[KalmanState, Prior]:
         if dt_s < 0:
             raise ValueError(f"time step must be >= 0, got {dt_s}")
@@ -246,6 +317,14 @@ class RandomWalkKalman(Calibrator[KalmanState]):
 
     def count(self, state: KalmanState) -> int:
         return state.n
+
+
+def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
+    """Per-channel estimates (*B, n) over plots z (*B, *M, n)."""
+    lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
+    est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
+    zeros = np.zeros(np.broadcast_shapes(np.shape(z), est.shape))
+    return zeros + est, zeros + var
 
 
 def _ratio(num: Array, den: Array) -> Array:

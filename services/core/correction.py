@@ -11,29 +11,29 @@ At each scan with a reference (the paper's steps 2-7; `calibrate` does 2-4, `app
 Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
 calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂².
 
-The calibrator is one of the paper's per-channel operators D (`calibration`), or a declared bias
-vector (`biasmodel.BiasModel`), for which C is the Jacobian at each plot's geometry rather than a
-constant: `calibrate` gives the bias model the reference's Jacobian, `systematic_at`,
-`at_reference` and `time_offset_s` read either, and `apply` transfers the bias model's random part
-with C = 1.
+The calibrator is any `calibration.Calibrator[S]`: one of the paper's per-channel operators D, or
+a declared bias vector (`biasmodel.BiasModel`), whose own C is the Jacobian at each plot's
+geometry rather than I. Each is given the reference's geometry when it updates and the plots'
+geometry when it is read (`at`), and takes from it what it needs; the transfer's C = diag(c) of
+eqs. (7)-(9) is applied on top, to the systematic part (`systematic_at`) and in the random gain.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from services.core import transfer as tr
-from services.core.biasmodel import BiasModel, jacobian
-from services.core.calibration import Calibrator
+from services.core.calibration import Calibrator, Geometry
 from services.core.geometry import per_channel, plot_to_cartesian
 from services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
+S = TypeVar("S")
 
 
 class Status(StrEnum):
@@ -43,10 +43,11 @@ class Status(StrEnum):
 
 
 @dataclass(frozen=True)
-class TransferConfig:
-    """How errors are transferred. Exactly one of `rho` and `alpha_per_m` is given, per channel."""
+class TransferConfig(Generic[S]):
+    """How errors are transferred. Exactly one of `rho` and `alpha_per_m` is given, per channel;
+    `c` is C = diag(C_r, C_θ) of eqs. (7)-(9), on top of the calibrator's own C."""
 
-    calibrator: Calibrator[Any]
+    calibrator: Calibrator[S]
     gain: tr.Gain = tr.Gain.PAPER
     correlation: tr.CorrelationModel = tr.CorrelationModel.VARIANCE_SHARE
     rho: tuple[float, float] | None = (0.9, 0.9)
@@ -71,57 +72,34 @@ class TransferConfig:
         return tr.correlation_from_distance(d, per_channel(self.alpha_per_m, n))
 
 
-def systematic_at(config: TransferConfig, calibration: Any, z: Array) -> tuple[Array, Array]:
-    """δ̄₂, the systematic error the calibration gives plots z (..., n), and its variance.
-
-    The paper's offsets: δ̄₂ = C·δ̄₁ with C = diag(c), the same for every plot. A declared bias
-    vector (`BiasModel`): C·b with C the Jacobian at each plot's own geometry (a target's time
-    offset is removed from its stamp instead: `time_offset_s`)."""
-    cal = config.calibrator
-    if isinstance(cal, BiasModel):
-        return cal.at(calibration, jacobian(cal.parameters, z, None))
-    est, var = _broadcast(*cal.estimate(calibration), z)
+def systematic_at(config: TransferConfig[S], calibration: S, z: Array) -> tuple[Array, Array]:
+    """δ̄₂ = C·δ̄₁, eqs. (7)-(9), the systematic error the calibration gives plots z (..., n), and
+    its variance C²·var δ̄₁, with C = diag(c) on the calibrator's own δ̄₁ at the plots' geometry
+    (the paper's offsets: the same for every plot; a declared bias vector: C₁·b with C₁ its
+    Jacobian at each plot; a target's time offset is removed from its stamp instead)."""
+    own, var = config.calibrator.at(calibration, Geometry(z))
     c = per_channel(config.c, np.shape(z)[-1])
-    return c * est, c**2 * var
+    return tr.transfer_systematic(c, own), c**2 * var
 
 
 def at_reference(
-    config: TransferConfig, calibration: Any, z: Array, rate: Array | None
+    config: TransferConfig[S], calibration: S, z: Array, rate: Array | None
 ) -> tuple[Array, Array]:
     """δ̄₁, the systematic error at reference plots z (..., n) moving at polar rates `rate`."""
-    cal = config.calibrator
-    if isinstance(cal, BiasModel):
-        return cal.at(calibration, jacobian(cal.parameters, z, rate))
-    return _broadcast(*cal.estimate(calibration), z)
-
-
-def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
-    """Per-channel estimates (*B, n) over plots z (*B, *M, n)."""
-    lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
-    est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
-    zeros = np.zeros(np.broadcast_shapes(np.shape(z), est.shape))
-    return zeros + est, zeros + var
-
-
-def time_offset_s(config: TransferConfig, calibration: Any) -> Array:
-    """The radar clock's offset in use, s: removed from every corrected plot's stamp."""
-    cal = config.calibrator
-    if isinstance(cal, BiasModel):
-        return cal.time_offset_s(calibration)
-    return np.zeros(cal.estimate(calibration)[0].shape[:-1])
+    return config.calibrator.at(calibration, Geometry(z, rate))
 
 
 @dataclass(frozen=True, slots=True)
-class SensorState:
+class SensorState(Generic[S]):
     """One sensor's calibration state and the time of its last reference sample."""
 
-    calibration: Any
+    calibration: S
     last_update_s: float | None = None
 
 
 def initial_state(
-    config: TransferConfig, batch_shape: tuple[int, ...] = (), channels: int = 2
-) -> SensorState:
+    config: TransferConfig[S], batch_shape: tuple[int, ...] = (), channels: int = 2
+) -> SensorState[S]:
     """No sample yet, for a 2-D (range, bearing) or 3-D (and elevation) radar."""
     return SensorState(calibration=config.calibrator.init((*batch_shape, channels)))
 
@@ -161,26 +139,26 @@ class RandomTransfer:
 
 
 @dataclass(frozen=True, slots=True)
-class ScanCalibration:
+class ScanCalibration(Generic[S]):
     """What one scan gives every plot of that scan: the calibration after the scan's update, δ̄₁
     at the reference and its variance (*B, 2), and the random transfer when the scan had a
     reference (status `corrected`)."""
 
     status: Status
     reason: str | None
-    calibration: Any
+    calibration: S
     estimate: Array | None = None
     estimate_var: Array | None = None
     random: RandomTransfer | None = None
 
 
 def calibrate(
-    state: SensorState,
+    state: SensorState[S],
     reference: Reference | None,
     t_s: float,
-    config: TransferConfig,
+    config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
-) -> tuple[SensorState, ScanCalibration]:
+) -> tuple[SensorState[S], ScanCalibration[S]]:
     """The paper's steps 2-4 for one scan: δ₁ (4), the D update (5), ε₁ (6)."""
     cal = config.calibrator
     if reference is None:
@@ -193,11 +171,8 @@ def calibrate(
         raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
     dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
     delta, var_v = reference_error(reference)
-    if isinstance(cal, BiasModel):
-        h = jacobian(cal.parameters, reference.z, reference.rate)
-        calibration, prior = cal.update(state.calibration, delta, var_v, dt, jacobian=h)
-    else:
-        calibration, prior = cal.update(state.calibration, delta, var_v, dt)
+    geometry = Geometry(reference.z, reference.rate)
+    calibration, prior = cal.update(state.calibration, delta, var_v, dt, geometry)
     estimate, estimate_var = at_reference(config, calibration, reference.z, reference.rate)
     random = RandomTransfer(
         reference=reference,
@@ -210,18 +185,20 @@ def calibrate(
     return SensorState(calibration=calibration, last_update_s=t_s), scan_cal
 
 
-def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferConfig) -> Correction:
+def apply(
+    scan_cal: ScanCalibration[S], z: Array, sigma: Array, config: TransferConfig[S]
+) -> Correction:
     """The paper's steps 5-7 for plots z, sigma (*B, N, 2) of a calibrated scan: (7), (11), (13).
 
     With a declared bias vector, δ̄₂ = C₂·b at each plot's geometry, and the random transfer is
-    the paper's with C = 1 per channel; the corrected variance adds what C₂ ≠ C₁ adds to the
-    calibration error, diag(C₂PC₂ᵀ) - diag(C₁PC₁ᵀ) (0 for the offsets, first order otherwise).
+    the paper's with the transfer's C = diag(c); the corrected variance adds what C₂ ≠ C₁ adds to
+    the calibration error, diag(C₂PC₂ᵀ) - diag(C₁PC₁ᵀ) (0 for the offsets, first order otherwise).
     """
     var2 = np.square(sigma)
     zeros = np.zeros_like(z)
     no_rho = np.full_like(z, np.nan)
     rt = scan_cal.random
-    tau = time_offset_s(config, scan_cal.calibration)
+    tau = config.calibrator.time_offset_s(scan_cal.calibration)
     if scan_cal.status is Status.UNCORRECTED:
         return Correction(z, var2, zeros, zeros, no_rho, scan_cal.status, scan_cal.reason, tau)
     systematic, systematic_var = systematic_at(config, scan_cal.calibration, z)
@@ -238,8 +215,7 @@ def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferCon
             tau,
         )
 
-    model = isinstance(config.calibrator, BiasModel)
-    c = np.ones(z.shape[-1]) if model else per_channel(config.c, z.shape[-1])
+    c = per_channel(config.c, z.shape[-1])
     rho = config.rho_for(z, rt.reference)
     kappa = tr.correlation_coefficient(rho, config.correlation)
     cross = kappa * rt.reference.sigma[..., None, :] * sigma
@@ -253,20 +229,19 @@ def apply(scan_cal: ScanCalibration, z: Array, sigma: Array, config: TransferCon
     random = tr.transfer_random(gain, rt.eps1[..., None, :])
     total = tr.total_gain(gain, c, a)
     var = tr.corrected_variance(var2, cross, var_v, total, c, p_prior)
-    if model:
-        assert scan_cal.estimate_var is not None
-        var = var + np.maximum(systematic_var - scan_cal.estimate_var[..., None, :], 0.0)
+    assert scan_cal.estimate_var is not None
+    var = var + np.maximum(systematic_var - c**2 * scan_cal.estimate_var[..., None, :], 0.0)
     z_hat = tr.correct(z, systematic, random)
     return Correction(z_hat, var, systematic, random, rho, Status.CORRECTED, None, tau)
 
 
 def step(
-    state: SensorState,
+    state: SensorState[S],
     scan: Scan,
     reference: Reference | None,
-    config: TransferConfig,
+    config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
-) -> tuple[SensorState, Correction]:
+) -> tuple[SensorState[S], Correction]:
     """One scan: update the calibration from the reference (if any) and correct the other plots.
 
     `calibrate` then `apply`; the streaming service calls the two halves, so that plots that

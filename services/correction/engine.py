@@ -51,7 +51,6 @@ from schemas.messages import (
     RadarScan,
 )
 from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
-from services.core.biasmodel import OFFSETS, BiasModel, Parameter
 from services.core.calibration import ExponentialForgetting, ForgettingState
 from services.core.correction import (
     Correction,
@@ -209,7 +208,7 @@ class CorrectionEngine:
         cal = config.transfer.calibrator
         self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
-        self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
+        self._rates = cal.needs_rates
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
@@ -401,21 +400,12 @@ class CorrectionEngine:
     def bias_state(self, sensor_id: str, now: float | None = None) -> BiasState:
         rec = self.sensors[sensor_id]
         cal = self.config.transfer.calibrator
-        est, var = cal.estimate(rec.state.calibration)
+        est, var = cal.offsets(rec.state.calibration)
         known = cal.count(rec.state.calibration) > 0
-        parameters = None
-        if isinstance(cal, BiasModel):
-            in_use = rec.state.calibration.in_use
-            parameters = {
-                str(p): BiasParameter(
-                    value=float(est[i]), variance=float(var[i]), observable=bool(in_use[i])
-                )
-                for i, p in enumerate(cal.parameters)
-            }
-            offsets = [cal.parameters.index(p) for p in OFFSETS]
-            if Parameter.ELEVATION_OFFSET in cal.parameters:
-                offsets.append(cal.parameters.index(Parameter.ELEVATION_OFFSET))
-            est, var = est[offsets], var[offsets]
+        parameters = {
+            name: BiasParameter(value=p.value, variance=p.variance, observable=p.observable)
+            for name, p in cal.parameters_state(rec.state.calibration).items()
+        } or None
         convention = self.config.convention(sensor_id)
         return BiasState(
             sensor_id=sensor_id,

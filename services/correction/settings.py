@@ -11,8 +11,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas.messages import Identifier
 from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
+from services.config import geodetic_site, make_transfer_config
 from services.core.frames import AzimuthConvention, Site
-from services.core.scenario import geodetic_site, make_transfer_config
 from services.correction.engine import EngineConfig
 from services.correction.plausibility import Bounds
 

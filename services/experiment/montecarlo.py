@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from schemas.scenario import Correlation, Scenario
+from services.config import cv_model, transfer_config
 from services.core import tracking
 from services.core.correction import Scan, initial_state, step
 from services.core.geometry import (
@@ -27,14 +28,8 @@ from services.core.geometry import (
 )
 from services.core.metrics import nees, rmse
 from services.core.reference import Reference
-from services.core.scenario import (
-    cv_model,
-    has_height,
-    reference_index,
-    simulate,
-    transfer_config,
-)
 from services.core.transfer import wrap_channels
+from services.simulator.scenario import has_height, reference_index, simulate
 
 Array = NDArray[np.float64]
 ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")

@@ -1,7 +1,7 @@
 """A Scenario as the messages live feeds would send, in time order (pure: no IO).
 
 Per sensor and scan k at t_k = start + k·Δt: one RadarPlot per target (the core's measurement
-model, `services.core.scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots without a
+model, `scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots without a
 target_id, uniformly within `clutter_radius_m` of a random target; the scan's plots in a random
 order. A 2-D radar's range is the slant range when the scenario has heights (the GPS fixes then
 carry one), and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C).
@@ -17,7 +17,8 @@ import numpy as np
 from schemas.messages import GpsFix, RadarPlot, TruthState
 from schemas.scenario import Scenario
 from services.core.frames import local_to_geodetic
-from services.core.scenario import (
+from services.core.transfer import wrap_channels
+from services.simulator.scenario import (
     has_height,
     heights_at,
     radar_polar,
@@ -26,7 +27,6 @@ from services.core.scenario import (
     simulate,
     states_at,
 )
-from services.core.transfer import wrap_channels
 
 ORDER = {GpsFix: 0, TruthState: 1, RadarPlot: 2}  # at equal times: GPS, truth, then plots
 

@@ -16,10 +16,10 @@ from schemas import BiasState, CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
 from schemas.keys import Keys
 from services.bus.node import Node
 from services.core.geometry import plot_to_cartesian
-from services.core.scenario import states_at
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import states_at
 from services.simulator.service import key_of
 from tests.integration.conftest import TIMEOUT_S, running
 

@@ -13,10 +13,10 @@ from schemas import BiasState, CorrectedPlot, RadarPlot, Rejection, Scenario, Tr
 from schemas.keys import Keys
 from services import cli
 from services.bus.node import Node
-from services.core.scenario import heights_at, states_at
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import heights_at, states_at
 from services.simulator.service import publish_feed
 from services.tracker.service import TrackerService, TrackerSettings
 from tests.integration.conftest import running

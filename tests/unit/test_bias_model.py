@@ -5,11 +5,12 @@ import pytest
 
 from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from services.core.biasmodel import BiasModel, Parameter, jacobian
+from services.core.calibration import Geometry
 from services.core.geometry import cartesian_to_polar, polar_to_cartesian
-from services.core.scenario import states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import states_at
 
 ALL = (
     Parameter.RANGE_OFFSET,
@@ -46,9 +47,7 @@ def test_a_gain_at_one_range_is_held_and_used_once_the_range_spreads():
 
     def take(state, r):
         z = np.array([r, 0.5])
-        return model.update(
-            state, np.array([50.0 + 0.002 * r, 0.0]), var, 1.0, jacobian(params, z, None)
-        )[0]
+        return model.update(state, np.array([50.0 + 0.002 * r, 0.0]), var, 1.0, Geometry(z))[0]
 
     for _ in range(50):  # one range: the gain and the offset are one number
         state = take(state, 30_000.0)
@@ -129,11 +128,9 @@ def test_a_batch_of_runs_gives_what_each_run_gives_alone():
         z = np.stack([ranges[:, k], np.full(2, 0.5)], axis=-1)
         delta = np.stack([50.0 + 0.002 * ranges[:, k], np.zeros(2)], axis=-1)
         delta += rng.normal(0.0, [30.0, 1e-3], (2, 2))
-        batch, prior = model.update(batch, delta, var, 1.0, jacobian(params, z, None))
+        batch, prior = model.update(batch, delta, var, 1.0, Geometry(z))
         for run in range(2):
-            alone[run], p = model.update(
-                alone[run], delta[run], var, 1.0, jacobian(params, z[run], None)
-            )
+            alone[run], p = model.update(alone[run], delta[run], var, 1.0, Geometry(z[run]))
             np.testing.assert_allclose(prior.weight[run], p.weight)
     assert list(batch.in_use[0]) == [True, True, False]  # one range: the gain held
     assert list(batch.in_use[1]) == [True, True, True]
@@ -152,7 +149,7 @@ def take_leg(model: BiasModel, p0: np.ndarray, v: np.ndarray, scans: int, dt_s: 
         z = cartesian_to_polar(p)
         rate = (cartesian_to_polar(p + v * 1e-3) - cartesian_to_polar(p - v * 1e-3)) / 2e-3
         delta = np.array([50.0, 0.002])
-        state = model.update(state, delta, var, dt_s, jacobian(ALL, z, rate))[0]
+        state = model.update(state, delta, var, dt_s, Geometry(z, rate))[0]
         states.append(state)
     return states
 

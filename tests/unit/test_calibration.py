@@ -16,8 +16,13 @@ BIAS = np.array([57.0, -0.0021])
 ALL: list[Calibrator[Any]] = [
     CumulativeMean(),
     SlidingWindowMean(length=40),
-    ExponentialForgetting(forgetting=0.97),
-    RandomWalkKalman(process_noise=(0.05, 1e-11), initial_sigma=(1e3, 0.1)),
+    ExponentialForgetting(factor=0.97),
+    RandomWalkKalman(
+        q_range_m2_per_s=0.05,
+        q_bearing_rad2_per_s=1e-11,
+        initial_sigma_range_m=1e3,
+        initial_sigma_bearing_rad=0.1,
+    ),
 ]
 IDS = [type(c).kind for c in ALL]
 
@@ -97,7 +102,7 @@ def test_window_mean_is_the_mean_of_the_last_samples():
 
 def test_forgetting_is_the_exponentially_weighted_mean():
     lam = 0.9
-    cal = ExponentialForgetting(forgetting=lam)
+    cal = ExponentialForgetting(factor=lam)
     deltas = np.random.default_rng(3).standard_normal((50, 2))
     variances = np.random.default_rng(4).uniform(0.5, 2.0, (50, 2))
     state = cal.init((2,))
@@ -111,7 +116,12 @@ def test_forgetting_is_the_exponentially_weighted_mean():
 
 def test_kalman_with_no_process_noise_is_the_inverse_variance_weighted_mean_with_its_prior():
     p0 = np.array([500.0**2, 0.05**2])
-    cal = RandomWalkKalman(process_noise=(0.0, 0.0), initial_sigma=tuple(np.sqrt(p0)))
+    cal = RandomWalkKalman(
+        q_range_m2_per_s=0.0,
+        q_bearing_rad2_per_s=0.0,
+        initial_sigma_range_m=500.0,
+        initial_sigma_bearing_rad=0.05,
+    )
     deltas = np.random.default_rng(5).standard_normal((40, 2)) * SIGMA
     variances = np.random.default_rng(6).uniform(0.5, 2.0, (40, 2)) * SIGMA**2
     state = cal.init((2,))
@@ -126,7 +136,12 @@ def test_kalman_with_no_process_noise_is_the_inverse_variance_weighted_mean_with
 def test_kalman_tracks_a_drifting_bias_with_an_honest_variance():
     """3,000 independent random-walk biases: after 300 scans the normalised error variance is 1."""
     q = np.array([4.0, 1e-10])
-    cal = RandomWalkKalman(process_noise=(4.0, 1e-10), initial_sigma=(1e3, 0.1))
+    cal = RandomWalkKalman(
+        q_range_m2_per_s=4.0,
+        q_bearing_rad2_per_s=1e-10,
+        initial_sigma_range_m=1e3,
+        initial_sigma_bearing_rad=0.1,
+    )
     rng = np.random.default_rng(7)
     n = 3000
     bias = rng.standard_normal((n, 2)) * np.array([1e3, 0.1])  # drawn from the filter's prior
@@ -158,12 +173,11 @@ def test_memory_does_not_grow_with_the_number_of_samples(calibrator):
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: ExponentialForgetting(forgetting=0.0),
-        lambda: ExponentialForgetting(forgetting=1.5),
+        lambda: ExponentialForgetting(factor=0.0),
+        lambda: ExponentialForgetting(factor=1.5),
         lambda: SlidingWindowMean(length=0),
-        lambda: RandomWalkKalman(process_noise=(-1.0, 0.0)),
-        lambda: RandomWalkKalman(initial_sigma=(0.0, 1.0)),
-        lambda: CumulativeMean(forgetting=0.5),
+        lambda: RandomWalkKalman(q_range_m2_per_s=-1.0, q_bearing_rad2_per_s=0.0),
+        lambda: RandomWalkKalman(initial_sigma_range_m=0.0, initial_sigma_bearing_rad=1.0),
     ],
 )
 def test_impossible_parameters_raise(make):
@@ -181,7 +195,12 @@ def test_kalman_refuses_a_negative_time_step():
 def test_process_variance_is_what_a_gap_adds_to_the_prior(channels):
     """The trust gate widens by the calibrator's own process noise over a gap: for the random
     walk, the P⁻ - P its update reports; for the constant-bias operators, nothing."""
-    kalman = RandomWalkKalman(process_noise=(0.05, 1e-11), initial_sigma=(1e3, 0.1))
+    kalman = RandomWalkKalman(
+        q_range_m2_per_s=0.05,
+        q_bearing_rad2_per_s=1e-11,
+        initial_sigma_range_m=1e3,
+        initial_sigma_bearing_rad=0.1,
+    )
     state = kalman.init((channels,))
     var = np.full(channels, 1e-6)
     var[0] = 100.0**2

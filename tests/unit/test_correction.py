@@ -93,7 +93,12 @@ CASES = [
     (CumulativeMean(), Gain.MMSE, CorrelationModel.COEFFICIENT, 0.5),
     (SlidingWindowMean(length=8), Gain.PAPER, CorrelationModel.COEFFICIENT, 0.7),
     (SlidingWindowMean(length=8), Gain.MMSE, CorrelationModel.VARIANCE_SHARE, 0.7),
-    (RandomWalkKalman(process_noise=(1.0, 1e-10)), Gain.MMSE, CorrelationModel.COEFFICIENT, 0.95),
+    (
+        RandomWalkKalman(q_range_m2_per_s=1.0, q_bearing_rad2_per_s=1e-10),
+        Gain.MMSE,
+        CorrelationModel.COEFFICIENT,
+        0.95,
+    ),
 ]
 
 

@@ -6,10 +6,10 @@ import pytest
 from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from schemas.codec import Refused
 from services.core.geometry import polar_to_cartesian
-from services.core.scenario import heights_at, relative_to_site, states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import heights_at, relative_to_site, states_at
 
 BASE = {
     "steps": 120,

@@ -13,10 +13,10 @@ from schemas.messages import AzimuthConventionName
 from services.core.frames import AzimuthConvention, offset_from_bearing
 from services.core.geometry import ground_position, polar_to_cartesian
 from services.core.reference import Reference, reference_error
-from services.core.scenario import has_height, simulate, states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import has_height, simulate, states_at
 
 
 def test_a_slant_range_projects_to_the_ground_with_the_height_s_uncertainty():

@@ -1,4 +1,4 @@
-"""A Scenario as numbers: truth, correlated radar measurements and GPS fixes, and the core's config.
+"""A Scenario as numbers: truth, correlated radar measurements and GPS fixes (pure: no IO).
 
 Measurement model (per radar channel, per scan k, per run):
 
@@ -18,19 +18,15 @@ The draws are made in one fixed order from the generator, so a seed gives the sa
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
-from services.core import calibration as cal
-from services.core.biasmodel import BiasModel, Parameter
-from services.core.correction import TransferConfig
+from schemas.scenario import Scenario, SensorSpec
+from services.config import geodetic_site
 from services.core.frames import Frame, Site, geodetic_to_ecef, local_to_geodetic
 from services.core.geometry import cartesian_to_polar, per_channel
-from services.core.tracking import CvModel
-from services.core.transfer import CorrelationModel, Gain, correlation_coefficient, wrap_channels
+from services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
 
 Array = NDArray[np.float64]
 
@@ -154,14 +150,6 @@ def simulate(
     )
 
 
-def geodetic_site(scenario: Scenario, sensor: SensorSpec) -> tuple[float, float, float]:
-    """A radar's WGS-84 position, its local site placed on the tangent plane at `gps_origin`."""
-    assert scenario.feed.gps_origin is not None
-    s = sensor.site
-    lat, lon, alt = local_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
-    return (lat, lon, alt)
-
-
 def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Array:
     """Common-frame positions (..., 3) in the radar's own east-north-up frame: the site
     subtracted, or, with a geodetic origin, through WGS-84 into the site's tangent plane."""
@@ -170,52 +158,3 @@ def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Arra
         return p_m - np.array([s.x_m, s.y_m, s.z_m])
     ecef = geodetic_to_ecef(*np.moveaxis(local_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0))
     return Site(geodetic=geodetic_site(scenario, sensor)).local(ecef, Frame.ECEF)
-
-
-def calibrator(spec: CalibratorSpec) -> cal.Calibrator[Any]:
-    """The core calibrator a scenario's `calibrator` entry names."""
-    if spec.kind == "cumulative":
-        return cal.CumulativeMean()
-    if spec.kind == "window":
-        return cal.SlidingWindowMean(length=spec.length)
-    if spec.kind == "forgetting":
-        return cal.ExponentialForgetting(forgetting=spec.factor)
-    if spec.kind == "bias_model":
-        return BiasModel(
-            parameters=tuple(Parameter(p) for p in spec.parameters),
-            initial_sigma=None if spec.initial_sigma is None else tuple(spec.initial_sigma),
-            forgetting=spec.forgetting,
-            observable_ratio=spec.observable_ratio,
-        )
-    return cal.RandomWalkKalman(
-        process_noise=(spec.q_range_m2_per_s, spec.q_bearing_rad2_per_s),
-        initial_sigma=(spec.initial_sigma_range_m, spec.initial_sigma_bearing_rad),
-    )
-
-
-def transfer_config(scenario: Scenario) -> TransferConfig:
-    """The correction the scenario asks for, with the scenario's own correlation."""
-    return make_transfer_config(
-        scenario.gain, scenario.correlation, scenario.calibrator, scenario.c
-    )
-
-
-def make_transfer_config(
-    gain: str, correlation: Correlation, spec: CalibratorSpec, c: tuple[float, float]
-) -> TransferConfig:
-    """The core's transfer configuration from the wire's descriptions of it."""
-    return TransferConfig(
-        calibrator=calibrator(spec),
-        gain=Gain(gain),
-        correlation=CorrelationModel(correlation.model),
-        rho=correlation.rho_pair,
-        alpha_per_m=correlation.alpha_pair,
-        c=c,
-    )
-
-
-def cv_model(scenario: Scenario) -> CvModel:
-    return CvModel(
-        accel_sigma_mps2=scenario.tracker.accel_sigma_mps2,
-        initial_speed_sigma_mps=scenario.tracker.initial_speed_sigma_mps,
-    )

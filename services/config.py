@@ -1,0 +1,78 @@
+"""Settings and scenarios as the core's configuration: the one place that turns one into the other.
+
+The core (`services/core`) takes frozen parameter objects and knows nothing of scenario files or
+settings; the wire's descriptions (`schemas.scenario`) know nothing of the core. Here they meet,
+in one vocabulary: a calibrator spec's `kind` names the core class (`CALIBRATORS`) and its fields
+are the class's parameters, word for word (a test holds them equal).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
+from services.core.biasmodel import BiasModel
+from services.core.calibration import (
+    Calibrator,
+    CumulativeMean,
+    ExponentialForgetting,
+    RandomWalkKalman,
+    SlidingWindowMean,
+)
+from services.core.correction import TransferConfig
+from services.core.frames import local_to_geodetic
+from services.core.tracking import CvModel
+from services.core.transfer import CorrelationModel, Gain
+
+CALIBRATORS: dict[str, type[Calibrator[Any]]] = {
+    cls.kind: cls
+    for cls in (
+        CumulativeMean,
+        SlidingWindowMean,
+        ExponentialForgetting,
+        RandomWalkKalman,
+        BiasModel,
+    )
+}
+
+
+def calibrator(spec: CalibratorSpec) -> Calibrator[Any]:
+    """The core calibrator a `[calibrator]` entry names: its class by `kind`, its fields as is."""
+    return CALIBRATORS[spec.kind](**spec.model_dump(exclude={"kind"}))
+
+
+def make_transfer_config(
+    gain: str, correlation: Correlation, spec: CalibratorSpec, c: tuple[float, float]
+) -> TransferConfig[Any]:
+    """The core's transfer configuration from the wire's descriptions of it."""
+    return TransferConfig(
+        calibrator=calibrator(spec),
+        gain=Gain(gain),
+        correlation=CorrelationModel(correlation.model),
+        rho=correlation.rho_pair,
+        alpha_per_m=correlation.alpha_pair,
+        c=c,
+    )
+
+
+def transfer_config(scenario: Scenario) -> TransferConfig[Any]:
+    """The correction the scenario asks for, with the scenario's own correlation."""
+    return make_transfer_config(
+        scenario.gain, scenario.correlation, scenario.calibrator, scenario.c
+    )
+
+
+def cv_model(scenario: Scenario) -> CvModel:
+    """The scenario's constant-velocity tracking model."""
+    return CvModel(
+        accel_sigma_mps2=scenario.tracker.accel_sigma_mps2,
+        initial_speed_sigma_mps=scenario.tracker.initial_speed_sigma_mps,
+    )
+
+
+def geodetic_site(scenario: Scenario, sensor: SensorSpec) -> tuple[float, float, float]:
+    """A radar's WGS-84 position, its local site placed on the tangent plane at `gps_origin`."""
+    assert scenario.feed.gps_origin is not None
+    s = sensor.site
+    lat, lon, alt = local_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
+    return (lat, lon, alt)

@@ -1,0 +1,62 @@
+"""One vocabulary from the scenario file to the core: a calibrator spec's `kind` names its core
+class and its fields are that class's parameters, word for word."""
+
+import dataclasses
+import typing
+
+import pytest
+
+from schemas.scenario import CalibratorSpec, Scenario
+from services.config import CALIBRATORS, calibrator, transfer_config
+
+SPECS = typing.get_args(typing.get_args(CalibratorSpec)[0])
+KINDS = [spec.model_fields["kind"].default for spec in SPECS]
+
+
+def parameters(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls) if f.init}
+
+
+def test_every_spec_kind_is_a_core_calibrator_and_every_core_calibrator_a_spec_kind():
+    assert sorted(KINDS) == sorted(CALIBRATORS)
+    assert all(cls.kind == kind for kind, cls in CALIBRATORS.items())
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=KINDS)
+def test_a_specs_fields_are_its_core_calibrators_parameters(spec):
+    kind = spec.model_fields["kind"].default
+    assert set(spec.model_fields) - {"kind"} == parameters(CALIBRATORS[kind])
+
+
+# Each kind with every field given a value other than its default (the README's names).
+GIVEN = [
+    {"kind": "cumulative"},
+    {"kind": "window", "length": 7},
+    {"kind": "forgetting", "factor": 0.9},
+    {
+        "kind": "kalman",
+        "q_range_m2_per_s": 0.5,
+        "q_bearing_rad2_per_s": 2e-12,
+        "initial_sigma_range_m": 400.0,
+        "initial_sigma_bearing_rad": 0.02,
+    },
+    {
+        "kind": "bias_model",
+        "parameters": ["range_offset_m", "bearing_offset_rad", "time_offset_s"],
+        "initial_sigma": [300.0, 0.01, 2.0],
+        "forgetting": 0.99,
+        "observable_ratio": 1e-3,
+    },
+]
+
+
+@pytest.mark.parametrize("given", GIVEN, ids=lambda g: g["kind"])
+def test_a_scenario_files_calibrator_reaches_the_core_as_written(given):
+    """From a scenario file's `[calibrator]` to the core object, each value under its own name."""
+    scenario = Scenario.model_validate({"calibrator": given})
+    core = transfer_config(scenario).calibrator
+    assert type(core) is CALIBRATORS[given["kind"]]
+    for name, value in given.items():
+        got = getattr(core, name)
+        assert (list(got) if isinstance(got, tuple) else got) == value, name
+    assert core == calibrator(scenario.calibrator)
