@@ -1,4 +1,9 @@
-"""The core imports no IO: no zenoh, rerun or pydantic-settings, directly or through others."""
+"""The core is pure maths: no IO, no wire, no settings, no files, directly or through others.
+
+It imports no zenoh, rerun, pydantic or pydantic-settings, nothing of `schemas` (the wire and the
+scenario files) and nothing of `services` outside `services.core`; and it reads no files (`open`,
+`Path.read_text`/`read_bytes`, `json.load`, `np.load`, `tomllib`, `pathlib`, `io`).
+"""
 
 import ast
 import subprocess
@@ -8,18 +13,52 @@ from pathlib import Path
 import pytest
 
 CORE = Path(__file__).resolve().parents[2] / "services" / "core"
-FORBIDDEN = {"zenoh", "rerun", "pydantic_settings"}
+FORBIDDEN = {
+    "zenoh",
+    "rerun",
+    "pydantic",
+    "pydantic_settings",
+    "schemas",
+    "tomllib",
+    "pathlib",
+    "io",
+}
+FILE_READERS = {"read_text", "read_bytes", "load", "loadtxt", "genfromtxt", "fromfile", "fromregex"}
 MODULES = sorted(CORE.glob("*.py"))
 
 
-def imported_roots(path: Path) -> set[str]:
-    roots: set[str] = set()
+def imported(path: Path) -> set[str]:
+    """Every module a file imports, by its full dotted name."""
+    names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
-            roots.update(a.name.split(".")[0] for a in node.names)
+            names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            roots.add(node.module.split(".")[0])
-    return roots
+            names.add(node.module)
+    return names
+
+
+def forbidden(name: str) -> bool:
+    """An IO or wire module, or a module of `services` outside the core."""
+    root = name.split(".")[0]
+    outside_core = (
+        root == "services" and name != "services" and not name.startswith("services.core")
+    )
+    return root in FORBIDDEN or outside_core
+
+
+def file_reads(path: Path) -> list[str]:
+    """Calls that read a file: `open(...)`, `x.read_text(...)`, `json.load(...)`, ..."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        if isinstance(f, ast.Name) and f.id == "open":
+            found.append(f"open() at line {node.lineno}")
+        elif isinstance(f, ast.Attribute) and f.attr in FILE_READERS | {"open"}:
+            found.append(f".{f.attr}() at line {node.lineno}")
+    return found
 
 
 def test_there_are_core_modules():
@@ -27,8 +66,30 @@ def test_there_are_core_modules():
 
 
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: p.name)
-def test_core_module_imports_no_io(path):
-    assert imported_roots(path).isdisjoint(FORBIDDEN)
+def test_core_module_imports_no_io_wire_or_service(path):
+    assert sorted(n for n in imported(path) if forbidden(n)) == []
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.name)
+def test_core_module_reads_no_files(path):
+    assert file_reads(path) == []
+
+
+def test_the_checks_catch_what_they_forbid(tmp_path):
+    """The checks themselves, on a module that does everything the core must not."""
+    bad = tmp_path / "impure.py"
+    bad.write_text(
+        "import json\nfrom pathlib import Path\nfrom schemas.scenario import Scenario\n"
+        "from services.config import calibrator\nfrom services.core import transfer\n"
+        "Path('x').read_text()\nopen('y')\njson.load(None)\n",
+        encoding="utf-8",
+    )
+    assert sorted(n for n in imported(bad) if forbidden(n)) == [
+        "pathlib",
+        "schemas.scenario",
+        "services.config",
+    ]
+    assert [r.split()[0] for r in file_reads(bad)] == [".read_text()", "open()", ".load()"]
 
 
 def test_core_pulls_in_no_io_transitively():
@@ -36,7 +97,9 @@ def test_core_pulls_in_no_io_transitively():
     code = (
         "import importlib, sys\n"
         f"for n in {names!r}: importlib.import_module(n)\n"
-        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {sorted(FORBIDDEN)!r}))\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in"
+        f" {sorted(FORBIDDEN - {'pathlib', 'io'})!r} or m.startswith('services.')"
+        " and not m.startswith('services.core')))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
