@@ -1,6 +1,11 @@
+import re
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from services.core.biasmodel import BiasModel
 from services.core.calibration import CumulativeMean, RandomWalkKalman, SlidingWindowMean
 from services.core.correction import Scan, Status, TransferConfig, initial_state, step
 from services.core.geometry import cartesian_to_polar
@@ -132,3 +137,55 @@ def test_reported_variance_is_the_error_variance(calibrator, gain, model, rho):
         err = corr.z[:, 0] - truth_tgt
         np.testing.assert_allclose(err.var(axis=0), corr.variance[:, 0].mean(axis=0), rtol=0.05)
         assert np.all(np.abs(err.mean(axis=0)) <= 4 * np.sqrt(corr.variance[0, 0] / runs))
+
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+CORE = README.parent / "services" / "core"
+
+
+def method_table() -> list[tuple[str, str]]:
+    """(module, function) pairs named in the README's method table: a `file.py` then its names."""
+    text = README.read_text(encoding="utf-8")
+    rows = text[text.index("| step | equation |") :].split("\n\n")[0].splitlines()[2:]
+    pairs = []
+    for row in rows:
+        module = None
+        for token in re.findall(r"`([^`]+)`", row.split("|")[3]):
+            if token.endswith(".py"):
+                module = token
+            else:
+                assert module is not None, f"{token} named before its file in {row}"
+                pairs.append((module, token))
+    return pairs
+
+
+def test_the_readme_method_table_names_the_functions_a_scan_runs():
+    """Every function the table points an equation at runs in `step` (what the streaming
+    correction runs as `calibrate` and `apply`): with each gain, a fixed ρ and ρ = exp(-α·d),
+    a per-channel calibrator and the bias model."""
+    pairs = method_table()
+    assert len(pairs) >= 12
+    for module, _ in pairs:
+        assert (CORE / module).is_file(), module
+    called: set[tuple[str, str]] = set()
+
+    def profile(frame, event, arg):
+        if event == "call" and Path(frame.f_code.co_filename).parent == CORE:
+            called.add((Path(frame.f_code.co_filename).name, frame.f_code.co_name))
+
+    configs = [
+        config(rho=(0.9, 0.9)),
+        TransferConfig(
+            calibrator=RandomWalkKalman(), gain=Gain.MMSE, rho=None, alpha_per_m=(1e-4, 1e-4)
+        ),
+        TransferConfig(calibrator=BiasModel()),
+    ]
+    sys.setprofile(profile)
+    try:
+        for cfg in configs:
+            state = initial_state(cfg)
+            for k in range(2):
+                state, _ = step(state, scan([5.0, 0.0], t=k), reference([30.0, 0.002]), cfg)
+    finally:
+        sys.setprofile(None)
+    assert sorted(set(pairs) - called) == []
