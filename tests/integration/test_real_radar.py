@@ -14,10 +14,10 @@ from schemas.keys import Keys
 from schemas.scenario import Correlation
 from services import cli
 from services.bus.node import Node
-from services.core.scenario import heights_at, states_at
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from services.simulator.scenario import heights_at, states_at
 from services.simulator.service import publish_feed
 from services.tracker.service import TrackerService, TrackerSettings
 from tests.integration.conftest import running
