@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     from schemas.scenario import Scenario
     from services.bus.settings import BusSettings
     from services.correction.settings import CorrectionSettings
+    from services.tracker.service import TrackerSettings
     from services.viewer.service import ViewerSettings
 
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
@@ -229,18 +230,7 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.add_argument(
         "--c", type=float, nargs=2, metavar=("C_R", "C_THETA"), help="C = diag(C_r, C_θ)"
     )
-    p.add_argument(
-        "--site",
-        action="append",
-        metavar="ID=X,Y[,Z]",
-        help="a radar site in the common frame, m (repeatable)",
-    )
-    p.add_argument(
-        "--geodetic-site",
-        action="append",
-        metavar="ID=LAT,LON,ALT",
-        help="a radar site, WGS-84 degrees and m, for geodetic GPS fixes (repeatable)",
-    )
+    _site_flag(p)
     p.add_argument(
         "--azimuth",
         action="append",
@@ -250,7 +240,6 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
             " (the bus's, the default), east_ccw_deg, north_cw_rad or north_cw_deg"
         ),
     )
-    _height_flags(p)
     p.add_argument(
         "--gate-probability", type=float, help="gate for an unlabelled reference (default 0.999)"
     )
@@ -329,16 +318,26 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
 
 
 def _site_flag(p: argparse.ArgumentParser) -> None:
+    """The `Sites` flags, the same for every command that places radars (`_sites_given`)."""
     p.add_argument(
         "--site",
         action="append",
         metavar="ID=X,Y[,Z]",
         help="a radar site in the common frame, m (repeatable)",
     )
-    _height_flags(p)
-
-
-def _height_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--geodetic-site",
+        action="append",
+        metavar="ID=LAT,LON,ALT",
+        help="a radar site, WGS-84 degrees and m, for geodetic GPS fixes (repeatable)",
+    )
+    p.add_argument(
+        "--gps-origin",
+        type=float,
+        nargs=3,
+        metavar=("LAT", "LON", "ALT"),
+        help="WGS-84 position of the common frame's origin: geodetic fixes and sites on the map",
+    )
     p.add_argument(
         "--ground-range",
         action="append",
@@ -356,8 +355,13 @@ def _height_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _height_given(args: argparse.Namespace) -> dict[str, object]:
+def _sites_given(args: argparse.Namespace) -> dict[str, object]:
+    """The `Sites` fields the `_site_flag` flags gave (None: not given)."""
+    origin = getattr(args, "gps_origin", None)
     return {
+        "sites": _sites(getattr(args, "site", None), sizes=(2, 3)),
+        "geodetic_sites": _sites(getattr(args, "geodetic_site", None), "--geodetic-site", (3,)),
+        "gps_origin": tuple(origin) if origin else None,
         "ground_range": getattr(args, "ground_range", None),
         "default_altitude_m": getattr(args, "default_altitude", None),
         "sigma_default_altitude_m": getattr(args, "sigma_default_altitude", None),
@@ -419,10 +423,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
         "sensors": args.sensor,
         "gain": args.gain,
         "c": tuple(args.c) if args.c else None,
-        "sites": _sites(args.site, sizes=(2, 3)),
-        "geodetic_sites": _sites(args.geodetic_site, "--geodetic-site", (3,)),
         "azimuth": _pairs(args.azimuth, "--azimuth", "SENSOR=CONVENTION"),
-        **_height_given(args),
+        **_sites_given(args),
         "gate_probability": args.gate_probability,
         "gate_prior_sigma": tuple(args.gate_prior_sigma) if args.gate_prior_sigma else None,
         "gate_margin": args.gate_margin,
@@ -760,18 +762,22 @@ def run_correct(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_track(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.tracker.service import TrackerService, TrackerSettings
+def tracker_settings(args: argparse.Namespace) -> TrackerSettings:
+    from services.tracker.service import TrackerSettings
 
     given = {
         "accel_sigma_mps2": args.accel_sigma,
         "max_missed_scans": args.max_missed,
-        "sites": _sites(args.site, sizes=(2, 3)),
-        **_height_given(args),
+        **_sites_given(args),
     }
-    settings = TrackerSettings(**_given(**given))
-    TrackerService(settings, bus_settings(args)).run(stop_on_signals())
+    return TrackerSettings(**_given(**given))
+
+
+def run_track(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.tracker.service import TrackerService
+
+    TrackerService(tracker_settings(args), bus_settings(args)).run(stop_on_signals())
     return 0
 
 
@@ -786,8 +792,7 @@ def viewer_settings(args: argparse.Namespace, **extra: object) -> ViewerSettings
         "web_bind": getattr(args, "web_bind", None),
         "spawn": args.spawn or None,
         "log_hz": getattr(args, "log_hz", None),
-        "sites": _sites(getattr(args, "site", None), sizes=(2, 3)),
-        **_height_given(args),
+        **_sites_given(args),
     } | extra
     return ViewerSettings(**_given(**given))
 

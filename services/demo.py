@@ -26,6 +26,7 @@ from services.bus.settings import BusSettings
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.service import publish_feed
+from services.sites import scenario_sites
 from services.tracker.service import TrackerService, TrackerSettings
 from services.viewer.scoring import ESTIMATORS
 from services.viewer.service import ViewerService, ViewerSettings
@@ -81,9 +82,8 @@ def run_demo(
     start = time.monotonic()
     correction = CorrectionService(CorrectionSettings.from_scenario(scenario), client, "demo")
     tracker = TrackerService(TrackerSettings.from_scenario(scenario), client, "demo")
-    sites = {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs}
     view = ViewerService(
-        (viewer or ViewerSettings()).model_copy(update={"sites": sites}), client, "demo"
+        (viewer or ViewerSettings()).model_copy(update=scenario_sites(scenario)), client, "demo"
     )
     services: list[Service] = [correction, tracker, view]
     halts = [threading.Event() for _ in services]

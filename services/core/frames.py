@@ -35,6 +35,14 @@ def geodetic_to_ecef(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -
     return np.stack(pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m), axis=-1).astype(np.float64)
 
 
+def geodetic_to_local(
+    lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike, origin: tuple[float, float, float]
+) -> Array:
+    """WGS-84 (lat, lon in degrees, height in m) -> east-north-up (..., 3) of the tangent plane at
+    a geodetic origin: `geodetic_to_ecef`, then `Site.local` of a site standing at the origin."""
+    return Site(geodetic=origin).local(geodetic_to_ecef(lat_deg, lon_deg, alt_m), Frame.ECEF)
+
+
 def local_to_geodetic(enu_m: ArrayLike, origin: tuple[float, float, float]) -> Array:
     """East-north-up (..., 3) of the tangent plane at a geodetic origin -> (lat, lon, alt)."""
     p = np.asarray(enu_m, dtype=np.float64)

@@ -7,19 +7,20 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
 from schemas.messages import Identifier
 from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
-from services.core.frames import AzimuthConvention, Site
-from services.core.scenario import geodetic_site, make_transfer_config
+from services.core.frames import AzimuthConvention
+from services.core.scenario import make_transfer_config
 from services.correction.engine import EngineConfig
 from services.correction.plausibility import Bounds
+from services.sites import Sites, scenario_sites
 
 LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
 
 
-class CorrectionSettings(BaseSettings):
+class CorrectionSettings(Sites):
     """How the correction service corrects. Validated once, at start-up."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="ignore", frozen=True)
@@ -42,42 +43,6 @@ class CorrectionSettings(BaseSettings):
     )
     calibrator: CalibratorSpec = Field(default_factory=CumulativeCalibrator)
     c: tuple[float, float] = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ)")
-    sites: dict[Identifier, tuple[float, float] | tuple[float, float, float]] = Field(
-        default_factory=dict,
-        description="radar sites (x, y[, z]) in the common frame, m; others at (0, 0, 0)",
-    )
-    geodetic_sites: dict[
-        Identifier,
-        tuple[
-            Annotated[float, Field(ge=-90, le=90)], Annotated[float, Field(ge=-180, le=180)], float
-        ],
-    ] = Field(
-        default_factory=dict,
-        description=(
-            "radar sites (lat_deg, lon_deg, alt_m), WGS-84: GPS fixes given geodetically are"
-            " converted to each site's own east-north-up frame"
-        ),
-    )
-    ground_range: list[Identifier] = Field(
-        default_factory=list,
-        description=(
-            "2-D sensors whose range is ground (horizontal) range; every other 2-D sensor's is"
-            " slant range, as a real 2-D radar measures it: the reference's from its GPS height"
-            " against the site's height"
-        ),
-    )
-    default_altitude_m: float = Field(
-        default=0.0,
-        ge=-1.0e4,
-        le=1.0e5,
-        description=(
-            "height (common frame, m) of a reference whose local GPS fix has no z_m, for a 2-D"
-            " radar's slant range"
-        ),
-    )
-    sigma_default_altitude_m: float = Field(
-        default=0.0, ge=0, le=1.0e5, description="sigma of default_altitude_m, m"
-    )
     azimuth: dict[Identifier, AzimuthConvention] = Field(
         default_factory=dict,
         description=(
@@ -245,10 +210,7 @@ class CorrectionSettings(BaseSettings):
         return EngineConfig(
             references=tuple(self.references),
             transfer=make_transfer_config(self.gain, self.correlation, self.calibrator, self.c),
-            sites={
-                s: Site(local_m=self.sites.get(s), geodetic=self.geodetic_sites.get(s))
-                for s in self.sites.keys() | self.geodetic_sites.keys()
-            },
+            sites=self.core_sites(),
             gate_probability=self.gate_probability,
             gate_prior_sigma=self.gate_prior_sigma,
             gate_margin=self.gate_margin,
@@ -301,9 +263,6 @@ class CorrectionSettings(BaseSettings):
             ),
             "calibrator": scenario.calibrator,
             "c": scenario.c,
-            "sites": {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs},
-            "geodetic_sites": {s.id: geodetic_site(scenario, s) for s in scenario.sensor_specs}
-            if scenario.feed.gps_origin is not None
-            else {},
+            **scenario_sites(scenario),
         }
         return cls.model_validate(values | overrides)

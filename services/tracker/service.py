@@ -20,11 +20,11 @@ from services.bus.service import Service
 from services.bus.settings import BusSettings
 from services.core.association import gate_threshold
 from services.core.tracking import CvModel
+from services.sites import MapSites, scenario_sites
 from services.tracker.engine import TrackerConfig, TrackerEngine
-from services.tracker.projection import MapSettings
 
 
-class TrackerSettings(MapSettings):
+class TrackerSettings(MapSites):
     """The tracker's tuning. Validated once, at start-up."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="ignore", frozen=True)
@@ -59,7 +59,7 @@ class TrackerSettings(MapSettings):
         values: dict[str, object] = {
             "accel_sigma_mps2": scenario.tracker.accel_sigma_mps2,
             "initial_speed_sigma_mps": scenario.tracker.initial_speed_sigma_mps,
-            "sites": {s.id: (s.site.x_m, s.site.y_m, s.site.z_m) for s in scenario.sensor_specs},
+            **scenario_sites(scenario),
         }
         return cls.model_validate(values | overrides)
 

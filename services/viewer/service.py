@@ -35,7 +35,6 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from schemas import codec
-from schemas.codec import Refused
 from schemas.keys import Parsed
 from schemas.messages import (
     BiasState,
@@ -53,8 +52,7 @@ from services.bus.inbox import Received
 from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
-from services.core.frames import Frame, Site, geodetic_to_ecef
-from services.tracker.projection import MapSettings
+from services.sites import MapSites
 from services.viewer.scoring import Scoreboard
 
 log = logging.getLogger(__name__)
@@ -68,7 +66,7 @@ COLOURS = {
 }
 
 
-class ViewerSettings(MapSettings):
+class ViewerSettings(MapSites):
     """Where the viewer logs and how often. Sinks combine freely; with none, nothing is kept."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_VIEW_", extra="ignore", frozen=True)
@@ -85,10 +83,6 @@ class ViewerSettings(MapSettings):
     log_hz: float = Field(default=10.0, gt=0, le=1000, description="batches logged per second")
     state_hz: float = Field(default=2.0, gt=0, le=100, description="bias state queries per second")
     trail: int = Field(default=300, ge=2, description="points kept in a track's trail")
-    gps_origin: tuple[float, float, float] | None = Field(
-        default=None,
-        description="WGS-84 (lat, lon, alt) of the map's origin, to draw geodetic GPS fixes",
-    )
     inbox_capacity: int = Field(
         default=20_000,
         ge=1,
@@ -198,18 +192,18 @@ class ViewerService(Service):
         if isinstance(t, float):
             self._latest_t = max(self._latest_t, t)
         if isinstance(message, RadarPlot):
-            xy = self._xy(message)
+            xy = self.settings.measurement(message)[0]
             self._points[f"world/radar/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "raw", message.t_s, xy)
         elif isinstance(message, CorrectedPlot):
-            xy = self._xy(message)
+            xy = self.settings.measurement(message)[0]
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "corrected", message.t_s, xy)
             self._status_change(message)
         elif isinstance(message, GpsFix):
-            x, y = self._gps_xy(message)
+            x, y = self.settings.fix_xy(message)
             self._points[f"world/gps/{message.target_id}"].append((message.t_s, x, y))
             self.scores.add_gps(message.target_id, message.t_s, x, y, message.sigma_m)
         elif isinstance(message, TruthState):
@@ -235,23 +229,6 @@ class ViewerService(Service):
                     "WARN",
                 )
             )
-
-    def _xy(self, plot: RadarPlot | CorrectedPlot) -> np.ndarray:
-        """A plot on the map: its horizontal position in the common frame (`MapSettings`)."""
-        return self.settings.measurement(plot)[0]
-
-    def _gps_xy(self, fix: GpsFix) -> tuple[float, float]:
-        """A fix on the map; a geodetic one through `gps_origin` (refused without it)."""
-        if fix.x_m is not None and fix.y_m is not None:
-            return fix.x_m, fix.y_m
-        if self.settings.gps_origin is None:
-            raise Refused("no_origin", "a geodetic GPS fix, and no gps_origin to draw it from")
-        assert fix.lat_deg is not None
-        assert fix.lon_deg is not None
-        assert fix.alt_m is not None
-        ecef = geodetic_to_ecef(fix.lat_deg, fix.lon_deg, fix.alt_m)
-        east, north, _ = Site(geodetic=self.settings.gps_origin).local(ecef, Frame.ECEF)
-        return float(east), float(north)
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from schemas import RadarPlot, Scenario, TruthState
+from schemas import GpsFix, RadarPlot, Scenario, TruthState
 from services.core.geometry import polar_to_cartesian
 from services.demo import run_demo
 from services.simulator.feed import feed
@@ -162,3 +162,24 @@ def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
         assert viewer._web is not None
         web_process = viewer._web
     assert web_process.wait(timeout=10) is not None  # stopped with the viewer
+
+
+def test_a_geodetic_scenario_s_fixes_are_drawn_where_its_local_twin_puts_them(tmp_path):
+    """The demo's viewer takes the scenario's map origin: its WGS-84 fixes are drawn, not refused
+    (`no_origin`), at the local fixes the same scenario without an origin streams."""
+    local = Scenario.model_validate(
+        {"steps": 15, "sensors": [{"id": "R1", "site": {"x_m": 2000.0, "y_m": -1000.0}}]}
+    )
+    geodetic = local.model_copy(
+        update={"feed": local.feed.model_copy(update={"gps_origin": (48.0, 11.0, 500.0)})}
+    )
+    path = tmp_path / "geodetic.rrd"
+    result = run_demo(geodetic, seed=SEED, speed=None, viewer=ViewerSettings(save=path))
+    assert result.drained
+    assert result.rejected == 0
+    want = sorted((m.x_m or 0.0, m.y_m or 0.0) for m in feed(local, SEED) if isinstance(m, GpsFix))
+    logged = sorted(
+        tuple(p) for _, batch in read(path)["world/gps/T1"]["Points2D:positions"] for p in batch
+    )
+    assert len(logged) == len(want) > 10
+    np.testing.assert_allclose(logged, want, rtol=1e-6)  # Points2D are float32

@@ -108,7 +108,7 @@ def test_correct_track_and_view_flags_name_slant_range_heights_and_conventions()
     view = viewer_settings(
         build_parser().parse_args(["view", "--site", "R1=5,6,70", "--ground-range", "R2"])
     )
-    assert view.site("R1").tolist() == [5.0, 6.0, 70.0] and view.ground_range == ["R2"]
+    assert view.map_site_m("R1").tolist() == [5.0, 6.0, 70.0] and view.ground_range == ["R2"]
     with pytest.raises(SystemExit, match="SENSOR=CONVENTION"):
         correction_settings(build_parser().parse_args(["correct", "--azimuth", "north_cw_deg"]))
 
