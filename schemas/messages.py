@@ -44,7 +44,7 @@ AltitudeM = Annotated[
 ]
 AzimuthConventionName = Literal["east_ccw_rad", "east_ccw_deg", "north_cw_rad", "north_cw_deg"]
 SpeedMps = Annotated[float, Field(ge=-1.0e5, le=1.0e5)]
-Correlation = Annotated[float, Field(ge=0.0, le=1.0)]
+Rho = Annotated[float, Field(ge=0.0, le=1.0)]
 Count = Annotated[int, Field(ge=0)]
 Matrix2 = tuple[tuple[float, float], tuple[float, float]]
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
@@ -171,9 +171,9 @@ class CorrectedPlot(Message):
     random_range_m: float = Field(description="ε₂ subtracted from range, eq. (11)")
     random_bearing_rad: float = Field(description="ε₂ subtracted from bearing, eq. (11)")
     random_elevation_rad: float | None = None
-    rho_range: Correlation | None = Field(default=None, description="ρ_r used; none if no ε₂")
-    rho_bearing: Correlation | None = Field(default=None, description="ρ_θ used; none if no ε₂")
-    rho_elevation: Correlation | None = None
+    rho_range: Rho | None = Field(default=None, description="ρ_r used; none if no ε₂")
+    rho_bearing: Rho | None = Field(default=None, description="ρ_θ used; none if no ε₂")
+    rho_elevation: Rho | None = None
     reference_target_id: Identifier | None = None
     status: PlotStatus
     reason: str | None = Field(default=None, max_length=500, description="why not `corrected`")

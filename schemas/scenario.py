@@ -27,7 +27,7 @@ class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
-class Site(_Model):
+class SiteSpec(_Model):
     """A radar site in the common local frame (x east, y north, z up), m."""
 
     x_m: float = 0.0
@@ -145,7 +145,7 @@ class KalmanCalibrator(_Model):
     initial_sigma_bearing_rad: float = Field(default=0.1, gt=0)
 
 
-BiasParameter = Literal[
+BiasParameterName = Literal[
     "range_offset_m", "bearing_offset_rad", "elevation_offset_rad", "range_gain", "time_offset_s"
 ]
 
@@ -156,7 +156,7 @@ class BiasModelCalibrator(_Model):
     samples alone leave it, given the others in use, below `observable_ratio` of its prior's)."""
 
     kind: Literal["bias_model"] = "bias_model"
-    parameters: list[BiasParameter] = Field(
+    parameters: list[BiasParameterName] = Field(
         default=["range_offset_m", "bearing_offset_rad", "range_gain", "time_offset_s"],
         min_length=2,
     )
@@ -214,7 +214,7 @@ class SensorSpec(_Model):
     """One radar: its site, random error and systematic error."""
 
     id: Identifier
-    site: Site = Site()
+    site: SiteSpec = SiteSpec()
     noise: Noise = Noise()
     bias: Bias = Bias()
     elevation: bool = Field(default=False, description="a 3-D radar: plots carry elevation")
@@ -273,7 +273,7 @@ class Scenario(_Model):
     schema_version: Literal[1] = 1
     steps: int = Field(default=200, ge=1, le=1_000_000, description="scans per run")
     dt_s: float = Field(default=1.0, gt=0, description="scan period, s")
-    radar: Site = Site()
+    radar: SiteSpec = SiteSpec()
     targets: list[TargetSpec] = Field(default_factory=_paper_targets, min_length=2)
     noise: Noise = Noise()
     bias: Bias = Bias()

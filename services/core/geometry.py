@@ -133,14 +133,14 @@ def ground_position(
 
     - 3-D, (r, θ, φ) with a 3x3 covariance: x = r·cos φ·cos θ, y = r·cos φ·sin θ, P = J·P·Jᵀ.
     - 2-D with a ground range (`slant` False), (r, θ) with a 2x2 covariance: x = r·cos θ.
-    - 2-D with a slant range (a real 2-D radar's): the ground range is ρ = √(r² - Δh²), with
+    - 2-D with a slant range (a real 2-D radar's): the ground range is d = √(r² - Δh²), with
       Δh = `height_m` the target's height above the antenna (its Mode C altitude, or a default,
-      minus the site's height), known to `sigma_height_m`. Then ∂ρ/∂r = r/ρ, ∂ρ/∂h = -Δh/ρ, and
+      minus the site's height), known to `sigma_height_m`. Then ∂d/∂r = r/d, ∂d/∂h = -Δh/d, and
 
-          var ρ = (r/ρ)²·σ_r² + (Δh/ρ)²·σ_h² + σ_h⁴/(2ρ²),   cov(ρ, θ) = (r/ρ)·σ_rθ,
+          var d = (r/d)²·σ_r² + (Δh/d)²·σ_h² + σ_h⁴/(2d²),   cov(d, θ) = (r/d)·σ_rθ,
 
-      the last term the second order of ρ in h (Var[a·e + b·e²] = a²σ² + 2b²σ⁴ for e ~ N(0, σ²),
-      b = -1/(2ρ)): it is what remains when Δh = 0 and the height is unknown. (ρ, θ) then map to
+      the last term the second order of d in h (Var[a·e + b·e²] = a²σ² + 2b²σ⁴ for e ~ N(0, σ²),
+      b = -1/(2d)): it is what remains when Δh = 0 and the height is unknown. (d, θ) then map to
       (x, y) as a ground-range plot. A slant range shorter than |Δh| raises ValueError.
     """
     p = np.asarray(covariance, dtype=np.float64)

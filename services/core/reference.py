@@ -34,30 +34,30 @@ class Reference:
 
 
 def polar_rate(p_m: Array, v_mps: Array) -> Array:
-    """Polar rates of a point at p moving at v: ṙ = p·v/r, θ̇ = (x·vy - y·vx)/ρ² (ρ the ground
-    range), and in 3-D φ̇ = (ρ·vz - z·ρ̇)/r² with ρ̇ = (x·vx + y·vy)/ρ."""
+    """Polar rates of a point at p moving at v: ṙ = p·v/r, θ̇ = (x·vy - y·vx)/d² (d the ground
+    range), and in 3-D φ̇ = (d·vz - z·ḋ)/r² with ḋ = (x·vx + y·vy)/d."""
     x, y = p_m[..., 0], p_m[..., 1]
     vx, vy = v_mps[..., 0], v_mps[..., 1]
-    rho2 = x * x + y * y
-    bearing = (x * vy - y * vx) / rho2
+    ground2 = x * x + y * y
+    bearing = (x * vy - y * vx) / ground2
     if p_m.shape[-1] == 2:
-        return np.stack([(x * vx + y * vy) / np.sqrt(rho2), bearing], axis=-1)
+        return np.stack([(x * vx + y * vy) / np.sqrt(ground2), bearing], axis=-1)
     z, vz = p_m[..., 2], v_mps[..., 2]
-    rho = np.sqrt(rho2)
-    r2 = rho2 + z * z
-    rho_dot = (x * vx + y * vy) / rho
+    ground = np.sqrt(ground2)
+    r2 = ground2 + z * z
+    ground_dot = (x * vx + y * vy) / ground
     range_dot = (x * vx + y * vy + z * vz) / np.sqrt(r2)
-    return np.stack([range_dot, bearing, (rho * vz - z * rho_dot) / r2], axis=-1)
+    return np.stack([range_dot, bearing, (ground * vz - z * ground_dot) / r2], axis=-1)
 
 
 def reference_error(ref: Reference) -> tuple[Array, Array]:
     """Eq. (4) with atan2: δ_r1 = r₁ - |p₁|, δ_θ1 = wrap(θ₁ - atan2(y₁, x₁)), and in 3-D
-    δ_φ1 = φ₁ - atan2(z₁, ρ₁) (ρ the ground range). A 2-D radar given a 3-D GPS position
+    δ_φ1 = φ₁ - atan2(z₁, d₁) (d the ground range). A 2-D radar given a 3-D GPS position
     measures slant range: δ_r1 = r₁ - √(x₁² + y₁² + z₁²), and its bearing as above.
 
     Returns δ₁ (..., n) and var v (..., n): the plot's variance plus the GPS error seen in each
     channel. With a 2-D position an isotropic σ_g gives σ_g² in range and σ_g²/r² in bearing;
-    with a 3-D one, with vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/ρ² in bearing and
+    with a 3-D one, with vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/d² in bearing and
     (σ_g²·sin²φ + σ_z²·cos²φ)/r² in elevation.
     """
     polar = cartesian_to_polar(ref.gps_m)
