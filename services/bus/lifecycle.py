@@ -1,10 +1,15 @@
-"""Service lifetime: a stop event set by SIGINT and SIGTERM."""
+"""Service lifetime: a stop event set by SIGINT and SIGTERM, and a publisher's pace."""
 
 from __future__ import annotations
 
 import signal
 import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
 from types import FrameType
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
@@ -19,3 +24,20 @@ def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
         signal.signal(signal.SIGINT, handle)
         signal.signal(signal.SIGTERM, handle)
     return event
+
+
+def paced(
+    items: Iterable[T], t_s: Callable[[T], float], speed: float | None, stop: threading.Event
+) -> Iterator[T]:
+    """Items at their own pace: the k-th when the wall clock has run (t_k - t_0) / `speed` since
+    the first, t_k = `t_s(item)`; `speed` None: at once. Ends early when `stop` is set."""
+    start: tuple[float, float] | None = None
+    for item in items:
+        if speed is not None:
+            start = start or (time.monotonic(), t_s(item))
+            due = start[0] + (t_s(item) - start[1]) / speed
+            if stop.wait(max(0.0, due - time.monotonic())):
+                return
+        elif stop.is_set():
+            return
+        yield item

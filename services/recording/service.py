@@ -11,7 +11,6 @@ field recording can be rerun through another calibration.
 from __future__ import annotations
 
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 from typing import IO
@@ -19,6 +18,7 @@ from typing import IO
 from schemas.keys import Keys, Parsed
 from schemas.messages import Message
 from services.bus.inbox import Received
+from services.bus.lifecycle import paced
 from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
@@ -70,6 +70,12 @@ class RecorderService(Service):
         self.out.flush()
 
 
+def kind_of(keys: Keys, key: str) -> str:
+    """A recorded key's kind ("unknown" for a key outside the recording's root)."""
+    parsed = keys.parse(key)
+    return parsed.kind if parsed is not None else "unknown"
+
+
 def replay(
     path: Path,
     bus: BusSettings,
@@ -88,19 +94,9 @@ def replay(
     with Node(bus, "replay") as node:
         node.declare_alive()
         node.wait_for_services(wait_for, wait_timeout_s)
-        start: tuple[float, float] | None = None
-        for record in records:
-            parsed = source.parse(record.key)
-            kind = parsed.kind if parsed is not None else "unknown"
-            if kinds is not None and kind not in kinds:
-                continue
-            if speed is not None:
-                start = start or (time.monotonic(), record.t_s)
-                due = start[0] + (record.t_s - start[1]) / speed
-                if stop.wait(max(0.0, due - time.monotonic())):
-                    break
-            elif stop.is_set():
-                break
+        chosen = ((kind_of(source, r.key), r) for r in records)
+        wanted = ((k, r) for k, r in chosen if kinds is None or k in kinds)
+        for kind, record in paced(wanted, lambda kr: kr[1].t_s, speed, stop):
             node.publish_raw(bus.root + record.key[len(root) :], record.payload, record.encoding)
             published[kind] += 1
     return published

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections import Counter
 
 from schemas.keys import Keys
 from schemas.messages import GpsFix, RadarPlot, TruthState
 from schemas.scenario import Scenario
+from services.bus.lifecycle import paced
 from services.bus.node import Node
 from services.bus.settings import BusSettings
 from services.simulator.feed import feed
@@ -41,15 +41,7 @@ def publish_feed(
     with Node(bus, "simulator") as node:
         node.declare_alive()
         node.wait_for_services(wait_for, wait_timeout_s)
-        start_wall = time.monotonic()
-        start_data = messages[0].t_s if messages else 0.0
-        for message in messages:
-            if speed is not None:
-                due = start_wall + (message.t_s - start_data) / speed
-                if stop.wait(max(0.0, due - time.monotonic())):
-                    break
-            elif stop.is_set():
-                break
+        for message in paced(messages, lambda m: m.t_s, speed, stop):
             node.publish(key_of(keys, message), message)
         return Counter(
             {
