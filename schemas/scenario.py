@@ -145,6 +145,8 @@ class KalmanCalibrator(_Model):
     initial_sigma_bearing_rad: float = Field(default=0.1, gt=0)
 
 
+GainName = Literal["paper", "mmse"]  # services.core.transfer.Gain's values: the random-error gain
+
 BiasParameterName = Literal[
     "range_offset_m", "bearing_offset_rad", "elevation_offset_rad", "range_gain", "time_offset_s"
 ]
@@ -279,7 +281,7 @@ class Scenario(_Model):
     bias: Bias = Bias()
     gps: Gps = Gps()
     correlation: Correlation = Correlation()
-    gain: Literal["paper", "mmse"] = "paper"
+    gain: GainName = "paper"
     c: PerChannel = Field(default=(1.0, 1.0), description="C = diag(C_r, C_θ), eqs. (7)-(9)")
     calibrator: CalibratorSpec = CumulativeCalibrator()
     tracker: TrackerSpec = TrackerSpec()

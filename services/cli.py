@@ -9,7 +9,9 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, get_args
+
+from schemas.scenario import GainName
 
 if TYPE_CHECKING:
     from schemas.scenario import Scenario
@@ -19,6 +21,7 @@ if TYPE_CHECKING:
     from services.viewer.service import ViewerSettings
 
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
+GAINS = list(get_args(GainName))
 
 
 def _experiment_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -39,7 +42,7 @@ def _experiment_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     )
     p.add_argument("--runs", type=int, default=200, help="Monte-Carlo runs per ρ (default 200)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--gain", choices=["paper", "mmse"], help="random-error gain (default: paper)")
+    p.add_argument("--gain", choices=GAINS, help="random-error gain (default: paper)")
     p.add_argument(
         "--correlation",
         choices=["variance_share", "coefficient"],
@@ -201,7 +204,7 @@ def _correction_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         metavar="SENSOR",
         help="own only these sensors (repeatable; default all)",
     )
-    p.add_argument("--gain", choices=["paper", "mmse"])
+    p.add_argument("--gain", choices=GAINS)
     p.add_argument("--correlation", choices=["variance_share", "coefficient"], help="what ρ means")
     p.add_argument("--rho", type=float, nargs="+", metavar="R", help="ρ, or ρ_r ρ_θ")
     p.add_argument(

@@ -23,12 +23,12 @@ from schemas.scenario import Scenario
 from services.bus.node import Node
 from services.bus.service import Service
 from services.bus.settings import BusSettings
+from services.core.metrics import ESTIMATORS
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.service import publish_feed
 from services.sites import scenario_sites
 from services.tracker.service import TrackerService, TrackerSettings
-from services.viewer.scoring import ESTIMATORS
 from services.viewer.service import ViewerService, ViewerSettings
 
 log = logging.getLogger(__name__)

@@ -7,6 +7,10 @@ from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 
+# What every score compares, in the experiment and on the stream: the raw and the corrected plots,
+# and the tracks of each.
+ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")
+
 
 def rmse(error: ArrayLike, axis: int | tuple[int, ...] | None = None, vector: bool = True) -> Array:
     """RMSE = √(mean ‖e‖²): with `vector`, e's last axis is a vector (position: ‖e‖² = e_x² + e_y²)

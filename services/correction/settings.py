@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from schemas.messages import Identifier
-from schemas.scenario import CalibratorSpec, Correlation, CumulativeCalibrator, Scenario
+from schemas.scenario import (
+    CalibratorSpec,
+    Correlation,
+    CumulativeCalibrator,
+    GainName,
+    Scenario,
+)
 from services.core.frames import AzimuthConvention
 from services.core.scenario import make_transfer_config
 from services.correction.engine import EngineConfig
@@ -31,7 +37,7 @@ class CorrectionSettings(Sites):
     sensors: list[Identifier] = Field(
         default_factory=list, description="sensors this instance owns; empty: every sensor"
     )
-    gain: Literal["paper", "mmse"] = Field(default="paper", description="random-error gain")
+    gain: GainName = Field(default="paper", description="random-error gain")
     correlation: Correlation = Field(
         default_factory=lambda: Correlation(rho=LIVE_RHO),
         description=(

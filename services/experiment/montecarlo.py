@@ -25,7 +25,7 @@ from services.core.geometry import (
     polar_to_cartesian,
     polar_to_cartesian_covariance,
 )
-from services.core.metrics import nees, rmse
+from services.core.metrics import ESTIMATORS, nees, rmse
 from services.core.reference import Reference
 from services.core.scenario import (
     cv_model,
@@ -37,7 +37,6 @@ from services.core.scenario import (
 from services.core.transfer import wrap_channels
 
 Array = NDArray[np.float64]
-ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")
 Progress = Callable[[int], None]
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from services.experiment.montecarlo import ESTIMATORS, Result
+from services.core.metrics import ESTIMATORS
+from services.experiment.montecarlo import Result
 
 LABELS = {
     "raw": "raw",

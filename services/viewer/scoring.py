@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.core.metrics import ESTIMATORS
 from services.core.registration import Fix, GpsHistory, Verdict
-
-ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")
 
 
 @dataclass
