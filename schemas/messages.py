@@ -198,7 +198,10 @@ class TrackState(Message):
     vy_mps: SpeedMps
     covariance: Matrix4 = Field(description="covariance of [x_m, vx_mps, y_m, vy_mps]")
     updates: Count
-    missed_scans: Count = 0
+    missed_scans: Count = Field(
+        default=0,
+        description="scans the track went without an update before this one (0: none missed)",
+    )
 
 
 class BiasParameter(BaseModel):

@@ -5,7 +5,8 @@ target). Association: by target_id where the plot has one; otherwise the nearest
 same sensor and source within a chi-square gate on the predicted innovation, each track taking at
 most one plot per scan, and a plot no track takes starting a new track. Unlabelled tracks are
 published once confirmed (`confirm_updates`); a track is dropped after `max_missed_scans` scans
-without an update.
+without an update. A state's `missed_scans` counts the scans its track coasted through, without
+an update, before this one: n - n_prev - 1 for an update at scan n after one at n_prev.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class Track:
     labelled: bool
     filter: CvTrack
     last_scan: int
+    missed_scans: int = 0  # scans without an update before the latest update
 
 
 @dataclass
@@ -89,6 +91,7 @@ class TrackerEngine:
                 return None
             track.filter.predict_to(t_s)
             track.filter.update(z_xy, r_xy)
+            track.missed_scans = max(0, scan - track.last_scan - 1)
             track.last_scan = scan
         if not track.labelled and track.filter.updates < self.config.confirm_updates:
             return None
@@ -127,5 +130,5 @@ class TrackerEngine:
             vy_mps=float(x[3]),
             covariance=tuple(tuple(float(v) for v in row) for row in p),
             updates=track.filter.updates,
-            missed_scans=0,
+            missed_scans=track.missed_scans,
         )

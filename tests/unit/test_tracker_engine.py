@@ -52,3 +52,18 @@ def test_a_track_is_dropped_after_the_configured_missed_scans():
     assert "T2" in eng.pictures[("R1", "raw")].tracks
     eng.on_measurement("R1", "raw", 4, 4.0, "T9", line(4) + [0, 9000], R)  # 3 missed: dropped
     assert "T2" not in eng.pictures[("R1", "raw")].tracks
+
+
+def test_a_state_counts_the_scans_its_track_went_without_an_update():
+    eng = TrackerEngine(CONFIG)
+    missed = {}
+    for k in (0, 1, 3, 4, 7):  # gaps: none, none, scan 2, none, scans 5 and 6 (kept: 2 allowed)
+        state = eng.on_measurement("R1", "raw", k, float(k), "T2", line(k), R)
+        assert state is not None
+        missed[k] = state.missed_scans
+    assert missed == {0: 0, 1: 0, 3: 1, 4: 0, 7: 2}
+    # unlabelled, associated by the gate: the same count
+    for k in (0, 1, 2):
+        eng.on_measurement("R2", "raw", k, float(k), None, line(k), R)
+    state = eng.on_measurement("R2", "raw", 4, 4.0, None, line(4), R)
+    assert state is not None and state.target_id == "R2.raw.0" and state.missed_scans == 1
