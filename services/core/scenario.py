@@ -27,7 +27,7 @@ from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
 from services.core import calibration as cal
 from services.core.biasmodel import BiasModel, Parameter
 from services.core.correction import TransferConfig
-from services.core.frames import Frame, Site, geodetic_to_ecef, local_to_geodetic
+from services.core.frames import geodetic_to_local, local_to_geodetic
 from services.core.geometry import cartesian_to_polar, per_channel
 from services.core.tracking import CvModel
 from services.core.transfer import CorrelationModel, Gain, correlation_coefficient, wrap_channels
@@ -168,8 +168,8 @@ def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Arra
     s = sensor.site
     if scenario.feed.gps_origin is None:
         return p_m - np.array([s.x_m, s.y_m, s.z_m])
-    ecef = geodetic_to_ecef(*np.moveaxis(local_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0))
-    return Site(geodetic=geodetic_site(scenario, sensor)).local(ecef, Frame.ECEF)
+    lat, lon, alt = np.moveaxis(local_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0)
+    return geodetic_to_local(lat, lon, alt, geodetic_site(scenario, sensor))
 
 
 def calibrator(spec: CalibratorSpec) -> cal.Calibrator[Any]:
