@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from schemas.scenario import CalibratorSpec, Correlation, Scenario, SensorSpec
+from schemas.scenario import CalibratorSpec, Correlation, Scenario
 from services.core.biasmodel import BiasModel
 from services.core.calibration import (
     Calibrator,
@@ -20,7 +20,6 @@ from services.core.calibration import (
     SlidingWindowMean,
 )
 from services.core.correction import TransferConfig
-from services.core.frames import local_to_geodetic
 from services.core.tracking import CvModel
 from services.core.transfer import CorrelationModel, Gain
 
@@ -68,11 +67,3 @@ def cv_model(scenario: Scenario) -> CvModel:
         accel_sigma_mps2=scenario.tracker.accel_sigma_mps2,
         initial_speed_sigma_mps=scenario.tracker.initial_speed_sigma_mps,
     )
-
-
-def geodetic_site(scenario: Scenario, sensor: SensorSpec) -> tuple[float, float, float]:
-    """A radar's WGS-84 position, its local site placed on the tangent plane at `gps_origin`."""
-    assert scenario.feed.gps_origin is not None
-    s = sensor.site
-    lat, lon, alt = local_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
-    return (lat, lon, alt)

@@ -26,13 +26,12 @@ from services.core.geometry import (
     polar_to_cartesian,
     polar_to_cartesian_covariance,
 )
-from services.core.metrics import nees, rmse
+from services.core.metrics import ESTIMATORS, nees, rmse
 from services.core.reference import Reference
 from services.core.transfer import wrap_channels
 from services.simulator.scenario import has_height, reference_index, simulate
 
 Array = NDArray[np.float64]
-ESTIMATORS = ("raw", "corrected", "kf_raw", "kf_corrected")
 Progress = Callable[[int], None]
 
 
