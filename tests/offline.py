@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas import GpsFix, RadarPlot, Scenario
+from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from services.core.correction import Scan, initial_state, step
 from services.core.reference import Reference
 from services.core.registration import Fix, GpsHistory, Verdict
 from services.core.scenario import transfer_config
+from services.correction.engine import CorrectionEngine
 
 Key = tuple[str, int, int]
+
+
+def take(
+    engine: CorrectionEngine, message: RadarPlot | GpsFix, now: float = 0.0
+) -> list[CorrectedPlot]:
+    """One message filed, then a tick: what the service does with a message that comes alone."""
+    if isinstance(message, RadarPlot):
+        engine.take_plot(message, now)
+    else:
+        engine.take_gps(message, now)
+    return engine.on_tick(now)
 
 
 def offline_corrections(

@@ -39,7 +39,6 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from statistics import median
-from typing import Any
 
 from schemas.codec import Refused
 
@@ -186,24 +185,6 @@ class Source:
         """The service's scan number of an admitted plot."""
         assert a.sample.scan is not None
         return a.sample.scan + a.epoch.offset
-
-    # snapshots --------------------------------------------------------------------------------
-    def export(self) -> list[dict[str, Any]]:
-        return [dataclasses.asdict(e) for e in self.epochs]
-
-    @classmethod
-    def restore(cls, data: list[dict[str, Any]]) -> Source:
-        def epoch(d: dict[str, Any]) -> Epoch:
-            pos = d.get("position_m")
-            return Epoch(
-                **{
-                    **d,
-                    "periods_s": tuple(d.get("periods_s", ())),
-                    "position_m": None if pos is None else tuple(pos),
-                }
-            )
-
-        return cls([epoch(d) for d in data])
 
 
 def _renumbered(epoch: Epoch, s: Sample, next_scan: int) -> Epoch:

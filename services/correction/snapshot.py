@@ -1,5 +1,11 @@
 """The correction's state on disk: written atomically, read back at start-up.
 
+The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
+reference, counters, trust level and clock epochs, and each reference's GPS history and epochs;
+scans still open are not kept (a graceful stop flushes them first). Every piece of it is a frozen
+dataclass of arrays, numbers and enums, written and read by one codec (`plain`, `from_plain`)
+that the dataclass's own field types drive. The document is format 1.
+
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
 old snapshot or the new one, never half of one.
@@ -7,16 +13,126 @@ old snapshot or the new one, never half of one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
+import types
+import typing
+from enum import Enum
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from services.core.calibration import ForgettingState
+from services.core.correction import SensorState
+from services.core.registration import Fix, GpsHistory
 from services.correction.engine import CorrectionEngine
+from services.correction.plausibility import Epoch, Source
+from services.correction.scans import SensorRecord
 
 log = logging.getLogger(__name__)
+FORMAT = 1
 
 
+# one codec for frozen dataclasses of arrays, numbers and enums ---------------------------------
+def plain(obj: Any) -> Any:
+    """A dataclass as JSON-able data: arrays and tuples as lists, enums as their values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, tuple | list):
+        return [plain(v) for v in obj]
+    return obj
+
+
+def from_plain(cls: type, data: dict[str, Any]) -> Any:
+    """The dataclass `cls` back from `plain` data, each field rebuilt as its type says."""
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _value(hints.get(k, Any), v) for k, v in data.items()})
+
+
+def _value(hint: Any, v: Any) -> Any:
+    if v is None:
+        return None
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return _value(next(a for a in typing.get_args(hint) if a is not type(None)), v)
+    if origin is tuple:
+        return tuple(v)
+    if isinstance(hint, type) and issubclass(hint, Enum):
+        return hint(v)
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return from_plain(hint, v)
+    if isinstance(v, list):  # an array (whatever its annotation says)
+        a = np.asarray(v)
+        return a if a.dtype == np.bool_ else a.astype(np.float64)
+    return v
+
+
+# the engine's state --------------------------------------------------------------------------
+def export_state(engine: CorrectionEngine) -> dict[str, Any]:
+    """The engine's state worth keeping, as plain data."""
+    cal = engine.config.transfer.calibrator
+    return {
+        "format": FORMAT,
+        "calibrator": cal.kind,
+        "references": list(engine.config.references),
+        "sensors": {
+            sid: {
+                "calibration": plain(rec.state.calibration),
+                "last_update_s": rec.state.last_update_s,
+                "channels": rec.channels,
+                "closed_through": rec.next_scan - 1,
+                "last_reference": rec.last_reference,
+                "counters": dict(rec.counters),
+                "trust": None if rec.trust is None else plain(rec.trust),
+                "epochs": plain(rec.source.epochs),
+            }
+            for sid, rec in engine.sensors.items()
+        },
+        "gps": {ref: plain(list(h)) for ref, h in engine.gps.histories.items()},
+        "gps_epochs": {ref: plain(s.epochs) for ref, s in engine.gps.sources.items()},
+    }
+
+
+def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
+    """Restore what `export_state` gave; refuse a snapshot of another configuration."""
+    config = engine.config
+    cal = config.transfer.calibrator
+    if doc.get("format") != FORMAT or doc.get("calibrator") != cal.kind:
+        raise ValueError(f"snapshot of calibrator {doc.get('calibrator')!r}, not {cal.kind!r}")
+    if sorted(doc.get("references", [])) != sorted(config.references):
+        got, wanted = doc.get("references"), list(config.references)
+        raise ValueError(f"snapshot of references {got}, not {wanted}")
+    template = type(cal.init((2,)))
+    for sid, s in doc["sensors"].items():
+        state = SensorState(from_plain(template, s["calibration"]), s["last_update_s"])
+        rec = SensorRecord(
+            sid,
+            state,
+            channels=s["channels"],
+            closed_through=s["closed_through"],
+            last_reference=s["last_reference"],
+            source=Source([from_plain(Epoch, e) for e in s.get("epochs", [])]),
+        )
+        rec.counters.update(s["counters"])
+        if s.get("trust") is not None:
+            rec.trust = from_plain(ForgettingState, s["trust"])
+        engine.sensors[sid] = rec
+    for ref, fixes in doc["gps"].items():
+        history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))
+        for f in fixes:
+            history.add(from_plain(Fix, f))
+    for ref, epochs in doc.get("gps_epochs", {}).items():
+        engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+
+
+# the file ------------------------------------------------------------------------------------
 def path_for(state_dir: Path, instance: str | None) -> Path:
     return state_dir / f"correction-{instance or 'default'}.json"
 
@@ -25,7 +141,7 @@ def save(engine: CorrectionEngine, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(engine.export_state(), f)
+        json.dump(export_state(engine), f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -40,6 +156,6 @@ def load(engine: CorrectionEngine, path: Path) -> bool:
     """Restore the engine from path if there is a snapshot; False if there is none."""
     if not path.is_file():
         return False
-    engine.import_state(json.loads(path.read_text(encoding="utf-8")))
+    import_state(engine, json.loads(path.read_text(encoding="utf-8")))
     log.info("restored %d sensors from %s", len(engine.sensors), path)
     return True

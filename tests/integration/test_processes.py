@@ -212,11 +212,12 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
                 stop(proc)
     from services.correction.engine import CorrectionEngine
     from services.correction.settings import CorrectionSettings
+    from tests.offline import take
 
     engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
     whole = []
     for m in messages:
-        whole += engine.on_plot(m, 0.0) if isinstance(m, RadarPlot) else engine.on_gps(m, 0.0)
+        whole += take(engine, m, 0.0)
     whole += engine.on_tick(1e9)
     want = {(p.scan, p.plot_id): p for p in whole}
     sigma = np.sqrt(engine.bias_state("R1").variance_range_m2 or 0.0)

@@ -10,6 +10,7 @@ from services.core.scenario import states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from tests.offline import take
 
 ALL = (
     Parameter.RANGE_OFFSET,
@@ -83,10 +84,8 @@ def corrected_run(calibrator: dict) -> tuple[CorrectionEngine, list[CorrectedPlo
     engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
     out: list[CorrectedPlot] = []
     for m in feed(scenario, seed=3):
-        if isinstance(m, RadarPlot):
-            out += engine.on_plot(m, 0.0)
-        elif isinstance(m, GpsFix):
-            out += engine.on_gps(m, 0.0)
+        if isinstance(m, RadarPlot | GpsFix):
+            out += take(engine, m, 0.0)
     return engine, out + engine.on_tick(1e9)
 
 

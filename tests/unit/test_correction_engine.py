@@ -8,11 +8,7 @@ from schemas.codec import Refused
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
-from tests.offline import offline_corrections
-
-
-def take(engine: CorrectionEngine, m: RadarPlot | GpsFix) -> list[CorrectedPlot]:
-    return engine.on_plot(m, 0.0) if isinstance(m, RadarPlot) else engine.on_gps(m, 0.0)
+from tests.offline import offline_corrections, take
 
 
 def run_engine(scenario, messages, settings=None):
@@ -21,10 +17,8 @@ def run_engine(scenario, messages, settings=None):
     )
     out: list[CorrectedPlot] = []
     for m in messages:
-        if isinstance(m, RadarPlot):
-            out += engine.on_plot(m, now=0.0)
-        elif isinstance(m, GpsFix):
-            out += engine.on_gps(m, now=0.0)
+        if isinstance(m, RadarPlot | GpsFix):
+            out += take(engine, m, now=0.0)
     out += engine.on_tick(now=1e9)
     return engine, out
 
@@ -128,35 +122,35 @@ def test_no_plot_waits_longer_than_the_bound():
     )
     plots = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot) and m.scan == 3]
     other = next(p for p in plots if p.target_id != "T1")
-    assert engine.on_plot(other, now=10.0) == []  # waits for the reference of scan 3
+    assert take(engine, other, now=10.0) == []  # waits for the reference of scan 3
     assert engine.on_tick(now=10.4) == []
     (out,) = engine.on_tick(now=10.5)
     assert out.plot_id == other.plot_id
     assert out.status == "uncorrected"
     assert out.reason == "not calibrated yet; no plot of reference T1 in scan 3"
     with pytest.raises(Refused, match="closed"):
-        engine.on_plot(other, now=10.6)
+        take(engine, other, now=10.6)
 
 
 def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kept_in_order():
     settings = CorrectionSettings.from_scenario(SCENARIO, gps_history=3)
     engine = CorrectionEngine(settings.engine_config())
     fix = GpsFix(target_id="T1", t_s=5.0, x_m=1.0, y_m=2000.0, sigma_m=1.0)
-    engine.on_gps(fix, 0.0)
+    take(engine, fix, 0.0)
     with pytest.raises(Refused, match="again") as exc:
-        engine.on_gps(fix, 0.0)
+        take(engine, fix, 0.0)
     assert exc.value.reason == "duplicate"
     with pytest.raises(Refused, match="not a configured reference"):
-        engine.on_gps(fix.model_copy(update={"target_id": "T9"}), 0.0)
+        take(engine, fix.model_copy(update={"target_id": "T9"}), 0.0)
     for t in (7.0, 6.0):  # 6 arrives late: kept, in its place
-        engine.on_gps(fix.model_copy(update={"t_s": t, "x_m": t}), 0.0)
-    history = engine.gps["T1"]
+        take(engine, fix.model_copy(update={"t_s": t, "x_m": t}), 0.0)
+    history = engine.gps.histories["T1"]
     assert [f.t_s for f in history] == [5.0, 6.0, 7.0]
     assert history.at(6.5, 1.0).xy_m.tolist() == [6.5, 2000.0]  # type: ignore[union-attr]
-    engine.on_gps(fix.model_copy(update={"t_s": 5.5}), 0.0)  # full: the oldest goes
+    take(engine, fix.model_copy(update={"t_s": 5.5}), 0.0)  # full: the oldest goes
     assert [f.t_s for f in history] == [5.5, 6.0, 7.0]
     with pytest.raises(Refused, match="older than the history") as exc:
-        engine.on_gps(fix.model_copy(update={"t_s": 1.0}), 0.0)
+        take(engine, fix.model_copy(update={"t_s": 1.0}), 0.0)
     assert exc.value.reason == "out_of_order"
 
 
@@ -171,9 +165,10 @@ def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
 
     def flush() -> None:
         if scan:
-            out, refused = engine.on_scan(
+            refused = engine.take_scan(
                 RadarScan(sensor_id="R1", scan=scan[0].scan, plots=scan), 0.0
             )
+            out = engine.on_tick(0.0)
             assert refused == []
             got.extend(out)
             scan.clear()
@@ -184,7 +179,7 @@ def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
                 flush()
             scan.append(m)
         elif isinstance(m, GpsFix):
-            got.extend(engine.on_gps(m, 0.0))
+            got.extend(take(engine, m, 0.0))
     flush()
     got.extend(engine.on_tick(1e9))
     key = lambda p: (p.scan, p.plot_id)  # noqa: E731
@@ -196,7 +191,8 @@ def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
         scan=45,
         plots=[m for m in messages if isinstance(m, RadarPlot) and m.scan == 45],
     )
-    out, refused = engine.on_scan(again, 0.0)
+    refused = engine.take_scan(again, 0.0)
+    out = engine.on_tick(0.0)
     assert out == []
     assert {exc.reason for _, exc in refused} == {"late"}
 
@@ -329,7 +325,7 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
     from pydantic import ValidationError
 
     from services.core.correction import Correction, Status
-    from services.correction.engine import corrected_plots
+    from services.correction.wire import corrected_plots
 
     _, out = run_engine(
         SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]

@@ -21,6 +21,7 @@ from schemas.keys import Keys
 from schemas.messages import Message, Rejection
 from services.bus.inbox import Received
 from services.bus.settings import BusSettings
+from services.correction import snapshot
 from services.correction.service import CorrectionService
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
@@ -298,9 +299,9 @@ def test_implausible_messages_are_refused_and_correction_resumes(recipes):
     assert not [r for r in node.rejections if r.payload_prefix in good_prefixes]
     resumed = [got[k] for k in good if k[3] >= ATTACK_START + 14]
     assert {p.status for p in resumed} == {"corrected"}
-    doc = json.loads(json.dumps(svc.engine.export_state()))
+    doc = json.loads(json.dumps(snapshot.export_state(svc.engine)))
     fresh, fresh_node = attacked_service()
-    fresh.engine.import_state(doc)
+    snapshot.import_state(fresh.engine, doc)
     feed_through(fresh, attacks.interleave(PART3, [], KEYS))
     fresh.tick(PART3[-1].t_s + 10.0)
     after = answered(fresh_node)

@@ -10,6 +10,7 @@ from services.core.scenario import heights_at, relative_to_site, states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from tests.offline import take
 
 BASE = {
     "steps": 120,
@@ -40,10 +41,8 @@ def run(scenario: Scenario, seed: int = 4) -> tuple[CorrectionEngine, list[Corre
     messages = feed(scenario, seed)
     out: list[CorrectedPlot] = []
     for m in messages:
-        if isinstance(m, RadarPlot):
-            out += engine.on_plot(m, 0.0)
-        elif isinstance(m, GpsFix):
-            out += engine.on_gps(m, 0.0)
+        if isinstance(m, RadarPlot | GpsFix):
+            out += take(engine, m, 0.0)
     return engine, out + engine.on_tick(1e9), messages
 
 

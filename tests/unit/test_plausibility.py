@@ -15,10 +15,13 @@ import pytest
 
 from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from schemas.codec import Refused
+from services.correction import snapshot
 from services.correction.engine import CorrectionEngine
+from services.correction.finding import ReferenceFinder
 from services.correction.plausibility import Bounds, Sample, Source
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from tests.offline import take
 
 SCENARIO = Scenario.model_validate(
     {
@@ -54,7 +57,7 @@ def run(
     refused: list[tuple[RadarPlot | GpsFix, str]] = []
     for m, now in messages:
         try:
-            out += eng.on_plot(m, now) if isinstance(m, RadarPlot) else eng.on_gps(m, now)
+            out += take(eng, m, now)
         except Refused as exc:
             refused.append((m, exc.reason))
     out += eng.on_tick(1e12)
@@ -115,17 +118,18 @@ def test_a_reference_at_the_site_found_when_calibrating_is_rejected_and_its_scan
     assert all(status(out)[k] == {"corrected"} for k in range(27, 60))
 
 
-class FailingEngine(CorrectionEngine):
+class FailingFinder(ReferenceFinder):
     """A stand-in for a bug no check foresaw: building scan 20's reference raises."""
 
-    def _reference(self, sensor_id, channels, plot, reg):
+    def _reference(self, rec, plot, reg):
         if plot.scan == 20:
             raise RuntimeError("a bug")
-        return super()._reference(sensor_id, channels, plot, reg)
+        return super()._reference(rec, plot, reg)
 
 
 def test_an_exception_in_a_scan_is_contained_to_that_scan():
-    failing = FailingEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+    failing = CorrectionEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
+    failing.finder = FailingFinder(failing.config, failing.gps)
     eng, out, refused = run(live(GOOD), failing)
     assert refused == []
     (rejected,) = eng.rejected
@@ -154,7 +158,7 @@ def test_a_burst_of_600_future_fixes_is_refused_whole_and_nothing_else_changes()
     eng, out, refused = run(insert_after(20.0, burst))
     assert [r for _, r in refused] == ["time_jump"] * 600
     assert dumps(out) == dumps(CLEAN)
-    assert all(f.t_s < 1e6 for f in eng.gps["T1"])
+    assert all(f.t_s < 1e6 for f in eng.gps.histories["T1"])
 
 
 def test_a_burst_taken_for_a_clock_change_is_undone_by_the_next_good_fix():
@@ -164,7 +168,7 @@ def test_a_burst_taken_for_a_clock_change_is_undone_by_the_next_good_fix():
     eng, out, refused = run(insert_after(20.0, burst), engine(confirm_s=0.0))
     assert [r for _, r in refused] == ["time_jump", "time_jump"]
     assert all(status(out)[k] == {"corrected"} for k in range(22, 60))
-    assert all(f.t_s < 1e6 for f in eng.gps["T1"])
+    assert all(f.t_s < 1e6 for f in eng.gps.histories["T1"])
 
 
 def test_a_plot_stamped_an_hour_ago_is_refused():
@@ -263,11 +267,11 @@ def test_the_snapshot_after_attacks_holds_nothing_refused_and_restores_to_correc
     first = [(m, t) for m, t in insert_after(20.0, attacks) if m in attacks or m.t_s < 40.0]
     eng, _, refused = run(first)
     assert len(refused) == len(attacks)
-    doc = json.loads(json.dumps(eng.export_state()))
+    doc = json.loads(json.dumps(snapshot.export_state(eng)))
     assert doc["sensors"]["R1"]["closed_through"] < 40
     assert all(f["t_s"] < 40.0 and abs(f["x_m"]) < 30_000 for f in doc["gps"]["T1"])
     restored = engine()
-    restored.import_state(doc)
+    snapshot.import_state(restored, doc)
     _, out, refused = run(live([m for m in GOOD if m.t_s >= 40.0]), restored)
     assert refused == []
     assert [p for p in dumps(out)] == [p for p in dumps(CLEAN) if p["scan"] >= 40]

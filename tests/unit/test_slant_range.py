@@ -17,6 +17,7 @@ from services.core.scenario import has_height, simulate, states_at
 from services.correction.engine import CorrectionEngine
 from services.correction.settings import CorrectionSettings
 from services.simulator.feed import feed
+from tests.offline import take
 
 
 def test_a_slant_range_projects_to_the_ground_with_the_height_s_uncertainty():
@@ -109,10 +110,8 @@ def test_the_correction_takes_the_default_height_for_a_fix_without_one_and_groun
             CorrectionSettings.from_scenario(scenario, **settings).engine_config()
         )
         for x in msgs:
-            if isinstance(x, GpsFix):
-                engine.on_gps(x, 0.0)
-            elif isinstance(x, RadarPlot):
-                engine.on_plot(x, 0.0)
+            if isinstance(x, GpsFix | RadarPlot):
+                take(engine, x, 0.0)
         engine.on_tick(1e9)
         return engine.bias_state("R1").range_m
 

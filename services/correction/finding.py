@@ -1,0 +1,280 @@
+"""Finding a scan's reference: its plot, its GPS registered to the plot, and whether to trust it.
+
+1. The reference's plot: by target_id when the feed labels its plots (at once), otherwise, when
+   the scan is complete, by gating the scan's plots against the reference's GPS position at the
+   plot time, with the radar covariance plus the bias estimate's, or the configured bias prior
+   before the first calibration (chi-square; a second plot in the gate that is not clearly
+   farther makes it ambiguous, so clutter never enters the calibration).
+2. Its GPS registered to the plot's time (`registration`), in the radar's own frame.
+3. The trust gate: a sample whose error steps outside the chi-square gate around the recent
+   samples' level, once `trust_after` samples are in, is not used (a GPS jump is not trusted; a
+   slow drift is tracked).
+
+What comes out is a `Found`: the reference for the scan's one `calibrate`, or the reason there
+is none (and the plot to reject for it: a reference's GPS at the radar's site).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from schemas.codec import Refused
+from schemas.messages import RadarPlot
+from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
+from services.core.calibration import ExponentialForgetting, ForgettingState
+from services.core.correction import ScanCalibration, at_reference
+from services.core.geometry import diagonal_covariance, per_channel
+from services.core.reference import Reference, polar_rate, reference_error
+from services.core.registration import Registered, Verdict
+from services.core.transfer import wrap_channels
+from services.correction.gps import GpsIntake, at_site
+from services.correction.scans import OpenScan, SensorRecord
+from services.correction.wire import plot_arrays
+
+if TYPE_CHECKING:
+    from services.correction.engine import EngineConfig
+
+
+def summary(reasons: list[str], most: int = 3) -> str:
+    """Reasons joined, the first `most` of them and a count of the rest (a reason stays short)."""
+    head = "; ".join(reasons[:most])
+    return head + (f"; and {len(reasons) - most} more" if len(reasons) > most else "")
+
+
+@dataclass(frozen=True)
+class Trust:
+    """The trust gate's verdict on a reference sample: why it is not used (None: it is), the
+    level of the innovations with it taken in, and the estimate δ̄ its innovation was taken from."""
+
+    reason: str | None
+    level: ForgettingState
+    estimate: np.ndarray
+
+    def after(self, calibration: ScanCalibration) -> ForgettingState:
+        """The level once the sample is used: shifted by what the update moved the estimate at
+        this geometry, so that it stays the level of the innovations against the estimate in
+        use (a parameter switched on moves the estimate at once; the level moves with it)."""
+        assert calibration.estimate is not None
+        shift = calibration.estimate - self.estimate
+        return dataclasses.replace(self.level, mean=self.level.mean - shift)
+
+
+@dataclass(frozen=True)
+class Found:
+    """What a scan calibrates with: the reference of `target_id` at t_s and the trust gate's
+    verdict on it, or (reference None) the reason there is none and the plot to reject for it."""
+
+    t_s: float
+    reason: str = ""
+    reference: Reference | None = None
+    target_id: str | None = None
+    trust: Trust | None = None
+    refused: tuple[RadarPlot, Refused] | None = None
+
+
+class ReferenceFinder:
+    def __init__(self, config: EngineConfig, gps: GpsIntake) -> None:
+        self.config = config
+        self.gps = gps
+        self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
+
+    def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
+        """The scan's reference, or the reason it has none; None while it should wait for more
+        data (its GPS, or the rest of an unlabelled scan)."""
+        done = scan.complete or scan.timed_out
+        if scan.reference is not None:
+            plot = scan.reference
+            assert plot.target_id is not None
+            reg = self.gps.at(plot.target_id, plot)
+            if reg.verdict is Verdict.WAIT and not scan.timed_out:
+                return None
+            if reg.verdict is not Verdict.OK:
+                return Found(plot.t_s, f"reference {plot.target_id}: {reg.detail}")
+        elif not done:
+            return None
+        elif scan.labelled:
+            refs = self.config.references
+            return Found(
+                scan.t_s, summary([f"no plot of reference {r} in scan {scan.scan}" for r in refs])
+            )
+        else:
+            gated = self._gate(rec, scan)
+            if gated is None or isinstance(gated, Found):
+                return gated
+            plot, reg = gated
+        return self._registered(rec, plot, reg)
+
+    def _registered(self, rec: SensorRecord, plot: RadarPlot, reg: Registered) -> Found:
+        """The reference of a plot with its GPS registered: refused at the radar's site, in the
+        radar's frame, trusted, and not earlier than the sensor's last calibration."""
+        assert reg.position_m is not None
+        site = [(f"the site of {rec.sensor_id}", self.config.site(rec.sensor_id))]
+        near = at_site(reg.position_m, reg.frame, site, self.config.min_site_range_m)
+        if near is not None:  # defended at intake too (`GpsIntake.take`)
+            reason = f"reference {plot.target_id}: GPS {near}"
+            return Found(plot.t_s, reason, refused=(plot, Refused("at_site", reason)))
+        built = self._reference(rec, plot, reg)
+        if isinstance(built, str):
+            return Found(plot.t_s, f"reference {plot.target_id}: {built}")
+        trust = self._trust(rec, built, plot.t_s)
+        if trust.reason is not None:
+            rec.counters["reference_untrusted"] += 1
+            return Found(plot.t_s, trust.reason)
+        last = rec.state.last_update_s
+        if last is not None and plot.t_s < last:
+            return Found(plot.t_s, f"scan at t={plot.t_s} s is before the last update at {last} s")
+        return Found(plot.t_s, "", built, plot.target_id, trust)
+
+    def _trust(self, rec: SensorRecord, reference: Reference, t_s: float) -> Trust:
+        """Whether a reference sample is trusted, or why not (a GPS jump, a wrong label).
+
+        The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
+        geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
+        the samples used lately: their mean with exponential forgetting over `trust_memory`
+        samples, of variance var m. Whatever bias the calibrator leaves unmodelled (a gain, a
+        clock offset: a drift d(t)) moves ν slowly, and m follows it; a GPS jump is a step of
+        many σ between consecutive samples. So the gate is
+
+            d² = Σ (ν - m)² / (var v + var δ̄ + var m + q·Δt) <= γ
+
+        with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
+        quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
+        (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
+        The gate applies once `trust_after` samples are in."""
+        est, est_var = at_reference(
+            self.config.transfer, rec.state.calibration, reference.z, reference.rate
+        )
+        delta, var_v = reference_error(reference)
+        innovation, var = wrap_channels(delta - est), var_v + est_var
+        level = rec.trust or self._trust_level.init((rec.channels,))
+        cal = self.config.transfer.calibrator
+        if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
+            return Trust(None, level, est)
+        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0], est)
+        if cal.count(rec.state.calibration) < self.config.trust_after or rec.trust is None:
+            return taken
+        m, var_m = self._trust_level.estimate(level)
+        last = rec.state.last_update_s
+        drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
+        d2 = float(np.sum(np.square(innovation - m) / (var + var_m + drift)))
+        gate = gate_threshold(self.config.trust_gate_probability, rec.channels)
+        if d2 <= gate:
+            return taken
+        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
+        return Trust(f"{reason} not used", level, est)
+
+    def _reference(self, rec: SensorRecord, plot: RadarPlot, reg: Registered) -> Reference | str:
+        """The reference's plot and its registered GPS fix in the radar's own east-north-up
+        frame (site subtracted, or the geodetic fix converted), or why that cannot be.
+
+        A 3-D radar, and a 2-D one whose range is slant range (unless in `ground_range`), get
+        the fix's 3-D position: the reference's slant range then comes from its height against
+        the site's. A local fix without a height takes `default_altitude_m` (its sigma
+        `sigma_default_altitude_m`, its climb 0); a 3-D radar needs the fix's own."""
+        assert reg.position_m is not None
+        assert reg.sigma_m is not None
+        cfg, sensor_id, channels = self.config, rec.sensor_id, rec.channels
+        dims = 2 if channels == 2 and sensor_id in cfg.ground_range else 3
+        position, v_mps, sigma_z = reg.position_m, reg.v_mps, reg.sigma_z_m
+        if dims == 3 and not np.isfinite(position[2]):
+            if channels == 3:
+                return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
+            position = np.array([position[0], position[1], cfg.default_altitude_m])
+            v_mps = None if v_mps is None else np.array([v_mps[0], v_mps[1], 0.0])
+            sigma_z = cfg.sigma_default_altitude_m
+        site = cfg.site(sensor_id)
+        try:
+            p = site.local(position, reg.frame)[:dims]
+            v = None if v_mps is None else site.local_velocity(v_mps, reg.frame)[:dims]
+        except ValueError as exc:
+            return str(exc)
+        z, sigma = plot_arrays([plot], channels)
+        return Reference(
+            z=z[0],
+            sigma=sigma[0],
+            gps_m=p,
+            gps_sigma_m=np.asarray(reg.sigma_m),
+            rate=None if v is None else polar_rate(p, v)[:channels],
+            gps_sigma_z_m=None if sigma_z is None else np.asarray(sigma_z),
+        )
+
+    def _gate(
+        self, rec: SensorRecord, scan: OpenScan
+    ) -> tuple[RadarPlot, Registered] | Found | None:
+        """The reference among an unlabelled scan's plots (taken out of its pending plots), or
+        why there is none; None to wait for GPS.
+
+        Each plot's innovation is its error against the reference's GPS position, less the bias
+        estimate δ̄ at its geometry, of variance var v + var δ̄; before the first calibration δ̄ = 0
+        with the configured bias prior (`gate_prior_sigma`) as its variance, so that a large bias
+        at a radar's first start is found, and the gate narrows as the estimate converges. The
+        reference is the plot in the chi-square gate that is clearly the nearest
+        (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
+        not wrong."""
+        plots = scan.pending
+        if not plots:
+            return Found(scan.t_s, f"scan {scan.scan} has no plots to gate")
+        cal = self.config.transfer.calibrator
+        calibrated = cal.count(rec.state.calibration) > 0
+        reasons = []
+        for ref_id in self.config.references:
+            regs = [self.gps.at(ref_id, p) for p in plots]
+            if any(r.verdict is Verdict.WAIT for r in regs) and not scan.timed_out:
+                return None
+            ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
+            found = [self._reference(rec, plots[i], regs[i]) for i in ok]
+            usable = [(i, f) for i, f in zip(ok, found, strict=True) if isinstance(f, Reference)]
+            if not usable:
+                detail = next((f for f in found if isinstance(f, str)), regs[0].detail)
+                reasons.append(f"reference {ref_id}: {detail}")
+                continue
+            ok = [i for i, _ in usable]
+            candidates = stack_references([f for _, f in usable])
+            delta, var_v = reference_error(candidates)
+            if calibrated:
+                est, est_var = at_reference(
+                    self.config.transfer, rec.state.calibration, candidates.z, candidates.rate
+                )
+            else:
+                prior = per_channel(self.config.gate_prior_sigma, rec.channels)
+                est, est_var = np.zeros(rec.channels), np.square(prior)
+            innovation = wrap_channels(delta - est)
+            var = var_v + est_var
+            result = clearly_nearest(
+                mahalanobis2(innovation, diagonal_covariance(var)),
+                gate_threshold(self.config.gate_probability, rec.channels),
+                self.config.gate_margin,
+            )
+            if result.index is not None:
+                i = ok[result.index]
+                chosen = plots.pop(i)
+                scan.reference = chosen.model_copy(update={"target_id": ref_id})
+                return scan.reference, regs[i]
+            what = "ambiguous" if result.in_gate > 1 else "gated out"
+            reasons.append(
+                f"reference {ref_id} {what}: {result.in_gate} plots in its gate, none clearly"
+                " the nearest"
+                if result.in_gate > 1
+                else f"reference {ref_id} {what}: 0 plots in its gate"
+            )
+            rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
+        return Found(scan.t_s, summary(reasons))
+
+
+def stack_references(refs: Sequence[Reference]) -> Reference:
+    """Candidate references (N of them) as one batch; a missing rate is 0."""
+    rate = [np.zeros_like(r.z) if r.rate is None else r.rate for r in refs]
+    sigma_z = [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs]
+    return Reference(
+        z=np.array([r.z for r in refs]),
+        sigma=np.array([r.sigma for r in refs]),
+        gps_m=np.array([r.gps_m for r in refs]),
+        gps_sigma_m=np.array([r.gps_sigma_m for r in refs]),
+        rate=np.array(rate),
+        gps_sigma_z_m=np.array(sigma_z),
+    )

@@ -1,0 +1,100 @@
+"""The references' GPS: fixes filed in a bounded history per reference, registered to a plot's time.
+
+A fix enters in its own frame (local x, y, z, or a geodetic fix as ECEF), the same frame as its
+reference's earlier fixes. It is refused at a radar site (within `min_site_range_m`: a receiver's
+fix at (0, 0) or at the antenna gives no reference error), and when its time or the speed it
+implies does not fit the reference's recent fixes (`plausibility`). When the reference switches
+epochs (a confirmed clock change or relocation), the fixes of the other epoch leave its history.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from schemas.codec import Refused
+from schemas.messages import GpsFix, RadarPlot
+from services.core.biasmodel import BiasModel, Parameter
+from services.core.frames import Frame, Site, geodetic_to_ecef
+from services.core.registration import Added, Fix, GpsHistory, Registered
+from services.correction.plausibility import Sample, Source
+
+if TYPE_CHECKING:
+    from services.correction.engine import EngineConfig
+
+
+def at_site(
+    position_m: np.ndarray, frame: Frame, sites: list[tuple[str, Site]], min_range_m: float
+) -> str | None:
+    """Where a position (x, y, z; z NaN if unknown) in `frame` lies within `min_range_m` of one
+    of the sites, or None. Sites not given in that frame are skipped."""
+    for name, site in sites:
+        try:
+            p = site.local(position_m, frame)
+        except ValueError:
+            continue
+        r = float(np.hypot(p[0], p[1]) if np.isnan(p[2]) else np.linalg.norm(p))
+        if r < min_range_m:
+            return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
+    return None
+
+
+class GpsIntake:
+    """Each reference's GPS history and its epochs (its recent clock and position)."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        self.config = config
+        self.histories: dict[str, GpsHistory] = {
+            r: GpsHistory(config.gps_history) for r in config.references
+        }
+        self.sources: dict[str, Source] = {r: Source() for r in config.references}
+        cal = config.transfer.calibrator
+        # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
+        self._rates = isinstance(cal, BiasModel) and Parameter.TIME_OFFSET in cal.parameters
+
+    def at(self, reference_id: str, plot: RadarPlot) -> Registered:
+        """The reference's GPS registered to the plot's time (`registration`)."""
+        history = self.histories[reference_id]
+        return history.at(plot.t_s, self.config.max_gps_age_s, self._rates)
+
+    def take(self, fix: GpsFix, now: float, sites: list[tuple[str, Site]]) -> None:
+        """File a fix of a reference, or refuse it (`Refused`, with the reason)."""
+        history = self.histories.get(fix.target_id)
+        if history is None:
+            raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
+        if fix.geodetic:
+            assert fix.lat_deg is not None
+            assert fix.lon_deg is not None
+            assert fix.alt_m is not None
+            x, y, z = geodetic_to_ecef(fix.lat_deg, fix.lon_deg, fix.alt_m).tolist()
+            frame = Frame.ECEF
+        else:
+            assert fix.x_m is not None
+            assert fix.y_m is not None
+            x, y, z = fix.x_m, fix.y_m, float("nan") if fix.z_m is None else fix.z_m
+            frame = Frame.LOCAL
+        first = next(iter(history), None)
+        if first is not None and first.frame is not frame:
+            raise Refused("frame_mismatch", f"a fix in frame {frame}, after fixes in {first.frame}")
+        near = at_site(np.array([x, y, z]), frame, sites, self.config.min_site_range_m)
+        if near is not None:
+            raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
+        source, bounds = self.sources[fix.target_id], self.config.plausibility
+        admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
+        added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
+        if added is Added.DUPLICATE:
+            raise Refused("duplicate", f"GPS fix of {fix.target_id} at {fix.t_s} s again")
+        if added is Added.TOO_OLD:
+            raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
+        source.commit(admission)
+        if admission.index != 0 and len(source.epochs) > 1:
+            # The reference switched epochs (a confirmed clock change or relocation, or back
+            # from one): the fixes that do not fit this one are the other's, and no plot of
+            # this one may be registered to them.
+            epoch, kept = source.epochs[0], GpsHistory(self.config.gps_history)
+            for f in history:
+                s = Sample(f.t_s, epoch.recv_s, None, (f.x_m, f.y_m, f.z_m), f.sigma_m)
+                if epoch.misfit(s, bounds) is None:
+                    kept.add(f)
+            self.histories[fix.target_id] = kept
