@@ -127,13 +127,10 @@ class CorrectionEngine:
         out: list[CorrectedPlot] = []
         for rec in self.sensors.values():
             for scan in rec.in_order(now, self.config.max_wait_s, self.skipped):
-                try:
-                    if scan.calibration is None and not self._calibrate(rec, scan):
-                        break
-                    out += self._emit(rec, scan, scan.pending)
-                except Exception as exc:  # a bug, an input no check foresaw: contained
-                    out += self._contain(rec, scan, exc)
-                    scan.timed_out = True
+                settled = self._settle(rec, scan)
+                if settled is None:
+                    break  # it waits, and so do the scans after it
+                out += settled
         return out
 
     def idle(self) -> bool:
@@ -151,15 +148,22 @@ class CorrectionEngine:
         return wire.bias_state(self.sensors[sensor_id], self.config, stale)
 
     # a scan's way ----------------------------------------------------------------------------
-    def _calibrate(self, rec: SensorRecord, scan: OpenScan) -> bool:
-        """Set the scan's calibration, or return False if it should wait for more data."""
-        found = self.finder.find(rec, scan)
-        if found is None:
-            return False
-        self._calibrate_with(rec, scan, found)
-        return True
+    def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[CorrectedPlot] | None:
+        """The scan calibrated, once (None: it waits for more data), and its pending plots
+        corrected; a scan that raises (a bug, an input no check foresaw) is contained, and
+        closes."""
+        try:
+            if scan.calibration is None:
+                found = self.finder.find(rec, scan)
+                if found is None:
+                    return None
+                self._calibrate(rec, scan, found)
+            return self._emit(rec, scan, scan.pending)
+        except Exception as exc:
+            scan.timed_out = True
+            return self._contain(rec, scan, exc)
 
-    def _calibrate_with(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
+    def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
         """The core's `calibrate` with the scan's reference, or with the reason it has none."""
         if found.refused is not None:
             self.rejected.append(found.refused)
@@ -194,7 +198,7 @@ class CorrectionEngine:
             self.rejected.append((scan.reference, refusal))
         try:
             if scan.calibration is None:
-                self._calibrate_with(rec, scan, Found(scan.t_s, reason))
+                self._calibrate(rec, scan, Found(scan.t_s, reason))
             return self._emit(rec, scan, scan.pending)
         except Exception:
             self.rejected += [(p, refusal) for p in scan.pending]
