@@ -391,3 +391,31 @@ def test_scans_lost_in_transit_are_counted_not_silent():
     assert {p.scan for p in out}.isdisjoint(lost)
     whole, _ = run_engine(SCENARIO, messages)
     assert "scans_skipped" not in whole.bias_state("R1").counters
+
+
+def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exactly():
+    """A snapshot file as the engine wrote it before its split into roles (format 1: a 3-D bias
+    model with its `in_use` flags, ECEF fixes, a trust level and clock epochs, after scans 0..7)
+    restores into today's engine, is written back the same, and corrects scans 8.. exactly as
+    an engine that ran the whole feed."""
+    import json
+    from pathlib import Path
+
+    from services.correction import snapshot
+
+    path = Path(__file__).parent / "data" / "snapshot-format1-bias-model.json"
+    scenario = GEODETIC_3D.model_copy(update={"steps": 12})
+    messages = [m for m in feed(scenario, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.scan == 8)
+    settings = CorrectionSettings.from_scenario(scenario)
+    _, whole = run_engine(scenario, messages, settings)
+
+    restored = CorrectionEngine(settings.engine_config())
+    assert snapshot.load(restored, path)
+    assert json.loads(json.dumps(snapshot.export_state(restored))) == json.loads(path.read_text())
+    after: list[CorrectedPlot] = []
+    for m in messages[cut:]:
+        after += take(restored, m)
+    after += restored.on_tick(1e9)
+    assert after
+    assert [p.model_dump() for p in after] == [p.model_dump() for p in whole if p.scan >= 8]
