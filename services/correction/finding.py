@@ -86,7 +86,6 @@ class ReferenceFinder:
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
         """The scan's reference, or the reason it has none; None while it should wait for more
         data (its GPS, or the rest of an unlabelled scan)."""
-        done = scan.complete or scan.timed_out
         if scan.reference is not None:
             plot = scan.reference
             assert plot.target_id is not None
@@ -95,7 +94,7 @@ class ReferenceFinder:
                 return None
             if reg.verdict is not Verdict.OK:
                 return Found(plot.t_s, f"reference {plot.target_id}: {reg.detail}")
-        elif not done:
+        elif not (scan.complete or scan.timed_out):
             return None
         elif scan.labelled:
             refs = self.config.references
