@@ -1,0 +1,84 @@
+"""`errxfer experiment`: the paper's Section 6 as a Monte-Carlo (Figs. 2 and 3)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from services.cli.scenario import merged_scenario
+
+PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "experiment",
+        help="the paper's Section 6 as a Monte-Carlo (Figs. 2 and 3)",
+        description=(
+            "Monte-Carlo of error transfer and correction. Defaults are the paper's; a scenario "
+            "file (JSON or TOML) sets any field, and flags override the file. Without --rho and "
+            "without a correlation in the file, ρ sweeps the paper's 0.2, 0.5, 0.9 and 0.99."
+        ),
+    )
+    p.set_defaults(run=run)
+    p.add_argument(
+        "--scenario", type=Path, help="scenario file, JSON or TOML (schemas/json/Scenario.json)"
+    )
+    p.add_argument(
+        "--rho", type=float, nargs="+", metavar="R", help="ρ values to sweep, each in [0, 1]"
+    )
+    p.add_argument("--runs", type=int, default=200, help="Monte-Carlo runs per ρ (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--gain", choices=["paper", "mmse"], help="random-error gain (default: paper)")
+    p.add_argument(
+        "--correlation",
+        choices=["variance_share", "coefficient"],
+        help="what ρ means (default: variance_share)",
+    )
+    p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
+    p.add_argument("--plot", type=Path, metavar="OUT.png", help="draw Figs. 2 and 3")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.experiment import report
+    from services.experiment.montecarlo import sweep
+
+    if args.runs < 1:
+        raise SystemExit("errxfer experiment: --runs must be >= 1")
+    if args.rho is not None and not all(0.0 <= r <= 1.0 for r in args.rho):
+        raise SystemExit(f"errxfer experiment: every --rho must be in [0, 1], got {args.rho}")
+    scenario = merged_scenario(args.scenario, correlation_model=args.correlation, gain=args.gain)
+    rhos: Sequence[float] | None = args.rho
+    if rhos is None and not {"rho", "alpha_per_m"} & scenario.correlation.model_fields_set:
+        rhos = PAPER_RHOS
+
+    start = time.perf_counter()
+    total = scenario.steps * (len(rhos) if rhos is not None else 1)
+    with tqdm(total=total, desc="experiment", unit="scan", disable=None, leave=False) as bar:
+        try:
+            results = sweep(scenario, rhos, args.runs, args.seed, progress=bar.update)
+        except ValueError as exc:
+            raise SystemExit(f"errxfer experiment: {exc}") from None
+    elapsed = time.perf_counter() - start
+
+    print(
+        f"errxfer experiment: {args.runs} runs x {scenario.steps} scans x {len(results)} rho, "
+        f"gain {scenario.gain}, correlation {scenario.correlation.model}, seed {args.seed}, "
+        f"calibrator {scenario.calibrator.kind}"
+    )
+    print(report.table(results))
+    print(f"\ntook {elapsed:.2f} s")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        doc = report.document(results, args.runs, args.seed, rhos)
+        args.json.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {args.json}")
+    if args.plot:
+        report.plot(results, args.plot)
+        print(f"wrote {args.plot}")
+    return 0

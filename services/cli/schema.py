@@ -1,0 +1,24 @@
+"""`errxfer schema`: the wire messages' JSON Schemas, written or checked."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("schema", help="write the wire messages' JSON Schemas to schemas/json/")
+    p.set_defaults(run=run)
+    p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")
+
+
+def run(args: argparse.Namespace) -> int:
+    from schemas import jsonschema
+
+    if args.check:
+        stale = jsonschema.drift()
+        for name in stale:
+            print(f"schemas/json/{name} differs from its model; run `errxfer schema`")
+        return 1 if stale else 0
+    for path in jsonschema.write():
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,174 @@
+"""The pipeline's services, one command each: `router`, `simulate`, `track`, `view`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from services.cli.options import given, setting
+from services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
+from services.cli.sites import add_site_arguments, site_settings
+from services.tracker.service import TrackerSettings
+from services.viewer.service import ViewerSettings
+
+
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("router", help="a zenoh router for deployments without zenohd")
+    p.set_defaults(run=run_router)
+    add_bus_arguments(p, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
+
+    p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
+    p.set_defaults(run=run_simulate)
+    add_scenario_arguments(p, speed_default=1.0)
+    add_wait_for_argument(p)
+    add_bus_arguments(p)
+
+    p = sub.add_parser("track", help="constant-velocity tracks from raw and corrected plots")
+    p.set_defaults(run=run_track)
+    setting(
+        p,
+        TrackerSettings,
+        "accel_sigma_mps2",
+        "--accel-sigma",
+        type=float,
+        metavar="A",
+        help="white-noise acceleration, m/s²",
+    )
+    setting(
+        p,
+        TrackerSettings,
+        "max_missed_scans",
+        "--max-missed",
+        type=int,
+        metavar="N",
+        help="scans without update before a drop",
+    )
+    add_site_arguments(p, TrackerSettings)
+    add_bus_arguments(p)
+
+    p = sub.add_parser("view", help="log everything on the bus to Rerun")
+    p.set_defaults(run=run_view)
+    add_viewer_arguments(p)
+    setting(
+        p,
+        ViewerSettings,
+        "web_bind",
+        "--web-bind",
+        metavar="ADDRESS",
+        help="address the web viewer binds to",
+    )
+    setting(
+        p, ViewerSettings, "log_hz", "--log-hz", type=float, metavar="HZ", help="batches a second"
+    )
+    add_site_arguments(p, ViewerSettings)
+    add_bus_arguments(p)
+
+
+def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -> None:
+    """The viewer's sinks, shared by view and demo (`save`: the command's own default file)."""
+    if save is None:
+        setting(
+            p,
+            ViewerSettings,
+            "save",
+            "--save",
+            type=Path,
+            metavar="FILE.rrd",
+            help="write the recording to a file",
+        )
+    else:
+        p.add_argument(
+            "--save",
+            type=Path,
+            default=save,
+            metavar="FILE.rrd",
+            help=f"recording (default {save})",
+        )
+        p.add_argument("--no-save", action="store_true", help="keep no recording")
+    setting(
+        p,
+        ViewerSettings,
+        "connect",
+        "--rerun-connect",
+        metavar="URL",
+        help="stream to a Rerun viewer at this URL, e.g. rerun+http://HOST:9876/proxy",
+    )
+    setting(
+        p,
+        ViewerSettings,
+        "serve_web",
+        "--serve-web",
+        action="store_const",
+        const=True,
+        help="serve the web viewer (127.0.0.1 unless --web-bind)",
+    )
+    setting(
+        p,
+        ViewerSettings,
+        "spawn",
+        "--spawn",
+        action="store_const",
+        const=True,
+        help="start a local Rerun viewer",
+    )
+
+
+def viewer_settings(args: argparse.Namespace) -> ViewerSettings:
+    values = given(args, ViewerSettings) | site_settings(args)
+    if getattr(args, "no_save", False):
+        values.pop("save", None)
+    elif getattr(args, "save", None) is not None:  # a command's own default file (demo)
+        values["save"] = args.save
+    return ViewerSettings(**values)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.bus.node import Node
+
+    bus = bus_settings(args)
+    stop = stop_on_signals()
+    with Node(bus, "router") as node:
+        node.declare_alive()
+        print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.simulator.service import publish_feed
+
+    scenario = load_scenario(args)
+    if "start_s" not in scenario.feed.model_fields_set:
+        scenario = near_wall_clock(scenario, None if args.fast else args.speed)
+    stop = stop_on_signals()
+    counts = publish_feed(
+        scenario,
+        args.seed,
+        bus_settings(args),
+        stop,
+        None if args.fast else args.speed,
+        tuple(args.wait_for),
+    )
+    print("errxfer simulate: published " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return 0
+
+
+def run_track(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.tracker.service import TrackerService
+
+    settings = TrackerSettings(**given(args, TrackerSettings) | site_settings(args))
+    TrackerService(settings, bus_settings(args)).run(stop_on_signals())
+    return 0
+
+
+def run_view(args: argparse.Namespace) -> int:
+    from services.bus.lifecycle import stop_on_signals
+    from services.viewer.service import ViewerService
+
+    ViewerService(viewer_settings(args), bus_settings(args)).run(stop_on_signals())
+    return 0

@@ -1,0 +1,58 @@
+"""`errxfer tail`: live messages under a key expression, one JSON line each, as they come.
+
+Each line is `{"key", "encoding", "t_recv", "payload"}`: the payload decoded as JSON when it is
+JSON, else shown as it came (text, undecodable bytes replaced). A ring inbox keeps the bus from
+waiting on a slow terminal: what printing could not keep up with is dropped and counted.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import dataclass
+from typing import IO
+
+from services.bus.inbox import Inbox, Received
+from services.bus.node import Node
+from services.bus.settings import BusSettings
+
+
+@dataclass(frozen=True)
+class TailResult:
+    shown: int
+    dropped: int
+
+
+def line(item: Received) -> str:
+    """One received sample as a JSON line."""
+    text = item.payload.decode("utf-8", errors="replace")
+    try:
+        payload: object = json.loads(text)
+    except ValueError:  # not JSON: shown as it came
+        payload = text
+    return json.dumps(
+        {"key": item.key, "encoding": item.encoding, "t_recv": item.t_recv, "payload": payload}
+    )
+
+
+def tail(
+    bus: BusSettings,
+    key: str,
+    out: IO[str],
+    stop: threading.Event,
+    count: int | None = None,
+    capacity: int = 10_000,
+) -> TailResult:
+    """Writes the samples on `{root}/{key}` to `out` until `stop` is set or `count` are shown."""
+    inbox = Inbox(capacity, "ring")
+    shown = 0
+    with Node(bus, "tail") as node:
+        node.subscribe(f"{bus.root}/{key}", inbox)
+        while not stop.is_set() and (count is None or shown < count):
+            item = inbox.get(0.2)
+            if item is None:
+                continue
+            out.write(line(item) + "\n")
+            out.flush()
+            shown += 1
+    return TailResult(shown, inbox.dropped)
