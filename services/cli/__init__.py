@@ -5,22 +5,27 @@ One module per command group holds its flags, their translation into settings an
 bus (the flags every bus command shares), sites (the radar sites' flags), scenario (a scenario
 from its file and flags), experiment, schema, deploy, correct, services (router, simulate, track,
 view), demo, ops (tail, state, alive) and recording (record, replay, import). A flag that lands in
-a settings field shows that field's default and ERRXFER_* variable, read from the model.
+a settings field shows that field's default and ERRXFER_* variable, read from the model (options).
+
+A command imports only its own group (its help reads its settings models, which import their
+services): `errxfer alive` stays a light health check.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
-from services.cli import correct, demo, deploy, experiment, ops, recording, schema, services
-from services.cli.bus import bus_settings
-from services.cli.correct import correction_settings
-from services.cli.experiment import PAPER_RHOS
-from services.cli.ops import bearing_summary
-from services.cli.scenario import load_scenario, near_wall_clock
-from services.cli.services import viewer_settings
+if TYPE_CHECKING:
+    from services.cli.bus import bus_settings
+    from services.cli.correct import correction_settings
+    from services.cli.experiment import PAPER_RHOS
+    from services.cli.ops import bearing_summary
+    from services.cli.scenario import load_scenario, near_wall_clock
+    from services.cli.services import viewer_settings
 
 __all__ = [
     "PAPER_RHOS",
@@ -34,29 +39,71 @@ __all__ = [
     "viewer_settings",
 ]
 
+#: Each command's group: the module under services/cli/ that defines it.
+GROUPS = {
+    "experiment": "experiment",
+    "schema": "schema",
+    "deploy-config": "deploy",
+    "router": "services",
+    "simulate": "services",
+    "correct": "correct",
+    "track": "services",
+    "view": "services",
+    "tail": "ops",
+    "state": "ops",
+    "alive": "ops",
+    "record": "recording",
+    "replay": "recording",
+    "import": "recording",
+    "demo": "demo",
+}
 
-def build_parser() -> argparse.ArgumentParser:
+_EXPORTS = {
+    "PAPER_RHOS": "experiment",
+    "bearing_summary": "ops",
+    "bus_settings": "bus",
+    "correction_settings": "correct",
+    "load_scenario": "scenario",
+    "near_wall_clock": "scenario",
+    "viewer_settings": "services",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """The re-exported names, imported when first used (see the module's docstring)."""
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"services.cli.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or (`command`) of that command's group only."""
     parser = argparse.ArgumentParser(
         prog="errxfer",
         description="Error transfer and correction between radar measurements, over Eclipse Zenoh.",
     )
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    experiment.add_parser(sub)
-    schema.add_parser(sub)
-    deploy.add_parser(sub)
-    services.add_parsers(sub)
-    correct.add_parser(sub)
-    ops.add_parsers(sub)
-    recording.add_parsers(sub)
-    demo.add_parser(sub)
+    groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
+    for group in groups:
+        importlib.import_module(f"services.cli.{group}").add_parsers(sub)
     return parser
+
+
+def _command(argv: Sequence[str] | None) -> str | None:
+    """The command named on the command line, if any (before the whole parser is built)."""
+    first = argparse.ArgumentParser(add_help=False)
+    first.add_argument("--log-level")
+    first.add_argument("command", nargs="?")
+    known, _ = first.parse_known_args(argv)
+    command: str | None = known.command
+    return command
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     import logging
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(_command(argv)).parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )

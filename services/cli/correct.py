@@ -15,7 +15,7 @@ from services.correction.settings import LIVE_RHO, CorrectionSettings
 S = CorrectionSettings
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("correct", help="the correction service (ERRXFER_CORRECT_* variables too)")
     p.set_defaults(run=run)
     setting(

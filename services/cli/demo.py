@@ -9,7 +9,7 @@ from services.cli.scenario import add_scenario_arguments, load_scenario
 from services.cli.services import add_viewer_arguments, viewer_settings
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("demo", help="the whole pipeline on 127.0.0.1, with the RMSE table")
     p.set_defaults(run=run)
     add_scenario_arguments(p, speed_default=20.0)

@@ -13,7 +13,7 @@ from services.cli.scenario import merged_scenario
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "experiment",
         help="the paper's Section 6 as a Monte-Carlo (Figs. 2 and 3)",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("schema", help="write the wire messages' JSON Schemas to schemas/json/")
     p.set_defaults(run=run)
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")

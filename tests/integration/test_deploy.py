@@ -17,7 +17,7 @@ import yaml
 
 from schemas import Scenario
 from services.bus.settings import BusSettings
-from services.cli import build_parser
+from services.cli import build_parser, correction_settings
 from services.correction.settings import CorrectionSettings
 from services.deploy import files
 from services.tracker.service import TrackerSettings
@@ -149,7 +149,7 @@ def test_env_files_build_valid_settings_with_generated_credentials(
         if command.command == "correct":
             assert str(settings.state_dir) == "/var/lib/errxfer"  # the correction-state volume
             owned = files.load(set_up / "deploy/deployment.toml").corrections[command.instance]
-            assert command.sensor == owned
+            assert correction_settings(command).sensors == owned
 
 
 def test_a_service_refuses_to_start_with_an_example_password():
@@ -207,7 +207,7 @@ def test_the_deployment_file_names_what_the_compose_services_run(compose, set_up
     for svc in compose["services"].values():
         if "build" in svc and svc["command"][0] == "correct":
             args = parser.parse_args(svc["command"])
-            instances[args.instance] = args.sensor
+            instances[args.instance] = correction_settings(args).sensors
     assert instances == deployment.corrections
     sim = parser.parse_args(compose["services"]["simulator"]["command"])
     scenario = Scenario.load(REPO / sim.scenario.relative_to("/app"))

@@ -241,3 +241,37 @@ def test_import_maps_the_radar_and_the_gps_file_s_headers_separately(tmp_path):
     assert {p["target_id"] for p in plots} == {f["target_id"] for f in fixes} == {"T1"}
     bad = cli.main(["import", "--gps-column", "azimuth=Az", "--out", str(tmp_path / "x.jsonl")])
     assert bad == 2  # not a GPS column
+
+
+def test_tail_writes_each_sample_as_one_json_line_its_payload_decoded_when_json(client):
+    """The tail's loop (services/recording/tail.py) on a real bus: a JSON payload comes out as
+    JSON, any other as its text (undecodable bytes replaced), each with its key and encoding."""
+    import io
+    import time
+
+    from services.bus.node import Node
+    from services.recording.tail import tail
+
+    out, stop, results = io.StringIO(), threading.Event(), []
+    worker = threading.Thread(
+        target=lambda: results.append(tail(client, "debug/**", out, stop, count=4)), daemon=True
+    )
+    worker.start()
+    deadline = time.monotonic() + 30.0
+    with Node(client, "feed") as node:
+        while worker.is_alive() and time.monotonic() < deadline:
+            node.publish_raw("errxfer/debug/a", b'{"x": [1, 2]}', "application/json")
+            node.publish_raw("errxfer/debug/b", b"\xffnot json", "text/plain")
+            worker.join(0.1)
+    stop.set()
+    worker.join(5.0)
+    assert results and results[0].shown == 4
+    lines = [json.loads(text) for text in out.getvalue().splitlines()]
+    assert len(lines) == 4
+    for line in lines:
+        assert set(line) == {"key", "encoding", "t_recv", "payload"}
+        if line["key"] == "errxfer/debug/a":
+            assert line["payload"] == {"x": [1, 2]} and line["encoding"] == "application/json"
+        else:
+            assert line["key"] == "errxfer/debug/b"
+            assert line["payload"] == "\ufffdnot json" and line["encoding"].startswith("text/plain")

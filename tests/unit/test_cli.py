@@ -139,3 +139,168 @@ def test_a_live_simulation_is_stamped_near_the_wall_clock(speed, centre_s):
     before = time.time()
     start = near_wall_clock(Scenario(), speed).feed.start_s
     assert before - centre_s - 1.0 <= start <= time.time() - centre_s
+
+
+def _subparsers():
+    import argparse
+
+    from services.cli import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    return sub.choices
+
+
+def _as_typed(value):
+    """A default as the help should show it, computed apart from the CLI's own formatting."""
+    if value is None or (isinstance(value, list | tuple | dict) and not value):
+        return ["none"]
+    if isinstance(value, bool):
+        return ["on" if value else "off"]
+    if isinstance(value, list | tuple):
+        return [v for x in value for v in _as_typed(x)]
+    return [value]
+
+
+#: Options of these commands that land in no settings field of their own (a nested spec, or no
+#: setting): every other option's help names its field's default and variable.
+NOT_SETTINGS = {
+    "correct": {
+        "--correlation",
+        "--rho",
+        "--alpha",
+        "--calibrator",
+        "--bias-parameters",
+        "--window",
+        "--forgetting",
+        "--kalman-q",
+        "--observable-ratio",
+        "--instance",
+    },
+    "track": set(),
+    "view": set(),
+}
+
+
+def test_every_settings_flag_shows_its_field_s_real_default_and_variable():
+    """Each flag whose value lands in a settings field shows `(default D; ERRXFER_...)`: D the
+    model field's default (the command's own for the router's bus), the variable the model's
+    env prefix and the field's name; the options of correct, track and view all do."""
+    import re
+
+    from pydantic_settings import BaseSettings
+
+    from services.bus.settings import BusSettings
+    from services.correction.settings import CorrectionSettings
+    from services.tracker.service import TrackerSettings
+    from services.viewer.service import ViewerSettings
+
+    models: list[type[BaseSettings]] = [
+        CorrectionSettings,
+        TrackerSettings,
+        ViewerSettings,
+        BusSettings,
+    ]
+    fields = {
+        f"{m.model_config['env_prefix']}{name}".upper(): (m, name)
+        for m in models
+        for name in m.model_fields
+    }
+    checked = 0
+    for command, parser in _subparsers().items():
+        own = parser.get_default("bus_defaults") or {}
+        for action in parser._actions:
+            if not action.option_strings or action.help is None or "-h" in action.option_strings:
+                continue
+            found = re.search(r"\(default (.*?); (ERRXFER_\w+)\)$", " ".join(action.help.split()))
+            if found is None:
+                if command in NOT_SETTINGS:
+                    assert action.option_strings[0] in NOT_SETTINGS[command], (command, action)
+                assert not action.dest.startswith("ERRXFER_"), (command, action.option_strings)
+                continue
+            shown, var = found.groups()
+            model, name = fields[var]
+            default = model.model_fields[name].get_default(call_default_factory=True)
+            if model is BusSettings and name in own:
+                default = own[name]
+            want = _as_typed(default)
+            got = shown.split(" ")
+            assert len(got) == len(want), (command, action.option_strings, shown, default)
+            for g, w in zip(got, want, strict=True):
+                if isinstance(w, int | float):
+                    assert float(g) == pytest.approx(w, rel=1e-5), (command, var, shown)
+                else:
+                    assert g == str(w), (command, var, shown)
+            checked += 1
+    assert checked > 60  # the bus's 12 flags on every bus command, correct's, track's, view's
+
+
+def test_connect_is_zenoh_only_and_a_rerun_url_has_its_own_flag(capsys):
+    from services.cli import build_parser, bus_settings, viewer_settings
+
+    url = "rerun+http://127.0.0.1:9876/proxy"
+    for command in ("view", "correct", "tail"):
+        rest = ["corrected/**"] if command == "tail" else []
+        with pytest.raises(SystemExit) as refused:
+            main([command, *rest, "--connect", url])
+        (line,) = str(refused.value).splitlines()
+        assert f"--rerun-connect {url}" in line
+    args = build_parser().parse_args(
+        ["view", "--rerun-connect", url, "--connect", "tcp/127.0.0.1:7999"]
+    )
+    assert viewer_settings(args).connect == url
+    assert bus_settings(args).connect == ["tcp/127.0.0.1:7999"]
+    demo = build_parser().parse_args(["demo", "--rerun-connect", url, "--no-save"])
+    assert viewer_settings(demo).connect == url and viewer_settings(demo).save is None
+    assert str(viewer_settings(build_parser().parse_args(["demo"])).save) == "demo.rrd"
+
+
+def test_the_router_s_own_bus_defaults_stand_under_the_environment(monkeypatch):
+    from services.cli import build_parser, bus_settings
+
+    monkeypatch.delenv("ERRXFER_MODE", raising=False)
+    monkeypatch.delenv("ERRXFER_LISTEN", raising=False)
+    router = bus_settings(build_parser().parse_args(["router"]))
+    assert (router.mode, router.listen, router.connect) == ("router", ["tcp/127.0.0.1:7447"], [])
+    monkeypatch.setenv("ERRXFER_LISTEN", '["tcp/127.0.0.1:7998"]')
+    assert bus_settings(build_parser().parse_args(["router"])).listen == ["tcp/127.0.0.1:7998"]
+    given = build_parser().parse_args(["router", "--listen", "tcp/127.0.0.1:7997"])
+    assert bus_settings(given).listen == ["tcp/127.0.0.1:7997"]
+    assert bus_settings(build_parser().parse_args(["tail", "x"])).mode == "client"
+
+
+def test_a_command_builds_only_its_own_group(monkeypatch):
+    """`errxfer alive` imports no service's settings (a light health check)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from services.cli import build_parser, _command;"
+        " build_parser(_command(['--log-level', 'INFO', 'alive', 'x'])).parse_args("
+        "['--log-level', 'INFO', 'alive', 'x']);"
+        " print(sorted(m for m in sys.modules if m.startswith('services.')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = out.stdout
+    assert "services.cli.ops" in loaded
+    for heavy in ("services.correction", "services.viewer", "services.tracker"):
+        assert heavy not in loaded
+
+
+def test_simulate_demo_and_experiment_merge_a_scenario_one_way(tmp_path):
+    """A flag's ρ replaces the file's ρ or α alike; the file's other fields stay."""
+    from services.cli import build_parser, load_scenario
+    from services.cli.scenario import merged_scenario
+
+    path = tmp_path / "s.toml"
+    path.write_text('steps = 7\n[correlation]\nalpha_per_m = 0.001\nmodel = "coefficient"\n')
+    for command in ("simulate", "demo"):
+        args = build_parser().parse_args([command, "--scenario", str(path), "--rho", "0.4"])
+        s = load_scenario(args)
+        assert (s.steps, s.correlation.rho, s.correlation.alpha_per_m) == (7, 0.4, None)
+        assert s.correlation.model == "coefficient"
+    s = merged_scenario(path, correlation_model="variance_share", gain="mmse")
+    assert (s.correlation.alpha_per_m, s.correlation.model, s.gain) == (
+        0.001,
+        "variance_share",
+        "mmse",
+    )
