@@ -59,7 +59,13 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="address the web viewer binds to",
     )
     setting(
-        p, ViewerSettings, "log_hz", "--log-hz", type=float, metavar="HZ", help="batches a second"
+        p,
+        ViewerSettings,
+        "log_hz",
+        "--log-hz",
+        type=float,
+        metavar="HZ",
+        help="batches logged per second",
     )
     add_site_arguments(p, ViewerSettings)
     add_bus_arguments(p)
