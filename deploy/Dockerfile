@@ -3,6 +3,7 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 WORKDIR /app
 COPY pyproject.toml README.md ./
+COPY errxfer ./errxfer
 COPY schemas ./schemas
 COPY services ./services
 COPY deploy/scenarios ./deploy/scenarios

@@ -19,6 +19,8 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
+from errxfer import __version__
+
 if TYPE_CHECKING:
     from services.cli.bus import bus_settings
     from services.cli.correct import correction_settings
@@ -84,6 +86,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         prog="errxfer",
         description="Error transfer and correction between radar measurements, over Eclipse Zenoh.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
