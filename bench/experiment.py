@@ -13,19 +13,19 @@ import time
 
 import numpy as np
 
-from schemas import Scenario
-from services.cli import PAPER_RHOS
-from services.config import cv_model, transfer_config
-from services.core import tracking
-from services.core.correction import Scan, initial_state, step
-from services.core.geometry import (
+from errxfer.schemas import Scenario
+from errxfer.services.cli import PAPER_RHOS
+from errxfer.services.config import cv_model, transfer_config
+from errxfer.services.core import tracking
+from errxfer.services.core.correction import Scan, initial_state, step
+from errxfer.services.core.geometry import (
     diagonal_covariance,
     polar_to_cartesian,
     polar_to_cartesian_covariance,
 )
-from services.core.reference import Reference
-from services.experiment.montecarlo import sweep, with_rho
-from services.simulator.scenario import simulate
+from errxfer.services.core.reference import Reference
+from errxfer.services.experiment.montecarlo import sweep, with_rho
+from errxfer.services.simulator.scenario import simulate
 
 
 def run_by_run(scenario: Scenario, runs: int, seed: int) -> None:
@@ -87,7 +87,7 @@ def main() -> None:
     for _ in range(3):
         t = time.perf_counter()
         subprocess.run(
-            [sys.executable, "-m", "services.cli", "experiment"], check=True, capture_output=True
+            [sys.executable, "-m", "errxfer", "experiment"], check=True, capture_output=True
         )
         walls.append(time.perf_counter() - t)
     wall = statistics.median(walls)

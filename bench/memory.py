@@ -13,9 +13,9 @@ import argparse
 import resource
 import tracemalloc
 
-from schemas import GpsFix, RadarPlot
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
+from errxfer.schemas import GpsFix, RadarPlot
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
 
 
 def traced(fn) -> int:  # type: ignore[no-untyped-def]

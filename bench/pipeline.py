@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot, RadarScan
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.core.geometry import cartesian_to_polar
-from services.demo import free_endpoint
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot, RadarScan
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.demo import free_endpoint
 
 KEYS = Keys()
 PY = sys.executable
@@ -150,14 +150,14 @@ class Pipeline:
         self.endpoint = free_endpoint()
         env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
         env.update(env_extra or {})
-        self.procs = [self._spawn(["-m", "services.cli", "router", "--listen", self.endpoint], env)]
+        self.procs = [self._spawn(["-m", "errxfer", "router", "--listen", self.endpoint], env)]
         for sensors in instances:
             if kind == "relay":
                 args = ["-m", "bench.relay", "--connect", self.endpoint]
             else:
                 args = [
                     "-m",
-                    "services.cli",
+                    "errxfer",
                     "correct",
                     "--connect",
                     self.endpoint,

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import argparse
 
-from schemas.codec import Refused
-from schemas.keys import Parsed
-from schemas.messages import Message, RadarPlot, RadarScan
-from services.bus.inbox import Received
-from services.bus.lifecycle import stop_on_signals
-from services.bus.service import Service
-from services.bus.settings import BusSettings
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.keys import Parsed
+from errxfer.schemas.messages import Message, RadarPlot, RadarScan
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.lifecycle import stop_on_signals
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
 
 
 class Relay(Service):

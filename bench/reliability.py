@@ -33,15 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from services.bus.inbox import Inbox, Received
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.core.geometry import cartesian_to_polar, wrap_angle
-from services.demo import free_endpoint
-from services.deploy import files
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.geometry import cartesian_to_polar, wrap_angle
+from errxfer.services.demo import free_endpoint
+from errxfer.services.deploy import files
 
 KEYS = Keys()
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,7 +143,7 @@ class Rig:
             env.update(ERRXFER_USER=user, ERRXFER_PASSWORD=self.passwords[user])
         with open(log or os.devnull, "ab") as stderr:
             return subprocess.Popen(
-                [sys.executable, "-m", "services.cli", *args],
+                [sys.executable, "-m", "errxfer", *args],
                 cwd=ROOT,
                 env=env,
                 stdout=subprocess.DEVNULL,

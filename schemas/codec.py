@@ -15,7 +15,7 @@ from typing import TypeVar
 
 from pydantic import TypeAdapter, ValidationError
 
-from schemas.messages import Message
+from errxfer.schemas.messages import Message
 
 M = TypeVar("M", bound=Message)
 

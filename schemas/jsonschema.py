@@ -7,8 +7,8 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from schemas.messages import MESSAGES
-from schemas.scenario import Scenario
+from errxfer.schemas.messages import MESSAGES
+from errxfer.schemas.scenario import Scenario
 
 JSON_DIR = Path(__file__).parent / "json"
 MODELS: tuple[type[BaseModel], ...] = (*MESSAGES, Scenario)

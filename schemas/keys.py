@@ -21,7 +21,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from schemas.messages import (
+from errxfer.schemas.messages import (
     BiasState,
     CorrectedPlot,
     CorrectedScan,

@@ -14,7 +14,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.messages import Identifier
+from errxfer.schemas.messages import Identifier
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 PerChannel = Annotated[tuple[float, float], Field(description="[range channel, bearing channel]")]

@@ -10,18 +10,18 @@ from __future__ import annotations
 
 from typing import Any
 
-from schemas.scenario import CalibratorSpec, Correlation, Scenario
-from services.core.biasmodel import BiasModel
-from services.core.calibration import (
+from errxfer.schemas.scenario import CalibratorSpec, Correlation, Scenario
+from errxfer.services.core.biasmodel import BiasModel
+from errxfer.services.core.calibration import (
     Calibrator,
     CumulativeMean,
     ExponentialForgetting,
     RandomWalkKalman,
     SlidingWindowMean,
 )
-from services.core.correction import TransferConfig
-from services.core.tracking import CvModel
-from services.core.transfer import CorrelationModel, Gain
+from errxfer.services.core.correction import TransferConfig
+from errxfer.services.core.tracking import CvModel
+from errxfer.services.core.transfer import CorrelationModel, Gain
 
 CALIBRATORS: dict[str, type[Calibrator[Any]]] = {
     cls.kind: cls

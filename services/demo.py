@@ -18,18 +18,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from schemas.messages import BiasState
-from schemas.scenario import Scenario
-from services.bus.node import Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.core.metrics import ESTIMATORS
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.simulator.service import publish_feed
-from services.sites import scenario_sites
-from services.tracker.service import TrackerService, TrackerSettings
-from services.viewer.service import ViewerService, ViewerSettings
+from errxfer.schemas.messages import BiasState
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.metrics import ESTIMATORS
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.service import publish_feed
+from errxfer.services.sites import scenario_sites
+from errxfer.services.tracker.service import TrackerService, TrackerSettings
+from errxfer.services.viewer.service import ViewerService, ViewerSettings
 
 log = logging.getLogger(__name__)
 

@@ -25,11 +25,11 @@ import numpy as np
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from schemas.codec import Refused
-from schemas.messages import CorrectedPlot, GpsFix, Identifier, RadarPlot
-from schemas.scenario import Scenario, SensorSpec
-from services.core.frames import Site, geodetic_to_local, local_to_geodetic
-from services.core.geometry import diagonal_covariance, ground_position
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import CorrectedPlot, GpsFix, Identifier, RadarPlot
+from errxfer.schemas.scenario import Scenario, SensorSpec
+from errxfer.services.core.frames import Site, geodetic_to_local, local_to_geodetic
+from errxfer.services.core.geometry import diagonal_covariance, ground_position
 
 Latitude = Annotated[float, Field(ge=-90, le=90)]
 Longitude = Annotated[float, Field(ge=-180, le=180)]

@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 from hypothesis import strategies as st
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from schemas.scenario import Scenario
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
 
 SITES = {"R1": (0.0, 0.0), "R2": (3000.0, -2000.0)}
 JUMP_S = CorrectionSettings.model_fields["max_time_jump_s"].default

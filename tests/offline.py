@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
-from services.config import transfer_config
-from services.core.correction import Scan, initial_state, step
-from services.core.reference import Reference
-from services.core.registration import Fix, GpsHistory, Verdict
-from services.correction.engine import CorrectionEngine
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.services.config import transfer_config
+from errxfer.services.core.correction import Scan, initial_state, step
+from errxfer.services.core.reference import Reference
+from errxfer.services.core.registration import Fix, GpsHistory, Verdict
+from errxfer.services.correction.engine import CorrectionEngine
 
 Key = tuple[str, int, int]
 

@@ -27,13 +27,13 @@ from typing import Any, Literal
 import zenoh
 import zenoh.ext as zx
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import Loss, LossCause, Message, Rejection
-from services.bus.inbox import Inbox, Received
-from services.bus.ratelimit import Bounded
-from services.bus.session import open_session
-from services.bus.settings import BusSettings
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import Loss, LossCause, Message, Rejection
+from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.ratelimit import Bounded
+from errxfer.services.bus.session import open_session
+from errxfer.services.bus.settings import BusSettings
 
 log = logging.getLogger(__name__)
 

@@ -19,12 +19,12 @@ from collections import Counter
 from collections.abc import Callable
 from typing import ClassVar, Literal
 
-from schemas import codec
-from schemas.keys import SCHEMAS, Keys, Parsed
-from schemas.messages import Message
-from services.bus.inbox import Inbox, Policy, Received
-from services.bus.node import Node
-from services.bus.settings import BusSettings
+from errxfer.schemas import codec
+from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
+from errxfer.schemas.messages import Message
+from errxfer.services.bus.inbox import Inbox, Policy, Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
 
 KEY_CACHE = 4096  # keys whose parse and schema a service remembers
 

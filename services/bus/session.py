@@ -8,7 +8,7 @@ from pathlib import Path
 import json5
 import zenoh
 
-from services.bus.settings import QUEUES, BusSettings, check_endpoints, check_passwords
+from errxfer.services.bus.settings import QUEUES, BusSettings, check_endpoints, check_passwords
 
 
 def file_enables_multicast(path: Path) -> bool:

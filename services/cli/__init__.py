@@ -22,12 +22,12 @@ from typing import TYPE_CHECKING, Any
 from errxfer import __version__
 
 if TYPE_CHECKING:
-    from services.cli.bus import bus_settings
-    from services.cli.correct import correction_settings
-    from services.cli.experiment import PAPER_RHOS
-    from services.cli.ops import bearing_summary
-    from services.cli.scenario import load_scenario, near_wall_clock
-    from services.cli.services import tracker_settings, viewer_settings
+    from errxfer.services.cli.bus import bus_settings
+    from errxfer.services.cli.correct import correction_settings
+    from errxfer.services.cli.experiment import PAPER_RHOS
+    from errxfer.services.cli.ops import bearing_summary
+    from errxfer.services.cli.scenario import load_scenario, near_wall_clock
+    from errxfer.services.cli.services import tracker_settings, viewer_settings
 
 __all__ = [
     "PAPER_RHOS",
@@ -76,7 +76,7 @@ _EXPORTS = {
 def __getattr__(name: str) -> Any:
     """The re-exported names, imported when first used (see the module's docstring)."""
     if name in _EXPORTS:
-        return getattr(importlib.import_module(f"services.cli.{_EXPORTS[name]}"), name)
+        return getattr(importlib.import_module(f"errxfer.services.cli.{_EXPORTS[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -91,7 +91,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
     for group in groups:
-        importlib.import_module(f"services.cli.{group}").add_parsers(sub)
+        importlib.import_module(f"errxfer.services.cli.{group}").add_parsers(sub)
     return parser
 
 
@@ -112,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    from services.bus.settings import InsecureBus
+    from errxfer.services.bus.settings import InsecureBus
 
     try:
         code: int = args.run(args)

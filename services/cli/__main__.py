@@ -1,7 +1,7 @@
-"""`python -m services.cli`: the `errxfer` command."""
+"""`python -m errxfer.services.cli`: the `errxfer` command (as `python -m errxfer`)."""
 
 import sys
 
-from services.cli import main
+from errxfer.services.cli import main
 
 sys.exit(main())

@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from services.bus.settings import BusSettings
-from services.cli.options import given, setting, setting_help, variable
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.cli.options import given, setting, setting_help, variable
 
 
 def zenoh_endpoint(value: str) -> str:

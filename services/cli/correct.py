@@ -7,11 +7,11 @@ import argparse
 from pathlib import Path
 from typing import Any, get_args
 
-from schemas.scenario import GainName
-from services.cli.bus import add_bus_arguments, bus_settings
-from services.cli.options import given, pairs, setting, setting_help
-from services.cli.sites import add_site_arguments, site_settings
-from services.correction.settings import LIVE_RHO, CorrectionSettings
+from errxfer.schemas.scenario import GainName
+from errxfer.services.cli.bus import add_bus_arguments, bus_settings
+from errxfer.services.cli.options import given, pairs, setting, setting_help
+from errxfer.services.cli.sites import add_site_arguments, site_settings
+from errxfer.services.correction.settings import LIVE_RHO, CorrectionSettings
 
 S = CorrectionSettings
 
@@ -259,8 +259,8 @@ def _calibrator(args: argparse.Namespace) -> dict[str, object]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.correction.service import CorrectionService
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.correction.service import CorrectionService
 
     service = CorrectionService(correction_settings(args), bus_settings(args), args.instance)
     service.run(stop_on_signals())

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from services.cli.scenario import add_scenario_arguments, load_scenario
-from services.cli.services import add_viewer_arguments, viewer_settings
+from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario
+from errxfer.services.cli.services import add_viewer_arguments, viewer_settings
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -23,8 +23,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from services import demo
-    from services.bus.lifecycle import stop_on_signals
+    from errxfer.services import demo
+    from errxfer.services.bus.lifecycle import stop_on_signals
 
     scenario = load_scenario(args)
     viewer = viewer_settings(args)

@@ -28,8 +28,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.deploy import files
-    from services.deploy.plan import router_json5
+    from errxfer.services.deploy import files
+    from errxfer.services.deploy.plan import router_json5
 
     deployment = files.load(args.deployment)
     if args.check:

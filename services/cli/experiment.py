@@ -9,8 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import get_args
 
-from schemas.scenario import GainName
-from services.cli.scenario import merged_scenario
+from errxfer.schemas.scenario import GainName
+from errxfer.services.cli.scenario import merged_scenario
 
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
 
@@ -49,8 +49,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.experiment import report
-    from services.experiment.montecarlo import sweep
+    from errxfer.services.experiment import report
+    from errxfer.services.experiment.montecarlo import sweep
 
     if args.runs < 1:
         raise SystemExit("errxfer experiment: --runs must be >= 1")

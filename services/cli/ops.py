@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from services.cli.bus import add_bus_arguments, bus_settings
+from errxfer.services.cli.bus import add_bus_arguments, bus_settings
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -36,8 +36,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run_tail(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.recording.tail import tail
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.recording.tail import tail
 
     result = tail(bus_settings(args), args.key, sys.stdout, stop_on_signals(), args.count)
     if result.dropped:
@@ -61,10 +61,10 @@ def bearing_summary(state: Any) -> str:
 
 
 def run_state(args: argparse.Namespace) -> int:
-    from schemas import codec
-    from schemas.keys import Keys
-    from schemas.messages import BiasState
-    from services.bus.node import Node
+    from errxfer.schemas import codec
+    from errxfer.schemas.keys import Keys
+    from errxfer.schemas.messages import BiasState
+    from errxfer.services.bus.node import Node
 
     bus = bus_settings(args)
     with Node(bus, "state") as node:
@@ -79,8 +79,8 @@ def run_state(args: argparse.Namespace) -> int:
 
 
 def run_alive(args: argparse.Namespace) -> int:
-    from schemas.keys import Keys
-    from services.bus.node import Node
+    from errxfer.schemas.keys import Keys
+    from errxfer.services.bus.node import Node
 
     bus = bus_settings(args)
     service, _, instance = args.service.partition("/")

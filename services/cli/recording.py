@@ -8,8 +8,8 @@ import sys
 import threading
 from pathlib import Path
 
-from services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
-from services.cli.options import pairs
+from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.options import pairs
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -84,8 +84,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run_record(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.recording.service import RecorderService
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.recording.service import RecorderService
 
     stop = stop_on_signals()
     if args.duration is not None:
@@ -100,9 +100,9 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.recording.format import RecordingError
-    from services.recording.service import FEEDS, replay
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.recording.format import RecordingError
+    from errxfer.services.recording.service import FEEDS, replay
 
     try:
         counts = replay(
@@ -121,9 +121,9 @@ def run_replay(args: argparse.Namespace) -> int:
 
 
 def run_import(args: argparse.Namespace) -> int:
-    from schemas.keys import Keys
-    from services.core.frames import AzimuthConvention
-    from services.recording import csvimport, format
+    from errxfer.schemas.keys import Keys
+    from errxfer.services.core.frames import AzimuthConvention
+    from errxfer.services.recording import csvimport, format
 
     try:
         per_sensor = dict(a.split("=", 1) for a in args.azimuth if "=" in a)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from schemas.scenario import Scenario
+    from errxfer.schemas.scenario import Scenario
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser, speed_default: float) -> None:
@@ -40,7 +40,7 @@ def merged_scenario(
 ) -> Scenario:
     """The scenario file (or the defaults) with what the command line gave written over it: a ρ
     replaces the file's ρ or α, a correlation model or gain replaces the file's."""
-    from schemas.scenario import Scenario
+    from errxfer.schemas.scenario import Scenario
 
     data = Scenario.load(path).model_dump(exclude_unset=True) if path else {}
     correlation = dict(data.get("correlation", {}))

@@ -12,7 +12,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from schemas import jsonschema
+    from errxfer.schemas import jsonschema
 
     if args.check:
         stale = jsonschema.drift()

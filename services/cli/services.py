@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
-from services.cli.options import given, setting
-from services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
-from services.cli.sites import add_site_arguments, site_settings
-from services.tracker.service import TrackerSettings
-from services.viewer.service import ViewerSettings
+from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.options import given, setting
+from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
+from errxfer.services.cli.sites import add_site_arguments, site_settings
+from errxfer.services.tracker.service import TrackerSettings
+from errxfer.services.viewer.service import ViewerSettings
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -130,8 +130,8 @@ def viewer_settings(args: argparse.Namespace) -> ViewerSettings:
 
 
 def run_router(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.bus.node import Node
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.bus.node import Node
 
     bus = bus_settings(args)
     stop = stop_on_signals()
@@ -144,8 +144,8 @@ def run_router(args: argparse.Namespace) -> int:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.simulator.service import publish_feed
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.simulator.service import publish_feed
 
     scenario = load_scenario(args)
     if "start_s" not in scenario.feed.model_fields_set:
@@ -168,16 +168,16 @@ def tracker_settings(args: argparse.Namespace) -> TrackerSettings:
 
 
 def run_track(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.tracker.service import TrackerService
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.tracker.service import TrackerService
 
     TrackerService(tracker_settings(args), bus_settings(args)).run(stop_on_signals())
     return 0
 
 
 def run_view(args: argparse.Namespace) -> int:
-    from services.bus.lifecycle import stop_on_signals
-    from services.viewer.service import ViewerService
+    from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.viewer.service import ViewerService
 
     ViewerService(viewer_settings(args), bus_settings(args)).run(stop_on_signals())
     return 0

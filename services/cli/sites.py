@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic_settings import BaseSettings
 
-from services.cli.options import setting_help, unset_dropped
+from errxfer.services.cli.options import setting_help, unset_dropped
 
 
 def add_site_arguments(p: argparse.ArgumentParser, model: type[BaseSettings]) -> None:

@@ -35,7 +35,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core.calibration import Calibrator, Geometry, ParameterEstimate, Prior
+from errxfer.services.core.calibration import Calibrator, Geometry, ParameterEstimate, Prior
 
 Array = NDArray[np.float64]
 

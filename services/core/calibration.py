@@ -31,7 +31,7 @@ from typing import ClassVar, Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core.geometry import per_channel
+from errxfer.services.core.geometry import per_channel
 
 Array = NDArray[np.float64]
 

@@ -27,10 +27,10 @@ from typing import Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core import transfer as tr
-from services.core.calibration import Calibrator, Geometry
-from services.core.geometry import per_channel, plot_to_cartesian
-from services.core.reference import Reference, reference_error
+from errxfer.services.core import transfer as tr
+from errxfer.services.core.calibration import Calibrator, Geometry
+from errxfer.services.core.geometry import per_channel, plot_to_cartesian
+from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
 S = TypeVar("S")

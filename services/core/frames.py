@@ -20,7 +20,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
-from services.core.geometry import wrap_angle
+from errxfer.services.core.geometry import wrap_angle
 
 Array = NDArray[np.float64]
 

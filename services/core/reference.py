@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core.geometry import cartesian_to_polar
-from services.core.transfer import wrap_channels
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.core.transfer import wrap_channels
 
 Array = NDArray[np.float64]
 

@@ -24,7 +24,7 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from services.core.frames import Frame
+from errxfer.services.core.frames import Frame
 
 Array = NDArray[np.float64]
 

@@ -34,7 +34,7 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from services.core.geometry import wrap_angle
+from errxfer.services.core.geometry import wrap_angle
 
 Array = NDArray[np.float64]
 

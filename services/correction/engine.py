@@ -24,16 +24,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from schemas.codec import Refused
-from schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
-from services.core.association import gate_threshold
-from services.core.correction import TransferConfig, apply, calibrate, initial_state
-from services.core.frames import ORIGIN, AzimuthConvention, Site
-from services.correction import wire
-from services.correction.finding import Found, ReferenceFinder
-from services.correction.gps import GpsIntake
-from services.correction.plausibility import UNBOUNDED, Bounds
-from services.correction.scans import OpenScan, SensorRecord
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
+from errxfer.services.core.association import gate_threshold
+from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
+from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.correction import wire
+from errxfer.services.correction.finding import Found, ReferenceFinder
+from errxfer.services.correction.gps import GpsIntake
+from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
+from errxfer.services.correction.scans import OpenScan, SensorRecord
 
 
 @dataclass(frozen=True)

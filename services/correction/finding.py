@@ -23,21 +23,21 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from schemas.codec import Refused
-from schemas.messages import RadarPlot
-from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
-from services.core.calibration import ExponentialForgetting, ForgettingState
-from services.core.correction import ScanCalibration, at_reference
-from services.core.geometry import diagonal_covariance, per_channel
-from services.core.reference import Reference, polar_rate, reference_error
-from services.core.registration import Registered, Verdict
-from services.core.transfer import wrap_channels
-from services.correction.gps import GpsIntake, at_site
-from services.correction.scans import OpenScan, SensorRecord
-from services.correction.wire import plot_arrays
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import RadarPlot
+from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
+from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
+from errxfer.services.core.correction import ScanCalibration, at_reference
+from errxfer.services.core.geometry import diagonal_covariance, per_channel
+from errxfer.services.core.reference import Reference, polar_rate, reference_error
+from errxfer.services.core.registration import Registered, Verdict
+from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.correction.gps import GpsIntake, at_site
+from errxfer.services.correction.scans import OpenScan, SensorRecord
+from errxfer.services.correction.wire import plot_arrays
 
 if TYPE_CHECKING:
-    from services.correction.engine import EngineConfig
+    from errxfer.services.correction.engine import EngineConfig
 
 
 def summary(reasons: list[str], most: int = 3) -> str:

@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from schemas.codec import Refused
-from schemas.messages import GpsFix, RadarPlot
-from services.core.frames import Frame, Site, geodetic_to_ecef
-from services.core.registration import Added, Fix, GpsHistory, Registered
-from services.correction.plausibility import Sample, Source
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.core.frames import Frame, Site, geodetic_to_ecef
+from errxfer.services.core.registration import Added, Fix, GpsHistory, Registered
+from errxfer.services.correction.plausibility import Sample, Source
 
 if TYPE_CHECKING:
-    from services.correction.engine import EngineConfig
+    from errxfer.services.correction.engine import EngineConfig
 
 
 def at_site(

@@ -40,7 +40,7 @@ import math
 from dataclasses import dataclass, field
 from statistics import median
 
-from schemas.codec import Refused
+from errxfer.schemas.codec import Refused
 
 PERIODS_KEPT = 8  # recent scan periods of an epoch, for the median
 GPS_SIGMAS = 5.0  # GPS noise allowed on top of the speed bound, in sigmas

@@ -18,11 +18,11 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from schemas.codec import Refused
-from schemas.messages import RadarPlot
-from services.core.calibration import ForgettingState
-from services.core.correction import ScanCalibration, SensorState
-from services.correction.plausibility import Bounds, Sample, Source
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import RadarPlot
+from errxfer.services.core.calibration import ForgettingState
+from errxfer.services.core.correction import ScanCalibration, SensorState
+from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 
 @dataclass

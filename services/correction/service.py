@@ -7,10 +7,10 @@ import threading
 import time
 from typing import Any
 
-from schemas import codec
-from schemas.codec import Refused
-from schemas.keys import Parsed
-from schemas.messages import (
+from errxfer.schemas import codec
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.keys import Parsed
+from errxfer.schemas.messages import (
     BiasState,
     CorrectedPlot,
     CorrectedScan,
@@ -19,13 +19,13 @@ from schemas.messages import (
     RadarPlot,
     RadarScan,
 )
-from services.bus.inbox import Received
-from services.bus.node import Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.correction import snapshot
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.correction import snapshot
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
 
 log = logging.getLogger(__name__)
 RADAR_ENCODING = codec.encoding(RadarPlot)

@@ -9,19 +9,19 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
-from schemas.messages import Identifier
-from schemas.scenario import (
+from errxfer.schemas.messages import Identifier
+from errxfer.schemas.scenario import (
     CalibratorSpec,
     Correlation,
     CumulativeCalibrator,
     GainName,
     Scenario,
 )
-from services.config import make_transfer_config
-from services.core.frames import AzimuthConvention
-from services.correction.engine import EngineConfig
-from services.correction.plausibility import Bounds
-from services.sites import Sites, scenario_sites
+from errxfer.services.config import make_transfer_config
+from errxfer.services.core.frames import AzimuthConvention
+from errxfer.services.correction.engine import EngineConfig
+from errxfer.services.correction.plausibility import Bounds
+from errxfer.services.sites import Sites, scenario_sites
 
 LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
 

@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from services.core.calibration import ForgettingState
-from services.core.correction import SensorState
-from services.core.registration import Fix, GpsHistory
-from services.correction.engine import CorrectionEngine
-from services.correction.plausibility import Epoch, Source
-from services.correction.scans import SensorRecord
+from errxfer.services.core.calibration import ForgettingState
+from errxfer.services.core.correction import SensorState
+from errxfer.services.core.registration import Fix, GpsHistory
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.plausibility import Epoch, Source
+from errxfer.services.correction.scans import SensorRecord
 
 log = logging.getLogger(__name__)
 FORMAT = 1

@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import TypeAdapter
 
-from schemas.messages import BiasParameter, BiasState, CorrectedPlot, RadarPlot
-from services.core.correction import Correction
-from services.core.frames import offset_from_bearing
+from errxfer.schemas.messages import BiasParameter, BiasState, CorrectedPlot, RadarPlot
+from errxfer.services.core.correction import Correction
+from errxfer.services.core.frames import offset_from_bearing
 
 if TYPE_CHECKING:
-    from services.correction.engine import EngineConfig
-    from services.correction.scans import SensorRecord
+    from errxfer.services.correction.engine import EngineConfig
+    from errxfer.services.correction.scans import SensorRecord
 
 
 CORRECTED_PLOTS = TypeAdapter(list[CorrectedPlot])

@@ -15,7 +15,13 @@ import secrets
 import tomllib
 from pathlib import Path
 
-from services.deploy.plan import Deployment, credentials_text, env_text, identities, router_json5
+from errxfer.services.deploy.plan import (
+    Deployment,
+    credentials_text,
+    env_text,
+    identities,
+    router_json5,
+)
 
 
 def load(path: Path) -> Deployment:

@@ -31,9 +31,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.keys import Keys
-from schemas.messages import Identifier
-from services.bus.settings import QUEUES, Endpoint
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import Identifier
+from errxfer.services.bus.settings import QUEUES, Endpoint
 
 #: Where the router finds its files (the compose router mounts them here).
 ROUTER_DIR = "/etc/zenoh"

@@ -16,20 +16,20 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.scenario import Correlation, Scenario
-from services.config import cv_model, transfer_config
-from services.core import tracking
-from services.core.correction import Scan, initial_state, step
-from services.core.geometry import (
+from errxfer.schemas.scenario import Correlation, Scenario
+from errxfer.services.config import cv_model, transfer_config
+from errxfer.services.core import tracking
+from errxfer.services.core.correction import Scan, initial_state, step
+from errxfer.services.core.geometry import (
     cartesian_to_polar,
     diagonal_covariance,
     polar_to_cartesian,
     polar_to_cartesian_covariance,
 )
-from services.core.metrics import ESTIMATORS, nees, rmse
-from services.core.reference import Reference
-from services.core.transfer import wrap_channels
-from services.simulator.scenario import has_height, reference_index, simulate
+from errxfer.services.core.metrics import ESTIMATORS, nees, rmse
+from errxfer.services.core.reference import Reference
+from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.simulator.scenario import has_height, reference_index, simulate
 
 Array = NDArray[np.float64]
 Progress = Callable[[int], None]

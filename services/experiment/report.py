@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from services.core.metrics import ESTIMATORS
-from services.experiment.montecarlo import Result
+from errxfer.services.core.metrics import ESTIMATORS
+from errxfer.services.experiment.montecarlo import Result
 
 LABELS = {
     "raw": "raw",

@@ -39,11 +39,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from services.core.frames import AzimuthConvention, sigma_to_rad, to_bearing
-from services.recording.format import Record
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.core.frames import AzimuthConvention, sigma_to_rad, to_bearing
+from errxfer.services.recording.format import Record
 
 RADAR_COLUMNS = (
     "time_s",

@@ -15,14 +15,14 @@ from collections import Counter
 from pathlib import Path
 from typing import IO
 
-from schemas.keys import Keys, Parsed
-from schemas.messages import Message
-from services.bus.inbox import Received
-from services.bus.lifecycle import paced
-from services.bus.node import Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.recording import format as fmt
+from errxfer.schemas.keys import Keys, Parsed
+from errxfer.schemas.messages import Message
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.lifecycle import paced
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.recording import format as fmt
 
 FEEDS = frozenset({"radar", "radar_scan", "gps", "truth"})
 

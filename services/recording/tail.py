@@ -12,9 +12,9 @@ import threading
 from dataclasses import dataclass
 from typing import IO
 
-from services.bus.inbox import Inbox, Received
-from services.bus.node import Node
-from services.bus.settings import BusSettings
+from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
 
 
 @dataclass(frozen=True)

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.messages import GpsFix, RadarPlot, TruthState
-from schemas.scenario import Scenario
-from services.core.frames import local_to_geodetic
-from services.core.transfer import wrap_channels
-from services.simulator.scenario import (
+from errxfer.schemas.messages import GpsFix, RadarPlot, TruthState
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.core.frames import local_to_geodetic
+from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.simulator.scenario import (
     has_height,
     heights_at,
     radar_polar,

@@ -22,11 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.scenario import Scenario, SensorSpec
-from services.core.frames import geodetic_to_local, local_to_geodetic
-from services.core.geometry import cartesian_to_polar, per_channel
-from services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
-from services.sites import geodetic_site
+from errxfer.schemas.scenario import Scenario, SensorSpec
+from errxfer.services.core.frames import geodetic_to_local, local_to_geodetic
+from errxfer.services.core.geometry import cartesian_to_polar, per_channel
+from errxfer.services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
+from errxfer.services.sites import geodetic_site
 
 Array = NDArray[np.float64]
 

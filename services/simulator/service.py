@@ -5,13 +5,13 @@ from __future__ import annotations
 import threading
 from collections import Counter
 
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot, TruthState
-from schemas.scenario import Scenario
-from services.bus.lifecycle import paced
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.simulator.feed import feed
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot, TruthState
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.bus.lifecycle import paced
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.simulator.feed import feed
 
 
 def key_of(keys: Keys, message: RadarPlot | GpsFix | TruthState) -> str:

@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.messages import TrackState
-from services.core.association import mahalanobis2, nearest_in_gate
-from services.core.tracking import CvModel, CvTrack, H, batch_predict
+from errxfer.schemas.messages import TrackState
+from errxfer.services.core.association import mahalanobis2, nearest_in_gate
+from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict
 
 Array = NDArray[np.float64]
 

@@ -5,23 +5,23 @@ from __future__ import annotations
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas.codec import Refused
-from schemas.keys import Parsed
-from schemas.messages import (
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.keys import Parsed
+from errxfer.schemas.messages import (
     CorrectedPlot,
     CorrectedScan,
     Message,
     RadarPlot,
     RadarScan,
 )
-from schemas.scenario import Scenario
-from services.bus.inbox import Received
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.core.association import gate_threshold
-from services.core.tracking import CvModel
-from services.sites import MapSites, scenario_sites
-from services.tracker.engine import TrackerConfig, TrackerEngine
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.association import gate_threshold
+from errxfer.services.core.tracking import CvModel
+from errxfer.services.sites import MapSites, scenario_sites
+from errxfer.services.tracker.engine import TrackerConfig, TrackerEngine
 
 
 class TrackerSettings(MapSites):

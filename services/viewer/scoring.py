@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.core.metrics import ESTIMATORS
-from services.core.registration import Fix, GpsHistory, Verdict
+from errxfer.services.core.metrics import ESTIMATORS
+from errxfer.services.core.registration import Fix, GpsHistory, Verdict
 
 
 @dataclass

@@ -34,9 +34,9 @@ import rerun.blueprint as rrb
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from schemas import codec
-from schemas.keys import Parsed
-from schemas.messages import (
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Parsed
+from errxfer.schemas.messages import (
     BiasState,
     CorrectedPlot,
     CorrectedScan,
@@ -48,12 +48,12 @@ from schemas.messages import (
     TrackState,
     TruthState,
 )
-from services.bus.inbox import Received
-from services.bus.node import Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.sites import MapSites
-from services.viewer.scoring import Scoreboard
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.sites import MapSites
+from errxfer.services.viewer.scoring import Scoreboard
 
 log = logging.getLogger(__name__)
 

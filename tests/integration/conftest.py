@@ -12,13 +12,13 @@ from contextlib import contextmanager
 
 import pytest
 
-from schemas import codec
-from schemas.keys import Keys
-from services.bus.inbox import Inbox, Received
-from services.bus.node import Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.demo import free_endpoint
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.demo import free_endpoint
 
 TIMEOUT_S = 30.0
 

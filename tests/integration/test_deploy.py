@@ -15,13 +15,13 @@ import json5
 import pytest
 import yaml
 
-from schemas import Scenario
-from services.bus.settings import BusSettings
-from services.cli import build_parser, correction_settings
-from services.correction.settings import CorrectionSettings
-from services.deploy import files
-from services.tracker.service import TrackerSettings
-from services.viewer.service import ViewerSettings
+from errxfer.schemas import Scenario
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.cli import build_parser, correction_settings
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.deploy import files
+from errxfer.services.tracker.service import TrackerSettings
+from errxfer.services.viewer.service import ViewerSettings
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
@@ -41,7 +41,7 @@ def set_up(tmp_path_factory) -> Path:
     shutil.copy(COMPOSE, root / COMPOSE.name)
     shutil.copytree(REPO / "deploy", root / "deploy", ignore=shutil.ignore_patterns("secrets"))
     for command in (
-        [sys.executable, "-m", "services.cli", "deploy-config", "deploy/deployment.toml"],
+        [sys.executable, "-m", "errxfer", "deploy-config", "deploy/deployment.toml"],
         ["bash", "deploy/tls/make-certs.sh", "deploy/secrets/tls"],
     ):
         subprocess.run(command, cwd=root, check=True, capture_output=True, timeout=60)
@@ -155,7 +155,7 @@ def test_env_files_build_valid_settings_with_generated_credentials(
 def test_a_service_refuses_to_start_with_an_example_password():
     env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
     env["ERRXFER_PASSWORD"] = "tracker-example-password"
-    args = [sys.executable, "-m", "services.cli", "alive", "tracker", "--user", "tracker"]
+    args = [sys.executable, "-m", "errxfer", "alive", "tracker", "--user", "tracker"]
     done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     (line,) = done.stderr.strip().splitlines()

@@ -12,16 +12,22 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from schemas import codec
-from schemas.keys import Keys, Parsed
-from schemas.messages import CorrectedPlot, GpsFix, Loss, Message, RadarPlot, Rejection
-from services.bus.inbox import Received
-from services.bus.node import LOG_BURST, LOG_INTERVAL_S, REJECTION_BURST, REJECTION_INTERVAL_S, Node
-from services.bus.service import Service
-from services.bus.settings import BusSettings
-from services.core.geometry import cartesian_to_polar, wrap_angle
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys, Parsed
+from errxfer.schemas.messages import CorrectedPlot, GpsFix, Loss, Message, RadarPlot, Rejection
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.node import (
+    LOG_BURST,
+    LOG_INTERVAL_S,
+    REJECTION_BURST,
+    REJECTION_INTERVAL_S,
+    Node,
+)
+from errxfer.services.bus.service import Service
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.geometry import cartesian_to_polar, wrap_angle
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
 from tests.integration.conftest import TIMEOUT_S, Observer, running
 
 KEYS = Keys()

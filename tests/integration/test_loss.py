@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import time
 
-from schemas.keys import Keys
-from schemas.messages import GpsFix, Loss, RadarPlot
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.core.geometry import cartesian_to_polar
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.demo import free_endpoint
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, Loss, RadarPlot
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.demo import free_endpoint
 from tests.integration.conftest import TIMEOUT_S, Observer, running
 
 KEYS = Keys()

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas import BiasState, RadarPlot, Rejection, Scenario, codec
-from schemas.jsonschema import JSON_DIR
-from schemas.keys import Keys
-from services.bus.node import Node
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.service import publish_feed
+from errxfer.schemas import BiasState, RadarPlot, Rejection, Scenario, codec
+from errxfer.schemas.jsonschema import JSON_DIR
+from errxfer.schemas.keys import Keys
+from errxfer.services.bus.node import Node
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.service import publish_feed
 from tests.integration.conftest import TIMEOUT_S, running
 from tests.offline import offline_corrections
 
@@ -184,7 +184,7 @@ def test_a_malformed_plot_is_rejected_and_the_good_ones_around_it_are_corrected(
 
 
 def _key(m) -> str:
-    from services.simulator.service import key_of
+    from errxfer.services.simulator.service import key_of
 
     return key_of(KEYS, m)
 
@@ -356,7 +356,7 @@ def test_a_slow_consumer_never_slows_the_correction(client, router, observe):
 
 
 def test_scan_outputs_carry_every_plot_once_with_the_corrections_of_plot_outputs(client, observe):
-    from schemas import CorrectedScan
+    from errxfer.schemas import CorrectedScan
 
     seed = 3
     watch = observe(KEYS.corrected_scan("**"), KEYS.corrected("**"))

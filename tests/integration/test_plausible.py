@@ -18,12 +18,12 @@ import zenoh
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from schemas import codec
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.correction.service import CorrectionService
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.correction.service import CorrectionService
 from tests import attacks
 from tests.integration.conftest import TIMEOUT_S, Observer, running
 

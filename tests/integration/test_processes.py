@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from services.bus.node import Node
-from services.bus.settings import BusSettings
-from services.demo import free_endpoint
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.demo import free_endpoint
 from tests.integration.conftest import TIMEOUT_S
 
-ERRXFER = [sys.executable, "-m", "services.cli"]
+ERRXFER = [sys.executable, "-m", "errxfer"]
 KEYS = Keys()
 
 
@@ -143,10 +143,10 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
     values after the restart match an uninterrupted run within the calibrator's own sigma."""
     import threading
 
-    from schemas import Scenario, codec
-    from schemas.messages import BiasState
-    from services.simulator.feed import feed
-    from services.simulator.service import key_of
+    from errxfer.schemas import Scenario, codec
+    from errxfer.schemas.messages import BiasState
+    from errxfer.services.simulator.feed import feed
+    from errxfer.services.simulator.service import key_of
     from tests.integration.conftest import Observer
 
     scenario = Scenario.model_validate(
@@ -210,8 +210,8 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
         for proc in (second, first, router):
             if proc is not None and proc.poll() is None:
                 stop(proc)
-    from services.correction.engine import CorrectionEngine
-    from services.correction.settings import CorrectionSettings
+    from errxfer.services.correction.engine import CorrectionEngine
+    from errxfer.services.correction.settings import CorrectionSettings
     from tests.offline import take
 
     engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
@@ -230,9 +230,9 @@ def test_a_correction_service_killed_with_sigkill_restarts_from_its_snapshot(tmp
 def test_sigterm_under_load_ends_the_service_within_seconds_with_its_snapshot(tmp_path: Path):
     import threading
 
-    from schemas import Scenario
-    from services.simulator.feed import feed
-    from services.simulator.service import key_of
+    from errxfer.schemas import Scenario
+    from errxfer.services.simulator.feed import feed
+    from errxfer.services.simulator.service import key_of
 
     targets = [
         {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]}
@@ -298,11 +298,11 @@ def test_a_router_restart_mid_stream_loses_no_plot():
     """The router is killed (SIGKILL) and restarted on its port 1.5 s later while plots flow:
     the services reconnect on their own and recovery (advanced publishers and subscribers)
     brings back every plot published in the outage; nothing is reported missed."""
-    from schemas import Scenario
-    from services.correction.service import CorrectionService
-    from services.correction.settings import CorrectionSettings
-    from services.simulator.feed import feed
-    from services.simulator.service import key_of
+    from errxfer.schemas import Scenario
+    from errxfer.services.correction.service import CorrectionService
+    from errxfer.services.correction.settings import CorrectionSettings
+    from errxfer.services.simulator.feed import feed
+    from errxfer.services.simulator.service import key_of
     from tests.integration.conftest import Observer, running
 
     scenario = Scenario.model_validate({"steps": 60})

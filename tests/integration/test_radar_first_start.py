@@ -12,15 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from schemas import BiasState, CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
-from schemas.keys import Keys
-from services.bus.node import Node
-from services.core.geometry import plot_to_cartesian
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.scenario import states_at
-from services.simulator.service import key_of
+from errxfer.schemas import BiasState, CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
+from errxfer.schemas.keys import Keys
+from errxfer.services.bus.node import Node
+from errxfer.services.core.geometry import plot_to_cartesian
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.scenario import states_at
+from errxfer.services.simulator.service import key_of
 from tests.integration.conftest import TIMEOUT_S, running
 
 KEYS = Keys()

@@ -9,17 +9,25 @@ import threading
 import numpy as np
 import pytest
 
-from schemas import BiasState, CorrectedPlot, RadarPlot, Rejection, Scenario, TrackState, codec
-from schemas.keys import Keys
-from schemas.scenario import Correlation
-from services import cli
-from services.bus.node import Node
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.scenario import heights_at, states_at
-from services.simulator.service import publish_feed
-from services.tracker.service import TrackerService, TrackerSettings
+from errxfer.schemas import (
+    BiasState,
+    CorrectedPlot,
+    RadarPlot,
+    Rejection,
+    Scenario,
+    TrackState,
+    codec,
+)
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.scenario import Correlation
+from errxfer.services import cli
+from errxfer.services.bus.node import Node
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.scenario import heights_at, states_at
+from errxfer.services.simulator.service import publish_feed
+from errxfer.services.tracker.service import TrackerService, TrackerSettings
 from tests.integration.conftest import running
 
 KEYS = Keys()
@@ -223,7 +231,7 @@ def test_errxfer_state_gives_the_bearing_offset_in_the_sensor_s_convention(
 def test_the_viewer_plots_the_bias_in_the_sensor_s_convention_beside_the_bus_s(
     client, observe, tmp_path
 ):
-    from services.viewer.service import ViewerService, ViewerSettings
+    from errxfer.services.viewer.service import ViewerService, ViewerSettings
     from tests.integration.test_viewer import read
 
     scenario = airliners(steps=30, mode_c=True)

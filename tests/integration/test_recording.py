@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from schemas import CorrectedPlot, Scenario, codec
-from schemas.keys import Keys
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.recording import format as fmt
-from services.recording.service import RecorderService, replay
-from services.simulator.service import publish_feed
+from errxfer.schemas import CorrectedPlot, Scenario, codec
+from errxfer.schemas.keys import Keys
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.recording import format as fmt
+from errxfer.services.recording.service import RecorderService, replay
+from errxfer.services.simulator.service import publish_feed
 from tests.integration.conftest import TIMEOUT_S, running
 
 KEYS = Keys()
@@ -38,7 +38,7 @@ SCENARIO = Scenario.model_validate(
 
 def errxfer_import(*args: str) -> subprocess.CompletedProcess[str]:
     """`errxfer import ARGS` as a process: its exit status, stdout and stderr."""
-    cmd = [sys.executable, "-m", "services.cli", "import", *args]
+    cmd = [sys.executable, "-m", "errxfer", "import", *args]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
 
 
@@ -161,7 +161,7 @@ def test_record_from_the_command_line_stops_after_its_count(client, router, tmp_
         [
             sys.executable,
             "-m",
-            "services.cli",
+            "errxfer",
             "record",
             str(out),
             "--count",
@@ -197,7 +197,7 @@ def test_the_example_feed_is_what_its_script_and_scenario_make(tmp_path):
 def test_import_maps_the_radar_and_the_gps_file_s_headers_separately(tmp_path):
     """Two systems name the same column differently: `--radar-column` and `--gps-column` map
     each file's own, `--column` both."""
-    from services import cli
+    from errxfer.services import cli
 
     radar, gps = tmp_path / "radar.csv", tmp_path / "gps.csv"
     radar.write_text("Time,Who,range_m,azimuth\n0.0,T1,30000,45.0\n1.0,T1,30100,45.5\n")
@@ -249,8 +249,8 @@ def test_tail_writes_each_sample_as_one_json_line_its_payload_decoded_when_json(
     import io
     import time
 
-    from services.bus.node import Node
-    from services.recording.tail import tail
+    from errxfer.services.bus.node import Node
+    from errxfer.services.recording.tail import tail
 
     out, stop, results = io.StringIO(), threading.Event(), []
     worker = threading.Thread(

@@ -24,17 +24,17 @@ import json5
 import pytest
 import zenoh
 
-from schemas import Scenario
-from schemas.keys import Keys
-from schemas.messages import GpsFix, RadarPlot
-from services.bus.node import Node
-from services.bus.session import open_session
-from services.bus.settings import BusSettings, InsecureBus
-from services.demo import free_endpoint
-from services.deploy import files
-from services.deploy.plan import Deployment, router_json5
-from services.simulator.feed import feed
-from services.simulator.service import key_of
+from errxfer.schemas import Scenario
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.session import open_session
+from errxfer.services.bus.settings import BusSettings, InsecureBus
+from errxfer.services.demo import free_endpoint
+from errxfer.services.deploy import files
+from errxfer.services.deploy.plan import Deployment, router_json5
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.service import key_of
 from tests.integration.conftest import TIMEOUT_S, Observer, running
 
 REPO = Path(__file__).resolve().parents[2]
@@ -284,7 +284,7 @@ def test_liveliness_cannot_be_faked(secured, faker):
 
 
 def test_only_the_owning_correction_answers_state_queries(secured):
-    from schemas.messages import BiasState
+    from errxfer.schemas.messages import BiasState
 
     state = BiasState(
         sensor_id="R1",
@@ -352,7 +352,7 @@ def test_the_router_refuses_a_credentials_file_with_an_example_password(tmp_path
     with pytest.raises(InsecureBus, match="example password"):
         open_session(settings)
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "router", "--zenoh-config", str(ROUTER)]
+        [sys.executable, "-m", "errxfer", "router", "--zenoh-config", str(ROUTER)]
         + ["--zenoh-overrides", str(_overrides_file(tmp_path, deployed, endpoint, example))],
         capture_output=True,
         text=True,
@@ -386,7 +386,7 @@ def test_plain_tcp_beyond_loopback_is_refused_unless_allowed(tmp_path):
 
 
 # recovery under the shipped ACL ------------------------------------------------------------------
-ERRXFER = [sys.executable, "-m", "services.cli"]
+ERRXFER = [sys.executable, "-m", "errxfer"]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -460,8 +460,8 @@ def test_a_router_restart_under_the_shipped_acl_loses_no_plot(tmp_path, deployed
     """The router (the shipped config) is killed mid-stream and restarted on its port 1.5 s later
     while R1's and T1's feeds publish under their own identities: recovery brings back every plot
     published in the outage, and every one is corrected once."""
-    from services.correction.service import CorrectionService
-    from services.correction.settings import CorrectionSettings
+    from errxfer.services.correction.service import CorrectionService
+    from errxfer.services.correction.settings import CorrectionSettings
 
     scenario = Scenario.model_validate({"steps": 60})
     messages = _messages(60, 4)
@@ -601,9 +601,9 @@ def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus,
     """The shipped router config over tls/127.0.0.1, each service and feed under its generated
     identity: feeds in, corrections, tracks, state, liveliness; the shipped example client
     follows as the `remote` reader with the CA; a client without the CA sees nothing."""
-    from services.correction.service import CorrectionService
-    from services.correction.settings import CorrectionSettings
-    from services.tracker.service import TrackerService, TrackerSettings
+    from errxfer.services.correction.service import CorrectionService
+    from errxfer.services.correction.settings import CorrectionSettings
+    from errxfer.services.tracker.service import TrackerService, TrackerSettings
 
     scenario = Scenario.model_validate({"steps": 15})
     correction = CorrectionService(

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from schemas import GpsFix, RadarPlot, Scenario, TruthState
-from services.core.geometry import polar_to_cartesian
-from services.demo import run_demo
-from services.simulator.feed import feed
-from services.viewer.service import ViewerSettings
+from errxfer.schemas import GpsFix, RadarPlot, Scenario, TruthState
+from errxfer.services.core.geometry import polar_to_cartesian
+from errxfer.services.demo import run_demo
+from errxfer.services.simulator.feed import feed
+from errxfer.services.viewer.service import ViewerSettings
 from tests.offline import offline_corrections
 
 SCENARIO = Scenario.model_validate({"steps": 40, "bias": {"range_m": 50.0, "bearing_rad": 0.001}})
@@ -146,8 +146,8 @@ def test_rerun_verifies_the_recording(recording):
 def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
     import urllib.request
 
-    from services.demo import free_endpoint
-    from services.viewer.service import ViewerService
+    from errxfer.services.demo import free_endpoint
+    from errxfer.services.viewer.service import ViewerService
     from tests.integration.conftest import running
 
     web, grpc = (int(free_endpoint().rsplit(":", 1)[1]) for _ in range(2))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.core.association import clearly_nearest, gate_threshold, mahalanobis2
+from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 
 
 def coverage(threshold: float, dof: int, n: int = 200_000) -> float:

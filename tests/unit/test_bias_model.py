@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
-from services.core.biasmodel import BiasModel, Parameter, jacobian
-from services.core.calibration import Geometry
-from services.core.geometry import cartesian_to_polar, polar_to_cartesian
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.scenario import states_at
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.services.core.biasmodel import BiasModel, Parameter, jacobian
+from errxfer.services.core.calibration import Geometry
+from errxfer.services.core.geometry import cartesian_to_polar, polar_to_cartesian
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.scenario import states_at
 from tests.offline import take
 
 ALL = (

@@ -6,12 +6,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from schemas.keys import Keys
-from schemas.messages import CorrectedPlot, TrackState
-from services.bus.inbox import Inbox, Received
-from services.bus.ratelimit import Bounded, Summary
-from services.bus.session import zenoh_config
-from services.bus.settings import BusSettings
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import CorrectedPlot, TrackState
+from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.ratelimit import Bounded, Summary
+from errxfer.services.bus.session import zenoh_config
+from errxfer.services.bus.settings import BusSettings
 
 
 def test_multicast_scouting_is_off_by_default_and_endpoints_are_explicit():

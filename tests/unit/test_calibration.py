@@ -3,7 +3,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.core.calibration import (
+from errxfer.services.core.calibration import (
     Calibrator,
     CumulativeMean,
     ExponentialForgetting,

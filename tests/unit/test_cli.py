@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from services.cli import main
+from errxfer.services.cli import main
 
 
 def test_experiment_writes_the_documented_json(tmp_path, capsys):
@@ -81,7 +81,7 @@ def test_schema_check_passes_on_the_checked_in_files(capsys):
 
 
 def test_correct_track_and_view_flags_name_slant_range_heights_and_conventions():
-    from services.cli import build_parser, correction_settings, viewer_settings
+    from errxfer.services.cli import build_parser, correction_settings, viewer_settings
 
     args = build_parser().parse_args(
         [
@@ -114,7 +114,7 @@ def test_correct_track_and_view_flags_name_slant_range_heights_and_conventions()
 
 
 def test_the_clock_check_is_on_by_default_and_off_by_the_word(monkeypatch):
-    from services.cli import build_parser, correction_settings
+    from errxfer.services.cli import build_parser, correction_settings
 
     monkeypatch.delenv("ERRXFER_CORRECT_MAX_CLOCK_SKEW_S", raising=False)
     parse = build_parser().parse_args
@@ -133,8 +133,8 @@ def test_a_live_simulation_is_stamped_near_the_wall_clock(speed, centre_s):
     scenario streamed as fast as the bus takes it starts 100 s ago and ends 100 s ahead."""
     import time
 
-    from schemas import Scenario
-    from services.cli import near_wall_clock
+    from errxfer.schemas import Scenario
+    from errxfer.services.cli import near_wall_clock
 
     before = time.time()
     start = near_wall_clock(Scenario(), speed).feed.start_s
@@ -144,7 +144,7 @@ def test_a_live_simulation_is_stamped_near_the_wall_clock(speed, centre_s):
 def _subparsers():
     import argparse
 
-    from services.cli import build_parser
+    from errxfer.services.cli import build_parser
 
     (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
     return sub.choices
@@ -189,10 +189,10 @@ def test_every_settings_flag_shows_its_field_s_real_default_and_variable():
 
     from pydantic_settings import BaseSettings
 
-    from services.bus.settings import BusSettings
-    from services.correction.settings import CorrectionSettings
-    from services.tracker.service import TrackerSettings
-    from services.viewer.service import ViewerSettings
+    from errxfer.services.bus.settings import BusSettings
+    from errxfer.services.correction.settings import CorrectionSettings
+    from errxfer.services.tracker.service import TrackerSettings
+    from errxfer.services.viewer.service import ViewerSettings
 
     models: list[type[BaseSettings]] = [
         CorrectionSettings,
@@ -235,7 +235,7 @@ def test_every_settings_flag_shows_its_field_s_real_default_and_variable():
 
 
 def test_connect_is_zenoh_only_and_a_rerun_url_has_its_own_flag(capsys):
-    from services.cli import build_parser, bus_settings, viewer_settings
+    from errxfer.services.cli import build_parser, bus_settings, viewer_settings
 
     url = "rerun+http://127.0.0.1:9876/proxy"
     for command in ("view", "correct", "tail"):
@@ -255,7 +255,7 @@ def test_connect_is_zenoh_only_and_a_rerun_url_has_its_own_flag(capsys):
 
 
 def test_the_router_s_own_bus_defaults_stand_under_the_environment(monkeypatch):
-    from services.cli import build_parser, bus_settings
+    from errxfer.services.cli import build_parser, bus_settings
 
     monkeypatch.delenv("ERRXFER_MODE", raising=False)
     monkeypatch.delenv("ERRXFER_LISTEN", raising=False)
@@ -274,22 +274,26 @@ def test_a_command_builds_only_its_own_group(monkeypatch):
     import sys
 
     code = (
-        "import sys; from services.cli import build_parser, _command;"
+        "import sys; from errxfer.services.cli import build_parser, _command;"
         " build_parser(_command(['--log-level', 'INFO', 'alive', 'x'])).parse_args("
         "['--log-level', 'INFO', 'alive', 'x']);"
-        " print(sorted(m for m in sys.modules if m.startswith('services.')))"
+        " print(sorted(m for m in sys.modules if m.startswith('errxfer.services.')))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     loaded = out.stdout
-    assert "services.cli.ops" in loaded
-    for heavy in ("services.correction", "services.viewer", "services.tracker"):
+    assert "errxfer.services.cli.ops" in loaded
+    for heavy in (
+        "errxfer.services.correction",
+        "errxfer.services.viewer",
+        "errxfer.services.tracker",
+    ):
         assert heavy not in loaded
 
 
 def test_simulate_demo_and_experiment_merge_a_scenario_one_way(tmp_path):
     """A flag's ρ replaces the file's ρ or α alike; the file's other fields stay."""
-    from services.cli import build_parser, load_scenario
-    from services.cli.scenario import merged_scenario
+    from errxfer.services.cli import build_parser, load_scenario
+    from errxfer.services.cli.scenario import merged_scenario
 
     path = tmp_path / "s.toml"
     path.write_text('steps = 7\n[correlation]\nalpha_per_m = 0.001\nmodel = "coefficient"\n')

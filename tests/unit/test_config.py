@@ -6,8 +6,8 @@ import typing
 
 import pytest
 
-from schemas.scenario import CalibratorSpec, Scenario
-from services.config import CALIBRATORS, calibrator, transfer_config
+from errxfer.schemas.scenario import CalibratorSpec, Scenario
+from errxfer.services.config import CALIBRATORS, calibrator, transfer_config
 
 SPECS = typing.get_args(typing.get_args(CalibratorSpec)[0])
 KINDS = [spec.model_fields["kind"].default for spec in SPECS]

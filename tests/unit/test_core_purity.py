@@ -39,11 +39,11 @@ def imported(path: Path) -> set[str]:
 
 
 def forbidden(name: str) -> bool:
-    """An IO or wire module, or a module of `services` outside the core."""
-    root = name.split(".")[0]
-    outside_core = (
-        root == "services" and name != "services" and not name.startswith("services.core")
-    )
+    """An IO or wire module, or a module of `services` outside the core (the project's modules
+    by their names under the `errxfer` package)."""
+    local = name.removeprefix("errxfer.")
+    root = local.split(".")[0]
+    outside_core = root == "services" and not local.startswith("services.core")
     return root in FORBIDDEN or outside_core
 
 
@@ -79,27 +79,28 @@ def test_the_checks_catch_what_they_forbid(tmp_path):
     """The checks themselves, on a module that does everything the core must not."""
     bad = tmp_path / "impure.py"
     bad.write_text(
-        "import json\nfrom pathlib import Path\nfrom schemas.scenario import Scenario\n"
-        "from services.config import calibrator\nfrom services.core import transfer\n"
+        "import json\nfrom pathlib import Path\nfrom errxfer.schemas.scenario import Scenario\n"
+        "from errxfer.services.config import calibrator\n"
+        "from errxfer.services.core import transfer\n"
         "Path('x').read_text()\nopen('y')\njson.load(None)\n",
         encoding="utf-8",
     )
     assert sorted(n for n in imported(bad) if forbidden(n)) == [
+        "errxfer.schemas.scenario",
+        "errxfer.services.config",
         "pathlib",
-        "schemas.scenario",
-        "services.config",
     ]
     assert [r.split()[0] for r in file_reads(bad)] == [".read_text()", "open()", ".load()"]
 
 
 def test_core_pulls_in_no_io_transitively():
-    names = [f"services.core.{p.stem}" for p in MODULES if p.stem != "__init__"]
+    names = [f"errxfer.services.core.{p.stem}" for p in MODULES if p.stem != "__init__"]
     code = (
         "import importlib, sys\n"
         f"for n in {names!r}: importlib.import_module(n)\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in"
-        f" {sorted(FORBIDDEN - {'pathlib', 'io'})!r} or m.startswith('services.')"
-        " and not m.startswith('services.core')))\n"
+        f" {sorted(FORBIDDEN - {'pathlib', 'io'})!r} or m.startswith('errxfer.schemas')"
+        " or m.startswith('errxfer.services.') and not m.startswith('errxfer.services.core')))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -5,12 +5,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.core.biasmodel import BiasModel
-from services.core.calibration import CumulativeMean, RandomWalkKalman, SlidingWindowMean
-from services.core.correction import Scan, Status, TransferConfig, initial_state, step
-from services.core.geometry import cartesian_to_polar
-from services.core.reference import Reference
-from services.core.transfer import CorrelationModel, Gain
+from errxfer.services.core.biasmodel import BiasModel
+from errxfer.services.core.calibration import CumulativeMean, RandomWalkKalman, SlidingWindowMean
+from errxfer.services.core.correction import Scan, Status, TransferConfig, initial_state, step
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.core.reference import Reference
+from errxfer.services.core.transfer import CorrelationModel, Gain
 
 SIGMA = np.array([100.0, 0.001])
 REF_XY = np.array([20_000.0, 30_000.0])

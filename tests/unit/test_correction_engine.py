@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
-from schemas.codec import Refused
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas.codec import Refused
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
 from tests.offline import offline_corrections, take
 
 
@@ -155,7 +155,7 @@ def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kep
 
 
 def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
-    from schemas import RadarScan
+    from errxfer.schemas import RadarScan
 
     messages = feed(SCENARIO, seed=5)
     _, by_plot = run_engine(SCENARIO, messages)
@@ -244,7 +244,7 @@ GEODETIC_3D = Scenario.model_validate(
 def test_a_restored_snapshot_continues_exactly_as_the_uninterrupted_engine(tmp_path, scenario):
     import json
 
-    from services.correction import snapshot
+    from errxfer.services.correction import snapshot
 
     messages = [m for m in feed(scenario, seed=5) if isinstance(m, RadarPlot | GpsFix)]
     cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.scan == 30)
@@ -272,8 +272,8 @@ def test_a_restored_snapshot_continues_exactly_as_the_uninterrupted_engine(tmp_p
 
 
 def test_a_snapshot_of_another_configuration_is_refused(tmp_path):
-    from schemas.scenario import WindowCalibrator
-    from services.correction import snapshot
+    from errxfer.schemas.scenario import WindowCalibrator
+    from errxfer.services.correction import snapshot
 
     engine, _ = run_engine(
         SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
@@ -324,8 +324,8 @@ def test_a_silent_sensor_is_stale_and_keeps_its_state():
 def test_corrected_messages_are_valid_and_bad_numbers_raise():
     from pydantic import ValidationError
 
-    from services.core.correction import Correction, Status
-    from services.correction.wire import corrected_plots
+    from errxfer.services.core.correction import Correction, Status
+    from errxfer.services.correction.wire import corrected_plots
 
     _, out = run_engine(
         SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
@@ -401,7 +401,7 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     import json
     from pathlib import Path
 
-    from services.correction import snapshot
+    from errxfer.services.correction import snapshot
 
     path = Path(__file__).parent / "data" / "snapshot-format1-bias-model.json"
     scenario = GEODETIC_3D.model_copy(update={"steps": 12})

@@ -11,8 +11,8 @@ import json5
 import pytest
 from pydantic import ValidationError
 
-from services.deploy import files
-from services.deploy.plan import Deployment, access_control, router_json5
+from errxfer.services.deploy import files
+from errxfer.services.deploy.plan import Deployment, access_control, router_json5
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -114,7 +114,7 @@ def test_files_are_secret_and_passwords_survive_a_rerun(tmp_path):
 def test_deploy_config_check_reports_drift(tmp_path):
     (tmp_path / "zenoh").mkdir()
     shipped = (REPO / "deploy" / "zenoh" / "router.json5").read_text()
-    args = [sys.executable, "-m", "services.cli", "deploy-config", "deploy/deployment.toml"]
+    args = [sys.executable, "-m", "errxfer", "deploy-config", "deploy/deployment.toml"]
     args += ["--out", str(tmp_path), "--check"]
     (tmp_path / "zenoh" / "router.json5").write_text(shipped)
     assert subprocess.run(args, cwd=REPO, capture_output=True).returncode == 0

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from schemas import Scenario
-from services.experiment.montecarlo import sweep
+from errxfer.schemas import Scenario
+from errxfer.services.experiment.montecarlo import sweep
 
 RHOS = (0.2, 0.5, 0.9, 0.99)
 

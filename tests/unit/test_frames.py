@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.core.frames import (
+from errxfer.services.core.frames import (
     AzimuthConvention,
     Frame,
     Site,
@@ -15,8 +15,8 @@ from services.core.frames import (
     sigma_to_rad,
     to_bearing,
 )
-from services.core.geometry import cartesian_to_polar, polar_to_cartesian, wrap_angle
-from services.core.reference import polar_rate
+from errxfer.services.core.geometry import cartesian_to_polar, polar_to_cartesian, wrap_angle
+from errxfer.services.core.reference import polar_rate
 
 A, F = 6378137.0, 1 / 298.257223563  # WGS-84
 E2 = F * (2 - F)

@@ -16,16 +16,16 @@ from collections import Counter
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
-from schemas.keys import Keys
-from schemas.messages import Message, Rejection
-from services.bus.inbox import Received
-from services.bus.settings import BusSettings
-from services.correction import snapshot
-from services.correction.service import CorrectionService
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.service import key_of
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import Message, Rejection
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.correction import snapshot
+from errxfer.services.correction.service import CorrectionService
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.service import key_of
 from tests import attacks
 
 KEYS = Keys()

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.core.geometry import (
+from errxfer.services.core.geometry import (
     cartesian_error,
     cartesian_to_polar,
     polar_to_cartesian,
@@ -103,7 +103,7 @@ def test_covariance_matches_monte_carlo_of_the_exact_conversion():
 
 
 def test_a_3d_plot_projects_to_the_ground_with_its_covariance():
-    from services.core.geometry import ground_position
+    from errxfer.services.core.geometry import ground_position
 
     r, b, e = 40_000.0, 0.7, 0.2
     cov = np.diag([50.0**2, 0.001**2, 0.002**2])

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
-from schemas.codec import Refused
-from services.core.geometry import polar_to_cartesian
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.scenario import heights_at, relative_to_site, states_at
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas.codec import Refused
+from errxfer.services.core.geometry import polar_to_cartesian
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.scenario import heights_at, relative_to_site, states_at
 from tests.offline import take
 
 BASE = {

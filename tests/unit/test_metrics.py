@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.core.metrics import nees, rmse
+from errxfer.services.core.metrics import nees, rmse
 
 
 def test_rmse_of_vectors_and_scalars():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
-from services.bus.lifecycle import paced
+from errxfer.services.bus.lifecycle import paced
 
 
 def test_items_come_at_their_times_over_the_speed_and_stop_ends_them():

@@ -13,14 +13,14 @@ from collections.abc import Sequence
 
 import pytest
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
-from schemas.codec import Refused
-from services.correction import snapshot
-from services.correction.engine import CorrectionEngine
-from services.correction.finding import ReferenceFinder
-from services.correction.plausibility import Bounds, Sample, Source
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas.codec import Refused
+from errxfer.services.correction import snapshot
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.finding import ReferenceFinder
+from errxfer.services.correction.plausibility import Bounds, Sample, Source
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
 from tests.offline import take
 
 SCENARIO = Scenario.model_validate(

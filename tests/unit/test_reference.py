@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from services.core.geometry import cartesian_to_polar
-from services.core.reference import Reference, reference_error
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.core.reference import Reference, reference_error
 
 
 def make(gps_xy, z, sigma=(100.0, 0.001), gps_sigma=1.0):

@@ -5,11 +5,11 @@ import typing
 import pytest
 from pydantic import TypeAdapter, ValidationError
 
-from schemas import CorrectedPlot, GpsFix, RadarPlot, Rejection, Scenario, jsonschema
-from schemas.messages import PlotStatus, TrackSource
-from schemas.scenario import Correlation
-from services.core.correction import Status
-from services.core.transfer import CorrelationModel, Gain
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Rejection, Scenario, jsonschema
+from errxfer.schemas.messages import PlotStatus, TrackSource
+from errxfer.schemas.scenario import Correlation
+from errxfer.services.core.correction import Status
+from errxfer.services.core.transfer import CorrelationModel, Gain
 
 PLOT = dict(
     sensor_id="R1",
@@ -161,8 +161,8 @@ def test_bad_scenarios_are_refused(data):
 
 
 # -- strict types and the declared encoding, at the codec -----------------------------------------
-from schemas import codec  # noqa: E402
-from schemas.messages import (  # noqa: E402
+from errxfer.schemas import codec  # noqa: E402
+from errxfer.schemas.messages import (  # noqa: E402
     MESSAGES,
     BiasState,
     CorrectedScan,

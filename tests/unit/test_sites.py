@@ -9,10 +9,10 @@ import numpy as np
 import pymap3d
 import pytest
 
-from schemas.messages import GpsFix, RadarPlot
-from services.correction.settings import CorrectionSettings
-from services.tracker.service import TrackerSettings
-from services.viewer.service import ViewerSettings
+from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.tracker.service import TrackerSettings
+from errxfer.services.viewer.service import ViewerSettings
 
 ORIGIN = (52.0, 4.5, 10.0)
 R1 = (52.1, 4.6, 40.0)  # given geodetically only: on the map through the origin
@@ -62,7 +62,12 @@ def test_a_geodetic_fix_is_drawn_through_the_origin_and_refused_without_one():
 
 
 def test_every_command_reads_the_same_site_flags():
-    from services.cli import build_parser, correction_settings, tracker_settings, viewer_settings
+    from errxfer.services.cli import (
+        build_parser,
+        correction_settings,
+        tracker_settings,
+        viewer_settings,
+    )
 
     flags = [
         "--site",

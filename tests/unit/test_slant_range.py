@@ -8,15 +8,15 @@ from typing import get_args
 import numpy as np
 import pytest
 
-from schemas import GpsFix, RadarPlot, Scenario
-from schemas.messages import AzimuthConventionName
-from services.core.frames import AzimuthConvention, offset_from_bearing
-from services.core.geometry import ground_position, polar_to_cartesian
-from services.core.reference import Reference, reference_error
-from services.correction.engine import CorrectionEngine
-from services.correction.settings import CorrectionSettings
-from services.simulator.feed import feed
-from services.simulator.scenario import has_height, simulate, states_at
+from errxfer.schemas import GpsFix, RadarPlot, Scenario
+from errxfer.schemas.messages import AzimuthConventionName
+from errxfer.services.core.frames import AzimuthConvention, offset_from_bearing
+from errxfer.services.core.geometry import ground_position, polar_to_cartesian
+from errxfer.services.core.reference import Reference, reference_error
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.scenario import has_height, simulate, states_at
 from tests.offline import take
 
 

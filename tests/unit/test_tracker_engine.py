@@ -1,7 +1,7 @@
 import numpy as np
 
-from services.core.tracking import CvModel
-from services.tracker.engine import TrackerConfig, TrackerEngine
+from errxfer.services.core.tracking import CvModel
+from errxfer.services.tracker.engine import TrackerConfig, TrackerEngine
 
 R = np.eye(2) * 100.0
 CONFIG = TrackerConfig(CvModel(0.3, 300.0), gate_chi2=13.82, max_missed_scans=2, confirm_updates=3)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.core.tracking import CvModel, CvTrack, batch_init, batch_predict, batch_update
+from errxfer.services.core.tracking import CvModel, CvTrack, batch_init, batch_predict, batch_update
 
 MODEL = CvModel(accel_sigma_mps2=0.7, initial_speed_sigma_mps=250.0)
 

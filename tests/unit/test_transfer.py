@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.core import transfer as tr
+from errxfer.services.core import transfer as tr
 
 C = np.array([1.0, 1.0])
 

@@ -18,10 +18,10 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[2]))
 
-from schemas import GpsFix, RadarPlot, Scenario  # noqa: E402
-from services.core.frames import AzimuthConvention, from_bearing  # noqa: E402
-from services.recording.csvimport import GPS_COLUMNS, RADAR_COLUMNS  # noqa: E402
-from services.simulator.feed import feed  # noqa: E402
+from errxfer.schemas import GpsFix, RadarPlot, Scenario  # noqa: E402
+from errxfer.services.core.frames import AzimuthConvention, from_bearing  # noqa: E402
+from errxfer.services.recording.csvimport import GPS_COLUMNS, RADAR_COLUMNS  # noqa: E402
+from errxfer.services.simulator.feed import feed  # noqa: E402
 
 # the importer's columns, less those it can derive (scan, plot_id) or this feed does not use
 RADAR = tuple(c for c in RADAR_COLUMNS if c not in ("scan", "plot_id", "altitude_m"))
