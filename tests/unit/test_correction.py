@@ -170,7 +170,7 @@ def test_the_readme_method_table_names_the_functions_a_scan_runs():
     called: set[tuple[str, str]] = set()
 
     def profile(frame, event, arg):
-        if event == "call" and Path(frame.f_code.co_filename).parent == CORE:
+        if event == "call" and Path(frame.f_code.co_filename).resolve().parent == CORE:
             called.add((Path(frame.f_code.co_filename).name, frame.f_code.co_name))
 
     configs = [
