@@ -1,11 +1,12 @@
 """ARCHITECTURE.md's import table holds: every room imports only the rooms its row names, zenoh
 only in services/bus and Rerun only in services/viewer (the core's purity: test_core_purity)."""
 
-import ast
 import re
 from pathlib import Path
 
 import pytest
+
+from tests.unit.test_core_purity import imported as imports
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLE = (ROOT / "ARCHITECTURE.md").read_text(encoding="utf-8")
@@ -29,16 +30,6 @@ def room_of(path: Path) -> str:
         return "schemas"
     name = rel.parts[1] if len(rel.parts) > 2 else rel.parts[1].removesuffix(".py")
     return f"services/{name}"
-
-
-def imports(path: Path) -> set[str]:
-    names: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.Import):
-            names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
 
 
 def project_room(module: str) -> str | None:
