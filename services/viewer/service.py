@@ -19,7 +19,9 @@ the pipeline) and logged in batches at `log_hz`; the bias comes from querying st
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -173,6 +175,9 @@ class ViewerService(Service):
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            # `rerun` is a Python wrapper that starts the real server: a group of their own, so
+            # that both end with the viewer (ending the wrapper alone left the server running)
+            start_new_session=True,
         )
         grpc = f"rerun+http://{s.web_bind}:{s.grpc_port}/proxy"
         self.web_url = f"http://{s.web_bind}:{s.web_port}/?url={urllib.parse.quote(grpc, safe='')}"
@@ -319,11 +324,22 @@ class ViewerService(Service):
             log.warning("the Rerun sinks did not flush", exc_info=True)
         self.rec.disconnect()
         if self._web is not None:
-            self._web.terminate()
-            try:
-                self._web.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self._web.kill()
+            end_group(self._web)
+
+
+def end_group(process: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
+    """End a process started in a session of its own and every process of its group: SIGTERM,
+    then, for whatever is still there after `timeout_s`, SIGKILL."""
+    deadline = time.monotonic() + timeout_s
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(process.pid, sig)
+            while time.monotonic() < deadline or sig is signal.SIGKILL:
+                process.poll()  # reap the leader: a zombie still counts in its group
+                os.killpg(process.pid, 0)  # ProcessLookupError once the group is empty
+                time.sleep(0.05)
+        except ProcessLookupError:
+            return
 
 
 def wait_for_web(url: str, timeout_s: float = 15.0) -> bool:

@@ -144,6 +144,7 @@ def test_rerun_verifies_the_recording(recording):
 
 
 def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
+    import socket
     import urllib.request
 
     from errxfer.services.demo import free_endpoint
@@ -162,6 +163,9 @@ def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
         assert viewer._web is not None
         web_process = viewer._web
     assert web_process.wait(timeout=10) is not None  # stopped with the viewer
+    for port in (web, grpc):  # and the real server behind the `rerun` wrapper with it
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
 
 
 def test_a_geodetic_scenario_s_fixes_are_drawn_where_its_local_twin_puts_them(tmp_path):
