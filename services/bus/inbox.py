@@ -3,8 +3,13 @@
 Zenoh runs a session's subscriber callbacks on the thread that reads the link, one sample after
 another, whatever the key (measured with zenoh 1.10: a callback that waits on `radar/R1` holds
 `radar/R2`'s samples behind it). The callback therefore never waits here: it only appends the raw
-sample to its key's queue, and the service thread takes from the queues round-robin, one sample
-per key in turn, so one key's backlog never sits in front of another key's samples.
+sample to its key's queue. The service thread takes the samples in the order they arrived,
+across keys, so that what belongs together stays together under any backlog (a reference's GPS
+fixes and the radar plots they register: taken one key at a time in turn, the sparse GPS key
+drains ten times faster than a radar's and its history runs past the plots waiting for it);
+but no key is taken more than `BURST` times in a row while another key has a sample waiting,
+which then goes next, so one key's backlog (a flood) never holds another key's samples for
+longer than `BURST` samples each.
 
 The inbox holds at most `capacity` samples over all keys. When it is full, the key with the
 longest queue gives a sample up (longest-queue drop): a key that floods loses its own excess, and
@@ -19,6 +24,7 @@ sample goes is the policy, chosen per service on purpose:
 
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import Counter, deque
@@ -26,6 +32,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 Policy = Literal["shed", "ring"]
+
+BURST = 64  # samples of one key taken in a row while another key has one waiting
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,8 +52,11 @@ class Inbox:
             raise ValueError(f"inbox capacity must be >= 1, got {capacity}")
         self.capacity = capacity
         self.policy = policy
-        self._queues: dict[str, deque[Received]] = {}  # keys with samples queued
-        self._turn: deque[str] = deque()  # those keys, in round-robin order
+        self._queues: dict[str, deque[tuple[int, Received]]] = {}  # (arrival number, sample)
+        self._heads: list[tuple[int, str]] = []  # heap of each key's oldest: (its number, key)
+        self._arrived = 0  # samples numbered in the order they arrived
+        self._last: str | None = None  # the key taken last, `_streak` times in a row
+        self._streak = 0
         self._by_length: dict[int, set[str]] = {}  # keys by queue length: the longest in O(1)
         self._longest = 0
         self._size = 0
@@ -63,8 +74,10 @@ class Inbox:
             queue = self._queues.get(item.key)
             if queue is None:
                 queue = self._queues[item.key] = deque()
-                self._turn.append(item.key)
-            queue.append(item)
+            if not queue:
+                heapq.heappush(self._heads, (self._arrived, item.key))
+            queue.append((self._arrived, item))
+            self._arrived += 1
             self._resized(item.key, len(queue) - 1)
             self._size += 1
             self.accepted += 1
@@ -95,17 +108,38 @@ class Inbox:
             queue.pop()
         else:
             queue.popleft()
+            if queue:  # a new oldest (the old one's entry in the heap is now stale)
+                heapq.heappush(self._heads, (queue[0][0], key))
         self._size -= 1
         self.accepted -= 1
         self.dropped += 1
         self._shed[key] += 1
-        if not queue:  # a queue of one: the new sample's own key, last in turn
+        if not queue:
             del self._queues[key]
-            if self._turn[-1] == key:
-                self._turn.pop()
-            else:
-                self._turn.remove(key)
         self._resized(key, len(queue) + 1)
+
+    def _oldest(self) -> tuple[int, str]:
+        """The heap's first entry that is still a key's oldest sample (stale ones are dropped)."""
+        while True:
+            number, key = self._heads[0]
+            queue = self._queues.get(key)
+            if queue and queue[0][0] == number:
+                return number, key
+            heapq.heappop(self._heads)
+
+    def _next_key(self) -> str:
+        """The key of the oldest sample, unless that key has had `BURST` turns in a row and
+        another key has a sample waiting: then the other's oldest. Its heap entry is taken."""
+        oldest = self._oldest()
+        heapq.heappop(self._heads)
+        key = oldest[1]
+        if key == self._last and self._streak >= BURST and len(self._queues) > 1:
+            key = self._oldest()[1]
+            heapq.heappop(self._heads)
+            heapq.heappush(self._heads, oldest)  # the held key waits one turn
+        self._streak = self._streak + 1 if key == self._last else 1
+        self._last = key
+        return key
 
     def get(self, timeout: float) -> Received | None:
         """The next sample in turn, waiting at most `timeout` seconds; None if there is none."""
@@ -113,10 +147,10 @@ class Inbox:
         return items[0] if items else None
 
     def get_many(self, most: int, timeout: float, linger: float = 0.0) -> list[Received]:
-        """Up to `most` samples already queued, one per key in turn (round-robin), waiting at most
-        `timeout` seconds for the first; with `linger`, once one is there and fewer than `most`,
-        `linger` seconds more for others to join it (one sleep, not a wake-up per sample): fewer,
-        larger batches downstream."""
+        """Up to `most` samples already queued, in the order they arrived (but at most `BURST` of
+        one key in a row while another waits), waiting at most `timeout` seconds for the first;
+        with `linger`, once one is there and fewer than `most`, `linger` seconds more for others
+        to join it (one sleep, not a wake-up per sample): fewer, larger batches downstream."""
         with self._cond:
             if not self._size:
                 self._cond.wait(timeout)
@@ -126,14 +160,13 @@ class Inbox:
         items: list[Received] = []
         with self._cond:
             while len(items) < most and self._size:
-                key = self._turn[0]
+                key = self._next_key()
                 queue = self._queues[key]
-                items.append(queue.popleft())
+                items.append(queue.popleft()[1])
                 self._size -= 1
                 if queue:
-                    self._turn.rotate(-1)
+                    heapq.heappush(self._heads, (queue[0][0], key))
                 else:
-                    self._turn.popleft()
                     del self._queues[key]
                 self._resized(key, len(queue) + 1)
         return items

@@ -8,7 +8,7 @@ import pytest
 
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import CorrectedPlot, TrackState
-from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.inbox import BURST, Inbox, Received
 from errxfer.services.bus.ratelimit import Bounded, Summary
 from errxfer.services.bus.session import zenoh_config
 from errxfer.services.bus.settings import BusSettings
@@ -79,15 +79,28 @@ def test_ring_inbox_drops_the_oldest_and_counts():
     assert inbox.take_shed() == {}
 
 
-def test_inbox_takes_one_sample_per_key_in_turn():
-    inbox = Inbox(100, "shed")
-    for key, n in (("a", 5), ("b", 2), ("c", 1)):
-        for i in range(n):
-            inbox.put(item(i, key))
-    got = payloads(inbox.get_many(6, 0))
-    assert got == [("a", 0), ("b", 0), ("c", 0), ("a", 1), ("b", 1), ("a", 2)]
-    inbox.put(item(9, "c"))  # the turn goes on where it stopped
-    assert payloads(inbox.get_many(10, 0)) == [("a", 3), ("c", 9), ("a", 4)]
+def test_inbox_takes_samples_in_the_order_they_arrived_across_keys():
+    """A reference's GPS and its radar's plots stay in step: one fix, then its scan's plots."""
+    inbox = Inbox(1000, "shed")
+    arrived = []
+    for scan in range(30):
+        arrived.append(("gps", scan))
+        arrived += [("radar", 10 * scan + i) for i in range(10)]
+    for key, i in arrived:
+        inbox.put(item(i, key))
+    assert payloads(inbox.get_many(1000, 0)) == arrived
+
+
+def test_no_key_is_taken_more_than_a_burst_in_a_row_while_another_waits():
+    inbox = Inbox(10_000, "shed")
+    for i in range(3 * BURST):
+        inbox.put(item(i, "flood"))
+    for i in range(3):
+        inbox.put(item(i, "good"))
+    got = payloads(inbox.get_many(10_000, 0))
+    goods = [n for n, (k, _) in enumerate(got) if k == "good"]
+    assert goods == [BURST, 2 * BURST + 1, 3 * BURST + 2]  # one after each burst of the flood
+    assert [i for k, i in got if k == "flood"] == list(range(3 * BURST))  # in its own order
 
 
 def test_a_flooding_key_sheds_its_own_newest_never_another_keys_sample():
@@ -117,21 +130,20 @@ def test_bounded_lets_a_burst_through_per_window_and_summarises_the_rest():
 
 @pytest.mark.parametrize("policy", ["shed", "ring"])
 def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
-    """Seeded random puts and takes over five keys against a plain model: per-key lists, a
-    round-robin turn, and when full, one of the longest keys (the new sample's, if it is one)
-    gives up its newest (`shed`) or oldest (`ring`)."""
+    """Seeded random puts and takes over five keys against a plain model: per-key lists taken
+    oldest first across keys, at most BURST of one key in a row while another waits, and when
+    full, one of the longest keys (the new sample's, if it is one) gives up its newest (`shed`)
+    or oldest (`ring`)."""
     rng = np.random.default_rng(11)
     inbox = Inbox(7, policy)
     queues: dict[str, list[int]] = {}
-    turn: list[str] = []
+    last, streak = None, 0
     shed: Counter[str] = Counter()
     for i in range(3000):
         if rng.random() < 0.6:
             key = f"k{int(rng.integers(5)) if rng.random() < 0.5 else 0}"  # k0 floods
             inbox.put(item(i, key))
-            if key not in queues:
-                queues[key], turn = [], [*turn, key]
-            queues[key].append(i)
+            queues.setdefault(key, []).append(i)
             given_up = inbox.take_shed()
             if sum(map(len, queues.values())) > 7:
                 most = max(map(len, queues.values()))
@@ -142,16 +154,17 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
                 shed[victim] += 1
                 if not queues[victim]:
                     del queues[victim]
-                    turn.remove(victim)
         else:
             most = int(rng.integers(1, 4))
             want: list[tuple[str, int]] = []
-            while len(want) < most and turn:
-                key = turn.pop(0)
+            while len(want) < most and queues:
+                by_age = sorted(queues, key=lambda k: queues[k][0])
+                key = by_age[0]
+                if key == last and streak >= BURST and len(by_age) > 1:
+                    key = by_age[1]
+                streak, last = (streak + 1 if key == last else 1), key
                 want.append((key, queues[key].pop(0)))
-                if queues[key]:
-                    turn.append(key)
-                else:
+                if not queues[key]:
                     del queues[key]
             got = payloads(inbox.get_many(most, 0))
             assert got == want
