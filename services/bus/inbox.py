@@ -3,13 +3,15 @@
 Zenoh runs a session's subscriber callbacks on the thread that reads the link, one sample after
 another, whatever the key (measured with zenoh 1.10: a callback that waits on `radar/R1` holds
 `radar/R2`'s samples behind it). The callback therefore never waits here: it only appends the raw
-sample to its key's queue. The service thread takes the samples in the order they arrived,
-across keys, so that what belongs together stays together under any backlog (a reference's GPS
-fixes and the radar plots they register: taken one key at a time in turn, the sparse GPS key
-drains ten times faster than a radar's and its history runs past the plots waiting for it);
-but no key is taken more than `BURST` times in a row while another key has a sample waiting,
-which then goes next, so one key's backlog (a flood) never holds another key's samples for
-longer than `BURST` samples each.
+sample to its key's queue. The service thread takes them by a virtual clock (Zhang's): each
+sample is stamped with its arrival time, or, when its key sends faster than `key_rate` samples
+a second, with the time that rate would have let it in (the key's last stamp + 1/key_rate), and
+the oldest stamp goes first. Keys within their rate are so taken in the order they arrived, and
+what belongs together stays together under any backlog (a reference's GPS fixes and the radar
+plots they register: taken one key at a time in turn, the sparse GPS key drains ten times faster
+than a radar's, and its history runs past the plots waiting for it). A key that floods has its
+stamps run ahead of the clock: every other key's samples go before its excess, which is taken
+only with what time is left.
 
 The inbox holds at most `capacity` samples over all keys. When it is full, the key with the
 longest queue gives a sample up (longest-queue drop): a key that floods loses its own excess, and
@@ -33,7 +35,7 @@ from typing import Literal
 
 Policy = Literal["shed", "ring"]
 
-BURST = 64  # samples of one key taken in a row while another key has one waiting
+KEY_RATE = 20_000.0  # samples/s a key may send and still be taken in arrival order
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,16 +49,17 @@ class Received:
 
 
 class Inbox:
-    def __init__(self, capacity: int, policy: Policy) -> None:
-        if capacity < 1:
-            raise ValueError(f"inbox capacity must be >= 1, got {capacity}")
+    def __init__(self, capacity: int, policy: Policy, key_rate: float = KEY_RATE) -> None:
+        if capacity < 1 or key_rate <= 0:
+            raise ValueError(f"inbox capacity must be >= 1 and key rate > 0, got {capacity}")
         self.capacity = capacity
         self.policy = policy
-        self._queues: dict[str, deque[tuple[int, Received]]] = {}  # (arrival number, sample)
-        self._heads: list[tuple[int, str]] = []  # heap of each key's oldest: (its number, key)
-        self._arrived = 0  # samples numbered in the order they arrived
-        self._last: str | None = None  # the key taken last, `_streak` times in a row
-        self._streak = 0
+        self._spacing = 1.0 / key_rate
+        # per key: (virtual stamp, arrival number, sample); the number breaks ties in arrival order
+        self._queues: dict[str, deque[tuple[float, int, Received]]] = {}
+        self._heads: list[tuple[float, int, str]] = []  # heap of each key's first: its stamp
+        self._stamps: dict[str, float] = {}  # each key's last stamp (forgotten when idle)
+        self._arrived = 0
         self._by_length: dict[int, set[str]] = {}  # keys by queue length: the longest in O(1)
         self._longest = 0
         self._size = 0
@@ -74,9 +77,13 @@ class Inbox:
             queue = self._queues.get(item.key)
             if queue is None:
                 queue = self._queues[item.key] = deque()
+            last = self._stamps.get(item.key)
+            stamp = item.t_recv if last is None else max(item.t_recv, last + self._spacing)
+            self._stamps[item.key] = stamp
+            entry = (stamp, self._arrived, item)
             if not queue:
-                heapq.heappush(self._heads, (self._arrived, item.key))
-            queue.append((self._arrived, item))
+                heapq.heappush(self._heads, (stamp, self._arrived, item.key))
+            queue.append(entry)
             self._arrived += 1
             self._resized(item.key, len(queue) - 1)
             self._size += 1
@@ -108,8 +115,8 @@ class Inbox:
             queue.pop()
         else:
             queue.popleft()
-            if queue:  # a new oldest (the old one's entry in the heap is now stale)
-                heapq.heappush(self._heads, (queue[0][0], key))
+            if queue:  # a new first (the old one's entry in the heap is now stale)
+                heapq.heappush(self._heads, (queue[0][0], queue[0][1], key))
         self._size -= 1
         self.accepted -= 1
         self.dropped += 1
@@ -118,28 +125,14 @@ class Inbox:
             del self._queues[key]
         self._resized(key, len(queue) + 1)
 
-    def _oldest(self) -> tuple[int, str]:
-        """The heap's first entry that is still a key's oldest sample (stale ones are dropped)."""
-        while True:
-            number, key = self._heads[0]
-            queue = self._queues.get(key)
-            if queue and queue[0][0] == number:
-                return number, key
-            heapq.heappop(self._heads)
-
     def _next_key(self) -> str:
-        """The key of the oldest sample, unless that key has had `BURST` turns in a row and
-        another key has a sample waiting: then the other's oldest. Its heap entry is taken."""
-        oldest = self._oldest()
-        heapq.heappop(self._heads)
-        key = oldest[1]
-        if key == self._last and self._streak >= BURST and len(self._queues) > 1:
-            key = self._oldest()[1]
-            heapq.heappop(self._heads)
-            heapq.heappush(self._heads, oldest)  # the held key waits one turn
-        self._streak = self._streak + 1 if key == self._last else 1
-        self._last = key
-        return key
+        """The key whose first sample has the oldest stamp; its heap entry is taken (entries
+        left behind by a `ring` drop are stale and dropped on the way)."""
+        while True:
+            _, number, key = heapq.heappop(self._heads)
+            queue = self._queues.get(key)
+            if queue and queue[0][1] == number:
+                return key
 
     def get(self, timeout: float) -> Received | None:
         """The next sample in turn, waiting at most `timeout` seconds; None if there is none."""
@@ -147,8 +140,8 @@ class Inbox:
         return items[0] if items else None
 
     def get_many(self, most: int, timeout: float, linger: float = 0.0) -> list[Received]:
-        """Up to `most` samples already queued, in the order they arrived (but at most `BURST` of
-        one key in a row while another waits), waiting at most `timeout` seconds for the first;
+        """Up to `most` samples already queued, oldest virtual stamp first (the module
+        docstring), waiting at most `timeout` seconds for the first;
         with `linger`, once one is there and fewer than `most`, `linger` seconds more for others
         to join it (one sleep, not a wake-up per sample): fewer, larger batches downstream."""
         with self._cond:
@@ -162,12 +155,14 @@ class Inbox:
             while len(items) < most and self._size:
                 key = self._next_key()
                 queue = self._queues[key]
-                items.append(queue.popleft()[1])
+                items.append(queue.popleft()[2])
                 self._size -= 1
                 if queue:
-                    heapq.heappush(self._heads, (queue[0][0], key))
+                    heapq.heappush(self._heads, (queue[0][0], queue[0][1], key))
                 else:
                     del self._queues[key]
+                    if self._stamps[key] < items[-1].t_recv:  # caught up with the clock
+                        del self._stamps[key]
                 self._resized(key, len(queue) + 1)
         return items
 

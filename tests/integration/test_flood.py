@@ -6,6 +6,7 @@ import logging
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -60,9 +61,19 @@ print(n)
 """
 
 
+T0_S = time.time()
+
+
+def east_m(t_s: float) -> float:
+    """T1 back and forth at 150 m/s: a plausible track whenever the test runs (a pass that
+    jumped back every 100 s of the clock was, rightly, taken for a relocation)."""
+    k = (t_s - T0_S) % 400.0
+    return 20_000.0 - 150.0 * (k if k < 200.0 else 400.0 - k)
+
+
 def plot(sensor: str, scan: int, i: int, t_s: float) -> RadarPlot:
     rng = np.random.default_rng([scan, i, sensor == "R2"])
-    x = np.array([20_000.0 - 150.0 * (t_s % 100.0), 30_000.0 + 400.0 * i])
+    x = np.array([east_m(t_s), 30_000.0 + 400.0 * i])
     r, b = cartesian_to_polar(x) + rng.normal(0, [50.0, 0.0005])
     return RadarPlot(
         sensor_id=sensor,
@@ -78,9 +89,7 @@ def plot(sensor: str, scan: int, i: int, t_s: float) -> RadarPlot:
 
 
 def fix(t_s: float) -> GpsFix:
-    return GpsFix(
-        target_id="T1", t_s=t_s, x_m=20_000.0 - 150.0 * (t_s % 100.0), y_m=30_000.0, sigma_m=1.0
-    )
+    return GpsFix(target_id="T1", t_s=t_s, x_m=east_m(t_s), y_m=30_000.0, sigma_m=1.0)
 
 
 def stream(node: Node, sent: dict[tuple[int, int], float], first: int, scans: int) -> None:
@@ -184,7 +193,10 @@ def test_a_flood_on_one_radar_costs_only_that_radar(
         watch.wait_for(lambda s: len(latencies(watch, sent, flooded)) >= want)
         got = latencies(watch, sent, flooded)
         assert len(got) == want, f"R2 lost {want - len(got)} of {want} plots to R1's flood"
-        assert all(status == "corrected" for status, _ in got.values())
+        reasons = Counter(
+            codec.decode(CorrectedPlot, s.payload).reason for s in watch.on(KEYS.corrected("R2"))
+        )
+        assert all(status == "corrected" for status, _ in got.values()), reasons
         before = np.percentile([t for _, t in latencies(watch, sent, calm).values()], 99)
         during = np.percentile([t for _, t in got.values()], 99)
         # Before the fair inbox the same flood put R2 5.6 s behind; a shared 2-core machine may

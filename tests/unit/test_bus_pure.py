@@ -8,7 +8,7 @@ import pytest
 
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import CorrectedPlot, TrackState
-from errxfer.services.bus.inbox import BURST, Inbox, Received
+from errxfer.services.bus.inbox import Inbox, Received
 from errxfer.services.bus.ratelimit import Bounded, Summary
 from errxfer.services.bus.session import zenoh_config
 from errxfer.services.bus.settings import BusSettings
@@ -59,8 +59,8 @@ def test_keys_build_and_parse():
         Keys("bad root/*")
 
 
-def item(i: int, key: str = "k") -> Received:
-    return Received(key=key, payload=str(i).encode(), encoding="", t_recv=0.0)
+def item(i: int, key: str = "k", t_recv: float = 0.0) -> Received:
+    return Received(key=key, payload=str(i).encode(), encoding="", t_recv=t_recv)
 
 
 def payloads(items: list[Received]) -> list[tuple[str, int]]:
@@ -80,27 +80,30 @@ def test_ring_inbox_drops_the_oldest_and_counts():
 
 
 def test_inbox_takes_samples_in_the_order_they_arrived_across_keys():
-    """A reference's GPS and its radar's plots stay in step: one fix, then its scan's plots."""
-    inbox = Inbox(1000, "shed")
+    """A reference's GPS and its radar's plots stay in step under a backlog: one fix, then its
+    scan's plots (each key within its rate)."""
+    inbox = Inbox(1000, "shed", key_rate=20_000.0)
     arrived = []
     for scan in range(30):
         arrived.append(("gps", scan))
         arrived += [("radar", 10 * scan + i) for i in range(10)]
-    for key, i in arrived:
-        inbox.put(item(i, key))
+    for n, (key, i) in enumerate(arrived):
+        inbox.put(item(i, key, t_recv=1e-3 * n))  # 1,000 samples/s in all
     assert payloads(inbox.get_many(1000, 0)) == arrived
 
 
-def test_no_key_is_taken_more_than_a_burst_in_a_row_while_another_waits():
-    inbox = Inbox(10_000, "shed")
-    for i in range(3 * BURST):
-        inbox.put(item(i, "flood"))
-    for i in range(3):
-        inbox.put(item(i, "good"))
+def test_a_key_above_its_rate_goes_after_the_others_arriving_meanwhile():
+    """A flood of 1,000 samples in 10 ms on one key, 1,000/s allowed: its samples are stamped
+    1 ms apart, into the future, so the other key's three, arriving among it at 1, 5 and 9 ms,
+    go before the flood's samples after those times (not after the whole flood)."""
+    inbox = Inbox(10_000, "shed", key_rate=1_000.0)
+    for i in range(1000):
+        inbox.put(item(i, "flood", t_recv=1e-5 * i))
+        if i in (100, 500, 900):
+            inbox.put(item(i, "good", t_recv=1e-5 * i))
     got = payloads(inbox.get_many(10_000, 0))
-    goods = [n for n, (k, _) in enumerate(got) if k == "good"]
-    assert goods == [BURST, 2 * BURST + 1, 3 * BURST + 2]  # one after each burst of the flood
-    assert [i for k, i in got if k == "flood"] == list(range(3 * BURST))  # in its own order
+    assert [n for n, (k, _) in enumerate(got) if k == "good"] == [2, 7, 12]
+    assert [i for k, i in got if k == "flood"] == list(range(1000))  # in its own order
 
 
 def test_a_flooding_key_sheds_its_own_newest_never_another_keys_sample():
@@ -130,20 +133,23 @@ def test_bounded_lets_a_burst_through_per_window_and_summarises_the_rest():
 
 @pytest.mark.parametrize("policy", ["shed", "ring"])
 def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
-    """Seeded random puts and takes over five keys against a plain model: per-key lists taken
-    oldest first across keys, at most BURST of one key in a row while another waits, and when
-    full, one of the longest keys (the new sample's, if it is one) gives up its newest (`shed`)
-    or oldest (`ring`)."""
+    """Seeded random puts and takes over five keys against a plain model: per-key lists of
+    virtual stamps (the arrival time, or the key's last stamp + 1/rate when it sends faster),
+    the oldest stamp taken first, and when full, one of the longest keys (the new sample's, if
+    it is one) gives up its newest (`shed`) or oldest (`ring`)."""
     rng = np.random.default_rng(11)
-    inbox = Inbox(7, policy)
-    queues: dict[str, list[int]] = {}
-    last, streak = None, 0
+    rate = 200.0  # k0 floods at ~180/s of 1,000 samples/s: its stamps run ahead
+    inbox = Inbox(7, policy, key_rate=rate)
+    queues: dict[str, list[tuple[float, int]]] = {}
+    stamps: dict[str, float] = {}
     shed: Counter[str] = Counter()
     for i in range(3000):
         if rng.random() < 0.6:
             key = f"k{int(rng.integers(5)) if rng.random() < 0.5 else 0}"  # k0 floods
-            inbox.put(item(i, key))
-            queues.setdefault(key, []).append(i)
+            t = 1e-3 * i
+            inbox.put(item(i, key, t_recv=t))
+            stamps[key] = t if key not in stamps else max(t, stamps[key] + 1 / rate)
+            queues.setdefault(key, []).append((stamps[key], i))
             given_up = inbox.take_shed()
             if sum(map(len, queues.values())) > 7:
                 most = max(map(len, queues.values()))
@@ -158,14 +164,13 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
             most = int(rng.integers(1, 4))
             want: list[tuple[str, int]] = []
             while len(want) < most and queues:
-                by_age = sorted(queues, key=lambda k: queues[k][0])
-                key = by_age[0]
-                if key == last and streak >= BURST and len(by_age) > 1:
-                    key = by_age[1]
-                streak, last = (streak + 1 if key == last else 1), key
-                want.append((key, queues[key].pop(0)))
+                key = min(queues, key=lambda k: queues[k][0])
+                _, n = queues[key].pop(0)
+                want.append((key, n))
                 if not queues[key]:
                     del queues[key]
+                    if stamps[key] < 1e-3 * n:  # caught up with the clock: forgotten
+                        del stamps[key]
             got = payloads(inbox.get_many(most, 0))
             assert got == want
         assert len(inbox) == sum(map(len, queues.values()))
