@@ -135,7 +135,7 @@ class Inbox:
                 return key
 
     def get(self, timeout: float) -> Received | None:
-        """The next sample in turn, waiting at most `timeout` seconds; None if there is none."""
+        """The next sample, waiting at most `timeout` seconds; None if there is none."""
         items = self.get_many(1, timeout)
         return items[0] if items else None
 

@@ -5,8 +5,9 @@ and optionally `tick`. Bad input never escapes: a payload that does not decode, 
 refuses with `codec.Refused`, is answered with a Rejection, counted, and the loop carries on; an
 exception in `handle` or `tick` costs that message or that tick, logged with its traceback. What
 all this says is bounded (`Node.say`, `Node.reject`), and what is lost is announced (`Node.flush`,
-after each batch). The inbox is fair (`services.bus.inbox`): samples are taken one key at a time
-in turn, so a flood on one key delays that key, not the others.
+after each batch). The inbox is fair (`services.bus.inbox`): samples are taken in the order they
+arrived, a key's excess over its rate after every other key's, so a flood on one key delays that
+key, not the others.
 """
 
 from __future__ import annotations
