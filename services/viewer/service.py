@@ -329,17 +329,28 @@ class ViewerService(Service):
 
 def end_group(process: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:
     """End a process started in a session of its own and every process of its group: SIGTERM,
-    then, for whatever is still there after `timeout_s`, SIGKILL."""
-    deadline = time.monotonic() + timeout_s
+    then SIGKILL for whatever is still there after `timeout_s`, waiting at most `timeout_s`
+    again. The group's exited members that are this process's children are reaped on the way
+    (the leader; and, where this process is PID 1, as in a container, the orphaned server):
+    a zombie still counts in its group."""
     for sig in (signal.SIGTERM, signal.SIGKILL):
         try:
             os.killpg(process.pid, sig)
-            while time.monotonic() < deadline or sig is signal.SIGKILL:
-                process.poll()  # reap the leader: a zombie still counts in its group
-                os.killpg(process.pid, 0)  # ProcessLookupError once the group is empty
-                time.sleep(0.05)
         except ProcessLookupError:
             return
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            process.poll()
+            try:
+                while os.waitpid(-process.pid, os.WNOHANG)[0]:
+                    pass
+            except ChildProcessError:  # none of the group is a child of ours (any longer)
+                pass
+            try:
+                os.killpg(process.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.05)
 
 
 def wait_for_web(url: str, timeout_s: float = 15.0) -> bool:

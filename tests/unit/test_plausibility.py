@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import pytest
 
-from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot
 from errxfer.schemas.codec import Refused
 from errxfer.services.correction import snapshot
 from errxfer.services.correction.engine import CorrectionEngine
@@ -22,19 +22,8 @@ from errxfer.services.correction.plausibility import Bounds, Sample, Source
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
 from tests.offline import take
+from tests.unit.test_correction_engine import SCENARIO
 
-SCENARIO = Scenario.model_validate(
-    {
-        "steps": 60,
-        "bias": {"range_m": 80.0, "bearing_rad": 0.002},
-        "correlation": {"rho": 0.9},
-        "targets": [
-            {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]},
-            {"id": "T2", "start_m": [20000, 30500], "velocity_mps": [-150, 0]},
-            {"id": "T3", "start_m": [21000, 29000], "velocity_mps": [-100, 50]},
-        ],
-    }
-)
 GOOD = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
 LAG_S = 0.05
 Timed = list[tuple[RadarPlot | GpsFix, float]]  # a message and its receive time
