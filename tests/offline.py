@@ -7,7 +7,7 @@ import numpy as np
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from errxfer.services.config import transfer_config
 from errxfer.services.core.correction import Scan, initial_state, step
-from errxfer.services.core.reference import Reference
+from errxfer.services.core.reference import Reference, stack_references
 from errxfer.services.core.registration import Fix, GpsHistory, Verdict
 from errxfer.services.correction.engine import CorrectionEngine
 
@@ -49,12 +49,13 @@ def offline_corrections(
                 reg = history.at(ref.t_s, max_gps_age_s)
                 if reg.verdict is Verdict.OK:
                     assert reg.xy_m is not None
-                    reference = Reference(
+                    one = Reference(
                         z=np.array([ref.range_m, ref.bearing_rad]),
                         sigma=np.array([ref.sigma_range_m, ref.sigma_bearing_rad]),
                         gps_m=reg.xy_m - site,
                         gps_sigma_m=np.asarray(reg.sigma_m),
                     )
+                    reference = stack_references([one])
             z = np.array([[p.range_m, p.bearing_rad] for p in others])
             sig = np.array([[p.sigma_range_m, p.sigma_bearing_rad] for p in others])
             state, corr = step(state, Scan(t_s=scan[0].t_s, z=z, sigma=sig), reference, cfg)

@@ -35,7 +35,13 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from errxfer.services.core.calibration import Calibrator, Geometry, ParameterEstimate, Prior
+from errxfer.services.core.calibration import (
+    Calibrator,
+    Geometry,
+    ParameterEstimate,
+    Prior,
+    gls_weights,
+)
 
 Array = NDArray[np.float64]
 
@@ -191,23 +197,57 @@ class BiasModel(Calibrator[BiasModelState]):
         dt_s: float,
         geometry: Geometry,
     ) -> tuple[BiasModelState, Prior]:
-        """One sample δ at the reference's geometry, of Jacobian C₁ = `jacobian(z₁, ż₁)`."""
-        h = jacobian(self.parameters, geometry.z, geometry.rate)
-        w = 1.0 / np.asarray(variance, dtype=np.float64)
-        ht_w = np.swapaxes(h, -1, -2) * w[..., None, :]
+        """One sample δ at the reference's geometry, of Jacobian C₁ = `jacobian(z₁, ż₁)`: the
+        one-reference case of `update_many`."""
+        rate = None if geometry.rate is None else geometry.rate[..., None, :]
+        var = np.asarray(variance, dtype=np.float64)
+        state, prior = self.update_many(
+            state,
+            np.asarray(delta)[..., None, :],
+            var[..., None, None],
+            dt_s,
+            Geometry(np.asarray(geometry.z)[..., None, :], rate),
+        )
+        return state, Prior(prior.variance, prior.weight[..., 0, :])
+
+    def update_many(
+        self,
+        state: BiasModelState,
+        delta: Array,
+        covariance: Array,
+        dt_s: float,
+        geometry: Geometry,
+    ) -> tuple[BiasModelState, Prior]:
+        """The M references' samples δᵢ (*B, M, n) of one scan, each at its own geometry, of
+        Jacobian C₁ⁱ (*B, M, n, p), in one information update whitened by Σ_v (*B, n, M, M) per
+        channel (the channels' errors are independent): with Hc (M, p) the rows of channel c,
+
+            J = λ·J + Σ_c Hcᵀ·Σ_c⁻¹·Hc,   y = λ·y + Σ_c Hcᵀ·Σ_c⁻¹·δ_c.
+
+        The Prior is then that of the GLS point of the scan, per channel: the estimate
+        δ̄ = Σᵢ wᵢ·C₁ⁱ·b with the GLS weights w of Σ_c (`gls_weights`). Its prior variance is
+        P⁻ = wᵀ·Hc·P⁻_b·Hcᵀ·w / λ and its weight on δⱼ is aⱼ = (Σ_c⁻¹·Hc·P_b·Hcᵀ·w)ⱼ, P_b the
+        parameters' covariance before and after. The random transfer reads it as it reads a
+        per-channel operator's (first order in the spread of the C₁ⁱ); one reference: P⁻ =
+        diag(C₁·P⁻_b·C₁ᵀ)/λ and a = diag(C₁·P_b·C₁ᵀ)/var v."""
+        h = np.moveaxis(jacobian(self.parameters, geometry.z, geometry.rate), -2, -3)
+        cov = np.asarray(covariance, dtype=np.float64)
+        w_inv = np.linalg.inv(cov)
         lam = self.forgetting
-        information = lam * state.information + ht_w @ h
-        weighted = lam * state.weighted + (ht_w @ np.asarray(delta)[..., None])[..., 0]
+        information = lam * state.information + np.einsum(
+            "...cmp,...cmk,...ckq->...pq", h, w_inv, h
+        )
+        weighted = lam * state.weighted + np.einsum(
+            "...cmp,...cmk,...kc->...p", h, w_inv, np.asarray(delta, dtype=np.float64)
+        )
         in_use = self.observable(information, state.in_use)
-        # In the reference's channels: δ̄₁ = C₁·b, of prior variance diag(C₁·P⁻·C₁ᵀ) from the
-        # earlier samples and the prior (finite: the prior is part of the estimate), and weight
-        # diag(C₁·P·C₁ᵀ·W) on this one.
         p_prior = self._covariance(lam * state.information, in_use)
         p_post = self._covariance(information, in_use)
-        ht = np.swapaxes(h, -1, -2)
+        w, _ = gls_weights(cov)
+        hw = np.einsum("...cm,...cmp->...cp", w, h)
         prior = Prior(
-            variance=np.diagonal(h @ p_prior @ ht, axis1=-2, axis2=-1) / lam,
-            weight=np.diagonal(h @ p_post @ ht, axis1=-2, axis2=-1) * w,
+            variance=np.einsum("...cp,...pq,...cq->...c", hw, p_prior, hw) / lam,
+            weight=np.einsum("...cmk,...ckp,...pq,...cq->...mc", w_inv, h, p_post, hw),
         )
         return BiasModelState(information, weighted, in_use, state.n + 1), prior
 

@@ -8,6 +8,8 @@ entry, with pure functions on a small frozen state S (`Calibrator[S]`, the one i
 - `init(shape)` -> state with no sample;
 - `update(state, δ, var_δ, dt_s, geometry)` -> (state, Prior): takes one sample δ of stated
   variance var_δ, `dt_s` seconds after the previous one, at the reference plot's `Geometry`;
+- `update_many(state, δ, Σ_v, dt_s, geometry)`: the M references' samples of one scan at once,
+  fused by generalised least squares (their covariance Σ_v per channel), Prior per reference;
 - `at(state, geometry)` -> (C·b, diag(C·P·Cᵀ)): the systematic error and its variance at plots of
   the given geometry; the per-channel operators here have C = I and ignore the geometry (the
   transfer's C = diag(c) of eqs. (7)-(9) is applied by the caller), a declared bias vector
@@ -77,6 +79,22 @@ class Calibrator(ABC, Generic[S]):
     def update(
         self, state: S, delta: Array, variance: Array, dt_s: float, geometry: Geometry
     ) -> tuple[S, Prior]: ...
+
+    def update_many(
+        self, state: S, delta: Array, covariance: Array, dt_s: float, geometry: Geometry
+    ) -> tuple[S, Prior]:
+        """The M samples δᵢ (*B, M, n) of one scan as one: per channel the GLS mean of
+        δᵢ = b + vᵢ, Cov(v) = Σ_v `covariance` (*B, n, M, M) (`gls_weights`),
+
+            δ_s = wᵀ·δ,  w = Σ_v⁻¹·1 / (1ᵀ·Σ_v⁻¹·1),  var δ_s = 1 / (1ᵀ·Σ_v⁻¹·1),
+
+        taken by `update` as one sample of that variance. Its weight a splits as aᵢ = a·wᵢ (the
+        Prior's weight is (*B, M, n), its variance P⁻ (*B, n)): δ̄ = (1 - a)·δ̄⁻ + Σ aᵢ·δᵢ. N
+        independent references of equal variance cut var δ_s, and so the estimate's, N-fold."""
+        w, var = gls_weights(covariance)
+        fused = np.einsum("...cm,...mc->...c", w, delta)
+        state, prior = self.update(state, fused, var, dt_s, geometry)
+        return state, Prior(prior.variance, prior.weight[..., None, :] * np.swapaxes(w, -1, -2))
 
     @abstractmethod
     def estimate(self, state: S) -> tuple[Array, Array]: ...
@@ -317,6 +335,15 @@ class RandomWalkKalman(Calibrator[KalmanState]):
 
     def count(self, state: KalmanState) -> int:
         return state.n
+
+
+def gls_weights(covariance: Array) -> tuple[Array, Array]:
+    """The GLS weights w = Σ⁻¹·1 / (1ᵀ·Σ⁻¹·1) (..., M) of M samples of one quantity with
+    covariance Σ (..., M, M), and the variance 1 / (1ᵀ·Σ⁻¹·1) (...) of their mean wᵀ·δ."""
+    cov = np.asarray(covariance, dtype=np.float64)
+    x = np.linalg.solve(cov, np.ones((*cov.shape[:-1], 1)))[..., 0]
+    total = x.sum(axis=-1)
+    return x / total[..., None], 1.0 / total
 
 
 def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:

@@ -1,15 +1,17 @@
-"""The per-scan step: state + one scan's plots + the reference -> new state + corrected plots.
+"""The per-scan step: state + one scan's plots + its references -> new state + corrected plots.
 
 `step` is the one function that both the offline experiment (batched over Monte-Carlo runs) and the
 streaming correction service (one sensor, one scan) call. Arrays may carry any leading batch shape
-B: the reference is (*B, n), the scan's plots (*B, N, n), with n = 2 channels (range, bearing)
-or 3 (and elevation, for a 3-D radar).
+B: the scan's M references are (*B, M, n) (`reference.stack_references`; M = 1 is the paper's
+one reference), the scan's plots (*B, N, n), with n = 2 channels (range, bearing) or 3 (and
+elevation, for a 3-D radar).
 
-At each scan with a reference (the paper's steps 2-7; `calibrate` does 2-4, `apply` 5-7):
-  δ₁ from eq. (4) -> D update, eq. (5) -> ε₁, eq. (6) -> δ̄₂ = C·δ̄₁, eq. (7)
-  -> ε₂ = G·ε₁, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
+At each scan with references (the paper's steps 2-7; `calibrate` does 2-4, `apply` 5-7):
+  δ₁ⁱ from eq. (4) -> one D update with all of them, eq. (5) -> ε₁ⁱ, eq. (6) -> δ̄₂ = C·δ̄₁,
+  eq. (7) -> ε₂ = Σ Gᵢ·ε₁ⁱ, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
 Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
-calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂².
+calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂². With two references or more,
+`leave_one_out` corrects each from the others: a sample of the correction's error, truth-free.
 
 The calibrator is any `calibration.Calibrator[S]`: one of the paper's per-channel operators D, or
 a declared bias vector (`biasmodel.BiasModel`), whose own C is the Jacobian at each plot's
@@ -62,14 +64,33 @@ class TransferConfig(Generic[S]):
         if self.alpha_per_m is not None and min(self.alpha_per_m) < 0:
             raise ValueError(f"alpha must be >= 0, got {self.alpha_per_m}")
 
-    def rho_for(self, z: Array, reference: Reference) -> Array:
-        """ρ per plot and channel (*B, N, 2): fixed, or eq. (1) with d from the measurements."""
-        n = z.shape[-1]
+    def rho_at(self, d: Array, n: int) -> Array:
+        """ρ (..., n) at distances d (...): fixed, or eq. (1)."""
         if self.rho is not None:
-            return np.broadcast_to(per_channel(self.rho, n), z.shape).copy()
+            return np.broadcast_to(per_channel(self.rho, n), (*d.shape, n)).copy()
         assert self.alpha_per_m is not None
-        d = np.linalg.norm(plot_to_cartesian(z) - reference.gps_m[..., None, :n], axis=-1)
         return tr.correlation_from_distance(d, per_channel(self.alpha_per_m, n))
+
+
+def distance_m(points_m: Array, reference: Reference) -> Array:
+    """Distances (*B, N, M) from points (*B, N, n) (Cartesian, m) to the references' GPS
+    positions (*B, M, m), over the points' n axes (a 2-D radar's: horizontal)."""
+    n = points_m.shape[-1]
+    gps = reference.gps_m[..., :n]
+    return np.asarray(np.linalg.norm(points_m[..., :, None, :] - gps[..., None, :, :], axis=-1))
+
+
+def reference_covariance(config: TransferConfig[S], reference: Reference, var_v: Array) -> Array:
+    """Σ_v (*B, n, M, M) of the references' vᵢ = nᵢ - gᵢ per channel: var vᵢ (*B, M, n) on the
+    diagonal, κ(ρ(dᵢⱼ))·σᵢ·σⱼ off it, dᵢⱼ between their GPS positions (GPS errors independent)."""
+    n = reference.z.shape[-1]
+    rho = config.rho_at(distance_m(reference.gps_m[..., :n], reference), n)
+    kappa = tr.correlation_coefficient(rho, config.correlation)
+    cov = kappa * reference.sigma[..., :, None, :] * reference.sigma[..., None, :, :]
+    cov = np.moveaxis(cov, -1, -3).copy()
+    m = var_v.shape[-2]
+    cov[..., np.arange(m), np.arange(m)] = np.swapaxes(var_v, -1, -2)
+    return cov
 
 
 def systematic_at(config: TransferConfig[S], calibration: S, z: Array) -> tuple[Array, Array]:
@@ -129,11 +150,14 @@ class Correction:
 
 @dataclass(frozen=True, slots=True)
 class RandomTransfer:
-    """A scan's reference, once used: ε₁ (6), var v, and the D update's P⁻ and weight a (*B, 2)."""
+    """A scan's references, once used: the stacked `reference` (*B, M, ...), ε₁ⁱ (6) and var vᵢ
+    (*B, M, n), Σ_v (*B, n, M, M) (`reference_covariance`), and the update's P⁻ (*B, n) and
+    weights aᵢ (*B, M, n) (`calibration.Calibrator.update_many`)."""
 
     reference: Reference
     eps1: Array
     var_v: Array
+    covariance: Array
     prior_var: Array
     weight: Array
 
@@ -141,8 +165,8 @@ class RandomTransfer:
 @dataclass(frozen=True, slots=True)
 class ScanCalibration(Generic[S]):
     """What one scan gives every plot of that scan: the calibration after the scan's update, δ̄₁
-    at the reference and its variance (*B, 2), and the random transfer when the scan had a
-    reference (status `corrected`)."""
+    at each reference and its variance (*B, M, n), and the random transfer when the scan had
+    references (status `corrected`)."""
 
     status: Status
     reason: str | None
@@ -154,14 +178,15 @@ class ScanCalibration(Generic[S]):
 
 def calibrate(
     state: SensorState[S],
-    reference: Reference | None,
+    references: Reference | None,
     t_s: float,
     config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
 ) -> tuple[SensorState[S], ScanCalibration[S]]:
-    """The paper's steps 2-4 for one scan: δ₁ (4), the D update (5), ε₁ (6)."""
+    """The paper's steps 2-4 for one scan with M references (*B, M, ...; `stack_references`):
+    δ₁ⁱ (4), the D update with all of them (5, `Calibrator.update_many`), ε₁ⁱ (6)."""
     cal = config.calibrator
-    if reference is None:
+    if references is None:
         if cal.count(state.calibration) == 0:
             reason = f"not calibrated yet; {missing_reason}"
             return state, ScanCalibration(Status.UNCORRECTED, reason, state.calibration)
@@ -170,14 +195,16 @@ def calibrate(
     if state.last_update_s is not None and t_s < state.last_update_s:
         raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
     dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
-    delta, var_v = reference_error(reference)
-    geometry = Geometry(reference.z, reference.rate)
-    calibration, prior = cal.update(state.calibration, delta, var_v, dt, geometry)
-    estimate, estimate_var = at_reference(config, calibration, reference.z, reference.rate)
+    delta, var_v = reference_error(references)
+    cov = reference_covariance(config, references, var_v)
+    geometry = Geometry(references.z, references.rate)
+    calibration, prior = cal.update_many(state.calibration, delta, cov, dt, geometry)
+    estimate, estimate_var = at_reference(config, calibration, references.z, references.rate)
     random = RandomTransfer(
-        reference=reference,
+        reference=references,
         eps1=tr.separate(delta, estimate),
         var_v=var_v,
+        covariance=cov,
         prior_var=prior.variance,
         weight=prior.weight,
     )
@@ -188,11 +215,16 @@ def calibrate(
 def apply(
     scan_cal: ScanCalibration[S], z: Array, sigma: Array, config: TransferConfig[S]
 ) -> Correction:
-    """The paper's steps 5-7 for plots z, sigma (*B, N, 2) of a calibrated scan: (7), (11), (13).
+    """The paper's steps 5-7 for plots z, sigma (*B, N, n) of a calibrated scan: (7), (11), (13).
+
+    The random error is predicted from all M references (`transfer`): `gain = mmse` by the
+    best linear unbiased predictor (kriging, ρ between every pair), `gain = paper` by the paper's
+    G = √ρ·C from the nearest reference alone; `rho` in the result is the ρ to the nearest.
 
     With a declared bias vector, δ̄₂ = C₂·b at each plot's geometry, and the random transfer is
     the paper's with the transfer's C = diag(c); the corrected variance adds what C₂ ≠ C₁ adds to
-    the calibration error, diag(C₂PC₂ᵀ) - diag(C₁PC₁ᵀ) (0 for the offsets, first order otherwise).
+    the calibration error, diag(C₂PC₂ᵀ) - diag(C₁PC₁ᵀ) with C₁ the nearest reference's (0 for the
+    offsets, first order otherwise).
     """
     var2 = np.square(sigma)
     zeros = np.zeros_like(z)
@@ -215,37 +247,68 @@ def apply(
             tau,
         )
 
-    c = per_channel(config.c, z.shape[-1])
-    rho = config.rho_for(z, rt.reference)
+    d = distance_m(plot_to_cartesian(z), rt.reference)
+    nearest = np.argmin(d, axis=-1)
+    rho = config.rho_at(d, z.shape[-1])
     kappa = tr.correlation_coefficient(rho, config.correlation)
-    cross = kappa * rt.reference.sigma[..., None, :] * sigma
-    var_v = rt.var_v[..., None, :]
-    p_prior = rt.prior_var[..., None, :]
-    a = rt.weight[..., None, :]
-    if config.gain is tr.Gain.PAPER:
-        gain = tr.paper_gain(rho, c)
-    else:
-        gain = tr.mmse_gain(cross, var_v, c, p_prior, a)
-    random = tr.transfer_random(gain, rt.eps1[..., None, :])
-    total = tr.total_gain(gain, c, a)
-    var = tr.corrected_variance(var2, cross, var_v, total, c, p_prior)
+    cross = np.swapaxes(
+        kappa * rt.reference.sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2
+    )
+    random, var, _ = _kriged(rt, config, cross, var2, rho, nearest, None)
     assert scan_cal.estimate_var is not None
-    var = var + np.maximum(systematic_var - c**2 * scan_cal.estimate_var[..., None, :], 0.0)
+    c = per_channel(config.c, z.shape[-1])
+    at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
+    var = var + np.maximum(systematic_var - at_ref, 0.0)
     z_hat = tr.correct(z, systematic, random)
-    return Correction(z_hat, var, systematic, random, rho, Status.CORRECTED, None, tau)
+    rho_nearest = _at_nearest(rho, nearest)
+    return Correction(z_hat, var, systematic, random, rho_nearest, Status.CORRECTED, None, tau)
+
+
+def _at_nearest(x: Array, nearest: NDArray[np.intp]) -> Array:
+    """x (*B, N, M, n) at each plot's nearest reference `nearest` (*B, N): (*B, N, n)."""
+    return np.asarray(np.take_along_axis(x, nearest[..., None, None], axis=-2)[..., 0, :])
+
+
+def _kriged(
+    rt: RandomTransfer,
+    config: TransferConfig[S],
+    cross: Array,
+    var_target: Array,
+    rho: Array,
+    nearest: NDArray[np.intp],
+    exclude: Array | None,
+) -> tuple[Array, Array, Array]:
+    """The random transfer to targets of noise variance `var_target` (*B, N, n) and covariance
+    `cross` (*B, N, n, M) with the references' vᵢ: ε₂ = Σ Gᵢ·ε₁ⁱ and var E (*B, N, n), and the
+    total gains T (*B, N, n, M) (`transfer`). The paper's gain is √ρ·C on the `nearest`
+    reference; the kriging's leaves out the reference `exclude` (one-hot (N, 1, M)) names."""
+    n, m = var_target.shape[-1], rt.eps1.shape[-2]
+    c = per_channel(config.c, n)
+    cov = rt.covariance[..., None, :, :, :]
+    p_prior = rt.prior_var[..., None, :]
+    a = np.swapaxes(rt.weight, -1, -2)[..., None, :, :]
+    if config.gain is tr.Gain.PAPER:
+        onehot = np.arange(m) == nearest[..., None, None]
+        gain = tr.paper_gain(_at_nearest(rho, nearest), c)[..., None] * onehot
+    else:
+        gain = tr.mmse_gain(cov, cross, c, p_prior, a, exclude)
+    total, lag = tr.total_gain(gain, c, a)
+    random = tr.transfer_random(gain, np.swapaxes(rt.eps1, -1, -2)[..., None, :, :])
+    return random, tr.corrected_variance(var_target, cross, cov, total, lag, p_prior), total
 
 
 def step(
     state: SensorState[S],
     scan: Scan,
-    reference: Reference | None,
+    references: Reference | None,
     config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
 ) -> tuple[SensorState[S], Correction]:
-    """One scan: update the calibration from the reference (if any) and correct the other plots.
+    """One scan: update the calibration from its references (*B, M, ...; if any) and correct the
+    other plots.
 
     `calibrate` then `apply`; the streaming service calls the two halves, so that plots that
     arrive after their scan's reference are corrected at once, with the same numbers.
     """
-    state, scan_cal = calibrate(state, reference, scan.t_s, config, missing_reason)
+    state, scan_cal = calibrate(state, references, scan.t_s, config, missing_reason)
     return state, apply(scan_cal, scan.z, scan.sigma, config)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,10 @@ class Reference:
     range (its height then makes the slant excess); gps_sigma_m: (...) GPS sigma per horizontal
     axis; gps_sigma_z_m: (...) vertical (default: the horizontal); rate: (..., n) the
     reference's polar rates from its GPS velocity, or None (needed only for a time offset).
+
+    The references of one scan, as `correction.calibrate` takes them, carry a reference axis M
+    just before the channel axis: z, sigma (*B, M, n), gps_m (*B, M, m), gps_sigma_m (*B, M)
+    (`stack_references`).
     """
 
     z: Array
@@ -31,6 +36,30 @@ class Reference:
     gps_sigma_m: Array
     rate: Array | None = None
     gps_sigma_z_m: Array | None = None
+
+
+def stack_references(refs: Sequence[Reference]) -> Reference:
+    """One-reference References (arrays (*B, n), gps_sigma_m (*B)) stacked on a new reference
+    axis M just before the channel axis; a missing rate is 0 and a missing vertical GPS sigma
+    the horizontal one, where any of them has one (else both stay None)."""
+    if not refs:
+        raise ValueError("no reference to stack")
+    rate = None
+    if any(r.rate is not None for r in refs):
+        rate = np.stack([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], axis=-2)
+    sigma_z = None
+    if any(r.gps_sigma_z_m is not None for r in refs):
+        sigma_z = np.stack(
+            [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], axis=-1
+        )
+    return Reference(
+        z=np.stack([r.z for r in refs], axis=-2),
+        sigma=np.stack([r.sigma for r in refs], axis=-2),
+        gps_m=np.stack([r.gps_m for r in refs], axis=-2),
+        gps_sigma_m=np.stack([np.asarray(r.gps_sigma_m) for r in refs], axis=-1),
+        rate=rate,
+        gps_sigma_z_m=sigma_z,
+    )
 
 
 def polar_rate(p_m: Array, v_mps: Array) -> Array:

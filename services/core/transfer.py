@@ -3,28 +3,37 @@
 Arrays carry the two channels (range in m, bearing in rad) on a last axis of length 2; channel 1 is
 an angle and is wrapped to (-π, π] wherever a difference is formed.
 
-Error model, per channel, for the reference (1) and a corrected target (2) of one scan:
+Error model, per channel, for M references i (1) and a corrected target (2) of one scan:
 
-    δ₁ = b₁ + n₁ - g         reference error, eq. (4); g is the GPS error seen in the channel
-    e₂ = C·b₁ + n₂           target 2's error: the transferred systematic part plus its own noise
-    v  = n₁ - g              var v = σ₁² + σ_g²;  cov(n₂, v) = c₁₂ = κ·σ₁·σ₂
+    δᵢ = b + nᵢ - gᵢ          reference i's error, eq. (4); gᵢ its GPS error seen in the channel
+    e₂ = C·b + n₂             target 2's error: the transferred systematic part plus its own noise
+    vᵢ = nᵢ - gᵢ              Σ_v,ii = var vᵢ = σᵢ² + σ_gᵢ²,  Σ_v,ij = κᵢⱼ·σᵢ·σⱼ  (i ≠ j)
+                              cᵢ = cov(n₂, vᵢ) = κ₂ᵢ·σ₂·σᵢ     (GPS errors independent)
 
-κ is the correlation coefficient of n₁ and n₂. The paper's ρ is read through a correlation model:
-`variance_share` (n₂ = √ρ·n₁ + √(1-ρ)·w, the reading under which the paper's √ρ gain is optimal)
-gives κ = √ρ; `coefficient` (ρ is the correlation coefficient) gives κ = ρ.
+κ is the correlation coefficient of two targets' radar noises. The paper's ρ (fixed, or eq. (1)
+ρ = exp(-α·d) with d between the two) is read through a correlation model: `variance_share`
+(n₂ = √ρ·n₁ + √(1-ρ)·w, the reading under which the paper's √ρ gain is optimal) gives κ = √ρ;
+`coefficient` (ρ is the correlation coefficient) gives κ = ρ.
 
-With a calibrator update δ̄₁ = (1 - a)·δ̄⁻ + a·δ₁ (δ̄⁻ of error u⁻, variance P⁻, see `calibration`),
-eq. (6) gives ε₁ = (1 - a)·(v - u⁻), and eqs. (7), (11) and (13) leave target 2 with the error
+The calibrator takes the scan's M samples as one (see `calibration.Calibrator.update_many`):
+δ̄ = (1 - a)·δ̄⁻ + Σ aᵢ·δᵢ, a = Σ aᵢ, δ̄⁻ of error u⁻ and variance P⁻. So δ̄ - b = (1 - a)·u⁻ +
+Σ aᵢ·vᵢ, eq. (6) gives ε₁ⁱ = δᵢ - δ̄ = vᵢ - (1 - a)·u⁻ - Σⱼ aⱼ·vⱼ, and eqs. (7), (11) and (13),
+ẑ₂ = z₂ - C·δ̄ - Σ Gᵢ·ε₁ⁱ, leave target 2 with the error
 
-    E = n₂ - T·v + (T - C)·u⁻,    T = C·a + G·(1 - a)           (T: the total gain on v)
-    var E = σ₂² - 2·T·c₁₂ + T²·var v + (T - C)²·P⁻                 (`corrected_variance`)
+    E = n₂ - Σ Tᵢ·vᵢ - L·u⁻,   Tᵢ = Gᵢ + (C - ΣG)·aᵢ,   L = (C - ΣG)·(1 - a)   (`total_gain`)
+    Σ Tᵢ + L = C                                          (unbiased: b cancels whatever G)
+    var E = σ₂² - 2·Tᵀc + Tᵀ·Σ_v·T + L²·P⁻                (`corrected_variance`)
 
-The paper's gain is G = √ρ·C (eq. 11). The minimum-variance gain minimises var E over T:
+The paper's gain is G = √ρ·C (eq. 11) on the nearest reference alone. The minimum-variance gains
+(simple / co-kriging: the best linear unbiased predictor of n₂ from the vᵢ, the calibration error
+included) minimise var E over T under the constraint, a Lagrange solve (`optimal_total_gain`):
 
-    T* = (c₁₂ + C·P⁻) / (var v + P⁻),    G* = (T* - C·a) / (1 - a)
+    (Σ_v + P⁻·11ᵀ)·T* = c + C·P⁻·1;   P⁻ = inf: L = 0, [Σ_v 1; 1ᵀ 0]·[T*; λ] = [c; C]
 
-For a calibrator whose weights match its stated variances (cumulative mean, Kalman filter) this is
-G* = c₁₂ / var v: with exact calibration and negligible GPS error, κ·σ₂/σ₁.
+and G* from T* and the aᵢ (`mmse_gain`). With one reference this is T* = (c₁₂ + C·P⁻)/(var v + P⁻),
+G* = (T* - C·a)/(1 - a); for a calibrator whose weights match its stated variances (cumulative
+mean, Kalman filter), G* = c₁₂/var v: with exact calibration and negligible GPS error, κ·σ₂/σ₁.
+Arrays of the gain functions carry the reference axis M last, and a leading shape per channel.
 """
 
 from __future__ import annotations
@@ -93,8 +102,9 @@ def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
 
 
 def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
-    """Eq. (11) with the gain made explicit: ε₂(k) = G(k)·ε₁(k), G diagonal per channel."""
-    return np.asarray(gain) * np.asarray(random_ref)
+    """Eq. (11) with the gains made explicit, over M references: ε₂(k) = Σᵢ Gᵢ(k)·ε₁ⁱ(k), per
+    channel; `gain` and `random_ref` carry the reference axis M last (one reference: G·ε₁)."""
+    return np.asarray(np.sum(np.asarray(gain) * np.asarray(random_ref), axis=-1))
 
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
@@ -108,52 +118,126 @@ def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
 
 
 def optimal_total_gain(
-    cross_cov: ArrayLike, var_v: ArrayLike, c: ArrayLike, prior_var: ArrayLike
+    cov_v: ArrayLike,
+    cross_cov: ArrayLike,
+    c: ArrayLike,
+    prior_var: ArrayLike,
+    weight: ArrayLike,
+    exclude: ArrayLike | None = None,
 ) -> Array:
-    """T* = (c₁₂ + C·P⁻) / (var v + P⁻), and T* = C when no earlier sample exists (P⁻ = inf)."""
-    p = np.asarray(prior_var, dtype=np.float64)
-    c_arr = np.broadcast_to(np.asarray(c, dtype=np.float64), p.shape)
-    finite = np.isfinite(p)
-    p0 = np.where(finite, p, 0.0)
-    t = (np.asarray(cross_cov) + c_arr * p0) / (np.asarray(var_v) + p0)
-    return np.where(finite, t, c_arr)
+    """T* (..., M), the total gains minimising var E subject to Σ Tᵢ + L = C (module docstring).
+
+    Per channel: `cov_v` Σ_v (..., M, M), `cross_cov` c (..., M), `c` C (...), `prior_var` P⁻
+    (...) and `weight` the aᵢ (..., M). The Lagrange conditions are the (M + 2) system
+
+        [ Σ_v   1      k ] [ T  ]   [ c    ]
+        [ 1ᵀ   -1/P⁻   0 ] [ λ  ] = [ C    ]      (λ = P⁻·(1ᵀT - C), i.e. L = -λ/P⁻)
+        [ kᵀ    0      0 ] [ μ  ]   [ aᵢ·C ]
+
+    The second row leaves L free at the cost L²·P⁻, or holds L = 0 where P⁻ = inf or a = Σ aᵢ = 1
+    (no earlier sample in δ̄: L = (C - ΣG)·(1 - a) = 0 whatever G). The third row, only where
+    `exclude` (one-hot (..., M)) names a reference i and a < 1, is Gᵢ = 0 (the target is reference
+    i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and L = (C - ΣG)·(1 - a), so
+    (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with ΣT = C has a G with
+    Gᵢ = 0, and the row is left out). Σ_v and c are scaled by Σ_v's mean variance first, which
+    leaves T as it is and the system well conditioned in any unit (m², rad²).
+
+    One reference: (var v + P⁻)·T = c₁₂ + C·P⁻, today's T* = (c₁₂ + C·P⁻)/(var v + P⁻), and T* = C
+    when P⁻ = inf."""
+    sv, cr = np.asarray(cov_v, dtype=np.float64), np.asarray(cross_cov, dtype=np.float64)
+    w = np.asarray(weight, dtype=np.float64)
+    m = cr.shape[-1]
+    lead = np.broadcast_shapes(
+        sv.shape[:-2], cr.shape[:-1], np.shape(c), np.shape(prior_var), w.shape[:-1]
+    )
+    if exclude is not None:
+        lead = np.broadcast_shapes(lead, np.shape(exclude)[:-1])
+    scale = np.trace(sv, axis1=-2, axis2=-1) / m
+    scale = np.broadcast_to(scale, lead)
+    p = np.broadcast_to(np.asarray(prior_var, dtype=np.float64), lead)
+    a = np.broadcast_to(w.sum(axis=-1), lead)
+    cc = np.broadcast_to(np.asarray(c, dtype=np.float64), lead)
+    free_lag = np.isfinite(p) & (a < 1.0)
+    kkt = np.zeros((*lead, m + 2, m + 2))
+    rhs = np.zeros((*lead, m + 2))
+    kkt[..., :m, :m] = sv / scale[..., None, None]
+    kkt[..., :m, m] = kkt[..., m, :m] = 1.0
+    inv_p = np.zeros(lead)
+    np.divide(scale, p, out=inv_p, where=free_lag)
+    kkt[..., m, m] = -inv_p
+    rhs[..., :m] = cr / scale[..., None]
+    rhs[..., m] = cc
+    if exclude is None:
+        kkt[..., m + 1, m + 1] = 1.0
+    else:
+        e = np.broadcast_to(np.asarray(exclude, dtype=np.float64), (*lead, m))
+        own = np.sum(e * w, axis=-1)
+        active = (e.sum(axis=-1) > 0) & (a < 1.0)
+        k = np.where(active[..., None], (1.0 - a)[..., None] * e + own[..., None], 0.0)
+        kkt[..., :m, m + 1] = kkt[..., m + 1, :m] = k
+        kkt[..., m + 1, m + 1] = np.where(active, 0.0, 1.0)
+        rhs[..., m + 1] = np.where(active, own * cc, 0.0)
+    return np.asarray(np.linalg.solve(kkt, rhs[..., None])[..., :m, 0])
 
 
 def mmse_gain(
-    cross_cov: ArrayLike, var_v: ArrayLike, c: ArrayLike, prior_var: ArrayLike, weight: ArrayLike
+    cov_v: ArrayLike,
+    cross_cov: ArrayLike,
+    c: ArrayLike,
+    prior_var: ArrayLike,
+    weight: ArrayLike,
+    exclude: ArrayLike | None = None,
 ) -> Array:
-    """G* = (T* - C·a) / (1 - a), the gain on ε₁ giving the total gain T*; 0 where a = 1."""
-    a = np.asarray(weight, dtype=np.float64)
-    t = optimal_total_gain(cross_cov, var_v, c, prior_var)
+    """G* (..., M), the gains on the ε₁ⁱ that give the total gains T* (`optimal_total_gain`).
+
+    From Tᵢ = Gᵢ + (C - S)·aᵢ with S = ΣG: ΣT = S·(1 - a) + C·a, so S = (ΣT - C·a)/(1 - a) and
+    Gᵢ = Tᵢ - (C - S)·aᵢ. At a = 1 the G giving T are a line (G + t·a gives the same T): take
+    S = 0, or with `exclude` naming i the one with Gᵢ = 0, S = C - Tᵢ/aᵢ. The excluded Gᵢ is set
+    to exactly 0. One reference: G* = (T* - C·a)/(1 - a), and 0 where a = 1."""
+    t = optimal_total_gain(cov_v, cross_cov, c, prior_var, weight, exclude)
+    w = np.asarray(weight, dtype=np.float64)
+    a = w.sum(axis=-1)
+    cc = np.asarray(c, dtype=np.float64)
     one_minus_a = 1.0 - a
-    out = np.zeros(np.broadcast(t, a).shape)
-    np.divide(t - np.asarray(c) * a, one_minus_a, out=out, where=one_minus_a > 0)
-    return out
+    s = np.zeros(np.broadcast_shapes(t.shape[:-1], a.shape, cc.shape))
+    np.divide(t.sum(axis=-1) - cc * a, one_minus_a, out=s, where=one_minus_a > 0)
+    if exclude is not None:
+        e = np.asarray(exclude, dtype=bool)
+        own_t, own_a = np.sum(t * e, axis=-1), np.sum(w * e, axis=-1)
+        pick = (one_minus_a <= 0) & (own_a != 0)
+        s = np.where(pick, cc - own_t / np.where(pick, own_a, 1.0), s)
+    g = t - (cc - s)[..., None] * w
+    return g if exclude is None else np.where(np.asarray(exclude, dtype=bool), 0.0, g)
 
 
-def total_gain(gain: ArrayLike, c: ArrayLike, weight: ArrayLike) -> Array:
-    """T = C·a + G·(1 - a): the weight of this scan's v = n₁ - g in what is subtracted from z₂."""
-    a = np.asarray(weight, dtype=np.float64)
-    return np.asarray(c) * a + np.asarray(gain) * (1.0 - a)
+def total_gain(gain: ArrayLike, c: ArrayLike, weight: ArrayLike) -> tuple[Array, Array]:
+    """T (..., M) and L (...) of gains G (..., M): Tᵢ = Gᵢ + (C - ΣG)·aᵢ, the weight of this
+    scan's vᵢ in what is subtracted from z₂, and L = (C - ΣG)·(1 - a), that of the prior's error
+    u⁻; Σ Tᵢ + L = C. One reference: T = C·a + G·(1 - a), L = C - T."""
+    g, w = np.asarray(gain, dtype=np.float64), np.asarray(weight, dtype=np.float64)
+    rest = np.asarray(c) - g.sum(axis=-1)
+    return g + rest[..., None] * w, rest * (1.0 - w.sum(axis=-1))
 
 
 def corrected_variance(
     var_target: ArrayLike,
     cross_cov: ArrayLike,
-    var_v: ArrayLike,
+    cov_v: ArrayLike,
     total: ArrayLike,
-    c: ArrayLike,
+    lag: ArrayLike,
     prior_var: ArrayLike,
 ) -> Array:
-    """var E = σ₂² - 2·T·c₁₂ + T²·var v + (T - C)²·P⁻, per channel (m², rad²).
+    """var E = σ₂² - 2·Tᵀc + Tᵀ·Σ_v·T + L²·P⁻, per channel (m², rad²): `cross_cov` c and `total`
+    T (..., M), `cov_v` Σ_v (..., M, M), `lag` L and `prior_var` P⁻ (...).
 
-    The last term vanishes where T = C (including P⁻ = inf, the first sample).
-    """
+    The last term vanishes where L = 0 (including P⁻ = inf, the first sample). One reference:
+    σ₂² - 2·T·c₁₂ + T²·var v + (T - C)²·P⁻."""
     t = np.asarray(total, dtype=np.float64)
-    lag = t - np.asarray(c)
+    lag_a = np.asarray(lag, dtype=np.float64)
     p = np.asarray(prior_var, dtype=np.float64)
-    calib = np.zeros(np.broadcast(lag, p).shape)
-    np.multiply(lag**2, p, out=calib, where=lag != 0)
-    return (
-        np.asarray(var_target) - 2.0 * t * np.asarray(cross_cov) + t**2 * np.asarray(var_v) + calib
+    calib = np.zeros(np.broadcast(lag_a, p).shape)
+    np.multiply(lag_a**2, p, out=calib, where=lag_a != 0)
+    quad = np.einsum("...i,...ij,...j->...", t, np.asarray(cov_v, dtype=np.float64), t)
+    return np.asarray(
+        np.asarray(var_target) - 2.0 * np.sum(t * np.asarray(cross_cov), axis=-1) + quad + calib
     )

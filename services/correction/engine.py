@@ -29,6 +29,7 @@ from errxfer.schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.reference import stack_references
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
@@ -167,8 +168,9 @@ class CorrectionEngine:
         """The core's `calibrate` with the scan's reference, or with the reason it has none."""
         if found.refused is not None:
             self.rejected.append(found.refused)
+        refs = None if found.reference is None else stack_references([found.reference])
         rec.state, scan.calibration = calibrate(
-            rec.state, found.reference, found.t_s, self.config.transfer, found.reason
+            rec.state, refs, found.t_s, self.config.transfer, found.reason
         )
         if found.trust is not None:
             scan.reference_id = rec.last_reference = found.target_id

@@ -17,7 +17,6 @@ is none (and the plot to reject for it: a reference's GPS at the radar's site).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -29,7 +28,12 @@ from errxfer.services.core.association import clearly_nearest, gate_threshold, m
 from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
 from errxfer.services.core.correction import ScanCalibration, at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
-from errxfer.services.core.reference import Reference, polar_rate, reference_error
+from errxfer.services.core.reference import (
+    Reference,
+    polar_rate,
+    reference_error,
+    stack_references,
+)
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.correction.gps import GpsIntake, at_site
@@ -60,7 +64,7 @@ class Trust:
         this geometry, so that it stays the level of the innovations against the estimate in
         use (a parameter switched on moves the estimate at once; the level moves with it)."""
         assert calibration.estimate is not None
-        shift = calibration.estimate - self.estimate
+        shift = calibration.estimate[..., 0, :] - self.estimate
         return dataclasses.replace(self.level, mean=self.level.mean - shift)
 
 
@@ -263,17 +267,3 @@ class ReferenceFinder:
             )
             rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
         return Found(scan.t_s, summary(reasons))
-
-
-def stack_references(refs: Sequence[Reference]) -> Reference:
-    """Candidate references (N of them) as one batch; a missing rate is 0."""
-    rate = [np.zeros_like(r.z) if r.rate is None else r.rate for r in refs]
-    sigma_z = [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs]
-    return Reference(
-        z=np.array([r.z for r in refs]),
-        sigma=np.array([r.sigma for r in refs]),
-        gps_m=np.array([r.gps_m for r in refs]),
-        gps_sigma_m=np.array([r.gps_sigma_m for r in refs]),
-        rate=np.array(rate),
-        gps_sigma_z_m=np.array(sigma_z),
-    )

@@ -27,7 +27,7 @@ from errxfer.services.core.geometry import (
     polar_to_cartesian_covariance,
 )
 from errxfer.services.core.metrics import ESTIMATORS, nees, rmse
-from errxfer.services.core.reference import Reference
+from errxfer.services.core.reference import Reference, stack_references
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.simulator.scenario import has_height, reference_index, simulate
 
@@ -100,8 +100,8 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     filters: dict[str, tuple[Array, Array]] = {}
     state = initial_state(cfg, (runs,))
     for k in range(steps):
-        reference = Reference(
-            z=m.z[:, k, ref], sigma=ref_sigma, gps_m=m.gps_xy[:, k] - site, gps_sigma_m=gps_sigma
+        reference = stack_references(
+            [Reference(m.z[:, k, ref], ref_sigma, m.gps_xy[:, k] - site, gps_sigma)]
         )
         state, corr = step(
             state, Scan(t_s=float(m.t_s[k]), z=z_raw[:, k], sigma=scan_sigma), reference, cfg

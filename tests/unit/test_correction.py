@@ -9,7 +9,7 @@ from errxfer.services.core.biasmodel import BiasModel
 from errxfer.services.core.calibration import CumulativeMean, RandomWalkKalman, SlidingWindowMean
 from errxfer.services.core.correction import Scan, Status, TransferConfig, initial_state, step
 from errxfer.services.core.geometry import cartesian_to_polar
-from errxfer.services.core.reference import Reference
+from errxfer.services.core.reference import Reference, stack_references
 from errxfer.services.core.transfer import CorrelationModel, Gain
 
 SIGMA = np.array([100.0, 0.001])
@@ -19,8 +19,8 @@ TGT_XY = np.array([20_000.0, 30_500.0])
 
 def reference(err, gps_err=(0.0, 0.0), sigma_g=1.0):
     z = cartesian_to_polar(REF_XY) + np.asarray(err)
-    return Reference(
-        z=z, sigma=SIGMA, gps_m=REF_XY + np.asarray(gps_err), gps_sigma_m=np.asarray(sigma_g)
+    return stack_references(
+        [Reference(z=z, sigma=SIGMA, gps_m=REF_XY + np.asarray(gps_err), gps_sigma_m=sigma_g)]
     )
 
 
@@ -122,11 +122,15 @@ def test_reported_variance_is_the_error_variance(calibrator, gain, model, rho):
         n1 = rng.standard_normal((runs, 2)) * SIGMA
         n2 = kappa * n1 + np.sqrt(1 - kappa**2) * rng.standard_normal((runs, 2)) * SIGMA
         g = rng.standard_normal((runs, 2)) * gps_sigma
-        ref = Reference(
-            z=truth_ref + bias + n1,
-            sigma=np.broadcast_to(SIGMA, (runs, 2)),
-            gps_m=REF_XY + g,
-            gps_sigma_m=np.full(runs, gps_sigma),
+        ref = stack_references(
+            [
+                Reference(
+                    z=truth_ref + bias + n1,
+                    sigma=np.broadcast_to(SIGMA, (runs, 2)),
+                    gps_m=REF_XY + g,
+                    gps_sigma_m=np.full(runs, gps_sigma),
+                )
+            ]
         )
         sc = Scan(
             t_s=float(k),

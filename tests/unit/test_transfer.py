@@ -32,7 +32,7 @@ def test_eqs_6_7_11_13_closed_forms_with_bearing_wrap():
     np.testing.assert_allclose(eps, [20.0, -0.002], atol=1e-12)
     sys2 = tr.transfer_systematic([0.5, 2.0], systematic)
     np.testing.assert_allclose(sys2, [50.0, 2 * (-np.pi + 0.001)])
-    rand2 = tr.transfer_random([0.3, 0.5], eps)
+    rand2 = tr.transfer_random([[0.3], [0.5]], eps[:, None])  # one reference: G·ε₁
     np.testing.assert_allclose(rand2, [6.0, -0.001], atol=1e-12)
     z_hat = tr.correct([1000.0, -np.pi + 0.0005], [50.0, 0.0], [6.0, -0.001])
     np.testing.assert_allclose(z_hat, [944.0, -np.pi + 0.0015], atol=1e-12)
@@ -48,26 +48,29 @@ def test_mmse_gain_for_a_consistent_calibrator_is_cross_cov_over_var_v():
     """Cumulative mean of equal-variance samples, scan k: a = 1/k, P⁻ = var v/(k - 1)."""
     var_v, cross = 101.0**2, 0.2 * 100.0 * 100.0
     for k in (2, 5, 50):
-        g = tr.mmse_gain(cross, var_v, 1.0, var_v / (k - 1), 1.0 / k)
-        assert g == pytest.approx(cross / var_v, rel=1e-12)
+        g = tr.mmse_gain([[var_v]], [cross], 1.0, var_v / (k - 1), [1.0 / k])
+        assert g[0] == pytest.approx(cross / var_v, rel=1e-12)
 
 
 def test_mmse_total_gain_minimises_the_corrected_variance():
     var2, cross, var_v, p = 1e4, 0.6e4, 1.01e4, 300.0
     for a in (0.0, 0.1, 0.7):
-        g = float(tr.mmse_gain(cross, var_v, 1.0, p, a))
-        best = float(tr.corrected_variance(var2, cross, var_v, tr.total_gain(g, 1.0, a), 1.0, p))
+        g = tr.mmse_gain([[var_v]], [cross], 1.0, p, [a])
+        best = tr.corrected_variance(var2, [cross], [[var_v]], *tr.total_gain(g, 1.0, [a]), p)
         for dg in (-0.05, -0.01, 0.01, 0.05):
-            other = tr.total_gain(g + dg, 1.0, a)
-            assert tr.corrected_variance(var2, cross, var_v, other, 1.0, p) > best
+            other = tr.total_gain(g + dg, 1.0, [a])
+            assert tr.corrected_variance(var2, [cross], [[var_v]], *other, p) > best
 
 
 def test_first_sample_transfers_everything_as_systematic():
     """With no earlier sample (P⁻ = inf, a = 1) T* = C and the variance has no calibration term."""
-    g = tr.mmse_gain(50.0, 100.0, C, np.full(2, np.inf), np.ones(2))
-    np.testing.assert_array_equal(g, [0.0, 0.0])
-    t = tr.total_gain(g, C, np.ones(2))
-    var = tr.corrected_variance(100.0, 50.0, 101.0, t, C, np.full(2, np.inf))
+    g = tr.mmse_gain(np.full((2, 1, 1), 100.0), np.full((2, 1), 50.0), C, np.inf, np.ones((2, 1)))
+    np.testing.assert_array_equal(g, [[0.0], [0.0]])
+    t, lag = tr.total_gain(g, C, np.ones((2, 1)))
+    np.testing.assert_array_equal(lag, [0.0, 0.0])
+    var = tr.corrected_variance(
+        100.0, np.full((2, 1), 50.0), np.full((2, 1, 1), 101.0), t, lag, np.inf
+    )
     np.testing.assert_allclose(var, [100.0 - 100.0 + 101.0] * 2)
 
 
@@ -84,5 +87,5 @@ def test_corrected_variance_matches_a_direct_simulation_of_the_error_model(kappa
     v = n1 - gps
     t = c * a + g * (1 - a)
     e = n2 - t * v + (t - c) * u
-    predicted = tr.corrected_variance(s2**2, kappa * s1 * s2, s1**2 + sg**2, t, c, p)
+    predicted = tr.corrected_variance(s2**2, [kappa * s1 * s2], [[s1**2 + sg**2]], [t], c - t, p)
     assert np.var(e) == pytest.approx(float(predicted), rel=0.01)
