@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from errxfer.services.core import transfer as tr
 from errxfer.services.core.calibration import Calibrator, Geometry
-from errxfer.services.core.geometry import per_channel, plot_to_cartesian
+from errxfer.services.core.geometry import cartesian_to_polar, per_channel, plot_to_cartesian
 from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
@@ -262,6 +262,56 @@ def apply(
     z_hat = tr.correct(z, systematic, random)
     rho_nearest = _at_nearest(rho, nearest)
     return Correction(z_hat, var, systematic, random, rho_nearest, Status.CORRECTED, None, tau)
+
+
+@dataclass(frozen=True, slots=True)
+class LeaveOneOut:
+    """Each reference i of a scan corrected from the others (*B, M, n): its corrected plot `z`
+    and `variance`, its `residual` against its own GPS (wrapped) and that residual's variance,
+    and `nees` (*B, M), Σ over the n channels of residual² / residual_variance (χ², n dof)."""
+
+    z: Array
+    variance: Array
+    residual: Array
+    residual_variance: Array
+    nees: Array
+
+
+def leave_one_out(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> LeaveOneOut | None:
+    """Each reference i corrected as a target from the M - 1 others, never from itself (None with
+    fewer than two references): a direct sample of the correction's error, without truth.
+
+    The scan's calibration used i, so i's own vᵢ is in δ̄ with weight aᵢ: with Gᵢ = 0 its error
+    is E = nᵢ - Σ Tₖ·vₖ - L·u⁻ with Tᵢ = (C - ΣG)·aᵢ (`transfer.optimal_total_gain`'s `exclude`),
+    and cov(nᵢ, vₖ) = Σ_v,ik (k ≠ i), σᵢ² (k = i). Its systematic part is C·δ̄ⁱ, the estimate at
+    its own geometry (rates included); the bias model's geometry term is taken against the
+    nearest other reference, as in `apply`. The residual r = ẑᵢ - polar(GPSᵢ) = E - gᵢ, and
+    gᵢ enters E through vᵢ = nᵢ - gᵢ, so var r = var E + var gᵢ·(1 - 2·Tᵢ): the GPS variance
+    added, less what the calibration took from it. The paper's gain uses the nearest other."""
+    rt = scan_cal.random
+    if rt is None or rt.eps1.shape[-2] < 2:
+        return None
+    assert scan_cal.estimate is not None
+    assert scan_cal.estimate_var is not None
+    ref = rt.reference
+    n, m = ref.z.shape[-1], ref.z.shape[-2]
+    c = per_channel(config.c, n)
+    own = np.eye(m, dtype=bool)
+    d = distance_m(ref.gps_m[..., :n], ref)
+    nearest = np.argmin(np.where(own, np.inf, d), axis=-1)
+    rho = config.rho_at(d, n)
+    var_n = np.square(ref.sigma)
+    cross = np.swapaxes(rt.covariance, -2, -3).copy()  # (*B, M, n, M): cov(nᵢ, vₖ)
+    cross[..., np.arange(m), :, np.arange(m)] = np.moveaxis(var_n, -2, 0)
+    random, var, total = _kriged(rt, config, cross, var_n, rho, nearest, own[:, None, :])
+    at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
+    var = var + np.maximum(c**2 * scan_cal.estimate_var - at_ref, 0.0)
+    z_hat = tr.correct(ref.z, c * scan_cal.estimate, random)
+    residual = tr.wrap_channels(z_hat - cartesian_to_polar(ref.gps_m)[..., :n])
+    own_total = np.diagonal(total, axis1=-3, axis2=-1)  # (*B, n, M): Tᵢ of target i
+    residual_var = var + (rt.var_v - var_n) * (1.0 - 2.0 * np.swapaxes(own_total, -1, -2))
+    nees = np.sum(np.square(residual) / residual_var, axis=-1)
+    return LeaveOneOut(z_hat, var, residual, residual_var, nees)
 
 
 def _at_nearest(x: Array, nearest: NDArray[np.intp]) -> Array:

@@ -117,6 +117,13 @@ def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
     return np.sqrt(np.asarray(rho, dtype=np.float64)) * np.asarray(c)
 
 
+def prior_share(weight: ArrayLike) -> Array:
+    """1 - a, a = Σ aᵢ over the last axis: the prior's share in δ̄; 0 where a is 1 to rounding
+    (1e-12: the GLS weights of a first sample sum to 1 only so), no earlier sample in δ̄."""
+    rest = 1.0 - np.sum(np.asarray(weight, dtype=np.float64), axis=-1)
+    return np.where(rest > 1e-12, rest, 0.0)
+
+
 def optimal_total_gain(
     cov_v: ArrayLike,
     cross_cov: ArrayLike,
@@ -155,9 +162,9 @@ def optimal_total_gain(
     scale = np.trace(sv, axis1=-2, axis2=-1) / m
     scale = np.broadcast_to(scale, lead)
     p = np.broadcast_to(np.asarray(prior_var, dtype=np.float64), lead)
-    a = np.broadcast_to(w.sum(axis=-1), lead)
+    rest = np.broadcast_to(prior_share(w), lead)
     cc = np.broadcast_to(np.asarray(c, dtype=np.float64), lead)
-    free_lag = np.isfinite(p) & (a < 1.0)
+    free_lag = np.isfinite(p) & (rest > 0)
     kkt = np.zeros((*lead, m + 2, m + 2))
     rhs = np.zeros((*lead, m + 2))
     kkt[..., :m, :m] = sv / scale[..., None, None]
@@ -172,8 +179,8 @@ def optimal_total_gain(
     else:
         e = np.broadcast_to(np.asarray(exclude, dtype=np.float64), (*lead, m))
         own = np.sum(e * w, axis=-1)
-        active = (e.sum(axis=-1) > 0) & (a < 1.0)
-        k = np.where(active[..., None], (1.0 - a)[..., None] * e + own[..., None], 0.0)
+        active = (e.sum(axis=-1) > 0) & (rest > 0)
+        k = np.where(active[..., None], rest[..., None] * e + own[..., None], 0.0)
         kkt[..., :m, m + 1] = kkt[..., m + 1, :m] = k
         kkt[..., m + 1, m + 1] = np.where(active, 0.0, 1.0)
         rhs[..., m + 1] = np.where(active, own * cc, 0.0)
@@ -198,7 +205,7 @@ def mmse_gain(
     w = np.asarray(weight, dtype=np.float64)
     a = w.sum(axis=-1)
     cc = np.asarray(c, dtype=np.float64)
-    one_minus_a = 1.0 - a
+    one_minus_a = prior_share(w)
     s = np.zeros(np.broadcast_shapes(t.shape[:-1], a.shape, cc.shape))
     np.divide(t.sum(axis=-1) - cc * a, one_minus_a, out=s, where=one_minus_a > 0)
     if exclude is not None:
@@ -216,7 +223,7 @@ def total_gain(gain: ArrayLike, c: ArrayLike, weight: ArrayLike) -> tuple[Array,
     u⁻; Σ Tᵢ + L = C. One reference: T = C·a + G·(1 - a), L = C - T."""
     g, w = np.asarray(gain, dtype=np.float64), np.asarray(weight, dtype=np.float64)
     rest = np.asarray(c) - g.sum(axis=-1)
-    return g + rest[..., None] * w, rest * (1.0 - w.sum(axis=-1))
+    return g + rest[..., None] * w, rest * prior_share(w)
 
 
 def corrected_variance(

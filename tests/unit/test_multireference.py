@@ -7,6 +7,7 @@ minimisation; Monte-Carlo runs with jointly Gaussian errors drawn from the model
 
 import numpy as np
 import pytest
+from scipy.optimize import minimize
 
 from errxfer.services.core import transfer as tr
 from errxfer.services.core.biasmodel import BiasModel, BiasModelState, Parameter, jacobian
@@ -19,7 +20,15 @@ from errxfer.services.core.calibration import (
     RandomWalkKalman,
     SlidingWindowMean,
 )
-from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
+from errxfer.services.core.correction import (
+    Scan,
+    TransferConfig,
+    apply,
+    calibrate,
+    initial_state,
+    leave_one_out,
+    step,
+)
 from errxfer.services.core.geometry import cartesian_to_polar, per_channel, plot_to_cartesian
 from errxfer.services.core.reference import Reference, reference_error, stack_references
 
@@ -142,3 +151,251 @@ def test_one_reference_is_the_one_reference_correction(calibrator, gain, rho):
         np.testing.assert_allclose(corr.z, z_hat, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(corr.variance, var, rtol=1e-12)
         np.testing.assert_allclose(corr.random, random, rtol=1e-9, atol=1e-12)
+
+
+# --- the kriging: the Lagrange solution against a brute-force minimisation --------------------
+
+
+def brute_force_variance(gains, joint, c, a):
+    """var E of target 2 for gains G, written from the error model: (n₂, v₁..v_M, u⁻) of
+    covariance `joint`, δ̄ - b = (1 - a)·u⁻ + Σ aⱼ·vⱼ, εᵢ = vᵢ - (δ̄ - b), E = n₂ - C·(δ̄ - b) -
+    Σ Gᵢ·εᵢ."""
+    m = len(a)
+    calib = np.concatenate([[0.0], a, [1.0 - a.sum()]])
+    eps = np.concatenate([np.zeros((m, 1)), np.eye(m), np.zeros((m, 1))], axis=1) - calib
+    coef = np.eye(m + 2)[0] - c * calib - gains @ eps
+    return coef @ joint @ coef
+
+
+@pytest.mark.parametrize("prior_var", [0.4, np.inf])
+@pytest.mark.parametrize("exclude", [None, 1])
+def test_the_kriging_gains_minimise_the_corrected_variance(prior_var, exclude):
+    """Three references, a random joint covariance of (n₂, v): the gains `mmse_gain` solves for
+    (with reference 1 left out, or not; P⁻ finite, or inf with a = 1) reach the minimum a
+    brute-force search over G finds; their total gains satisfy Σ Tᵢ + L = C; and
+    `corrected_variance` is the variance the error model gives."""
+    rng = np.random.default_rng(8)
+    m, c = 3, 0.9
+    x = rng.standard_normal((m + 1, m + 1)) + 2 * np.eye(m + 1)
+    joint = np.zeros((m + 2, m + 2))
+    joint[: m + 1, : m + 1] = x @ x.T
+    joint[m + 1, m + 1] = prior_var if np.isfinite(prior_var) else 1.0
+    a = np.array([0.1, 0.05, 0.15]) if np.isfinite(prior_var) else np.array([0.5, 0.2, 0.3])
+    var2, cross, cov_v = joint[0, 0], joint[0, 1 : m + 1], joint[1 : m + 1, 1 : m + 1]
+    onehot = None if exclude is None else np.eye(m)[exclude]
+    g = tr.mmse_gain(cov_v, cross, c, prior_var, a, onehot)
+    t, lag = tr.total_gain(g, c, a)
+    assert t.sum() + lag == pytest.approx(c, abs=1e-12)
+    predicted = tr.corrected_variance(var2, cross, cov_v, t, lag, prior_var)
+    assert predicted == pytest.approx(brute_force_variance(g, joint, c, a), rel=1e-10)
+    free = [i for i in range(m) if i != exclude]
+
+    def objective(y):
+        full = np.zeros(m)
+        full[free] = y
+        return brute_force_variance(full, joint, c, a)
+
+    best = minimize(objective, np.zeros(len(free)), method="BFGS", options={"gtol": 1e-12})
+    assert predicted == pytest.approx(best.fun, rel=1e-8)
+    if exclude is not None:
+        assert g[exclude] == 0.0
+        # the minimiser is unique in T (in G only up to the line G + t·a when a = 1)
+        full = np.zeros(m)
+        full[free] = best.x
+        np.testing.assert_allclose(t, tr.total_gain(full, c, a)[0], atol=1e-5)
+    for dg in np.eye(m)[free] * 1e-3:
+        assert brute_force_variance(g + dg, joint, c, a) > predicted
+
+
+# --- Monte-Carlo: jointly Gaussian errors from the exponential covariance ---------------------
+
+
+def radar_noise(rng, points_m, runs, alpha_per_m, model=tr.CorrelationModel.VARIANCE_SHARE):
+    """Radar noises (runs, P, 2) of plots at points (P, 2), per channel jointly Gaussian with
+    cov κ(exp(-α·dᵢⱼ))·σ², drawn by the Cholesky factor."""
+    d = np.linalg.norm(points_m[:, None] - points_m[None], axis=-1)
+    out = np.empty((runs, len(points_m), 2))
+    for ch in range(2):
+        kappa = tr.correlation_coefficient(np.exp(-alpha_per_m * d), model)
+        chol = np.linalg.cholesky(kappa * SIGMA[ch] ** 2)
+        out[..., ch] = rng.standard_normal((runs, len(points_m))) @ chol.T
+    return out
+
+
+def gps_noise(rng, runs, count, sigma_m):
+    return rng.standard_normal((runs, count, 2)) * sigma_m
+
+
+def references_at(points_m, z, gps_err, gps_sigma_m):
+    """The scan's references (runs, M, ...) at points (M, 2) with plots z (runs, M, 2)."""
+    runs = z.shape[0]
+    return Reference(
+        z=z,
+        sigma=np.broadcast_to(SIGMA, z.shape),
+        gps_m=points_m + gps_err,
+        gps_sigma_m=np.full((runs, len(points_m)), gps_sigma_m),
+    )
+
+
+AROUND = RADAR_TO + np.array(
+    [[1_500.0, 1_000.0], [-3_000.0, 1_000.0], [0.0, -4_000.0], [5_000.0, 4_000.0]]
+)
+BIAS = np.array([80.0, -0.002])
+PRIOR_SIGMA = np.array([100.0, 0.003])
+
+
+def test_four_references_around_a_target_beat_the_best_single_one():
+    """A target among 4 references at 1.8-6.4 km, ρ(d) = exp(-α·d), α = 1e-4 /m, 20 scans of
+    3,000 runs: the kriged correction from all four (mmse) has a lower RMSE in both channels than
+    the best of the four one-reference corrections, and its stated variance is its error's."""
+    rng = np.random.default_rng(41)
+    runs, scans, alpha = 3_000, 20, 1e-4
+    cfg = TransferConfig(
+        calibrator=CumulativeMean(), gain=tr.Gain.MMSE, rho=None, alpha_per_m=(alpha, alpha)
+    )
+    points = np.vstack([RADAR_TO, AROUND])
+    truth = cartesian_to_polar(points)
+    states = [initial_state(cfg, (runs,)) for _ in range(5)]
+    err: dict[int, list[np.ndarray]] = {k: [] for k in range(5)}
+    var_all = []
+    for k in range(scans):
+        z = truth + BIAS + radar_noise(rng, points, runs, alpha)
+        refs = references_at(AROUND, z[:, 1:], gps_noise(rng, runs, 4, 1.0), 1.0)
+        target = Scan(float(k), z[:, :1], np.broadcast_to(SIGMA, (runs, 1, 2)))
+        for j, sub in enumerate([slice(0, 4), *[slice(i, i + 1) for i in range(4)]]):
+            one = Reference(
+                refs.z[:, sub], refs.sigma[:, sub], refs.gps_m[:, sub], refs.gps_sigma_m[:, sub]
+            )
+            states[j], corr = step(states[j], target, one, cfg)
+            if k >= scans // 2:
+                err[j].append(corr.z[:, 0] - truth[0])
+                if j == 0:
+                    var_all.append(corr.variance[:, 0])
+    rmse = {j: np.sqrt(np.mean(np.square(e), axis=(0, 1))) for j, e in err.items()}
+    best_single = np.min([rmse[j] for j in range(1, 5)], axis=0)
+    assert np.all(rmse[0] < 0.9 * best_single), (rmse[0], best_single)
+    np.testing.assert_allclose(rmse[0] ** 2, np.mean(var_all, axis=(0, 1)), rtol=0.06)
+
+
+@pytest.mark.parametrize("calibrator", [CumulativeMean(), BiasModel()], ids=lambda c: c.kind)
+@pytest.mark.parametrize("count", [1, 2, 4, 8])
+def test_n_far_apart_references_cut_the_bias_variance_n_fold(calibrator, count):
+    """N references 40 km apart (ρ ≈ 0 at α = 1e-3 /m), 4 scans of 20,000 runs: the estimate's
+    variance is 1/N of one reference's, as the calibrator states (var v / (N·k))."""
+    rng = np.random.default_rng(60 + count)
+    runs, scans, alpha = 20_000, 4, 1e-3
+    cfg = TransferConfig(calibrator=calibrator, rho=None, alpha_per_m=(alpha, alpha))
+    angles = np.arange(count) * 2 * np.pi / 8
+    points = 60_000.0 * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    truth = cartesian_to_polar(points)
+    state = initial_state(cfg, (runs,))
+    for k in range(scans):
+        z = truth + BIAS + rng.standard_normal((runs, count, 2)) * SIGMA
+        refs = references_at(points, z, gps_noise(rng, runs, count, 1.0), 1.0)
+        state, _ = calibrate(state, refs, float(k), cfg)
+    estimate, stated = calibrator.offsets(state.calibration)
+    var_v = SIGMA**2 + np.array([1.0, 1.0 / 60_000.0**2])
+    expected = var_v / (count * scans)
+    np.testing.assert_allclose(np.var(estimate - BIAS, axis=0), expected, rtol=0.05)
+    np.testing.assert_allclose(stated.mean(axis=0), expected, rtol=5e-3)  # the model's prior
+
+
+def test_correlated_references_fuse_to_the_gls_variance():
+    """Four references 1-6 km apart, ρ(d) = exp(-α·d), α = 1e-4 /m: one scan's GLS estimate has
+    the variance 1/(1ᵀ·Σ_v⁻¹·1), Σ_v built here from the model (σ², κ·σᵢσⱼ, GPS on the diagonal)."""
+    rng = np.random.default_rng(70)
+    runs, alpha, gps = 40_000, 1e-4, 30.0
+    cfg = TransferConfig(calibrator=CumulativeMean(), rho=None, alpha_per_m=(alpha, alpha))
+    truth = cartesian_to_polar(AROUND)
+    z = truth + BIAS + radar_noise(rng, AROUND, runs, alpha)
+    refs = references_at(AROUND, z, gps_noise(rng, runs, 4, gps), gps)
+    state, _ = calibrate(initial_state(cfg, (runs,)), refs, 0.0, cfg)
+    estimate, stated = cfg.calibrator.offsets(state.calibration)
+    d = np.linalg.norm(AROUND[:, None] - AROUND[None], axis=-1)
+    r = np.linalg.norm(AROUND, axis=-1)
+    for ch, gps_var in enumerate([np.full(4, gps**2), gps**2 / r**2]):
+        cov = np.sqrt(np.exp(-alpha * d)) * SIGMA[ch] ** 2 + np.diag(gps_var)
+        gls = 1.0 / np.sum(np.linalg.inv(cov))
+        assert np.var(estimate[:, ch] - BIAS[ch]) == pytest.approx(gls, rel=0.03)
+        assert stated[0, ch] == pytest.approx(gls, rel=1e-2)
+        assert cov[0, 0] / 4 < gls < 0.8 * cov[0, 0]  # correlated: less than 4 independent ones
+
+
+# --- leave-one-out -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("calibrator", "gain"),
+    [
+        (CumulativeMean(), tr.Gain.MMSE),
+        (
+            RandomWalkKalman(
+                q_range_m2_per_s=0.0,
+                q_bearing_rad2_per_s=0.0,
+                initial_sigma_range_m=PRIOR_SIGMA[0],
+                initial_sigma_bearing_rad=PRIOR_SIGMA[1],
+            ),
+            tr.Gain.MMSE,
+        ),
+        (CumulativeMean(), tr.Gain.PAPER),
+    ],
+    ids=["cumulative-mmse", "kalman-mmse", "cumulative-paper"],
+)
+def test_leave_one_out_is_a_true_sample_of_the_correction_error(calibrator, gain):
+    """Four references, ρ(d) = exp(-α·d), 15 scans of 2,000 runs on a correct model (each run's
+    bias drawn from the Kalman filter's prior): each reference corrected from the other three has
+    a mean NEES of the number of channels (2), and its residual against its own GPS has the RMSE
+    of its true corrected error within 10 %."""
+    rng = np.random.default_rng(90)
+    runs, scans, alpha, gps = 2_000, 15, 1e-4, 5.0
+    bias = rng.standard_normal((runs, 1, 2)) * PRIOR_SIGMA
+    cfg = TransferConfig(calibrator=calibrator, gain=gain, rho=None, alpha_per_m=(alpha, alpha))
+    truth = cartesian_to_polar(AROUND)
+    state = initial_state(cfg, (runs,))
+    nees, residual, true_err = [], [], []
+    for k in range(scans):
+        z = truth + bias + radar_noise(rng, AROUND, runs, alpha)
+        refs = references_at(AROUND, z, gps_noise(rng, runs, 4, gps), gps)
+        state, scan_cal = calibrate(state, refs, float(k), cfg)
+        loo = leave_one_out(scan_cal, cfg)
+        assert loo is not None
+        nees.append(loo.nees)
+        residual.append(loo.residual)
+        true_err.append(tr.wrap_channels(loo.z - truth))
+    assert np.mean(nees) == pytest.approx(2.0, rel=0.03)
+    rmse_residual = np.sqrt(np.mean(np.square(residual), axis=(0, 1)))
+    rmse_true = np.sqrt(np.mean(np.square(true_err), axis=(0, 1)))
+    np.testing.assert_allclose(rmse_residual, rmse_true, rtol=0.10)
+    assert np.all(rmse_true < 0.8 * SIGMA)  # the others do correct it
+
+
+def test_leave_one_out_needs_two_references():
+    cfg = TransferConfig(calibrator=CumulativeMean())
+    ref = references_at(AROUND[:1], cartesian_to_polar(AROUND[:1])[None], np.zeros((1, 1, 2)), 1.0)
+    _, scan_cal = calibrate(initial_state(cfg, (1,)), ref, 0.0, cfg)
+    assert leave_one_out(scan_cal, cfg) is None
+
+
+def test_a_reference_left_out_is_not_corrected_from_itself():
+    """Moving reference 0's plot changes its leave-one-out correction only through the scan's
+    calibration: with the calibration held (a Kalman filter of tiny variance, a ≈ 0), its
+    corrected plot moves by exactly what its plot moved."""
+    cal = RandomWalkKalman(
+        q_range_m2_per_s=0.0,
+        q_bearing_rad2_per_s=0.0,
+        initial_sigma_range_m=1e-9,
+        initial_sigma_bearing_rad=1e-15,
+    )
+    cfg = TransferConfig(calibrator=cal, gain=tr.Gain.MMSE, rho=None, alpha_per_m=(1e-4, 1e-4))
+    truth = cartesian_to_polar(AROUND)
+    base = truth + BIAS
+    out = []
+    for shift in (0.0, 50.0):
+        z = base.copy()
+        z[0, 0] += shift
+        refs = references_at(AROUND, z[None], np.zeros((1, 4, 2)), 1.0)
+        _, scan_cal = calibrate(initial_state(cfg, (1,)), refs, 0.0, cfg)
+        loo = leave_one_out(scan_cal, cfg)
+        assert loo is not None
+        out.append(loo.z[0])
+    np.testing.assert_allclose(out[1][0] - out[0][0], [50.0, 0.0], atol=1e-6)
