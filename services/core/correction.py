@@ -61,8 +61,10 @@ class TransferConfig(Generic[S]):
             raise ValueError("give exactly one of rho and alpha_per_m")
         if self.rho is not None and not all(0.0 <= r <= 1.0 for r in self.rho):
             raise ValueError(f"rho must be in [0, 1], got {self.rho}")
-        if self.alpha_per_m is not None and min(self.alpha_per_m) < 0:
-            raise ValueError(f"alpha must be >= 0, got {self.alpha_per_m}")
+        if self.alpha_per_m is not None and not all(
+            np.isfinite(a) and a >= 0 for a in self.alpha_per_m
+        ):
+            raise ValueError(f"alpha must be finite and >= 0, got {self.alpha_per_m}")
 
     def rho_at(self, d: Array, n: int) -> Array:
         """ρ (..., n) at distances d (...): fixed, or eq. (1)."""

@@ -369,6 +369,32 @@ def test_leave_one_out_is_a_true_sample_of_the_correction_error(calibrator, gain
     assert np.all(rmse_true < 0.8 * SIGMA)  # the others do correct it
 
 
+@pytest.mark.parametrize(("alpha_model", "low", "high"), [(1e-5, 5.0, np.inf), (1e-3, 0.0, 1.8)])
+def test_leave_one_out_nees_leaves_its_value_on_a_wrong_model(alpha_model, low, high):
+    """The same references, errors drawn at α = 1e-4 /m, corrected with α ten times too small
+    (references taken for more alike than they are: the variance understated, NEES far above 2)
+    or ten times too large (overstated: below 2)."""
+    rng = np.random.default_rng(91)
+    runs, scans, alpha, gps = 1_000, 10, 1e-4, 5.0
+    cfg = TransferConfig(
+        calibrator=CumulativeMean(),
+        gain=tr.Gain.MMSE,
+        rho=None,
+        alpha_per_m=(alpha_model, alpha_model),
+    )
+    truth = cartesian_to_polar(AROUND)
+    state = initial_state(cfg, (runs,))
+    nees = []
+    for k in range(scans):
+        z = truth + BIAS + radar_noise(rng, AROUND, runs, alpha)
+        refs = references_at(AROUND, z, gps_noise(rng, runs, 4, gps), gps)
+        state, scan_cal = calibrate(state, refs, float(k), cfg)
+        loo = leave_one_out(scan_cal, cfg)
+        assert loo is not None
+        nees.append(loo.nees)
+    assert low < np.mean(nees) < high
+
+
 def test_leave_one_out_needs_two_references():
     cfg = TransferConfig(calibrator=CumulativeMean())
     ref = references_at(AROUND[:1], cartesian_to_polar(AROUND[:1])[None], np.zeros((1, 1, 2)), 1.0)
@@ -399,3 +425,9 @@ def test_a_reference_left_out_is_not_corrected_from_itself():
         assert loo is not None
         out.append(loo.z[0])
     np.testing.assert_allclose(out[1][0] - out[0][0], [50.0, 0.0], atol=1e-6)
+
+
+def test_an_alpha_not_finite_is_refused():
+    """An α fit passes its estimate in; a NaN (no estimate yet) is not an α."""
+    with pytest.raises(ValueError, match="finite"):
+        TransferConfig(calibrator=CumulativeMean(), rho=None, alpha_per_m=(float("nan"), 1e-4))
