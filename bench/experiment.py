@@ -39,7 +39,7 @@ def run_by_run(scenario: Scenario, runs: int, seed: int) -> None:
         tracks: dict[str, tracking.CvTrack] = {}
         for k in range(scenario.steps):
             ref = Reference(
-                z=m.z[r, k, 0], sigma=sigma, gps_m=m.gps_xy[r, k], gps_sigma_m=np.asarray(1.0)
+                z=m.z[r, k, 0], sigma=sigma, gps_m=m.gps_xy[r, k, 0], gps_sigma_m=np.asarray(1.0)
             )
             z = m.z[r, k, 1:]
             state, corr = step(state, Scan(t_s=float(k), z=z, sigma=sigma[None]), ref, cfg)

@@ -35,13 +35,32 @@ class SiteSpec(_Model):
     z_m: float = 0.0
 
 
+class Leg(_Model):
+    """A stretch of a target's flight: straight at constant velocity (`turn_rate_rad_per_s` 0) or
+    a coordinated turn (constant speed, the heading turning at that rate, counter-clockwise when
+    positive), from the velocity the leg starts with: the previous leg's last, or `velocity_mps`
+    when given (a change of velocity at the leg's start)."""
+
+    duration_s: float = Field(gt=0, le=1e6, description="how long the leg lasts, s")
+    turn_rate_rad_per_s: float = Field(
+        default=0.0, ge=-1.0, le=1.0, description="rate of turn, rad/s (0.052: a standard turn)"
+    )
+    velocity_mps: tuple[float, float] | None = Field(
+        default=None, description="(vx, vy) from the leg's start; None keeps the velocity"
+    )
+
+
 class TargetSpec(_Model):
-    """A target in straight constant-velocity motion from `start_m` at `velocity_mps`."""
+    """A target flying from `start_m` at `velocity_mps`, through its `legs` in turn, and straight
+    on after the last (without legs: straight constant-velocity motion throughout)."""
 
     id: Identifier
-    reference: bool = Field(default=False, description="carries GPS: the error reference")
+    reference: bool = Field(default=False, description="carries GPS: an error reference")
     start_m: tuple[float, float]
     velocity_mps: tuple[float, float] = (0.0, 0.0)
+    legs: list[Leg] = Field(
+        default_factory=list, max_length=1000, description="the flight after the first scan"
+    )
     altitude_m: float = Field(
         default=0.0,
         description="height at the first scan, m: a 2-D radar then measures slant range",
@@ -79,7 +98,8 @@ class Gps(_Model):
 
 
 class Correlation(_Model):
-    """How the targets' random errors are correlated: a fixed ρ, or ρ = exp(-α·d), eq. (1).
+    """How the targets' random errors are correlated, between every pair of targets of a scan: a
+    fixed ρ, or ρ = exp(-α·d), eq. (1), d the pair's true distance.
 
     `model`: `variance_share` (ε₂ = √ρ·ε₁ + √(1-ρ)·w) or `coefficient` (ε₂ = ρ·ε₁ + √(1-ρ²)·w).
     `rho` and `alpha_per_m` take one number for both channels or [range, bearing].
@@ -276,7 +296,12 @@ class Scenario(_Model):
     steps: int = Field(default=200, ge=1, le=1_000_000, description="scans per run")
     dt_s: float = Field(default=1.0, gt=0, description="scan period, s")
     radar: SiteSpec = SiteSpec()
-    targets: list[TargetSpec] = Field(default_factory=_paper_targets, min_length=2)
+    targets: list[TargetSpec] = Field(
+        default_factory=_paper_targets,
+        min_length=2,
+        max_length=200,
+        description="every target, at least one a reference and one not",
+    )
     noise: Noise = Noise()
     bias: Bias = Bias()
     gps: Gps = Gps()
@@ -301,9 +326,10 @@ class Scenario(_Model):
             ids = [s.id for s in self.sensors]
             if len(set(ids)) != len(ids):
                 raise ValueError(f"sensor ids must be unique, got {ids}")
-        refs = [t.id for t in self.targets if t.reference]
-        if len(refs) != 1:
-            raise ValueError(f"exactly one target must be the reference, got {refs}")
+        if not self.references:
+            raise ValueError("at least one target must be a reference")
+        if not self.others:
+            raise ValueError("at least one target must not be a reference")
         ids = [t.id for t in self.targets]
         if len(set(ids)) != len(ids):
             raise ValueError(f"target ids must be unique, got {ids}")
@@ -316,8 +342,9 @@ class Scenario(_Model):
         return [SensorSpec(id="R1", site=self.radar, noise=self.noise, bias=self.bias)]
 
     @property
-    def reference(self) -> TargetSpec:
-        return next(t for t in self.targets if t.reference)
+    def references(self) -> list[TargetSpec]:
+        """The targets that carry GPS, in the order of `targets`."""
+        return [t for t in self.targets if t.reference]
 
     @property
     def others(self) -> list[TargetSpec]:

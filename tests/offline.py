@@ -30,6 +30,7 @@ def offline_corrections(
 ) -> dict[Key, tuple[np.ndarray, np.ndarray, str]]:
     """(sensor, scan, plot_id) -> (corrected z, variance, status), the reference found by label."""
     cfg = transfer_config(scenario)
+    (reference_id,) = (t.id for t in scenario.references)  # the one-reference correction
     history = GpsHistory(1_000_000)
     for m in messages:
         if isinstance(m, GpsFix):
@@ -42,7 +43,7 @@ def offline_corrections(
         plots = [m for m in messages if isinstance(m, RadarPlot) and m.sensor_id == sensor.id]
         for k in sorted({p.scan for p in plots}):
             scan = [p for p in plots if p.scan == k]
-            ref = next((p for p in scan if p.target_id == scenario.reference.id), None)
+            ref = next((p for p in scan if p.target_id == reference_id), None)
             others = [p for p in scan if p is not ref]
             reference = None
             if ref is not None:

@@ -262,7 +262,7 @@ class CorrectionSettings(Sites):
         the scenario's own clock (no clock-skew check)."""
         values: dict[str, object] = {
             "max_clock_skew_s": None,
-            "references": [scenario.reference.id],
+            "references": [t.id for t in scenario.references],
             "gain": scenario.gain,
             "correlation": scenario.correlation.model_copy(
                 update={"rho": scenario.correlation.rho_pair}

@@ -29,7 +29,7 @@ from errxfer.services.core.geometry import (
 from errxfer.services.core.metrics import ESTIMATORS, nees, rmse
 from errxfer.services.core.reference import Reference
 from errxfer.services.core.transfer import wrap_channels
-from errxfer.services.simulator.scenario import has_height, reference_index, simulate
+from errxfer.services.simulator.scenario import has_height, reference_indices, simulate
 
 Array = NDArray[np.float64]
 Progress = Callable[[int], None]
@@ -77,7 +77,7 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     m = simulate(scenario, runs, rng)
     cfg = transfer_config(scenario)
     model = cv_model(scenario)
-    ref = reference_index(scenario)
+    (ref,) = reference_indices(scenario)
     others = [i for i in range(len(scenario.targets)) if i != ref]
     n, steps = len(others), scenario.steps
     sensor = scenario.sensor_specs[0]
@@ -101,7 +101,7 @@ def run(scenario: Scenario, runs: int, seed: int, progress: Progress | None = No
     state = initial_state(cfg, (runs,))
     for k in range(steps):
         reference = Reference(
-            z=m.z[:, k, ref], sigma=ref_sigma, gps_m=m.gps_xy[:, k] - site, gps_sigma_m=gps_sigma
+            z=m.z[:, k, ref], sigma=ref_sigma, gps_m=m.gps_xy[:, k, 0] - site, gps_sigma_m=gps_sigma
         )
         state, corr = step(
             state, Scan(t_s=float(m.t_s[k]), z=z_raw[:, k], sigma=scan_sigma), reference, cfg

@@ -5,9 +5,10 @@ model, `scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots withou
 target_id, uniformly within `clutter_radius_m` of a random target; the scan's plots in a random
 order. A 2-D radar's range is the slant range when the scenario has heights (the GPS fixes then
 carry one), and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C).
-Target labels only when the feed labels them. GpsFix of the reference at its own rate and
-phase, from `start + phase` to one period past the last scan. TruthState of every target at each
-scan. One seed gives the same feed every time; each sensor has its own noise.
+Target labels only when the feed labels them. GpsFix of every reference at the feed's rate and
+phase, from `start + phase` to one period past the last scan, each with its own errors.
+TruthState of every target at each scan. One seed gives the same feed every time; each sensor
+has its own noise.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from errxfer.services.simulator.scenario import (
     has_height,
     heights_at,
     radar_polar,
-    reference_index,
+    reference_indices,
     relative_to_site,
     simulate,
     states_at,
@@ -35,7 +36,7 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     sensors = scenario.sensor_specs
     seeds = np.random.SeedSequence(seed).spawn(2 * len(sensors) + 1)
     start = scenario.feed.start_s
-    ref = reference_index(scenario)
+    refs = reference_indices(scenario)
     events: list[tuple[float, int, int, RadarPlot | GpsFix | TruthState]] = []
     slant = has_height(scenario)
 
@@ -107,29 +108,35 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     )
     grng = np.random.default_rng(seeds[-1])
     pos = (
-        states_at(scenario, t_gps)[:, ref, :2]
-        + grng.standard_normal((len(t_gps), 2)) * scenario.gps.sigma_m
+        states_at(scenario, t_gps)[:, refs, :2]
+        + grng.standard_normal((len(t_gps), len(refs), 2)) * scenario.gps.sigma_m
     )
-    heights = heights_at(scenario, t_gps)[:, ref]
+    heights = heights_at(scenario, t_gps)[:, refs]
     three_d = any(s.elevation for s in sensors) or slant
     if three_d:  # drawn after the horizontal noise: a flat 2-D scenario's fixes stay as they were
-        heights = heights + grng.standard_normal(len(t_gps)) * scenario.gps.sigma_m
+        heights = heights + grng.standard_normal(heights.shape) * scenario.gps.sigma_m
     origin = scenario.feed.gps_origin
-    geodetic = None if origin is None else local_to_geodetic(np.c_[pos, heights], origin)
-    for i, (t_rel, (x, y)) in enumerate(zip(t_gps, pos, strict=True)):
-        where: dict[str, float] = {"x_m": float(x), "y_m": float(y)}
-        if geodetic is not None:
-            lat, lon, alt = geodetic[i].tolist()
-            where = {"lat_deg": lat, "lon_deg": lon, "alt_m": alt}
-        elif three_d:
-            where["z_m"] = float(heights[i])
-        add(
-            GpsFix(
-                target_id=scenario.reference.id,
-                t_s=start + float(t_rel),
-                sigma_m=scenario.gps.sigma_m,
-                **where,
+    geodetic = (
+        None
+        if origin is None
+        else local_to_geodetic(np.concatenate([pos, heights[..., None]], axis=-1), origin)
+    )
+    for i, t_rel in enumerate(t_gps):
+        for j, target in enumerate(scenario.references):
+            x, y = pos[i, j].tolist()
+            where: dict[str, float] = {"x_m": x, "y_m": y}
+            if geodetic is not None:
+                lat, lon, alt = geodetic[i, j].tolist()
+                where = {"lat_deg": lat, "lon_deg": lon, "alt_m": alt}
+            elif three_d:
+                where["z_m"] = float(heights[i, j])
+            add(
+                GpsFix(
+                    target_id=target.id,
+                    t_s=start + float(t_rel),
+                    sigma_m=scenario.gps.sigma_m,
+                    **where,
+                )
             )
-        )
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     return [e[3] for e in events]

@@ -5,11 +5,18 @@ Measurement model (per radar channel, per scan k, per run):
     z_i(k) = polar(p_i(k) - site) + b + n_i(k)          b the scenario's bias, common to all targets
 
 (with a range gain g, the range is r·(1 + g); with a time offset τ, p_i is taken at t_k - τ);
-    n_ref ~ N(0, σ²);  n_i = κ_i·n_ref + √(1 - κ_i²)·w_i,  w_i ~ N(0, σ²) independent
+the noise of all T targets of a scan is jointly Gaussian, per channel,
 
-so that corr(n_i, n_ref) = κ_i, where κ_i = √ρ_i (`variance_share`) or ρ_i (`coefficient`), and ρ_i
-is the scenario's fixed ρ or exp(-α·d_i(k)) with d_i the true distance to the reference, eq. (1).
-GPS: the reference's true position plus N(0, σ_g²) in x and y.
+    n(k) ~ N(0, K(k)),    K_ij = κ(ρ_ij)·σ²,    n = σ·L·w,  L·Lᵀ = [κ(ρ_ij)],  w ~ N(0, I)
+
+with κ = √ρ (`variance_share`) or ρ (`coefficient`), and ρ_ij the scenario's fixed ρ or
+exp(-α·d_ij(k)), d_ij the true distance between targets i and j, eq. (1). L is the Cholesky factor
+with the references first (then the others, each in the order of `targets`): with one reference,
+n_ref = σ·w_ref and n_i = κ_i·n_ref + √(1 - κ_i²)·σ·w_i for a single other target, as before.
+GPS: each reference's true position plus its own N(0, σ_g²) in x and y.
+
+Trajectories: each target from its start at its velocity through its legs (straight, or a
+coordinated turn: constant speed, the velocity turning at ω), then straight on.
 
 The draws are made in one fixed order from the generator, so a seed gives the same noise whatever
 ρ is (common random numbers across a ρ sweep).
@@ -22,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from errxfer.schemas.scenario import Scenario, SensorSpec
+from errxfer.schemas.scenario import Scenario, SensorSpec, TargetSpec
 from errxfer.services.core.frames import geodetic_to_local, local_to_geodetic
 from errxfer.services.core.geometry import cartesian_to_polar, per_channel
 from errxfer.services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
@@ -34,9 +41,9 @@ Array = NDArray[np.float64]
 @dataclass(frozen=True, slots=True)
 class Measurements:
     """t_s (K,); truth (K, T, 4) [x, y, vx, vy] in the common frame; z (runs, K, T, n) polar in
-    the radar's frame (n = 3 with elevation); gps_xy (runs, K, 2) the reference's fix in the
-    common frame, gps_z (runs, K) its height (3-D, or heights); height (K, T) the targets' true
-    heights."""
+    the radar's frame (n = 3 with elevation); gps_xy (runs, K, R, 2) the R references' fixes in
+    the common frame (in `reference_indices` order), gps_z (runs, K, R) their heights (3-D, or
+    heights); height (K, T) the targets' true heights."""
 
     t_s: Array
     truth: Array
@@ -53,11 +60,40 @@ def truth_states(scenario: Scenario) -> tuple[Array, Array]:
 
 
 def states_at(scenario: Scenario, t_s: Array) -> Array:
-    """States (len(t), T, 4) [x, y, vx, vy] at times t from the first scan."""
-    p0 = np.array([tg.start_m for tg in scenario.targets])
-    v = np.array([tg.velocity_mps for tg in scenario.targets])
-    pos = p0[None] + np.asarray(t_s)[:, None, None] * v[None]
-    return np.concatenate([pos, np.broadcast_to(v[None], pos.shape)], axis=-1)
+    """States (len(t), T, 4) [x, y, vx, vy] at times t from the first scan (`flight`)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    return np.stack([flight(target, t) for target in scenario.targets], axis=1)
+
+
+def flight(target: TargetSpec, t_s: Array) -> Array:
+    """One target's states (len(t), 4) at times t from the first scan: straight from its start at
+    its velocity (before 0 too), through each leg from the leg's start, straight after the last."""
+    p = np.array(target.start_m, dtype=np.float64)
+    v = np.array(target.velocity_mps, dtype=np.float64)
+    out = np.concatenate(_advance(p, v, 0.0, t_s), axis=-1)
+    t0 = 0.0
+    for leg in target.legs:
+        if leg.velocity_mps is not None:
+            v = np.array(leg.velocity_mps, dtype=np.float64)
+        on = t_s >= t0
+        out[on] = np.concatenate(_advance(p, v, leg.turn_rate_rad_per_s, t_s[on] - t0), axis=-1)
+        p, v = (a[0] for a in _advance(p, v, leg.turn_rate_rad_per_s, np.array([leg.duration_s])))
+        t0 += leg.duration_s
+    after = t_s >= t0
+    out[after] = np.concatenate(_advance(p, v, 0.0, t_s[after] - t0), axis=-1)
+    return out
+
+
+def _advance(p: Array, v: Array, omega: float, dt: Array) -> tuple[Array, Array]:
+    """Position and velocity (len(dt), 2) dt after (p, v) at turn rate ω: straight for ω = 0,
+    else v(dt) = R(ω·dt)·v and p(dt) = p + [[sin, cos - 1], [1 - cos, sin]](ω·dt)·v / ω."""
+    dt = np.asarray(dt, dtype=np.float64)[:, None]
+    if omega == 0.0:
+        return p + dt * v, np.broadcast_to(v, (dt.shape[0], 2)).copy()
+    s, c = np.sin(omega * dt), np.cos(omega * dt)
+    vx, vy = v
+    pos = p + np.concatenate([s * vx - (1 - c) * vy, (1 - c) * vx + s * vy], axis=-1) / omega
+    return pos, np.concatenate([c * vx - s * vy, s * vx + c * vy], axis=-1)
 
 
 def heights_at(scenario: Scenario, t_s: Array) -> Array:
@@ -82,20 +118,38 @@ def radar_polar(rel_m: Array, channels: int, slant: bool) -> Array:
 
 
 def true_rho(scenario: Scenario, truth: Array) -> Array:
-    """ρ (K, T, 2) of each target with the reference (the reference's own entry is 1)."""
+    """ρ (K, T, T, 2) between every pair of targets (1 on the diagonal)."""
     corr = scenario.correlation
-    shape = (*truth.shape[:2], 2)
+    k, t = truth.shape[:2]
     rho_pair = corr.rho_pair
     if rho_pair is not None:
-        return np.broadcast_to(np.asarray(rho_pair), shape).copy()
+        rho = np.broadcast_to(np.asarray(rho_pair), (k, t, t, 2)).copy()
+        rho[:, np.arange(t), np.arange(t)] = 1.0
+        return rho
     alpha = np.asarray(corr.alpha_pair)
-    ref = reference_index(scenario)
-    d = np.linalg.norm(truth[:, :, :2] - truth[:, ref : ref + 1, :2], axis=-1)
+    d = np.linalg.norm(truth[:, :, None, :2] - truth[:, None, :, :2], axis=-1)
     return np.exp(-alpha * d[..., None])
 
 
-def reference_index(scenario: Scenario) -> int:
-    return next(i for i, t in enumerate(scenario.targets) if t.reference)
+def reference_indices(scenario: Scenario) -> list[int]:
+    """The references' indices in `targets`."""
+    return [i for i, t in enumerate(scenario.targets) if t.reference]
+
+
+def semidefinite_cholesky(a: Array) -> Array:
+    """L (..., T, T) lower triangular with L·Lᵀ = a for symmetric positive semi-definite a: the
+    Cholesky–Banachiewicz recursion, a column under a zero pivot set to 0 (so ρ = 1, a perfect
+    correlation, gives n_j = n_i)."""
+    t = a.shape[-1]
+    chol = np.zeros_like(a)
+    for j in range(t):
+        row = chol[..., j, :j]
+        pivot = np.sqrt(np.maximum(a[..., j, j] - np.sum(row * row, axis=-1), 0.0))
+        chol[..., j, j] = pivot
+        below = a[..., j + 1 :, j] - np.einsum("...ik,...k->...i", chol[..., j + 1 :, :j], row)
+        safe = np.where(pivot > 0, pivot, 1.0)[..., None]
+        chol[..., j + 1 :, j] = np.where(pivot[..., None] > 0, below / safe, 0.0)
+    return chol
 
 
 def simulate(
@@ -115,20 +169,22 @@ def simulate(
     if n == 3:
         sigma = np.append(sigma, spec.noise.sigma_elevation_rad)
         bias = np.append(bias, spec.bias.elevation_rad)
-    ref = reference_index(scenario)
+    refs = reference_indices(scenario)
+    k_scans, r_refs = truth.shape[0], len(refs)
 
     slant = has_height(scenario)  # a 2-D radar then measures slant range
     w = rng.standard_normal((runs, *truth.shape[:2], n)) * sigma
-    g = rng.standard_normal((runs, truth.shape[0], 2)) * scenario.gps.sigma_m
+    g = rng.standard_normal((runs, k_scans, r_refs, 2)) * scenario.gps.sigma_m
     heights = n == 3 or slant
-    g_z = rng.standard_normal((runs, truth.shape[0])) * scenario.gps.sigma_m if heights else None
+    g_z = rng.standard_normal((runs, k_scans, r_refs)) * scenario.gps.sigma_m if heights else None
 
     kappa = correlation_coefficient(
         per_channel(true_rho(scenario, truth), n), CorrelationModel(scenario.correlation.model)
     )
-    n_ref = w[:, :, ref : ref + 1, :]
-    noise = kappa * n_ref + np.sqrt(1.0 - kappa**2) * w
-    noise[:, :, ref, :] = w[:, :, ref, :]
+    order = refs + [i for i in range(truth.shape[1]) if i not in refs]
+    chol = semidefinite_cholesky(np.moveaxis(kappa[:, order][:, :, order], -1, 1))  # (K, n, T, T)
+    noise = np.empty_like(w)
+    noise[:, :, order] = np.einsum("kcij,rkjc->rkic", chol, w[:, :, order])
 
     # The radar's clock runs τ ahead: the plot stamped t is of the target at t - τ; its range is
     # off by g·r besides the offsets.
@@ -144,8 +200,8 @@ def simulate(
         t_s=t,
         truth=truth,
         z=z,
-        gps_xy=truth[None, :, ref, :2] + g,
-        gps_z=None if g_z is None else height[None, :, ref] + g_z,
+        gps_xy=truth[None, :, refs, :2] + g,
+        gps_z=None if g_z is None else height[None, :, refs] + g_z,
         height=height,
     )
 

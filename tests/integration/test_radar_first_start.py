@@ -94,9 +94,10 @@ def horizontal_rmse(scenario: Scenario, plots: list[CorrectedPlot], until_s: flo
     """Of the targets other than the reference, against the truth at each corrected plot's
     own (corrected) time, over the plots up to `until_s`."""
     ids = [t.id for t in scenario.targets]
+    references = {t.id for t in scenario.references}
     err = []
     for p in plots:
-        if p.target_id in (None, scenario.reference.id) or p.t_s > until_s:
+        if p.target_id is None or p.target_id in references or p.t_s > until_s:
             continue
         assert p.target_id is not None
         truth = states_at(scenario, np.array([p.t_s]))[0][ids.index(p.target_id)][:2]

@@ -125,7 +125,7 @@ def test_scenario_defaults_are_the_papers():
     s = Scenario()
     assert (s.noise.sigma_range_m, s.noise.sigma_bearing_rad, s.gps.sigma_m) == (100.0, 0.001, 1.0)
     assert (s.steps, s.dt_s, s.c) == (200, 1.0, (1.0, 1.0))
-    assert s.reference.id == "T1" and [t.id for t in s.others] == ["T2"]
+    assert [t.id for t in s.references] == ["T1"] and [t.id for t in s.others] == ["T2"]
     sep = math.dist(s.targets[0].start_m, s.targets[1].start_m)
     assert sep == 500.0
     assert s.correlation.rho_pair == (0.9, 0.9) and s.correlation.alpha_pair is None
