@@ -168,7 +168,7 @@ def test_alpha_fitted_from_a_simulated_scenario_within_20_percent() -> None:
         delta, var_v = reference_error(ref)
         eps1 = delta - delta.mean(axis=0)  # any common calibration: it cancels in the pairs
         zeros = np.zeros_like(delta)
-        rt = RandomTransfer(ref, eps1, var_v, zeros, zeros)
+        rt = RandomTransfer(ref, eps1, var_v, np.zeros((2, 4, 4)), zeros[0], zeros)
         fit = alpha_fit_update(fit, pair_samples(rt))
     est = alpha_estimate(fit)
     assert est.pairs == 300 * 6
