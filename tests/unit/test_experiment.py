@@ -1,10 +1,14 @@
 """The paper's claims on its own scenario (Section 6), from the Monte-Carlo the CLI runs."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from errxfer.schemas import Scenario
+from errxfer.services.core.metrics import ESTIMATORS
 from errxfer.services.experiment.montecarlo import sweep
+from errxfer.services.experiment.report import plot, table
 
 RHOS = (0.2, 0.5, 0.9, 0.99)
 
@@ -112,3 +116,60 @@ def test_the_experiment_takes_a_scenario_of_sensors_and_refuses_a_3d_radar():
     tall = Scenario.model_validate({**base, "sensors": [{"id": "R1", "elevation": True}]})
     with pytest.raises(ValueError, match="2-D"):
         sweep(tall, [0.9], 5, 0)
+
+
+EXAMPLE = Path(__file__).parents[2] / "deploy" / "scenarios" / "four-references.toml"
+
+
+@pytest.fixture(scope="module")
+def four():
+    """The example scenario, small: 4 references on a square, targets between, beside, beyond."""
+    s = Scenario.load(EXAMPLE).model_copy(update={"steps": 150})
+    return sweep(s, None, runs=12, seed=0)[0]
+
+
+def test_four_references_beat_the_best_single_one_and_the_nearest(four):
+    pos = four.rmse_position_m
+    assert set(four.single_rmse_position_m) == {"A", "B", "C", "D"}
+    assert pos["corrected"] < 0.95 * min(four.single_rmse_position_m.values())
+    assert pos["corrected"] < 0.95 * pos["nearest"] < pos["raw"]
+    assert four.estimators == ("raw", "corrected", "nearest", "kf_raw", "kf_corrected")
+    assert four.nees["corrected"] == pytest.approx(2.0, rel=0.1)
+
+
+def test_leave_one_out_is_truth_free_and_tracks_the_truth(four):
+    """Each reference corrected from the others: its error against its own GPS is its error
+    against truth plus the independent GPS error, MSE + 2·σ_g²; its NEES is about n = 2; and it
+    is of the size of the targets' true corrected RMSE (within 25 % here)."""
+    loo = four.leave_one_out
+    assert loo.rmse_position_m_vs_gps**2 == pytest.approx(
+        loo.rmse_position_m_vs_truth**2 + 2 * 1.0**2, rel=0.01
+    )
+    assert loo.nees == pytest.approx(2.0, rel=0.1)
+    assert loo.rmse_position_m_vs_gps == pytest.approx(four.rmse_position_m["corrected"], rel=0.25)
+    assert loo.per_step.shape == (150,)
+
+
+def test_alpha_is_fitted_from_the_references(four):
+    assert four.alpha.pairs == 12 * 150 * 6
+    np.testing.assert_allclose(four.alpha.alpha_per_m, 1e-4, rtol=0.2)
+
+
+def test_one_reference_has_no_multi_reference_columns():
+    r = sweep(Scenario(steps=10), [0.9], runs=3, seed=0)[0]
+    assert r.estimators == ESTIMATORS
+    assert r.leave_one_out is None and r.alpha is None and not r.single_rmse_position_m
+    assert set(r.to_json()) == {
+        "rho", "rmse_position_m", "rmse_range_m", "rmse_bearing_rad", "nees_position"
+    }  # fmt: skip
+
+
+def test_the_report_shows_the_multi_reference_figures(four, tmp_path):
+    text = table([four])
+    assert "nearest ref" in text and "LOO vs GPS" in text
+    assert f"{four.leave_one_out.rmse_position_m_vs_gps:12.2f}" in text
+    doc = four.to_json()
+    assert doc["leave_one_out"]["nees"] == four.leave_one_out.nees
+    assert set(doc["single_reference_rmse_position_m"]) == {"A", "B", "C", "D"}
+    plot([four], tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 10_000
