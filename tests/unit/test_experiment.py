@@ -140,13 +140,13 @@ def test_four_references_beat_the_best_single_one_and_the_nearest(four):
 def test_leave_one_out_is_truth_free_and_tracks_the_truth(four):
     """Each reference corrected from the others: its error against its own GPS is its error
     against truth plus the independent GPS error, MSE + 2·σ_g²; its NEES is about n = 2; and it
-    is of the size of the targets' true corrected RMSE (within 25 % here)."""
+    is within 10 % of the targets' true corrected RMSE (the issue's figure; 5 % here)."""
     loo = four.leave_one_out
     assert loo.rmse_position_m_vs_gps**2 == pytest.approx(
         loo.rmse_position_m_vs_truth**2 + 2 * 1.0**2, rel=0.01
     )
     assert loo.nees == pytest.approx(2.0, rel=0.1)
-    assert loo.rmse_position_m_vs_gps == pytest.approx(four.rmse_position_m["corrected"], rel=0.25)
+    assert loo.rmse_position_m_vs_gps == pytest.approx(four.rmse_position_m["corrected"], rel=0.1)
     assert loo.per_step.shape == (150,)
 
 
