@@ -3,6 +3,8 @@
 Two targets in parallel straight constant-velocity motion about 500 m apart, target 1 the reference;
 radar at the origin with σ_r = 100 m, σ_θ = 0.001 rad; GPS σ = 1 m in x and y; C = I; 200 scans at
 1 s; no bias. A file (JSON or TOML) gives any subset of the fields; the rest keep these defaults.
+Any number of targets may be references (each with its own GPS) and each may fly legs (straight
+or coordinated turns), so that targets sit between, beside or beyond the references.
 """
 
 from __future__ import annotations
