@@ -36,6 +36,7 @@ from errxfer.services.core.transfer import CorrelationModel, correlation_coeffic
 from errxfer.services.sites import geodetic_site
 
 Array = NDArray[np.float64]
+CHUNK_ELEMENTS = 1 << 22  # the correlation factors of this many numbers at a time: bounded memory
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,13 +179,17 @@ def simulate(
     heights = n == 3 or slant
     g_z = rng.standard_normal((runs, k_scans, r_refs)) * scenario.gps.sigma_m if heights else None
 
-    kappa = correlation_coefficient(
-        per_channel(true_rho(scenario, truth), n), CorrelationModel(scenario.correlation.model)
-    )
     order = refs + [i for i in range(truth.shape[1]) if i not in refs]
-    chol = semidefinite_cholesky(np.moveaxis(kappa[:, order][:, :, order], -1, 1))  # (K, n, T, T)
+    model = CorrelationModel(scenario.correlation.model)
     noise = np.empty_like(w)
-    noise[:, :, order] = np.einsum("kcij,rkjc->rkic", chol, w[:, :, order])
+    chunk = max(1, CHUNK_ELEMENTS // (n * truth.shape[1] ** 2))  # scans whose T×T factors at once
+    for k in range(0, k_scans, chunk):
+        part = truth[k : k + chunk, order]
+        kappa = correlation_coefficient(per_channel(true_rho(scenario, part), n), model)
+        chol = semidefinite_cholesky(np.moveaxis(kappa, -1, 1))  # (K, n, T, T)
+        noise[:, k : k + chunk, order] = np.einsum(
+            "kcij,rkjc->rkic", chol, w[:, k : k + chunk, order]
+        )
 
     # The radar's clock runs τ ahead: the plot stamped t is of the target at t - τ; its range is
     # off by g·r besides the offsets.

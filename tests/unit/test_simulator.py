@@ -20,6 +20,7 @@ from errxfer.services.core.spatial import (
     pair_samples,
 )
 from errxfer.services.core.transfer import CorrelationModel, wrap_channels
+from errxfer.services.simulator import scenario as scenario_module
 from errxfer.services.simulator.feed import feed
 from errxfer.services.simulator.scenario import (
     reference_indices,
@@ -174,3 +175,13 @@ def test_alpha_fitted_from_a_simulated_scenario_within_20_percent() -> None:
     assert est.pairs == 300 * 6
     np.testing.assert_allclose(est.alpha_per_m, 1e-4, rtol=0.2)
     assert np.all(np.abs(est.alpha_per_m - 1e-4) < 3 * est.sd_per_m)
+
+
+def test_the_errors_are_drawn_in_chunks_of_scans_with_the_same_numbers(monkeypatch) -> None:
+    """The T×T correlation factors are made a few scans at a time (memory bounded by
+    CHUNK_ELEMENTS), drawing the same numbers as all at once."""
+    s = Scenario(steps=7, targets=SQUARE, correlation={"alpha_per_m": 1e-4})
+    whole = simulate(s, 2, np.random.default_rng(16))
+    monkeypatch.setattr(scenario_module, "CHUNK_ELEMENTS", 3 * 2 * len(SQUARE) ** 2)  # 3 scans
+    chunked = simulate(s, 2, np.random.default_rng(16))
+    np.testing.assert_array_equal(chunked.z, whole.z)
