@@ -1,20 +1,26 @@
 # `make run` and `make test` do all the set-up on a fresh machine: they build .venv from
-# pyproject.toml (registries only), then act.
-PYTHON ?= python3
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# pyproject.toml (registries only), then act. `run` installs what running needs (RUNTIME); the
+# tests and linters (the dev extra) come with `make test` (STAMP).
+PYTHON  ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+RUNTIME := $(VENV)/.runtime
+STAMP   := $(VENV)/.installed
 
 .PHONY: run test lint tools schema bench clean
 
-$(STAMP): pyproject.toml
+$(RUNTIME): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e .
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-run: $(STAMP)
+run: $(RUNTIME)
 	$(BIN)/errxfer demo
 
 lint: $(STAMP)
@@ -32,14 +38,14 @@ tools:
 test: lint tools
 	$(BIN)/pytest
 
-schema: $(STAMP)
+schema: $(RUNTIME)
 	$(BIN)/errxfer schema
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
 
 # Benchmarks print figures; they are not tests (a few minutes, on a quiet machine if possible).
-bench: $(STAMP)
+bench: $(RUNTIME)
 	$(BIN)/python -m bench.experiment
 	$(BIN)/python -m bench.memory
 	$(BIN)/python -m bench.pipeline

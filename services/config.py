@@ -8,7 +8,9 @@ are the class's parameters, word for word (a test holds them equal).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, get_args
+
+from pydantic import BaseModel
 
 from errxfer.schemas.scenario import CalibratorSpec, Correlation, Scenario
 from errxfer.services.core.biasmodel import BiasModel
@@ -32,6 +34,11 @@ CALIBRATORS: dict[str, type[Calibrator[Any]]] = {
         RandomWalkKalman,
         BiasModel,
     )
+}
+
+#: The `[calibrator]` entry's model of each kind in CALIBRATORS: its fields, the class's parameters.
+CALIBRATOR_SPECS: dict[str, type[BaseModel]] = {
+    spec.model_fields["kind"].default: spec for spec in get_args(get_args(CalibratorSpec)[0])
 }
 
 

@@ -3,12 +3,26 @@
 from __future__ import annotations
 
 import json
+import logging
+import re
+import threading
 from pathlib import Path
 
 import json5
 import zenoh
 
-from errxfer.services.bus.settings import QUEUES, BusSettings, check_endpoints, check_passwords
+from errxfer.services.bus.settings import (
+    QUEUES,
+    BusError,
+    BusSettings,
+    check_endpoints,
+    check_passwords,
+)
+
+log = logging.getLogger(__name__)
+
+#: Opening a session that has not connected after this long says that it is waiting, for what.
+WAIT_NOTICE_S = 0.2
 
 
 def file_enables_multicast(path: Path) -> bool:
@@ -98,5 +112,42 @@ def _tls(settings: BusSettings) -> dict[str, object]:
     return out
 
 
+def _configured(conf: zenoh.Config, path: str, mode: str) -> object:
+    """An entry of the final configuration, its mode's value where it has one per mode."""
+    value = json.loads(conf.get_json(path))
+    return value.get(mode) if isinstance(value, dict) else value
+
+
 def open_session(settings: BusSettings) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings))
+    """A session for these settings. While the first connection is not made it says once, soon,
+    that it waits, for which endpoints and how long; a refused configuration (a bad or busy
+    endpoint) or no router in time is a BusError of one line."""
+    conf = zenoh_config(settings)
+    endpoints = _configured(conf, "connect/endpoints", settings.mode) or []
+    timeout_ms = _configured(conf, "connect/timeout_ms", settings.mode)
+    limit = (
+        "no time limit"
+        if not isinstance(timeout_ms, int | float) or timeout_ms < 0
+        else f"up to {timeout_ms / 1000:g} s"
+    )
+    where = ", ".join(map(str, endpoints)) if isinstance(endpoints, list) else str(endpoints)
+    notice = threading.Timer(
+        WAIT_NOTICE_S,
+        log.warning,
+        ("waiting for a zenoh router at %s (%s; ERRXFER_CONNECT_TIMEOUT_S)", where, limit),
+    )
+    notice.daemon = True
+    if endpoints:
+        notice.start()
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+        if "Unable to connect" in text:
+            raise BusError(
+                f"could not connect to a zenoh router at {where} ({limit}): none is running there,"
+                " or it refuses these credentials or certificates"
+            ) from exc
+        raise BusError(f"zenoh refused the session's configuration: {text}") from exc
+    finally:
+        notice.cancel()

@@ -30,7 +30,12 @@ EXAMPLE_PASSWORD_SUFFIX = "-example-password"
 PLAIN_PROTOCOLS = frozenset({"tcp", "udp", "ws"})  # readable on the wire
 
 
-class InsecureBus(ValueError):
+class BusError(Exception):
+    """The bus cannot be joined as configured (an endpoint refused, no router in time): its
+    message is one line for the user."""
+
+
+class InsecureBus(BusError, ValueError):
     """A bus configuration that would expose the deployment: refused at start-up."""
 
 

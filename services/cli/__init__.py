@@ -9,6 +9,12 @@ a settings field shows that field's default and ERRXFER_* variable, read from th
 
 A command imports only its own group (its help reads its settings models, which import their
 services): `errxfer alive` stays a light health check.
+
+Errors are handled here, once for every command (`main`): an ordinary mistake (a flag's value
+out of its setting's bounds, a file that is missing, malformed or holds an unknown field, a
+zenoh endpoint refused or a router not reached in time) ends in one line naming the flag,
+variable or file and what was wrong, exit status 2; anything else is an internal error, one
+line and exit status 1. `--debug` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -80,43 +86,76 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def add_global_options(p: argparse.ArgumentParser, top: bool) -> None:
+    """The options taken before or after the command (after it, `top` False: unset, they leave
+    the value given before it)."""
+
+    def default(value: object) -> object:
+        return value if top else argparse.SUPPRESS
+
+    p.add_argument(
+        "--log-level",
+        type=str.upper,
+        choices=LEVELS,
+        default=default("WARNING"),
+        metavar="LEVEL",
+        help=f"logging level: {', '.join(LEVELS)} (any case)",
+    )
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        default=default(False),
+        help="on an error, show its traceback instead of one line",
+    )
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser of every command, or (`command`) of that command's group only."""
+    from errxfer.services.cli.options import Help
+
     parser = argparse.ArgumentParser(
         prog="errxfer",
         description="Error transfer and correction between radar measurements, over Eclipse Zenoh.",
+        epilog="`errxfer COMMAND --help` shows a command's options and examples.",
+        formatter_class=Help,
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    add_global_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
     for group in groups:
         importlib.import_module(f"errxfer.services.cli.{group}").add_parsers(sub)
+    for each in sub.choices.values():
+        add_global_options(each, top=False)
     return parser
 
 
-def _command(argv: Sequence[str] | None) -> str | None:
-    """The command named on the command line, if any (before the whole parser is built)."""
-    first = argparse.ArgumentParser(add_help=False)
-    first.add_argument("--log-level")
-    first.add_argument("command", nargs="?")
-    known, _ = first.parse_known_args(argv)
-    command: str | None = known.command
-    return command
+def _command(argv: Sequence[str]) -> str | None:
+    """The command named on the command line, if any (before the whole parser is built): the
+    first word that names one (what comes before it are global options and their values)."""
+    return next((a for a in argv if a in GROUPS), None)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its ordinary mistakes end in one line and exit status 2 (see above)."""
     import logging
 
-    args = build_parser(_command(argv)).parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    from errxfer.services.bus.settings import InsecureBus
-
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args: argparse.Namespace | None = None
     try:
+        args = build_parser(_command(argv)).parse_args(argv)
+        logging.basicConfig(
+            level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        )
         code: int = args.run(args)
-    except InsecureBus as e:
-        print(f"errxfer: refusing to start: {e}", file=sys.stderr)
-        return 2
+    except Exception as exc:
+        if args.debug if args is not None else "--debug" in argv:
+            raise
+        from errxfer.services.cli.options import explain
+
+        line, code = explain(exc, args)
+        print(line, file=sys.stderr)
     return code

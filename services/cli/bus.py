@@ -6,27 +6,43 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from errxfer.services.bus.settings import BusSettings
-from errxfer.services.cli.options import given, setting, setting_help, variable
+from pydantic import TypeAdapter, ValidationError
+
+from errxfer.services.bus.settings import BusSettings, Endpoint
+from errxfer.services.cli.options import (
+    UsageError,
+    from_file,
+    given,
+    name_field,
+    setting,
+    setting_help,
+    variable,
+)
+
+_ENDPOINT: TypeAdapter[str] = TypeAdapter(Endpoint)
 
 
 def zenoh_endpoint(value: str) -> str:
-    """A `--connect` value: a zenoh endpoint, never a Rerun viewer's URL."""
+    """A `--connect` or `--listen` value: a zenoh endpoint, never a Rerun viewer's URL."""
     if value.startswith("rerun"):
-        raise SystemExit(
-            f"errxfer: --connect takes zenoh endpoints; for the Rerun viewer {value!r} use"
-            f" --rerun-connect {value}"
+        raise argparse.ArgumentTypeError(
+            f"takes zenoh endpoints; for the Rerun viewer {value!r} use --rerun-connect {value}"
         )
-    return value
+    try:
+        return _ENDPOINT.validate_python(value)
+    except ValidationError:
+        raise argparse.ArgumentTypeError(
+            f"not a zenoh endpoint (PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447), got {value!r}"
+        ) from None
 
 
 def zenoh_overrides(path: str) -> dict[str, Any]:
     """A `--zenoh-overrides` file: one json5 object of zenoh config entries."""
     import json5
 
-    data = json5.loads(Path(path).read_text(encoding="utf-8"))
+    data = from_file(Path(path), lambda p: json5.loads(p.read_text(encoding="utf-8")))
     if not isinstance(data, dict):
-        raise SystemExit(f"errxfer: {path} must hold one json5 object of config entries")
+        raise UsageError(f"{path}: must hold one json5 object of config entries")
     return data
 
 
@@ -39,7 +55,9 @@ def add_bus_arguments(p: argparse.ArgumentParser, **defaults: object) -> None:
     def option(field: str, *flags: str, help: str, **kwargs: Any) -> None:
         if field in defaults:
             help = setting_help(BusSettings, field, help, defaults[field])
-            g.add_argument(*flags, dest=variable(BusSettings, field), help=help, **kwargs)
+            dest = variable(BusSettings, field)
+            g.add_argument(*flags, dest=dest, help=help, **kwargs)
+            name_field(g, BusSettings, field, flags[0], dest, dest)
         else:
             setting(g, BusSettings, field, *flags, help=help, **kwargs)
 
@@ -55,8 +73,16 @@ def add_bus_arguments(p: argparse.ArgumentParser, **defaults: object) -> None:
         "listen",
         "--listen",
         action="append",
+        type=zenoh_endpoint,
         metavar="ENDPOINT",
         help="zenoh endpoint to listen on (repeatable)",
+    )
+    option(
+        "connect_timeout_s",
+        "--connect-timeout",
+        type=float,
+        metavar="S",
+        help="how long opening the session waits for its first connection, s (-1: forever)",
     )
     option("mode", "--mode", choices=["peer", "client", "router"], help="zenoh mode")
     option("zenoh_config", "--zenoh-config", type=Path, metavar="FILE", help="zenoh json5 file")

@@ -7,17 +7,80 @@ import argparse
 from pathlib import Path
 from typing import Any, get_args
 
-from errxfer.schemas.scenario import GainName
+from pydantic import BaseModel
+
+from errxfer.schemas.scenario import Correlation, GainName
 from errxfer.services.cli.bus import add_bus_arguments, bus_settings
-from errxfer.services.cli.options import given, pairs, setting, setting_help
+from errxfer.services.cli.options import (
+    UsageError,
+    command,
+    given,
+    name_field,
+    pairs,
+    setting,
+    setting_help,
+    shown,
+    variable,
+)
 from errxfer.services.cli.sites import add_site_arguments, site_settings
+from errxfer.services.config import CALIBRATOR_SPECS
 from errxfer.services.correction.settings import LIVE_RHO, CorrectionSettings
 
 S = CorrectionSettings
 
 
+def calibrator_flags() -> dict[str, tuple[str, str]]:
+    """Each calibrator kind's flag for each of its spec's fields, `--KIND-FIELD` (read from the
+    registry, `services.config.CALIBRATOR_SPECS`): {flag: (kind, field)}."""
+    return {
+        f"--{kind}-{name}".replace("_", "-"): (kind, name)
+        for kind, spec in CALIBRATOR_SPECS.items()
+        for name in spec.model_fields
+        if name != "kind"
+    }
+
+
+def add_calibrator_arguments(p: argparse.ArgumentParser) -> None:
+    """--calibrator KIND and the flags of each kind's parameters, their help from its spec."""
+    g = p.add_argument_group(
+        "calibrator", "--calibrator KIND, then only that kind's flags (--KIND-PARAMETER)"
+    )
+    default = S.model_fields["calibrator"].get_default(call_default_factory=True)
+    g.add_argument(
+        "--calibrator",
+        choices=list(CALIBRATOR_SPECS),
+        help=f"the bias calibrator (default {default.kind}; {variable(S, 'calibrator')})",
+    )
+    name_field(g, S, "calibrator", "--calibrator", "calibrator", variable(S, "calibrator"))
+    for flag, (kind, name) in calibrator_flags().items():
+        spec: type[BaseModel] = CALIBRATOR_SPECS[kind]
+        field = spec.model_fields[name]
+        many = "list" in str(field.annotation)
+        about = f": {field.description}" if field.description else ""
+        g.add_argument(
+            flag,
+            dest=flag,
+            nargs="+" if many else None,
+            metavar="V",
+            help=f"{kind}'s {name}{about} (default {shown(field.default)})",
+        )
+        name_field(g, S, f"calibrator.{kind}.{name}", flag, flag, variable(S, "calibrator"))
+
+
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("correct", help="the correction service (ERRXFER_CORRECT_* variables too)")
+    p = command(
+        sub,
+        "correct",
+        "the correction service (ERRXFER_CORRECT_* variables too)",
+        [
+            "errxfer correct --reference T1  # correct every sensor's plots by T1's GPS",
+            "errxfer correct --reference T1 --rho 0.9 --gain mmse --calibrator window"
+            " --window-length 30",
+            "errxfer correct --reference T1 --sensor R1 --instance a --state-dir /var/lib/errxfer",
+        ],
+        description="The correction service: each sensor's plots corrected by the error of its"
+        " reference targets' GPS (the paper's eqs. 4-13), published on corrected/SENSOR.",
+    )
     p.set_defaults(run=run)
     setting(
         p,
@@ -40,48 +103,26 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     setting(p, S, "gain", "--gain", choices=list(get_args(GainName)), help="random-error gain")
     p.add_argument(
         "--correlation",
-        choices=["variance_share", "coefficient"],
-        help="what ρ means (default variance_share)",
+        choices=list(get_args(Correlation.model_fields["model"].annotation)),
+        help=f"what ρ means (default {Correlation.model_fields['model'].default})",
     )
     p.add_argument(
         "--rho",
         type=float,
         nargs="+",
         metavar="R",
-        help=f"ρ, or ρ_r ρ_θ (default {LIVE_RHO:g}: bias correction only)",
+        help=f"ρ the correction assumes between the reference's and the other targets' random"
+        f" errors, or ρ_r ρ_θ (default {LIVE_RHO:g}: bias correction only)",
     )
     p.add_argument(
         "--alpha", type=float, nargs="+", metavar="A", help="ρ = exp(-α·d): α, or α_r α_θ, 1/m"
     )
-    p.add_argument(
-        "--calibrator",
-        choices=["cumulative", "window", "forgetting", "kalman", "bias_model"],
-        help="the bias calibrator (default cumulative)",
-    )
-    p.add_argument(
-        "--bias-parameters",
-        metavar="P,P,...",
-        help=(
-            "bias_model: range_offset_m,bearing_offset_rad (always) and any of"
-            " elevation_offset_rad, range_gain, time_offset_s (default all but elevation)"
-        ),
-    )
-    p.add_argument("--window", type=int, metavar="N", help="window length, scans")
-    p.add_argument("--forgetting", type=float, metavar="F", help="forgetting factor in (0, 1]")
-    p.add_argument(
-        "--kalman-q",
-        type=float,
-        nargs=2,
-        metavar=("Q_R", "Q_THETA"),
-        help="random-walk q, m²/s and rad²/s",
-    )
-    p.add_argument(
-        "--observable-ratio",
-        type=float,
-        metavar="R",
-        help="bias_model: use a parameter once the data bring its variance below R of its"
-        " prior's (default 4e-4)",
-    )
+    correlation = variable(S, "correlation")
+    name_field(p, S, "correlation", "--rho or --alpha", "rho", correlation)
+    name_field(p, S, "correlation.model", "--correlation", "correlation", correlation)
+    name_field(p, S, "correlation.rho", "--rho", "rho", correlation)
+    name_field(p, S, "correlation.alpha_per_m", "--alpha", "alpha", correlation)
+    add_calibrator_arguments(p)
     setting(
         p, S, "c", "--c", type=float, nargs=2, metavar=("C_R", "C_THETA"), help="C = diag(C_r, C_θ)"
     )
@@ -229,32 +270,32 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
     correlation: dict[str, object] = {}
     if args.correlation:
         correlation["model"] = args.correlation
-    if args.rho:
-        correlation["rho"] = args.rho[0] if len(args.rho) == 1 else tuple(args.rho[:2])
-    if args.alpha:
-        correlation["alpha_per_m"] = (
-            args.alpha[0] if len(args.alpha) == 1 else tuple(args.alpha[:2])
-        )
+    for flag, field in (("--rho", "rho"), ("--alpha", "alpha_per_m")):
+        value = getattr(args, flag[2:])
+        if value and len(value) > 2:
+            raise UsageError(f"{flag} takes one value or one per channel (two), got {len(value)}")
+        if value:
+            correlation[field] = value[0] if len(value) == 1 else tuple(value)
     if correlation:
         values["correlation"] = correlation
-    if args.calibrator:
-        values["calibrator"] = _calibrator(args)
+    calibrator = _calibrator(args)
+    if calibrator:
+        values["calibrator"] = calibrator
     return CorrectionSettings(**values)
 
 
 def _calibrator(args: argparse.Namespace) -> dict[str, object]:
-    """The calibrator spec of --calibrator and the flags of its kind."""
-    cal: dict[str, object] = {"kind": args.calibrator}
-    if args.calibrator == "window" and args.window:
-        cal["length"] = args.window
-    if args.calibrator == "forgetting" and args.forgetting:
-        cal["factor"] = args.forgetting
-    if args.calibrator == "bias_model" and args.bias_parameters:
-        cal["parameters"] = args.bias_parameters.split(",")
-    if args.calibrator == "bias_model" and args.observable_ratio:
-        cal["observable_ratio"] = args.observable_ratio
-    if args.calibrator == "kalman" and args.kalman_q:
-        cal["q_range_m2_per_s"], cal["q_bearing_rad2_per_s"] = args.kalman_q
+    """The calibrator spec of --calibrator and the flags of its kind; another kind's flag is
+    refused (it would be ignored)."""
+    cal: dict[str, object] = {"kind": args.calibrator} if args.calibrator else {}
+    for flag, (kind, name) in calibrator_flags().items():
+        value = getattr(args, flag)
+        if value is None:
+            continue
+        if kind != args.calibrator:
+            chosen = f"not {args.calibrator}" if args.calibrator else "which is not given"
+            raise UsageError(f"{flag} applies to --calibrator {kind}, {chosen}")
+        cal[name] = value
     return cal
 
 

@@ -5,12 +5,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from errxfer.services.cli.options import command, from_file
+
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
+    p = command(
+        sub,
         "deploy-config",
-        help="a deployment file -> the router config (ACL), credentials and one env file per"
-        " identity",
+        "a deployment file -> the router config (ACL), credentials and one env file per identity",
+        [
+            "errxfer deploy-config deploy/deployment.toml  # write deploy/zenoh and deploy/secrets",
+            "errxfer deploy-config deploy/deployment.toml --check  # CI: is the ACL up to date?",
+            "errxfer deploy-config site.toml --out /etc/errxfer",
+        ],
     )
     p.set_defaults(run=run)
     p.add_argument("deployment", type=Path, help="the deployment, TOML (deploy/deployment.toml)")
@@ -18,7 +25,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--out",
         type=Path,
         default=Path("deploy"),
-        help="writes OUT/zenoh/router.json5 and OUT/secrets/ (default deploy)",
+        metavar="OUT",
+        help="writes OUT/zenoh/router.json5 and OUT/secrets/",
     )
     p.add_argument(
         "--check",
@@ -31,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from errxfer.services.deploy import files
     from errxfer.services.deploy.plan import router_json5
 
-    deployment = files.load(args.deployment)
+    deployment = from_file(args.deployment, files.load)
     if args.check:
         router = args.out / "zenoh" / "router.json5"
         expected = router_json5(deployment, str(args.deployment))

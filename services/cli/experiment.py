@@ -10,15 +10,22 @@ from pathlib import Path
 from typing import get_args
 
 from errxfer.schemas.scenario import GainName
+from errxfer.services.cli.options import UsageError, bounded, command
 from errxfer.services.cli.scenario import merged_scenario
 
 PAPER_RHOS = (0.2, 0.5, 0.9, 0.99)
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
+    p = command(
+        sub,
         "experiment",
-        help="the paper's Section 6 as a Monte-Carlo (Figs. 2 and 3)",
+        "the paper's Section 6 as a Monte-Carlo (Figs. 2 and 3)",
+        [
+            "errxfer experiment  # the paper's sweep of ρ, 200 runs each",
+            "errxfer experiment --rho 0.9 --gain mmse --runs 50  # one ρ, the MMSE gain",
+            "errxfer experiment --scenario s.toml --json out.json --plot fig.png",
+        ],
         description=(
             "Monte-Carlo of error transfer and correction. Defaults are the paper's; a scenario "
             "file (JSON or TOML) sets any field, and flags override the file. Without --rho and "
@@ -27,20 +34,24 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     p.set_defaults(run=run)
     p.add_argument(
-        "--scenario", type=Path, help="scenario file, JSON or TOML (schemas/json/Scenario.json)"
+        "--scenario", type=Path, metavar="FILE", help="scenario file, JSON or TOML (Scenario.json)"
     )
     p.add_argument(
-        "--rho", type=float, nargs="+", metavar="R", help="ρ values to sweep, each in [0, 1]"
+        "--rho",
+        type=bounded(float, ge=0, le=1),
+        nargs="+",
+        metavar="R",
+        help="ρ values to sweep: each the ρ of the simulated errors and of the correction",
     )
-    p.add_argument("--runs", type=int, default=200, help="Monte-Carlo runs per ρ (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--runs", type=bounded(int, ge=1), default=200, help="Monte-Carlo runs per ρ")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
-        "--gain", choices=list(get_args(GainName)), help="random-error gain (default: paper)"
+        "--gain", choices=list(get_args(GainName)), help="random-error gain (default paper)"
     )
     p.add_argument(
         "--correlation",
         choices=["variance_share", "coefficient"],
-        help="what ρ means (default: variance_share)",
+        help="what ρ means (default variance_share)",
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="draw Figs. 2 and 3")
@@ -52,10 +63,6 @@ def run(args: argparse.Namespace) -> int:
     from errxfer.services.experiment import report
     from errxfer.services.experiment.montecarlo import sweep
 
-    if args.runs < 1:
-        raise SystemExit("errxfer experiment: --runs must be >= 1")
-    if args.rho is not None and not all(0.0 <= r <= 1.0 for r in args.rho):
-        raise SystemExit(f"errxfer experiment: every --rho must be in [0, 1], got {args.rho}")
     scenario = merged_scenario(args.scenario, correlation_model=args.correlation, gain=args.gain)
     rhos: Sequence[float] | None = args.rho
     if rhos is None and not {"rho", "alpha_per_m"} & scenario.correlation.model_fields_set:
@@ -67,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             results = sweep(scenario, rhos, args.runs, args.seed, progress=bar.update)
         except ValueError as exc:
-            raise SystemExit(f"errxfer experiment: {exc}") from None
+            raise UsageError(str(exc)) from None
     elapsed = time.perf_counter() - start
 
     print(

@@ -4,33 +4,72 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from errxfer.services.cli.bus import add_bus_arguments, bus_settings
+from errxfer.services.cli.options import bounded, command
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("tail", help="print live messages from the bus, one JSON line each")
+    p = command(
+        sub,
+        "tail",
+        "print live messages from the bus, one JSON line each",
+        [
+            "errxfer tail 'corrected/**'  # every corrected plot and scan",
+            "errxfer tail 'rejected/**' --count 10  # the next ten rejections",
+            "errxfer tail radar/R1 --connect tcp/10.0.0.2:7447 --plain-tcp",
+        ],
+    )
     p.set_defaults(run=run_tail)
     p.add_argument(
         "key", metavar="KEY", help="key expression under the root, e.g. corrected/** or radar/R1"
     )
-    p.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    p.add_argument("--count", type=bounded(int, ge=1), metavar="N", help="stop after N messages")
     add_bus_arguments(p)
 
-    p = sub.add_parser("state", help="print a sensor's bias state (a query of state/SENSOR)")
-    p.set_defaults(run=run_state)
-    p.add_argument("sensor", metavar="SENSOR", help="sensor id, or * for every sensor")
-    p.add_argument(
-        "--timeout", type=float, default=2.0, metavar="S", help="query timeout (default 2 s)"
+    _query(
+        command(
+            sub,
+            "state",
+            "print a sensor's bias state (a query of state/SENSOR)",
+            ["errxfer state R1  # R1's bias, as JSON", "errxfer state '*' --timeout 5"],
+        ),
+        run_state,
+        "sensor",
+        "SENSOR",
+        "sensor id, or * for every sensor",
     )
-    add_bus_arguments(p)
+    _query(
+        command(
+            sub,
+            "alive",
+            "exit 0 if a service is alive on the bus (health checks)",
+            [
+                "errxfer alive correction  # any correction service",
+                "errxfer alive correction/a --timeout 5 --connect-timeout 5",
+            ],
+        ),
+        run_alive,
+        "service",
+        "SERVICE[/INSTANCE]",
+        "e.g. correction or correction/a",
+    )
 
-    p = sub.add_parser("alive", help="exit 0 if a service is alive on the bus (health checks)")
-    p.set_defaults(run=run_alive)
-    p.add_argument("service", metavar="SERVICE[/INSTANCE]", help="e.g. correction or correction/a")
+
+def _query(
+    p: argparse.ArgumentParser,
+    run: Callable[[argparse.Namespace], int],
+    name: str,
+    metavar: str,
+    help: str,
+) -> None:
+    """A command that asks the bus one question (state, alive): its subject, its timeout."""
+    p.set_defaults(run=run)
+    p.add_argument(name, metavar=metavar, help=help)
     p.add_argument(
-        "--timeout", type=float, default=2.0, metavar="S", help="query timeout (default 2 s)"
+        "--timeout", type=bounded(float, gt=0), default=2.0, metavar="S", help="query timeout, s"
     )
     add_bus_arguments(p)
 

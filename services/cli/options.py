@@ -1,14 +1,194 @@
 """What the commands' flags share: a flag that lands in a settings field takes its help's default
-and its ERRXFER_* variable from the settings model itself, so that the two cannot drift."""
+and its ERRXFER_* variable from the settings model itself, so that the two cannot drift; every
+other option's help shows its argparse default (`Help`). Each command is made by `command`, with
+a description and examples.
+
+Ordinary mistakes become one line (`UsageError`, or a pydantic ValidationError that `explain`
+words by the flag, variable or file its value came from: `FIELDS`, filled by `setting` and
+`name_field`)."""
 
 from __future__ import annotations
 
 import argparse
-from typing import Any
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
+T = TypeVar("T")
 _MODEL = object()  # "the model's own default"
+FIELDS = "_fields"  # the parser default that maps "Model.field.path" to (flag, dest, variable)
+
+
+class UsageError(Exception):
+    """An ordinary mistake on the command line or in a file it names: one line, exit status 2."""
+
+
+class Help(argparse.RawDescriptionHelpFormatter):
+    """Examples as written; an option's help ends with its default, read from the parser (a
+    settings flag's help names its model's default and variable already, `setting_help`)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "(default " in text or default in (None, False, [], argparse.SUPPRESS) or not text:
+            return text
+        if not action.option_strings and action.nargs not in ("?", "*"):
+            return text
+        return f"{text} (default {shown(default)})"
+
+
+def command(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    help: str,
+    examples: Sequence[str],
+    description: str = "",
+) -> argparse.ArgumentParser:
+    """A command's parser: `help` in the command list, `description` (or `help`) atop its own
+    help, and `examples` (command lines, each with what it does after `#`) below it."""
+    width = max(len(e.split("  #")[0]) for e in examples)
+    lines = []
+    for e in examples:
+        line, _, note = e.partition("  #")
+        lines.append(f"  {line.ljust(width)}  # {note.strip()}" if note else f"  {line}")
+    return sub.add_parser(
+        name,
+        help=help,
+        description=description or help[:1].upper() + help[1:] + ".",
+        epilog="examples:\n" + "\n".join(lines),
+        formatter_class=Help,
+    )
+
+
+def bounded(
+    kind: Callable[[str], T],
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+) -> Callable[[str], T]:
+    """An argparse type: `kind` of the text, finite, at least `ge` (or above `gt`), at most `le`."""
+    low = (
+        ""
+        if ge is None and gt is None
+        else f"{'>=' if gt is None else '>'} {ge if gt is None else gt:g}"
+    )
+    if low and le is not None and ge is not None:
+        bound = f"in [{ge:g}, {le:g}]"
+    else:
+        bound = " and ".join(b for b in (low, "" if le is None else f"<= {le:g}") if b)
+
+    def parse(text: str) -> T:
+        value = kind(text)
+        number = float(value)  # type: ignore[arg-type]
+        if not (
+            math.isfinite(number)
+            and (ge is None or number >= ge)
+            and (gt is None or number > gt)
+            and (le is None or number <= le)
+        ):
+            raise argparse.ArgumentTypeError(f"must be {bound or 'finite'}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse's "invalid float value: 'x'"
+    return parse
+
+
+def name_field(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup,
+    model: type[BaseModel],
+    path: str,
+    flag: str | None,
+    dest: str | None,
+    env: str | None = None,
+) -> None:
+    """Say that `model`'s field `path` (dotted) comes from `flag` (given when `dest` is set), or
+    else from the variable `env`: what `explain` names when that field is refused."""
+    fields: dict[str, tuple[str | None, str | None, str | None]] | None = p.get_default(FIELDS)
+    if fields is None:
+        fields = {}
+        p.set_defaults(**{FIELDS: fields})
+    fields[f"{model.__name__}.{path}"] = (flag, dest, env)
+
+
+def _loc(loc: tuple[int | str, ...]) -> list[str]:
+    """A pydantic error's location without the union members' tags (constrained-float, ...)."""
+    return [str(x) for x in loc if isinstance(x, int) or str(x).isidentifier()]
+
+
+def _words(error: Any) -> str:
+    """One pydantic error as a line's end: what was wrong, and the value."""
+    kind, ctx = error["type"], error.get("ctx", {})
+    bounds = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<="}
+    if kind in bounds or kind == "less_than":
+        what = f"must be {bounds.get(kind, '<')} {shown(next(iter(ctx.values())))}"
+    elif kind == "extra_forbidden":
+        return "unknown field"
+    elif kind == "missing":
+        return "missing"
+    else:
+        what = error["msg"].replace("Input should be", "must be").replace("Value error, ", "")
+    value = error.get("input")
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return f"{what}, got {shown(value)}"
+    return f"{what}, got {value!r}" if isinstance(value, str) else what
+
+
+def validation_text(
+    exc: ValidationError, args: argparse.Namespace | None = None, prefix: str = ""
+) -> str:
+    """`exc` in one line: for each refused field, where its value came from (a flag, a variable,
+    or the dotted path `prefix`.field) and what was wrong; the first error of each field only."""
+    fields: dict[str, tuple[str | None, str | None, str | None]] = getattr(args, FIELDS, None) or {}
+    said: dict[str, str] = {}
+    for error in exc.errors():
+        loc = _loc(error["loc"])
+        where = prefix + ".".join(loc)
+        for n in range(len(loc), 0, -1):
+            entry = fields.get(f"{exc.title}.{'.'.join(loc[:n])}")
+            if entry is None:
+                continue
+            flag, dest, env = entry
+            given = dest is not None and getattr(args, dest, None) is not None
+            where = (flag if given or env is None else env) or where
+            where += "".join(f".{x}" for x in loc[n:]) if not flag or not given else ""
+            break
+        said.setdefault(where, f"{where}: {_words(error)}")
+    return "; ".join(said.values())
+
+
+def explain(exc: Exception, args: argparse.Namespace | None) -> tuple[str, int]:
+    """The line that reports `exc`, and the exit status: 2 for an ordinary mistake, 1 else."""
+    from errxfer.services.bus.settings import BusError, InsecureBus
+
+    if isinstance(exc, InsecureBus):
+        return f"errxfer: refusing to start: {exc}", 2
+    if isinstance(exc, UsageError | BusError):
+        return f"errxfer: error: {exc}", 2
+    if isinstance(exc, ValidationError):
+        return f"errxfer: error: {validation_text(exc, args)}", 2
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"errxfer: error: {exc.filename}: {exc.strerror or exc}", 2
+    return (
+        f"errxfer: internal error: {type(exc).__name__}: {exc}"
+        " (re-run with --debug for the traceback, and report it)",
+        1,
+    )
+
+
+def from_file(path: Path, load: Callable[[Path], T]) -> T:
+    """`load(path)`; a file that cannot be read, parsed or validated is a UsageError naming it
+    (and, for a refused field, the field's path in the file)."""
+    try:
+        return load(path)
+    except OSError as exc:
+        raise UsageError(f"{path}: {exc.strerror or exc}") from exc
+    except ValidationError as exc:
+        raise UsageError(f"{path}: {validation_text(exc)}") from exc
+    except ValueError as exc:  # TOMLDecodeError, JSONDecodeError, json5's
+        raise UsageError(f"{path}: {exc}") from exc
 
 
 def variable(model: type[BaseModel], field: str) -> str:
@@ -50,13 +230,12 @@ def setting(
     """A flag whose value lands in `model.field`: its dest is the field's variable (read back by
     `given`), unset it is None (the environment's value stands), its help names default and
     variable."""
-    p.add_argument(
-        *flags,
-        dest=variable(model, field),
-        default=None,
-        help=setting_help(model, field, help),
-        **kwargs,
-    )
+    dest = variable(model, field)
+    for name in model.model_fields:  # a field without a flag is set by its variable only
+        if p.get_default(FIELDS) is None or f"{model.__name__}.{name}" not in p.get_default(FIELDS):
+            name_field(p, model, name, None, None, variable(model, name))
+    p.add_argument(*flags, dest=dest, default=None, help=setting_help(model, field, help), **kwargs)
+    name_field(p, model, field, flags[0], dest, dest)
 
 
 def given(args: argparse.Namespace, model: type[BaseModel]) -> dict[str, Any]:
@@ -76,5 +255,5 @@ def pairs(values: list[str] | None, flag: str, form: str) -> dict[str, str] | No
         return None
     bad = [v for v in values if "=" not in v]
     if bad:
-        raise SystemExit(f"errxfer: {flag} takes {form}, got {bad[0]!r}")
+        raise UsageError(f"{flag} takes {form}, got {bad[0]!r}")
     return dict(v.split("=", 1) for v in values)

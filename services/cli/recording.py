@@ -9,22 +9,46 @@ import threading
 from pathlib import Path
 
 from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
-from errxfer.services.cli.options import pairs
+from errxfer.services.cli.options import UsageError, bounded, command, pairs
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("record", help="write everything on the bus to a file, one sample a line")
+    p = command(
+        sub,
+        "record",
+        "write everything on the bus to a file, one sample a line",
+        [
+            "errxfer record bus.jsonl  # until Ctrl-C",
+            "errxfer record bus.jsonl --duration 60  # one minute",
+            "errxfer record bus.jsonl --count 1000",
+        ],
+    )
     p.set_defaults(run=run_record)
     p.add_argument("file", type=Path, metavar="FILE", help="the recording (JSON lines)")
-    p.add_argument("--count", type=int, metavar="N", help="stop after N samples")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--count", type=bounded(int, ge=1), metavar="N", help="stop after N samples")
+    p.add_argument(
+        "--duration", type=bounded(float, gt=0), metavar="S", help="stop after S seconds"
+    )
     add_bus_arguments(p)
 
-    p = sub.add_parser("replay", help="publish a recording with its timing, or faster")
+    p = command(
+        sub,
+        "replay",
+        "publish a recording with its timing, or faster",
+        [
+            "errxfer replay bus.jsonl  # the feeds (radar, GPS, truth) at their recorded pace",
+            "errxfer replay bus.jsonl --fast --wait-for correction",
+            "errxfer replay bus.jsonl --speed 10 --all  # every kind, ten times faster",
+        ],
+    )
     p.set_defaults(run=run_replay)
     p.add_argument("file", type=Path, metavar="FILE", help="a recording (record or import)")
     p.add_argument(
-        "--speed", type=float, default=1.0, metavar="F", help="F times the recorded pace"
+        "--speed",
+        type=bounded(float, gt=0),
+        default=1.0,
+        metavar="F",
+        help="F times the recorded pace",
     )
     p.add_argument("--fast", action="store_true", help="as fast as the bus takes it")
     p.add_argument(
@@ -33,17 +57,26 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     add_wait_for_argument(p)
     add_bus_arguments(p)
 
-    p = sub.add_parser(
+    p = command(
+        sub,
         "import",
-        help="radar plots and GPS fixes from CSV files, as a recording to replay",
+        "radar plots and GPS fixes from CSV files, as a recording to replay",
+        [
+            "errxfer import --radar plots.csv --gps fixes.csv --out feed.jsonl",
+            "errxfer import --radar r.csv --sensor R1 --azimuth north_cw_deg --out feed.jsonl",
+            "errxfer import --gps g.csv --target T1 --column time_s=Time --out gps.jsonl",
+        ],
         description=(
-            "Columns are documented in services/recording/csvimport.py and the README; an"
-            " example is deploy/examples/feed/."
+            "Radar plots and GPS fixes from CSV files, as a recording to replay (at least one"
+            " --radar or --gps file). Columns are documented in services/recording/csvimport.py"
+            " and the README; an example is deploy/examples/feed/."
         ),
     )
     p.set_defaults(run=run_import)
-    p.add_argument("--radar", type=Path, action="append", default=[], metavar="CSV")
-    p.add_argument("--gps", type=Path, action="append", default=[], metavar="CSV")
+    p.add_argument(
+        "--radar", type=Path, action="append", default=[], metavar="CSV", help="radar plots"
+    )
+    p.add_argument("--gps", type=Path, action="append", default=[], metavar="CSV", help="GPS fixes")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the recording")
     p.add_argument("--sensor", help="sensor id of radar files without a sensor column")
     p.add_argument("--target", help="target id of GPS files without a target column")
@@ -80,7 +113,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         metavar="NAME=HEADER",
         help="the GPS files' header for a column (repeatable; over --column)",
     )
-    p.add_argument("--root", default="errxfer", help="root of the keys (default errxfer)")
+    p.add_argument("--root", default="errxfer", help="root of the keys")
 
 
 def run_record(args: argparse.Namespace) -> int:
@@ -125,6 +158,8 @@ def run_import(args: argparse.Namespace) -> int:
     from errxfer.services.core.frames import AzimuthConvention
     from errxfer.services.recording import csvimport, format
 
+    if not args.radar and not args.gps:
+        raise UsageError("import: give at least one --radar or --gps CSV file")
     try:
         per_sensor = dict(a.split("=", 1) for a in args.azimuth if "=" in a)
         default = [a for a in args.azimuth if "=" not in a]

@@ -6,27 +6,33 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from errxfer.schemas.scenario import Scenario
+from errxfer.schemas.scenario import Scenario
+from errxfer.services.cli.options import bounded, from_file, name_field
 
 
-def add_scenario_arguments(p: argparse.ArgumentParser, speed_default: float) -> None:
-    """The flags of a command that streams a scenario (simulate, demo)."""
-    p.add_argument("--scenario", type=Path, help="scenario file, JSON or TOML")
-    p.add_argument("--scans", type=int, metavar="N", help="scans to stream (the scenario's steps)")
+def add_scenario_file_arguments(p: argparse.ArgumentParser, rho: str) -> None:
+    """The scenario file and ρ, `rho` saying what ρ does in this command (README: "--rho")."""
     p.add_argument(
-        "--rho", type=float, metavar="R", help="ρ of the simulated errors and of the correction"
+        "--scenario", type=Path, metavar="FILE", help="scenario file, JSON or TOML (Scenario.json)"
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--rho", type=float, metavar="R", help=rho)
+    name_field(p, Scenario, "correlation.rho", "--rho", "rho")
+    name_field(p, Scenario, "steps", "--scans", "scans")
+
+
+def add_scenario_arguments(p: argparse.ArgumentParser, speed_default: float, rho: str) -> None:
+    """The flags of a command that streams a scenario (simulate, demo)."""
+    add_scenario_file_arguments(p, rho)
+    p.add_argument("--scans", type=int, metavar="N", help="scans to stream (the scenario's steps)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument(
         "--speed",
-        type=float,
+        type=bounded(float, gt=0),
         default=speed_default,
         metavar="F",
-        help=f"F times real time (default {speed_default})",
+        help="F times real time",
     )
     pace.add_argument("--fast", action="store_true", help="as fast as the bus takes it")
 
@@ -40,9 +46,7 @@ def merged_scenario(
 ) -> Scenario:
     """The scenario file (or the defaults) with what the command line gave written over it: a ρ
     replaces the file's ρ or α, a correlation model or gain replaces the file's."""
-    from errxfer.schemas.scenario import Scenario
-
-    data = Scenario.load(path).model_dump(exclude_unset=True) if path else {}
+    data = from_file(path, Scenario.load).model_dump(exclude_unset=True) if path else {}
     correlation = dict(data.get("correlation", {}))
     if steps is not None:
         data["steps"] = steps

@@ -4,9 +4,19 @@ from __future__ import annotations
 
 import argparse
 
+from errxfer.services.cli.options import command
+
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("schema", help="write the wire messages' JSON Schemas to schemas/json/")
+    p = command(
+        sub,
+        "schema",
+        "write the wire messages' JSON Schemas to schemas/json/",
+        [
+            "errxfer schema  # after changing a message in schemas/messages.py",
+            "errxfer schema --check  # CI: exit 1 if a checked-in schema has drifted",
+        ],
+    )
     p.set_defaults(run=run)
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
-from errxfer.services.cli.options import given, setting
+from errxfer.services.cli.options import command, given, setting
 from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
 from errxfer.services.cli.sites import add_site_arguments, site_settings
 from errxfer.services.tracker.service import TrackerSettings
@@ -14,17 +14,47 @@ from errxfer.services.viewer.service import ViewerSettings
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("router", help="a zenoh router for deployments without zenohd")
+    p = command(
+        sub,
+        "router",
+        "a zenoh router for deployments without zenohd",
+        [
+            "errxfer router  # listen on tcp/127.0.0.1:7447",
+            "errxfer router --listen tcp/127.0.0.1:7500 --connect tcp/10.0.0.2:7447 --plain-tcp",
+        ],
+    )
     p.set_defaults(run=run_router)
     add_bus_arguments(p, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
 
-    p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
+    p = command(
+        sub,
+        "simulate",
+        "stream a scenario's radar, GPS and truth like live feeds",
+        [
+            "errxfer simulate  # the default scenario in real time, to tcp/127.0.0.1:7447",
+            "errxfer simulate --scenario s.toml --speed 10 --wait-for correction",
+            "errxfer simulate --fast --scans 50 --rho 0.9 --seed 3",
+        ],
+    )
     p.set_defaults(run=run_simulate)
-    add_scenario_arguments(p, speed_default=1.0)
+    add_scenario_arguments(
+        p,
+        speed_default=1.0,
+        rho="ρ of the simulated errors (default: the scenario's); a correction assumes its own"
+        " (correct --rho)",
+    )
     add_wait_for_argument(p)
     add_bus_arguments(p)
 
-    p = sub.add_parser("track", help="constant-velocity tracks from raw and corrected plots")
+    p = command(
+        sub,
+        "track",
+        "constant-velocity tracks from raw and corrected plots",
+        [
+            "errxfer track  # tracks of every sensor's raw and corrected plots",
+            "errxfer track --accel-sigma 5 --max-missed 3 --site R1=0,0,30",
+        ],
+    )
     p.set_defaults(run=run_track)
     setting(
         p,
@@ -47,7 +77,16 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     add_site_arguments(p, TrackerSettings)
     add_bus_arguments(p)
 
-    p = sub.add_parser("view", help="log everything on the bus to Rerun")
+    p = command(
+        sub,
+        "view",
+        "log everything on the bus to Rerun",
+        [
+            "errxfer view --spawn  # a local Rerun viewer",
+            "errxfer view --serve-web  # the web viewer on 127.0.0.1",
+            "errxfer view --save bus.rrd --rerun-connect rerun+http://HOST:9876/proxy",
+        ],
+    )
     p.set_defaults(run=run_view)
     add_viewer_arguments(p)
     setting(
@@ -89,7 +128,7 @@ def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -
             type=Path,
             default=save,
             metavar="FILE.rrd",
-            help=f"recording (default {save})",
+            help="recording",
         )
         p.add_argument("--no-save", action="store_true", help="keep no recording")
     setting(

@@ -29,7 +29,7 @@ from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import GpsFix, RadarPlot
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.session import open_session
-from errxfer.services.bus.settings import BusSettings, InsecureBus
+from errxfer.services.bus.settings import BusError, BusSettings, InsecureBus
 from errxfer.services.demo import free_endpoint
 from errxfer.services.deploy import files
 from errxfer.services.deploy.plan import Deployment, router_json5
@@ -316,7 +316,7 @@ def test_only_the_owning_correction_answers_state_queries(secured):
     ("user", "password"), [("radar-R1", "wrong"), ("nobody", "x"), (None, None)]
 )
 def test_a_wrong_or_missing_password_cannot_open_a_session(secured, user, password):
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(BusError):
         open_session(secured.client(user, password or ""))
 
 
@@ -338,7 +338,7 @@ def test_a_service_refuses_an_example_password_unless_told_it_is_a_test(secured)
     with pytest.raises(InsecureBus, match="example password"):
         open_session(settings)
     allowed = settings.model_copy(update={"allow_example_credentials": True})
-    with pytest.raises(zenoh.ZError):  # allowed to try; the router does not know it
+    with pytest.raises(BusError):  # allowed to try; the router does not know it
         open_session(allowed)
 
 
@@ -381,7 +381,7 @@ def test_plain_tcp_beyond_loopback_is_refused_unless_allowed(tmp_path):
         open_session(BusSettings(mode="router", zenoh_config=bare))
     # Allowed, the session opens (and waits for nobody).
     allowed = BusSettings(connect=["tcp/192.0.2.1:7447"], connect_timeout_s=0, allow_plain_tcp=True)
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(BusError):
         open_session(allowed)
 
 
@@ -573,7 +573,7 @@ def tls_bus(tmp_path_factory, certs) -> Iterator[Bus]:
 def test_tls_clients_need_the_ca(tls_bus, certs):
     with open_session(tls_bus.client("remote")) as s:
         assert s.info.routers_zid()  # connected to the router
-    with pytest.raises(zenoh.ZError):  # no CA: the router is not trusted
+    with pytest.raises(BusError):  # no CA: the router is not trusted
         open_session(tls_bus.client("remote", tls_root_ca=certs / "router" / "router.pem"))
 
 
@@ -590,7 +590,7 @@ def test_with_mutual_tls_clients_need_their_own_certificate(tmp_path, certs, mtl
         with open_session(client(deployed, endpoint, "remote", **own)) as s:
             assert s.info.routers_zid()
         if mtls:
-            with pytest.raises(zenoh.ZError):
+            with pytest.raises(BusError):
                 open_session(client(deployed, endpoint, "remote"))  # no certificate of its own
         else:
             with open_session(client(deployed, endpoint, "remote")) as s:
@@ -647,7 +647,7 @@ def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus,
             assert [k for k, _ in remote.query_now(KEYS.state("R1"))] == ["errxfer/state/R1"]
             reader.join(TIMEOUT_S)
             assert [line.split()[0] for line in printed] == ["R1"] * 3
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(BusError):
             open_session(tls_bus.client("remote", tls_root_ca=certs / "client" / "client.pem"))
     finally:
         example.kill()

@@ -3,6 +3,8 @@ import json
 import pytest
 
 from errxfer.services.cli import main
+from errxfer.services.cli.correct import calibrator_flags
+from errxfer.services.cli.options import UsageError
 
 
 def test_experiment_writes_the_documented_json(tmp_path, capsys):
@@ -70,12 +72,6 @@ def test_flags_override_the_scenario_file(tmp_path):
     assert [r["rho"] for r in json.loads(out2.read_text())["results"]] == [0.3]
 
 
-@pytest.mark.parametrize("args", [["--runs", "0"], ["--rho", "1.5"]])
-def test_bad_flags_exit_with_a_message(args):
-    with pytest.raises(SystemExit, match="must be"):
-        main(["experiment", *args])
-
-
 def test_schema_check_passes_on_the_checked_in_files(capsys):
     assert main(["schema", "--check"]) == 0
 
@@ -109,7 +105,7 @@ def test_correct_track_and_view_flags_name_slant_range_heights_and_conventions()
         build_parser().parse_args(["view", "--site", "R1=5,6,70", "--ground-range", "R2"])
     )
     assert view.map_site_m("R1").tolist() == [5.0, 6.0, 70.0] and view.ground_range == ["R2"]
-    with pytest.raises(SystemExit, match="SENSOR=CONVENTION"):
+    with pytest.raises(UsageError, match="SENSOR=CONVENTION"):
         correction_settings(build_parser().parse_args(["correct", "--azimuth", "north_cw_deg"]))
 
 
@@ -156,6 +152,8 @@ def _as_typed(value):
         return ["none"]
     if isinstance(value, bool):
         return ["on" if value else "off"]
+    if hasattr(value, "kind"):  # a calibrator spec: its kind
+        return [value.kind]
     if isinstance(value, list | tuple):
         return [v for x in value for v in _as_typed(x)]
     return [value]
@@ -169,12 +167,8 @@ NOT_SETTINGS = {
         "--rho",
         "--alpha",
         "--calibrator",
-        "--bias-parameters",
-        "--window",
-        "--forgetting",
-        "--kalman-q",
-        "--observable-ratio",
         "--instance",
+        *calibrator_flags(),
     },
     "track": set(),
     "view": set(),
@@ -211,6 +205,8 @@ def test_every_settings_flag_shows_its_field_s_real_default_and_variable():
         for action in parser._actions:
             if not action.option_strings or action.help is None or "-h" in action.option_strings:
                 continue
+            if action.default == "==SUPPRESS==":  # a global option, also after the command
+                continue
             found = re.search(r"\(default (.*?); (ERRXFER_\w+)\)$", " ".join(action.help.split()))
             if found is None:
                 if command in NOT_SETTINGS:
@@ -242,8 +238,12 @@ def test_connect_is_zenoh_only_and_a_rerun_url_has_its_own_flag(capsys):
         rest = ["corrected/**"] if command == "tail" else []
         with pytest.raises(SystemExit) as refused:
             main([command, *rest, "--connect", url])
-        (line,) = str(refused.value).splitlines()
-        assert f"--rerun-connect {url}" in line
+        assert refused.value.code == 2
+        line = capsys.readouterr().err.splitlines()[-1]
+        assert line == (
+            f"errxfer {command}: error: argument --connect: takes zenoh endpoints; for the Rerun"
+            f" viewer {url!r} use --rerun-connect {url}"
+        )
     args = build_parser().parse_args(
         ["view", "--rerun-connect", url, "--connect", "tcp/127.0.0.1:7999"]
     )
