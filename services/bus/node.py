@@ -33,7 +33,7 @@ from errxfer.schemas.messages import Loss, LossCause, Message, Rejection
 from errxfer.services.bus.inbox import Inbox, Received
 from errxfer.services.bus.ratelimit import Bounded
 from errxfer.services.bus.session import open_session
-from errxfer.services.bus.settings import BusSettings
+from errxfer.services.bus.settings import BusError, BusSettings
 
 log = logging.getLogger(__name__)
 
@@ -164,10 +164,10 @@ class Node:
             _undeclare(sub)
 
     def wait_for_services(self, names: tuple[str, ...], timeout_s: float) -> None:
-        """Wait until a service of each name is alive; TimeoutError if one is not in time."""
+        """Wait until a service of each name is alive; BusError if one is not in time."""
         for name in names:
             if not self.wait_alive(self.keys.alive(name), 1, timeout_s):
-                raise TimeoutError(f"no {name} service came alive within {timeout_s} s")
+                raise BusError(f"no {name} service came alive within {timeout_s:g} s")
 
     def __exit__(
         self,

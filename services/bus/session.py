@@ -37,7 +37,10 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     """The zenoh configuration for these settings, multicast scouting off unless a file says on."""
     explicit = settings.model_fields_set
     if settings.zenoh_config is not None:
-        conf = zenoh.Config.from_file(str(settings.zenoh_config))
+        try:
+            conf = zenoh.Config.from_file(str(settings.zenoh_config))
+        except zenoh.ZError as exc:
+            raise BusError(f"{settings.zenoh_config}: {_said(exc)}") from exc
         multicast = file_enables_multicast(settings.zenoh_config)
     else:
         conf = zenoh.Config()
@@ -112,6 +115,11 @@ def _tls(settings: BusSettings) -> dict[str, object]:
     return out
 
 
+def _said(exc: zenoh.ZError) -> str:
+    """What zenoh's error says, without the places in its sources."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+
+
 def _configured(conf: zenoh.Config, path: str, mode: str) -> object:
     """An entry of the final configuration, its mode's value where it has one per mode."""
     value = json.loads(conf.get_json(path))
@@ -142,7 +150,7 @@ def open_session(settings: BusSettings) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+        text = _said(exc)
         if "Unable to connect" in text:
             raise BusError(
                 f"could not connect to a zenoh router at {where} ({limit}): none is running there,"

@@ -151,6 +151,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
         )
         code: int = args.run(args)
+    except KeyboardInterrupt:  # Ctrl-C before a command's own handler (stop_on_signals) is set
+        print("errxfer: interrupted", file=sys.stderr)
+        return 130
     except Exception as exc:
         if args.debug if args is not None else "--debug" in argv:
             raise

@@ -70,15 +70,11 @@ def bounded(
     le: float | None = None,
 ) -> Callable[[str], T]:
     """An argparse type: `kind` of the text, finite, at least `ge` (or above `gt`), at most `le`."""
-    low = (
-        ""
-        if ge is None and gt is None
-        else f"{'>=' if gt is None else '>'} {ge if gt is None else gt:g}"
-    )
-    if low and le is not None and ge is not None:
+    if ge is not None and le is not None:
         bound = f"in [{ge:g}, {le:g}]"
     else:
-        bound = " and ".join(b for b in (low, "" if le is None else f"<= {le:g}") if b)
+        said = [f"{op} {v:g}" for op, v in ((">=", ge), (">", gt), ("<=", le)) if v is not None]
+        bound = " and ".join(said) or "finite"
 
     def parse(text: str) -> T:
         value = kind(text)
@@ -89,7 +85,7 @@ def bounded(
             and (gt is None or number > gt)
             and (le is None or number <= le)
         ):
-            raise argparse.ArgumentTypeError(f"must be {bound or 'finite'}, got {text}")
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text}")
         return value
 
     parse.__name__ = kind.__name__  # argparse's "invalid float value: 'x'"

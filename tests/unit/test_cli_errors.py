@@ -123,6 +123,10 @@ MISTAKES = [
         "errxfer: error: zenoh refused the session's configuration: invalid port value",
     ),
     (
+        "router --zenoh-config {missing}",
+        "errxfer: error: {missing}: No such file or directory (os error 2)",
+    ),
+    (
         "replay {missing}",
         "errxfer: error: {missing}: No such file or directory",
     ),
