@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import get_args
 
-from errxfer.schemas.scenario import GainName
+from errxfer.schemas.scenario import Correlation, GainName, Scenario
 from errxfer.services.cli.options import UsageError, bounded, command
 from errxfer.services.cli.scenario import merged_scenario
 
@@ -46,12 +46,14 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument("--runs", type=bounded(int, ge=1), default=200, help="Monte-Carlo runs per ρ")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
-        "--gain", choices=list(get_args(GainName)), help="random-error gain (default paper)"
+        "--gain",
+        choices=list(get_args(GainName)),
+        help=f"random-error gain (default {Scenario.model_fields['gain'].default})",
     )
     p.add_argument(
         "--correlation",
-        choices=["variance_share", "coefficient"],
-        help="what ρ means (default variance_share)",
+        choices=list(get_args(Correlation.model_fields["model"].annotation)),
+        help=f"what ρ means (default {Correlation.model_fields['model'].default})",
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the figures as JSON")
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="draw Figs. 2 and 3")

@@ -156,19 +156,22 @@ def validation_text(
 
 
 def explain(exc: Exception, args: argparse.Namespace | None) -> tuple[str, int]:
-    """The line that reports `exc`, and the exit status: 2 for an ordinary mistake, 1 else."""
+    """The line that reports `exc`, and the exit status: 2 for an ordinary mistake, 1 else (a
+    model the command does not read from its flags, variables or files refused a value: a bug)."""
     from errxfer.services.bus.settings import BusError, InsecureBus
 
     if isinstance(exc, InsecureBus):
         return f"errxfer: refusing to start: {exc}", 2
     if isinstance(exc, UsageError | BusError):
         return f"errxfer: error: {exc}", 2
-    if isinstance(exc, ValidationError):
+    named = {key.split(".", 1)[0] for key in getattr(args, FIELDS, None) or {}}
+    if isinstance(exc, ValidationError) and exc.title in named:  # the command's own settings
         return f"errxfer: error: {validation_text(exc, args)}", 2
     if isinstance(exc, OSError) and exc.filename is not None:
         return f"errxfer: error: {exc.filename}: {exc.strerror or exc}", 2
+    first = next(iter(str(exc).splitlines()), "")  # one line, whatever the exception says
     return (
-        f"errxfer: internal error: {type(exc).__name__}: {exc}"
+        f"errxfer: internal error: {type(exc).__name__}: {first}"
         " (re-run with --debug for the traceback, and report it)",
         1,
     )

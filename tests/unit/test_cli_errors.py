@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
+from errxfer.schemas.messages import Rejection
 from errxfer.services.cli import build_parser, correction_settings, main
 from errxfer.services.demo import free_endpoint
 
@@ -229,6 +230,17 @@ def test_an_unexpected_exception_is_an_internal_error_line_and_exit_status_1(mon
     )
     with pytest.raises(KeyError):
         main(["schema", "--debug"])
+
+    def refused(args):  # a model no flag, variable or file of the command fills: a bug
+        Rejection.model_validate({"service": "x"})
+
+    monkeypatch.setattr("errxfer.services.cli.schema.run", refused)
+    code, line = _one_line(["schema"], capsys)
+    assert (code, line) == (
+        1,
+        "errxfer: internal error: ValidationError: 6 validation errors for Rejection (re-run with"
+        " --debug for the traceback, and report it)",
+    )
 
 
 def test_log_level_goes_before_or_after_the_command_in_any_case():
