@@ -102,7 +102,7 @@ def add_global_options(p: argparse.ArgumentParser, top: bool) -> None:
         choices=LEVELS,
         default=default("WARNING"),
         metavar="LEVEL",
-        help=f"logging level: {', '.join(LEVELS)} (any case)",
+        help=f"logging level (any case): {', '.join(LEVELS)}",
     )
     p.add_argument(
         "--debug",
