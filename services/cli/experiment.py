@@ -44,7 +44,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="ρ values to sweep: each the ρ of the simulated errors and of the correction",
     )
     p.add_argument("--runs", type=bounded(int, ge=1), default=200, help="Monte-Carlo runs per ρ")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=bounded(int, ge=0), default=0, help="random seed")
     p.add_argument(
         "--gain",
         choices=list(get_args(GainName)),

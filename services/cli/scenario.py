@@ -25,7 +25,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser, speed_default: float, rho
     """The flags of a command that streams a scenario (simulate, demo)."""
     add_scenario_file_arguments(p, rho)
     p.add_argument("--scans", type=int, metavar="N", help="scans to stream (the scenario's steps)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=bounded(int, ge=0), default=0, help="random seed")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument(
         "--speed",

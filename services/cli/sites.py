@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic_settings import BaseSettings
 
-from errxfer.services.cli.options import setting_help, unset_dropped
+from errxfer.services.cli.options import UsageError, setting_help, unset_dropped
 
 
 def add_site_arguments(p: argparse.ArgumentParser, model: type[BaseSettings]) -> None:
@@ -97,6 +97,6 @@ def _sites(
             forms = " or ".join(f"ID={','.join('XYZ'[:n])}" for n in sizes)
             if flag == "--geodetic-site":
                 forms = "ID=LAT,LON,ALT"
-            raise SystemExit(f"errxfer: {flag} takes {forms}, got {v!r}") from None
+            raise UsageError(f"{flag} takes {forms}, got {v!r}") from None
         out[name] = point
     return out

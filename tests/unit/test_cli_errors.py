@@ -128,6 +128,14 @@ MISTAKES = [
         "errxfer: error: {missing}: No such file or directory (os error 2)",
     ),
     (
+        "correct --site R1=1,2,3,4",
+        "errxfer: error: --site takes ID=X,Y or ID=X,Y,Z, got 'R1=1,2,3,4'",
+    ),
+    (
+        "demo --seed -1",
+        "errxfer demo: error: argument --seed: must be >= 0, got -1",
+    ),
+    (
         "replay {missing}",
         "errxfer: error: {missing}: No such file or directory",
     ),
