@@ -118,7 +118,6 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--alpha", type=float, nargs="+", metavar="A", help="ρ = exp(-α·d): α, or α_r α_θ, 1/m"
     )
     correlation = variable(S, "correlation")
-    name_field(p, S, "correlation", "--rho or --alpha", "rho", correlation)
     name_field(p, S, "correlation.model", "--correlation", "correlation", correlation)
     name_field(p, S, "correlation.rho", "--rho", "rho", correlation)
     name_field(p, S, "correlation.alpha_per_m", "--alpha", "alpha", correlation)
@@ -270,6 +269,8 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
     correlation: dict[str, object] = {}
     if args.correlation:
         correlation["model"] = args.correlation
+    if args.rho and args.alpha:
+        raise UsageError("give --rho or --alpha (ρ = exp(-α·d)), not both")
     for flag, field in (("--rho", "rho"), ("--alpha", "alpha_per_m")):
         value = getattr(args, flag[2:])
         if value and len(value) > 2:

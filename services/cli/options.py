@@ -92,6 +92,18 @@ def bounded(
     return parse
 
 
+Source = tuple[str | None, str | None, str | None]  # flag, its dest, the variable
+
+
+def _fields(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> dict[str, Source]:
+    """The parser's FIELDS default (a group shares its parser's defaults), made if need be."""
+    fields: dict[str, Source] | None = p.get_default(FIELDS)
+    if fields is None:
+        fields = {}
+        p.set_defaults(**{FIELDS: fields})
+    return fields
+
+
 def name_field(
     p: argparse.ArgumentParser | argparse._ArgumentGroup,
     model: type[BaseModel],
@@ -102,11 +114,7 @@ def name_field(
 ) -> None:
     """Say that `model`'s field `path` (dotted) comes from `flag` (given when `dest` is set), or
     else from the variable `env`: what `explain` names when that field is refused."""
-    fields: dict[str, tuple[str | None, str | None, str | None]] | None = p.get_default(FIELDS)
-    if fields is None:
-        fields = {}
-        p.set_defaults(**{FIELDS: fields})
-    fields[f"{model.__name__}.{path}"] = (flag, dest, env)
+    _fields(p)[f"{model.__name__}.{path}"] = (flag, dest, env)
 
 
 def _loc(loc: tuple[int | str, ...]) -> list[str]:
@@ -132,25 +140,23 @@ def _words(error: Any) -> str:
     return f"{what}, got {value!r}" if isinstance(value, str) else what
 
 
-def validation_text(
-    exc: ValidationError, args: argparse.Namespace | None = None, prefix: str = ""
-) -> str:
-    """`exc` in one line: for each refused field, where its value came from (a flag, a variable,
-    or the dotted path `prefix`.field) and what was wrong; the first error of each field only."""
-    fields: dict[str, tuple[str | None, str | None, str | None]] = getattr(args, FIELDS, None) or {}
+def validation_text(exc: ValidationError, args: argparse.Namespace | None = None) -> str:
+    """`exc` in one line: for each refused field, where its value came from (the flag that gave
+    it, else its variable, else its dotted path) and what was wrong; one error per field."""
+    fields: dict[str, Source] = getattr(args, FIELDS, None) or {}
     said: dict[str, str] = {}
     for error in exc.errors():
         loc = _loc(error["loc"])
-        where = prefix + ".".join(loc)
+        where = ".".join(loc)
         for n in range(len(loc), 0, -1):
-            entry = fields.get(f"{exc.title}.{'.'.join(loc[:n])}")
-            if entry is None:
-                continue
-            flag, dest, env = entry
-            given = dest is not None and getattr(args, dest, None) is not None
-            where = (flag if given or env is None else env) or where
-            where += "".join(f".{x}" for x in loc[n:]) if not flag or not given else ""
-            break
+            if (entry := fields.get(f"{exc.title}.{'.'.join(loc[:n])}")) is not None:
+                flag, dest, env = entry
+                rest = "".join(f".{x}" for x in loc[n:])
+                if flag is not None and dest is not None and getattr(args, dest) is not None:
+                    where = flag
+                else:
+                    where = (env or flag or ".".join(loc[:n])) + rest
+                break
         said.setdefault(where, f"{where}: {_words(error)}")
     return "; ".join(said.values())
 
@@ -231,8 +237,7 @@ def setting(
     variable."""
     dest = variable(model, field)
     for name in model.model_fields:  # a field without a flag is set by its variable only
-        if p.get_default(FIELDS) is None or f"{model.__name__}.{name}" not in p.get_default(FIELDS):
-            name_field(p, model, name, None, None, variable(model, name))
+        _fields(p).setdefault(f"{model.__name__}.{name}", (None, None, variable(model, name)))
     p.add_argument(*flags, dest=dest, default=None, help=setting_help(model, field, help), **kwargs)
     name_field(p, model, field, flags[0], dest, dest)
 

@@ -92,7 +92,7 @@ MISTAKES = [
     ),
     (
         "correct --rho 0.5 --alpha 0.001",
-        "errxfer: error: --rho or --alpha: give rho or alpha_per_m, not both",
+        "errxfer: error: give --rho or --alpha (ρ = exp(-α·d)), not both",
     ),
     (
         "correct --gate-probability 2",
