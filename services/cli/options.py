@@ -154,8 +154,10 @@ def validation_text(exc: ValidationError, args: argparse.Namespace | None = None
                 rest = "".join(f".{x}" for x in loc[n:])
                 if flag is not None and dest is not None and getattr(args, dest) is not None:
                     where = flag
+                elif env is not None:  # the variable of the top field: the path within it
+                    where = ".".join([env, *loc[1:]])
                 else:
-                    where = (env or flag or ".".join(loc[:n])) + rest
+                    where = (flag or ".".join(loc[:n])) + rest
                 break
         said.setdefault(where, f"{where}: {_words(error)}")
     return "; ".join(said.values())

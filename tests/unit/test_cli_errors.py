@@ -199,6 +199,14 @@ def test_a_bad_variable_is_named_by_the_variable_and_a_flag_by_the_flag(monkeypa
         " ERRXFER_CORRECT_INBOX_CAPACITY: must be >= 1, got '0'"
     )
     monkeypatch.delenv("ERRXFER_CORRECT_INBOX_CAPACITY")
+    monkeypatch.delenv("ERRXFER_CORRECT_GATE_PROBABILITY")
+    monkeypatch.setenv("ERRXFER_CORRECT_CALIBRATOR", '{"kind": "window", "length": 0}')
+    assert _one_line(["correct"], capsys) == (
+        2,
+        "errxfer: error: ERRXFER_CORRECT_CALIBRATOR.window.length: must be >= 1, got 0",
+    )
+    monkeypatch.delenv("ERRXFER_CORRECT_CALIBRATOR")
+    monkeypatch.setenv("ERRXFER_CORRECT_GATE_PROBABILITY", "3")
     assert _one_line(["correct", "--gate-probability", "1.5"], capsys) == (
         2,
         "errxfer: error: --gate-probability: must be < 1, got 1.5",
