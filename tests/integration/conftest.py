@@ -6,7 +6,9 @@ does both). Waits are on events with time-outs.
 
 from __future__ import annotations
 
+import socket
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -21,6 +23,22 @@ from errxfer.services.bus.settings import BusSettings
 from errxfer.services.demo import free_endpoint
 
 TIMEOUT_S = 30.0
+
+
+def wait_listening(endpoint: str, timeout_s: float = TIMEOUT_S) -> None:
+    """Wait until something accepts TCP connections at `endpoint` (tcp/HOST:PORT), as a router
+    started in another process does once it is up (its start-up takes seconds on a busy machine,
+    longer than a client's short connect time-out)."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection((host, int(port)), timeout=0.5).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"nothing listens at {endpoint} after {timeout_s} s") from None
+            time.sleep(0.05)
 
 
 @pytest.fixture

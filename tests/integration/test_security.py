@@ -35,7 +35,7 @@ from errxfer.services.deploy import files
 from errxfer.services.deploy.plan import Deployment, router_json5
 from errxfer.services.simulator.feed import feed
 from errxfer.services.simulator.service import key_of
-from tests.integration.conftest import TIMEOUT_S, Observer, running
+from tests.integration.conftest import TIMEOUT_S, Observer, running, wait_listening
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -404,7 +404,8 @@ def _overrides_file(tmp: Path, deployed: Deployed, endpoint: str, credentials: P
 
 
 def spawn_router(tmp: Path, deployed: Deployed, endpoint: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
+    """The router of the shipped config in a process of its own, once it listens."""
+    proc = subprocess.Popen(
         [*ERRXFER, "router", "--zenoh-config", str(deployed.router)]
         + ["--zenoh-overrides", str(_overrides_file(tmp, deployed, endpoint))],
         stdout=subprocess.DEVNULL,
@@ -412,6 +413,8 @@ def spawn_router(tmp: Path, deployed: Deployed, endpoint: str) -> subprocess.Pop
         text=True,
         env=_env(),
     )
+    wait_listening(endpoint)
+    return proc
 
 
 def stop(proc: subprocess.Popen[str]) -> None:
