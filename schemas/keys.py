@@ -8,6 +8,7 @@
     {root}/corrected_scan/{sensor_id}             CorrectedScan (for sensors that send scans)
     {root}/tracks/{sensor_id}/{source}/{target}   TrackState, source `raw` or `corrected`
     {root}/state/{sensor_id}                      queryable: the sensor's BiasState
+    {root}/quality/{sensor_id}                    Quality: the leave-one-out accuracy, as it changes
     {root}/rejected/{service}                     Rejection
     {root}/missed/{service}                       Loss: samples or scans lost for good
     {root}/alive/{service}/{instance}             liveliness tokens
@@ -28,6 +29,7 @@ from errxfer.schemas.messages import (
     GpsFix,
     Loss,
     Message,
+    Quality,
     RadarPlot,
     RadarScan,
     Rejection,
@@ -47,6 +49,7 @@ SCHEMAS: dict[str, tuple[type[Message], int]] = {
     "corrected_scan": (CorrectedScan, 1),
     "tracks": (TrackState, 3),
     "state": (BiasState, 1),
+    "quality": (Quality, 1),
     "rejected": (Rejection, 1),
     "missed": (Loss, 1),
 }
@@ -93,6 +96,9 @@ class Keys:
 
     def state(self, sensor_id: str = "*") -> str:
         return f"{self.root}/state/{sensor_id}"
+
+    def quality(self, sensor_id: str = "*") -> str:
+        return f"{self.root}/quality/{sensor_id}"
 
     def rejected(self, service: str = "*") -> str:
         return f"{self.root}/rejected/{service}"

@@ -214,6 +214,63 @@ class BiasParameter(BaseModel):
     observable: bool = Field(description="the reference's trajectory so far determines it")
 
 
+class Quality(Message):
+    """A sensor's correction accuracy measured without truth, on `quality/{sensor_id}`: each
+    reference of a scan with two or more corrected from the others (leave-one-out), its
+    residual against its own GPS, over the last `window_scans` such scans (`samples` residuals).
+    NEES is their mean normalised error against the covariance the corrected plots carry (dof
+    `dof` each); on a right model it lies in [nees_low, nees_high] with probability 0.95. The
+    alarm is raised when it stays out of that band for the configured time."""
+
+    sensor_id: Identifier
+    t_s: TimeS = Field(description="time of the last scan with a leave-one-out")
+    references: list[Identifier] = Field(
+        default_factory=list, max_length=1000, description="the references of that scan"
+    )
+    window_scans: Count = Field(description="scans the figures are taken over (at most)")
+    samples: Count = Field(description="leave-one-out residuals in the window")
+    dof: Annotated[int, Field(ge=2, le=3)] = Field(description="channels per residual")
+    rmse_range_m: float = Field(ge=0.0, description="RMSE of the residuals in range, m")
+    rmse_bearing_rad: float = Field(ge=0.0, description="RMSE in bearing, rad")
+    rmse_elevation_rad: float | None = Field(default=None, ge=0.0, description="3-D radars only")
+    rmse_position_m: float = Field(
+        ge=0.0, description="RMSE in position: range and range times the angles, m"
+    )
+    nees: float = Field(ge=0.0, description="mean NEES of the residuals")
+    nees_low: float = Field(ge=0.0, description="the 95 % band's lower end")
+    nees_high: float = Field(ge=0.0, description="the 95 % band's upper end")
+    alarm: bool = Field(description="NEES out of its band for the configured time")
+    reason: str | None = Field(
+        default=None, max_length=500, description="why the alarm is raised (none without one)"
+    )
+
+    @model_validator(mode="after")
+    def _reason_iff_alarm(self) -> Quality:
+        if self.alarm != (self.reason is not None):
+            raise ValueError("a reason is given exactly when the alarm is raised")
+        return self
+
+
+AlphaSource = Literal["configured", "initial", "fitted"]
+
+
+class Alpha(BaseModel):
+    """α of eq. (1), ρ = exp(-α·d), per channel, as the correction uses it: `configured` (fixed
+    by the configuration), `initial` (to be fitted: the configured start, until enough pairs of
+    references are in) or `fitted` (the online fit over `pairs` pairs, with its sd)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    source: AlphaSource
+    range_per_m: float | None = Field(ge=0.0, description="none: ρ is fixed instead")
+    bearing_per_m: float | None = Field(ge=0.0)
+    elevation_per_m: float | None = Field(default=None, ge=0.0, description="3-D radars only")
+    sd_range_per_m: float | None = Field(default=None, ge=0.0, description="`fitted` only")
+    sd_bearing_per_m: float | None = Field(default=None, ge=0.0)
+    sd_elevation_per_m: float | None = Field(default=None, ge=0.0)
+    pairs: Count = Field(default=0, description="pairs of references the fit has taken")
+
+
 class BiasState(Message):
     """A sensor's calibration state: the systematic error estimate δ̄₁, eq. (5)."""
 
@@ -256,6 +313,17 @@ class BiasState(Message):
             "a declared bias vector (calibrator `bias_model`): range_offset_m, "
             "bearing_offset_rad, range_gain, time_offset_s"
         ),
+    )
+    references: list[Identifier] = Field(
+        default_factory=list, max_length=1000, description="the references the last scan used"
+    )
+    dropped: dict[Identifier, Annotated[str, Field(max_length=500)]] = Field(
+        default_factory=dict,
+        description="configured references the last scan did not use, and why",
+    )
+    alpha: Alpha | None = Field(default=None, description="α of eq. (1) in use; none: ρ fixed")
+    quality: Quality | None = Field(
+        default=None, description="the leave-one-out accuracy; none before a scan with two"
     )
 
 
@@ -345,6 +413,7 @@ MESSAGES: tuple[type[Message], ...] = (
     CorrectedScan,
     TrackState,
     BiasState,
+    Quality,
     Rejection,
     Loss,
 )

@@ -19,9 +19,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.messages import RadarPlot
+from errxfer.schemas.messages import Quality, RadarPlot
 from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import ScanCalibration, SensorState
+from errxfer.services.core.quality import QualityState
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 
@@ -46,7 +47,8 @@ class OpenScan:
 @dataclass
 class SensorRecord:
     """One radar: its calibration state, its open scans and the number through which its scans
-    are closed, its clock epochs, the level of its trust gate, and its counters."""
+    are closed, its clock epochs, the level of its trust gate, and its counters; the references
+    its last calibrated scan used and why the others were not, and its leave-one-out quality."""
 
     sensor_id: str
     state: SensorState
@@ -58,6 +60,10 @@ class SensorRecord:
     counters: Counter[str] = field(default_factory=Counter)
     trust: ForgettingState | None = None  # the level of the innovations used, for the trust gate
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
+    references: tuple[str, ...] = ()  # the references of its last calibrated scan
+    dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
+    quality_state: QualityState = field(default_factory=QualityState)
+    quality: Quality | None = None  # its wire message after its last scan with a leave-one-out
 
     @property
     def next_scan(self) -> int:

@@ -9,9 +9,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import TypeAdapter
 
-from errxfer.schemas.messages import BiasParameter, BiasState, CorrectedPlot, RadarPlot
+from errxfer.schemas.messages import (
+    Alpha,
+    BiasParameter,
+    BiasState,
+    CorrectedPlot,
+    Quality,
+    RadarPlot,
+)
+from errxfer.services.core import quality
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
+from errxfer.services.core.geometry import per_channel
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -105,6 +114,7 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         for name, p in cal.parameters_state(rec.state.calibration).items()
     } or None
     convention = config.convention(sensor_id)
+    alpha = alpha_state(config.transfer.alpha_per_m, rec.channels)
     return BiasState(
         sensor_id=sensor_id,
         calibrator=cal.kind,
@@ -128,4 +138,45 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         stale=stale,
         last_plot_recv_s=rec.last_plot_recv_s,
         parameters=parameters,
+        references=list(rec.references),
+        dropped=dict(rec.dropped),
+        alpha=alpha,
+        quality=rec.quality,
+    )
+
+
+def alpha_state(alpha_per_m: Sequence[float] | None, channels: int) -> Alpha | None:
+    """α of eq. (1) as configured (None: ρ is fixed instead)."""
+    if alpha_per_m is None:
+        return None
+    a = per_channel(alpha_per_m, channels).tolist()
+    return Alpha(
+        source="configured",
+        range_per_m=a[0],
+        bearing_per_m=a[1],
+        elevation_per_m=a[2] if channels == 3 else None,
+    )
+
+
+def quality_message(
+    sensor_id: str, references: Sequence[str], q: quality.Quality, window_scans: int
+) -> Quality:
+    """The core's leave-one-out quality as its wire message."""
+    rmse = q.rmse.tolist()
+    return Quality(
+        sensor_id=sensor_id,
+        t_s=q.t_s,
+        references=list(references),
+        window_scans=window_scans,
+        samples=q.samples,
+        dof=len(rmse),
+        rmse_range_m=rmse[0],
+        rmse_bearing_rad=rmse[1],
+        rmse_elevation_rad=rmse[2] if len(rmse) > 2 else None,
+        rmse_position_m=q.rmse_position_m,
+        nees=q.nees,
+        nees_low=q.band[0],
+        nees_high=q.band[1],
+        alarm=q.alarm,
+        reason=q.reason,
     )

@@ -6,8 +6,8 @@ its own policy, `default_permission: deny`. What each may do:
 
     radar-{sensor}      put radar/{sensor}, radar_scan/{sensor}          (one per radar feed)
     gps-{reference}     put gps/{reference}                              (one per GPS feed)
-    correction-{inst}   put corrected/{s}, corrected_scan/{s} for the sensors s it owns,
-                        rejected/correction and missed/correction; answer state/{s};
+    correction-{inst}   put corrected/{s}, corrected_scan/{s}, quality/{s} for the sensors s
+                        it owns, rejected/correction and missed/correction; answer state/{s};
                         alive/correction/{inst} and alive/sensor/{s}; read everything
     tracker             put tracks/**, rejected/tracker, missed/tracker; alive/tracker/*; read
     viewer              put rejected/viewer, missed/viewer; alive/viewer/*; read everything
@@ -112,7 +112,9 @@ def identities(d: Deployment) -> list[Identity]:
     out = [Identity(f"radar-{s}", writes=feeds([s], [])) for s in d.sensors]
     out += [Identity(f"gps-{r}", writes=feeds([], [r])) for r in d.references]
     for instance, sensors in d.corrections.items():
-        corrected = [x for s in sensors for x in (k.corrected(s), k.corrected_scan(s))]
+        corrected = [
+            x for s in sensors for x in (k.corrected(s), k.corrected_scan(s), k.quality(s))
+        ]
         out.append(
             Identity(
                 f"correction-{instance}",

@@ -58,8 +58,10 @@ def test_a_correction_instance_writes_and_declares_only_for_its_sensors():
     assert ingress(acl, "correction-a", "reply") == {
         "errxfer/corrected/R1",
         "errxfer/corrected_scan/R1",
+        "errxfer/quality/R1",
         "errxfer/corrected/R3",
         "errxfer/corrected_scan/R3",
+        "errxfer/quality/R3",
         "errxfer/rejected/correction",
         "errxfer/missed/correction",
         "errxfer/state/R1",

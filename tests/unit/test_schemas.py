@@ -168,6 +168,7 @@ from errxfer.schemas.messages import (  # noqa: E402
     CorrectedScan,
     Loss,
     Message,
+    Quality,
     RadarScan,
     TrackState,
     TruthState,
@@ -203,6 +204,21 @@ EXAMPLES: dict[type[Message], Message] = {
         variance_bearing_rad2=1e-8,
         samples=4,
         stale=False,
+    ),
+    Quality: Quality(
+        sensor_id="R1",
+        t_s=1.0,
+        references=["T1", "T2"],
+        window_scans=50,
+        samples=8,
+        dof=2,
+        rmse_range_m=20.0,
+        rmse_bearing_rad=1e-3,
+        rmse_position_m=25.0,
+        nees=2.1,
+        nees_low=1.0,
+        nees_high=3.2,
+        alarm=False,
     ),
     Rejection: Rejection(
         service="correction",
@@ -293,3 +309,12 @@ def test_the_declared_encoding_is_checked(encoding, ok):
         with pytest.raises(codec.DecodeError) as exc:
             codec.decode(RadarPlot, payload, encoding)
         assert exc.value.reason == "wrong_encoding"
+
+
+def test_a_quality_gives_a_reason_exactly_when_its_alarm_is_raised():
+    quality = EXAMPLES[Quality].model_dump()
+    with pytest.raises(ValidationError, match="reason"):
+        Quality.model_validate({**quality, "alarm": True})
+    with pytest.raises(ValidationError, match="reason"):
+        Quality.model_validate({**quality, "reason": "NEES 9 above its band"})
+    assert Quality.model_validate({**quality, "alarm": True, "reason": "r"}).alarm
