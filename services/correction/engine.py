@@ -164,16 +164,24 @@ class CorrectionEngine:
             return self._contain(rec, scan, exc)
 
     def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
-        """The core's `calibrate` with the scan's reference, or with the reason it has none."""
-        if found.refused is not None:
-            self.rejected.append(found.refused)
+        """The core's `calibrate` with the scan's references, or with the reason it has none;
+        the references dropped are counted, and kept with their reasons for the state."""
+        self.rejected += found.refused
+        used = found.used[:1]
+        reference = used[0].reference if used else None
         rec.state, scan.calibration = calibrate(
-            rec.state, found.reference, found.t_s, self.config.transfer, found.reason
+            rec.state, reference, found.t_s, self.config.transfer, found.reason
         )
-        if found.trust is not None:
-            scan.reference_id = rec.last_reference = found.target_id
+        rec.dropped = found.dropped
+        if found.dropped:
+            rec.counters["references_dropped"] += len(found.dropped)
+        if used:
+            assert scan.calibration.estimate is not None
+            scan.reference_ids = rec.references = tuple(u.target_id for u in used)
+            rec.last_reference = used[0].target_id
             rec.counters["references"] += 1
-            rec.trust = found.trust.after(scan.calibration)
+            for u in used:
+                rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate)
 
     def _emit(
         self, rec: SensorRecord, scan: OpenScan, plots: Sequence[RadarPlot]
@@ -185,7 +193,8 @@ class CorrectionEngine:
         z, sigma = wire.plot_arrays(plots, rec.channels)
         corr = apply(scan.calibration, z, sigma, self.config.transfer)
         rec.counters[str(corr.status)] += len(plots)
-        return wire.corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
+        reference_id = scan.reference_ids[0] if scan.reference_ids else rec.last_reference
+        return wire.corrected_plots(plots, corr, reference_id)
 
     def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[CorrectedPlot]:
         """A scan whose calibration or correction raised: counted; its plots go out
@@ -194,8 +203,8 @@ class CorrectionEngine:
         rec.counters["internal_error"] += 1
         reason = f"internal error in scan {scan.scan}: {exc!r}"[:400]
         refusal = Refused("internal_error", reason)
-        if scan.reference is not None and scan.calibration is None:
-            self.rejected.append((scan.reference, refusal))
+        if scan.calibration is None:
+            self.rejected += [(plot, refusal) for plot in scan.references.values()]
         try:
             if scan.calibration is None:
                 self._calibrate(rec, scan, Found(scan.t_s, reason))

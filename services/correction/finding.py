@@ -1,17 +1,26 @@
-"""Finding a scan's reference: its plot, its GPS registered to the plot, and whether to trust it.
+"""Finding a scan's references: their plots, their GPS registered to the plots, and whether to
+trust each.
 
-1. The reference's plot: by target_id when the feed labels its plots (at once), otherwise, when
-   the scan is complete, by gating the scan's plots against the reference's GPS position at the
-   plot time, with the radar covariance plus the bias estimate's, or the configured bias prior
-   before the first calibration (chi-square; a second plot in the gate that is not clearly
-   farther makes it ambiguous, so clutter never enters the calibration).
-2. Its GPS registered to the plot's time (`registration`), in the radar's own frame.
-3. The trust gate: a sample whose error steps outside the chi-square gate around the recent
-   samples' level, once `trust_after` samples are in, is not used (a GPS jump is not trusted; a
-   slow drift is tracked).
+For every configured reference:
 
-What comes out is a `Found`: the reference for the scan's one `calibrate`, or the reason there
-is none (and the plot to reject for it: a reference's GPS at the radar's site).
+1. Its plot: by target_id when the feed labels its plots (at once when every configured
+   reference has its plot in the scan, otherwise when the scan is complete), otherwise, when the
+   scan is complete, by gating the scan's plots against the reference's GPS position at the plot
+   time, with the radar covariance plus the bias estimate's, or the configured bias prior before
+   the first calibration (chi-square; a second plot in the gate that is not clearly farther
+   makes it ambiguous, so clutter never enters the calibration; a plot that is two references'
+   choice is neither's: each plot serves at most one reference).
+2. Its GPS registered to the plot's time (`registration`), in the radar's own frame; a scan
+   waits for a reference's GPS (it may lag the radar) at most until it times out, and a
+   reference that stopped sending is dropped then.
+3. Its trust gate (a level per sensor and reference): a sample whose error steps outside the
+   chi-square gate around that reference's recent samples' level, once `trust_after` samples are
+   in, is not used (a GPS jump is not trusted; a slow drift is tracked).
+
+A reference that fails any step is dropped from this scan, with the reason; the others are used.
+What comes out is a `Found`: the references for the scan's one `calibrate` (in the configured
+order), the ones dropped and why, or the reason there is none (and the plots to reject: a
+reference's GPS at the radar's site).
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
-from errxfer.services.core.correction import ScanCalibration, at_reference
+from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
 from errxfer.services.core.reference import Reference, polar_rate, reference_error
 from errxfer.services.core.registration import Registered, Verdict
@@ -55,26 +64,36 @@ class Trust:
     level: ForgettingState
     estimate: np.ndarray
 
-    def after(self, calibration: ScanCalibration) -> ForgettingState:
+    def after(self, estimate: np.ndarray) -> ForgettingState:
         """The level once the sample is used: shifted by what the update moved the estimate at
-        this geometry, so that it stays the level of the innovations against the estimate in
-        use (a parameter switched on moves the estimate at once; the level moves with it)."""
-        assert calibration.estimate is not None
-        shift = calibration.estimate - self.estimate
-        return dataclasses.replace(self.level, mean=self.level.mean - shift)
+        this geometry (`estimate`: δ̄₁ at this reference after the scan's update), so that it
+        stays the level of the innovations against the estimate in use (a parameter switched
+        on moves the estimate at once; the level moves with it)."""
+        return dataclasses.replace(self.level, mean=self.level.mean - (estimate - self.estimate))
+
+
+@dataclass(frozen=True)
+class Used:
+    """A reference the scan calibrates with: its id, its plot, the reference (plot and GPS) and
+    the trust gate's verdict on it."""
+
+    target_id: str
+    plot: RadarPlot
+    reference: Reference
+    trust: Trust
 
 
 @dataclass(frozen=True)
 class Found:
-    """What a scan calibrates with: the reference of `target_id` at t_s and the trust gate's
-    verdict on it, or (reference None) the reason there is none and the plot to reject for it."""
+    """What a scan calibrates with: its references (`used`, configured order) at t_s (the latest
+    of their plots' times), the configured references not used and why (`dropped`), and the
+    plots to reject; `reason` says why there is none when `used` is empty."""
 
     t_s: float
     reason: str = ""
-    reference: Reference | None = None
-    target_id: str | None = None
-    trust: Trust | None = None
-    refused: tuple[RadarPlot, Refused] | None = None
+    used: tuple[Used, ...] = ()
+    dropped: dict[str, str] = dataclasses.field(default_factory=dict)
+    refused: tuple[tuple[RadarPlot, Refused], ...] = ()
 
 
 class ReferenceFinder:
@@ -84,53 +103,84 @@ class ReferenceFinder:
         self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
-        """The scan's reference, or the reason it has none; None while it should wait for more
-        data (its GPS, or the rest of an unlabelled scan)."""
-        if scan.reference is not None:
-            plot = scan.reference
-            assert plot.target_id is not None
-            reg = self.gps.at(plot.target_id, plot)
+        """The scan's references, or the reason it has none; None while it should wait for more
+        data (a reference's plot or GPS, or the rest of an unlabelled scan)."""
+        candidates = (
+            self._labelled(scan) if scan.references or scan.labelled else self._gate(rec, scan)
+        )
+        if candidates is None:
+            return None
+        plots, dropped = candidates
+        used: list[Used] = []
+        refused: list[tuple[RadarPlot, Refused]] = []
+        for ref_id in self.config.references:
+            if ref_id not in plots:
+                continue
+            plot, reg = plots[ref_id]
+            verdict = self._registered(rec, plot, reg)
+            if isinstance(verdict, Used):
+                used.append(verdict)
+                continue
+            reason, refusal = verdict
+            dropped[ref_id] = reason
+            if refusal is not None:
+                refused.append((plot, refusal))
+        order = {r: i for i, r in enumerate(self.config.references)}
+        dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
+        t_s = max((u.plot.t_s for u in used), default=scan.t_s)
+        reason = "" if used else summary(list(dropped.values()))
+        return Found(t_s, reason, tuple(used), dropped, tuple(refused))
+
+    def _labelled(
+        self, scan: OpenScan
+    ) -> tuple[dict[str, tuple[RadarPlot, Registered]], dict[str, str]] | None:
+        """The references' plots of a labelled scan with their GPS registered, and the ones
+        without; None to wait (a reference's plot may still come, or its GPS)."""
+        refs = self.config.references
+        settled = scan.complete or scan.timed_out
+        if not settled and any(r not in scan.references for r in refs):
+            return None
+        plots: dict[str, tuple[RadarPlot, Registered]] = {}
+        dropped = {r: f"no plot of reference {r} in scan {scan.scan}" for r in refs}
+        for ref_id, plot in scan.references.items():
+            reg = self.gps.at(ref_id, plot)
             if reg.verdict is Verdict.WAIT and not scan.timed_out:
                 return None
-            if reg.verdict is not Verdict.OK:
-                return Found(plot.t_s, f"reference {plot.target_id}: {reg.detail}")
-        elif not (scan.complete or scan.timed_out):
-            return None
-        elif scan.labelled:
-            refs = self.config.references
-            return Found(
-                scan.t_s, summary([f"no plot of reference {r} in scan {scan.scan}" for r in refs])
-            )
-        else:
-            gated = self._gate(rec, scan)
-            if gated is None or isinstance(gated, Found):
-                return gated
-            plot, reg = gated
-        return self._registered(rec, plot, reg)
+            if reg.verdict is Verdict.OK:
+                plots[ref_id] = (plot, reg)
+                del dropped[ref_id]
+            else:
+                dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
+        return plots, dropped
 
-    def _registered(self, rec: SensorRecord, plot: RadarPlot, reg: Registered) -> Found:
-        """The reference of a plot with its GPS registered: refused at the radar's site, in the
-        radar's frame, trusted, and not earlier than the sensor's last calibration."""
+    def _registered(
+        self, rec: SensorRecord, plot: RadarPlot, reg: Registered
+    ) -> Used | tuple[str, Refused | None]:
+        """The reference of a plot with its GPS registered, refused at the radar's site, in the
+        radar's frame, trusted, and not earlier than the sensor's last calibration; or why not
+        (and the refusal, for a GPS at the site)."""
         assert reg.position_m is not None
+        assert plot.target_id is not None
         site = [(f"the site of {rec.sensor_id}", self.config.site(rec.sensor_id))]
         near = at_site(reg.position_m, reg.frame, site, self.config.min_site_range_m)
         if near is not None:  # defended at intake too (`GpsIntake.take`)
             reason = f"reference {plot.target_id}: GPS {near}"
-            return Found(plot.t_s, reason, refused=(plot, Refused("at_site", reason)))
+            return reason, Refused("at_site", reason)
         built = self._reference(rec, plot, reg)
         if isinstance(built, str):
-            return Found(plot.t_s, f"reference {plot.target_id}: {built}")
-        trust = self._trust(rec, built, plot.t_s)
+            return f"reference {plot.target_id}: {built}", None
+        trust = self._trust(rec, plot.target_id, built, plot.t_s)
         if trust.reason is not None:
             rec.counters["reference_untrusted"] += 1
-            return Found(plot.t_s, trust.reason)
+            return f"reference {plot.target_id}: {trust.reason}", None
         last = rec.state.last_update_s
         if last is not None and plot.t_s < last:
-            return Found(plot.t_s, f"scan at t={plot.t_s} s is before the last update at {last} s")
-        return Found(plot.t_s, "", built, plot.target_id, trust)
+            return f"scan at t={plot.t_s} s is before the last update at {last} s", None
+        return Used(plot.target_id, plot, built, trust)
 
-    def _trust(self, rec: SensorRecord, reference: Reference, t_s: float) -> Trust:
-        """Whether a reference sample is trusted, or why not (a GPS jump, a wrong label).
+    def _trust(self, rec: SensorRecord, ref_id: str, reference: Reference, t_s: float) -> Trust:
+        """Whether a sample of reference `ref_id` is trusted, or why not (a GPS jump, a wrong
+        label), against that reference's own level.
 
         The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
         geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
@@ -150,12 +200,13 @@ class ReferenceFinder:
         )
         delta, var_v = reference_error(reference)
         innovation, var = wrap_channels(delta - est), var_v + est_var
-        level = rec.trust or self._trust_level.init((rec.channels,))
+        known = rec.trust.get(ref_id)
+        level = known or self._trust_level.init((rec.channels,))
         cal = self.config.transfer.calibrator
         if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
             return Trust(None, level, est)
         taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0], est)
-        if cal.count(rec.state.calibration) < self.config.trust_after or rec.trust is None:
+        if cal.count(rec.state.calibration) < self.config.trust_after or known is None:
             return taken
         m, var_m = self._trust_level.estimate(level)
         last = rec.state.last_update_s
@@ -204,9 +255,9 @@ class ReferenceFinder:
 
     def _gate(
         self, rec: SensorRecord, scan: OpenScan
-    ) -> tuple[RadarPlot, Registered] | Found | None:
-        """The reference among an unlabelled scan's plots (taken out of its pending plots), or
-        why there is none; None to wait for GPS.
+    ) -> tuple[dict[str, tuple[RadarPlot, Registered]], dict[str, str]] | None:
+        """The references among an unlabelled scan's plots (taken out of its pending plots and
+        labelled), and why the others have none; None to wait for GPS.
 
         Each plot's innovation is its error against the reference's GPS position, less the bias
         estimate δ̄ at its geometry, of variance var v + var δ̄; before the first calibration δ̄ = 0
@@ -214,13 +265,18 @@ class ReferenceFinder:
         at a radar's first start is found, and the gate narrows as the estimate converges. The
         reference is the plot in the chi-square gate that is clearly the nearest
         (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
-        not wrong."""
+        not wrong. A plot that two references choose is neither's (they are too close to tell
+        apart in this scan)."""
+        if not (scan.complete or scan.timed_out):
+            return None
         plots = scan.pending
         if not plots:
-            return Found(scan.t_s, f"scan {scan.scan} has no plots to gate")
+            reason = f"scan {scan.scan} has no plots to gate"
+            return {}, {r: reason for r in self.config.references}
         cal = self.config.transfer.calibrator
         calibrated = cal.count(rec.state.calibration) > 0
-        reasons = []
+        chosen: dict[str, tuple[int, Registered]] = {}
+        dropped: dict[str, str] = {}
         for ref_id in self.config.references:
             regs = [self.gps.at(ref_id, p) for p in plots]
             if any(r.verdict is Verdict.WAIT for r in regs) and not scan.timed_out:
@@ -230,10 +286,10 @@ class ReferenceFinder:
             usable = [(i, f) for i, f in zip(ok, found, strict=True) if isinstance(f, Reference)]
             if not usable:
                 detail = next((f for f in found if isinstance(f, str)), regs[0].detail)
-                reasons.append(f"reference {ref_id}: {detail}")
+                dropped[ref_id] = f"reference {ref_id}: {detail}"
                 continue
             ok = [i for i, _ in usable]
-            candidates = stack_references([f for _, f in usable])
+            candidates = candidate_batch([f for _, f in usable])
             delta, var_v = reference_error(candidates)
             if calibrated:
                 est, est_var = at_reference(
@@ -250,23 +306,35 @@ class ReferenceFinder:
                 self.config.gate_margin,
             )
             if result.index is not None:
-                i = ok[result.index]
-                chosen = plots.pop(i)
-                scan.reference = chosen.model_copy(update={"target_id": ref_id})
-                return scan.reference, regs[i]
+                chosen[ref_id] = (ok[result.index], regs[ok[result.index]])
+                continue
             what = "ambiguous" if result.in_gate > 1 else "gated out"
-            reasons.append(
+            dropped[ref_id] = (
                 f"reference {ref_id} {what}: {result.in_gate} plots in its gate, none clearly"
                 " the nearest"
                 if result.in_gate > 1
                 else f"reference {ref_id} {what}: 0 plots in its gate"
             )
             rec.counters[f"reference_{what.replace(' ', '_')}"] += 1
-        return Found(scan.t_s, summary(reasons))
+        shared = {
+            i for r, (i, _) in chosen.items() for q, (j, _) in chosen.items() if q != r and i == j
+        }
+        for ref_id in [r for r, (i, _) in chosen.items() if i in shared]:
+            dropped[ref_id] = f"reference {ref_id}: its plot is another reference's choice too"
+            rec.counters["reference_shared"] += 1
+            del chosen[ref_id]
+        found_plots = {}
+        for ref_id, (i, reg) in chosen.items():
+            plot = plots[i].model_copy(update={"target_id": ref_id})
+            scan.references[ref_id] = plot
+            found_plots[ref_id] = (plot, reg)
+        taken = {i for i, _ in chosen.values()}
+        scan.pending = [p for i, p in enumerate(plots) if i not in taken]
+        return found_plots, dropped
 
 
-def stack_references(refs: Sequence[Reference]) -> Reference:
-    """Candidate references (N of them) as one batch; a missing rate is 0."""
+def candidate_batch(refs: Sequence[Reference]) -> Reference:
+    """Candidate plots of one reference (N of them) as one batch; a missing rate is 0."""
     rate = [np.zeros_like(r.z) if r.rate is None else r.rate for r in refs]
     sigma_z = [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs]
     return Reference(

@@ -28,7 +28,7 @@ from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 @dataclass
 class OpenScan:
-    """One scan still open: its reference's plot (once found), the plots waiting for its
+    """One scan still open: its references' plots (once found), the plots waiting for its
     calibration, and the calibration once it is set."""
 
     scan: int
@@ -36,12 +36,12 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     pending: list[RadarPlot] = field(default_factory=list)
     seen: set[int] = field(default_factory=set)
-    reference: RadarPlot | None = None
+    references: dict[str, RadarPlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
     timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
     calibration: ScanCalibration | None = None
-    reference_id: str | None = None
+    reference_ids: tuple[str, ...] = ()  # the references its calibration used
 
 
 @dataclass
@@ -58,7 +58,8 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
-    trust: ForgettingState | None = None  # the level of the innovations used, for the trust gate
+    # per reference: the level of the innovations used, for its trust gate
+    trust: dict[str, ForgettingState] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
     references: tuple[str, ...] = ()  # the references of its last calibrated scan
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
@@ -79,9 +80,9 @@ class SensorRecord:
         references: tuple[str, ...],
     ) -> int:
         """File one plot in its open scan (a later scan completes the earlier ones), a
-        reference's plot as its scan's reference; refused when implausible, late or repeated.
-        Returns the service's number of its scan (the plot's own, unless the radar's counter
-        was reset or jumped)."""
+        reference's (first) plot as that reference's in its scan; refused when implausible, late
+        or repeated. Returns the service's number of its scan (the plot's own, unless the
+        radar's counter was reset or jumped)."""
         admission = self.source.admit(Sample(plot.t_s, now, plot.scan), bounds, self.next_scan)
         k = self.source.scan_of(admission)
         if k <= self.closed_through:
@@ -104,9 +105,9 @@ class SensorRecord:
         self.counters["plots"] += 1
         self.last_plot_recv_s = now
         scan.labelled |= plot.target_id is not None
-        is_reference = plot.target_id in references
-        if is_reference and scan.reference is None and scan.calibration is None:
-            scan.reference = plot
+        ref = plot.target_id if plot.target_id in references else None
+        if ref is not None and ref not in scan.references and scan.calibration is None:
+            scan.references[ref] = plot
         else:
             scan.pending.append(plot)
         return k
@@ -114,8 +115,7 @@ class SensorRecord:
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""
         return any(
-            s.pending or (s.reference is not None and s.calibration is None)
-            for s in self.open.values()
+            s.pending or (bool(s.references) and s.calibration is None) for s in self.open.values()
         )
 
     def in_order(

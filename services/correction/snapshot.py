@@ -1,10 +1,12 @@
 """The correction's state on disk: written atomically, read back at start-up.
 
 The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
-reference, counters, trust level and clock epochs, and each reference's GPS history and epochs;
+reference, counters, trust level per reference and clock epochs, and each reference's GPS history
+and epochs;
 scans still open are not kept (a graceful stop flushes them first). Every piece of it is a frozen
 dataclass of arrays, numbers and enums, written and read by one codec (`plain`, `from_plain`)
-that the dataclass's own field types drive. The document is format 1.
+that the dataclass's own field types drive. The document is format 2; format 1 (one trust level
+per sensor, before several references) is read too, its level taken as each reference's.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -33,7 +35,8 @@ from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
 
 log = logging.getLogger(__name__)
-FORMAT = 1
+FORMAT = 2
+READS = (1, 2)
 
 
 # one codec for frozen dataclasses of arrays, numbers and enums ---------------------------------
@@ -90,7 +93,7 @@ def export_state(engine: CorrectionEngine) -> dict[str, Any]:
                 "closed_through": rec.next_scan - 1,
                 "last_reference": rec.last_reference,
                 "counters": dict(rec.counters),
-                "trust": None if rec.trust is None else plain(rec.trust),
+                "trust": {ref: plain(level) for ref, level in rec.trust.items()},
                 "epochs": plain(rec.source.epochs),
             }
             for sid, rec in engine.sensors.items()
@@ -104,7 +107,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     """Restore what `export_state` gave; refuse a snapshot of another configuration."""
     config = engine.config
     cal = config.transfer.calibrator
-    if doc.get("format") != FORMAT or doc.get("calibrator") != cal.kind:
+    if doc.get("format") not in READS or doc.get("calibrator") != cal.kind:
         raise ValueError(f"snapshot of calibrator {doc.get('calibrator')!r}, not {cal.kind!r}")
     if sorted(doc.get("references", [])) != sorted(config.references):
         got, wanted = doc.get("references"), list(config.references)
@@ -121,8 +124,10 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             source=Source([from_plain(Epoch, e) for e in s.get("epochs", [])]),
         )
         rec.counters.update(s["counters"])
-        if s.get("trust") is not None:
-            rec.trust = from_plain(ForgettingState, s["trust"])
+        trust = s.get("trust")
+        if doc["format"] == 1:  # one level for the sensor: each reference's
+            trust = {} if trust is None else dict.fromkeys(config.references, trust)
+        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in trust.items()}
         engine.sensors[sid] = rec
     for ref, fixes in doc["gps"].items():
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))

@@ -396,8 +396,8 @@ def test_scans_lost_in_transit_are_counted_not_silent():
 def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exactly():
     """A snapshot file as the engine wrote it before its split into roles (format 1: a 3-D bias
     model with its `in_use` flags, ECEF fixes, a trust level and clock epochs, after scans 0..7)
-    restores into today's engine, is written back the same, and corrects scans 8.. exactly as
-    an engine that ran the whole feed."""
+    restores into today's engine, is written back the same in format 2 (its trust level as its
+    one reference's), and corrects scans 8.. exactly as an engine that ran the whole feed."""
     import json
     from pathlib import Path
 
@@ -412,7 +412,10 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
 
     restored = CorrectionEngine(settings.engine_config())
     assert snapshot.load(restored, path)
-    assert json.loads(json.dumps(snapshot.export_state(restored))) == json.loads(path.read_text())
+    old = json.loads(path.read_text())
+    for sensor in old["sensors"].values():
+        sensor["trust"] = {"T1": sensor["trust"]}
+    assert json.loads(json.dumps(snapshot.export_state(restored))) == {**old, "format": 2}
     after: list[CorrectedPlot] = []
     for m in messages[cut:]:
         after += take(restored, m)
