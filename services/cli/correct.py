@@ -203,6 +203,42 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     setting(
         p,
         S,
+        "fit_alpha",
+        "--fit-alpha",
+        action="store_const",
+        const=True,
+        help="fit α of ρ = exp(-α·d) online from the references seen together, and use it",
+    )
+    setting(
+        p,
+        S,
+        "quality_window_scans",
+        "--quality-window",
+        type=int,
+        metavar="N",
+        help="scans with a leave-one-out the quality is taken over",
+    )
+    setting(
+        p,
+        S,
+        "quality_alarm_s",
+        "--quality-alarm",
+        type=float,
+        metavar="S",
+        help="NEES out of its band this long raises the quality alarm, s",
+    )
+    setting(
+        p,
+        S,
+        "quality_interval_s",
+        "--quality-interval",
+        type=float,
+        metavar="S",
+        help="least time between two Quality messages of a sensor, s",
+    )
+    setting(
+        p,
+        S,
         "state_dir",
         "--state-dir",
         type=Path,

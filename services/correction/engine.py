@@ -25,10 +25,18 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.messages import (
+    BiasState,
+    CorrectedPlot,
+    GpsFix,
+    Quality,
+    RadarPlot,
+    RadarScan,
+)
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.quality import QualityConfig
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
@@ -62,6 +70,8 @@ class EngineConfig:
     azimuth: dict[str, AzimuthConvention] = field(default_factory=dict)  # sensor -> its own
     plausibility: Bounds = UNBOUNDED
     min_site_range_m: float = 0.0
+    fit_alpha: bool = False  # α of eq. (1) fitted online per sensor (`spatial`)
+    quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __post_init__(self) -> None:
         if not self.references:
@@ -90,6 +100,8 @@ class CorrectionEngine:
         self.skipped: list[tuple[str, int, int]] = []
         # plots refused only when their scan was calibrated (the reference that made it fail)
         self.rejected: list[tuple[RadarPlot, Refused]] = []
+        # each sensor's latest quality since the service took them, for it to publish
+        self.qualities: dict[str, Quality] = {}
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.

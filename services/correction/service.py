@@ -16,6 +16,7 @@ from errxfer.schemas.messages import (
     CorrectedScan,
     GpsFix,
     Message,
+    Quality,
     RadarPlot,
     RadarScan,
 )
@@ -50,6 +51,8 @@ class CorrectionService(Service):
         )
         self._next_snapshot = 0.0
         self._tokens: dict[str, Any] = {}
+        self._quality_due: dict[str, Quality] = {}  # each sensor's latest, not yet published
+        self._quality_sent: dict[str, tuple[float, bool]] = {}  # when, and with what alarm
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -111,6 +114,7 @@ class CorrectionService(Service):
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
+        self._publish_quality(now)
         for sensor, first, last in skipped:
             self.node.lost_scans(self.keys.radar(sensor), first, last)
         self._reject_refused(now)
@@ -132,10 +136,28 @@ class CorrectionService(Service):
         with self._lock:
             out = self.engine.on_tick(float("inf"))
         self._publish(out)
+        self._publish_quality(float("inf"))
         self._reject_refused(time.time())
         if self.snapshot_path is not None:
             with self._lock:
                 snapshot.save(self.engine, self.snapshot_path)
+
+    def _publish_quality(self, now: float) -> None:
+        """Each sensor's latest Quality on quality/{sensor}: at most one per `quality_interval_s`
+        (the latest one waits), at once when its alarm is raised or cleared."""
+        with self._lock:
+            fresh, self.engine.qualities = self.engine.qualities, {}
+        self._quality_due.update(fresh)
+        for sensor, quality in list(self._quality_due.items()):
+            sent = self._quality_sent.get(sensor)
+            if (
+                sent is None
+                or quality.alarm != sent[1]
+                or now - sent[0] >= self.settings.quality_interval_s
+            ):
+                self.node.publish(self.keys.quality(sensor), quality)
+                self._quality_sent[sensor] = (now, quality.alarm)
+                del self._quality_due[sensor]
 
     def _reject_refused(self, now: float) -> None:
         """Rejections of the plots the engine refused only when their scan was calibrated (a

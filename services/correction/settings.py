@@ -19,6 +19,7 @@ from errxfer.schemas.scenario import (
 )
 from errxfer.services.config import make_transfer_config
 from errxfer.services.core.frames import AzimuthConvention
+from errxfer.services.core.quality import QualityConfig
 from errxfer.services.correction.engine import EngineConfig
 from errxfer.services.correction.plausibility import Bounds
 from errxfer.services.sites import Sites, scenario_sites
@@ -196,6 +197,41 @@ class CorrectionSettings(Sites):
         description="the samples confirming a new epoch must arrive over at least this long, s:"
         " a burst of forged samples is never taken for a clock change",
     )
+    fit_alpha: bool = Field(
+        default=False,
+        description=(
+            "fit α of eq. (1), ρ = exp(-α·d), per sensor and channel (elevation takes the"
+            " bearing's) from the pairs of references seen in the same scan, and use it once the"
+            " fit has enough pairs (10); until then the configured ρ or α. Needs two references"
+            " in a scan"
+        ),
+    )
+    quality_window_scans: int = Field(
+        default=50,
+        ge=1,
+        le=100_000,
+        description=(
+            "scans with two or more references whose leave-one-out residuals make the quality"
+            " (RMSE, NEES and its 95 % band)"
+        ),
+    )
+    quality_alarm_s: float = Field(
+        default=120.0,
+        ge=0,
+        le=86_400,
+        description=(
+            "the quality alarm is raised when the NEES stays out of its band this long (on the"
+            " scans' clock), s: at least twice the window's duration, so that one window out by"
+            " chance (5 % of them) does not raise it"
+        ),
+    )
+    quality_interval_s: float = Field(
+        default=1.0,
+        ge=0,
+        le=3600,
+        description="least time between two Quality messages of a sensor (an alarm's change goes"
+        " out at once), s",
+    )
     min_site_range_m: float = Field(
         default=100.0,
         ge=0,
@@ -240,6 +276,10 @@ class CorrectionSettings(Sites):
                 confirm_s=self.confirm_s,
             ),
             min_site_range_m=self.min_site_range_m,
+            fit_alpha=self.fit_alpha,
+            quality=QualityConfig(
+                window_scans=self.quality_window_scans, alarm_s=self.quality_alarm_s
+            ),
         )
 
     @field_validator("correlation")
