@@ -37,6 +37,7 @@ from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
 from errxfer.services.core.quality import QualityConfig
+from errxfer.services.core.reference import stack_references
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
@@ -176,13 +177,14 @@ class CorrectionEngine:
             return self._contain(rec, scan, exc)
 
     def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
-        """The core's `calibrate` with the scan's references, or with the reason it has none;
-        the references dropped are counted, and kept with their reasons for the state."""
+        """The core's `calibrate` with the scan's references (stacked), or with the reason it
+        has none; the references dropped are counted, and kept with their reasons for the
+        state."""
         self.rejected += found.refused
-        used = found.used[:1]
-        reference = used[0].reference if used else None
+        used = found.used
+        refs = stack_references([u.reference for u in used]) if used else None
         rec.state, scan.calibration = calibrate(
-            rec.state, reference, found.t_s, self.config.transfer, found.reason
+            rec.state, refs, found.t_s, self.config.transfer, found.reason
         )
         rec.dropped = found.dropped
         if found.dropped:
@@ -192,8 +194,8 @@ class CorrectionEngine:
             scan.reference_ids = rec.references = tuple(u.target_id for u in used)
             rec.last_reference = used[0].target_id
             rec.counters["references"] += 1
-            for u in used:
-                rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate)
+            for i, u in enumerate(used):
+                rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
 
     def _emit(
         self, rec: SensorRecord, scan: OpenScan, plots: Sequence[RadarPlot]

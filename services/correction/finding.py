@@ -26,7 +26,6 @@ reference's GPS at the radar's site).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -38,7 +37,12 @@ from errxfer.services.core.association import clearly_nearest, gate_threshold, m
 from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
 from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
-from errxfer.services.core.reference import Reference, polar_rate, reference_error
+from errxfer.services.core.reference import (
+    Reference,
+    polar_rate,
+    reference_error,
+    stack_references,
+)
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.correction.gps import GpsIntake, at_site
@@ -289,7 +293,7 @@ class ReferenceFinder:
                 dropped[ref_id] = f"reference {ref_id}: {detail}"
                 continue
             ok = [i for i, _ in usable]
-            candidates = candidate_batch([f for _, f in usable])
+            candidates = stack_references([f for _, f in usable])
             delta, var_v = reference_error(candidates)
             if calibrated:
                 est, est_var = at_reference(
@@ -331,17 +335,3 @@ class ReferenceFinder:
         taken = {i for i, _ in chosen.values()}
         scan.pending = [p for i, p in enumerate(plots) if i not in taken]
         return found_plots, dropped
-
-
-def candidate_batch(refs: Sequence[Reference]) -> Reference:
-    """Candidate plots of one reference (N of them) as one batch; a missing rate is 0."""
-    rate = [np.zeros_like(r.z) if r.rate is None else r.rate for r in refs]
-    sigma_z = [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs]
-    return Reference(
-        z=np.array([r.z for r in refs]),
-        sigma=np.array([r.sigma for r in refs]),
-        gps_m=np.array([r.gps_m for r in refs]),
-        gps_sigma_m=np.array([r.gps_sigma_m for r in refs]),
-        rate=np.array(rate),
-        gps_sigma_z_m=np.array(sigma_z),
-    )

@@ -37,6 +37,7 @@ def transfer(eps1: np.ndarray, positions_m: np.ndarray) -> RandomTransfer:
         reference=ref,
         eps1=eps1,
         var_v=np.broadcast_to(var_v, shape),
+        covariance=np.zeros((*shape[:-2], 2, m, m)),  # not read by the pairs
         prior_var=np.zeros(shape),
         weight=np.zeros(shape),
     )
