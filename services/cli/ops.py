@@ -60,6 +60,26 @@ def bearing_summary(state: Any) -> str:
     )
 
 
+def quality_summary(state: Any) -> str | None:
+    """A BiasState's references, α and leave-one-out quality in a line (None before any)."""
+    parts = []
+    if state.references or state.dropped:
+        dropped = "".join(f"; {r} dropped: {why}" for r, why in state.dropped.items())
+        parts.append(f"references {', '.join(state.references) or 'none'}{dropped}")
+    if state.alpha is not None and state.alpha.range_per_m is not None:
+        a = state.alpha
+        sd = "" if a.sd_range_per_m is None else f" ± {a.sd_range_per_m:.2g}"
+        parts.append(f"α {a.range_per_m:.3g}{sd} /m in range ({a.source}, {a.pairs} pairs)")
+    q = state.quality
+    if q is not None:
+        parts.append(
+            f"leave-one-out RMSE {q.rmse_position_m:.1f} m, NEES {q.nees:.2f} in"
+            f" [{q.nees_low:.2f}, {q.nees_high:.2f}] over {q.samples}"
+            + (f"; ALARM: {q.reason}" if q.alarm else "")
+        )
+    return f"{state.sensor_id}: " + "; ".join(parts) if parts else None
+
+
 def run_state(args: argparse.Namespace) -> int:
     from errxfer.schemas import codec
     from errxfer.schemas.keys import Keys
@@ -73,6 +93,9 @@ def run_state(args: argparse.Namespace) -> int:
         state = codec.decode(BiasState, payload)
         print(state.model_dump_json(indent=2))
         print(bearing_summary(state), file=sys.stderr)
+        summary = quality_summary(state)
+        if summary is not None:
+            print(summary, file=sys.stderr)
     if not replies:
         print(f"errxfer state: no correction service answered for {args.sensor!r}", file=sys.stderr)
     return 0 if replies else 1

@@ -25,12 +25,25 @@ cleared when it comes back into the band.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from errxfer.services.core.correction import (
+    Correction,
+    LeaveOneOut,
+    ScanCalibration,
+    Status,
+    TransferConfig,
+    distance_m,
+)
+from errxfer.services.core.geometry import per_channel
+from errxfer.services.core.transfer import wrap_channels
+
 Array = NDArray[np.float64]
+S = TypeVar("S")
 
 
 @dataclass(frozen=True)
@@ -149,3 +162,31 @@ def update(
         t_s=scan.t_s,
     )
     return QualityState(scans, side, out_since), quality
+
+
+def own_correction(
+    scan_cal: ScanCalibration[S], loo: LeaveOneOut, config: TransferConfig[S]
+) -> tuple[Correction, NDArray[np.intp]]:
+    """The references' own plots corrected from the others (`leave_one_out`, one scan: arrays
+    (M, n)) as a `Correction`, and each one's nearest other reference (M,): the systematic part
+    C·δ̄ⁱ at its own geometry, the random part the rest of z - ẑ, ρ to that nearest other."""
+    rt = scan_cal.random
+    if rt is None or scan_cal.estimate is None:
+        raise ValueError("a leave-one-out needs a scan calibrated with its references")
+    ref = rt.reference
+    n, m = ref.z.shape[-1], ref.z.shape[-2]
+    d = distance_m(ref.gps_m[..., :n], ref)
+    nearest = np.argmin(np.where(np.eye(m, dtype=bool), np.inf, d), axis=-1)
+    systematic = per_channel(config.c, n) * scan_cal.estimate
+    rho = config.rho_at(d[np.arange(m), nearest], n)
+    correction = Correction(
+        z=loo.z,
+        variance=loo.variance,
+        systematic=systematic,
+        random=wrap_channels(ref.z - systematic - loo.z),
+        rho=rho,
+        status=Status.CORRECTED,
+        reason=None,
+        time_offset_s=config.calibrator.time_offset_s(scan_cal.calibration),
+    )
+    return correction, nearest

@@ -21,8 +21,11 @@ scans flow.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import (
@@ -33,11 +36,26 @@ from errxfer.schemas.messages import (
     RadarPlot,
     RadarScan,
 )
+from errxfer.services.core import quality
 from errxfer.services.core.association import gate_threshold
-from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
+from errxfer.services.core.correction import (
+    TransferConfig,
+    apply,
+    calibrate,
+    distance_m,
+    initial_state,
+    leave_one_out,
+)
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.geometry import plot_to_cartesian
 from errxfer.services.core.quality import QualityConfig
 from errxfer.services.core.reference import stack_references
+from errxfer.services.core.spatial import (
+    alpha_estimate,
+    alpha_fit_init,
+    alpha_fit_update,
+    pair_samples,
+)
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
@@ -170,45 +188,93 @@ class CorrectionEngine:
                 found = self.finder.find(rec, scan)
                 if found is None:
                     return None
-                self._calibrate(rec, scan, found)
+                return self._calibrate(rec, scan, found) + self._emit(rec, scan, scan.pending)
             return self._emit(rec, scan, scan.pending)
         except Exception as exc:
             scan.timed_out = True
             return self._contain(rec, scan, exc)
 
-    def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
+    def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[CorrectedPlot]:
         """The core's `calibrate` with the scan's references (stacked), or with the reason it
         has none; the references dropped are counted, and kept with their reasons for the
-        state."""
+        state. With two or more, each reference's own plot is corrected from the others (its
+        wire message, returned) and measures the quality (`_leave_one_out`); the α fit takes
+        their pairs."""
         self.rejected += found.refused
         used = found.used
         refs = stack_references([u.reference for u in used]) if used else None
+        scan.transfer = self._transfer(rec)
         rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, self.config.transfer, found.reason
+            rec.state, refs, found.t_s, scan.transfer, found.reason
         )
         rec.dropped = found.dropped
         if found.dropped:
             rec.counters["references_dropped"] += len(found.dropped)
-        if used:
-            assert scan.calibration.estimate is not None
-            scan.reference_ids = rec.references = tuple(u.target_id for u in used)
-            rec.last_reference = used[0].target_id
-            rec.counters["references"] += 1
-            for i, u in enumerate(used):
-                rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
+        scan.reference_ids = rec.references = tuple(u.target_id for u in used)
+        if not used:
+            return []
+        assert scan.calibration.estimate is not None
+        assert scan.calibration.random is not None
+        rec.last_reference = used[0].target_id
+        rec.counters["references"] += 1
+        for i, u in enumerate(used):
+            rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
+        if rec.alpha_fit is not None:
+            rec.alpha_fit = alpha_fit_update(rec.alpha_fit, pair_samples(scan.calibration.random))
+        return self._leave_one_out(rec, scan, found)
+
+    def _leave_one_out(
+        self, rec: SensorRecord, scan: OpenScan, found: Found
+    ) -> list[CorrectedPlot]:
+        """Each reference's plot corrected from the scan's other references (`leave_one_out`),
+        never from itself, as wire messages naming the nearest other reference; its residual
+        against its own GPS goes into the sensor's quality (`quality`). None with one."""
+        assert scan.calibration is not None
+        assert scan.transfer is not None
+        loo = leave_one_out(scan.calibration, scan.transfer)
+        if loo is None:
+            return []
+        ids = scan.reference_ids
+        residuals = quality.scan_residuals(found.t_s, loo.residual, loo.nees, loo.z[:, 0])
+        rec.quality_state, q = quality.update(rec.quality_state, residuals, self.config.quality)
+        window = self.config.quality.window_scans
+        rec.quality = self.qualities[rec.sensor_id] = wire.quality_message(
+            rec.sensor_id, ids, q, window
+        )
+        corr, nearest = quality.own_correction(scan.calibration, loo, scan.transfer)
+        rec.counters[str(corr.status)] += len(ids)
+        plots = [u.plot for u in found.used]
+        return wire.corrected_plots(plots, corr, [ids[i] for i in nearest.tolist()])
+
+    def _transfer(self, rec: SensorRecord) -> TransferConfig:
+        """The transfer a scan of the sensor uses: the configured one, or with the α fitted
+        online (`fit_alpha`) once the fit gives one in every channel (elevation: the bearing's)."""
+        if rec.alpha_fit is None:
+            return self.config.transfer
+        alpha = alpha_estimate(rec.alpha_fit).alpha_per_m
+        if not np.all(np.isfinite(alpha)):
+            return self.config.transfer
+        return dataclasses.replace(
+            self.config.transfer, alpha_per_m=(float(alpha[0]), float(alpha[1])), rho=None
+        )
 
     def _emit(
         self, rec: SensorRecord, scan: OpenScan, plots: Sequence[RadarPlot]
     ) -> list[CorrectedPlot]:
-        """The core's `apply` to plots of a calibrated scan, as wire messages."""
+        """The core's `apply` to plots of a calibrated scan, as wire messages naming each
+        plot's nearest reference of the scan (the sensor's last one when the scan had none)."""
         if not plots:
             return []
         assert scan.calibration is not None
+        assert scan.transfer is not None
         z, sigma = wire.plot_arrays(plots, rec.channels)
-        corr = apply(scan.calibration, z, sigma, self.config.transfer)
+        corr = apply(scan.calibration, z, sigma, scan.transfer)
         rec.counters[str(corr.status)] += len(plots)
-        reference_id = scan.reference_ids[0] if scan.reference_ids else rec.last_reference
-        return wire.corrected_plots(plots, corr, reference_id)
+        rt = scan.calibration.random
+        if rt is None:
+            return wire.corrected_plots(plots, corr, [rec.last_reference] * len(plots))
+        nearest = np.argmin(distance_m(plot_to_cartesian(z), rt.reference), axis=-1)
+        return wire.corrected_plots(plots, corr, [scan.reference_ids[i] for i in nearest.tolist()])
 
     def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[CorrectedPlot]:
         """A scan whose calibration or correction raised: counted; its plots go out
@@ -235,6 +301,8 @@ class CorrectionEngine:
                 raise Refused("too_many_sensors", f"already {len(self.sensors)} sensors")
             state = initial_state(self.config.transfer, channels=channels)
             rec = self.sensors[sensor_id] = SensorRecord(sensor_id, state, channels)
+            if self.config.fit_alpha:
+                rec.alpha_fit = alpha_fit_init(channels, self.config.transfer.correlation)
         elif rec.channels != channels:
             kind = {2: "2-D", 3: "3-D"}
             raise Refused(

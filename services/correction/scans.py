@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import Quality, RadarPlot
 from errxfer.services.core.calibration import ForgettingState
-from errxfer.services.core.correction import ScanCalibration, SensorState
+from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
 from errxfer.services.core.quality import QualityState
+from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 
@@ -42,6 +43,7 @@ class OpenScan:
     timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
     calibration: ScanCalibration | None = None
     reference_ids: tuple[str, ...] = ()  # the references its calibration used
+    transfer: TransferConfig | None = None  # the transfer it was calibrated with
 
 
 @dataclass
@@ -65,6 +67,7 @@ class SensorRecord:
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
     quality_state: QualityState = field(default_factory=QualityState)
     quality: Quality | None = None  # its wire message after its last scan with a leave-one-out
+    alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
 
     @property
     def next_scan(self) -> int:

@@ -1,12 +1,12 @@
 """The correction's state on disk: written atomically, read back at start-up.
 
 The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
-reference, counters, trust level per reference and clock epochs, and each reference's GPS history
-and epochs;
-scans still open are not kept (a graceful stop flushes them first). Every piece of it is a frozen
-dataclass of arrays, numbers and enums, written and read by one codec (`plain`, `from_plain`)
-that the dataclass's own field types drive. The document is format 2; format 1 (one trust level
-per sensor, before several references) is read too, its level taken as each reference's.
+reference, counters, trust level per reference, clock epochs and α fit, and each reference's GPS
+history and epochs; scans still open are not kept (a graceful stop flushes them first). Every
+piece of it is a frozen dataclass of arrays, numbers and enums, written and read by one codec
+(`plain`, `from_plain`) that the dataclass's own field types drive. The document is format 2;
+format 1 (one trust level per sensor, before several references) is read too, its level taken
+as each reference's.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -30,6 +30,7 @@ import numpy as np
 from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import SensorState
 from errxfer.services.core.registration import Fix, GpsHistory
+from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
@@ -95,6 +96,7 @@ def export_state(engine: CorrectionEngine) -> dict[str, Any]:
                 "counters": dict(rec.counters),
                 "trust": {ref: plain(level) for ref, level in rec.trust.items()},
                 "epochs": plain(rec.source.epochs),
+                "alpha_fit": None if rec.alpha_fit is None else plain(rec.alpha_fit),
             }
             for sid, rec in engine.sensors.items()
         },
@@ -128,6 +130,14 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
         if doc["format"] == 1:  # one level for the sensor: each reference's
             trust = {} if trust is None else dict.fromkeys(config.references, trust)
         rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in trust.items()}
+        if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
+            kept = s.get("alpha_fit")
+            fit = from_plain(AlphaFit, kept) if kept is not None else None
+            rec.alpha_fit = (
+                alpha_fit_init(rec.channels, config.transfer.correlation)
+                if fit is None
+                else dataclasses.replace(fit, pairs=fit.pairs.astype(np.int64))
+            )
         engine.sensors[sid] = rec
     for ref, fixes in doc["gps"].items():
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))

@@ -21,6 +21,7 @@ from errxfer.services.core import quality
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
 from errxfer.services.core.geometry import per_channel
+from errxfer.services.core.spatial import alpha_estimate
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -31,7 +32,7 @@ CORRECTED_PLOTS = TypeAdapter(list[CorrectedPlot])
 
 
 def corrected_plots(
-    plots: Sequence[RadarPlot], corr: Correction, reference_id: str | None
+    plots: Sequence[RadarPlot], corr: Correction, reference_ids: Sequence[str | None]
 ) -> list[CorrectedPlot]:
     """The wire messages of a scan's corrections, validated as they are built: the guard against
     a bad number (a list validated in one call is faster than one model at a time, which is
@@ -79,7 +80,7 @@ def corrected_plots(
                 "random_bearing_rad": rl[i][1],
                 "rho_range": rho[0],
                 "rho_bearing": rho[1],
-                "reference_target_id": reference_id,
+                "reference_target_id": reference_ids[i],
                 "altitude_m": p.altitude_m,
                 "status": corr.status.value,
                 "reason": corr.reason,
@@ -114,7 +115,7 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         for name, p in cal.parameters_state(rec.state.calibration).items()
     } or None
     convention = config.convention(sensor_id)
-    alpha = alpha_state(config.transfer.alpha_per_m, rec.channels)
+    alpha = alpha_state(rec, config)
     return BiasState(
         sensor_id=sensor_id,
         calibrator=cal.kind,
@@ -145,17 +146,34 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
     )
 
 
-def alpha_state(alpha_per_m: Sequence[float] | None, channels: int) -> Alpha | None:
-    """α of eq. (1) as configured (None: ρ is fixed instead)."""
-    if alpha_per_m is None:
+def alpha_state(rec: SensorRecord, config: EngineConfig) -> Alpha | None:
+    """α of eq. (1) the sensor's scans use: configured; or to be fitted (`fit_alpha`): the
+    configured start (α, or none for a fixed ρ) until the fit gives one, then the fit with its
+    sd (none where the data bound it from one side only); None for a fixed ρ not fitted."""
+    configured = config.transfer.alpha_per_m
+    n = rec.channels
+    if rec.alpha_fit is None and configured is None:
         return None
-    a = per_channel(alpha_per_m, channels).tolist()
-    return Alpha(
-        source="configured",
-        range_per_m=a[0],
-        bearing_per_m=a[1],
-        elevation_per_m=a[2] if channels == 3 else None,
-    )
+    start = [None] * n if configured is None else per_channel(configured, n).tolist()
+    if rec.alpha_fit is None:
+        return Alpha(source="configured", **_alpha_fields(start, [None] * n))
+    est = alpha_estimate(rec.alpha_fit)
+    if not np.all(np.isfinite(est.alpha_per_m)):
+        return Alpha(source="initial", pairs=est.pairs, **_alpha_fields(start, [None] * n))
+    sd = [v if np.isfinite(v) else None for v in est.sd_per_m.tolist()]
+    return Alpha(source="fitted", pairs=est.pairs, **_alpha_fields(est.alpha_per_m.tolist(), sd))
+
+
+def _alpha_fields(alpha: Sequence[float | None], sd: Sequence[float | None]) -> dict[str, Any]:
+    three = len(alpha) == 3
+    return {
+        "range_per_m": alpha[0],
+        "bearing_per_m": alpha[1],
+        "elevation_per_m": alpha[2] if three else None,
+        "sd_range_per_m": sd[0],
+        "sd_bearing_per_m": sd[1],
+        "sd_elevation_per_m": sd[2] if three else None,
+    }
 
 
 def quality_message(

@@ -44,6 +44,7 @@ from errxfer.schemas.messages import (
     CorrectedScan,
     GpsFix,
     Message,
+    Quality,
     RadarPlot,
     RadarScan,
     Rejection,
@@ -104,12 +105,39 @@ def blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(name="position RMSE, m", origin="metrics/rmse"),
                 rrb.TimeSeriesView(name="bias", origin="bias"),
+                *quality_views(),
                 rrb.TextLogView(name="events", origin="log"),
             ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
     )
+
+
+def quality_views() -> list[rrb.TimeSeriesView]:
+    """The leave-one-out quality's views: RMSE in position, and NEES with its 95 % band."""
+    return [
+        rrb.TimeSeriesView(
+            name="leave-one-out RMSE, m", origin="quality", contents="$origin/*/rmse_position_m"
+        ),
+        rrb.TimeSeriesView(
+            name="NEES and its 95 % band", origin="quality", contents="$origin/*/nees/**"
+        ),
+    ]
+
+
+def log_quality(rec: rr.RecordingStream, quality: Quality) -> None:
+    """A sensor's Quality under quality/{sensor}, as its key: the leave-one-out RMSE in
+    position (m), and the mean NEES with the two ends of its band."""
+    rec.set_time("t", duration=quality.t_s)
+    base = f"quality/{quality.sensor_id}"
+    rec.log(f"{base}/rmse_position_m", rr.Scalars([quality.rmse_position_m]))
+    for name, value in (
+        ("nees", quality.nees),
+        ("nees_low", quality.nees_low),
+        ("nees_high", quality.nees_high),
+    ):
+        rec.log(f"{base}/nees/{name}", rr.Scalars([value]))
 
 
 class ViewerService(Service):
@@ -226,6 +254,8 @@ class ViewerService(Service):
             self.scores.score(message.target_id, f"kf_{message.source}", message.t_s, pos)
         elif isinstance(message, BiasState):
             self._bias[message.sensor_id] = message
+        elif isinstance(message, Quality):
+            log_quality(self.rec, message)
         elif isinstance(message, Rejection):
             self._events.append(
                 (

@@ -347,7 +347,7 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
             None,
         )
         with pytest.raises(ValidationError):
-            corrected_plots(plots, corr, "T1")
+            corrected_plots(plots, corr, ["T1"] * len(plots))
 
 
 def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():
@@ -415,6 +415,7 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     old = json.loads(path.read_text())
     for sensor in old["sensors"].values():
         sensor["trust"] = {"T1": sensor["trust"]}
+        sensor["alpha_fit"] = None
     assert json.loads(json.dumps(snapshot.export_state(restored))) == {**old, "format": 2}
     after: list[CorrectedPlot] = []
     for m in messages[cut:]:
