@@ -423,3 +423,98 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     after += restored.on_tick(1e9)
     assert after
     assert [p.model_dump() for p in after] == [p.model_dump() for p in whole if p.scan >= 8]
+
+
+# several references -----------------------------------------------------------------------------
+SQUARE = [
+    {"id": "A", "reference": True, "start_m": [18_000, 28_000], "velocity_mps": [-150, 40]},
+    {"id": "B", "reference": True, "start_m": [22_000, 28_000], "velocity_mps": [-150, 40]},
+    {"id": "C", "reference": True, "start_m": [18_000, 32_000], "velocity_mps": [-150, 40]},
+    {"id": "D", "reference": True, "start_m": [22_000, 32_000], "velocity_mps": [-150, 40]},
+    {"id": "X", "start_m": [20_000, 30_000], "velocity_mps": [-150, 40]},
+    {"id": "Y", "start_m": [26_000, 30_000], "velocity_mps": [-120, 60]},
+]
+MULTI = Scenario.model_validate(
+    {
+        "steps": 40,
+        "bias": {"range_m": 80.0, "bearing_rad": 0.002},
+        "gain": "mmse",
+        "correlation": {"alpha_per_m": 1e-4},
+        "targets": SQUARE,
+    }
+)
+
+
+def test_engine_equals_the_offline_core_with_four_references():
+    """Every plot, the references' own ones included (each corrected from the three others),
+    as `calibrate`, `apply` and `leave_one_out` give them offline, to 1e-9."""
+    messages = feed(MULTI, seed=7)
+    want = offline_corrections(MULTI, messages)
+    engine, got = run_engine(MULTI, messages)
+    assert len(got) == len(want) == 6 * 40 - 4  # scan 0 has no GPS yet: its references wait
+    by_id = {(p.sensor_id, p.scan, p.plot_id): p for p in got}
+    assert len(by_id) == len(got)
+    for key, (z, var, status) in want.items():
+        plot = by_id[key]
+        assert plot.status == status
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-9)
+    own = [p for p in got if p.target_id in "ABCD" and p.scan == 10]
+    assert sorted(p.target_id for p in own) == ["A", "B", "C", "D"]
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own)  # never itself
+    state = engine.bias_state("R1")
+    assert state.references == ["A", "B", "C", "D"] and state.dropped == {}
+    assert state.quality is not None and state.quality.references == ["A", "B", "C", "D"]
+
+
+def test_with_one_reference_configured_the_others_are_targets_as_today():
+    """Only A configured: B, C, D are plots like X and Y, and nothing of the leave-one-out."""
+    one = MULTI.model_copy(
+        update={
+            "targets": [
+                MULTI.targets[0],
+                *[t.model_copy(update={"reference": False}) for t in MULTI.targets[1:]],
+            ]
+        }
+    )
+    messages = [m for m in feed(one, seed=7) if not (isinstance(m, GpsFix) and m.target_id != "A")]
+    want = offline_corrections(one, messages)
+    engine, got = run_engine(one, messages)
+    assert len(got) == len(want) == 5 * 40
+    for plot in got:
+        z, _, status = want[(plot.sensor_id, plot.scan, plot.plot_id)]
+        assert plot.status == status
+        assert plot.reference_target_id == ("A" if plot.scan > 0 else None)
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+    assert engine.bias_state("R1").quality is None
+
+
+def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
+    """C's GPS (1 Hz) jumps 600 m for scans 20-24 (its trust gate drops it), D's stops after
+    scan 30 (dropped once its scan times out): the other references calibrate every scan, the
+    dropped ones' reasons are in the state, and X is corrected throughout."""
+    scenario = MULTI.model_copy(update={"feed": MULTI.feed.model_copy(update={"gps_rate_hz": 1.0})})
+    messages = []
+    for m in feed(scenario, seed=7):
+        if isinstance(m, GpsFix) and m.target_id == "C" and 19.5 <= m.t_s <= 24.5:
+            m = m.model_copy(update={"x_m": (m.x_m or 0.0) + 600.0})
+        if isinstance(m, GpsFix) and m.target_id == "D" and m.t_s > 30.5:
+            continue
+        messages.append(m)
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(MULTI).engine_config())
+    got: list[CorrectedPlot] = []
+    states = {}
+    for m in messages:
+        if isinstance(m, RadarPlot | GpsFix):
+            got += take(engine, m, now=m.t_s)
+            states[int(m.t_s)] = engine.bias_state("R1")
+    got += engine.on_tick(now=1e9)
+    x = [p for p in got if p.target_id == "X" and p.scan >= 1]
+    assert len(x) == 39 and {p.status for p in x} == {"corrected"}
+    at_jump = states[22]
+    assert at_jump.references == ["A", "B", "D"]
+    assert "GPS jump" in at_jump.dropped["C"]
+    assert engine.bias_state("R1").counters["reference_untrusted"] >= 1
+    last = engine.bias_state("R1")
+    assert last.references == ["A", "B", "C"] and "no GPS fix after the plot" in last.dropped["D"]
+    assert not any(p.target_id == "C" and 20 <= p.scan <= 24 for p in got)  # not from a jump
