@@ -1,10 +1,13 @@
 """The correction engine against an independent offline loop over the same feed."""
 
+import json
+
 import numpy as np
 import pytest
 
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import Quality
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
@@ -518,3 +521,71 @@ def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
     last = engine.bias_state("R1")
     assert last.references == ["A", "B", "C"] and "no GPS fix after the plot" in last.dropped["D"]
     assert not any(p.target_id == "C" and 20 <= p.scan <= 24 for p in got)  # not from a jump
+
+
+LONG = MULTI.model_copy(
+    update={"steps": 300, "feed": MULTI.feed.model_copy(update={"gps_rate_hz": 1.0})}
+)  # the errors share ρ = exp(-1e-4·d) between every pair of targets
+
+
+def run_quality(correlation: dict, fit_alpha: bool = False):
+    """LONG through the engine with a model (its ρ or α), the quality over 20 scans and the
+    alarm after 40 s; the sensor's state after every scan with a leave-one-out."""
+    settings = CorrectionSettings.from_scenario(
+        LONG,
+        correlation=correlation,
+        quality_window_scans=20,
+        quality_alarm_s=40.0,
+        fit_alpha=fit_alpha,
+    )
+    engine = CorrectionEngine(settings.engine_config())
+    qualities: list[Quality] = []
+    for m in feed(LONG, seed=3):
+        if isinstance(m, RadarPlot | GpsFix):
+            take(engine, m, now=m.t_s)
+            qualities += engine.qualities.values()
+            engine.qualities.clear()
+    return engine, qualities
+
+
+def test_the_quality_alarm_stays_quiet_on_the_right_model_and_fires_on_a_wrong_one():
+    """ρ = exp(-1e-4·d), as simulated: NEES in its band, no alarm in 300 scans. ρ = 0.999 or
+    α ten times too small: the covariance is too optimistic (NEES above its band); α ten times
+    too large: too pessimistic (below); the alarm fires, with the reason, after 40 s."""
+    _, right = run_quality({"alpha_per_m": 1e-4})
+    assert len(right) == 299 and not any(q.alarm for q in right)
+    last = right[-1]
+    assert last.nees_low <= last.nees <= last.nees_high and last.samples == 20 * 4
+    for correlation, side, what in (
+        ({"rho": 0.999}, "above", "optimistic"),
+        ({"alpha_per_m": 1e-5}, "above", "optimistic"),
+        ({"alpha_per_m": 1e-3}, "below", "pessimistic"),
+    ):
+        _, wrong = run_quality(correlation)
+        first = next(i for i, q in enumerate(wrong) if q.alarm)
+        assert 40 <= first < 120, correlation
+        reason = wrong[-1].reason
+        assert reason is not None and f"{side} its band" in reason and f"too {what}" in reason
+
+
+def test_alpha_fitted_online_comes_within_20_percent_and_is_used():
+    """From a wrong start (ρ = 0.999), --fit-alpha: after 300 scans of four references the fit
+    is within 20 % of the simulated α = 1e-4 /m in both channels (within 3 sd), the state says
+    so, the correction uses it (the quality is back in its band), and the snapshot keeps it."""
+    from errxfer.services.correction import snapshot
+
+    engine, qualities = run_quality({"rho": 0.999}, fit_alpha=True)
+    alpha = engine.bias_state("R1").alpha
+    assert alpha is not None and alpha.source == "fitted" and alpha.pairs == 299 * 6
+    for value, sd in (
+        (alpha.range_per_m, alpha.sd_range_per_m),
+        (alpha.bearing_per_m, alpha.sd_bearing_per_m),
+    ):
+        assert value == pytest.approx(1e-4, rel=0.2)
+        assert sd is not None and abs(value - 1e-4) < 3 * sd
+    assert not qualities[-1].alarm
+    rec = engine.sensors["R1"]
+    assert rec.alpha_fit is not None
+    restored = CorrectionEngine(engine.config)
+    snapshot.import_state(restored, json.loads(json.dumps(snapshot.export_state(engine))))
+    assert restored.bias_state("R1").alpha == alpha
