@@ -589,3 +589,50 @@ def test_alpha_fitted_online_comes_within_20_percent_and_is_used():
     restored = CorrectionEngine(engine.config)
     snapshot.import_state(restored, json.loads(json.dumps(snapshot.export_state(engine))))
     assert restored.bias_state("R1").alpha == alpha
+
+
+def unlabelled(messages: list) -> list:
+    return [
+        m.model_copy(update={"target_id": None}) if isinstance(m, RadarPlot) else m
+        for m in messages
+    ]
+
+
+def test_an_unlabelled_feed_gates_each_reference_and_gives_the_labelled_numbers():
+    labelled = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    _, got_l = run_engine(MULTI, labelled)
+    engine, got_u = run_engine(MULTI, unlabelled(labelled), known_small_bias(MULTI))
+    by_u = {(p.scan, p.plot_id): p for p in got_u}
+    for a in got_l:
+        b = by_u[(a.scan, a.plot_id)]
+        assert (a.status, a.target_id, a.reference_target_id) == (
+            b.status,
+            b.target_id if a.target_id in "ABCD" else a.target_id,
+            b.reference_target_id,
+        )
+        assert a.range_m == pytest.approx(b.range_m, abs=1e-9)
+        assert a.bearing_rad == pytest.approx(b.bearing_rad, abs=1e-12)
+    assert engine.bias_state("R1").references == ["A", "B", "C", "D"]
+
+
+def test_a_plot_two_references_choose_serves_neither():
+    """B's plots are missing and its GPS is A's: A's plot is both references' choice, so
+    neither uses it (C and D calibrate), and it goes out as a plot corrected from them."""
+    messages: list[RadarPlot | GpsFix] = []
+    for m in feed(MULTI, seed=7):
+        if isinstance(m, RadarPlot) and m.target_id == "B":
+            continue
+        if isinstance(m, GpsFix) and m.target_id == "B":
+            continue
+        if isinstance(m, GpsFix) and m.target_id == "A":
+            messages.append(m.model_copy(update={"target_id": "B"}))
+        if isinstance(m, RadarPlot | GpsFix):
+            messages.append(m)
+    engine, got = run_engine(MULTI, unlabelled(messages), known_small_bias(MULTI))
+    state = engine.bias_state("R1")
+    assert state.references == ["C", "D"]
+    assert set(state.dropped) == {"A", "B"}
+    assert all("another reference's choice" in why for why in state.dropped.values())
+    assert state.counters["reference_shared"] == 2 * (MULTI.steps - 1)
+    a_plot = [p for p in got if p.scan == 10 and p.target_id is None]
+    assert len(a_plot) == 3 and {p.status for p in a_plot} == {"corrected"}  # A's, X's, Y's
