@@ -329,6 +329,8 @@ class ViewerService(Service):
                     continue
                 rec.log(f"bias/{sensor}/{name}", rr.Scalars([value]))
                 rec.log(f"bias/{sensor}/{name}_sigma", rr.Scalars([sigma]))
+            if b.quality is not None:  # as it was when the state was read
+                log_quality(rec, b.quality)
         self._bias.clear()
         for t, text, level in self._events:
             rec.set_time("t", duration=t)

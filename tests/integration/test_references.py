@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from errxfer.schemas import BiasState, codec
 from errxfer.schemas.keys import Keys
@@ -76,3 +77,30 @@ def test_the_quality_on_the_bus_is_quiet_on_the_right_model_and_alarms_on_a_wron
     assert any(q.alarm for q in wrong)
     assert state.quality is not None and state.quality.alarm
     assert "too optimistic" in (state.quality.reason or "")
+
+
+def test_the_viewer_logs_the_quality_under_its_key(tmp_path):
+    """The demo with four references, its recording read back: quality/R1 holds the leave-one-out
+    RMSE in position and the NEES with its band, from its Quality messages and its states: the
+    last of them the state's last quality."""
+    from errxfer.services.demo import run_demo
+    from errxfer.services.viewer.service import ViewerSettings
+    from tests.integration.test_viewer import read
+
+    path = tmp_path / "multi.rrd"
+    result = run_demo(MULTI, seed=3, speed=None, viewer=ViewerSettings(save=path))
+    assert result.drained
+    data = read(path)
+    last = result.bias["R1"].quality
+    assert last is not None
+    logged = {
+        name: data[f"quality/R1/{name}"]["Scalars:scalars"]
+        for name in ("rmse_position_m", "nees/nees", "nees/nees_low", "nees/nees_high")
+    }
+    assert all(len(v) >= 1 for v in logged.values())
+    t_last = logged["nees/nees"][-1][0]
+    assert t_last == round(last.t_s * 1e9)  # the t timeline, ns
+    assert logged["nees/nees"][-1][1][0] == pytest.approx(last.nees, rel=1e-12)
+    assert logged["nees/nees_low"][-1][1][0] == pytest.approx(last.nees_low, rel=1e-12)
+    assert logged["nees/nees_high"][-1][1][0] == pytest.approx(last.nees_high, rel=1e-12)
+    assert logged["rmse_position_m"][-1][1][0] == pytest.approx(last.rmse_position_m, rel=1e-12)
