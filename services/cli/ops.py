@@ -69,7 +69,8 @@ def quality_summary(state: Any) -> str | None:
     if state.alpha is not None and state.alpha.range_per_m is not None:
         a = state.alpha
         sd = "" if a.sd_range_per_m is None else f" ± {a.sd_range_per_m:.2g}"
-        parts.append(f"α {a.range_per_m:.3g}{sd} /m in range ({a.source}, {a.pairs} pairs)")
+        pairs = "" if a.source == "configured" else f", {a.pairs} pairs"
+        parts.append(f"α {a.range_per_m:.3g}{sd} /m in range ({a.source}{pairs})")
     q = state.quality
     if q is not None:
         parts.append(

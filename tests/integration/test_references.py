@@ -12,6 +12,7 @@ from errxfer.schemas import BiasState, codec
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import Quality
 from errxfer.services.bus.node import Node
+from errxfer.services.cli.ops import quality_summary
 from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
@@ -72,11 +73,15 @@ def test_the_quality_on_the_bus_is_quiet_on_the_right_model_and_alarms_on_a_wron
     assert state.quality is not None and state.quality.nees_low <= state.quality.nees
     assert state.quality.nees <= state.quality.nees_high
     assert state.references == ["A", "B", "C", "D"]
+    line = quality_summary(state)  # what `errxfer state` prints on stderr
+    assert line is not None and line.startswith("R1: references A, B, C, D; α 0.0001 /m")
+    assert "ALARM" not in line
 
     wrong, state = stream_quality(client, observe, {"rho": 0.999})
     assert any(q.alarm for q in wrong)
     assert state.quality is not None and state.quality.alarm
     assert "too optimistic" in (state.quality.reason or "")
+    assert f"ALARM: {state.quality.reason}" in (quality_summary(state) or "")
 
 
 def test_the_viewer_logs_the_quality_under_its_key(tmp_path):
