@@ -26,7 +26,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--reference",
         action="append",
         metavar="TARGET",
-        help="reference target id (repeatable)",
+        help="reference target id (repeatable); auto: every target whose GPS arrives too",
     )
     setting(
         p,
@@ -199,6 +199,15 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         action="store_const",
         const=True,
         help="publish CorrectedScan for every sensor (cheaper at high rates than CorrectedPlot)",
+    )
+    setting(
+        p,
+        S,
+        "max_references",
+        "--max-references",
+        type=int,
+        metavar="N",
+        help="references whose GPS is kept, named and auto ones",
     )
     setting(
         p,

@@ -90,11 +90,13 @@ class EngineConfig:
     plausibility: Bounds = UNBOUNDED
     min_site_range_m: float = 0.0
     fit_alpha: bool = False  # α of eq. (1) fitted online per sensor (`spatial`)
+    auto_references: bool = False  # every target whose GPS arrives is a reference too
+    max_references: int = 64
     quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __post_init__(self) -> None:
-        if not self.references:
-            raise ValueError("name at least one reference target")
+        if not (self.references or self.auto_references):
+            raise ValueError("name at least one reference target, or take them as they come")
         if self.max_gps_age_s <= 0 or self.max_wait_s < 0:
             raise ValueError("max GPS age and max wait must be positive")
         for p in (self.gate_probability, self.trust_gate_probability):
@@ -136,7 +138,7 @@ class CorrectionEngine:
         the service's number of its scan."""
         rec = self._sensor(plot.sensor_id, 2 if plot.elevation_rad is None else 3)
         cfg = self.config
-        return rec.file(plot, now, cfg.plausibility, cfg.reorder_scans, cfg.references)
+        return rec.file(plot, now, cfg.plausibility, cfg.reorder_scans, self.gps.references)
 
     def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
         """File a whole scan (complete by definition); returns the plots refused one by one."""

@@ -117,7 +117,7 @@ class ReferenceFinder:
         plots, dropped = candidates
         used: list[Used] = []
         refused: list[tuple[RadarPlot, Refused]] = []
-        for ref_id in self.config.references:
+        for ref_id in self.gps.references:
             if ref_id not in plots:
                 continue
             plot, reg = plots[ref_id]
@@ -129,20 +129,27 @@ class ReferenceFinder:
             dropped[ref_id] = reason
             if refusal is not None:
                 refused.append((plot, refusal))
-        order = {r: i for i, r in enumerate(self.config.references)}
+        order = {r: i for i, r in enumerate(self.gps.references)}
         dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
         t_s = max((u.plot.t_s for u in used), default=scan.t_s)
-        reason = "" if used else summary(list(dropped.values()))
+        reason = (
+            "" if used else summary(list(dropped.values())) or f"no reference in scan {scan.scan}"
+        )
         return Found(t_s, reason, tuple(used), dropped, tuple(refused))
 
     def _labelled(
         self, scan: OpenScan
     ) -> tuple[dict[str, tuple[RadarPlot, Registered]], dict[str, str]] | None:
         """The references' plots of a labelled scan with their GPS registered, and the ones
-        without; None to wait (a reference's plot may still come, or its GPS)."""
+        without; None to wait (a configured reference's plot may still come, or a reference's
+        GPS). A reference taken as it came (`auto_references`) is used when its plot is in the
+        scan, and not missed when it is not; with them the scan is settled at its end (any
+        target may still bring a reference's plot)."""
         refs = self.config.references
         settled = scan.complete or scan.timed_out
-        if not settled and any(r not in scan.references for r in refs):
+        if not settled and (
+            self.config.auto_references or any(r not in scan.references for r in refs)
+        ):
             return None
         plots: dict[str, tuple[RadarPlot, Registered]] = {}
         dropped = {r: f"no plot of reference {r} in scan {scan.scan}" for r in refs}
@@ -152,7 +159,7 @@ class ReferenceFinder:
                 return None
             if reg.verdict is Verdict.OK:
                 plots[ref_id] = (plot, reg)
-                del dropped[ref_id]
+                dropped.pop(ref_id, None)
             else:
                 dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
         return plots, dropped

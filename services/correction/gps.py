@@ -57,11 +57,25 @@ class GpsIntake:
         history = self.histories[reference_id]
         return history.at(plot.t_s, self.config.max_gps_age_s, self._rates)
 
+    @property
+    def references(self) -> tuple[str, ...]:
+        """The configured references, then (`auto_references`) every other target whose GPS
+        came, in the order its first fix did."""
+        return tuple(self.histories)
+
     def take(self, fix: GpsFix, now: float, sites: list[tuple[str, Site]]) -> None:
-        """File a fix of a reference, or refuse it (`Refused`, with the reason)."""
+        """File a fix of a reference, or refuse it (`Refused`, with the reason); with
+        `auto_references`, the first fix of another target makes it a reference, up to
+        `max_references`."""
         history = self.histories.get(fix.target_id)
-        if history is None:
+        if history is None and not self.config.auto_references:
             raise Refused("not_a_reference", f"GPS of {fix.target_id}, not a configured reference")
+        if history is None and len(self.histories) >= self.config.max_references:
+            raise Refused(
+                "too_many_references", f"GPS of {fix.target_id}: {len(self.histories)} already"
+            )
+        if history is None:
+            history = GpsHistory(self.config.gps_history)
         if fix.geodetic:
             assert fix.lat_deg is not None
             assert fix.lon_deg is not None
@@ -79,7 +93,7 @@ class GpsIntake:
         near = at_site(np.array([x, y, z]), frame, sites, self.config.min_site_range_m)
         if near is not None:
             raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
-        source, bounds = self.sources[fix.target_id], self.config.plausibility
+        source, bounds = self.sources.get(fix.target_id, Source()), self.config.plausibility
         admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
         added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         if added is Added.DUPLICATE:
@@ -87,6 +101,8 @@ class GpsIntake:
         if added is Added.TOO_OLD:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
+        self.histories.setdefault(fix.target_id, history)
+        self.sources.setdefault(fix.target_id, source)
         if admission.index != 0 and len(source.epochs) > 1:
             # The reference switched epochs (a confirmed clock change or relocation, or back
             # from one): the fixes that do not fit this one are the other's, and no plot of

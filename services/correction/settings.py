@@ -25,6 +25,7 @@ from errxfer.services.correction.plausibility import Bounds
 from errxfer.services.sites import Sites, scenario_sites
 
 LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
+AUTO = "auto"  # in `references`: every target whose GPS arrives is a reference too
 
 
 class CorrectionSettings(Sites):
@@ -33,7 +34,19 @@ class CorrectionSettings(Sites):
     model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="ignore", frozen=True)
 
     references: list[Identifier] = Field(
-        default_factory=lambda: ["T1"], min_length=1, description="reference (GPS-carrying) targets"
+        default_factory=lambda: ["T1"],
+        min_length=1,
+        description=(
+            "reference (GPS-carrying) targets; `auto` among them: every target whose GPS fixes"
+            " arrive is a reference too (up to `max_references`), used in the scans of a"
+            " labelled feed that have its plot"
+        ),
+    )
+    max_references: int = Field(
+        default=64,
+        ge=1,
+        le=10_000,
+        description="references whose GPS the service keeps, configured and `auto` ones",
     )
     sensors: list[Identifier] = Field(
         default_factory=list, description="sensors this instance owns; empty: every sensor"
@@ -250,7 +263,9 @@ class CorrectionSettings(Sites):
 
     def engine_config(self) -> EngineConfig:
         return EngineConfig(
-            references=tuple(self.references),
+            references=tuple(r for r in self.references if r != AUTO),
+            auto_references=AUTO in self.references,
+            max_references=self.max_references,
             transfer=make_transfer_config(self.gain, self.correlation, self.calibrator, self.c),
             sites=self.core_sites(),
             gate_probability=self.gate_probability,

@@ -139,12 +139,14 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
                 else dataclasses.replace(fit, pairs=fit.pairs.astype(np.int64))
             )
         engine.sensors[sid] = rec
-    for ref, fixes in doc["gps"].items():
+    kept = [r for r in doc["gps"] if r in config.references or config.auto_references]
+    for ref in kept[: config.max_references]:  # an `auto` one's only when still taken
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))
-        for f in fixes:
+        for f in doc["gps"][ref]:
             history.add(from_plain(Fix, f))
     for ref, epochs in doc.get("gps_epochs", {}).items():
-        engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+        if ref in engine.gps.histories:
+            engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
 
 
 # the file ------------------------------------------------------------------------------------

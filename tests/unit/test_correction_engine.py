@@ -636,3 +636,47 @@ def test_a_plot_two_references_choose_serves_neither():
     assert state.counters["reference_shared"] == 2 * (MULTI.steps - 1)
     a_plot = [p for p in got if p.scan == 10 and p.target_id is None]
     assert len(a_plot) == 3 and {p.status for p in a_plot} == {"corrected"}  # A's, X's, Y's
+
+
+def test_references_auto_takes_every_target_whose_gps_arrives():
+    """`--reference auto`: the four GPS-carrying targets become references as their fixes come,
+    and the correction is the one that names them (to 1e-9); without `auto` the GPS of a target
+    not named is refused, and with it beyond `max_references` too."""
+    messages = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    _, named = run_engine(MULTI, messages)
+    auto = CorrectionSettings.from_scenario(MULTI, references=["auto"])
+    engine, got = run_engine(MULTI, messages, auto)
+    assert engine.config.references == () and engine.gps.references == ("A", "B", "C", "D")
+    by_id = {(p.scan, p.plot_id): p for p in got}
+    first = [p for p in got if p.scan == 0]  # before their first fix, targets like the others
+    assert len(first) == 6 and {p.reason for p in first} == {
+        "not calibrated yet; no reference in scan 0"
+    }
+    assert len(got) - 6 == len([p for p in named if p.scan > 0])
+    for a in [p for p in named if p.scan > 0]:
+        b = by_id[(a.scan, a.plot_id)]
+        assert (a.status, a.target_id, a.reference_target_id) == (
+            b.status,
+            b.target_id,
+            b.reference_target_id,
+        )
+        np.testing.assert_allclose(
+            [a.range_m, a.bearing_rad], [b.range_m, b.bearing_rad], atol=1e-9
+        )
+    assert sorted(engine.bias_state("R1").references) == ["A", "B", "C", "D"]
+
+    fix = next(m for m in messages if isinstance(m, GpsFix))
+    only_a = CorrectionEngine(
+        CorrectionSettings.from_scenario(MULTI, references=["A"]).engine_config()
+    )
+    with pytest.raises(Refused, match="not_a_reference"):
+        only_a.take_gps(fix.model_copy(update={"target_id": "B"}), 0.0)
+    two = CorrectionEngine(
+        CorrectionSettings.from_scenario(
+            MULTI, references=["auto"], max_references=2
+        ).engine_config()
+    )
+    two.take_gps(fix, 0.0)
+    two.take_gps(fix.model_copy(update={"target_id": "B"}), 0.0)
+    with pytest.raises(Refused, match="too_many_references"):
+        two.take_gps(fix.model_copy(update={"target_id": "C"}), 0.0)
