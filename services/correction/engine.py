@@ -21,15 +21,41 @@ scans flow.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.messages import (
+    BiasState,
+    CorrectedPlot,
+    GpsFix,
+    Quality,
+    RadarPlot,
+    RadarScan,
+)
+from errxfer.services.core import quality
 from errxfer.services.core.association import gate_threshold
-from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
+from errxfer.services.core.correction import (
+    TransferConfig,
+    apply,
+    calibrate,
+    distance_m,
+    initial_state,
+    leave_one_out,
+)
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.geometry import plot_to_cartesian
+from errxfer.services.core.quality import QualityConfig
 from errxfer.services.core.reference import stack_references
+from errxfer.services.core.spatial import (
+    alpha_estimate,
+    alpha_fit_init,
+    alpha_fit_update,
+    pair_samples,
+)
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
@@ -63,10 +89,14 @@ class EngineConfig:
     azimuth: dict[str, AzimuthConvention] = field(default_factory=dict)  # sensor -> its own
     plausibility: Bounds = UNBOUNDED
     min_site_range_m: float = 0.0
+    fit_alpha: bool = False  # α of eq. (1) fitted online per sensor (`spatial`)
+    auto_references: bool = False  # every target whose GPS arrives is a reference too
+    max_references: int = 64
+    quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __post_init__(self) -> None:
-        if not self.references:
-            raise ValueError("name at least one reference target")
+        if not (self.references or self.auto_references):
+            raise ValueError("name at least one reference target, or take them as they come")
         if self.max_gps_age_s <= 0 or self.max_wait_s < 0:
             raise ValueError("max GPS age and max wait must be positive")
         for p in (self.gate_probability, self.trust_gate_probability):
@@ -91,6 +121,8 @@ class CorrectionEngine:
         self.skipped: list[tuple[str, int, int]] = []
         # plots refused only when their scan was calibrated (the reference that made it fail)
         self.rejected: list[tuple[RadarPlot, Refused]] = []
+        # each sensor's latest quality since the service took them, for it to publish
+        self.qualities: dict[str, Quality] = {}
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
@@ -106,7 +138,7 @@ class CorrectionEngine:
         the service's number of its scan."""
         rec = self._sensor(plot.sensor_id, 2 if plot.elevation_rad is None else 3)
         cfg = self.config
-        return rec.file(plot, now, cfg.plausibility, cfg.reorder_scans, cfg.references)
+        return rec.file(plot, now, cfg.plausibility, cfg.reorder_scans, self.gps.references)
 
     def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
         """File a whole scan (complete by definition); returns the plots refused one by one."""
@@ -158,36 +190,93 @@ class CorrectionEngine:
                 found = self.finder.find(rec, scan)
                 if found is None:
                     return None
-                self._calibrate(rec, scan, found)
+                return self._calibrate(rec, scan, found) + self._emit(rec, scan, scan.pending)
             return self._emit(rec, scan, scan.pending)
         except Exception as exc:
             scan.timed_out = True
             return self._contain(rec, scan, exc)
 
-    def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> None:
-        """The core's `calibrate` with the scan's reference, or with the reason it has none."""
-        if found.refused is not None:
-            self.rejected.append(found.refused)
-        refs = None if found.reference is None else stack_references([found.reference])
+    def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[CorrectedPlot]:
+        """The core's `calibrate` with the scan's references (stacked), or with the reason it
+        has none; the references dropped are counted, and kept with their reasons for the
+        state. With two or more, each reference's own plot is corrected from the others (its
+        wire message, returned) and measures the quality (`_leave_one_out`); the α fit takes
+        their pairs."""
+        self.rejected += found.refused
+        used = found.used
+        refs = stack_references([u.reference for u in used]) if used else None
+        scan.transfer = self._transfer(rec)
         rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, self.config.transfer, found.reason
+            rec.state, refs, found.t_s, scan.transfer, found.reason
         )
-        if found.trust is not None:
-            scan.reference_id = rec.last_reference = found.target_id
-            rec.counters["references"] += 1
-            rec.trust = found.trust.after(scan.calibration)
+        rec.dropped = found.dropped
+        if found.dropped:
+            rec.counters["references_dropped"] += len(found.dropped)
+        scan.reference_ids = rec.references = tuple(u.target_id for u in used)
+        if not used:
+            return []
+        assert scan.calibration.estimate is not None
+        assert scan.calibration.random is not None
+        rec.last_reference = used[0].target_id
+        rec.counters["references"] += 1
+        for i, u in enumerate(used):
+            rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
+        if rec.alpha_fit is not None:
+            rec.alpha_fit = alpha_fit_update(rec.alpha_fit, pair_samples(scan.calibration.random))
+        return self._leave_one_out(rec, scan, found)
+
+    def _leave_one_out(
+        self, rec: SensorRecord, scan: OpenScan, found: Found
+    ) -> list[CorrectedPlot]:
+        """Each reference's plot corrected from the scan's other references (`leave_one_out`),
+        never from itself, as wire messages naming the nearest other reference; its residual
+        against its own GPS goes into the sensor's quality (`quality`). None with one."""
+        assert scan.calibration is not None
+        assert scan.transfer is not None
+        loo = leave_one_out(scan.calibration, scan.transfer)
+        if loo is None:
+            return []
+        ids = scan.reference_ids
+        residuals = quality.scan_residuals(found.t_s, loo.residual, loo.nees, loo.z[:, 0])
+        rec.quality_state, q = quality.update(rec.quality_state, residuals, self.config.quality)
+        window = self.config.quality.window_scans
+        rec.quality = self.qualities[rec.sensor_id] = wire.quality_message(
+            rec.sensor_id, ids, q, window
+        )
+        corr, nearest = quality.own_correction(scan.calibration, loo, scan.transfer)
+        rec.counters[str(corr.status)] += len(ids)
+        plots = [u.plot for u in found.used]
+        return wire.corrected_plots(plots, corr, [ids[i] for i in nearest.tolist()])
+
+    def _transfer(self, rec: SensorRecord) -> TransferConfig:
+        """The transfer a scan of the sensor uses: the configured one, or with the α fitted
+        online (`fit_alpha`) once the fit gives one in every channel (elevation: the bearing's)."""
+        if rec.alpha_fit is None:
+            return self.config.transfer
+        alpha = alpha_estimate(rec.alpha_fit).alpha_per_m
+        if not np.all(np.isfinite(alpha)):
+            return self.config.transfer
+        return dataclasses.replace(
+            self.config.transfer, alpha_per_m=(float(alpha[0]), float(alpha[1])), rho=None
+        )
 
     def _emit(
         self, rec: SensorRecord, scan: OpenScan, plots: Sequence[RadarPlot]
     ) -> list[CorrectedPlot]:
-        """The core's `apply` to plots of a calibrated scan, as wire messages."""
+        """The core's `apply` to plots of a calibrated scan, as wire messages naming each
+        plot's nearest reference of the scan (the sensor's last one when the scan had none)."""
         if not plots:
             return []
         assert scan.calibration is not None
+        assert scan.transfer is not None
         z, sigma = wire.plot_arrays(plots, rec.channels)
-        corr = apply(scan.calibration, z, sigma, self.config.transfer)
+        corr = apply(scan.calibration, z, sigma, scan.transfer)
         rec.counters[str(corr.status)] += len(plots)
-        return wire.corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
+        rt = scan.calibration.random
+        if rt is None:
+            return wire.corrected_plots(plots, corr, [rec.last_reference] * len(plots))
+        nearest = np.argmin(distance_m(plot_to_cartesian(z), rt.reference), axis=-1)
+        return wire.corrected_plots(plots, corr, [scan.reference_ids[i] for i in nearest.tolist()])
 
     def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[CorrectedPlot]:
         """A scan whose calibration or correction raised: counted; its plots go out
@@ -196,8 +285,8 @@ class CorrectionEngine:
         rec.counters["internal_error"] += 1
         reason = f"internal error in scan {scan.scan}: {exc!r}"[:400]
         refusal = Refused("internal_error", reason)
-        if scan.reference is not None and scan.calibration is None:
-            self.rejected.append((scan.reference, refusal))
+        if scan.calibration is None:
+            self.rejected += [(plot, refusal) for plot in scan.references.values()]
         try:
             if scan.calibration is None:
                 self._calibrate(rec, scan, Found(scan.t_s, reason))
@@ -214,6 +303,8 @@ class CorrectionEngine:
                 raise Refused("too_many_sensors", f"already {len(self.sensors)} sensors")
             state = initial_state(self.config.transfer, channels=channels)
             rec = self.sensors[sensor_id] = SensorRecord(sensor_id, state, channels)
+            if self.config.fit_alpha:
+                rec.alpha_fit = alpha_fit_init(channels, self.config.transfer.correlation)
         elif rec.channels != channels:
             kind = {2: "2-D", 3: "3-D"}
             raise Refused(
