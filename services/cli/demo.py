@@ -23,24 +23,50 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+    import shutil
+    import sys
+
     from errxfer.services import demo
     from errxfer.services.bus.lifecycle import stop_on_signals
+    from errxfer.services.viewer.service import PortInUse, WebViewer
 
-    scenario = load_scenario(args)
+    scenario = demo.with_demo_bias(load_scenario(args))
     viewer = viewer_settings(args)
+    try:  # the web viewer's ports, before anything starts
+        web = WebViewer(viewer) if viewer.serve_web else None
+    except PortInUse as e:
+        print(f"errxfer demo: {e}", file=sys.stderr)
+        return 2
     stop = stop_on_signals()
-    result = demo.run_demo(
-        scenario, args.seed, None if args.fast else args.speed, args.listen, viewer, stop=stop
-    )
-    print(
-        f"errxfer demo: {result.scans} scans, {sum(result.published.values())} messages published, "
-        f"{result.rejected} rejected, {'drained' if result.drained else 'NOT drained'}"
-    )
-    print(demo.table(result))
-    print(f"\ntook {result.wall_s:.2f} s")
-    if viewer.save is not None:
-        print(f"wrote {viewer.save}")
-    if args.json:
-        demo.write_json(result, args.json)
-        print(f"wrote {args.json}")
+    with web or contextlib.nullcontext():
+        result = demo.run_demo(
+            scenario,
+            args.seed,
+            None if args.fast else args.speed,
+            args.listen,
+            viewer,
+            stop=stop,
+            web=web,
+        )
+        drained = (
+            "drained (every service took all it was sent)"
+            if result.drained
+            else "NOT drained (a service had not taken all it was sent when the demo ended)"
+        )
+        print(
+            f"errxfer demo: {result.scans} scans, {sum(result.published.values())} messages"
+            f" published, {result.rejected} rejected, {drained}"
+        )
+        print(demo.table(result))
+        print(f"\ntook {result.wall_s:.2f} s")
+        if viewer.save is not None:
+            rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+            print(f"wrote {viewer.save} (open it with: {rerun} {viewer.save})")
+        if args.json:
+            demo.write_json(result, args.json)
+            print(f"wrote {args.json}")
+        if web is not None and not stop.is_set():
+            print(f"serving the web viewer at {web.url} until Ctrl-C", flush=True)
+            stop.wait()
     return 0 if result.drained or stop.is_set() else 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
@@ -109,6 +110,16 @@ def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -
         const=True,
         help="serve the web viewer (127.0.0.1 unless --web-bind)",
     )
+    for field, flag in (("web_port", "--web-port"), ("grpc_port", "--grpc-port")):
+        setting(
+            p,
+            ViewerSettings,
+            field,
+            flag,
+            type=int,
+            metavar="PORT",
+            help=f"the web viewer's {'page' if field == 'web_port' else 'gRPC'} port",
+        )
     setting(
         p,
         ViewerSettings,
@@ -177,7 +188,12 @@ def run_track(args: argparse.Namespace) -> int:
 
 def run_view(args: argparse.Namespace) -> int:
     from errxfer.services.bus.lifecycle import stop_on_signals
-    from errxfer.services.viewer.service import ViewerService
+    from errxfer.services.viewer.service import PortInUse, ViewerService
 
-    ViewerService(viewer_settings(args), bus_settings(args)).run(stop_on_signals())
+    try:
+        service = ViewerService(viewer_settings(args), bus_settings(args))
+    except PortInUse as e:
+        print(f"errxfer view: {e}", file=sys.stderr)
+        return 2
+    service.run(stop_on_signals())
     return 0

@@ -3,17 +3,28 @@
 Entity paths mirror the keys:
 
     world/radar/{sensor}                  raw plots (x, y in the common frame)
-    world/gps/{target}, world/truth/{target}
-    world/corrected/{sensor}              corrected plots
+    world/gps/{target}, world/truth/{target}      (labelled with the target)
+    world/corrected/{sensor}              corrected plots; .../ellipses their 1σ position ellipses
     world/tracks/{sensor}/{source}/{target}        track position; .../trail its recent path
-    metrics/rmse/{target}/{raw|corrected|kf_raw|kf_corrected}   running RMSE, m
-    bias/{sensor}/range_m, bias/{sensor}/range_m_sigma, bias/{sensor}/bearing_rad, ..._sigma,
-    bias/{sensor}/azimuth_{convention}[_sigma]     the bearing offset in the sensor's convention
+    world/sites/{sensor}, world/scale     the radar sites (labelled), a labelled scale bar
+    geo/{radar|corrected|gps|sites}/{id}  WGS-84 positions, when the map has a `gps_origin`
+    metrics/rmse/{target}/{raw|corrected|kf_raw|kf_corrected|floor}   running RMSE, m, of each
+                                          target but the references; floor: its random-error
+                                          floor (a simulation's `Scene`)
+    bias/{channel}/{sensor}/{estimate|plus_sigma|minus_sigma|injected}   a panel per channel
+                                          in its unit (`scene.CHANNELS`): range_m, bearing_mrad,
+                                          elevation_mrad, range_gain_ppm, clock_offset_s, and
+                                          azimuth_{convention} in the sensor's own
     log/events                            rejections and status changes
 
 The bus is read through a bounded ring (a slow viewer drops its own oldest samples, never slows
 the pipeline) and logged in batches at `log_hz`; the bias comes from querying state/** at
 `state_hz`. Time is the timeline `t`, the data's own t_s as a duration in seconds.
+
+The layout (`blueprint`): the map fitted to the scene's extent (or to the first data and the
+sites), showing the last `map_window_s`; a MapView of the WGS-84 positions when there is a map
+origin; the RMSE, a panel per bias channel (each added as its channel first arrives) and the
+events beside it. A further panel is one more view in `blueprint`'s list.
 """
 
 from __future__ import annotations
@@ -22,6 +33,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -54,18 +66,44 @@ from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.frames import local_to_geodetic
 from errxfer.services.sites import MapSites
+from errxfer.services.viewer.scene import (
+    Channel,
+    Extent,
+    Scene,
+    ellipses,
+    estimates,
+    extent_of,
+    fit,
+    scale_bar,
+)
 from errxfer.services.viewer.scoring import Scoreboard
 
 log = logging.getLogger(__name__)
 
 COLOURS = {
-    "radar": (160, 160, 160),
+    "radar": (230, 80, 60),
     "corrected": (60, 200, 90),
     "gps": (70, 140, 255),
     "truth": (255, 255, 255),
-    "raw": (230, 80, 60),
+    "sites": (255, 200, 0),
 }
+# the RMSE series of every target: name and colour by estimator
+SERIES = {
+    "raw": ("raw", (230, 80, 60)),
+    "corrected": ("corrected", (60, 200, 90)),
+    "kf_raw": ("KF raw", (240, 160, 60)),
+    "kf_corrected": ("KF corrected", (60, 170, 230)),
+    "floor": ("floor (theory)", (200, 200, 200)),
+}
+BIAS_SERIES = {
+    "estimate": ("estimate", (60, 200, 90)),
+    "plus_sigma": ("+1σ", (40, 110, 60)),
+    "minus_sigma": ("-1σ", (40, 110, 60)),
+    "injected": ("injected", (230, 80, 60)),
+}
+POINT = rr.Radius.ui_points(2.5)
 
 
 class ViewerSettings(MapSites):
@@ -79,12 +117,22 @@ class ViewerSettings(MapSites):
     )
     serve_web: bool = Field(default=False, description="serve the web viewer (rerun CLI, no GUI)")
     web_bind: str = Field(default="127.0.0.1", description="address the web viewer binds to")
-    web_port: int = Field(default=9090, ge=0, le=65535)
-    grpc_port: int = Field(default=9876, ge=0, le=65535)
+    web_port: int = Field(
+        default=9090, ge=1, le=65535, description="port of the web viewer's page (serve_web)"
+    )
+    grpc_port: int = Field(
+        default=9876,
+        ge=1,
+        le=65535,
+        description="port of the gRPC proxy the web viewer (serve_web) or spawned viewer reads",
+    )
     spawn: bool = Field(default=False, description="start a local Rerun viewer (a desktop)")
     log_hz: float = Field(default=10.0, gt=0, le=1000, description="batches logged per second")
     state_hz: float = Field(default=2.0, gt=0, le=100, description="bias state queries per second")
     trail: int = Field(default=300, ge=2, description="points kept in a track's trail")
+    map_window_s: float = Field(
+        default=60.0, gt=0, le=86_400, description="the map shows the plots of the last this, s"
+    )
     inbox_capacity: int = Field(
         default=20_000,
         ge=1,
@@ -93,18 +141,38 @@ class ViewerSettings(MapSites):
     application_id: str = "errxfer"
 
 
-def _sqrt(variance: float | None) -> float | None:
-    return None if variance is None else float(np.sqrt(variance))
-
-
-def blueprint() -> rrb.Blueprint:
+def blueprint(
+    extent_m: Extent | None = None,
+    channels: list[Channel] | None = None,
+    geodetic: bool = False,
+    window_s: float = 60.0,
+) -> rrb.Blueprint:
+    """The map (within `extent_m`, the last `window_s` of plots; and the WGS-84 map when
+    `geodetic`) beside the RMSE, a panel per bias channel and the events."""
+    recent = rrb.VisibleTimeRange(
+        "t",
+        start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative(),
+    )
+    bounds = None
+    if extent_m is not None:
+        x0, y0, x1, y1 = extent_m
+        bounds = rrb.VisualBounds2D(x_range=(x0, x1), y_range=(y0, y1))
+    plane = rrb.Spatial2DView(
+        name="map, m", origin="world", visual_bounds=bounds, time_ranges=recent
+    )
+    maps: rrb.Container | rrb.View = plane
+    if geodetic:
+        maps = rrb.Vertical(plane, rrb.MapView(name="map, WGS-84", origin="geo"))
+    bias = [rrb.TimeSeriesView(name=c.title, origin=f"bias/{c.path}") for c in channels or []]
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(name="map", origin="world"),
+            maps,
             rrb.Vertical(
                 rrb.TimeSeriesView(name="position RMSE, m", origin="metrics/rmse"),
-                rrb.TimeSeriesView(name="bias", origin="bias"),
+                *([rrb.Grid(*bias)] if bias else []),
                 rrb.TextLogView(name="events", origin="log"),
+                row_shares=[2, 3, 1] if bias else [3, 1],
             ),
             column_shares=[3, 2],
         ),
@@ -116,13 +184,30 @@ class ViewerService(Service):
     name = "viewer"
     policy = "ring"
 
-    def __init__(self, settings: ViewerSettings, bus: BusSettings, instance: str | None = None):
+    def __init__(
+        self,
+        settings: ViewerSettings,
+        bus: BusSettings,
+        instance: str | None = None,
+        scene: Scene | None = None,
+        web: WebViewer | None = None,
+    ):
+        """`web`: a web viewer its caller started and will end (the demo's, which outlives the
+        pipeline); with `serve_web` and none given, the service serves its own, from setup to
+        finish (a busy port is refused here, before anything starts)."""
         super().__init__(bus, settings.inbox_capacity, instance)
         self.settings = settings
+        self.scene = scene or Scene()
+        self._extent = None if self.scene.extent_m is None else fit(self.scene.extent_m)
+        self._channels: dict[str, Channel] = {}
+        self._styled: set[str] = set()
+        self._sinks = False
+        self._ellipses: defaultdict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
         self.scores = Scoreboard()
         self.seen: defaultdict[str, int] = defaultdict(int)
         self.rec = rr.RecordingStream(settings.application_id)
-        self._web: subprocess.Popen[bytes] | None = None
+        self._web = web
+        self._own_web = False
         self._points: defaultdict[str, list[tuple[float, float, float]]] = defaultdict(list)
         self._tracks: dict[str, tuple[float, np.ndarray]] = {}
         self._trails: dict[str, deque[tuple[float, float]]] = {}
@@ -132,7 +217,8 @@ class ViewerService(Service):
         self._latest_t = 0.0
         self._next_flush = 0.0
         self._next_query = 0.0
-        self.web_url: str | None = None
+        if settings.serve_web and web is None:
+            self._web, self._own_web = WebViewer(settings), True
 
     # setup -----------------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
@@ -146,45 +232,63 @@ class ViewerService(Service):
             sinks.append(rr.FileSink(str(s.save)))
         if s.connect is not None:
             sinks.append(rr.GrpcSink(s.connect))
-        if s.serve_web:
-            sinks.append(rr.GrpcSink(self._start_web()))
+        if self._web is not None:
+            if self._own_web:
+                self._web.start()
+            sinks.append(rr.GrpcSink(self._web.grpc_url))
         if s.spawn:
             self.rec.spawn(port=s.grpc_port, connect=False)
             sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{s.grpc_port}/proxy"))
         if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint())
+            self._sinks = True
+            self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
+        self._draw_sites()
+        if self._extent is not None:
+            self._draw_scale(self._extent)
 
-    def _start_web(self) -> str:
-        """The rerun CLI serving the web viewer and its gRPC proxy, bound where told; no GUI."""
+    def _blueprint(self) -> rrb.Blueprint:
         s = self.settings
-        exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
-        if exe is None:
-            raise RuntimeError(
-                "the rerun executable is not installed beside the Python interpreter"
-            )
-        self._web = subprocess.Popen(
-            [
-                exe,
-                "--serve-web",
-                "--bind",
-                s.web_bind,
-                "--port",
-                str(s.grpc_port),
-                "--web-viewer-port",
-                str(s.web_port),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            # `rerun` is a Python wrapper that starts the real server: a group of their own, so
-            # that both end with the viewer (ending the wrapper alone left the server running)
-            start_new_session=True,
+        geodetic = s.gps_origin is not None
+        return blueprint(self._extent, list(self._channels.values()), geodetic, s.map_window_s)
+
+    def _draw_sites(self) -> None:
+        """Each known site, labelled, on the map (and on the WGS-84 map with an origin)."""
+        s = self.settings
+        for sensor in sorted(s.sites.keys() | s.geodetic_sites.keys()):
+            site = s.local_site(sensor)
+            if site is not None:
+                self.rec.log(
+                    f"world/sites/{sensor}",
+                    rr.Points2D(
+                        [site[:2]],
+                        radii=rr.Radius.ui_points(6.0),
+                        colors=COLOURS["sites"],
+                        labels=[sensor],
+                        show_labels=True,
+                    ),
+                    static=True,
+                )
+            geodetic = s.geodetic_sites.get(sensor)
+            if geodetic is not None and s.gps_origin is not None:
+                self.rec.log(
+                    f"geo/sites/{sensor}",
+                    rr.GeoPoints(
+                        lat_lon=[geodetic[:2]],
+                        radii=rr.Radius.ui_points(6.0),
+                        colors=COLOURS["sites"],
+                    ),
+                    static=True,
+                )
+
+    def _draw_scale(self, extent: Extent) -> None:
+        bar, label = scale_bar(extent)
+        self.rec.log(
+            "world/scale",
+            rr.LineStrips2D(
+                [bar], colors=(255, 255, 255), labels=[label], show_labels=True, radii=POINT
+            ),
+            static=True,
         )
-        grpc = f"rerun+http://{s.web_bind}:{s.grpc_port}/proxy"
-        self.web_url = f"http://{s.web_bind}:{s.web_port}/?url={urllib.parse.quote(grpc, safe='')}"
-        if not wait_for_web(self.web_url):
-            raise RuntimeError(f"the web viewer did not come up on {s.web_bind}:{s.web_port}")
-        print(f"errxfer view: open {self.web_url}", flush=True)
-        return grpc
 
     # input -----------------------------------------------------------------------------------
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
@@ -202,8 +306,9 @@ class ViewerService(Service):
             if message.target_id is not None:
                 self.scores.score(message.target_id, "raw", message.t_s, xy)
         elif isinstance(message, CorrectedPlot):
-            xy = self.settings.measurement(message)[0]
+            xy, cov = self.settings.measurement(message)
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
+            self._ellipses[message.sensor_id].append((xy, cov))
             if message.target_id is not None:
                 self.scores.score(message.target_id, "corrected", message.t_s, xy)
             self._status_change(message)
@@ -255,55 +360,127 @@ class ViewerService(Service):
 
     def flush(self) -> None:
         """Log what arrived since the last flush, one batch per entity."""
-        rec = self.rec
+        self._flush_map()
+        self._flush_rmse()
+        self._flush_bias()
+        for t, text, level in self._events:
+            self.rec.set_time("t", duration=t)
+            self.rec.log("log/events", rr.TextLog(text, level=level))
+        self._events.clear()
+
+    def _flush_map(self) -> None:
+        rec, origin = self.rec, self.settings.gps_origin
+        if self._extent is None and any(self._points.values()):
+            self._fit_to_data()
         for entity, pts in self._points.items():
             if not pts:
                 continue
             rec.set_time("t", duration=max(p[0] for p in pts))
-            kind = entity.split("/")[1]
+            _, kind, name = entity.split("/")
+            xy = np.array([p[1:] for p in pts])
+            label = {"truth": name, "gps": f"{name} GPS"}.get(kind)
             rec.log(
                 entity,
                 rr.Points2D(
-                    [p[1:] for p in pts], radii=25.0, colors=COLOURS.get(kind, (200, 200, 200))
+                    xy,
+                    radii=POINT,
+                    colors=COLOURS.get(kind, (200, 200, 200)),
+                    labels=None if label is None else [label],
+                    show_labels=None if label is None else True,
                 ),
             )
+            if origin is not None:
+                ground = np.column_stack([xy, np.zeros(len(xy))])
+                lat_lon = local_to_geodetic(ground, origin)[:, :2]
+                rec.log(
+                    f"geo/{kind}/{name}",
+                    rr.GeoPoints(lat_lon=lat_lon, radii=POINT, colors=COLOURS.get(kind)),
+                )
             pts.clear()
+        for sensor, items in self._ellipses.items():
+            if not items:
+                continue
+            centres, covariances = (np.array(a) for a in zip(*items, strict=True))
+            rec.log(
+                f"world/corrected/{sensor}/ellipses",
+                rr.LineStrips2D(
+                    list(ellipses(centres, covariances)), colors=COLOURS["corrected"], radii=-0.75
+                ),
+            )
+            items.clear()
         for entity, (t, pos) in self._tracks.items():
             rec.set_time("t", duration=t)
-            colour = COLOURS["raw"] if "/raw/" in entity else COLOURS["corrected"]
-            rec.log(entity, rr.Points2D([pos], radii=60.0, colors=colour))
+            colour = COLOURS["radar"] if "/raw/" in entity else COLOURS["corrected"]
+            rec.log(entity, rr.Points2D([pos], radii=rr.Radius.ui_points(4.0), colors=colour))
             rec.log(f"{entity}/trail", rr.LineStrips2D([list(self._trails[entity])], colors=colour))
         self._tracks.clear()
+
+    def _fit_to_data(self) -> None:
+        """No scene: the map fitted to the sites and the first batch of data, once."""
+        s = self.settings
+        xy = [p[1:] for pts in self._points.values() for p in pts]
+        xy += [
+            tuple(s.map_site_m(sensor)[:2]) for sensor in s.sites.keys() | s.geodetic_sites.keys()
+        ]
+        self._extent = fit(extent_of(xy))
+        self._draw_scale(self._extent)
+        if self._sinks:
+            self.rec.send_blueprint(self._blueprint())
+
+    def _style(self, entity: str, name: str, colour: tuple[int, int, int]) -> None:
+        """A series' name and colour, logged once (static)."""
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self.rec.log(entity, rr.SeriesLines(names=[name], colors=[colour]), static=True)
+
+    def _flush_rmse(self) -> None:
+        """Each target's running RMSE per estimator (the references left out), and its floor."""
+        references = self.scene.references | self.scores.gps.keys()
+        targets = set()
         for target, est in sorted(self.scores.changed):
             value = self.scores.rmse(target, est)
-            if value is not None:
-                rec.set_time("t", duration=self._latest_t)
-                rec.log(f"metrics/rmse/{target}/{est}", rr.Scalars([value]))
+            if value is None or target in references:
+                continue
+            entity = f"metrics/rmse/{target}/{est}"
+            name, colour = SERIES[est]
+            self._style(entity, f"{target} {name}", colour)
+            self.rec.set_time("t", duration=self._latest_t)
+            self.rec.log(entity, rr.Scalars([value]))
+            targets.add(target)
         self.scores.changed.clear()
+        for target in sorted(targets & self.scene.floor_m.keys()):
+            entity = f"metrics/rmse/{target}/floor"
+            name, colour = SERIES["floor"]
+            self._style(entity, f"{target} {name}", colour)
+            self.rec.log(entity, rr.Scalars([self.scene.floor_m[target]]))
+
+    def _flush_bias(self) -> None:
+        """Each sensor's calibrated channels, a panel each in its unit: the estimate, ±1σ, and
+        in a simulation the injected value."""
+        new = False
         for sensor, b in self._bias.items():
-            rec.set_time(
-                "t", duration=b.last_update_t_s if b.last_update_t_s is not None else self._latest_t
-            )
-            own = b.sigma_azimuth_offset
-            for name, value, sigma in (
-                ("range_m", b.range_m, _sqrt(b.variance_range_m2)),
-                ("bearing_rad", b.bearing_rad, _sqrt(b.variance_bearing_rad2)),
-                # the sensor's own convention, beside the bus's, when it has another
-                *(
-                    [(f"azimuth_{b.azimuth_convention}", b.azimuth_offset, own)]
-                    if b.azimuth_convention != "east_ccw_rad"
-                    else []
-                ),
-            ):
-                if sigma is None:  # not calibrated yet
-                    continue
-                rec.log(f"bias/{sensor}/{name}", rr.Scalars([value]))
-                rec.log(f"bias/{sensor}/{name}_sigma", rr.Scalars([sigma]))
+            t = b.last_update_t_s if b.last_update_t_s is not None else self._latest_t
+            self.rec.set_time("t", duration=t)
+            injected = self.scene.injected.get(sensor, {})
+            for key, (channel, value, sigma) in estimates(b).items():
+                if channel.path not in self._channels:
+                    self._channels[channel.path] = channel
+                    new = True
+                series = {
+                    "estimate": value,
+                    "plus_sigma": value + sigma,
+                    "minus_sigma": value - sigma,
+                }
+                if key in injected:
+                    series["injected"] = injected[key]
+                for part, v in series.items():
+                    entity = f"bias/{channel.path}/{sensor}/{part}"
+                    name, colour = BIAS_SERIES[part]
+                    self._style(entity, f"{sensor} {name}", colour)
+                    self.rec.log(entity, rr.Scalars([v * channel.scale]))
         self._bias.clear()
-        for t, text, level in self._events:
-            rec.set_time("t", duration=t)
-            rec.log("log/events", rr.TextLog(text, level=level))
-        self._events.clear()
+        if new and self._sinks:
+            self.rec.send_blueprint(self._blueprint())
 
     def finish(self) -> None:
         """The last state of every sensor, what is still buffered, then the sinks."""
@@ -323,8 +500,89 @@ class ViewerService(Service):
         except Exception:  # a gRPC sink with no viewer listening: nothing more can be sent
             log.warning("the Rerun sinks did not flush", exc_info=True)
         self.rec.disconnect()
-        if self._web is not None:
-            end_group(self._web)
+        if self._web is not None and self._own_web:
+            self._web.close()
+
+    @property
+    def web_url(self) -> str | None:
+        return None if self._web is None else self._web.url
+
+
+class PortInUse(RuntimeError):
+    """A port the web viewer is to bind is taken."""
+
+
+class WebViewer:
+    """The rerun CLI serving the web viewer and its gRPC proxy where the settings say, no GUI:
+    `start` once, `close` ends its whole process group. Its ports are checked when it is made:
+    a busy one raises `PortInUse` naming it and its setting."""
+
+    def __init__(self, settings: ViewerSettings) -> None:
+        self.settings = s = settings
+        for port, field in ((s.web_port, "web_port"), (s.grpc_port, "grpc_port")):
+            if not port_free(s.web_bind, port):
+                variable = f"ERRXFER_VIEW_{field.upper()}"
+                flag = "--" + field.replace("_", "-")
+                raise PortInUse(
+                    f"port {port} on {s.web_bind} is in use: the web viewer cannot serve there"
+                    f" (choose another with {flag} or {variable})"
+                )
+        self.grpc_url = f"rerun+http://{s.web_bind}:{s.grpc_port}/proxy"
+        self.url = (
+            f"http://{s.web_bind}:{s.web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+        )
+        self.process: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> WebViewer:
+        s = self.settings
+        exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+        if exe is None:
+            raise RuntimeError(
+                "the rerun executable is not installed beside the Python interpreter"
+            )
+        self.process = subprocess.Popen(
+            [
+                exe,
+                "--serve-web",
+                "--bind",
+                s.web_bind,
+                "--port",
+                str(s.grpc_port),
+                "--web-viewer-port",
+                str(s.web_port),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            # `rerun` is a Python wrapper that starts the real server: a group of their own, so
+            # that both end with the viewer (ending the wrapper alone left the server running)
+            start_new_session=True,
+        )
+        if not wait_for_web(self.url):
+            self.close()
+            raise RuntimeError(f"the web viewer did not come up on {s.web_bind}:{s.web_port}")
+        print(f"errxfer view: open {self.url}", flush=True)
+        return self
+
+    def close(self) -> None:
+        if self.process is not None:
+            end_group(self.process)
+
+    def __enter__(self) -> WebViewer:
+        return self.start()
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether a TCP port can be bound on host just now."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 def end_group(process: subprocess.Popen[bytes], timeout_s: float = 5.0) -> None:

@@ -129,7 +129,7 @@ def test_demo_command_prints_the_table_and_writes_json(tmp_path: Path):
         timeout=120,
     )
     assert done.returncode == 0, done.stderr
-    assert "position RMSE from the stream, m" in done.stdout
+    assert "position RMSE from the stream against truth, m" in done.stdout
     doc = json.loads(out_json.read_text())
     assert doc["scans"] == 30
     assert set(doc["rmse_position_m"]) == {"raw", "corrected", "kf_raw", "kf_corrected"}

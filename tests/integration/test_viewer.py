@@ -7,6 +7,7 @@ import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from errxfer.schemas import GpsFix, RadarPlot, Scenario, TruthState
 from errxfer.services.core.geometry import polar_to_cartesian
 from errxfer.services.demo import run_demo
 from errxfer.services.simulator.feed import feed
+from errxfer.services.simulator.theory import floor_rmse_m
 from errxfer.services.viewer.service import ViewerSettings
 from tests.offline import offline_corrections
 
@@ -41,6 +43,49 @@ def read(path: Path) -> dict[str, dict[str, list]]:
     return out
 
 
+def read_static(path: Path) -> dict[str, dict[str, list]]:
+    """entity -> column -> values of what was logged static (no timeline)."""
+    out: dict[str, dict[str, list]] = defaultdict(dict)
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        if "t" in batch.schema.names:
+            continue
+        for name in batch.schema.names:
+            if ":" in name:
+                out[str(chunk.entity_path).lstrip("/")][name] = batch.column(name).to_pylist()[-1]
+    return out
+
+
+def read_views(path: Path) -> dict[str, dict[str, Any]]:
+    """The fullest blueprint's views (the layout only grows): name -> {kind, origin, and any
+    bounds}."""
+    reader = RrdReader(str(path))
+    return max((_views(reader, store) for store in reader.blueprints()), key=len)
+
+
+def _views(reader: RrdReader, store) -> dict[str, dict[str, Any]]:
+    views: dict[str, dict[str, Any]] = {}
+    bounds: dict[str, Any] = {}
+    for chunk in reader.stream(store=store):
+        batch = chunk.to_record_batch()
+        entity = str(chunk.entity_path)
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            row = {n: batch.column(n).to_pylist()[-1][0] for n in batch.schema.names if ":" in n}
+            views[entity] = row
+        if "VisualBounds2D:range" in batch.schema.names:
+            bounds[entity.rsplit("/", 1)[0]] = batch.column("VisualBounds2D:range").to_pylist()[-1][
+                0
+            ]
+    return {
+        str(v["ViewBlueprint:display_name"]): {
+            "kind": v["ViewBlueprint:class_identifier"],
+            "origin": v["ViewBlueprint:space_origin"],
+            "bounds": bounds.get(e),
+        }
+        for e, v in views.items()
+    }
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("rrd") / "demo.rrd"
@@ -64,14 +109,19 @@ def test_entities_mirror_the_keys(recording):
         "metrics/rmse/T2/corrected",
         "metrics/rmse/T2/kf_raw",
         "metrics/rmse/T2/kf_corrected",
-        "metrics/rmse/T1/raw",
-        "bias/R1/range_m",
-        "bias/R1/range_m_sigma",
-        "bias/R1/bearing_rad",
-        "bias/R1/bearing_rad_sigma",
+        "metrics/rmse/T2/floor",
+        "world/corrected/R1/ellipses",
+        "bias/range_m/R1/estimate",
+        "bias/range_m/R1/plus_sigma",
+        "bias/range_m/R1/minus_sigma",
+        "bias/range_m/R1/injected",
+        "bias/bearing_mrad/R1/estimate",
+        "bias/bearing_mrad/R1/injected",
         "log/events",
     ]:
         assert entity in data, entity
+    # the reference is left out of the RMSE panel
+    assert not [e for e in data if e.startswith("metrics/rmse/T1")]
 
 
 def _truth_rmse(estimates: list[tuple[float, np.ndarray]], truth: dict[float, np.ndarray]) -> float:
@@ -120,17 +170,96 @@ def test_the_map_holds_every_corrected_plot(recording):
     np.testing.assert_allclose(logged, want, rtol=1e-6)  # Points2D are float32
 
 
-def test_bias_and_events_are_logged(recording):
-    _, result, data = recording
+def test_bias_is_a_panel_per_channel_in_its_unit_with_the_injected_value(recording):
+    path, result, data = recording
     final = result.bias["R1"]
-    value = data["bias/R1/range_m"]["Scalars:scalars"][-1][1][0]
-    sigma = data["bias/R1/range_m_sigma"]["Scalars:scalars"][-1][1][0]
+
+    def last(entity: str) -> float:
+        return data[entity]["Scalars:scalars"][-1][1][0]
+
+    value = last("bias/range_m/R1/estimate")
+    sigma = (last("bias/range_m/R1/plus_sigma") - last("bias/range_m/R1/minus_sigma")) / 2
     assert 0 < sigma < 100.0
     assert abs(value - final.range_m) <= 3 * sigma
     assert abs(value - 50.0) <= 4 * sigma
+    assert {v[0] for _, v in data["bias/range_m/R1/injected"]["Scalars:scalars"]} == {50.0}
+    # bearing in mrad: the injected 0.001 rad is 1 mrad, the estimate the state's times 1000
+    assert {v[0] for _, v in data["bias/bearing_mrad/R1/injected"]["Scalars:scalars"]} == {1.0}
+    bearing = last("bias/bearing_mrad/R1/estimate")
+    assert bearing == pytest.approx(final.bearing_rad * 1e3, rel=1e-9, abs=1e-12)
+    views = read_views(path)
+    assert views["range offset, m"]["origin"] == "bias/range_m"
+    assert views["bearing offset, mrad"]["origin"] == "bias/bearing_mrad"
+    assert "range gain, ppm" not in views  # the paper's calibrator estimates offsets only
+    names = read_static(path)
+    assert names["bias/range_m/R1/injected"]["SeriesLines:names"] == ["R1 injected"]
+    assert names["bias/bearing_mrad/R1/estimate"]["SeriesLines:names"] == ["R1 estimate"]
+
+
+def test_events_are_logged(recording):
+    _, _, data = recording
     texts = [t for _, batch in data["log/events"]["TextLog:text"] for t in batch]
     assert any(t.startswith("R1: start -> uncorrected") for t in texts)
     assert any("uncorrected -> corrected" in t for t in texts)
+
+
+def test_rmse_series_are_named_and_coloured_by_estimator_with_the_floor(recording):
+    path, _, data = recording
+    static = read_static(path)
+    names = {e: static[e]["SeriesLines:names"] for e in static if e.startswith("metrics/rmse/")}
+    assert names == {
+        "metrics/rmse/T2/raw": ["T2 raw"],
+        "metrics/rmse/T2/corrected": ["T2 corrected"],
+        "metrics/rmse/T2/kf_raw": ["T2 KF raw"],
+        "metrics/rmse/T2/kf_corrected": ["T2 KF corrected"],
+        "metrics/rmse/T2/floor": ["T2 floor (theory)"],
+    }
+    colours = {static[e]["SeriesLines:colors"][0] for e in names}
+    assert len(colours) == len(names)
+    floor = {v[0] for _, v in data["metrics/rmse/T2/floor"]["Scalars:scalars"]}
+    assert len(floor) == 1
+    assert floor.pop() == pytest.approx(floor_rmse_m(SCENARIO)["T2"], rel=1e-12)
+
+
+def test_the_map_is_fitted_to_the_scenario_with_sites_labels_and_a_scale(recording):
+    path, _, data = recording
+    static = read_static(path)
+    assert static["world/sites/R1"]["Points2D:positions"] == [[0.0, 0.0]]
+    assert static["world/sites/R1"]["Points2D:labels"] == ["R1"]
+    # the site at (0, 0); the truth: x from 20 km - 150 m/s * 39 s to 20 km, y 30 and 30.5 km
+    x1, y1 = 20_000.0, 30_500.0
+    pad = 0.1 * max(x1, y1)
+    bounds = read_views(path)["map, m"]["bounds"]
+    assert bounds["x_range"] == pytest.approx([-pad, x1 + pad])
+    assert bounds["y_range"] == pytest.approx([-pad, y1 + pad])
+    (a, b), label = (
+        static["world/scale"]["LineStrips2D:strips"][0],
+        static["world/scale"]["LineStrips2D:labels"],
+    )
+    length = b[0] - a[0]
+    assert label == [f"{length / 1000:g} km"] and length == 5000.0  # 1/2/5 x 10^n <= width / 5
+    labels = {e: data[e]["Points2D:labels"][-1][1] for e in ("world/truth/T2", "world/gps/T1")}
+    assert labels == {"world/truth/T2": ["T2"], "world/gps/T1": ["T1 GPS"]}
+
+
+def test_corrected_covariances_are_drawn_as_their_1_sigma_ellipses(recording):
+    _, _, data = recording
+    messages = feed(SCENARIO, SEED)
+    corrected = offline_corrections(SCENARIO, messages).values()
+    want = []
+    for z, var, _ in corrected:
+        r, theta = z
+        j = np.array([[np.cos(theta), -r * np.sin(theta)], [np.sin(theta), r * np.cos(theta)]])
+        want.append((polar_to_cartesian(r, theta), j @ np.diag(var) @ j.T))
+    logged = data["world/corrected/R1/ellipses"]["LineStrips2D:strips"]
+    strips = [np.array(s) for _, batch in logged for s in batch]
+    assert len(strips) == len(want) == SCENARIO.steps
+    for strip in strips:
+        middle = (strip.max(axis=0) + strip.min(axis=0)) / 2
+        centre, cov = min(want, key=lambda w: float(np.hypot(*(w[0] - middle))))
+        d = strip - centre
+        form = np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d)
+        np.testing.assert_allclose(form, 1.0, rtol=1e-3)  # float32 points
 
 
 def test_rerun_verifies_the_recording(recording):
@@ -160,8 +289,8 @@ def test_serve_web_binds_to_localhost_and_serves_the_viewer(client):
         )
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5) as page:
             assert page.status == 200
-        assert viewer._web is not None
-        web_process = viewer._web
+        assert viewer._web is not None and viewer._web.process is not None
+        web_process = viewer._web.process
     assert web_process.wait(timeout=10) is not None  # stopped with the viewer
     for port in (web, grpc):  # and the real server behind the `rerun` wrapper with it
         with socket.socket() as s:
