@@ -22,12 +22,15 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-# The compose-file test needs Debian's docker-compose (it validates without a Docker engine).
+# The compose-file test needs Debian's docker-compose (it validates without a Docker engine);
+# the browser test (tests/integration/test_browser.py) Debian's chromium.
 tools:
-	@command -v docker-compose >/dev/null 2>&1 || { \
-	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null; \
-	  else echo "install docker-compose (Debian: apt-get install docker-compose)"; exit 1; fi; }
+	@for tool in docker-compose chromium; do \
+	  command -v $$tool >/dev/null 2>&1 || { \
+	    if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$tool >/dev/null; \
+	    else echo "install $$tool (Debian: apt-get install $$tool)"; exit 1; fi; }; \
+	done
 
 test: lint tools
 	$(BIN)/pytest

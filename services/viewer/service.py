@@ -3,7 +3,8 @@
 Entity paths mirror the keys:
 
     world/radar/{sensor}                  raw plots (x, y in the common frame)
-    world/gps/{target}, world/truth/{target}      (labelled with the target)
+    world/gps/{target}, world/truth/{target}
+    world/labels/{target}                 each target's label at its latest position
     world/corrected/{sensor}              corrected plots; .../ellipses their 1σ position ellipses
     world/tracks/{sensor}/{source}/{target}        track position; .../trail its recent path
     world/sites/{sensor}, world/scale     the radar sites (labelled), a labelled scale bar
@@ -86,8 +87,9 @@ COLOURS = {
     "radar": (230, 80, 60),
     "corrected": (60, 200, 90),
     "gps": (70, 140, 255),
-    "truth": (255, 255, 255),
+    "truth": (110, 110, 110),
     "sites": (255, 200, 0),
+    "labels": (110, 110, 110),  # grey: readable on the viewer's dark and light themes
 }
 # the RMSE series of every target: name and colour by estimator
 SERIES = {
@@ -95,7 +97,7 @@ SERIES = {
     "corrected": ("corrected", (60, 200, 90)),
     "kf_raw": ("KF raw", (240, 160, 60)),
     "kf_corrected": ("KF corrected", (60, 170, 230)),
-    "floor": ("floor (theory)", (200, 200, 200)),
+    "floor": ("floor (theory)", (110, 110, 110)),
 }
 BIAS_SERIES = {
     "estimate": ("estimate", (60, 200, 90)),
@@ -104,6 +106,9 @@ BIAS_SERIES = {
     "injected": ("injected", (230, 80, 60)),
 }
 POINT = rr.Radius.ui_points(2.5)
+# A 2-D view's y axis points down: `world` (east, north) is drawn mirrored, so north is up
+NORTH_UP = rr.Transform3D(scale=(1.0, -1.0, 1.0))
+LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first it has
 
 
 class ViewerSettings(MapSites):
@@ -157,9 +162,13 @@ def blueprint(
     bounds = None
     if extent_m is not None:
         x0, y0, x1, y1 = extent_m
-        bounds = rrb.VisualBounds2D(x_range=(x0, x1), y_range=(y0, y1))
+        bounds = rrb.VisualBounds2D(x_range=(x0, x1), y_range=(-y1, -y0))  # north up: `NORTH_UP`
     plane = rrb.Spatial2DView(
-        name="map, m", origin="world", visual_bounds=bounds, time_ranges=recent
+        name="map, m",
+        origin="/",
+        contents=["+ /world/**"],
+        visual_bounds=bounds,
+        time_ranges=recent,
     )
     maps: rrb.Container | rrb.View = plane
     if geodetic:
@@ -201,6 +210,7 @@ class ViewerService(Service):
         self._extent = None if self.scene.extent_m is None else fit(self.scene.extent_m)
         self._channels: dict[str, Channel] = {}
         self._styled: set[str] = set()
+        self._label_rank: dict[str, int] = {}
         self._sinks = False
         self._ellipses: defaultdict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
         self.scores = Scoreboard()
@@ -242,6 +252,7 @@ class ViewerService(Service):
         if sinks:
             self._sinks = True
             self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
+        self.rec.log("world", NORTH_UP, static=True)
         self._draw_sites()
         if self._extent is not None:
             self._draw_scale(self._extent)
@@ -285,7 +296,7 @@ class ViewerService(Service):
         self.rec.log(
             "world/scale",
             rr.LineStrips2D(
-                [bar], colors=(255, 255, 255), labels=[label], show_labels=True, radii=POINT
+                [bar], colors=COLOURS["labels"], labels=[label], show_labels=True, radii=POINT
             ),
             static=True,
         )
@@ -378,17 +389,9 @@ class ViewerService(Service):
             rec.set_time("t", duration=max(p[0] for p in pts))
             _, kind, name = entity.split("/")
             xy = np.array([p[1:] for p in pts])
-            label = {"truth": name, "gps": f"{name} GPS"}.get(kind)
-            rec.log(
-                entity,
-                rr.Points2D(
-                    xy,
-                    radii=POINT,
-                    colors=COLOURS.get(kind, (200, 200, 200)),
-                    labels=None if label is None else [label],
-                    show_labels=None if label is None else True,
-                ),
-            )
+            rec.log(entity, rr.Points2D(xy, radii=POINT, colors=COLOURS.get(kind)))
+            if kind in LABEL_SOURCES:
+                self._label(name, kind, xy[-1])
             if origin is not None:
                 ground = np.column_stack([xy, np.zeros(len(xy))])
                 lat_lon = local_to_geodetic(ground, origin)[:, :2]
@@ -409,11 +412,28 @@ class ViewerService(Service):
             )
             items.clear()
         for entity, (t, pos) in self._tracks.items():
+            if "/corrected/" in entity:
+                self._label(entity.rsplit("/", 1)[1], "tracks", pos)
             rec.set_time("t", duration=t)
             colour = COLOURS["radar"] if "/raw/" in entity else COLOURS["corrected"]
             rec.log(entity, rr.Points2D([pos], radii=rr.Radius.ui_points(4.0), colors=colour))
             rec.log(f"{entity}/trail", rr.LineStrips2D([list(self._trails[entity])], colors=colour))
         self._tracks.clear()
+
+    def _label(self, target: str, source: str, xy_m: np.ndarray) -> None:
+        """A target's label at its latest position (static: one label that moves), from its
+        truth, else its GPS, else its corrected track."""
+        rank = LABEL_SOURCES.index(source)
+        if self._label_rank.setdefault(target, rank) < rank:
+            return
+        self._label_rank[target] = rank
+        self.rec.log(
+            f"world/labels/{target}",
+            rr.Points2D(
+                [xy_m], radii=POINT, labels=[target], show_labels=True, colors=(0, 0, 0, 0)
+            ),
+            static=True,
+        )
 
     def _fit_to_data(self) -> None:
         """No scene: the map fitted to the sites and the first batch of data, once."""

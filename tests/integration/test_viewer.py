@@ -231,15 +231,21 @@ def test_the_map_is_fitted_to_the_scenario_with_sites_labels_and_a_scale(recordi
     pad = 0.1 * max(x1, y1)
     bounds = read_views(path)["map, m"]["bounds"]
     assert bounds["x_range"] == pytest.approx([-pad, x1 + pad])
-    assert bounds["y_range"] == pytest.approx([-pad, y1 + pad])
+    assert bounds["y_range"] == pytest.approx([-(y1 + pad), pad])  # drawn north up
     (a, b), label = (
         static["world/scale"]["LineStrips2D:strips"][0],
         static["world/scale"]["LineStrips2D:labels"],
     )
     length = b[0] - a[0]
     assert label == [f"{length / 1000:g} km"] and length == 5000.0  # 1/2/5 x 10^n <= width / 5
-    labels = {e: data[e]["Points2D:labels"][-1][1] for e in ("world/truth/T2", "world/gps/T1")}
-    assert labels == {"world/truth/T2": ["T2"], "world/gps/T1": ["T1 GPS"]}
+    # each target's label where its truth was last
+    for target in ("T1", "T2"):
+        at = static[f"world/labels/{target}"]
+        assert at["Points2D:labels"] == [target]
+        last = data[f"world/truth/{target}"]["Points2D:positions"][-1][1][-1]
+        assert at["Points2D:positions"] == [last]
+    # north up: `world` is mirrored in y, a 2-D view's y axis pointing down
+    assert static["world"]["Transform3D:scale"] == [[1.0, -1.0, 1.0]]
 
 
 def test_corrected_covariances_are_drawn_as_their_1_sigma_ellipses(recording):
