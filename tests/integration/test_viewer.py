@@ -322,3 +322,48 @@ def test_a_geodetic_scenario_s_fixes_are_drawn_where_its_local_twin_puts_them(tm
     )
     assert len(logged) == len(want) > 10
     np.testing.assert_allclose(logged, want, rtol=1e-6)  # Points2D are float32
+
+
+def test_a_bias_model_s_gain_and_clock_offset_get_panels_beside_their_injected_values(tmp_path):
+    """The demo's bias-model scenario: each declared parameter, once observable, in a panel of
+    its own (added to the layout as it first arrives), its estimate near what was injected."""
+    from errxfer.services.demo import DEMO_BIAS_MODEL, with_demo_bias
+
+    scenario = with_demo_bias(Scenario.model_validate({"calibrator": {"kind": "bias_model"}}))
+    path = tmp_path / "model.rrd"
+    result = run_demo(scenario, seed=SEED, speed=None, viewer=ViewerSettings(save=path))
+    assert result.drained
+    data = read(path)
+    for channel, key, scale in (
+        ("range_gain_ppm", "range_gain", 1e6),
+        ("clock_offset_s", "time_offset_s", 1.0),
+    ):
+        injected = {v[0] for _, v in data[f"bias/{channel}/R1/injected"]["Scalars:scalars"]}
+        assert injected == {DEMO_BIAS_MODEL[key] * scale}
+        value = data[f"bias/{channel}/R1/estimate"]["Scalars:scalars"][-1][1][0]
+        hi = data[f"bias/{channel}/R1/plus_sigma"]["Scalars:scalars"][-1][1][0]
+        assert abs(value - DEMO_BIAS_MODEL[key] * scale) <= 4 * (hi - value)
+    views = read_views(path)
+    assert views["range gain, ppm"]["origin"] == "bias/range_gain_ppm"
+    assert views["clock offset, s"]["origin"] == "bias/clock_offset_s"
+
+
+def test_a_geodetic_scenario_is_drawn_on_a_wgs84_map_too(tmp_path):
+    from errxfer.services.sites import geodetic_site
+
+    local = Scenario.model_validate({"steps": 15})
+    geodetic = local.model_copy(
+        update={"feed": local.feed.model_copy(update={"gps_origin": (48.0, 11.0, 500.0)})}
+    )
+    path = tmp_path / "geo.rrd"
+    assert run_demo(geodetic, seed=SEED, speed=None, viewer=ViewerSettings(save=path)).drained
+    fixes = [m for m in feed(geodetic, SEED) if isinstance(m, GpsFix)]
+    want = np.array(sorted((m.lat_deg, m.lon_deg) for m in fixes), dtype=float)
+    logged = sorted(
+        tuple(p) for _, batch in read(path)["geo/gps/T1"]["GeoPoints:positions"] for p in batch
+    )
+    assert len(logged) == len(want) > 10
+    np.testing.assert_allclose(logged, want, rtol=0, atol=1e-9)  # degrees: under 0.1 mm
+    site = read_static(path)["geo/sites/R1"]["GeoPoints:positions"]
+    np.testing.assert_allclose(site, [geodetic_site(geodetic, geodetic.sensor_specs[0])[:2]])
+    assert read_views(path)["map, WGS-84"]["kind"] == "Map"
