@@ -24,6 +24,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 def run(args: argparse.Namespace) -> int:
     import contextlib
+    import os
     import shutil
     import sys
 
@@ -62,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"\ntook {result.wall_s:.2f} s")
         if viewer.save is not None:
             rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+            if not os.path.relpath(rerun).startswith(".."):  # .venv/bin/rerun, as in make run
+                rerun = os.path.relpath(rerun)
             print(f"wrote {viewer.save} (open it with: {rerun} {viewer.save})")
         if args.json:
             demo.write_json(result, args.json)
