@@ -417,7 +417,9 @@ class ViewerService(Service):
             rec.set_time("t", duration=t)
             colour = COLOURS["radar"] if "/raw/" in entity else COLOURS["corrected"]
             rec.log(entity, rr.Points2D([pos], radii=rr.Radius.ui_points(4.0), colors=colour))
-            rec.log(f"{entity}/trail", rr.LineStrips2D([list(self._trails[entity])], colors=colour))
+            rec.log(
+                f"{entity}/trail", rr.LineStrips2D([np.array(self._trails[entity])], colors=colour)
+            )
         self._tracks.clear()
 
     def _label(self, target: str, source: str, xy_m: np.ndarray) -> None:

@@ -15,6 +15,7 @@ import os
 import queue
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -89,7 +90,7 @@ def near(image: np.ndarray, colour: tuple[int, int, int], tolerance: int = 40) -
 
 
 @pytest.fixture
-def demo_serving() -> Iterator[tuple[str, subprocess.Popen[str], list[str]]]:
+def demo_serving() -> Iterator[tuple[str, subprocess.Popen[str], list[str], tuple[int, int]]]:
     web, grpc = free_port(), free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
     proc = subprocess.Popen(
@@ -121,7 +122,7 @@ def demo_serving() -> Iterator[tuple[str, subprocess.Popen[str], list[str]]]:
         line = wait_for_line(out, "until Ctrl-C", 180.0, seen)
         url = line.split(" at ", 1)[1].split(" until", 1)[0]
         assert url.startswith(f"http://127.0.0.1:{web}/?url=")
-        yield url, proc, seen
+        yield url, proc, seen, (web, grpc)
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
@@ -176,7 +177,7 @@ def browser(tmp_path: Path) -> Iterator[DevTools]:
 
 
 def test_the_web_viewer_draws_the_map_in_a_browser(demo_serving, browser):
-    url, proc, seen = demo_serving
+    url, proc, seen, ports = demo_serving
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     shot = ARTEFACTS / "live-view.png"
     browser.call("Page.enable")
@@ -216,3 +217,6 @@ def test_the_web_viewer_draws_the_map_in_a_browser(demo_serving, browser):
     # and Ctrl-C ends the demo, web viewer and all
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=20) == 0, "".join(seen)
+    for port in ports:  # its rerun server gone with it
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
