@@ -21,6 +21,7 @@ from errxfer.services.core.registration import Fix, GpsHistory, Verdict
 class Sum:
     n: int = 0
     sse: float = 0.0
+    t_s: float = float("-inf")  # the latest scored estimate's time
 
 
 class Scoreboard:
@@ -80,6 +81,7 @@ class Scoreboard:
             s = self.sums.setdefault((target_id, estimator), Sum())
             s.n += 1
             s.sse += float(np.sum((np.asarray(xy_m) - reg.xy_m) ** 2))
+            s.t_s = max(s.t_s, t_s)
             self.changed.add((target_id, estimator))
         return True
 

@@ -211,8 +211,12 @@ class ViewerService(Service):
         self._channels: dict[str, Channel] = {}
         self._styled: set[str] = set()
         self._label_rank: dict[str, int] = {}
+        self._references: set[str] = set()  # named as a corrected plot's reference
+        self._corrected: set[str] = set()  # targets with a corrected plot
         self._sinks = False
-        self._ellipses: defaultdict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+        self._ellipses: defaultdict[str, list[tuple[float, np.ndarray, np.ndarray]]] = defaultdict(
+            list
+        )
         self.scores = Scoreboard()
         self.seen: defaultdict[str, int] = defaultdict(int)
         self.rec = rr.RecordingStream(settings.application_id)
@@ -319,9 +323,15 @@ class ViewerService(Service):
         elif isinstance(message, CorrectedPlot):
             xy, cov = self.settings.measurement(message)
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
-            self._ellipses[message.sensor_id].append((xy, cov))
-            if message.target_id is not None:
-                self.scores.score(message.target_id, "corrected", message.t_s, xy)
+            self._ellipses[message.sensor_id].append((message.t_s, xy, cov))
+            if message.reference_target_id is not None:
+                self._references.add(message.reference_target_id)
+            target = message.target_id
+            if target is not None:
+                if target not in self._corrected:  # shown from now: what it had so far too
+                    self._corrected.add(target)
+                    self.scores.changed |= {k for k in self.scores.sums if k[0] == target}
+                self.scores.score(target, "corrected", message.t_s, xy)
             self._status_change(message)
         elif isinstance(message, GpsFix):
             x, y = self.settings.fix_xy(message)
@@ -403,11 +413,14 @@ class ViewerService(Service):
         for sensor, items in self._ellipses.items():
             if not items:
                 continue
-            centres, covariances = (np.array(a) for a in zip(*items, strict=True))
+            times, centres, covariances = (np.array(a) for a in zip(*items, strict=True))
+            rec.set_time("t", duration=float(times.max()))
             rec.log(
                 f"world/corrected/{sensor}/ellipses",
                 rr.LineStrips2D(
-                    list(ellipses(centres, covariances)), colors=COLOURS["corrected"], radii=-0.75
+                    list(ellipses(centres, covariances)),
+                    colors=COLOURS["corrected"],
+                    radii=rr.Radius.ui_points(0.75),
                 ),
             )
             items.clear()
@@ -432,7 +445,7 @@ class ViewerService(Service):
         self.rec.log(
             f"world/labels/{target}",
             rr.Points2D(
-                [xy_m], radii=POINT, labels=[target], show_labels=True, colors=(0, 0, 0, 0)
+                [xy_m], radii=0.0, labels=[target], show_labels=True, colors=COLOURS["labels"]
             ),
             static=True,
         )
@@ -456,24 +469,29 @@ class ViewerService(Service):
             self.rec.log(entity, rr.SeriesLines(names=[name], colors=[colour]), static=True)
 
     def _flush_rmse(self) -> None:
-        """Each target's running RMSE per estimator (the references left out), and its floor."""
-        references = self.scene.references | self.scores.gps.keys()
-        targets = set()
+        """Each target's running RMSE per estimator, and its floor: the scene's targets but its
+        references; without a scene, each target once the correction has corrected a plot of
+        it, but any with GPS or named a plot's reference."""
+        references = self.scene.references | self.scores.gps.keys() | self._references
+        shown = self._corrected if not self.scene.references else None
+        targets: dict[str, float] = {}  # logged: the time of their latest
         for target, est in sorted(self.scores.changed):
             value = self.scores.rmse(target, est)
-            if value is None or target in references:
+            if value is None or target in references or (shown is not None and target not in shown):
                 continue
             entity = f"metrics/rmse/{target}/{est}"
             name, colour = SERIES[est]
             self._style(entity, f"{target} {name}", colour)
-            self.rec.set_time("t", duration=self._latest_t)
+            t = self.scores.sums[target, est].t_s  # at its latest scored estimate
+            self.rec.set_time("t", duration=t)
             self.rec.log(entity, rr.Scalars([value]))
-            targets.add(target)
+            targets[target] = max(targets.get(target, t), t)
         self.scores.changed.clear()
-        for target in sorted(targets & self.scene.floor_m.keys()):
+        for target in sorted(targets.keys() & self.scene.floor_m.keys()):
             entity = f"metrics/rmse/{target}/floor"
             name, colour = SERIES["floor"]
             self._style(entity, f"{target} {name}", colour)
+            self.rec.set_time("t", duration=targets[target])
             self.rec.log(entity, rr.Scalars([self.scene.floor_m[target]]))
 
     def _flush_bias(self) -> None:

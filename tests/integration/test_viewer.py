@@ -258,6 +258,8 @@ def test_corrected_covariances_are_drawn_as_their_1_sigma_ellipses(recording):
         j = np.array([[np.cos(theta), -r * np.sin(theta)], [np.sin(theta), r * np.cos(theta)]])
         want.append((polar_to_cartesian(r, theta), j @ np.diag(var) @ j.T))
     logged = data["world/corrected/R1/ellipses"]["LineStrips2D:strips"]
+    points = data["world/corrected/R1"]["Points2D:positions"]
+    assert [t for t, _ in logged] == [t for t, _ in points]  # each batch at its plots' time
     strips = [np.array(s) for _, batch in logged for s in batch]
     assert len(strips) == len(want) == SCENARIO.steps
     for strip in strips:
@@ -367,3 +369,36 @@ def test_a_geodetic_scenario_is_drawn_on_a_wgs84_map_too(tmp_path):
     site = read_static(path)["geo/sites/R1"]["GeoPoints:positions"]
     np.testing.assert_allclose(site, [geodetic_site(geodetic, geodetic.sensor_specs[0])[:2]])
     assert read_views(path)["map, WGS-84"]["kind"] == "Map"
+
+
+def test_a_viewer_without_a_scene_fits_its_map_to_the_sites_and_the_first_data(client, tmp_path):
+    """`errxfer view` on a live bus knows no scenario: the map is fitted, once, to its sites and
+    the first batch it logs; the RMSE shows the targets the correction corrects, not the
+    reference."""
+    import threading
+
+    from errxfer.services.correction.service import CorrectionService
+    from errxfer.services.correction.settings import CorrectionSettings
+    from errxfer.services.simulator.service import publish_feed
+    from errxfer.services.viewer.service import ViewerService
+    from tests.integration.conftest import running
+
+    path = tmp_path / "live.rrd"
+    viewer = ViewerService(ViewerSettings(save=path, sites={"R1": (0.0, 0.0)}), client)
+    correction = CorrectionService(CorrectionSettings.from_scenario(SCENARIO), client)
+    with running(correction, viewer):
+        stop = threading.Event()
+        publish_feed(SCENARIO, SEED, client, stop, wait_for=("viewer", "correction"))
+        assert viewer.wait_until(lambda: viewer.seen["corrected"] >= SCENARIO.steps, 30.0)
+    bounds = read_views(path)["map, m"]["bounds"]
+    x0, x1 = bounds["x_range"]
+    y0, y1 = bounds["y_range"]
+    assert x0 < 0.0 < x1 and -y1 < 0.0 < -y0  # the site inside
+    assert x1 > 20_000.0 and -y0 > 30_000.0  # and the first scan's targets
+    static = read_static(path)
+    assert static["world/sites/R1"]["Points2D:labels"] == ["R1"]
+    assert "world/scale" in static
+    data = read(path)
+    assert {"metrics/rmse/T2/raw", "metrics/rmse/T2/corrected"} <= data.keys()
+    assert not [e for e in data if e.startswith("metrics/rmse/T1")]
+    assert "metrics/rmse/T2/floor" not in data  # no scenario, no theory
