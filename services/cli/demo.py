@@ -70,6 +70,6 @@ def run(args: argparse.Namespace) -> int:
             demo.write_json(result, args.json)
             print(f"wrote {args.json}")
         if web is not None and not stop.is_set():
-            print(f"serving the web viewer at {web.url} until Ctrl-C", flush=True)
+            print(f"errxfer demo: open {web.url} in a browser; serving until Ctrl-C", flush=True)
             stop.wait()
     return 0 if result.drained or stop.is_set() else 1

@@ -15,7 +15,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,7 +29,7 @@ import websocket
 from PIL import Image
 
 from errxfer.services.demo import free_endpoint
-from errxfer.services.viewer.service import COLOURS
+from errxfer.services.viewer.service import COLOURS, port_free
 
 ARTEFACTS = Path(__file__).resolve().parents[2] / "out" / "browser"
 WIDTH, HEIGHT = 1400, 900
@@ -120,7 +119,7 @@ def demo_serving() -> Iterator[tuple[str, subprocess.Popen[str], list[str], tupl
     seen: list[str] = []
     try:
         line = wait_for_line(out, "until Ctrl-C", 180.0, seen)
-        url = line.split(" at ", 1)[1].split(" until", 1)[0]
+        url = line.split("open ", 1)[1].split(" in a browser", 1)[0]
         assert url.startswith(f"http://127.0.0.1:{web}/?url=")
         yield url, proc, seen, (web, grpc)
     finally:
@@ -217,6 +216,5 @@ def test_the_web_viewer_draws_the_map_in_a_browser(demo_serving, browser):
     # and Ctrl-C ends the demo, web viewer and all
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=20) == 0, "".join(seen)
-    for port in ports:  # its rerun server gone with it
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", port))
+    for port in ports:  # its rerun server gone with it (the browser's connections in TIME_WAIT)
+        assert port_free("127.0.0.1", port), f"port {port} still taken after the demo ended"
