@@ -251,6 +251,8 @@ def test_the_viewer_plots_the_bias_in_the_sensor_s_convention_beside_the_bus_s(
     def last(entity: str) -> float:
         return data[entity]["Scalars:scalars"][-1][1][0]
 
-    own = last("bias/R1/azimuth_north_cw_deg")
-    assert own == pytest.approx(-np.degrees(last("bias/R1/bearing_rad")), rel=1e-9)
-    assert abs(own - 0.08) < 3 * last("bias/R1/azimuth_north_cw_deg_sigma")
+    own = last("bias/azimuth_north_cw_deg/R1/estimate")
+    bus_mrad = last("bias/bearing_mrad/R1/estimate")
+    assert own == pytest.approx(-np.degrees(bus_mrad * 1e-3), rel=1e-9)
+    sigma = last("bias/azimuth_north_cw_deg/R1/plus_sigma") - own
+    assert abs(own - 0.08) < 3 * sigma
