@@ -78,7 +78,8 @@ def run_demo(
     stop = stop or threading.Event()
     endpoint = listen or free_endpoint()
     router = BusSettings(mode="router", listen=[endpoint], connect=[], root=root)
-    client = BusSettings(mode="client", connect=[endpoint], root=root)
+    # One process: its services serve no metrics (they would all ask for the same port).
+    client = BusSettings(mode="client", connect=[endpoint], root=root, metrics_port=None)
     start = time.monotonic()
     correction = CorrectionService(CorrectionSettings.from_scenario(scenario), client, "demo")
     tracker = TrackerService(TrackerSettings.from_scenario(scenario), client, "demo")

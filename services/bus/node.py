@@ -31,11 +31,15 @@ from errxfer.schemas import codec
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import Loss, LossCause, Message, Rejection
 from errxfer.services.bus.inbox import Inbox, Received
+from errxfer.services.bus.metrics import Metrics, SensorReading
 from errxfer.services.bus.ratelimit import Bounded
 from errxfer.services.bus.session import open_session
 from errxfer.services.bus.settings import BusSettings
 
 log = logging.getLogger(__name__)
+#: Each long-running service's start-up line (`announce`), at INFO: shown by default
+#: (`services.cli.logs`).
+startup = logging.getLogger("errxfer.startup")
 
 PUBLISHER_CACHE = 256
 BATCH_KINDS = frozenset({"radar_scan", "corrected_scan"})  # one sample holds a whole scan
@@ -80,7 +84,12 @@ class Node:
         instance: str | None = None,
         counters: Counter[str] | None = None,
         outputs: Literal["block", "drop"] = "block",
+        sensors: Callable[[], Mapping[str, SensorReading]] = dict,
+        serve_metrics: bool = False,
     ) -> None:
+        """`sensors`: the per-sensor readings of the service's metrics; `serve_metrics`: serve
+        them on `metrics_port` (a long-running service; never a one-shot command such as
+        `errxfer alive`, which shares the environment's settings)."""
         self.settings = settings
         self.keys = Keys(settings.root)
         self.service = service
@@ -107,11 +116,44 @@ class Node:
         # (cause, key, source) -> samples, and the scan ranges, waiting for `flush`
         self._losses: Counter[tuple[LossCause, str, str | None]] = Counter()
         self._scan_losses: list[tuple[str, int, int]] = []
+        self.metrics = Metrics(
+            lambda: dict(self.counters), lambda: sum(len(i) for i in self._inboxes), sensors
+        )
+        self._serve_metrics = serve_metrics
+        self.metrics_url: str | None = None
 
     # lifetime -------------------------------------------------------------------------------
     def __enter__(self) -> Node:
-        self._session = open_session(self.settings)
+        port = self.settings.metrics_port
+        if self._serve_metrics and port is not None:
+            self.metrics_url = self.metrics.serve(self.settings.metrics_host, port)
+        try:
+            self._session = open_session(self.settings)
+        except BaseException:
+            self.metrics.close()
+            raise
         return self
+
+    def announce(self, serves: str) -> None:
+        """The start-up line: who this is, what it joined (mode, endpoints), where its metrics
+        are, and what it serves."""
+        s = self.settings
+        joined = f"{s.mode}, connect {', '.join(s.connect) or '-'}"
+        if s.listen:
+            joined += f", listen {', '.join(s.listen)}"
+        if s.zenoh_config is not None:
+            joined += f", config {s.zenoh_config}"
+        metrics = f"; metrics {self.metrics_url}" if self.metrics_url else ""
+        startup.info(
+            "errxfer %s %s: %s, root %s%s; %s",
+            self.service,
+            self.instance,
+            joined,
+            s.root,
+            metrics,
+            serves,
+            extra={"service": self.service, "instance": self.instance},
+        )
 
     def declare_alive(self) -> None:
         """Declare alive/{service}/{instance}: once it has subscribed, the service is ready."""
@@ -178,6 +220,7 @@ class Node:
         self.close()
 
     def close(self) -> None:
+        self.metrics.close()
         if self._session is None:
             return
         for pub, _ in self._publishers.values():
@@ -263,7 +306,14 @@ class Node:
         source = str(miss.source)
         key = self._sources.get(source, key_expr)
         self.say(
-            "missed", logging.WARNING, "%s missed %d samples on %s", self.service, miss.nb, key
+            "missed",
+            logging.WARNING,
+            "%s missed %d samples on %s",
+            self.service,
+            miss.nb,
+            key,
+            cause="unrecovered",
+            key=key,
         )
         self.lost("unrecovered", key, miss.nb, source=source)
 
@@ -278,13 +328,22 @@ class Node:
         with self._lock:
             self._scan_losses.append((key, first_scan, last_scan))
 
-    def say(self, topic: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
+    def say(
+        self,
+        topic: str,
+        level: int,
+        msg: str,
+        *args: object,
+        exc_info: bool = False,
+        **fields: object,
+    ) -> None:
         """Log, at a bounded rate per topic (e.g. a rejection reason); the rest are counted and
-        summarised in one line when the interval ends."""
+        summarised in one line when the interval ends. `fields` go on the record (a JSON log
+        line's keys: `reason`, `key`)."""
         now = time.time()
         self._log_summaries(now)
         if self._logs.allow(topic, now):
-            log.log(level, msg, *args, exc_info=exc_info)
+            log.log(level, msg, *args, exc_info=exc_info, extra={"service": self.service, **fields})
 
     def _log_summaries(self, now: float) -> None:
         if now < self._next_log_check:
@@ -310,7 +369,16 @@ class Node:
         for inbox in self._inboxes:
             for key, n in inbox.take_shed().items():
                 self.counters["shed"] += n
-                self.say("shed", logging.WARNING, "%s shed %d samples of %s", self.service, n, key)
+                self.say(
+                    "shed",
+                    logging.WARNING,
+                    "%s shed %d samples of %s",
+                    self.service,
+                    n,
+                    key,
+                    cause="shed",
+                    key=key,
+                )
                 self.lost("shed", key, n)
         with self._lock:
             losses, self._losses = self._losses, Counter()
@@ -477,6 +545,8 @@ class Node:
             reason,
             detail,
             exc_info=exc_info,
+            reason=reason,
+            key=received.key,
         )
         refusal = _Refusal(
             received.key,

@@ -17,13 +17,14 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import ClassVar, Literal
 
 from errxfer.schemas import codec
 from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
 from errxfer.schemas.messages import Message
 from errxfer.services.bus.inbox import Inbox, Policy, Received
+from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 
@@ -62,6 +63,15 @@ class Service(ABC):
     def setup(self, node: Node) -> None:  # noqa: B027 (an optional hook)
         """Declare anything else (queryables) once the node is open."""
 
+    def describe(self) -> str:
+        """What the service serves, for its start-up line (the keys it reads, by default)."""
+        return f"reads {', '.join(self.subscriptions())}"
+
+    def sensor_readings(self) -> Mapping[str, SensorReading]:
+        """Per-sensor counters for the metrics (none, unless the service keeps them). Called
+        from the metrics endpoint's thread."""
+        return {}
+
     @abstractmethod
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         """Act on one decoded message; raise `Refused` to reject it. `now` is its arrival time."""
@@ -73,12 +83,21 @@ class Service(ABC):
         """Called once on shutdown, before the session closes."""
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
-        with Node(self.bus, self.name, self.instance, self.counters, self.outputs) as node:
+        with Node(
+            self.bus,
+            self.name,
+            self.instance,
+            self.counters,
+            self.outputs,
+            sensors=self.sensor_readings,
+            serve_metrics=True,
+        ) as node:
             self._node = node
             for key_expr in self.subscriptions():
                 node.subscribe(key_expr, self.inbox)
             self.setup(node)
             node.declare_alive()
+            node.announce(self.describe())
             if ready is not None:
                 ready.set()
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -98,5 +99,13 @@ def _tls(settings: BusSettings) -> dict[str, object]:
     return out
 
 
+@functools.cache
+def zenoh_log() -> None:
+    """Zenoh's own log, once per process: RUST_LOG's filter, `error` unless it is set. Zenoh
+    writes it itself, in its own format, on stdout."""
+    zenoh.init_log_from_env_or("error")
+
+
 def open_session(settings: BusSettings) -> zenoh.Session:
+    zenoh_log()
     return zenoh.open(zenoh_config(settings))

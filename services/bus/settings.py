@@ -135,6 +135,19 @@ class BusSettings(BaseSettings):
         description="tests only: allow a password ending in -example-password (a router: in its"
         " credentials file)",
     )
+    metrics_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65_535,
+        description="serve Prometheus metrics on http://metrics_host:PORT/metrics from each"
+        " long-running service (0: a free port, named in the start-up line); none: off",
+    )
+    metrics_host: str = Field(
+        default="127.0.0.1",
+        min_length=1,
+        max_length=253,
+        description="address the metrics endpoint binds to (0.0.0.0: every interface)",
+    )
     zenoh_overrides: dict[str, Any] = Field(
         default_factory=dict,
         description="zenoh config entries written last, by path: {'listen/endpoints': [...]}",

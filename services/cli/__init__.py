@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from errxfer import __version__
+from errxfer.services.cli.logs import add_log_format_argument, configure_logging, log_settings
 
 if TYPE_CHECKING:
     from errxfer.services.cli.bus import bus_settings
@@ -88,6 +89,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    add_log_format_argument(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
     for group in groups:
@@ -99,6 +101,7 @@ def _command(argv: Sequence[str] | None) -> str | None:
     """The command named on the command line, if any (before the whole parser is built)."""
     first = argparse.ArgumentParser(add_help=False)
     first.add_argument("--log-level")
+    first.add_argument("--log-format")
     first.add_argument("command", nargs="?")
     known, _ = first.parse_known_args(argv)
     command: str | None = known.command
@@ -106,17 +109,17 @@ def _command(argv: Sequence[str] | None) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import logging
-
     args = build_parser(_command(argv)).parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(args.log_level, log_settings(args))
+    from errxfer.services.bus.metrics import MetricsPortBusy
     from errxfer.services.bus.settings import InsecureBus
 
     try:
         code: int = args.run(args)
     except InsecureBus as e:
         print(f"errxfer: refusing to start: {e}", file=sys.stderr)
+        return 2
+    except MetricsPortBusy as e:
+        print(f"errxfer: {e}", file=sys.stderr)
         return 2
     return code

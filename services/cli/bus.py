@@ -111,6 +111,29 @@ def add_bus_arguments(p: argparse.ArgumentParser, **defaults: object) -> None:
     )
 
 
+def add_metrics_arguments(p: argparse.ArgumentParser) -> None:
+    """The metrics endpoint's flags, for the commands that run long (the one-shot ones, such as
+    `alive`, never serve it, whatever the environment says)."""
+    g = p.add_argument_group("metrics")
+    setting(
+        g,
+        BusSettings,
+        "metrics_port",
+        "--metrics-port",
+        type=int,
+        metavar="PORT",
+        help="serve Prometheus metrics on http://HOST:PORT/metrics (0: a free port)",
+    )
+    setting(
+        g,
+        BusSettings,
+        "metrics_host",
+        "--metrics-host",
+        metavar="HOST",
+        help="address the metrics endpoint binds to",
+    )
+
+
 def add_wait_for_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait-for",

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, get_args
 
 from errxfer.schemas.scenario import GainName
-from errxfer.services.cli.bus import add_bus_arguments, bus_settings
+from errxfer.services.cli.bus import add_bus_arguments, add_metrics_arguments, bus_settings
 from errxfer.services.cli.options import given, pairs, setting, setting_help
 from errxfer.services.cli.sites import add_site_arguments, site_settings
 from errxfer.services.correction.settings import LIVE_RHO, CorrectionSettings
@@ -219,6 +219,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="snapshot period, s",
     )
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
 
 def correction_settings(args: argparse.Namespace) -> CorrectionSettings:

@@ -8,7 +8,12 @@ import sys
 import threading
 from pathlib import Path
 
-from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.bus import (
+    add_bus_arguments,
+    add_metrics_arguments,
+    add_wait_for_argument,
+    bus_settings,
+)
 from errxfer.services.cli.options import pairs
 
 
@@ -19,6 +24,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument("--count", type=int, metavar="N", help="stop after N samples")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = sub.add_parser("replay", help="publish a recording with its timing, or faster")
     p.set_defaults(run=run_replay)
@@ -32,6 +38,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_wait_for_argument(p)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = sub.add_parser(
         "import",

@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.bus import (
+    add_bus_arguments,
+    add_metrics_arguments,
+    add_wait_for_argument,
+    bus_settings,
+)
 from errxfer.services.cli.options import given, setting
 from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
 from errxfer.services.cli.sites import add_site_arguments, site_settings
@@ -17,12 +22,14 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p = sub.add_parser("router", help="a zenoh router for deployments without zenohd")
     p.set_defaults(run=run_router)
     add_bus_arguments(p, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
+    add_metrics_arguments(p)
 
     p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
     p.set_defaults(run=run_simulate)
     add_scenario_arguments(p, speed_default=1.0)
     add_wait_for_argument(p)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = sub.add_parser("track", help="constant-velocity tracks from raw and corrected plots")
     p.set_defaults(run=run_track)
@@ -46,6 +53,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, TrackerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = sub.add_parser("view", help="log everything on the bus to Rerun")
     p.set_defaults(run=run_view)
@@ -69,6 +77,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, ViewerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
 
 def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -> None:
@@ -135,8 +144,9 @@ def run_router(args: argparse.Namespace) -> int:
 
     bus = bus_settings(args)
     stop = stop_on_signals()
-    with Node(bus, "router") as node:
+    with Node(bus, "router", serve_metrics=True) as node:
         node.declare_alive()
+        node.announce("routes every key")
         print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
         while not stop.wait(0.5):
             pass

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any
 
 from errxfer.schemas import codec
@@ -20,6 +21,7 @@ from errxfer.schemas.messages import (
     RadarScan,
 )
 from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
@@ -50,11 +52,32 @@ class CorrectionService(Service):
         )
         self._next_snapshot = 0.0
         self._tokens: dict[str, Any] = {}
+        # (sensor, scan, plot) -> receive time of each plot filed and not yet out: the latency
+        self._received: dict[tuple[str, int, int], float] = {}
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
         radar = [k for s in owned for k in (self.keys.radar(s), self.keys.radar_scan(s))]
         return [*radar, self.keys.gps()]
+
+    def describe(self) -> str:
+        s = self.settings
+        correlation = s.correlation
+        rho = (
+            f"alpha {correlation.alpha_per_m} /m"
+            if correlation.alpha_per_m is not None
+            else f"rho {correlation.rho}"
+        )
+        return (
+            f"sensors {', '.join(s.sensors) or 'all'}, references {', '.join(s.references)},"
+            f" gain {s.gain} ({correlation.model}, {rho}), calibrator {s.calibrator.kind};"
+            f" {super().describe()}; publishes {self.keys.corrected()}, answers {self.keys.state()}"
+        )
+
+    def sensor_readings(self) -> Mapping[str, SensorReading]:
+        with self._lock:
+            states = [self.engine.bias_state(s) for s in list(self.engine.sensors)]
+        return {s.sensor_id: SensorReading(s.counters, s.samples) for s in states}
 
     def setup(self, node: Node) -> None:
         if not self.settings.transfers_random_error:
@@ -96,14 +119,25 @@ class CorrectionService(Service):
         with self._lock:
             if isinstance(message, RadarPlot):
                 self.engine.take_plot(message, now)
+                self._filed([message], received.t_recv)
             elif isinstance(message, RadarScan):
                 self.batched.add(message.sensor_id)
-                for plot, exc in self.engine.take_scan(message, now):
+                refused = self.engine.take_scan(message, now)
+                for plot, exc in refused:
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
+                ids = {plot.plot_id for plot, _ in refused}
+                self._filed([p for p in message.plots if p.plot_id not in ids], received.t_recv)
             elif isinstance(message, GpsFix):
                 self.engine.take_gps(message, now)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
+
+    def _filed(self, plots: list[RadarPlot], t_recv: float) -> None:
+        """Remember when plots came in, until they go out (at most one inbox's worth)."""
+        for p in plots:
+            if len(self._received) >= self.settings.inbox_capacity:
+                del self._received[next(iter(self._received))]  # the oldest
+            self._received[(p.sensor_id, p.scan, p.plot_id)] = t_recv
 
     def tick(self, now: float) -> None:
         with self._lock:
@@ -143,6 +177,7 @@ class CorrectionService(Service):
         with self._lock:
             refused, self.engine.rejected = self.engine.rejected, []
         for plot, exc in refused:
+            self._received.pop((plot.sensor_id, plot.scan, plot.plot_id), None)
             payload = codec.encode(plot)
             received = Received(self.keys.radar(plot.sensor_id), payload, RADAR_ENCODING, now)
             self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
@@ -151,7 +186,11 @@ class CorrectionService(Service):
         """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)
         to sensors that send scans, and to every sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
+        sent, latency = time.time(), self.node.metrics.latency
         for plot in plots:
+            t_recv = self._received.pop((plot.sensor_id, plot.scan, plot.plot_id), None)
+            if t_recv is not None:
+                latency.observe(sent - t_recv)
             if self.settings.scan_outputs or plot.sensor_id in self.batched:
                 scans.setdefault((plot.sensor_id, plot.scan), []).append(plot)
             else:

@@ -51,6 +51,9 @@ class RecorderService(Service):
     def subscriptions(self) -> list[str]:
         return [self.keys.everything()]
 
+    def describe(self) -> str:
+        return f"{super().describe()}; writes {getattr(self.out, 'name', 'a stream')}"
+
     def take(self, item: Received, now: float) -> None:
         if self.limit is not None and self.written >= self.limit:
             return
@@ -91,8 +94,10 @@ def replay(
     root, records = fmt.read(path)
     source = Keys(root)
     published: Counter[str] = Counter()
-    with Node(bus, "replay") as node:
+    with Node(bus, "replay", serve_metrics=True) as node:
         node.declare_alive()
+        chosen_kinds = "every kind" if kinds is None else ", ".join(sorted(kinds))
+        node.announce(f"replays {path} (recorded under {root}): {chosen_kinds}")
         node.wait_for_services(wait_for, wait_timeout_s)
         chosen = ((kind_of(source, r.key), r) for r in records)
         wanted = ((k, r) for k, r in chosen if kinds is None or k in kinds)

@@ -38,8 +38,14 @@ def publish_feed(
     name in `wait_for` is alive. Returns the number of messages published per key kind."""
     messages = feed(scenario, seed)
     keys = Keys(bus.root)
-    with Node(bus, "simulator") as node:
+    with Node(bus, "simulator", serve_metrics=True) as node:
         node.declare_alive()
+        pace = "as fast as the bus takes them" if speed is None else f"at {speed:g}x real time"
+        node.announce(
+            f"publishes {len(messages)} messages of {len(scenario.sensor_specs)} sensor(s) and"
+            f" {len(scenario.targets)} targets under {keys.radar()}, {keys.gps()},"
+            f" {keys.truth()}, {pace}"
+        )
         node.wait_for_services(wait_for, wait_timeout_s)
         for message in paced(messages, lambda m: m.t_s, speed, stop):
             node.publish(key_of(keys, message), message)

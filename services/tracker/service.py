@@ -79,6 +79,9 @@ class TrackerService(Service):
         k = self.keys
         return [k.radar(), k.radar_scan(), k.corrected(), k.corrected_scan()]
 
+    def describe(self) -> str:
+        return f"{super().describe()}; publishes {self.keys.tracks()}"
+
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         if isinstance(message, RadarScan | CorrectedScan):
             for plot in message.plots:

@@ -1,0 +1,167 @@
+"""A service instance's Prometheus metrics: a registry of its own (two services in one process,
+or two tests, never share one), read at each scrape from the counters the node and the service
+already keep (nothing is counted twice), served on /metrics only when a port is set.
+
+What `errxfer state` holds, as metric families:
+
+| family | labels | from |
+|---|---|---|
+| `errxfer_received_total` | | samples the service took from its inbox, good or bad |
+| `errxfer_published_total` | `kind` | messages published, by key kind (`corrected`, ...) |
+| `errxfer_rejected_total` | `reason` | Rejections, by their reason (`schema`, `clock_skew`, ...) |
+| `errxfer_lost_total` | `cause` | samples announced lost (`unrecovered`, `shed`, `scans_skipped`) |
+| `errxfer_events_total` | `event` | the node's other counters (`internal_error`, `recorded`, ...) |
+| `errxfer_inbox_depth` | | samples waiting in the inbox now |
+| `errxfer_plots_in_total` | `sensor` | plots a sensor's engine filed |
+| `errxfer_plots_out_total` | `sensor`, `status` | plots sent out, by `PlotStatus` |
+| `errxfer_sensor_events_total` | `sensor`, `event` | a sensor's other counters (`references`) |
+| `errxfer_calibration_samples` | `sensor` | reference samples in the sensor's calibration |
+| `errxfer_latency_seconds` | | histogram, receive to publish of each corrected plot |
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, get_args
+
+from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.exposition import start_http_server
+from prometheus_client.registry import Collector
+
+from errxfer.schemas.messages import PlotStatus
+
+STATUSES = frozenset(get_args(PlotStatus))
+# The node's counters that are sums of a labelled family (`rejected`), or counted there again
+# once announced (`shed`, `missed`: `lost_total{cause="shed"|"unrecovered"}`).
+TOTALS = frozenset({"received", "rejected", "shed", "missed"})
+#: The node's counters `{prefix}{label value}`, each a labelled family: name, label, help.
+LABELLED = (
+    ("published.", "published", "kind", "messages published, by key kind"),
+    ("rejected.", "rejected", "reason", "samples rejected, by reason"),
+    ("announced.", "lost", "cause", "samples announced lost, by cause"),
+)
+#: Latency buckets, s: a plot goes out in milliseconds, or waits up to `max_wait_s` (1 s) for
+#: its reference.
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+
+
+class MetricsPortBusy(OSError):
+    """The metrics endpoint cannot listen where it was told to: refused at start-up."""
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReading:
+    """One sensor's counters (`plots`, each status, the others) and its calibration's samples."""
+
+    counters: Mapping[str, int]
+    calibration_samples: int
+
+
+def _prefixed(counters: Mapping[str, int], prefix: str) -> Iterator[tuple[str, int]]:
+    for key, n in counters.items():
+        if key.startswith(prefix):
+            yield key[len(prefix) :], n
+
+
+class _Reader(Collector):
+    """The collector: reads the live counters at each scrape."""
+
+    def __init__(
+        self,
+        counters: Callable[[], Mapping[str, int]],
+        depth: Callable[[], int],
+        sensors: Callable[[], Mapping[str, SensorReading]],
+    ) -> None:
+        self.counters, self.depth, self.sensors = counters, depth, sensors
+
+    def collect(self) -> Iterator[Metric]:
+        counters = self.counters()
+        yield CounterMetricFamily(
+            "errxfer_received", "samples taken from the inbox", value=counters.get("received", 0)
+        )
+        for prefix, name, label, text in LABELLED:
+            family = CounterMetricFamily(f"errxfer_{name}", text, labels=[label])
+            for value, n in sorted(_prefixed(counters, prefix)):
+                family.add_metric([value], n)
+            yield family
+        events = CounterMetricFamily(
+            "errxfer_events", "the node's other counters", labels=["event"]
+        )
+        for key, n in sorted(counters.items()):
+            if key not in TOTALS and not key.startswith(tuple(p for p, *_ in LABELLED)):
+                events.add_metric([key], n)
+        yield events
+        yield GaugeMetricFamily("errxfer_inbox_depth", "samples in the inbox", value=self.depth())
+        yield from self._sensor_families(self.sensors())
+
+    @staticmethod
+    def _sensor_families(sensors: Mapping[str, SensorReading]) -> Iterator[Metric]:
+        plots_in = CounterMetricFamily(
+            "errxfer_plots_in", "plots filed, per sensor", labels=["sensor"]
+        )
+        plots_out = CounterMetricFamily(
+            "errxfer_plots_out",
+            "plots corrected, per sensor and status",
+            labels=["sensor", "status"],
+        )
+        other = CounterMetricFamily(
+            "errxfer_sensor_events", "a sensor's other counters", labels=["sensor", "event"]
+        )
+        samples = GaugeMetricFamily(
+            "errxfer_calibration_samples", "samples in the calibration", labels=["sensor"]
+        )
+        for sensor, reading in sorted(sensors.items()):
+            for key, n in sorted(reading.counters.items()):
+                if key == "plots":
+                    plots_in.add_metric([sensor], n)
+                elif key in STATUSES:
+                    plots_out.add_metric([sensor, key], n)
+                else:
+                    other.add_metric([sensor, key], n)
+            samples.add_metric([sensor], reading.calibration_samples)
+        yield from (plots_in, plots_out, other, samples)
+
+
+class Metrics:
+    """A registry per service instance, its latency histogram, and (`serve`) its endpoint."""
+
+    def __init__(
+        self,
+        counters: Callable[[], Mapping[str, int]],
+        depth: Callable[[], int],
+        sensors: Callable[[], Mapping[str, SensorReading]],
+    ) -> None:
+        self.registry = CollectorRegistry()
+        self.registry.register(_Reader(counters, depth, sensors))
+        self.latency = Histogram(
+            "errxfer_latency_seconds",
+            "receive to publish of each corrected plot, s",
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+
+    def serve(self, host: str, port: int) -> str:
+        """Serve /metrics on host:port (0: a free port); returns its URL. MetricsPortBusy, one
+        line, when it cannot listen there."""
+        try:
+            self._server, self._thread = start_http_server(port, host, self.registry)
+        except OSError as exc:
+            raise MetricsPortBusy(
+                f"--metrics-port {port} (ERRXFER_METRICS_PORT): cannot listen on {host}:{port}:"
+                f" {exc.strerror or exc}"
+            ) from None
+        return f"http://{host}:{self._server.server_port}/metrics"
+
+    def close(self) -> None:
+        if self._server is not None:
+            self._server.shutdown()
+            self._server.server_close()
+            self._server = None
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
