@@ -147,7 +147,6 @@ def run_router(args: argparse.Namespace) -> int:
     with Node(bus, "router", serve_metrics=True) as node:
         node.declare_alive()
         node.announce("routes every key")
-        print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
         while not stop.wait(0.5):
             pass
     return 0
