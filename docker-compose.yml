@@ -13,8 +13,12 @@ x-errxfer: &errxfer
   image: errxfer:0.1.0
   restart: unless-stopped
   depends_on:
-    - router
+    router:
+      condition: service_healthy  # its healthcheck: the router's port takes connections
   stop_grace_period: 10s
+  # Prometheus metrics (off): ERRXFER_METRICS_PORT=9464 and ERRXFER_METRICS_HOST=0.0.0.0 in the
+  # service's env file, and its port published on the host's loopback, one port per service:
+  # ports: ["127.0.0.1:9464:9464"]
 
 x-ca: &ca ./deploy/secrets/tls/ca.pem:/etc/errxfer/ca.pem:ro
 
@@ -31,7 +35,9 @@ services:
       - "7447:7447"
     restart: unless-stopped
     healthcheck:
-      test: ["CMD-SHELL", "nc -z 127.0.0.1 7447"]
+      # The image is alpine with busybox (eclipse-zenoh/ci, publish-crates-docker/Dockerfile),
+      # whose nc is built with NC_110_COMPAT: -z (connect, send nothing) and -w (time-out).
+      test: ["CMD-SHELL", "nc -z -w 2 127.0.0.1 7447"]
       interval: 10s
       timeout: 3s
       retries: 5

@@ -61,6 +61,40 @@ def test_docker_compose_validates_the_file(set_up):
     assert done.returncode == 0, done.stderr
 
 
+def test_every_service_starts_once_the_router_is_healthy(set_up):
+    """In the configuration docker-compose resolves (anchors merged): every service depends on
+    the router being healthy; the router's healthcheck connects to the port its config listens
+    on, with the image's busybox nc; every service that stays up checks its own liveliness."""
+    exe = shutil.which("docker-compose")
+    assert exe is not None, "install Debian's docker-compose (make test does, as root)"
+    done = subprocess.run(
+        [exe, "-f", COMPOSE.name, "--profile", "sim", "config"],
+        capture_output=True,
+        text=True,
+        cwd=set_up,
+        timeout=60,
+        check=True,
+    )
+    services = yaml.safe_load(done.stdout)["services"]
+    router = services.pop("router")
+    assert services and "depends_on" not in router
+    for name, svc in services.items():
+        assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}, name
+    (listen,) = json5.loads((REPO / "deploy/zenoh/router.json5").read_text())["listen"]["endpoints"]
+    port = listen.rsplit(":", 1)[1]
+    assert router["healthcheck"]["test"] == ["CMD-SHELL", f"nc -z -w 2 127.0.0.1 {port}"]
+    parser = build_parser()
+    for name, svc in services.items():
+        if svc["restart"] == "no":  # one-shot (the simulator)
+            continue
+        check = svc["healthcheck"]["test"]
+        assert check[:3] == ["CMD", "errxfer", "alive"], name
+        args = parser.parse_args(svc["command"])
+        wanted = {"correct": "correction", "track": "tracker", "view": "viewer"}[args.command]
+        instance = getattr(args, "instance", None)
+        assert check[3] == (f"{wanted}/{instance}" if instance else wanted), name
+
+
 def test_every_file_directory_and_volume_the_compose_file_names_exists(compose, set_up):
     assert "version" not in compose  # obsolete in the compose specification
     named = set(compose.get("volumes") or {})

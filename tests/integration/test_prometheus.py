@@ -156,3 +156,20 @@ def test_a_busy_metrics_port_is_one_line_and_exit_status_2(router):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1, done.stderr
     assert lines[0].startswith("errxfer: --metrics-port") and busy in lines[0]
+
+
+def test_a_health_check_never_binds_the_services_metrics_port(router):
+    """`errxfer alive` shares the service's environment (compose) but serves no metrics: with
+    the port taken, it still answers."""
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        done = subprocess.run(
+            [sys.executable, "-m", "errxfer", "alive", "router", "--connect", router],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={"ERRXFER_METRICS_PORT": str(held.getsockname()[1]), "PATH": ""},
+        )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "errxfer/alive/router/test"
