@@ -52,7 +52,7 @@ class CorrectionService(Service):
         )
         self._next_snapshot = 0.0
         self._tokens: dict[str, Any] = {}
-        # (sensor, scan, plot) -> receive time of each plot filed and not yet out: the latency
+        # (sensor, scan, plot) -> receive time of each plot filed and not yet out (its latency)
         self._received: dict[tuple[str, int, int], float] = {}
 
     def subscriptions(self) -> list[str]:
@@ -133,11 +133,18 @@ class CorrectionService(Service):
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
 
     def _filed(self, plots: list[RadarPlot], t_recv: float) -> None:
-        """Remember when plots came in, until they go out (at most one inbox's worth)."""
+        """Remember when plots came in, until they go out (`_publish`) or never will."""
         for p in plots:
-            if len(self._received) >= self.settings.inbox_capacity:
-                del self._received[next(iter(self._received))]  # the oldest
             self._received[(p.sensor_id, p.scan, p.plot_id)] = t_recv
+
+    def _forget_received(self, now: float) -> None:
+        """A plot goes out within `max_wait_s` of its arrival, a tick later at most; one that
+        has not within twice that and a second never will (a reference's own plot, a plot
+        refused when its scan was calibrated): forgotten, the oldest first."""
+        horizon = now - (2 * self.settings.max_wait_s + 1.0)
+        received = self._received
+        while received and next(iter(received.values())) < horizon:
+            del received[next(iter(received))]
 
     def tick(self, now: float) -> None:
         with self._lock:
@@ -145,6 +152,7 @@ class CorrectionService(Service):
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
+        self._forget_received(now)
         for sensor, first, last in skipped:
             self.node.lost_scans(self.keys.radar(sensor), first, last)
         self._reject_refused(now)
@@ -177,7 +185,6 @@ class CorrectionService(Service):
         with self._lock:
             refused, self.engine.rejected = self.engine.rejected, []
         for plot, exc in refused:
-            self._received.pop((plot.sensor_id, plot.scan, plot.plot_id), None)
             payload = codec.encode(plot)
             received = Received(self.keys.radar(plot.sensor_id), payload, RADAR_ENCODING, now)
             self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
