@@ -63,14 +63,11 @@ class CorrectionService(Service):
     def describe(self) -> str:
         s = self.settings
         correlation = s.correlation
-        rho = (
-            f"alpha {correlation.alpha_per_m} /m"
-            if correlation.alpha_per_m is not None
-            else f"rho {correlation.rho}"
-        )
+        alpha, rho = correlation.alpha_pair, correlation.rho_pair
+        rho_text = f"alpha {_pair(alpha)} /m" if alpha is not None else f"rho {_pair(rho)}"
         return (
             f"sensors {', '.join(s.sensors) or 'all'}, references {', '.join(s.references)},"
-            f" gain {s.gain} ({correlation.model}, {rho}), calibrator {s.calibrator.kind};"
+            f" gain {s.gain} ({correlation.model}, {rho_text}), calibrator {s.calibrator.kind};"
             f" {super().describe()}; publishes {self.keys.corrected()}, answers {self.keys.state()}"
         )
 
@@ -206,3 +203,10 @@ class CorrectionService(Service):
             # the plots are validated already (`corrected_plots`), and sensor and scan are theirs
             batch = CorrectedScan.model_construct(sensor_id=sensor, scan=scan, plots=group)
             self.node.publish(self.keys.corrected_scan(sensor), batch)
+
+
+def _pair(values: tuple[float, float] | None) -> str:
+    """A per-channel (range, bearing) pair as typed: one value when both are the same."""
+    if values is None:
+        return "none"
+    return f"{values[0]:g}" if values[0] == values[1] else f"{values[0]:g} {values[1]:g}"

@@ -45,7 +45,7 @@ def test_each_service_says_once_what_it_joined_and_what_it_serves(client, caplog
         references=["T1", "T9"],
         sensors=["R1"],
         gain="mmse",
-        correlation={"model": "coefficient", "rho": 0.5},
+        correlation={"model": "coefficient", "rho": [0.5, 0.2]},
         calibrator={"kind": "kalman"},
     )
     bus = client.model_copy(update={"metrics_port": 0})
@@ -65,7 +65,7 @@ def test_each_service_says_once_what_it_joined_and_what_it_serves(client, caplog
     for said in (
         "sensors R1",
         "references T1, T9",
-        "gain mmse (coefficient, rho 0.5)",
+        "gain mmse (coefficient, rho 0.5 0.2)",
         "calibrator kalman",
         f"metrics {url}",
         "reads errxfer/radar/R1, errxfer/radar_scan/R1, errxfer/gps/*",
@@ -121,7 +121,7 @@ def test_the_start_up_line_shows_under_the_default_level(router_process):
     said = [line for line in err.splitlines() if " INFO errxfer.startup: " in line]
     assert len(said) == 1, err
     assert "errxfer correction " in said[0] and f"client, connect {endpoint}" in said[0]
-    assert "sensors R1, references T1, gain paper (variance_share, rho 0.0)" in said[0]
+    assert "sensors R1, references T1, gain paper (variance_share, rho 0)" in said[0]
 
 
 @pytest.mark.parametrize("how", ["flag", "variable"])
