@@ -58,11 +58,16 @@ def labelled(page: dict, name: str, label: str) -> dict[str, float]:
     return {dict(k)[label]: v for (n, k), v in page.items() if n == name and label in dict(k)}
 
 
-def test_metrics_count_what_the_correction_received_published_and_rejected(client, observe):
-    watch = observe(KEYS.corrected("**"), KEYS.rejected("**"))
+def test_metrics_count_what_the_correction_received_published_rejected_and_lost(client, observe):
+    watch = observe(KEYS.corrected("**"), KEYS.rejected("**"), KEYS.missed("**"))
     bus = client.model_copy(update={"metrics_port": 0})
     correction = CorrectionService(CorrectionSettings.from_scenario(SCENARIO), bus, "m1")
-    messages = [m for m in feed(SCENARIO, 5) if isinstance(m, RadarPlot | GpsFix)]
+    lost = {5, 6, 7}  # the radar's scans that never arrive: a loss
+    messages = [
+        m
+        for m in feed(SCENARIO, 5)
+        if isinstance(m, GpsFix) or (isinstance(m, RadarPlot) and m.scan not in lost)
+    ]
     plots = sum(isinstance(m, RadarPlot) for m in messages)
     plot = next(m for m in messages if isinstance(m, RadarPlot))
     bad = {  # key, payload -> the reason it is refused for
@@ -91,6 +96,7 @@ def test_metrics_count_what_the_correction_received_published_and_rejected(clien
         corrected = correction.counters["published.corrected"]
         assert watch.wait_for(lambda s: sum("/corrected/" in x.key for x in s) >= corrected)
         assert watch.wait_for(lambda s: sum("/rejected/" in x.key for x in s) >= len(bad))
+        assert watch.wait_for(lambda s: any("/missed/" in x.key for x in s))
         state = codec.decode(BiasState, feeder.query_now(KEYS.state("R1"))[0][1])
         page = scrape(url)
 
@@ -105,6 +111,11 @@ def test_metrics_count_what_the_correction_received_published_and_rejected(clien
     assert page[("errxfer_calibration_samples", frozenset({("sensor", "R1")}))] == state.samples
     assert state.samples > 0
     assert page[("errxfer_inbox_depth", frozenset())] == 0
+    losses = [m for m in watch.messages(KEYS.missed(""), KEYS) if m.cause == "scans_skipped"]
+    assert sum(m.samples for m in losses) == len(lost)
+    assert labelled(page, "errxfer_lost_total", "cause") == {"scans_skipped": len(lost)}
+    skipped = frozenset({("sensor", "R1"), ("event", "scans_skipped")})
+    assert page[("errxfer_sensor_events_total", skipped)] == len(lost)
     # one latency per corrected plot, each between its receipt and the scrape
     assert page[("errxfer_latency_seconds_count", frozenset())] == len(seen)
     assert 0 < page[("errxfer_latency_seconds_sum", frozenset())] < len(seen) * TIMEOUT_S
