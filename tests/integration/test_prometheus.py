@@ -184,3 +184,16 @@ def test_a_health_check_never_binds_the_services_metrics_port(router):
         )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "errxfer/alive/router/test"
+
+
+def test_a_feed_counts_what_it_published_by_kind(client):
+    """The simulator's and replay's nodes serve the same families (what they published)."""
+    messages = feed(SCENARIO, 6)
+    bus = client.model_copy(update={"metrics_port": 0})
+    with Node(bus, "simulator", serve_metrics=True) as node:
+        for m in messages:
+            node.publish(key_of(KEYS, m), m)
+        page = scrape(node.metrics_url or "")
+    kinds = Counter(KEYS.parse(key_of(KEYS, m)).kind for m in messages)  # type: ignore[union-attr]
+    assert labelled(page, "errxfer_published_total", "kind") == kinds
+    assert set(kinds) == {"radar", "gps", "truth"}
