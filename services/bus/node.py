@@ -356,6 +356,11 @@ class Node:
                 summary.suppressed,
                 summary.key,
                 LOG_INTERVAL_S,
+                extra={
+                    "service": self.service,
+                    "topic": summary.key,
+                    "suppressed": summary.suppressed,
+                },
             )
 
     def flush(self) -> None:
