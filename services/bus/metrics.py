@@ -132,7 +132,7 @@ class Metrics:
         self,
         counters: Callable[[], Mapping[str, int]],
         depth: Callable[[], int],
-        sensors: Callable[[], Mapping[str, SensorReading]],
+        sensors: Callable[[], Mapping[str, SensorReading]] = dict,
     ) -> None:
         self.registry = CollectorRegistry()
         self.registry.register(_Reader(counters, depth, sensors))

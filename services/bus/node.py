@@ -31,7 +31,7 @@ from errxfer.schemas import codec
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import Loss, LossCause, Message, Rejection
 from errxfer.services.bus.inbox import Inbox, Received
-from errxfer.services.bus.metrics import Metrics, SensorReading
+from errxfer.services.bus.metrics import Metrics
 from errxfer.services.bus.ratelimit import Bounded
 from errxfer.services.bus.session import open_session
 from errxfer.services.bus.settings import BusSettings
@@ -84,12 +84,12 @@ class Node:
         instance: str | None = None,
         counters: Counter[str] | None = None,
         outputs: Literal["block", "drop"] = "block",
-        sensors: Callable[[], Mapping[str, SensorReading]] = dict,
+        metrics: Metrics | None = None,
         serve_metrics: bool = False,
     ) -> None:
-        """`sensors`: the per-sensor readings of the service's metrics; `serve_metrics`: serve
-        them on `metrics_port` (a long-running service; never a one-shot command such as
-        `errxfer alive`, which shares the environment's settings)."""
+        """`metrics`: the service's (the node's counters and inboxes, unless given);
+        `serve_metrics`: serve them on `metrics_port` (a long-running service; never a one-shot
+        command such as `errxfer alive`, which shares the environment's settings)."""
         self.settings = settings
         self.keys = Keys(settings.root)
         self.service = service
@@ -116,8 +116,8 @@ class Node:
         # (cause, key, source) -> samples, and the scan ranges, waiting for `flush`
         self._losses: Counter[tuple[LossCause, str, str | None]] = Counter()
         self._scan_losses: list[tuple[str, int, int]] = []
-        self.metrics = Metrics(
-            lambda: dict(self.counters), lambda: sum(len(i) for i in self._inboxes), sensors
+        self.metrics = metrics or Metrics(
+            lambda: dict(self.counters), lambda: sum(len(i) for i in self._inboxes)
         )
         self._serve_metrics = serve_metrics
         self.metrics_url: str | None = None

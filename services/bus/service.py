@@ -24,7 +24,7 @@ from errxfer.schemas import codec
 from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
 from errxfer.schemas.messages import Message
 from errxfer.services.bus.inbox import Inbox, Policy, Received
-from errxfer.services.bus.metrics import SensorReading
+from errxfer.services.bus.metrics import Metrics, SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 
@@ -46,6 +46,9 @@ class Service(ABC):
         self.inbox = Inbox(inbox_capacity, self.policy)
         self.processed = 0
         self.counters: Counter[str] = Counter()  # the node's, kept after it closes
+        self.metrics = Metrics(
+            lambda: dict(self.counters), self.inbox.__len__, self.sensor_readings
+        )
         self._progress = threading.Condition()
         self._node: Node | None = None
         self._keys: dict[str, tuple[Parsed | None, type[Message] | None]] = {}  # parse, schema
@@ -89,7 +92,7 @@ class Service(ABC):
             self.instance,
             self.counters,
             self.outputs,
-            sensors=self.sensor_readings,
+            metrics=self.metrics,
             serve_metrics=True,
         ) as node:
             self._node = node

@@ -190,7 +190,7 @@ class CorrectionService(Service):
         """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)
         to sensors that send scans, and to every sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
-        sent, latency = time.time(), self.node.metrics.latency
+        sent, latency = time.time(), self.metrics.latency
         for plot in plots:
             t_recv = self._received.pop((plot.sensor_id, plot.scan, plot.plot_id), None)
             if t_recv is not None:
