@@ -104,7 +104,7 @@ class _Reader(Collector):
         )
         plots_out = CounterMetricFamily(
             "errxfer_plots_out",
-            "plots corrected, per sensor and status",
+            "plots sent out, per sensor and status",
             labels=["sensor", "status"],
         )
         other = CounterMetricFamily(

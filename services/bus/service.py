@@ -47,7 +47,7 @@ class Service(ABC):
         self.processed = 0
         self.counters: Counter[str] = Counter()  # the node's, kept after it closes
         self.metrics = Metrics(
-            lambda: dict(self.counters), self.inbox.__len__, self.sensor_readings
+            lambda: dict(self.counters), lambda: len(self.inbox), self.sensor_readings
         )
         self._progress = threading.Condition()
         self._node: Node | None = None
