@@ -19,7 +19,7 @@ from errxfer.schemas import Scenario
 from errxfer.schemas.keys import Keys
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
-from errxfer.services.cli.logs import JsonFormatter
+from errxfer.services.cli.logs import STARTUP, JsonFormatter, LogSettings, configure_logging
 from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.demo import free_endpoint
@@ -171,3 +171,19 @@ def test_zenohs_own_log_follows_rust_log(rust_log):
         assert "zenoh::" not in out, out
     else:
         assert reached in out, out
+
+
+@pytest.mark.parametrize(
+    ("level", "shown"),
+    [("debug", True), ("info", True), ("warning", True), ("error", False), ("critical", False)],
+)
+def test_the_start_up_line_shows_unless_the_level_is_above_warning(level, shown):
+    root, startup = logging.getLogger(), logging.getLogger(STARTUP)
+    saved = (root.handlers[:], root.level, startup.level)
+    try:
+        configure_logging(level, LogSettings())
+        assert startup.isEnabledFor(logging.INFO) is shown
+        assert root.isEnabledFor(logging.INFO) is (level in ("debug", "info"))
+    finally:
+        root.handlers[:], root.level = saved[0], saved[1]
+        startup.setLevel(saved[2])
