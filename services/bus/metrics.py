@@ -48,8 +48,9 @@ LABELLED = (
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
 
 
-class MetricsPortBusy(OSError):
-    """The metrics endpoint cannot listen where it was told to: refused at start-up."""
+class MetricsUnavailable(OSError):
+    """The metrics endpoint cannot listen where it was told to (a busy port, an unknown host):
+    refused at start-up."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,14 +147,14 @@ class Metrics:
         self._thread: threading.Thread | None = None
 
     def serve(self, host: str, port: int) -> str:
-        """Serve /metrics on host:port (0: a free port); returns its URL. MetricsPortBusy, one
+        """Serve /metrics on host:port (0: a free port); returns its URL. MetricsUnavailable, one
         line, when it cannot listen there."""
         try:
             self._server, self._thread = start_http_server(port, host, self.registry)
         except OSError as exc:
-            raise MetricsPortBusy(
-                f"--metrics-port {port} (ERRXFER_METRICS_PORT): cannot listen on {host}:{port}:"
-                f" {exc.strerror or exc}"
+            raise MetricsUnavailable(
+                f"cannot serve metrics on {host}:{port} (--metrics-host, --metrics-port;"
+                f" ERRXFER_METRICS_HOST, ERRXFER_METRICS_PORT): {exc.strerror or exc}"
             ) from None
         return f"http://{host}:{self._server.server_port}/metrics"
 

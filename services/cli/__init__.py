@@ -111,7 +111,7 @@ def _command(argv: Sequence[str] | None) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser(_command(argv)).parse_args(argv)
     configure_logging(args.log_level, log_settings(args))
-    from errxfer.services.bus.metrics import MetricsPortBusy
+    from errxfer.services.bus.metrics import MetricsUnavailable
     from errxfer.services.bus.settings import InsecureBus
 
     try:
@@ -119,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InsecureBus as e:
         print(f"errxfer: refusing to start: {e}", file=sys.stderr)
         return 2
-    except MetricsPortBusy as e:
+    except MetricsUnavailable as e:
         print(f"errxfer: {e}", file=sys.stderr)
         return 2
     return code

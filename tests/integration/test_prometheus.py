@@ -5,6 +5,7 @@ on the bus saw."""
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -16,11 +17,12 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from errxfer.schemas import BiasState, GpsFix, RadarPlot, Scenario, codec
 from errxfer.schemas.keys import Keys
-from errxfer.services.bus.metrics import MetricsPortBusy
+from errxfer.services.bus.metrics import MetricsUnavailable
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.demo import free_endpoint
 from errxfer.services.simulator.feed import feed
 from errxfer.services.simulator.service import key_of
 from errxfer.services.tracker.service import TrackerService, TrackerSettings
@@ -152,9 +154,9 @@ def test_a_busy_metrics_port_is_one_line_and_exit_status_2(router):
         held.bind(("127.0.0.1", 0))
         held.listen()
         port = held.getsockname()[1]
-        busy = f"cannot listen on 127.0.0.1:{port}"
+        busy = f"cannot serve metrics on 127.0.0.1:{port} "
         bus = BusSettings(connect=[router], metrics_port=port)
-        with pytest.raises(MetricsPortBusy, match=busy), Node(bus, "x", serve_metrics=True):
+        with pytest.raises(MetricsUnavailable, match=busy), Node(bus, "x", serve_metrics=True):
             pass
         done = subprocess.run(
             [sys.executable, "-m", "errxfer", "correct", "--connect", router],
@@ -166,7 +168,7 @@ def test_a_busy_metrics_port_is_one_line_and_exit_status_2(router):
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1, done.stderr
-    assert lines[0].startswith("errxfer: --metrics-port") and busy in lines[0]
+    assert lines[0].startswith(f"errxfer: {busy}") and lines[0].endswith("Address already in use")
 
 
 def test_a_health_check_never_binds_the_services_metrics_port(router):
@@ -197,3 +199,11 @@ def test_a_feed_counts_what_it_published_by_kind(client):
     kinds = Counter(KEYS.parse(key_of(KEYS, m)).kind for m in messages)  # type: ignore[union-attr]
     assert labelled(page, "errxfer_published_total", "kind") == kinds
     assert set(kinds) == {"radar", "gps", "truth"}
+
+
+def test_an_unknown_metrics_host_is_refused_before_the_bus_is_joined():
+    host = "no-such-host.invalid"  # and no router: joining would wait
+    bus = BusSettings(connect=[free_endpoint()], metrics_port=0, metrics_host=host)
+    refused = rf"^cannot serve metrics on {re.escape(host)}:0 "
+    with pytest.raises(MetricsUnavailable, match=refused), Node(bus, "x", serve_metrics=True):
+        pass
