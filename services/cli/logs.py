@@ -43,7 +43,7 @@ class LogSettings(BaseSettings):
 
 class JsonFormatter(logging.Formatter):
     """One JSON object per record: time (ISO 8601, UTC), level, logger, message, the record's
-    extra fields, and `exc` (the traceback) when it carries one."""
+    extra fields, `exc` (the traceback) and `stack` when it carries them."""
 
     def format(self, record: logging.LogRecord) -> str:
         line: dict[str, object] = {
@@ -55,6 +55,8 @@ class JsonFormatter(logging.Formatter):
         line.update((k, v) for k, v in vars(record).items() if k not in RECORD)
         if record.exc_info:
             line["exc"] = self.formatException(record.exc_info)
+        if record.stack_info:
+            line["stack"] = self.formatStack(record.stack_info)
         return json.dumps(line, default=str)
 
 

@@ -151,11 +151,13 @@ def test_the_json_formatter_keeps_a_traceback_and_any_value():
     except ValueError:
         record = logging.LogRecord("x", logging.ERROR, "f.py", 1, "failed %d", (3,), sys.exc_info())
     record.key = "errxfer/radar/R1"
+    record.stack_info = "Stack (most recent call last):\n  here"
     record.where = object()  # not JSON: written as its str
     line = json.loads(JsonFormatter().format(record))
     assert (line["level"], line["logger"], line["message"]) == ("ERROR", "x", "failed 3")
     assert line["key"] == "errxfer/radar/R1" and line["where"].startswith("<object")
     assert "ValueError: boom" in line["exc"]
+    assert line["stack"].endswith("here")
     assert line["time"].endswith("+00:00")
 
 
