@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+import os
 import re
 import threading
 from pathlib import Path
@@ -115,6 +117,15 @@ def _tls(settings: BusSettings) -> dict[str, object]:
     return out
 
 
+@functools.cache
+def zenoh_log() -> None:
+    """Zenoh's own log, once per process, when RUST_LOG asks for it (its filter, e.g. `error`
+    or `zenoh=info`). Zenoh writes it itself, in its own format, on stdout: without RUST_LOG it
+    is left off, so that stdout stays the commands' own (`tail`'s JSON lines, `state`)."""
+    if os.environ.get("RUST_LOG"):
+        zenoh.init_log_from_env_or("error")
+
+
 def _said(exc: zenoh.ZError) -> str:
     """What zenoh's error says, without the places in its sources."""
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
@@ -130,6 +141,7 @@ def open_session(settings: BusSettings) -> zenoh.Session:
     """A session for these settings. While the first connection is not made it says once, soon,
     that it waits, for which endpoints and how long; a refused configuration (a bad or busy
     endpoint) or no router in time is a BusError of one line."""
+    zenoh_log()
     conf = zenoh_config(settings)
     endpoints = _configured(conf, "connect/endpoints", settings.mode) or []
     timeout_ms = _configured(conf, "connect/timeout_ms", settings.mode)

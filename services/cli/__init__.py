@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from errxfer import __version__
+from errxfer.services.cli.logs import add_log_format_argument, configure_logging, log_settings
 
 if TYPE_CHECKING:
     from errxfer.services.cli.bus import bus_settings
@@ -124,6 +125,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     add_global_options(parser, top=True)
+    add_log_format_argument(parser)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     groups = [GROUPS[command]] if command in GROUPS else dict.fromkeys(GROUPS.values())
     for group in groups:
@@ -141,15 +143,11 @@ def _command(argv: Sequence[str]) -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; its ordinary mistakes end in one line and exit status 2 (see above)."""
-    import logging
-
     argv = list(sys.argv[1:] if argv is None else argv)
     args: argparse.Namespace | None = None
     try:
         args = build_parser(_command(argv)).parse_args(argv)
-        logging.basicConfig(
-            level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-        )
+        configure_logging(args.log_level, log_settings(args))
         code: int = args.run(args)
     except KeyboardInterrupt:  # Ctrl-C before a command's own handler (stop_on_signals) is set
         print("errxfer: interrupted", file=sys.stderr)

@@ -10,7 +10,7 @@ from typing import Any, get_args
 from pydantic import BaseModel
 
 from errxfer.schemas.scenario import Correlation, GainName
-from errxfer.services.cli.bus import add_bus_arguments, bus_settings
+from errxfer.services.cli.bus import add_bus_arguments, add_metrics_arguments, bus_settings
 from errxfer.services.cli.options import (
     UsageError,
     command,
@@ -304,6 +304,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="snapshot period, s",
     )
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
 
 def correction_settings(args: argparse.Namespace) -> CorrectionSettings:

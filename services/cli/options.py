@@ -166,12 +166,15 @@ def validation_text(exc: ValidationError, args: argparse.Namespace | None = None
 def explain(exc: Exception, args: argparse.Namespace | None) -> tuple[str, int]:
     """The line that reports `exc`, and the exit status: 2 for an ordinary mistake, 1 else (a
     model the command does not read from its flags, variables or files refused a value: a bug)."""
+    from errxfer.services.bus.metrics import MetricsUnavailable
     from errxfer.services.bus.settings import BusError, InsecureBus
 
     if isinstance(exc, InsecureBus):
         return f"errxfer: refusing to start: {exc}", 2
     if isinstance(exc, UsageError | BusError):
         return f"errxfer: error: {exc}", 2
+    if isinstance(exc, MetricsUnavailable):
+        return f"errxfer: {exc}", 2
     named = {key.split(".", 1)[0] for key in getattr(args, FIELDS, None) or {}}
     if isinstance(exc, ValidationError) and exc.title in named:  # the command's own settings
         return f"errxfer: error: {validation_text(exc, args)}", 2

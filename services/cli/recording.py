@@ -8,7 +8,12 @@ import sys
 import threading
 from pathlib import Path
 
-from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.bus import (
+    add_bus_arguments,
+    add_metrics_arguments,
+    add_wait_for_argument,
+    bus_settings,
+)
 from errxfer.services.cli.options import UsageError, bounded, command, pairs
 
 
@@ -30,6 +35,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--duration", type=bounded(float, gt=0), metavar="S", help="stop after S seconds"
     )
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = command(
         sub,
@@ -56,6 +62,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_wait_for_argument(p)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = command(
         sub,

@@ -6,7 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
+from errxfer.services.cli.bus import (
+    add_bus_arguments,
+    add_metrics_arguments,
+    add_wait_for_argument,
+    bus_settings,
+)
 from errxfer.services.cli.options import command, given, setting
 from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
 from errxfer.services.cli.sites import add_site_arguments, site_settings
@@ -26,6 +31,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     p.set_defaults(run=run_router)
     add_bus_arguments(p, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
+    add_metrics_arguments(p)
 
     p = command(
         sub,
@@ -46,6 +52,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_wait_for_argument(p)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = command(
         sub,
@@ -77,6 +84,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, TrackerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
     p = command(
         sub,
@@ -109,6 +117,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, ViewerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
 
 def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -> None:
@@ -185,9 +194,9 @@ def run_router(args: argparse.Namespace) -> int:
 
     bus = bus_settings(args)
     stop = stop_on_signals()
-    with Node(bus, "router") as node:
+    with Node(bus, "router", serve_metrics=True) as node:
         node.declare_alive()
-        print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
+        node.announce("routes every key")
         while not stop.wait(0.5):
             pass
     return 0

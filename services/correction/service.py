@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any
 
 from errxfer.schemas import codec
@@ -21,6 +22,7 @@ from errxfer.schemas.messages import (
     RadarScan,
 )
 from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
@@ -53,11 +55,29 @@ class CorrectionService(Service):
         self._tokens: dict[str, Any] = {}
         self._quality_due: dict[str, Quality] = {}  # each sensor's latest, not yet published
         self._quality_sent: dict[str, tuple[float, bool]] = {}  # when, and with what alarm
+        # (sensor, scan, plot) -> receive time of each plot filed and not yet out (its latency)
+        self._received: dict[tuple[str, int, int], float] = {}
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
         radar = [k for s in owned for k in (self.keys.radar(s), self.keys.radar_scan(s))]
         return [*radar, self.keys.gps()]
+
+    def describe(self) -> str:
+        s = self.settings
+        correlation = s.correlation
+        alpha, rho = correlation.alpha_pair, correlation.rho_pair
+        rho_text = f"alpha {_pair(alpha)} /m" if alpha is not None else f"rho {_pair(rho)}"
+        return (
+            f"sensors {', '.join(s.sensors) or 'all'}, references {', '.join(s.references)},"
+            f" gain {s.gain} ({correlation.model}, {rho_text}), calibrator {s.calibrator.kind};"
+            f" {super().describe()}; publishes {self.keys.corrected()}, answers {self.keys.state()}"
+        )
+
+    def sensor_readings(self) -> Mapping[str, SensorReading]:
+        with self._lock:
+            states = [self.engine.bias_state(s) for s in list(self.engine.sensors)]
+        return {s.sensor_id: SensorReading(s.counters, s.samples) for s in states}
 
     def setup(self, node: Node) -> None:
         if not self.settings.transfers_random_error:
@@ -99,14 +119,32 @@ class CorrectionService(Service):
         with self._lock:
             if isinstance(message, RadarPlot):
                 self.engine.take_plot(message, now)
+                self._filed([message], received.t_recv)
             elif isinstance(message, RadarScan):
                 self.batched.add(message.sensor_id)
-                for plot, exc in self.engine.take_scan(message, now):
+                refused = self.engine.take_scan(message, now)
+                for plot, exc in refused:
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
+                ids = {plot.plot_id for plot, _ in refused}
+                self._filed([p for p in message.plots if p.plot_id not in ids], received.t_recv)
             elif isinstance(message, GpsFix):
                 self.engine.take_gps(message, now)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
+
+    def _filed(self, plots: list[RadarPlot], t_recv: float) -> None:
+        """Remember when plots came in, until they go out (`_publish`) or never will."""
+        for p in plots:
+            self._received[(p.sensor_id, p.scan, p.plot_id)] = t_recv
+
+    def _forget_received(self, now: float) -> None:
+        """A plot goes out within `max_wait_s` of its arrival, a tick later at most; one that
+        has not within twice that and a second never will (a reference's own plot, a plot
+        refused when its scan was calibrated): forgotten, the oldest first."""
+        horizon = now - (2 * self.settings.max_wait_s + 1.0)
+        received = self._received
+        while received and next(iter(received.values())) < horizon:
+            del received[next(iter(received))]
 
     def tick(self, now: float) -> None:
         with self._lock:
@@ -115,6 +153,7 @@ class CorrectionService(Service):
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
         self._publish_quality(now)
+        self._forget_received(now)
         for sensor, first, last in skipped:
             self.node.lost_scans(self.keys.radar(sensor), first, last)
         self._reject_refused(now)
@@ -173,7 +212,11 @@ class CorrectionService(Service):
         """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)
         to sensors that send scans, and to every sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
+        sent, latency = time.time(), self.metrics.latency
         for plot in plots:
+            t_recv = self._received.pop((plot.sensor_id, plot.scan, plot.plot_id), None)
+            if t_recv is not None:
+                latency.observe(sent - t_recv)
             if self.settings.scan_outputs or plot.sensor_id in self.batched:
                 scans.setdefault((plot.sensor_id, plot.scan), []).append(plot)
             else:
@@ -182,3 +225,10 @@ class CorrectionService(Service):
             # the plots are validated already (`corrected_plots`), and sensor and scan are theirs
             batch = CorrectedScan.model_construct(sensor_id=sensor, scan=scan, plots=group)
             self.node.publish(self.keys.corrected_scan(sensor), batch)
+
+
+def _pair(values: tuple[float, float] | None) -> str:
+    """A per-channel (range, bearing) pair as typed: one value when both are the same."""
+    if values is None:
+        return "none"
+    return f"{values[0]:g}" if values[0] == values[1] else f"{values[0]:g} {values[1]:g}"
