@@ -155,7 +155,7 @@ class ReferenceFinder:
         dropped = {r: f"no plot of reference {r} in scan {scan.scan}" for r in refs}
         for ref_id, plot in scan.references.items():
             reg = self.gps.at(ref_id, plot)
-            if reg.verdict is Verdict.WAIT and not scan.timed_out:
+            if self._waits(ref_id, reg, scan):
                 return None
             if reg.verdict is Verdict.OK:
                 plots[ref_id] = (plot, reg)
@@ -163,6 +163,17 @@ class ReferenceFinder:
             else:
                 dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
         return plots, dropped
+
+    def _waits(self, ref_id: str, reg: Registered, scan: OpenScan) -> bool:
+        """Whether the scan waits for a later fix of the reference: while its GPS has none after
+        the plot yet, the scan has not timed out, and its GPS has not stopped before the scan
+        opened (`GpsIntake.silent`: a reference whose GPS went quiet does not hold up every
+        scan for `max_wait_s`; it is dropped from them at once, with the reason)."""
+        return (
+            reg.verdict is Verdict.WAIT
+            and not scan.timed_out
+            and not self.gps.silent(ref_id, scan.opened_at)
+        )
 
     def _registered(
         self, rec: SensorRecord, plot: RadarPlot, reg: Registered
@@ -290,7 +301,7 @@ class ReferenceFinder:
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
             regs = [self.gps.at(ref_id, p) for p in plots]
-            if any(r.verdict is Verdict.WAIT for r in regs) and not scan.timed_out:
+            if any(self._waits(ref_id, r, scan) for r in regs):
                 return None
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
             found = [self._reference(rec, plots[i], regs[i]) for i in ok]

@@ -48,6 +48,7 @@ class GpsIntake:
             r: GpsHistory(config.gps_history) for r in config.references
         }
         self.sources: dict[str, Source] = {r: Source() for r in config.references}
+        self.last_recv_s: dict[str, float] = {}  # when each reference's latest fix came
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = cal.needs_rates
@@ -56,6 +57,16 @@ class GpsIntake:
         """The reference's GPS registered to the plot's time (`registration`)."""
         history = self.histories[reference_id]
         return history.at(plot.t_s, self.config.max_gps_age_s, self._rates)
+
+    def silent(self, reference_id: str, at_s: float) -> bool:
+        """The reference's GPS has stopped: a fix of it came once, but none in the
+        `max_gps_age_s + max_wait_s` before `at_s` (on the service's clock). A feed that keeps
+        up with its plots, however late, brings a fix at least every `max_gps_age_s` (or its
+        plots could not be registered); one that has never sent is waited for (it may start
+        after its radar)."""
+        last = self.last_recv_s.get(reference_id)
+        quiet = self.config.max_gps_age_s + self.config.max_wait_s
+        return last is not None and at_s - last > quiet
 
     @property
     def references(self) -> tuple[str, ...]:
@@ -101,6 +112,7 @@ class GpsIntake:
         if added is Added.TOO_OLD:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
+        self.last_recv_s[fix.target_id] = now
         self.histories.setdefault(fix.target_id, history)
         self.sources.setdefault(fix.target_id, source)
         if admission.index != 0 and len(source.epochs) > 1:

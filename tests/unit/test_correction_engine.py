@@ -494,8 +494,9 @@ def test_with_one_reference_configured_the_others_are_targets_as_today():
 
 def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
     """C's GPS (1 Hz) jumps 600 m for scans 20-24 (its trust gate drops it), D's stops after
-    scan 30 (dropped once its scan times out): the other references calibrate every scan, the
-    dropped ones' reasons are in the state, and X is corrected throughout."""
+    scan 30 (dropped once its scan times out, and once it has been silent for max_gps_age_s +
+    max_wait_s, from every scan at once): the other references calibrate every scan, the
+    dropped ones' reasons are in the state, and X is corrected throughout, not held up."""
     scenario = MULTI.model_copy(update={"feed": MULTI.feed.model_copy(update={"gps_rate_hz": 1.0})})
     messages = []
     for m in feed(scenario, seed=7):
@@ -507,9 +508,12 @@ def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
     engine = CorrectionEngine(CorrectionSettings.from_scenario(MULTI).engine_config())
     got: list[CorrectedPlot] = []
     states = {}
+    out_at: dict[int, float] = {}  # X's scan -> when its corrected plot came out
     for m in messages:
         if isinstance(m, RadarPlot | GpsFix):
-            got += take(engine, m, now=m.t_s)
+            out = take(engine, m, now=m.t_s)
+            out_at |= {p.scan: m.t_s for p in out if p.target_id == "X"}
+            got += out
             states[int(m.t_s)] = engine.bias_state("R1")
     got += engine.on_tick(now=1e9)
     x = [p for p in got if p.target_id == "X" and p.scan >= 1]
@@ -521,6 +525,11 @@ def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
     last = engine.bias_state("R1")
     assert last.references == ["A", "B", "C"] and "no GPS fix after the plot" in last.dropped["D"]
     assert not any(p.target_id == "C" and 20 <= p.scan <= 24 for p in got)  # not from a jump
+    # X waits for D's GPS in the scans just after it stopped (31 and 32, till their time-out);
+    # once D has been silent for max_gps_age_s + max_wait_s (2 s), its scans wait for it no more
+    held = {p.scan: out_at[p.scan] - p.t_s for p in x}
+    assert held[31] > 0.5 and held[32] > 0.5, held
+    assert all(held[k] < 0.5 for k in range(33, 40)) and held[30] < 0.5, held
 
 
 LONG = MULTI.model_copy(
