@@ -15,7 +15,7 @@ from collections import Counter
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from errxfer.schemas import BiasState, GpsFix, RadarPlot, Scenario, codec
+from errxfer.schemas import BiasState, GpsFix, RadarPlot, codec
 from errxfer.schemas.keys import Keys
 from errxfer.services.bus.metrics import MetricsUnavailable
 from errxfer.services.bus.node import Node
@@ -27,20 +27,10 @@ from errxfer.services.simulator.feed import feed
 from errxfer.services.simulator.service import key_of
 from errxfer.services.tracker.service import TrackerService, TrackerSettings
 from tests.integration.conftest import TIMEOUT_S, running
+from tests.integration.test_pipeline import SCENARIO as PIPELINE
 
 KEYS = Keys()
-SCENARIO = Scenario.model_validate(
-    {
-        "steps": 15,
-        "bias": {"range_m": 60.0, "bearing_rad": 0.0015},
-        "correlation": {"rho": 0.9},
-        "targets": [
-            {"id": "T1", "reference": True, "start_m": [20000, 30000], "velocity_mps": [-150, 0]},
-            {"id": "T2", "start_m": [20000, 30500], "velocity_mps": [-150, 0]},
-            {"id": "T3", "start_m": [19000, 31000], "velocity_mps": [-120, 30]},
-        ],
-    }
-)
+SCENARIO = PIPELINE.model_copy(update={"steps": 15})
 
 
 def scrape(url: str) -> dict[tuple[str, frozenset[tuple[str, str]]], float]:
