@@ -1,11 +1,14 @@
-"""The baseline beside the correction service: decode each plot, re-encode it, publish it on
-corrected/{sensor}, nothing else, on the same Service loop. `python -m bench.relay --connect EP`."""
+"""The baseline beside the correction service: decode each plot (or scan: row-wise, columnar JSON
+or Arrow), re-encode it in its encoding, publish it on corrected/{sensor} (corrected_scan/), nothing
+else, on the same Service loop. `python -m bench.relay --connect EP`."""
 
 from __future__ import annotations
 
 import argparse
 
+from errxfer.schemas import columns
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import ARROW_ENCODING, Columns
 from errxfer.schemas.keys import Parsed
 from errxfer.schemas.messages import Message, RadarPlot, RadarScan
 from errxfer.services.bus.inbox import Received
@@ -28,6 +31,13 @@ class Relay(Service):
             self.node.publish(self.keys.corrected_scan(message.sensor_id), message)
         else:
             raise Refused("unexpected_schema", type(message).__name__)
+
+    def handle_columns(
+        self, message: Columns, parsed: Parsed, received: Received, now: float
+    ) -> None:
+        """A columnar scan, decoded and encoded again in its own encoding."""
+        payload, encoding = columns.encode(message, arrow=received.encoding == ARROW_ENCODING)
+        self.node.publish_raw(self.keys.corrected_scan(message.sensor_id), payload, encoding)
 
 
 def main() -> None:

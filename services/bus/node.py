@@ -91,6 +91,7 @@ class Node:
         # key -> (Publisher or AdvancedPublisher, its counter)
         self._publishers: OrderedDict[str, tuple[Any, str]] = OrderedDict()
         self._encodings: dict[type[Message], zenoh.Encoding] = {}
+        self._raw_encodings: dict[str, zenoh.Encoding] = {}
         self._lock = threading.Lock()
         self._congestion = (
             zenoh.CongestionControl.BLOCK if outputs == "block" else zenoh.CongestionControl.DROP
@@ -420,9 +421,14 @@ class Node:
         self.counters[counter] += 1
 
     def publish_raw(self, key: str, payload: bytes, encoding: str) -> None:
-        """Put a payload as it is (a recording's), with its own encoding."""
-        pub, counter = self._publisher(key, zenoh.Encoding(encoding))
-        pub.put(payload, encoding=zenoh.Encoding(encoding))
+        """Put a payload as it is (a recording's, one encoded already), with its encoding."""
+        enc = self._raw_encodings.get(encoding)
+        if enc is None:
+            if len(self._raw_encodings) >= PUBLISHER_CACHE:
+                self._raw_encodings.clear()
+            enc = self._raw_encodings[encoding] = zenoh.Encoding(encoding)
+        pub, counter = self._publisher(key, enc)
+        pub.put(payload, encoding=enc)
         self.counters[counter] += 1
 
     def _publisher(self, key: str, encoding: zenoh.Encoding) -> tuple[Any, str]:

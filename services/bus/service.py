@@ -1,7 +1,8 @@
 """The one loop every subscribing service runs: inbox -> decode -> handle, with a periodic tick.
 
 A subclass names its subscriptions and inbox policy and implements `handle` (one decoded message)
-and optionally `tick`. Bad input never escapes: a payload that does not decode, or that `handle`
+and optionally `tick`. A columnar scan's refused rows are answered here, each with its Rejection,
+and its good rows handled. Bad input never escapes: a payload that does not decode, or that `handle`
 refuses with `codec.Refused`, is answered with a Rejection, counted, and the loop carries on; an
 exception in `handle` or `tick` costs that message or that tick, logged with its traceback. What
 all this says is bounded (`Node.say`, `Node.reject`), and what is lost is announced (`Node.flush`,
@@ -20,7 +21,8 @@ from collections import Counter
 from collections.abc import Callable
 from typing import ClassVar, Literal
 
-from errxfer.schemas import codec
+from errxfer.schemas import codec, columns
+from errxfer.schemas.columns import Columns
 from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
 from errxfer.schemas.messages import Message
 from errxfer.services.bus.inbox import Inbox, Policy, Received
@@ -65,6 +67,12 @@ class Service(ABC):
     @abstractmethod
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         """Act on one decoded message; raise `Refused` to reject it. `now` is its arrival time."""
+
+    def handle_columns(
+        self, message: Columns, parsed: Parsed, received: Received, now: float
+    ) -> None:
+        """Act on a columnar scan's good rows; by default `handle` of its row-wise scan."""
+        self.handle(message.row_wise(), parsed, received, now)
 
     def tick(self, now: float) -> None:  # noqa: B027 (an optional hook)
         """Called after each batch of samples, and at least every `tick_s` seconds."""
@@ -121,8 +129,13 @@ class Service(ABC):
             node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
             return
         try:
-            message = codec.decode(model, item.payload, item.encoding)
-            self.handle(message, parsed, item, now)
+            message = columns.decode_sample(model, item.payload, item.encoding)
+            if isinstance(message, Columns):
+                for row in message.refused:  # a bad row costs itself, not its scan
+                    node.reject(item, row.reason, f"plot {row.plot_id}: {row.detail}")
+                self.handle_columns(message, parsed, item, now)
+            else:
+                self.handle(message, parsed, item, now)
         except codec.Refused as exc:
             node.reject(item, exc.reason, exc.detail)
         except Exception as exc:  # a bug must cost one message, not the service

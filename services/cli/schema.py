@@ -6,7 +6,10 @@ import argparse
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("schema", help="write the wire messages' JSON Schemas to schemas/json/")
+    p = sub.add_parser(
+        "schema",
+        help="write the JSON Schemas (schemas/json/) and Arrow schemas (schemas/arrow/)",
+    )
     p.set_defaults(run=run)
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")
 
@@ -17,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         stale = jsonschema.drift()
         for name in stale:
-            print(f"schemas/json/{name} differs from its model; run `errxfer schema`")
+            print(f"schemas/{name} differs from its model; run `errxfer schema`")
         return 1 if stale else 0
     for path in jsonschema.write():
         print(f"wrote {path}")

@@ -21,10 +21,10 @@ scans flow.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import Columns, RadarScanColumns, of_rows
 from errxfer.schemas.messages import BiasState, CorrectedPlot, GpsFix, RadarPlot, RadarScan
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
@@ -33,7 +33,7 @@ from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
 from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
-from errxfer.services.correction.scans import OpenScan, SensorRecord
+from errxfer.services.correction.scans import OpenScan, Plots, SensorRecord
 
 
 @dataclass(frozen=True)
@@ -101,30 +101,44 @@ class CorrectionEngine:
         self.gps.take(fix, now, self._sites_in_use())
 
     def take_plot(self, plot: RadarPlot, now: float) -> int:
-        """File one plot in its radar's open scan, or refuse it (`SensorRecord.file`); returns
-        the service's number of its scan."""
-        rec = self._sensor(plot.sensor_id, 2 if plot.elevation_rad is None else 3)
-        cfg = self.config
-        return rec.file(plot, now, cfg.plausibility, cfg.reorder_scans, cfg.references)
+        """File one plot, a batch of one row (`take_scan`), or refuse it; returns the
+        service's number of its scan."""
+        filed, refused = self._file(Columns.of(RadarScanColumns, plot), now)
+        if refused:
+            raise refused[0][1]
+        return filed.pop()
 
-    def take_scan(self, scan: RadarScan, now: float) -> list[tuple[RadarPlot, Refused]]:
-        """File a whole scan (complete by definition); returns the plots refused one by one."""
-        refused = []
-        filed = set()
-        for plot in scan.plots:
-            try:
-                filed.add(self.take_plot(plot, now))
-            except Refused as exc:
-                refused.append((plot, exc))
-        rec = self.sensors.get(scan.sensor_id)
+    def take_scan(self, scan: RadarScan | Columns, now: float) -> list[tuple[int, Refused]]:
+        """File a whole scan (complete by definition) as one batch of columns in its radar's
+        open scan (`SensorRecord.file`); returns the plot ids refused, with the refusal."""
+        if isinstance(scan, RadarScan):
+            scan = of_rows(RadarScanColumns, scan.sensor_id, scan.scan, scan.plots)
+        if not len(scan):
+            return []
+        filed, refused = self._file(scan, now)
+        rec = self.sensors[scan.sensor_id]
         for k in filed:
-            if rec is not None and k in rec.open:
+            if k in rec.open:
                 rec.open[k].complete = True
-        return refused
+        ids = scan.data["plot_id"].tolist()
+        return [(ids[row], exc) for row, exc in refused]
+
+    def _file(self, batch: Columns, now: float) -> tuple[set[int], list[tuple[int, Refused]]]:
+        rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2)
+        cfg = self.config
+        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, cfg.references)
 
     def on_tick(self, now: float) -> list[CorrectedPlot]:
-        """Settle each radar's open scans in order; stop at the first that must still wait."""
-        out: list[CorrectedPlot] = []
+        """`settle`, plot by plot (built, not validated again: `wire.corrected`checks them)."""
+        out = [p for batch in self.settle(now) for p in batch.messages()]
+        assert all(isinstance(p, CorrectedPlot) for p in out)
+        return out  # type: ignore[return-value]
+
+    def settle(self, now: float) -> list[Columns]:
+        """Settle each radar's open scans in order; stop at the first that must still wait.
+        Returns the corrected plots, a batch of columns (`CorrectedScanColumns`) per scan and
+        call of the core's `apply`."""
+        out: list[Columns] = []
         for rec in self.sensors.values():
             for scan in rec.in_order(now, self.config.max_wait_s, self.skipped):
                 settled = self._settle(rec, scan)
@@ -148,7 +162,7 @@ class CorrectionEngine:
         return wire.bias_state(self.sensors[sensor_id], self.config, stale)
 
     # a scan's way ----------------------------------------------------------------------------
-    def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[CorrectedPlot] | None:
+    def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[Columns] | None:
         """The scan calibrated, once (None: it waits for more data), and its pending plots
         corrected; a scan that raises (a bug, an input no check foresaw) is contained, and
         closes."""
@@ -175,19 +189,18 @@ class CorrectionEngine:
             rec.counters["references"] += 1
             rec.trust = found.trust.after(scan.calibration)
 
-    def _emit(
-        self, rec: SensorRecord, scan: OpenScan, plots: Sequence[RadarPlot]
-    ) -> list[CorrectedPlot]:
-        """The core's `apply` to plots of a calibrated scan, as wire messages."""
+    def _emit(self, rec: SensorRecord, scan: OpenScan, plots: Plots) -> list[Columns]:
+        """The core's `apply` to plots of a calibrated scan, all at once, as wire columns."""
         if not plots:
             return []
         assert scan.calibration is not None
-        z, sigma = wire.plot_arrays(plots, rec.channels)
+        batch = plots.columns()
+        z, sigma = wire.plot_arrays(batch, rec.channels)
         corr = apply(scan.calibration, z, sigma, self.config.transfer)
-        rec.counters[str(corr.status)] += len(plots)
-        return wire.corrected_plots(plots, corr, scan.reference_id or rec.last_reference)
+        rec.counters[str(corr.status)] += len(batch)
+        return [wire.corrected(batch, corr, scan.reference_id or rec.last_reference)]
 
-    def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[CorrectedPlot]:
+    def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[Columns]:
         """A scan whose calibration or correction raised: counted; its plots go out
         `bias_only` (or `uncorrected`) with the reason, its reference plot is rejected, and if
         even that fails, every plot of it is rejected."""

@@ -40,6 +40,8 @@ import math
 from dataclasses import dataclass, field
 from statistics import median
 
+import numpy as np
+
 from errxfer.schemas.codec import Refused
 
 PERIODS_KEPT = 8  # recent scan periods of an epoch, for the median
@@ -92,7 +94,7 @@ class Epoch:
         if not -b.max_time_jump_s <= ahead <= b.max_time_jump_s + max(0.0, s.recv_s - self.recv_s):
             return "time_jump", f"t_s {s.t_s} is {ahead:+.3f} s from the source's {self.t_s}"
         if s.scan is not None and self.scan >= 0:
-            period = median(self.periods_s) if self.periods_s else math.inf
+            period = _period(self)
             most = self.scan + b.max_scan_jump + max(0.0, ahead) / period
             if s.scan > most or (s.scan < self.scan and ahead > 0):
                 return "scan_jump", (
@@ -141,6 +143,7 @@ class Admission:
     index: int
     epoch: Epoch
     sample: Sample
+    last: Sample | None = None  # a batch's: its latest sample, after `sample` (its first)
 
 
 @dataclass
@@ -178,13 +181,46 @@ class Source:
             self.candidate = None
         else:
             self.epochs.pop(a.index)
-            self.epochs.insert(0, a.epoch.after(a.sample))
+            epoch = a.epoch.after(a.sample)
+            self.epochs.insert(0, epoch if a.last is None else epoch.after(a.last))
             self.candidate = None
+
+    def admit_batch(self, t_s: np.ndarray, recv_s: float, scan: int, b: Bounds) -> Admission | None:
+        """The admission of a batch of plots of one scan received at once, the plots at data
+        times t_s in order, judged as `admit` judges them one by one, as array operations: the
+        i-th against the epoch its predecessors leave, t_e(i) = max(t_e, t_0..t_(i-1)), received
+        at recv_s, its scan max(k_e, scan), its periods those the first plot leaves. None unless
+        every plot fits the current epoch (then judge them one by one, exactly)."""
+        if not self.epochs or len(t_s) < 2:
+            return None
+        e = self.epochs[0]
+        first = Sample(float(t_s[0]), recv_s, scan)
+        after_first = e.after(first)
+        before = np.maximum.accumulate(np.concatenate(([e.t_s], t_s[:-1])))
+        ahead = t_s - before
+        slack = np.zeros(len(t_s))
+        slack[0] = max(0.0, recv_s - e.recv_s)
+        j = b.max_time_jump_s
+        ok = (-j <= ahead) & (ahead <= j + slack)
+        if e.scan >= 0:
+            period = np.full(len(t_s), _period(after_first))
+            period[0] = _period(e)
+            k_e = np.full(len(t_s), float(after_first.scan))
+            k_e[0] = e.scan
+            most = k_e + b.max_scan_jump + np.maximum(0.0, ahead) / period
+            ok &= ~((scan > most) | ((scan < k_e) & (ahead > 0)))
+        if not ok.all():
+            return None
+        return Admission(0, e, first, Sample(float(t_s.max()), recv_s, scan))
 
     def scan_of(self, a: Admission) -> int:
         """The service's scan number of an admitted plot."""
         assert a.sample.scan is not None
         return a.sample.scan + a.epoch.offset
+
+
+def _period(e: Epoch) -> float:
+    return median(e.periods_s) if e.periods_s else math.inf
 
 
 def _renumbered(epoch: Epoch, s: Sample, next_scan: int) -> Epoch:

@@ -5,11 +5,17 @@ against the radar's recent plots, which also give the service's number of its sc
 refused as `late` when its scan is closed already, as a `duplicate` when its plot_id is in its
 scan already. A scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots
 of a scan that arrive after later scans began, within that window, are filed as if in order), or
-at once for a `RadarScan`; it times out `max_wait_s` (on the service's clock) after it opened.
+at once for a scan that came as one message; it times out `max_wait_s` (on the service's clock)
+after it opened.
 Scans are settled in order, the oldest first, and close in order: a scan closes once it is
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
 late. Scan numbers skipped between two closed scans are counted (`scans_skipped`) and reported.
+
+Plots are filed as columns (`Columns` of `RadarScanColumns`): a scan that came as one message is
+one batch, a plot that came alone a batch of one row, and both take the same way. A batch is
+judged as its plots would be one by one (`Source.admit_batch`); when that is not a plain yes
+(its radar's first plots, a jump, a repeated plot id), its rows are filed one by one.
 """
 
 from __future__ import annotations
@@ -18,11 +24,52 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import Columns, concat
 from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import ScanCalibration, SensorState
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
+
+
+class Plots:
+    """A scan's pending plots as column batches, joined when they are read; to the reference
+    finder a sequence of `RadarPlot` (`len`, index, iteration, `pop`)."""
+
+    def __init__(self) -> None:
+        self._parts: list[Columns] = []
+
+    def add(self, batch: Columns) -> None:
+        if len(batch):
+            self._parts.append(batch)
+
+    def columns(self) -> Columns:
+        """All of them, as one batch (kept so)."""
+        if len(self._parts) > 1:
+            self._parts = [concat(self._parts)]
+        return self._parts[0]
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self._parts)
+
+    def __iter__(self) -> Iterator[RadarPlot]:
+        if self._parts:
+            yield from self.columns().messages()  # type: ignore[misc]
+
+    def __getitem__(self, i: int) -> RadarPlot:
+        one = self.columns().select(slice(i, i + 1 if i != -1 else None))
+        plot = one.messages()[0]
+        assert isinstance(plot, RadarPlot)
+        return plot
+
+    def pop(self, i: int) -> RadarPlot:
+        plot = self[i]
+        keep = np.ones(len(self), dtype=bool)
+        keep[i] = False
+        self._parts = [self.columns().select(keep)]
+        return plot
 
 
 @dataclass
@@ -33,7 +80,7 @@ class OpenScan:
     scan: int
     opened_at: float
     t_s: float  # the data time of its first plot
-    pending: list[RadarPlot] = field(default_factory=list)
+    pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)
     reference: RadarPlot | None = None
     labelled: bool = False
@@ -66,44 +113,86 @@ class SensorRecord:
 
     def file(
         self,
-        plot: RadarPlot,
+        batch: Columns,
         now: float,
         bounds: Bounds,
         reorder_scans: int,
         references: tuple[str, ...],
-    ) -> int:
-        """File one plot in its open scan (a later scan completes the earlier ones), a
-        reference's plot as its scan's reference; refused when implausible, late or repeated.
-        Returns the service's number of its scan (the plot's own, unless the radar's counter
-        was reset or jumped)."""
-        admission = self.source.admit(Sample(plot.t_s, now, plot.scan), bounds, self.next_scan)
-        k = self.source.scan_of(admission)
-        if k <= self.closed_through:
-            raise Refused(
-                "late",
-                f"scan {plot.scan} of {plot.sensor_id} is closed (through {self.closed_through})",
-            )
-        scan = self.open.get(k)
-        if scan is not None and plot.plot_id in scan.seen:
-            raise Refused(
-                "duplicate", f"plot {plot.plot_id} of scan {plot.scan} of {plot.sensor_id} again"
-            )
+    ) -> tuple[set[int], list[tuple[int, Refused]]]:
+        """File a batch of plots of one scan in its open scan (a later scan completes the
+        earlier ones), a reference's plot as its scan's reference; a plot is refused when
+        implausible, late or repeated. Returns the service's numbers of the scans filed in (the
+        plots' own, unless the radar's counter was reset or jumped) and the plots refused, by
+        row."""
+        t_s = batch.data["t_s"]
+        admission = self.source.admit_batch(t_s, now, batch.scan, bounds)
+        if admission is None and len(batch) > 1:
+            return self._rows(batch, now, bounds, reorder_scans, references)
+        try:
+            if admission is None:
+                sample = Sample(float(t_s[0]), now, batch.scan)
+                admission = self.source.admit(sample, bounds, self.next_scan)
+            k = self.source.scan_of(admission)
+            if k <= self.closed_through:
+                raise Refused(
+                    "late",
+                    f"scan {batch.scan} of {batch.sensor_id} is closed"
+                    f" (through {self.closed_through})",
+                )
+            scan = self.open.get(k)
+            ids = batch.data["plot_id"].tolist()
+            if scan is not None and not scan.seen.isdisjoint(ids):
+                if len(batch) > 1:
+                    return self._rows(batch, now, bounds, reorder_scans, references)
+                raise Refused(
+                    "duplicate",
+                    f"plot {ids[0]} of scan {batch.scan} of {batch.sensor_id} again",
+                )
+        except Refused as exc:
+            return set(), [(row, exc) for row in range(len(batch))]
         self.source.commit(admission)
         for j, open_scan in self.open.items():
             if j < k - reorder_scans:
                 open_scan.complete = True
         if scan is None:
-            scan = self.open[k] = OpenScan(k, opened_at=now, t_s=plot.t_s)
-        scan.seen.add(plot.plot_id)
-        self.counters["plots"] += 1
+            scan = self.open[k] = OpenScan(k, opened_at=now, t_s=float(t_s[0]))
+        scan.seen.update(ids)
+        self.counters["plots"] += len(ids)
         self.last_plot_recv_s = now
-        scan.labelled |= plot.target_id is not None
-        is_reference = plot.target_id in references
-        if is_reference and scan.reference is None and scan.calibration is None:
-            scan.reference = plot
-        else:
-            scan.pending.append(plot)
-        return k
+        targets = batch.data.get("target_id")
+        if targets is not None:
+            labels = targets.tolist()
+            scan.labelled |= any(t is not None for t in labels)
+            if scan.reference is None and scan.calibration is None:
+                i = next((i for i, t in enumerate(labels) if t in references), None)
+                if i is not None:
+                    reference = batch.select(slice(i, i + 1)).messages()[0]
+                    assert isinstance(reference, RadarPlot)
+                    scan.reference = reference
+                    keep = np.ones(len(ids), dtype=bool)
+                    keep[i] = False
+                    batch = batch.select(keep)
+        scan.pending.add(batch)
+        return {k}, []
+
+    def _rows(
+        self,
+        batch: Columns,
+        now: float,
+        bounds: Bounds,
+        reorder_scans: int,
+        references: tuple[str, ...],
+    ) -> tuple[set[int], list[tuple[int, Refused]]]:
+        """A batch filed one row at a time (exactly as plots that came alone)."""
+        filed: set[int] = set()
+        refused: list[tuple[int, Refused]] = []
+        for row in range(len(batch)):
+            ks, why = self.file(
+                batch.select(slice(row, row + 1)), now, bounds, reorder_scans, references
+            )
+            filed |= ks
+            refused += [(row, exc) for _, exc in why]
+        return filed, refused
 
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""
@@ -124,7 +213,7 @@ class SensorRecord:
             scan = self.open[k]
             scan.timed_out = not earlier_open and now - scan.opened_at >= max_wait_s
             yield scan
-            scan.pending = []
+            scan.pending = Plots()
             earlier_open |= not (scan.complete or scan.timed_out)
             if not earlier_open:
                 del self.open[k]

@@ -5,10 +5,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
+from typing import Any, Literal
 
-from errxfer.schemas import codec
+import numpy as np
+
+from errxfer.schemas import codec, columns
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import ARROW_ENCODING, Columns, RadarScanColumns, concat, of_rows
 from errxfer.schemas.keys import Parsed
 from errxfer.schemas.messages import (
     BiasState,
@@ -29,6 +32,9 @@ from errxfer.services.correction.settings import CorrectionSettings
 
 log = logging.getLogger(__name__)
 RADAR_ENCODING = codec.encoding(RadarPlot)
+CORRECTED_ENCODING = codec.encoding(CorrectedPlot)
+CORRECTED_SCAN_ENCODING = codec.encoding(CorrectedScan)
+ScanForm = Literal["rows", "json", "arrow"]  # how a sensor sends its scans, and gets them back
 
 
 class CorrectionService(Service):
@@ -44,7 +50,8 @@ class CorrectionService(Service):
         self.linger_s = settings.batch_linger_s
         self.engine = CorrectionEngine(settings.engine_config())
         self._lock = threading.Lock()  # the queryable reads the engine from zenoh's thread
-        self.batched: set[str] = set()  # sensors that send RadarScan: answered with CorrectedScan
+        # sensors that send scans, and in which form: answered with corrected scans in it
+        self.scan_form: dict[str, ScanForm] = {}
         self.snapshot_path = (
             None if settings.state_dir is None else snapshot.path_for(settings.state_dir, instance)
         )
@@ -78,36 +85,65 @@ class CorrectionService(Service):
             return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
-        """File one message; `tick`, after the batch, corrects what can be corrected."""
+        """File one message; `tick`, after the batch, corrects what can be corrected. A row-wise
+        scan goes in as its columns (`handle_columns`)."""
+        if isinstance(message, RadarScan):
+            batch = of_rows(RadarScanColumns, message.sensor_id, message.scan, message.plots)
+            return self._take_scan(batch, parsed, received, now, "rows")
         sender = getattr(message, "sensor_id", None) or getattr(message, "target_id", None)
-        if parsed.chunks[0] != sender:
-            raise Refused("key_mismatch", f"{type(message).__name__} of {sender} on {received.key}")
+        self._check_key(sender, type(message).__name__, parsed, received)
         skew = self.settings.max_clock_skew_s
-        times = (
-            [p.t_s for p in message.plots]
-            if isinstance(message, RadarScan)
-            else [getattr(message, "t_s", now)]
-        )
-        if skew is not None and any(abs(t - received.t_recv) > skew for t in times):
-            raise Refused(
-                "clock_skew",
-                f"t_s {times[0]} is more than {skew} s from the receive time {received.t_recv:.3f}",
-            )
+        t_s = getattr(message, "t_s", now)
+        if skew is not None and abs(t_s - received.t_recv) > skew:
+            raise Refused("clock_skew", _skew(t_s, skew, received.t_recv))
         with self._lock:
             if isinstance(message, RadarPlot):
                 self.engine.take_plot(message, now)
-            elif isinstance(message, RadarScan):
-                self.batched.add(message.sensor_id)
-                for plot, exc in self.engine.take_scan(message, now):
-                    self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             elif isinstance(message, GpsFix):
                 self.engine.take_gps(message, now)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
 
+    def handle_columns(
+        self, message: Columns, parsed: Parsed, received: Received, now: float
+    ) -> None:
+        """A columnar scan, answered in its own encoding (Arrow or JSON)."""
+        if message.model is not RadarScanColumns:
+            raise Refused("unexpected_schema", f"{message.model.__name__} on {received.key}")
+        form: ScanForm = "arrow" if received.encoding == ARROW_ENCODING else "json"
+        self._take_scan(message, parsed, received, now, form)
+
+    def _take_scan(
+        self, batch: Columns, parsed: Parsed, received: Received, now: float, form: ScanForm
+    ) -> None:
+        """File a scan's plots; each that is refused (its clock, late, implausible) is
+        rejected alone, and the others go on."""
+        self._check_key(batch.sensor_id, "a scan", parsed, received)
+        skew = self.settings.max_clock_skew_s
+        if skew is not None:
+            off = np.abs(batch.data["t_s"] - received.t_recv) > skew
+            if off.any():
+                for plot_id, t_s in zip(
+                    batch.data["plot_id"][off].tolist(),
+                    batch.data["t_s"][off].tolist(),
+                    strict=True,
+                ):
+                    detail = f"plot {plot_id}: {_skew(t_s, skew, received.t_recv)}"
+                    self.node.reject(received, "clock_skew", detail)
+                batch = batch.select(~off)
+        with self._lock:
+            self.scan_form[batch.sensor_id] = form
+            for plot_id, exc in self.engine.take_scan(batch, now):
+                self.node.reject(received, exc.reason, f"plot {plot_id}: {exc.detail}")
+
+    @staticmethod
+    def _check_key(sender: str | None, what: str, parsed: Parsed, received: Received) -> None:
+        if parsed.chunks[0] != sender:
+            raise Refused("key_mismatch", f"{what} of {sender} on {received.key}")
+
     def tick(self, now: float) -> None:
         with self._lock:
-            out = self.engine.on_tick(now)
+            out = self.engine.settle(now)
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
@@ -130,7 +166,7 @@ class CorrectionService(Service):
     def finish(self) -> None:
         """On a graceful stop: every plot still waiting goes out now, then the snapshot."""
         with self._lock:
-            out = self.engine.on_tick(float("inf"))
+            out = self.engine.settle(float("inf"))
         self._publish(out)
         self._reject_refused(time.time())
         if self.snapshot_path is not None:
@@ -147,16 +183,27 @@ class CorrectionService(Service):
             received = Received(self.keys.radar(plot.sensor_id), payload, RADAR_ENCODING, now)
             self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
 
-    def _publish(self, plots: list[CorrectedPlot]) -> None:
-        """One CorrectedPlot each, or one CorrectedScan per scan (of what this tick corrected)
-        to sensors that send scans, and to every sensor with `scan_outputs`."""
-        scans: dict[tuple[str, int], list[CorrectedPlot]] = {}
-        for plot in plots:
-            if self.settings.scan_outputs or plot.sensor_id in self.batched:
-                scans.setdefault((plot.sensor_id, plot.scan), []).append(plot)
+    def _publish(self, batches: list[Columns]) -> None:
+        """One CorrectedPlot per plot, or one scan per scan (of what this tick corrected) to
+        sensors that send scans, in the form they send (row-wise JSON, columnar JSON, Arrow),
+        and row-wise to every other sensor with `scan_outputs`."""
+        scans: dict[tuple[str, int], list[Columns]] = {}
+        for batch in batches:
+            if self.settings.scan_outputs or batch.sensor_id in self.scan_form:
+                scans.setdefault((batch.sensor_id, batch.scan), []).append(batch)
             else:
-                self.node.publish(self.keys.corrected(plot.sensor_id), plot)
-        for (sensor, scan), group in scans.items():
-            # the plots are validated already (`corrected_plots`), and sensor and scan are theirs
-            batch = CorrectedScan.model_construct(sensor_id=sensor, scan=scan, plots=group)
-            self.node.publish(self.keys.corrected_scan(sensor), batch)
+                key = self.keys.corrected(batch.sensor_id)
+                for payload in batch.row_payloads():
+                    self.node.publish_raw(key, payload, CORRECTED_ENCODING)
+        for (sensor, _), parts in scans.items():
+            batch = concat(parts)
+            form = self.scan_form.get(sensor, "rows")
+            if form == "rows":
+                payload, encoding = batch.row_wise_payload(), CORRECTED_SCAN_ENCODING
+            else:
+                payload, encoding = columns.encode(batch, arrow=form == "arrow")
+            self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
+
+
+def _skew(t_s: float, skew: float, t_recv: float) -> str:
+    return f"t_s {t_s} is more than {skew} s from the receive time {t_recv:.3f}"

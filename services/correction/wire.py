@@ -1,15 +1,15 @@
-"""The correction's wire messages: plots in as arrays, corrections out as `CorrectedPlot`, a
-sensor's state as `BiasState`."""
+"""The correction's wire messages: plots in as arrays, corrections out as columns
+(`CorrectedScanColumns`: one CorrectedPlot per row), a sensor's state as `BiasState`."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
-from pydantic import TypeAdapter
 
-from errxfer.schemas.messages import BiasParameter, BiasState, CorrectedPlot, RadarPlot
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, RadarScanColumns, concat
+from errxfer.schemas.messages import BiasParameter, BiasState, RadarPlot
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
 
@@ -18,79 +18,62 @@ if TYPE_CHECKING:
     from errxfer.services.correction.scans import SensorRecord
 
 
-CORRECTED_PLOTS = TypeAdapter(list[CorrectedPlot])
-
-
-def corrected_plots(
-    plots: Sequence[RadarPlot], corr: Correction, reference_id: str | None
-) -> list[CorrectedPlot]:
-    """The wire messages of a scan's corrections, validated as they are built: the guard against
-    a bad number (a list validated in one call is faster than one model at a time, which is
-    faster than `model_construct`)."""
+def corrected(plots: Columns, corr: Correction, reference_id: str | None) -> Columns:
+    """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
+    diagonal covariance (row-major), checked as the per-plot model would check each (the guard
+    against a bad number: a row that fails raises, and the engine contains its scan)."""
+    n, channels = corr.z.shape
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
-    zl, vl, sl, rl = (
-        z.tolist(),
-        corr.variance.tolist(),
-        corr.systematic.tolist(),
-        corr.random.tolist(),
-    )
-    rhol = corr.rho.tolist()
+    cov = np.zeros((n, channels * channels))
+    cov[:, :: channels + 1] = corr.variance
     tau = float(corr.time_offset_s)
-    three = z.shape[-1] == 3
-    out: list[dict[str, Any]] = []
-    for i, p in enumerate(plots):
-        rho = [None if r != r else r for r in rhol[i]]  # NaN: no ρ was used
-        v = vl[i]
-        extra: dict[str, Any] = {}
-        if three:
-            covariance: Any = ((v[0], 0.0, 0.0), (0.0, v[1], 0.0), (0.0, 0.0, v[2]))
-            extra = {
-                "elevation_rad": zl[i][2],
-                "systematic_elevation_rad": sl[i][2],
-                "random_elevation_rad": rl[i][2],
-                "rho_elevation": rho[2],
-            }
-        else:
-            covariance = ((v[0], 0.0), (0.0, v[1]))
-        out.append(
-            {
-                "sensor_id": p.sensor_id,
-                "scan": p.scan,
-                "plot_id": p.plot_id,
-                "t_s": p.t_s - tau,
-                "target_id": p.target_id,
-                "range_m": zl[i][0],
-                "bearing_rad": zl[i][1],
-                "covariance": covariance,
-                "systematic_range_m": sl[i][0],
-                "systematic_bearing_rad": sl[i][1],
-                "systematic_time_s": tau,
-                "random_range_m": rl[i][0],
-                "random_bearing_rad": rl[i][1],
-                "rho_range": rho[0],
-                "rho_bearing": rho[1],
-                "reference_target_id": reference_id,
-                "altitude_m": p.altitude_m,
-                "status": corr.status.value,
-                "reason": corr.reason,
-                **extra,
-            }
-        )
-    return CORRECTED_PLOTS.validate_python(out)  # one call for the scan
+    names = ("range", "bearing", "elevation")[:channels]
+    data: dict[str, np.ndarray] = {
+        "plot_id": plots.data["plot_id"],
+        "t_s": plots.data["t_s"] - tau,
+        "target_id": plots.column("target_id"),
+        "covariance": cov,
+        "systematic_time_s": np.full(n, tau),
+        "reference_target_id": np.full(n, reference_id, dtype=object),
+        "status": np.full(n, corr.status.value, dtype=object),
+        "reason": np.full(n, corr.reason, dtype=object),
+    }
+    nulls: dict[str, np.ndarray] = {}
+    altitude = plots.data.get("altitude_m")
+    if altitude is not None:
+        data["altitude_m"] = altitude
+        nulls["altitude_m"] = np.isnan(altitude)
+    for i, name in enumerate(names):
+        unit = "m" if i == 0 else "rad"
+        data[f"{name}_{unit}"] = z[:, i]
+        data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
+        data[f"random_{name}_{unit}"] = corr.random[:, i]
+        data[f"rho_{name}"] = corr.rho[:, i]
+        nulls[f"rho_{name}"] = np.isnan(corr.rho[:, i])  # NaN: no ρ was used
+    out = Columns.checked(CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls)
+    if out.refused:
+        first = out.refused[0]
+        raise ValueError(f"corrected plot {first.plot_id}: {first.reason}: {first.detail}")
+    return out
 
 
-def plot_arrays(plots: Sequence[RadarPlot], channels: int) -> tuple[np.ndarray, np.ndarray]:
-    """z and sigma (N, channels) of plots, built from plain lists (one array each)."""
-    z: list[list[Any]]
-    sigma: list[list[Any]]
+def plot_arrays(
+    plots: Columns | Sequence[RadarPlot], channels: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """z and sigma (N, channels) of a batch of plots (or of plots, e.g. a reference's)."""
+    if not isinstance(plots, Columns):
+        plots = concat([Columns.of(RadarScanColumns, p) for p in plots])
+    d = plots.data
     if channels == 2:
-        z = [[p.range_m, p.bearing_rad] for p in plots]
-        sigma = [[p.sigma_range_m, p.sigma_bearing_rad] for p in plots]
+        z = np.column_stack((d["range_m"], d["bearing_rad"]))
+        sigma = np.column_stack((d["sigma_range_m"], d["sigma_bearing_rad"]))
     else:
-        z = [[p.range_m, p.bearing_rad, p.elevation_rad] for p in plots]
-        sigma = [[p.sigma_range_m, p.sigma_bearing_rad, p.sigma_elevation_rad] for p in plots]
-    return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
+        z = np.column_stack((d["range_m"], d["bearing_rad"], d["elevation_rad"]))
+        sigma = np.column_stack(
+            (d["sigma_range_m"], d["sigma_bearing_rad"], d["sigma_elevation_rad"])
+        )
+    return z, sigma
 
 
 def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasState:

@@ -322,17 +322,17 @@ def test_a_silent_sensor_is_stale_and_keeps_its_state():
 
 
 def test_corrected_messages_are_valid_and_bad_numbers_raise():
-    from pydantic import ValidationError
-
+    from errxfer.schemas.columns import RadarScanColumns, of_rows
     from errxfer.services.core.correction import Correction, Status
-    from errxfer.services.correction.wire import corrected_plots
+    from errxfer.services.correction.wire import corrected
 
     _, out = run_engine(
         SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
     )
     for plot in out:
         assert CorrectedPlot.model_validate_json(plot.model_dump_json()) == plot
-    plots = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot)][:2]
+    rows = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot)][:2]
+    plots = of_rows(RadarScanColumns, "R1", 0, rows)
     good = np.array([[30_000.0, 0.5], [31_000.0, 0.6]])
     for bad in (np.nan, np.inf):
         z = good.copy()
@@ -346,8 +346,8 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
             Status.CORRECTED,
             None,
         )
-        with pytest.raises(ValidationError):
-            corrected_plots(plots, corr, "T1")
+        with pytest.raises(ValueError, match="corrected plot 1: not_finite: range_m"):
+            corrected(plots, corr, "T1")
 
 
 def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():

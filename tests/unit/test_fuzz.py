@@ -16,7 +16,7 @@ from collections import Counter
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario, codec
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario, codec, columns
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import Message, Rejection
 from errxfer.services.bus.inbox import Received
@@ -59,6 +59,13 @@ class StandInNode:
         self.rejections: list[Rejection] = []
 
     def publish(self, key: str, message: Message) -> None:
+        self.published.append((key, message))
+
+    def publish_raw(self, key: str, payload: bytes, encoding: str) -> None:
+        model = Keys().schema(key)
+        assert model is not None
+        message = columns.decode_sample(model, payload, encoding)
+        assert isinstance(message, Message)
         self.published.append((key, message))
 
     def token(self, key: str) -> str:
