@@ -30,15 +30,19 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from errxfer.schemas import codec
+from errxfer.schemas import codec, columns
+from errxfer.schemas.columns import RadarScanColumns
 from errxfer.schemas.keys import Keys
-from errxfer.schemas.messages import GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.messages import CorrectedScan, GpsFix, RadarPlot, RadarScan
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.demo import free_endpoint
 
 KEYS = Keys()
+PLOT_ENCODING = codec.encoding(RadarPlot)
 PY = sys.executable
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,16 +52,20 @@ class Stream:
     """Pre-encoded messages in publication order; `index[(sensor, scan, plot_id)]` numbers the
     plots that come back corrected (all but the reference's)."""
 
-    messages: list[tuple[str, bytes, int]]  # key, payload, first plot index it carries (-1: none)
+    messages: list[tuple[str, bytes, str, int]]  # key, payload, encoding, first plot index (-1)
     counts: list[int]  # plots each message carries back (0 for GPS)
     n_out: int
     n_plots: int
 
 
-def make_stream(scans: int, plots_per_scan: int, sensors: int, batch: bool) -> Stream:
-    """`sensors` radars at the origin, each seeing `plots_per_scan` targets (T1 the reference)."""
+FORMS = ("plot", "rows", "json", "arrow")  # a plot per message; a scan: row-wise, columnar, Arrow
+
+
+def make_stream(scans: int, plots_per_scan: int, sensors: int, form: str) -> Stream:
+    """`sensors` radars at the origin, each seeing `plots_per_scan` targets (T1 the reference),
+    their plots sent in `form` (FORMS)."""
     rng = np.random.default_rng(0)
-    messages: list[tuple[str, bytes, int]] = []
+    messages: list[tuple[str, bytes, str, int]] = []
     counts: list[int] = []
     out_index = 0
     for k in range(scans):
@@ -67,7 +75,7 @@ def make_stream(scans: int, plots_per_scan: int, sensors: int, batch: bool) -> S
             sensor = f"R{s + 1}"
             if s == 0:
                 fix = GpsFix(target_id="T1", t_s=t, x_m=ref_xy[0], y_m=ref_xy[1], sigma_m=1.0)
-                messages.append((KEYS.gps("T1"), codec.encode(fix), -1))
+                messages.append((KEYS.gps("T1"), codec.encode(fix), codec.encoding(GpsFix), -1))
                 counts.append(0)
             plots = []
             for i in range(plots_per_scan):
@@ -86,16 +94,21 @@ def make_stream(scans: int, plots_per_scan: int, sensors: int, batch: bool) -> S
                         sigma_bearing_rad=0.001,
                     )
                 )
-            if batch:
-                scan = RadarScan(sensor_id=sensor, scan=k, plots=plots)
-                messages.append((KEYS.radar_scan(sensor), codec.encode(scan), out_index))
-                counts.append(plots_per_scan - 1)
-            else:
+            if form == "plot":
                 for i, p in enumerate(plots):
-                    messages.append(
-                        (KEYS.radar(sensor), codec.encode(p), out_index + i - 1 if i else -1)
-                    )
+                    first = out_index + i - 1 if i else -1
+                    messages.append((KEYS.radar(sensor), codec.encode(p), PLOT_ENCODING, first))
                     counts.append(1 if i else 0)
+                out_index += plots_per_scan - 1
+                continue
+            if form == "rows":
+                scan = RadarScan(sensor_id=sensor, scan=k, plots=plots)
+                payload, encoding = codec.encode(scan), codec.encoding(RadarScan)
+            else:
+                batch = columns.of_rows(RadarScanColumns, sensor, k, plots)
+                payload, encoding = columns.encode(batch, arrow=form == "arrow")
+            messages.append((KEYS.radar_scan(sensor), payload, encoding, out_index))
+            counts.append(plots_per_scan - 1)
             out_index += plots_per_scan - 1
     n_plots = scans * plots_per_scan * sensors
     return Stream(messages, counts, out_index, n_plots)
@@ -123,11 +136,18 @@ class Sink:
 
     def _on(self, sample: zenoh.Sample) -> None:
         now = time.perf_counter()
-        doc = json.loads(sample.payload.to_bytes())
-        for p in doc.get("plots", [doc]):
-            if p["plot_id"] == 0:
+        payload, encoding = sample.payload.to_bytes(), str(sample.encoding)
+        if encoding == columns.ARROW_ENCODING or encoding.endswith("Columns"):
+            batch = columns.decode_sample(CorrectedScan, payload, encoding)
+            assert isinstance(batch, columns.Columns)
+            found = [(batch.sensor_id, batch.scan, i) for i in batch.data["plot_id"].tolist()]
+        else:
+            doc = json.loads(payload)
+            found = [(p["sensor_id"], p["scan"], p["plot_id"]) for p in doc.get("plots", [doc])]
+        for sensor, scan, plot_id in found:
+            if plot_id == 0:
                 continue  # the reference (only the relay sends it back)
-            i = plot_index(p["sensor_id"], p["scan"], p["plot_id"], self.pps, self.sensors)
+            i = plot_index(sensor, scan, plot_id, self.pps, self.sensors)
             if np.isnan(self.arrived[i]):
                 self.arrived[i] = now
                 self.count += 1
@@ -224,7 +244,9 @@ def run_case(
             cpu0 = pipe.cpu_s()
             t0 = time.perf_counter()
             n_sent = 0
-            for (key, payload, first), count in zip(stream.messages, stream.counts, strict=True):
+            for (key, payload, encoding, first), count in zip(
+                stream.messages, stream.counts, strict=True
+            ):
                 if rate is not None and count:
                     due = t0 + n_sent / rate
                     while (wait := due - time.perf_counter()) > 0:
@@ -232,7 +254,9 @@ def run_case(
                 pub = publishers.get(key)
                 if pub is None:
                     pub = publishers[key] = node.session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.BLOCK
+                        key,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        encoding=zenoh.Encoding(encoding),
                     )
                 pub.put(payload)
                 if count:
@@ -268,7 +292,8 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
     print(f"{'':>22} | " + " | ".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True)))
     for name, r in rows.items():
         ratio = (
-            f"  ({r['out_per_s'] / rows[base]['out_per_s']:.2f} x {base})"
+            f"  ({r['out_per_s'] / rows[base]['out_per_s']:.2f} x {base},"
+            f" CPU {r['cpu_us'] / rows[base]['cpu_us']:.2f} x)"
             if base in rows and name != base
             else ""
         )
@@ -279,7 +304,65 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
         )
 
 
-CASES = ["throughput", "batch", "steady", "burst", "burst-scan-out", "burst-batch", "scale-out"]
+def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
+    """µs per scan through decode (`columns.decode_sample`, as the service loop), the engine
+    (file, settle) and encode (the service's output for the form), in this process."""
+    stream = make_stream(scans, plots_per_scan, 1, form)
+    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
+    engine = CorrectionEngine(settings.engine_config())
+    spent = {"decode": 0.0, "engine": 0.0, "encode": 0.0}
+    warm = 3 * (plots_per_scan + 1 if form == "plot" else 2)  # a radar's first plots: one by one
+    for n, (key, payload, encoding, _) in enumerate(stream.messages):
+        t0 = time.perf_counter()
+        message = columns.decode_sample(KEYS.schema(key), payload, encoding)  # type: ignore[arg-type]
+        t1 = time.perf_counter()
+        if isinstance(message, GpsFix):
+            engine.take_gps(message, 0.0)
+        elif isinstance(message, RadarPlot):
+            engine.take_plot(message, 0.0)
+        else:
+            assert isinstance(message, RadarScan | columns.Columns)
+            engine.take_scan(message, 0.0)
+        out = engine.settle(0.0)
+        t2 = time.perf_counter()
+        for batch in out:
+            if form == "plot":
+                batch.row_payloads()
+            elif form == "rows":
+                batch.row_wise_payload()
+            else:
+                columns.encode(batch, arrow=form == "arrow")
+        t3 = time.perf_counter()
+        if n >= warm:
+            for phase, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+                spent[phase] += dt
+    timed = scans - 3
+    return {k: v / timed * 1e6 for k, v in spent.items()}
+
+
+def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
+    print("\nin-process, µs per scan (decode | engine | encode = total; µs per plot)")
+    for form in FORMS:
+        for size in sizes:
+            r = in_process(size, form, max(scans, 8) if size <= 50 else max(scans // 5, 8))
+            total = sum(r.values())
+            print(
+                f"{form:>6} {size:4d} plots | {r['decode']:8.1f} | {r['engine']:8.1f} |"
+                f" {r['encode']:8.1f} = {total:8.1f}; {total / size:6.2f}"
+            )
+
+
+BATCH_CASES = {"batch": "rows", "batch-json": "json", "batch-arrow": "arrow"}
+CASES = [
+    "in-process",
+    "throughput",
+    *BATCH_CASES,
+    "steady",
+    "burst",
+    "burst-scan-out",
+    "burst-batch",
+    "scale-out",
+]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -306,36 +389,43 @@ def main(argv: list[str] | None = None) -> None:
         f"errxfer pipeline benchmark: {os.cpu_count()} cores, {pps} plots/scan, medians of {runs}"
     )
 
+    if "in-process" in cases:
+        show_in_process((10, 50, 500), max(8, int(400 * scale)))
     n_scans = max(4, int(800 * scale))  # 40,000 plots at full size
-    for case, batched, title in (
+    titles = {
+        "rows": "row-wise JSON (RadarScan -> CorrectedScan)",
+        "json": "columnar JSON (RadarScanColumns -> CorrectedScanColumns)",
+        "arrow": "Arrow IPC (RadarScanColumns -> CorrectedScanColumns)",
+    }
+    for case, form, title in (
         (
             "throughput",
-            False,
+            "plot",
             f"throughput, one plot per message, {n_scans * pps} plots as fast as BLOCK allows",
         ),
-        ("batch", True, "throughput, one scan per message (RadarScan -> CorrectedScan)"),
+        *((c, f, f"throughput, one scan per message, {titles[f]}") for c, f in BATCH_CASES.items()),
     ):
         if case not in cases:
             continue
         rows: dict[str, list[dict[str, float]]] = {"relay": [], "correction": []}
         for _ in range(runs):
             for kind in ("relay", "correction"):
-                stream = make_stream(n_scans, pps, 1, batched)
+                stream = make_stream(n_scans * (4 if form == "arrow" else 1), pps, 1, form)
                 rows[kind].append(run_case(kind, stream, pps, 1, None))
         show(title, {k: median_of(v) for k, v in rows.items()})
 
     scan_out = {"ERRXFER_CORRECT_SCAN_OUTPUTS": "true"}
-    for rate, seconds, label, batched, env in (
-        (2_000.0, args.steady_s, "steady", False, None),
-        (20_000.0, args.burst_s, "burst", False, None),
-        (20_000.0, args.burst_s, "burst-scan-out", False, scan_out),
-        (20_000.0, args.burst_s, "burst-batch", True, None),
+    for rate, seconds, label, form, env in (
+        (2_000.0, args.steady_s, "steady", "plot", None),
+        (20_000.0, args.burst_s, "burst", "plot", None),
+        (20_000.0, args.burst_s, "burst-scan-out", "plot", scan_out),
+        (20_000.0, args.burst_s, "burst-batch", "rows", None),
     ):
         if label not in cases:
             continue
         scans = max(4, int(rate * seconds * scale / pps))
         lat = {
-            kind: run_case(kind, make_stream(scans, pps, 1, batched), pps, 1, rate, None, env)
+            kind: run_case(kind, make_stream(scans, pps, 1, form), pps, 1, rate, None, env)
             for kind in ("relay", "correction")
         }
         form = {
@@ -354,7 +444,7 @@ def main(argv: list[str] | None = None) -> None:
         "correction x1": median_of(
             [
                 run_case(
-                    "correction", make_stream(two, pps, 2, False), pps, 2, None, [["R1", "R2"]]
+                    "correction", make_stream(two, pps, 2, "plot"), pps, 2, None, [["R1", "R2"]]
                 )
                 for _ in range(runs)
             ]
@@ -362,7 +452,7 @@ def main(argv: list[str] | None = None) -> None:
         "correction x2": median_of(
             [
                 run_case(
-                    "correction", make_stream(two, pps, 2, False), pps, 2, None, [["R1"], ["R2"]]
+                    "correction", make_stream(two, pps, 2, "plot"), pps, 2, None, [["R1"], ["R2"]]
                 )
                 for _ in range(runs)
             ]

@@ -191,6 +191,7 @@ FORM: dict[type[Message], type[Message]] = {
 }  # a row-wise scan (version 1) -> its columnar form (version 2), on the same key
 
 
+@cache
 def arrow_schema(model: type[Message]) -> pa.Schema:
     """The Arrow schema of a columnar message (its contract; a message's metadata adds its
     `sensor_id` and `scan`)."""
@@ -276,7 +277,8 @@ class Columns:
                     & (m <= plan.le[idx, None])
                     & (m < plan.lt[idx, None])
                 )
-            if nulls or not inside.all():  # (NaN is never inside)
+            ok = bool(inside.all())  # (NaN is never inside)
+            if not ok and nulls:
                 null = np.zeros(m.shape, dtype=bool)
                 row = 0
                 for k in names:
@@ -284,13 +286,17 @@ class Columns:
                     if k in nulls:
                         null[row : row + w] = nulls[k]
                     row += w
-                missing = null & ~plan.nullable[idx, None]
+                nullable = plan.nullable[idx, None]
+                ok = bool((inside | (null & nullable)).all())
+            if not ok:
+                if not nulls:
+                    null = np.zeros(m.shape, dtype=bool)
                 for mask, why in (
-                    (missing, "missing_field"),
+                    (null & ~plan.nullable[idx, None], "missing_field"),
                     (~finite & ~null, "not_finite"),
                     (~inside & finite & ~null, "out_of_range"),
                 ):
-                    for j in np.unique(np.nonzero(mask)[0]):
+                    for j in np.flatnonzero(mask.any(axis=1)):
                         c = plan.columns[idx[j]]
                         checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
         ids = data["plot_id"]
@@ -620,28 +626,36 @@ def encode_arrow(columns: Columns) -> bytes:
     """One IPC stream: the message's schema (with its `sensor_id` and `scan`) and one batch."""
     base = arrow_schema(columns.model)
     arrays, fields = [], []
-    for c, f in zip(spec(ROWS[columns.model]), base, strict=True):
+    for c in spec(ROWS[columns.model]):
         v = columns.data.get(c.name)
         if v is None:
             continue
         if c.kind == "float":
-            arr = pa.array(v, mask=np.isnan(v) if c.nullable else None)
+            null = np.isnan(v) if c.nullable else None
+            arr = pa.array(v, mask=null if null is not None and null.any() else None)
         elif c.kind == "matrix":
-            arr = pa.ListArray.from_arrays(
-                np.arange(0, v.size + 1, v.shape[1], dtype=np.int32), pa.array(v.ravel())
-            )
+            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
+            arr = pa.ListArray.from_arrays(offsets, pa.array(v.ravel()))
         elif c.kind == "int":
             arr = pa.array(v, type=pa.int64())
         else:
             arr = pa.array(v.tolist(), type=pa.string())
         arrays.append(arr)
-        fields.append(f)
-    meta = {**base.metadata, b"sensor_id": columns.sensor_id, b"scan": str(columns.scan)}
-    batch = pa.record_batch(arrays, schema=pa.schema(fields, metadata=meta))
+        fields.append(base.field(c.name))
+    meta = {**_ARROW_META[columns.model], "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
+    schema = pa.schema(fields, metadata=meta)
+    batch = pa.RecordBatch.from_arrays(arrays, schema=schema)
     sink = pa.BufferOutputStream()
-    with pa.ipc.new_stream(sink, batch.schema) as writer:
-        writer.write_batch(batch)
+    writer = pa.ipc.RecordBatchStreamWriter(sink, schema, options=_IPC_OPTIONS)
+    writer.write_batch(batch)
+    writer.close()
     return sink.getvalue().to_pybytes()
+
+
+_IPC_OPTIONS = pa.ipc.IpcWriteOptions()
+_ARROW_META = {
+    m: {k.decode(): v.decode() for k, v in arrow_schema(m).metadata.items()} for m in COLUMNAR
+}
 
 
 def decode_arrow(model: type[Message], payload: bytes) -> Columns:

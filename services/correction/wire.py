@@ -43,14 +43,15 @@ def corrected(plots: Columns, corr: Correction, reference_id: str | None) -> Col
     altitude = plots.data.get("altitude_m")
     if altitude is not None:
         data["altitude_m"] = altitude
-        nulls["altitude_m"] = np.isnan(altitude)
+        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
+    no_rho = np.isnan(corr.rho)  # NaN: no ρ was used
     for i, name in enumerate(names):
         unit = "m" if i == 0 else "rad"
         data[f"{name}_{unit}"] = z[:, i]
         data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
         data[f"random_{name}_{unit}"] = corr.random[:, i]
         data[f"rho_{name}"] = corr.rho[:, i]
-        nulls[f"rho_{name}"] = np.isnan(corr.rho[:, i])  # NaN: no ρ was used
+        nulls[f"rho_{name}"] = no_rho[:, i]
     out = Columns.checked(CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls)
     if out.refused:
         first = out.refused[0]

@@ -343,10 +343,10 @@ def test_a_slow_consumer_never_slows_the_correction(client, router, observe):
         watch = observe(KEYS.corrected("**"))
         settings = CorrectionSettings(references=["T1"], max_clock_skew_s=None)  # t_s from 0
         correction = CorrectionService(settings, client)
-        stream = make_stream(200, 50, 1, False)
+        stream = make_stream(200, 50, 1, "plot")
         with running(correction), Node(client, "feeder") as feeder:
             assert feeder.wait_subscribed(KEYS.radar("R1"), TIMEOUT_S)
-            for key, payload, _ in stream.messages:
+            for key, payload, _, _ in stream.messages:
                 feeder.session.put(key, payload)
             assert watch.wait_for(lambda s: len(s) >= stream.n_out, timeout_s=TIMEOUT_S)
         assert len(watch.samples) == stream.n_out
