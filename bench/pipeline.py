@@ -28,12 +28,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import zenoh
 
 from errxfer.schemas import codec, columns
 from errxfer.schemas.columns import RadarScanColumns
 from errxfer.schemas.keys import Keys
-from errxfer.schemas.messages import CorrectedScan, GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.messages import GpsFix, RadarPlot, RadarScan
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.core.geometry import cartesian_to_polar
@@ -137,10 +138,14 @@ class Sink:
     def _on(self, sample: zenoh.Sample) -> None:
         now = time.perf_counter()
         payload, encoding = sample.payload.to_bytes(), str(sample.encoding)
-        if encoding == columns.ARROW_ENCODING or encoding.endswith("Columns"):
-            batch = columns.decode_sample(CorrectedScan, payload, encoding)
-            assert isinstance(batch, columns.Columns)
-            found = [(batch.sensor_id, batch.scan, i) for i in batch.data["plot_id"].tolist()]
+        if encoding == columns.ARROW_ENCODING:  # (the relay's are RadarScanColumns)
+            batch = pa.ipc.open_stream(payload).read_next_batch()
+            meta = batch.schema.metadata
+            sensor, scan = meta[b"sensor_id"].decode(), int(meta[b"scan"])
+            found = [(sensor, scan, i) for i in batch.column("plot_id").to_pylist()]
+        elif encoding.endswith("Columns"):
+            doc = json.loads(payload)
+            found = [(doc["sensor_id"], doc["scan"], i) for i in doc["plot_id"]]
         else:
             doc = json.loads(payload)
             found = [(p["sensor_id"], p["scan"], p["plot_id"]) for p in doc.get("plots", [doc])]

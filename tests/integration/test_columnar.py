@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -145,3 +149,33 @@ def test_a_scans_bad_rows_are_rejected_each_and_its_good_rows_corrected(client, 
         (reason, f"plot {plot_id}") for plot_id, reason in bad.values()
     )
     assert {r.key for r in rejections} == {KEYS.radar_scan("R1")}
+
+
+def test_the_readme_arrow_subscriber_decodes_a_running_pipelines_scans(client, router):
+    """deploy/examples/subscribe_scans.py (shown in the README), in its own process."""
+    example = Path(__file__).resolve().parents[2] / "deploy" / "examples" / "subscribe_scans.py"
+    proc = subprocess.Popen(
+        [sys.executable, str(example), router], stdout=subprocess.PIPE, text=True
+    )
+    stdout = proc.stdout
+    assert stdout is not None
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(stdout.readline() for _ in range(5)))
+    settings = CorrectionSettings.from_scenario(SCENARIO, max_clock_skew_s=None)
+    try:
+        with running(CorrectionService(settings, client)), Node(client, "feeder") as feeder:
+            reader.start()
+            assert feeder.wait_subscribed(KEYS.corrected_scan("R1"), TIMEOUT_S)  # the example's
+            assert feeder.wait_subscribed(KEYS.radar_scan("R1"), TIMEOUT_S)
+            for key, payload, encoding in _messages("arrow", 1):
+                feeder.publish_raw(key, payload, encoding)
+            reader.join(TIMEOUT_S)
+            assert not reader.is_alive(), f"the example printed {len(lines)} lines"
+    finally:
+        proc.kill()
+        proc.wait(10)
+    for line in lines:
+        sensor, _, n, status, mean_range = line.split()
+        assert (sensor, n) == ("R1", "2")
+        assert status in {"corrected", "uncorrected"}
+        assert 30_000 < float(mean_range) < 40_000
