@@ -345,10 +345,14 @@ class Columns:
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
-        """One validated row message (a plot that came alone) as a one-row message."""
-        data: dict[str, np.ndarray] = {}
-        for c in spec(ROWS[model]):
-            v = getattr(row, c.name)
+        """One validated row message (a plot that came alone) as a one-row message: its
+        required numbers one array (the columns views of it), the others one each."""
+        values = row.__dict__
+        numbers, rest = _one_row_plan(model)
+        table = np.array([[values[n] for n in numbers]])
+        data = {n: table[:, i] for i, n in enumerate(numbers)}
+        for c in rest:
+            v = values[c.name]
             if v is None:
                 continue
             if c.kind == "str":
@@ -357,8 +361,7 @@ class Columns:
                 data[c.name] = np.array([[x for r in v for x in r]])
             else:
                 data[c.name] = np.array([v])
-        scalars = {k: getattr(row, k) for k in SCALARS}
-        return cls(model, scalars["sensor_id"], scalars["scan"], data)
+        return cls(model, values["sensor_id"], values["scan"], data)
 
     def rows(self) -> list[dict[str, Any]]:
         """Each row as every field of the row model, in its order (None for a null value)."""
@@ -373,8 +376,7 @@ class Columns:
             if v is None:
                 cols[c.name] = [None] * n
             elif c.kind == "float":
-                lst = v.tolist()
-                cols[c.name] = [None if x != x else x for x in lst] if c.nullable else lst
+                cols[c.name] = _floats(v, c.nullable)
             elif c.kind == "matrix":
                 k = math.isqrt(v.shape[1])
                 cols[c.name] = [tuple(zip(*[iter(r)] * k, strict=True)) for r in v.tolist()]
@@ -456,9 +458,35 @@ def concat(parts: list[Columns]) -> Columns:
     first = parts[0]
     if len(parts) == 1:
         return first
-    names = [c.name for c in spec(ROWS[first.model]) if any(c.name in p.data for p in parts)]
-    data = {n: np.concatenate([p.column(n) for p in parts]) for n in names}
+    data: dict[str, np.ndarray] = {}
+    for c in spec(ROWS[first.model]):
+        arrays = [p.data.get(c.name) for p in parts]
+        if all(a is None for a in arrays):
+            continue
+        if any(a is None for a in arrays):
+            arrays = [p.column(c.name) for p in parts]
+        data[c.name] = np.concatenate(arrays)  # type: ignore[arg-type]
     return Columns(first.model, first.sensor_id, first.scan, data)
+
+
+def _floats(v: np.ndarray, nullable: bool) -> list[Any]:
+    """A float column as a list, None where a nullable one is NaN."""
+    if not nullable:
+        return v.tolist()
+    null = np.isnan(v)
+    if not null.any():
+        return v.tolist()
+    if null.all():
+        return [None] * len(v)
+    return [None if n else x for x, n in zip(v.tolist(), null.tolist(), strict=True)]
+
+
+@cache
+def _one_row_plan(model: type[Message]) -> tuple[tuple[str, ...], tuple[Column, ...]]:
+    """A row model's required number columns (one array for a row), and its other columns."""
+    columns = spec(ROWS[model])
+    numbers = tuple(c.name for c in columns if c.kind == "float" and not c.nullable)
+    return numbers, tuple(c for c in columns if c.name not in numbers)
 
 
 @cache
@@ -612,10 +640,7 @@ def encode_json(columns: Columns) -> bytes:
         v = columns.data.get(c.name)
         if v is None:
             continue
-        lst = v.tolist()
-        doc[c.name] = (
-            [None if x != x else x for x in lst] if c.nullable and c.kind == "float" else lst
-        )
+        doc[c.name] = _floats(v, c.nullable) if c.kind == "float" else v.tolist()
     return pydantic_core.to_json(doc)
 
 
