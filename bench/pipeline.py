@@ -310,17 +310,18 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
 
 
 def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
-    """µs per scan through decode (`columns.decode_sample`, as the service loop), the engine
-    (file, settle) and encode (the service's output for the form), in this process."""
+    """CPU µs per scan through decode (`columns.decode_sample`, as the service loop), the engine
+    (file, settle) and encode (the service's output for the form), in this process (CPU time:
+    what the machine's other load disturbs least). A plot per message is settled one by one."""
     stream = make_stream(scans, plots_per_scan, 1, form)
     settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
     engine = CorrectionEngine(settings.engine_config())
     spent = {"decode": 0.0, "engine": 0.0, "encode": 0.0}
     warm = 3 * (plots_per_scan + 1 if form == "plot" else 2)  # a radar's first plots: one by one
     for n, (key, payload, encoding, _) in enumerate(stream.messages):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         message = columns.decode_sample(KEYS.schema(key), payload, encoding)  # type: ignore[arg-type]
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         if isinstance(message, GpsFix):
             engine.take_gps(message, 0.0)
         elif isinstance(message, RadarPlot):
@@ -329,7 +330,7 @@ def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
             assert isinstance(message, RadarScan | columns.Columns)
             engine.take_scan(message, 0.0)
         out = engine.settle(0.0)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         for batch in out:
             if form == "plot":
                 batch.row_payloads()
@@ -337,7 +338,7 @@ def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
                 batch.row_wise_payload()
             else:
                 columns.encode(batch, arrow=form == "arrow")
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         if n >= warm:
             for phase, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 spent[phase] += dt
@@ -346,7 +347,7 @@ def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
 
 
 def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
-    print("\nin-process, µs per scan (decode | engine | encode = total; µs per plot)")
+    print("\nin-process, CPU µs per scan (decode | engine | encode = total; µs per plot)")
     for form in FORMS:
         for size in sizes:
             r = in_process(size, form, max(scans, 8) if size <= 50 else max(scans // 5, 8))

@@ -406,6 +406,22 @@ class Columns:
         fields["plots"] = self.messages()
         return scan.model_construct(None, **fields)
 
+    def row(self, i: int) -> Message:
+        """Row i as its (already checked) row model, built without validating it again."""
+        values: dict[str, Any] = {"sensor_id": self.sensor_id, "scan": self.scan}
+        kinds = _kinds(self.model)
+        for name, v in self.data.items():
+            x = v[i]
+            if kinds[name] == "matrix":
+                k = math.isqrt(len(x))
+                x = tuple(zip(*[iter(x.tolist())] * k, strict=True))
+            elif isinstance(x, np.generic):
+                x = x.item()
+                if x != x:  # NaN: a null value
+                    x = None
+            values[name] = x
+        return ROWS[self.model].model_construct(None, **values)
+
     def messages(self) -> list[Message]:
         """Each row as its (already checked) row model, built without validating it again."""
         row = ROWS[self.model]

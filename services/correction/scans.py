@@ -59,8 +59,7 @@ class Plots:
             yield from self.columns().messages()  # type: ignore[misc]
 
     def __getitem__(self, i: int) -> RadarPlot:
-        one = self.columns().select(slice(i, i + 1 if i != -1 else None))
-        plot = one.messages()[0]
+        plot = self.columns().row(i)
         assert isinstance(plot, RadarPlot)
         return plot
 
@@ -166,7 +165,7 @@ class SensorRecord:
             if scan.reference is None and scan.calibration is None:
                 i = next((i for i, t in enumerate(labels) if t in references), None)
                 if i is not None:
-                    reference = batch.select(slice(i, i + 1)).messages()[0]
+                    reference = batch.row(i)
                     assert isinstance(reference, RadarPlot)
                     scan.reference = reference
                     keep = np.ones(len(ids), dtype=bool)

@@ -168,6 +168,7 @@ def test_row_payloads_are_the_row_models_json_byte_for_byte():
     plots[1] = plots[1].model_copy(update={"target_id": None, "altitude_m": None})
     batch = of_rows(RadarScanColumns, "R1", 7, plots)
     assert batch.row_payloads() == [codec.encode(p) for p in plots]
+    assert [batch.row(i) for i in range(len(plots))] == batch.messages() == plots
     assert batch.row_wise_payload() == codec.encode(RadarScan(sensor_id="R1", scan=7, plots=plots))
     c = CorrectedPlot(
         sensor_id="R1",
@@ -190,6 +191,7 @@ def test_row_payloads_are_the_row_models_json_byte_for_byte():
     )
     corrected = of_rows(CorrectedScanColumns, "R1", 7, [c])
     assert corrected.row_payloads() == [codec.encode(c)]
+    assert corrected.row(0) == c
     for decode, encode in ((decode_arrow, encode_arrow), (decode_json, encode_json)):
         assert decode(CorrectedScanColumns, encode(corrected)).messages() == [c]
 
