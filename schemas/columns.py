@@ -363,8 +363,9 @@ class Columns:
                 data[c.name] = np.array([v])
         return cls(model, values["sensor_id"], values["scan"], data)
 
-    def rows(self) -> list[dict[str, Any]]:
-        """Each row as every field of the row model, in its order (None for a null value)."""
+    def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
+        """Each row as every field of the row model, in its order (None for a null value); a
+        matrix as nested tuples (the model's), or lists (`tuples` False: the same JSON)."""
         n = len(self)
         cols: dict[str, list[Any]] = {
             "schema_version": [SCHEMA_VERSION] * n,
@@ -379,7 +380,8 @@ class Columns:
                 cols[c.name] = _floats(v, c.nullable)
             elif c.kind == "matrix":
                 k = math.isqrt(v.shape[1])
-                cols[c.name] = [tuple(zip(*[iter(r)] * k, strict=True)) for r in v.tolist()]
+                nested = v.reshape(n, k, k).tolist()
+                cols[c.name] = [tuple(map(tuple, m)) for m in nested] if tuples else nested
             else:
                 cols[c.name] = v.tolist()
         names = list(cols)
@@ -387,7 +389,7 @@ class Columns:
 
     def row_payloads(self) -> list[bytes]:
         """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire)."""
-        return [pydantic_core.to_json(r) for r in self.rows()]
+        return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
 
     def row_wise_payload(self) -> bytes:
         """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`)."""
@@ -395,7 +397,7 @@ class Columns:
             "schema_version": SCHEMA_VERSION,
             "sensor_id": self.sensor_id,
             "scan": self.scan,
-            "plots": self.rows(),
+            "plots": self.rows(tuples=False),
         }
         return pydantic_core.to_json(doc)
 
