@@ -359,6 +359,40 @@ def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
 
 
 BATCH_CASES = {"batch": "rows", "batch-json": "json", "batch-arrow": "arrow"}
+# the performance issue's goals per case: least rate ratio, most CPU ratio, least plots/s
+GOALS: dict[str, tuple[float | None, float | None, float | None]] = {
+    "throughput": (0.8, 1.25, None),
+    "batch-json": (0.5, None, None),
+    "batch-arrow": (None, 2.0, 250_000.0),
+}
+
+
+def judge(case: str, rows: dict[str, dict[str, float]]) -> None:
+    """Print the case's goals, each met or missed by how much."""
+    if case not in GOALS:
+        return
+    least_ratio, most_cpu, least_rate = GOALS[case]
+    r, base = rows["correction"], rows["relay"]
+    verdicts = []
+    if least_ratio is not None:
+        ratio = r["out_per_s"] / base["out_per_s"]
+        verdicts.append(_verdict(f">= {least_ratio} x relay", ratio, ratio - least_ratio))
+    if most_cpu is not None:
+        cpu = r["cpu_us"] / base["cpu_us"]
+        verdicts.append(_verdict(f"CPU <= {most_cpu} x relay", cpu, most_cpu - cpu))
+    if least_rate is not None:
+        rate = r["out_per_s"]
+        verdicts.append(_verdict(f">= {least_rate:,.0f} plots/s", rate, rate - least_rate))
+    print("  goals: " + "; ".join(verdicts))
+
+
+def _verdict(goal: str, got: float, margin: float) -> str:
+    def text(x: float) -> str:
+        return f"{x:,.0f}" if abs(x) >= 1000 else f"{x:.2f}"
+
+    return f"{goal}: {text(got)} ({'met' if margin >= 0 else f'missed by {text(-margin)}'})"
+
+
 CASES = [
     "in-process",
     "throughput",
@@ -418,7 +452,9 @@ def main(argv: list[str] | None = None) -> None:
             for kind in ("relay", "correction"):
                 stream = make_stream(n_scans * (4 if form == "arrow" else 1), pps, 1, form)
                 rows[kind].append(run_case(kind, stream, pps, 1, None))
-        show(title, {k: median_of(v) for k, v in rows.items()})
+        medians = {k: median_of(v) for k, v in rows.items()}
+        show(title, medians)
+        judge(case, medians)
 
     scan_out = {"ERRXFER_CORRECT_SCAN_OUTPUTS": "true"}
     for rate, seconds, label, form, env in (
@@ -442,6 +478,10 @@ def main(argv: list[str] | None = None) -> None:
             f"latency, {label}: {rate:.0f} plots/s for {scans * pps / rate:.0f} s, {form}",
             lat,
         )
+        if label == "steady":
+            added = lat["correction"]["p99_ms"] - lat["relay"]["p99_ms"]
+            lost = lat["correction"]["lost"]
+            print(f"  goals: {_verdict('p99 added <= 2 ms', added, 2.0 - added)}; lost {lost:.0f}")
 
     if "scale-out" not in cases:
         return
