@@ -264,19 +264,13 @@ class Columns:
             one[r.row] = True
             checks.append((one, r.reason, r.detail))
         plan = _plan(model)
-        present = [i for i, name in enumerate(plan.names) if name in data]
-        if present:
-            names = [plan.names[i] for i in present]
+        names = [k for k in plan.names if k in data]
+        if names:
             m = np.vstack([data[k] if data[k].ndim == 1 else data[k].T for k in names])
-            idx = np.concatenate([np.full(_width(data[plan.names[i]]), i) for i in present])
+            idx, ge, gt, le, lt = _bounds(model, tuple((k, _width(data[k])) for k in names))
             with np.errstate(invalid="ignore"):
                 finite = np.isfinite(m)
-                inside = (
-                    (m >= plan.ge[idx, None])
-                    & (m > plan.gt[idx, None])
-                    & (m <= plan.le[idx, None])
-                    & (m < plan.lt[idx, None])
-                )
+                inside = (m >= ge) & (m > gt) & (m <= le) & (m < lt)
             ok = bool(inside.all())  # (NaN is never inside)
             if not ok and nulls:
                 null = np.zeros(m.shape, dtype=bool)
@@ -457,6 +451,16 @@ def _plan(model: type[Message]) -> _Plan:
         np.array([c.nullable for c in cols]),
         tuple(c for c in spec(ROWS[model]) if c.kind == "str"),
     )
+
+
+@cache
+def _bounds(model: type[Message], present: tuple[tuple[str, int], ...]) -> tuple[np.ndarray, ...]:
+    """For the rows of the stacked float columns present (name, width): each row's column
+    index in the plan, and its bounds as column vectors."""
+    plan = _plan(model)
+    where = {n: i for i, n in enumerate(plan.names)}
+    idx = np.concatenate([np.full(w, where[n]) for n, w in present])
+    return idx, plan.ge[idx, None], plan.gt[idx, None], plan.le[idx, None], plan.lt[idx, None]
 
 
 def _width(v: np.ndarray) -> int:
