@@ -1,7 +1,8 @@
 """`errxfer tail`: live messages under a key expression, one JSON line each, as they come.
 
 Each line is `{"key", "encoding", "t_recv", "payload"}`: the payload decoded as JSON when it is
-JSON, else shown as it came (text, undecodable bytes replaced). A ring inbox keeps the bus from
+JSON, an Arrow scan as its columnar JSON, else shown as it came (text, undecodable bytes
+replaced). A ring inbox keeps the bus from
 waiting on a slow terminal: what printing could not keep up with is dropped and counted.
 """
 
@@ -12,6 +13,7 @@ import threading
 from dataclasses import dataclass
 from typing import IO
 
+from errxfer.schemas import codec, columns
 from errxfer.services.bus.inbox import Inbox, Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
@@ -25,14 +27,28 @@ class TailResult:
 
 def line(item: Received) -> str:
     """One received sample as a JSON line."""
-    text = item.payload.decode("utf-8", errors="replace")
-    try:
-        payload: object = json.loads(text)
-    except ValueError:  # not JSON: shown as it came
-        payload = text
+    payload: object
+    if item.encoding == columns.ARROW_ENCODING:
+        payload = _arrow(item.payload)
+    else:
+        text = item.payload.decode("utf-8", errors="replace")
+        try:
+            payload = json.loads(text)
+        except ValueError:  # not JSON: shown as it came
+            payload = text
     return json.dumps(
         {"key": item.key, "encoding": item.encoding, "t_recv": item.t_recv, "payload": payload}
     )
+
+
+def _arrow(payload: bytes) -> object:
+    """An Arrow scan as its columnar JSON (the rows its checks refuse left out)."""
+    for model in columns.COLUMNAR:
+        try:
+            return json.loads(columns.encode_json(columns.decode_arrow(model, payload)))
+        except codec.DecodeError:
+            continue
+    return payload.decode("utf-8", errors="replace")
 
 
 def tail(

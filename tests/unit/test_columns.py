@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -246,3 +247,16 @@ def test_a_batch_is_admitted_exactly_when_its_plots_one_by_one_would_be(seed):
 
 def _copy(source: Source) -> Source:
     return Source(list(source.epochs), source.candidate)
+
+
+def test_tail_shows_an_arrow_scan_as_its_columnar_json():
+    from errxfer.services.bus.inbox import Received
+    from errxfer.services.recording.tail import line
+
+    plots = [RadarPlot(**{**GOOD, "plot_id": i, "range_m": 1000.0 + i}) for i in range(3)]
+    batch = of_rows(RadarScanColumns, "R1", 7, plots)
+    shown = json.loads(
+        line(Received("errxfer/radar_scan/R1", encode_arrow(batch), ARROW_ENCODING, 1.0))
+    )
+    assert shown["payload"] == json.loads(encode_json(batch))
+    assert shown["payload"]["range_m"] == [1000.0, 1001.0, 1002.0]
