@@ -18,7 +18,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import ClassVar, Literal
 
 from errxfer.schemas import codec, columns
@@ -26,6 +26,7 @@ from errxfer.schemas.columns import Columns
 from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
 from errxfer.schemas.messages import Message
 from errxfer.services.bus.inbox import Inbox, Policy, Received
+from errxfer.services.bus.metrics import Metrics, SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 
@@ -47,6 +48,9 @@ class Service(ABC):
         self.inbox = Inbox(inbox_capacity, self.policy)
         self.processed = 0
         self.counters: Counter[str] = Counter()  # the node's, kept after it closes
+        self.metrics = Metrics(
+            lambda: dict(self.counters), lambda: len(self.inbox), self.sensor_readings
+        )
         self._progress = threading.Condition()
         self._node: Node | None = None
         self._keys: dict[str, tuple[Parsed | None, type[Message] | None]] = {}  # parse, schema
@@ -63,6 +67,15 @@ class Service(ABC):
 
     def setup(self, node: Node) -> None:  # noqa: B027 (an optional hook)
         """Declare anything else (queryables) once the node is open."""
+
+    def describe(self) -> str:
+        """What the service serves, for its start-up line (the keys it reads, by default)."""
+        return f"reads {', '.join(self.subscriptions())}"
+
+    def sensor_readings(self) -> Mapping[str, SensorReading]:
+        """Per-sensor counters for the metrics (none, unless the service keeps them). Called
+        from the metrics endpoint's thread."""
+        return {}
 
     @abstractmethod
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
@@ -81,12 +94,21 @@ class Service(ABC):
         """Called once on shutdown, before the session closes."""
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
-        with Node(self.bus, self.name, self.instance, self.counters, self.outputs) as node:
+        with Node(
+            self.bus,
+            self.name,
+            self.instance,
+            self.counters,
+            self.outputs,
+            metrics=self.metrics,
+            serve_metrics=True,
+        ) as node:
             self._node = node
             for key_expr in self.subscriptions():
                 node.subscribe(key_expr, self.inbox)
             self.setup(node)
             node.declare_alive()
+            node.announce(self.describe())
             if ready is not None:
                 ready.set()
             try:

@@ -1,14 +1,21 @@
-"""`errxfer schema`: the wire messages' JSON Schemas, written or checked."""
+"""`errxfer schema`: the wire messages' JSON Schemas and Arrow schemas, written or checked."""
 
 from __future__ import annotations
 
 import argparse
 
+from errxfer.services.cli.options import command
+
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser(
+    p = command(
+        sub,
         "schema",
-        help="write the JSON Schemas (schemas/json/) and Arrow schemas (schemas/arrow/)",
+        "write the JSON Schemas (schemas/json/) and Arrow schemas (schemas/arrow/)",
+        [
+            "errxfer schema  # after changing a message in schemas/messages.py",
+            "errxfer schema --check  # CI: exit 1 if a checked-in schema has drifted",
+        ],
     )
     p.set_defaults(run=run)
     p.add_argument("--check", action="store_true", help="only report drift; exit 1 if any")

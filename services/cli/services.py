@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from errxfer.services.cli.bus import add_bus_arguments, add_wait_for_argument, bus_settings
-from errxfer.services.cli.options import given, setting
+from errxfer.services.cli.bus import (
+    add_bus_arguments,
+    add_metrics_arguments,
+    add_wait_for_argument,
+    bus_settings,
+)
+from errxfer.services.cli.options import command, given, setting
 from errxfer.services.cli.scenario import add_scenario_arguments, load_scenario, near_wall_clock
 from errxfer.services.cli.sites import add_site_arguments, site_settings
 from errxfer.services.tracker.service import TrackerSettings
@@ -14,17 +20,49 @@ from errxfer.services.viewer.service import ViewerSettings
 
 
 def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("router", help="a zenoh router for deployments without zenohd")
+    p = command(
+        sub,
+        "router",
+        "a zenoh router for deployments without zenohd",
+        [
+            "errxfer router  # listen on tcp/127.0.0.1:7447",
+            "errxfer router --listen tcp/127.0.0.1:7500 --connect tcp/10.0.0.2:7447 --plain-tcp",
+        ],
+    )
     p.set_defaults(run=run_router)
     add_bus_arguments(p, mode="router", listen=["tcp/127.0.0.1:7447"], connect=[])
+    add_metrics_arguments(p)
 
-    p = sub.add_parser("simulate", help="stream a scenario's radar, GPS and truth like live feeds")
+    p = command(
+        sub,
+        "simulate",
+        "stream a scenario's radar, GPS and truth like live feeds",
+        [
+            "errxfer simulate  # the default scenario in real time, to tcp/127.0.0.1:7447",
+            "errxfer simulate --scenario s.toml --speed 10 --wait-for correction",
+            "errxfer simulate --fast --scans 50 --rho 0.9 --seed 3",
+        ],
+    )
     p.set_defaults(run=run_simulate)
-    add_scenario_arguments(p, speed_default=1.0)
+    add_scenario_arguments(
+        p,
+        speed_default=1.0,
+        rho="ρ of the simulated errors (default: the scenario's); a correction assumes its own"
+        " (correct --rho)",
+    )
     add_wait_for_argument(p)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
-    p = sub.add_parser("track", help="constant-velocity tracks from raw and corrected plots")
+    p = command(
+        sub,
+        "track",
+        "constant-velocity tracks from raw and corrected plots",
+        [
+            "errxfer track  # tracks of every sensor's raw and corrected plots",
+            "errxfer track --accel-sigma 5 --max-missed 3 --site R1=0,0,30",
+        ],
+    )
     p.set_defaults(run=run_track)
     setting(
         p,
@@ -46,8 +84,18 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, TrackerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
-    p = sub.add_parser("view", help="log everything on the bus to Rerun")
+    p = command(
+        sub,
+        "view",
+        "log everything on the bus to Rerun",
+        [
+            "errxfer view --spawn  # a local Rerun viewer",
+            "errxfer view --serve-web  # the web viewer on 127.0.0.1",
+            "errxfer view --save bus.rrd --rerun-connect rerun+http://HOST:9876/proxy",
+        ],
+    )
     p.set_defaults(run=run_view)
     add_viewer_arguments(p)
     setting(
@@ -69,6 +117,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     )
     add_site_arguments(p, ViewerSettings)
     add_bus_arguments(p)
+    add_metrics_arguments(p)
 
 
 def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -> None:
@@ -89,7 +138,7 @@ def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -
             type=Path,
             default=save,
             metavar="FILE.rrd",
-            help=f"recording (default {save})",
+            help="recording",
         )
         p.add_argument("--no-save", action="store_true", help="keep no recording")
     setting(
@@ -109,6 +158,16 @@ def add_viewer_arguments(p: argparse.ArgumentParser, save: Path | None = None) -
         const=True,
         help="serve the web viewer (127.0.0.1 unless --web-bind)",
     )
+    for field, flag in (("web_port", "--web-port"), ("grpc_port", "--grpc-port")):
+        setting(
+            p,
+            ViewerSettings,
+            field,
+            flag,
+            type=int,
+            metavar="PORT",
+            help=f"the web viewer's {'page' if field == 'web_port' else 'gRPC'} port",
+        )
     setting(
         p,
         ViewerSettings,
@@ -135,9 +194,9 @@ def run_router(args: argparse.Namespace) -> int:
 
     bus = bus_settings(args)
     stop = stop_on_signals()
-    with Node(bus, "router") as node:
+    with Node(bus, "router", serve_metrics=True) as node:
         node.declare_alive()
-        print(f"errxfer router: {bus.mode} on {', '.join(bus.listen) or '-'}", flush=True)
+        node.announce("routes every key")
         while not stop.wait(0.5):
             pass
     return 0
@@ -177,7 +236,12 @@ def run_track(args: argparse.Namespace) -> int:
 
 def run_view(args: argparse.Namespace) -> int:
     from errxfer.services.bus.lifecycle import stop_on_signals
-    from errxfer.services.viewer.service import ViewerService
+    from errxfer.services.viewer.service import PortInUse, ViewerService
 
-    ViewerService(viewer_settings(args), bus_settings(args)).run(stop_on_signals())
+    try:
+        service = ViewerService(viewer_settings(args), bus_settings(args))
+    except PortInUse as e:
+        print(f"errxfer view: {e}", file=sys.stderr)
+        return 2
+    service.run(stop_on_signals())
     return 0

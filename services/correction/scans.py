@@ -28,15 +28,17 @@ import numpy as np
 
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import Columns, concat
-from errxfer.schemas.messages import RadarPlot
+from errxfer.schemas.messages import Quality, RadarPlot
 from errxfer.services.core.calibration import ForgettingState
-from errxfer.services.core.correction import ScanCalibration, SensorState
+from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
+from errxfer.services.core.quality import QualityState
+from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 
 class Plots:
     """A scan's pending plots as column batches, joined when they are read; to the reference
-    finder a sequence of `RadarPlot` (`len`, index, iteration, `pop`)."""
+    finder a sequence of `RadarPlot` (`len`, index, iteration, `drop`)."""
 
     def __init__(self) -> None:
         self._parts: list[Columns] = []
@@ -63,17 +65,22 @@ class Plots:
         assert isinstance(plot, RadarPlot)
         return plot
 
-    def pop(self, i: int) -> RadarPlot:
-        plot = self[i]
-        keep = np.ones(len(self), dtype=bool)
-        keep[i] = False
-        self._parts = [self.columns().select(keep)]
-        return plot
+    def drop(self, rows: set[int]) -> None:
+        """The plots at these rows taken out (a reference's, found by gating)."""
+        if rows:
+            self._parts = [Plots.without(self.columns(), list(rows))]
+
+    @staticmethod
+    def without(batch: Columns, rows: list[int]) -> Columns:
+        """A batch without these rows."""
+        keep = np.ones(len(batch), dtype=bool)
+        keep[rows] = False
+        return batch.select(keep)
 
 
 @dataclass
 class OpenScan:
-    """One scan still open: its reference's plot (once found), the plots waiting for its
+    """One scan still open: its references' plots (once found), the plots waiting for its
     calibration, and the calibration once it is set."""
 
     scan: int
@@ -81,18 +88,20 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)
-    reference: RadarPlot | None = None
+    references: dict[str, RadarPlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
     timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
     calibration: ScanCalibration | None = None
-    reference_id: str | None = None
+    reference_ids: tuple[str, ...] = ()  # the references its calibration used
+    transfer: TransferConfig | None = None  # the transfer it was calibrated with
 
 
 @dataclass
 class SensorRecord:
     """One radar: its calibration state, its open scans and the number through which its scans
-    are closed, its clock epochs, the level of its trust gate, and its counters."""
+    are closed, its clock epochs, the level of its trust gate, and its counters; the references
+    its last calibrated scan used and why the others were not, and its leave-one-out quality."""
 
     sensor_id: str
     state: SensorState
@@ -102,8 +111,14 @@ class SensorRecord:
     closed_through: int = -1
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
-    trust: ForgettingState | None = None  # the level of the innovations used, for the trust gate
+    # per reference: the level of the innovations used, for its trust gate
+    trust: dict[str, ForgettingState] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
+    references: tuple[str, ...] = ()  # the references of its last calibrated scan
+    dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
+    quality_state: QualityState = field(default_factory=QualityState)
+    quality: Quality | None = None  # its wire message after its last scan with a leave-one-out
+    alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
 
     @property
     def next_scan(self) -> int:
@@ -119,10 +134,10 @@ class SensorRecord:
         references: tuple[str, ...],
     ) -> tuple[set[int], list[tuple[int, Refused]]]:
         """File a batch of plots of one scan in its open scan (a later scan completes the
-        earlier ones), a reference's plot as its scan's reference; a plot is refused when
-        implausible, late or repeated. Returns the service's numbers of the scans filed in (the
-        plots' own, unless the radar's counter was reset or jumped) and the plots refused, by
-        row."""
+        earlier ones), each reference's (first) plot as that reference's in its scan; a plot is
+        refused when implausible, late or repeated. Returns the service's numbers of the scans
+        filed in (the plots' own, unless the radar's counter was reset or jumped) and the plots
+        refused, by row."""
         t_s = batch.data["t_s"]
         admission = self.source.admit_batch(t_s, now, batch.scan, bounds)
         if admission is None and len(batch) > 1:
@@ -162,17 +177,28 @@ class SensorRecord:
         if targets is not None:
             labels = targets.tolist()
             scan.labelled |= any(t is not None for t in labels)
-            if scan.reference is None and scan.calibration is None:
-                i = next((i for i, t in enumerate(labels) if t in references), None)
-                if i is not None:
-                    reference = batch.row(i)
-                    assert isinstance(reference, RadarPlot)
-                    scan.reference = reference
-                    keep = np.ones(len(ids), dtype=bool)
-                    keep[i] = False
-                    batch = batch.select(keep)
+            if scan.calibration is None:
+                batch = self._take_references(scan, batch, labels, set(references))
         scan.pending.add(batch)
         return {k}, []
+
+    @staticmethod
+    def _take_references(
+        scan: OpenScan, batch: Columns, labels: list[str | None], references: set[str]
+    ) -> Columns:
+        """Each configured reference's first plot filed as that reference's in its scan (out
+        of the batch); the rest of the batch, to wait for the scan's calibration."""
+        rows: dict[str, int] = {}
+        for i, t in enumerate(labels):
+            if t in references and t not in scan.references and t not in rows:
+                rows[t] = i
+        if not rows:
+            return batch
+        for t, i in rows.items():
+            plot = batch.row(i)
+            assert isinstance(plot, RadarPlot)
+            scan.references[t] = plot
+        return Plots.without(batch, list(rows.values()))
 
     def _rows(
         self,
@@ -196,8 +222,7 @@ class SensorRecord:
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""
         return any(
-            s.pending or (s.reference is not None and s.calibration is None)
-            for s in self.open.values()
+            s.pending or (bool(s.references) and s.calibration is None) for s in self.open.values()
         )
 
     def in_order(

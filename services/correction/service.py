@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -19,10 +20,12 @@ from errxfer.schemas.messages import (
     CorrectedScan,
     GpsFix,
     Message,
+    Quality,
     RadarPlot,
     RadarScan,
 )
 from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
@@ -57,11 +60,31 @@ class CorrectionService(Service):
         )
         self._next_snapshot = 0.0
         self._tokens: dict[str, Any] = {}
+        self._quality_due: dict[str, Quality] = {}  # each sensor's latest, not yet published
+        self._quality_sent: dict[str, tuple[float, bool]] = {}  # when, and with what alarm
+        # (sensor, scan, plot) -> receive time of each plot filed and not yet out (its latency)
+        self._received: dict[tuple[str, int, int], float] = {}
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
         radar = [k for s in owned for k in (self.keys.radar(s), self.keys.radar_scan(s))]
         return [*radar, self.keys.gps()]
+
+    def describe(self) -> str:
+        s = self.settings
+        correlation = s.correlation
+        alpha, rho = correlation.alpha_pair, correlation.rho_pair
+        rho_text = f"alpha {_pair(alpha)} /m" if alpha is not None else f"rho {_pair(rho)}"
+        return (
+            f"sensors {', '.join(s.sensors) or 'all'}, references {', '.join(s.references)},"
+            f" gain {s.gain} ({correlation.model}, {rho_text}), calibrator {s.calibrator.kind};"
+            f" {super().describe()}; publishes {self.keys.corrected()}, answers {self.keys.state()}"
+        )
+
+    def sensor_readings(self) -> Mapping[str, SensorReading]:
+        with self._lock:
+            states = [self.engine.bias_state(s) for s in list(self.engine.sensors)]
+        return {s.sensor_id: SensorReading(s.counters, s.samples) for s in states}
 
     def setup(self, node: Node) -> None:
         if not self.settings.transfers_random_error:
@@ -99,6 +122,7 @@ class CorrectionService(Service):
         with self._lock:
             if isinstance(message, RadarPlot):
                 self.engine.take_plot(message, now)
+                self._filed(message.sensor_id, message.scan, [message.plot_id], received.t_recv)
             elif isinstance(message, GpsFix):
                 self.engine.take_gps(message, now)
             else:
@@ -133,13 +157,33 @@ class CorrectionService(Service):
                 batch = batch.select(~off)
         with self._lock:
             self.scan_form[batch.sensor_id] = form
-            for plot_id, exc in self.engine.take_scan(batch, now):
-                self.node.reject(received, exc.reason, f"plot {plot_id}: {exc.detail}")
+            refused = self.engine.take_scan(batch, now)
+        for plot_id, exc in refused:
+            self.node.reject(received, exc.reason, f"plot {plot_id}: {exc.detail}")
+        ids = batch.data["plot_id"].tolist()
+        if refused:
+            out = {plot_id for plot_id, _ in refused}
+            ids = [i for i in ids if i not in out]
+        self._filed(batch.sensor_id, batch.scan, ids, received.t_recv)
 
     @staticmethod
     def _check_key(sender: str | None, what: str, parsed: Parsed, received: Received) -> None:
         if parsed.chunks[0] != sender:
             raise Refused("key_mismatch", f"{what} of {sender} on {received.key}")
+
+    def _filed(self, sensor_id: str, scan: int, plot_ids: Iterable[int], t_recv: float) -> None:
+        """Remember when plots came in, until they go out (`_publish`) or never will."""
+        for plot_id in plot_ids:
+            self._received[(sensor_id, scan, plot_id)] = t_recv
+
+    def _forget_received(self, now: float) -> None:
+        """A plot goes out within `max_wait_s` of its arrival, a tick later at most; one that
+        has not within twice that and a second never will (a reference's own plot, a plot
+        refused when its scan was calibrated): forgotten, the oldest first."""
+        horizon = now - (2 * self.settings.max_wait_s + 1.0)
+        received = self._received
+        while received and next(iter(received.values())) < horizon:
+            del received[next(iter(received))]
 
     def tick(self, now: float) -> None:
         with self._lock:
@@ -147,6 +191,8 @@ class CorrectionService(Service):
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
+        self._publish_quality(now)
+        self._forget_received(now)
         for sensor, first, last in skipped:
             self.node.lost_scans(self.keys.radar(sensor), first, last)
         self._reject_refused(now)
@@ -168,10 +214,28 @@ class CorrectionService(Service):
         with self._lock:
             out = self.engine.settle(float("inf"))
         self._publish(out)
+        self._publish_quality(float("inf"))
         self._reject_refused(time.time())
         if self.snapshot_path is not None:
             with self._lock:
                 snapshot.save(self.engine, self.snapshot_path)
+
+    def _publish_quality(self, now: float) -> None:
+        """Each sensor's latest Quality on quality/{sensor}: at most one per `quality_interval_s`
+        (the latest one waits), at once when its alarm is raised or cleared."""
+        with self._lock:
+            fresh, self.engine.qualities = self.engine.qualities, {}
+        self._quality_due.update(fresh)
+        for sensor, quality in list(self._quality_due.items()):
+            sent = self._quality_sent.get(sensor)
+            if (
+                sent is None
+                or quality.alarm != sent[1]
+                or now - sent[0] >= self.settings.quality_interval_s
+            ):
+                self.node.publish(self.keys.quality(sensor), quality)
+                self._quality_sent[sensor] = (now, quality.alarm)
+                del self._quality_due[sensor]
 
     def _reject_refused(self, now: float) -> None:
         """Rejections of the plots the engine refused only when their scan was calibrated (a
@@ -188,7 +252,12 @@ class CorrectionService(Service):
         sensors that send scans, in the form they send (row-wise JSON, columnar JSON, Arrow),
         and row-wise to every other sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[Columns]] = {}
+        sent, latency, received = time.time(), self.metrics.latency, self._received
         for batch in batches:
+            for plot_id in batch.data["plot_id"].tolist():
+                t_recv = received.pop((batch.sensor_id, batch.scan, plot_id), None)
+                if t_recv is not None:
+                    latency.observe(sent - t_recv)
             if self.settings.scan_outputs or batch.sensor_id in self.scan_form:
                 scans.setdefault((batch.sensor_id, batch.scan), []).append(batch)
             else:
@@ -207,3 +276,10 @@ class CorrectionService(Service):
 
 def _skew(t_s: float, skew: float, t_recv: float) -> str:
     return f"t_s {t_s} is more than {skew} s from the receive time {t_recv:.3f}"
+
+
+def _pair(values: tuple[float, float] | None) -> str:
+    """A per-channel (range, bearing) pair as typed: one value when both are the same."""
+    if values is None:
+        return "none"
+    return f"{values[0]:g}" if values[0] == values[1] else f"{values[0]:g} {values[1]:g}"

@@ -19,11 +19,13 @@ from errxfer.schemas.scenario import (
 )
 from errxfer.services.config import make_transfer_config
 from errxfer.services.core.frames import AzimuthConvention
+from errxfer.services.core.quality import QualityConfig
 from errxfer.services.correction.engine import EngineConfig
 from errxfer.services.correction.plausibility import Bounds
 from errxfer.services.sites import Sites, scenario_sites
 
 LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
+AUTO = "auto"  # in `references`: every target whose GPS arrives is a reference too
 
 
 class CorrectionSettings(Sites):
@@ -32,7 +34,19 @@ class CorrectionSettings(Sites):
     model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="ignore", frozen=True)
 
     references: list[Identifier] = Field(
-        default_factory=lambda: ["T1"], min_length=1, description="reference (GPS-carrying) targets"
+        default_factory=lambda: ["T1"],
+        min_length=1,
+        description=(
+            "reference (GPS-carrying) targets; `auto` among them: every target whose GPS fixes"
+            " arrive is a reference too (up to `max_references`), used in the scans of a"
+            " labelled feed that have its plot"
+        ),
+    )
+    max_references: int = Field(
+        default=64,
+        ge=1,
+        le=10_000,
+        description="references whose GPS the service keeps, configured and `auto` ones",
     )
     sensors: list[Identifier] = Field(
         default_factory=list, description="sensors this instance owns; empty: every sensor"
@@ -196,6 +210,41 @@ class CorrectionSettings(Sites):
         description="the samples confirming a new epoch must arrive over at least this long, s:"
         " a burst of forged samples is never taken for a clock change",
     )
+    fit_alpha: bool = Field(
+        default=False,
+        description=(
+            "fit α of eq. (1), ρ = exp(-α·d), per sensor and channel (elevation takes the"
+            " bearing's) from the pairs of references seen in the same scan, and use it once the"
+            " fit has enough pairs (10); until then the configured ρ or α. Needs two references"
+            " in a scan"
+        ),
+    )
+    quality_window_scans: int = Field(
+        default=50,
+        ge=1,
+        le=100_000,
+        description=(
+            "scans with two or more references whose leave-one-out residuals make the quality"
+            " (RMSE, NEES and its 95 % band)"
+        ),
+    )
+    quality_alarm_s: float = Field(
+        default=120.0,
+        ge=0,
+        le=86_400,
+        description=(
+            "the quality alarm is raised when the NEES stays out of its band this long (on the"
+            " scans' clock), s: at least twice the window's duration, so that one window out by"
+            " chance (5 % of them) does not raise it"
+        ),
+    )
+    quality_interval_s: float = Field(
+        default=1.0,
+        ge=0,
+        le=3600,
+        description="least time between two Quality messages of a sensor (an alarm's change goes"
+        " out at once), s",
+    )
     min_site_range_m: float = Field(
         default=100.0,
         ge=0,
@@ -214,7 +263,9 @@ class CorrectionSettings(Sites):
 
     def engine_config(self) -> EngineConfig:
         return EngineConfig(
-            references=tuple(self.references),
+            references=tuple(r for r in self.references if r != AUTO),
+            auto_references=AUTO in self.references,
+            max_references=self.max_references,
             transfer=make_transfer_config(self.gain, self.correlation, self.calibrator, self.c),
             sites=self.core_sites(),
             gate_probability=self.gate_probability,
@@ -240,6 +291,10 @@ class CorrectionSettings(Sites):
                 confirm_s=self.confirm_s,
             ),
             min_site_range_m=self.min_site_range_m,
+            fit_alpha=self.fit_alpha,
+            quality=QualityConfig(
+                window_scans=self.quality_window_scans, alarm_s=self.quality_alarm_s
+            ),
         )
 
     @field_validator("correlation")
@@ -262,7 +317,7 @@ class CorrectionSettings(Sites):
         the scenario's own clock (no clock-skew check)."""
         values: dict[str, object] = {
             "max_clock_skew_s": None,
-            "references": [scenario.reference.id],
+            "references": [t.id for t in scenario.references],
             "gain": scenario.gain,
             "correlation": scenario.correlation.model_copy(
                 update={"rho": scenario.correlation.rho_pair}

@@ -1,10 +1,12 @@
 """The correction's state on disk: written atomically, read back at start-up.
 
 The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
-reference, counters, trust level and clock epochs, and each reference's GPS history and epochs;
-scans still open are not kept (a graceful stop flushes them first). Every piece of it is a frozen
-dataclass of arrays, numbers and enums, written and read by one codec (`plain`, `from_plain`)
-that the dataclass's own field types drive. The document is format 1.
+reference, counters, trust level per reference, clock epochs and α fit, and each reference's GPS
+history and epochs; scans still open are not kept (a graceful stop flushes them first). Every
+piece of it is a frozen dataclass of arrays, numbers and enums, written and read by one codec
+(`plain`, `from_plain`) that the dataclass's own field types drive. The document is format 2;
+format 1 (one trust level per sensor, before several references) is read too, its level taken
+as each reference's.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -28,12 +30,14 @@ import numpy as np
 from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import SensorState
 from errxfer.services.core.registration import Fix, GpsHistory
+from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
 
 log = logging.getLogger(__name__)
-FORMAT = 1
+FORMAT = 2
+READS = (1, 2)
 
 
 # one codec for frozen dataclasses of arrays, numbers and enums ---------------------------------
@@ -90,8 +94,9 @@ def export_state(engine: CorrectionEngine) -> dict[str, Any]:
                 "closed_through": rec.next_scan - 1,
                 "last_reference": rec.last_reference,
                 "counters": dict(rec.counters),
-                "trust": None if rec.trust is None else plain(rec.trust),
+                "trust": {ref: plain(level) for ref, level in rec.trust.items()},
                 "epochs": plain(rec.source.epochs),
+                "alpha_fit": None if rec.alpha_fit is None else plain(rec.alpha_fit),
             }
             for sid, rec in engine.sensors.items()
         },
@@ -104,7 +109,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     """Restore what `export_state` gave; refuse a snapshot of another configuration."""
     config = engine.config
     cal = config.transfer.calibrator
-    if doc.get("format") != FORMAT or doc.get("calibrator") != cal.kind:
+    if doc.get("format") not in READS or doc.get("calibrator") != cal.kind:
         raise ValueError(f"snapshot of calibrator {doc.get('calibrator')!r}, not {cal.kind!r}")
     if sorted(doc.get("references", [])) != sorted(config.references):
         got, wanted = doc.get("references"), list(config.references)
@@ -121,15 +126,27 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             source=Source([from_plain(Epoch, e) for e in s.get("epochs", [])]),
         )
         rec.counters.update(s["counters"])
-        if s.get("trust") is not None:
-            rec.trust = from_plain(ForgettingState, s["trust"])
+        trust = s.get("trust")
+        if doc["format"] == 1:  # one level for the sensor: each reference's
+            trust = {} if trust is None else dict.fromkeys(config.references, trust)
+        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in trust.items()}
+        if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
+            kept = s.get("alpha_fit")
+            fit = from_plain(AlphaFit, kept) if kept is not None else None
+            rec.alpha_fit = (
+                alpha_fit_init(rec.channels, config.transfer.correlation)
+                if fit is None
+                else dataclasses.replace(fit, pairs=fit.pairs.astype(np.int64))
+            )
         engine.sensors[sid] = rec
-    for ref, fixes in doc["gps"].items():
+    kept = [r for r in doc["gps"] if r in config.references or config.auto_references]
+    for ref in kept[: config.max_references]:  # an `auto` one's only when still taken
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))
-        for f in fixes:
+        for f in doc["gps"][ref]:
             history.add(from_plain(Fix, f))
     for ref, epochs in doc.get("gps_epochs", {}).items():
-        engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+        if ref in engine.gps.histories:
+            engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
 
 
 # the file ------------------------------------------------------------------------------------

@@ -1,27 +1,32 @@
 """The correction's wire messages: plots in as arrays, corrections out as columns
-(`CorrectedScanColumns`: one CorrectedPlot per row), a sensor's state as `BiasState`."""
+(`CorrectedScanColumns`: one CorrectedPlot per row), a sensor's state as `BiasState`, its
+leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from errxfer.schemas.columns import Columns, CorrectedScanColumns, RadarScanColumns, concat
-from errxfer.schemas.messages import BiasParameter, BiasState, RadarPlot
+from errxfer.schemas.messages import Alpha, BiasParameter, BiasState, Quality, RadarPlot
+from errxfer.services.core import quality
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
+from errxfer.services.core.geometry import per_channel
+from errxfer.services.core.spatial import alpha_estimate
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
     from errxfer.services.correction.scans import SensorRecord
 
 
-def corrected(plots: Columns, corr: Correction, reference_id: str | None) -> Columns:
+def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | None]) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
-    diagonal covariance (row-major), checked as the per-plot model would check each (the guard
-    against a bad number: a row that fails raises, and the engine contains its scan)."""
+    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row),
+    checked as the per-plot model would check each (the guard against a bad number: a row that
+    fails raises, and the engine contains its scan)."""
     n, channels = corr.z.shape
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
@@ -35,7 +40,7 @@ def corrected(plots: Columns, corr: Correction, reference_id: str | None) -> Col
         "target_id": plots.column("target_id"),
         "covariance": cov,
         "systematic_time_s": np.full(n, tau),
-        "reference_target_id": np.full(n, reference_id, dtype=object),
+        "reference_target_id": np.array(reference_ids, dtype=object),
         "status": np.full(n, corr.status.value, dtype=object),
         "reason": np.full(n, corr.reason, dtype=object),
     }
@@ -89,6 +94,7 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         for name, p in cal.parameters_state(rec.state.calibration).items()
     } or None
     convention = config.convention(sensor_id)
+    alpha = alpha_state(rec, config)
     return BiasState(
         sensor_id=sensor_id,
         calibrator=cal.kind,
@@ -112,4 +118,62 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         stale=stale,
         last_plot_recv_s=rec.last_plot_recv_s,
         parameters=parameters,
+        references=list(rec.references),
+        dropped=dict(rec.dropped),
+        alpha=alpha,
+        quality=rec.quality,
+    )
+
+
+def alpha_state(rec: SensorRecord, config: EngineConfig) -> Alpha | None:
+    """α of eq. (1) the sensor's scans use: configured; or to be fitted (`fit_alpha`): the
+    configured start (α, or none for a fixed ρ) until the fit gives one, then the fit with its
+    sd (none where the data bound it from one side only); None for a fixed ρ not fitted."""
+    configured = config.transfer.alpha_per_m
+    n = rec.channels
+    if rec.alpha_fit is None and configured is None:
+        return None
+    start = [None] * n if configured is None else per_channel(configured, n).tolist()
+    if rec.alpha_fit is None:
+        return Alpha(source="configured", **_alpha_fields(start, [None] * n))
+    est = alpha_estimate(rec.alpha_fit)
+    if not np.all(np.isfinite(est.alpha_per_m)):
+        return Alpha(source="initial", pairs=est.pairs, **_alpha_fields(start, [None] * n))
+    sd = [v if np.isfinite(v) else None for v in est.sd_per_m.tolist()]
+    return Alpha(source="fitted", pairs=est.pairs, **_alpha_fields(est.alpha_per_m.tolist(), sd))
+
+
+def _alpha_fields(alpha: Sequence[float | None], sd: Sequence[float | None]) -> dict[str, Any]:
+    three = len(alpha) == 3
+    return {
+        "range_per_m": alpha[0],
+        "bearing_per_m": alpha[1],
+        "elevation_per_m": alpha[2] if three else None,
+        "sd_range_per_m": sd[0],
+        "sd_bearing_per_m": sd[1],
+        "sd_elevation_per_m": sd[2] if three else None,
+    }
+
+
+def quality_message(
+    sensor_id: str, references: Sequence[str], q: quality.Quality, window_scans: int
+) -> Quality:
+    """The core's leave-one-out quality as its wire message."""
+    rmse = q.rmse.tolist()
+    return Quality(
+        sensor_id=sensor_id,
+        t_s=q.t_s,
+        references=list(references),
+        window_scans=window_scans,
+        samples=q.samples,
+        dof=len(rmse),
+        rmse_range_m=rmse[0],
+        rmse_bearing_rad=rmse[1],
+        rmse_elevation_rad=rmse[2] if len(rmse) > 2 else None,
+        rmse_position_m=q.rmse_position_m,
+        nees=q.nees,
+        nees_low=q.band[0],
+        nees_high=q.band[1],
+        alarm=q.alarm,
+        reason=q.reason,
     )

@@ -11,17 +11,26 @@ from typing import Any
 import numpy as np
 import pytest
 
-from errxfer.schemas import codec, columns
+from errxfer.schemas import BiasState, Scenario, codec, columns
 from errxfer.schemas.columns import ARROW_ENCODING, RadarScanColumns, of_rows
 from errxfer.schemas.keys import Keys
-from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.messages import (
+    CorrectedPlot,
+    CorrectedScan,
+    GpsFix,
+    Quality,
+    RadarPlot,
+    RadarScan,
+)
 from errxfer.services.bus.node import Node
 from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
 from tests.integration.conftest import TIMEOUT_S, running
 from tests.integration.test_pipeline import SCENARIO, corrected_count
+from tests.integration.test_prometheus import scrape
 from tests.offline import offline_corrections
+from tests.unit.test_correction_engine import MULTI
 
 KEYS = Keys()
 FORMS = {  # how the feed sends its plots -> the encoding its corrections come back in
@@ -32,7 +41,7 @@ FORMS = {  # how the feed sends its plots -> the encoding its corrections come b
 }
 
 
-def _messages(form: str, seed: int) -> list[tuple[str, bytes, str]]:
+def _messages(form: str, seed: int, scenario: Scenario = SCENARIO) -> list[tuple[str, bytes, str]]:
     """The feed's GPS fixes and plots (a scan per message unless `plot`), as (key, payload,
     encoding), each scan sent once its last plot is in."""
     out: list[tuple[str, bytes, str]] = []
@@ -51,7 +60,7 @@ def _messages(form: str, seed: int) -> list[tuple[str, bytes, str]]:
             out.append((key, *columns.encode(batch, arrow=form == "arrow")))
         scan.clear()
 
-    for m in feed(SCENARIO, seed):
+    for m in feed(scenario, seed):
         if isinstance(m, GpsFix):
             out.append((KEYS.gps(m.target_id), codec.encode(m), codec.encoding(GpsFix)))
         elif isinstance(m, RadarPlot) and form == "plot":
@@ -149,6 +158,52 @@ def test_a_scans_bad_rows_are_rejected_each_and_its_good_rows_corrected(client, 
         (reason, f"plot {plot_id}") for plot_id, reason in bad.values()
     )
     assert {r.key for r in rejections} == {KEYS.radar_scan("R1")}
+
+
+def test_four_references_in_arrow_scans_with_their_quality_and_latency(client, observe):
+    """Where scans as columns meet several references: MULTI's plots as Arrow scans through a
+    real correction service with its metrics on. Every plot, each reference's own corrected from
+    the three others, is the offline core's to 1e-9, once, back in Arrow; the leave-one-out
+    Quality of the four comes on quality/R1 and is the state's; a latency for each plot out."""
+    seed = 7
+    watch = observe(KEYS.corrected_scan("**"), KEYS.quality("**"))
+    settings = CorrectionSettings.from_scenario(
+        MULTI, max_clock_skew_s=None, quality_interval_s=0.0
+    )
+    correction = CorrectionService(settings, client.model_copy(update={"metrics_port": 0}))
+    want = offline_corrections(MULTI, feed(MULTI, seed))
+    last_t_s = float(MULTI.steps - 1)
+
+    def done(samples) -> bool:
+        scans = [s for s in samples if s.key.startswith(KEYS.corrected_scan(""))]
+        qualities = watch.messages(KEYS.quality(""), KEYS)
+        return len(_corrected(scans)) >= len(want) and any(q.t_s >= last_t_s for q in qualities)
+
+    with running(correction), Node(client, "feeder") as feeder:
+        assert feeder.wait_subscribed(KEYS.radar_scan("R1"), TIMEOUT_S)
+        for key, payload, encoding in _messages("arrow", seed, MULTI):
+            feeder.publish_raw(key, payload, encoding)
+        assert watch.wait_for(done)
+        url = correction.node.metrics_url
+        assert url is not None
+        page = scrape(url)
+        state = codec.decode(BiasState, feeder.query_now(KEYS.state("R1"))[0][1])
+    scans = watch.on(KEYS.corrected_scan(""))
+    assert {s.encoding for s in scans} == {ARROW_ENCODING}
+    got = _corrected(scans)
+    assert sorted((p.scan, p.plot_id) for p in got) == sorted((k[1], k[2]) for k in want)
+    for plot in got:
+        z, var, status = want[(plot.sensor_id, plot.scan, plot.plot_id)]
+        assert plot.status == status
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-9)
+    own = [p for p in got if p.target_id is not None and p.target_id in "ABCD"]
+    assert len(own) == 4 * (MULTI.steps - 1)
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own)
+    quality = watch.messages(KEYS.quality(""), KEYS)[-1]
+    assert isinstance(quality, Quality) and quality.references == ["A", "B", "C", "D"]
+    assert quality == state.quality and quality.samples > 0
+    assert page[("errxfer_latency_seconds_count", frozenset())] == len(got)
 
 
 def test_the_readme_arrow_subscriber_decodes_a_running_pipelines_scans(client, router):

@@ -1,10 +1,13 @@
 """The correction engine against an independent offline loop over the same feed."""
 
+import json
+
 import numpy as np
 import pytest
 
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.messages import Quality
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
@@ -347,7 +350,7 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
             None,
         )
         with pytest.raises(ValueError, match="corrected plot 1: not_finite: range_m"):
-            corrected(plots, corr, "T1")
+            corrected(plots, corr, ["T1"] * len(plots))
 
 
 def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():
@@ -396,8 +399,8 @@ def test_scans_lost_in_transit_are_counted_not_silent():
 def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exactly():
     """A snapshot file as the engine wrote it before its split into roles (format 1: a 3-D bias
     model with its `in_use` flags, ECEF fixes, a trust level and clock epochs, after scans 0..7)
-    restores into today's engine, is written back the same, and corrects scans 8.. exactly as
-    an engine that ran the whole feed."""
+    restores into today's engine, is written back the same in format 2 (its trust level as its
+    one reference's), and corrects scans 8.. exactly as an engine that ran the whole feed."""
     import json
     from pathlib import Path
 
@@ -412,10 +415,336 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
 
     restored = CorrectionEngine(settings.engine_config())
     assert snapshot.load(restored, path)
-    assert json.loads(json.dumps(snapshot.export_state(restored))) == json.loads(path.read_text())
+    old = json.loads(path.read_text())
+    for sensor in old["sensors"].values():
+        sensor["trust"] = {"T1": sensor["trust"]}
+        sensor["alpha_fit"] = None
+    assert json.loads(json.dumps(snapshot.export_state(restored))) == {**old, "format": 2}
     after: list[CorrectedPlot] = []
     for m in messages[cut:]:
         after += take(restored, m)
     after += restored.on_tick(1e9)
     assert after
     assert [p.model_dump() for p in after] == [p.model_dump() for p in whole if p.scan >= 8]
+
+
+# several references -----------------------------------------------------------------------------
+SQUARE = [
+    {"id": "A", "reference": True, "start_m": [18_000, 28_000], "velocity_mps": [-150, 40]},
+    {"id": "B", "reference": True, "start_m": [22_000, 28_000], "velocity_mps": [-150, 40]},
+    {"id": "C", "reference": True, "start_m": [18_000, 32_000], "velocity_mps": [-150, 40]},
+    {"id": "D", "reference": True, "start_m": [22_000, 32_000], "velocity_mps": [-150, 40]},
+    {"id": "X", "start_m": [20_000, 30_000], "velocity_mps": [-150, 40]},
+    {"id": "Y", "start_m": [26_000, 30_000], "velocity_mps": [-120, 60]},
+]
+MULTI = Scenario.model_validate(
+    {
+        "steps": 40,
+        "bias": {"range_m": 80.0, "bearing_rad": 0.002},
+        "gain": "mmse",
+        "correlation": {"alpha_per_m": 1e-4},
+        "targets": SQUARE,
+    }
+)
+
+
+def test_engine_equals_the_offline_core_with_four_references():
+    """Every plot, the references' own ones included (each corrected from the three others),
+    as `calibrate`, `apply` and `leave_one_out` give them offline, to 1e-9."""
+    messages = feed(MULTI, seed=7)
+    want = offline_corrections(MULTI, messages)
+    engine, got = run_engine(MULTI, messages)
+    assert len(got) == len(want) == 6 * 40 - 4  # scan 0 has no GPS yet: its references wait
+    by_id = {(p.sensor_id, p.scan, p.plot_id): p for p in got}
+    assert len(by_id) == len(got)
+    for key, (z, var, status) in want.items():
+        plot = by_id[key]
+        assert plot.status == status
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-9)
+    own = [p for p in got if p.target_id in "ABCD" and p.scan == 10]
+    assert sorted(p.target_id for p in own) == ["A", "B", "C", "D"]
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own)  # never itself
+    state = engine.bias_state("R1")
+    assert state.references == ["A", "B", "C", "D"] and state.dropped == {}
+    assert state.quality is not None and state.quality.references == ["A", "B", "C", "D"]
+
+
+def test_with_one_reference_configured_the_others_are_targets_as_today():
+    """Only A configured: B, C, D are plots like X and Y, and nothing of the leave-one-out."""
+    one = MULTI.model_copy(
+        update={
+            "targets": [
+                MULTI.targets[0],
+                *[t.model_copy(update={"reference": False}) for t in MULTI.targets[1:]],
+            ]
+        }
+    )
+    messages = [m for m in feed(one, seed=7) if not (isinstance(m, GpsFix) and m.target_id != "A")]
+    want = offline_corrections(one, messages)
+    engine, got = run_engine(one, messages)
+    assert len(got) == len(want) == 5 * 40
+    for plot in got:
+        z, _, status = want[(plot.sensor_id, plot.scan, plot.plot_id)]
+        assert plot.status == status
+        assert plot.reference_target_id == ("A" if plot.scan > 0 else None)
+        np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
+    assert engine.bias_state("R1").quality is None
+
+
+def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
+    """C's GPS (1 Hz) jumps 600 m for scans 20-24 (its trust gate drops it), D's stops after
+    scan 30 (dropped once its scan times out): the other references calibrate every scan, the
+    dropped ones' reasons are in the state, and X is corrected throughout."""
+    scenario = MULTI.model_copy(update={"feed": MULTI.feed.model_copy(update={"gps_rate_hz": 1.0})})
+    messages = []
+    for m in feed(scenario, seed=7):
+        if isinstance(m, GpsFix) and m.target_id == "C" and 19.5 <= m.t_s <= 24.5:
+            m = m.model_copy(update={"x_m": (m.x_m or 0.0) + 600.0})
+        if isinstance(m, GpsFix) and m.target_id == "D" and m.t_s > 30.5:
+            continue
+        messages.append(m)
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(MULTI).engine_config())
+    got: list[CorrectedPlot] = []
+    states = {}
+    for m in messages:
+        if isinstance(m, RadarPlot | GpsFix):
+            got += take(engine, m, now=m.t_s)
+            states[int(m.t_s)] = engine.bias_state("R1")
+    got += engine.on_tick(now=1e9)
+    x = [p for p in got if p.target_id == "X" and p.scan >= 1]
+    assert len(x) == 39 and {p.status for p in x} == {"corrected"}
+    at_jump = states[22]
+    assert at_jump.references == ["A", "B", "D"]
+    assert "GPS jump" in at_jump.dropped["C"]
+    assert engine.bias_state("R1").counters["reference_untrusted"] >= 1
+    last = engine.bias_state("R1")
+    assert last.references == ["A", "B", "C"] and "no GPS fix after the plot" in last.dropped["D"]
+    assert not any(p.target_id == "C" and 20 <= p.scan <= 24 for p in got)  # not from a jump
+
+
+LONG = MULTI.model_copy(
+    update={"steps": 300, "feed": MULTI.feed.model_copy(update={"gps_rate_hz": 1.0})}
+)  # the errors share ρ = exp(-1e-4·d) between every pair of targets
+
+
+def run_quality(correlation: dict, fit_alpha: bool = False):
+    """LONG through the engine with a model (its ρ or α), the quality over 20 scans and the
+    alarm after 40 s; the sensor's state after every scan with a leave-one-out."""
+    settings = CorrectionSettings.from_scenario(
+        LONG,
+        correlation=correlation,
+        quality_window_scans=20,
+        quality_alarm_s=40.0,
+        fit_alpha=fit_alpha,
+    )
+    engine = CorrectionEngine(settings.engine_config())
+    qualities: list[Quality] = []
+    for m in feed(LONG, seed=3):
+        if isinstance(m, RadarPlot | GpsFix):
+            take(engine, m, now=m.t_s)
+            qualities += engine.qualities.values()
+            engine.qualities.clear()
+    return engine, qualities
+
+
+def test_the_quality_alarm_stays_quiet_on_the_right_model_and_fires_on_a_wrong_one():
+    """ρ = exp(-1e-4·d), as simulated: NEES in its band, no alarm in 300 scans. ρ = 0.999 or
+    α ten times too small: the covariance is too optimistic (NEES above its band); α ten times
+    too large: too pessimistic (below); the alarm fires, with the reason, after 40 s."""
+    _, right = run_quality({"alpha_per_m": 1e-4})
+    assert len(right) == 299 and not any(q.alarm for q in right)
+    last = right[-1]
+    assert last.nees_low <= last.nees <= last.nees_high and last.samples == 20 * 4
+    for correlation, side, what in (
+        ({"rho": 0.999}, "above", "optimistic"),
+        ({"alpha_per_m": 1e-5}, "above", "optimistic"),
+        ({"alpha_per_m": 1e-3}, "below", "pessimistic"),
+    ):
+        _, wrong = run_quality(correlation)
+        first = next(i for i, q in enumerate(wrong) if q.alarm)
+        assert 40 <= first < 120, correlation
+        reason = wrong[-1].reason
+        assert reason is not None and f"{side} its band" in reason and f"too {what}" in reason
+
+
+def test_alpha_fitted_online_comes_within_20_percent_and_is_used():
+    """From a wrong start (ρ = 0.999), --fit-alpha: after 300 scans of four references the fit
+    is within 20 % of the simulated α = 1e-4 /m in both channels (within 3 sd), the state says
+    so, the correction uses it (the quality is back in its band), and the snapshot keeps it."""
+    from errxfer.services.correction import snapshot
+
+    engine, qualities = run_quality({"rho": 0.999}, fit_alpha=True)
+    alpha = engine.bias_state("R1").alpha
+    assert alpha is not None and alpha.source == "fitted" and alpha.pairs == 299 * 6
+    for value, sd in (
+        (alpha.range_per_m, alpha.sd_range_per_m),
+        (alpha.bearing_per_m, alpha.sd_bearing_per_m),
+    ):
+        assert value == pytest.approx(1e-4, rel=0.2)
+        assert sd is not None and abs(value - 1e-4) < 3 * sd
+    assert not qualities[-1].alarm
+    rec = engine.sensors["R1"]
+    assert rec.alpha_fit is not None
+    restored = CorrectionEngine(engine.config)
+    snapshot.import_state(restored, json.loads(json.dumps(snapshot.export_state(engine))))
+    assert restored.bias_state("R1").alpha == alpha
+
+
+def unlabelled(messages: list) -> list:
+    return [
+        m.model_copy(update={"target_id": None}) if isinstance(m, RadarPlot) else m
+        for m in messages
+    ]
+
+
+def test_an_unlabelled_feed_gates_each_reference_and_gives_the_labelled_numbers():
+    labelled = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    _, got_l = run_engine(MULTI, labelled)
+    engine, got_u = run_engine(MULTI, unlabelled(labelled), known_small_bias(MULTI))
+    by_u = {(p.scan, p.plot_id): p for p in got_u}
+    for a in got_l:
+        b = by_u[(a.scan, a.plot_id)]
+        assert (a.status, a.target_id, a.reference_target_id) == (
+            b.status,
+            b.target_id if a.target_id in "ABCD" else a.target_id,
+            b.reference_target_id,
+        )
+        assert a.range_m == pytest.approx(b.range_m, abs=1e-9)
+        assert a.bearing_rad == pytest.approx(b.bearing_rad, abs=1e-12)
+    assert engine.bias_state("R1").references == ["A", "B", "C", "D"]
+
+
+def test_a_plot_two_references_choose_serves_neither():
+    """B's plots are missing and its GPS is A's: A's plot is both references' choice, so
+    neither uses it (C and D calibrate), and it goes out as a plot corrected from them."""
+    messages: list[RadarPlot | GpsFix] = []
+    for m in feed(MULTI, seed=7):
+        if isinstance(m, RadarPlot) and m.target_id == "B":
+            continue
+        if isinstance(m, GpsFix) and m.target_id == "B":
+            continue
+        if isinstance(m, GpsFix) and m.target_id == "A":
+            messages.append(m.model_copy(update={"target_id": "B"}))
+        if isinstance(m, RadarPlot | GpsFix):
+            messages.append(m)
+    engine, got = run_engine(MULTI, unlabelled(messages), known_small_bias(MULTI))
+    state = engine.bias_state("R1")
+    assert state.references == ["C", "D"]
+    assert set(state.dropped) == {"A", "B"}
+    assert all("another reference's choice" in why for why in state.dropped.values())
+    assert state.counters["reference_shared"] == 2 * (MULTI.steps - 1)
+    a_plot = [p for p in got if p.scan == 10 and p.target_id is None]
+    assert len(a_plot) == 3 and {p.status for p in a_plot} == {"corrected"}  # A's, X's, Y's
+
+
+def test_references_auto_takes_every_target_whose_gps_arrives():
+    """`--reference auto`: the four GPS-carrying targets become references as their fixes come,
+    and the correction is the one that names them (to 1e-9); without `auto` the GPS of a target
+    not named is refused, and with it beyond `max_references` too."""
+    messages = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    _, named = run_engine(MULTI, messages)
+    auto = CorrectionSettings.from_scenario(MULTI, references=["auto"])
+    engine, got = run_engine(MULTI, messages, auto)
+    assert engine.config.references == () and engine.gps.references == ("A", "B", "C", "D")
+    by_id = {(p.scan, p.plot_id): p for p in got}
+    first = [p for p in got if p.scan == 0]  # before their first fix, targets like the others
+    assert len(first) == 6 and {p.reason for p in first} == {
+        "not calibrated yet; no reference in scan 0"
+    }
+    assert len(got) - 6 == len([p for p in named if p.scan > 0])
+    for a in [p for p in named if p.scan > 0]:
+        b = by_id[(a.scan, a.plot_id)]
+        assert (a.status, a.target_id, a.reference_target_id) == (
+            b.status,
+            b.target_id,
+            b.reference_target_id,
+        )
+        np.testing.assert_allclose(
+            [a.range_m, a.bearing_rad], [b.range_m, b.bearing_rad], atol=1e-9
+        )
+    assert sorted(engine.bias_state("R1").references) == ["A", "B", "C", "D"]
+
+    fix = next(m for m in messages if isinstance(m, GpsFix))
+    only_a = CorrectionEngine(
+        CorrectionSettings.from_scenario(MULTI, references=["A"]).engine_config()
+    )
+    with pytest.raises(Refused, match="not_a_reference"):
+        only_a.take_gps(fix.model_copy(update={"target_id": "B"}), 0.0)
+    two = CorrectionEngine(
+        CorrectionSettings.from_scenario(
+            MULTI, references=["auto"], max_references=2
+        ).engine_config()
+    )
+    two.take_gps(fix, 0.0)
+    two.take_gps(fix.model_copy(update={"target_id": "B"}), 0.0)
+    with pytest.raises(Refused, match="too_many_references"):
+        two.take_gps(fix.model_copy(update={"target_id": "C"}), 0.0)
+
+
+def by_scans(messages: list, form: str) -> list:
+    """The feed's GPS fixes as they come, and its plots a scan per message once its last plot is
+    in: a row-wise RadarScan, or its columns read back from Arrow IPC."""
+    from errxfer.schemas import RadarScan, columns
+    from errxfer.schemas.columns import RadarScanColumns, of_rows
+
+    out: list = []
+    scan: list[RadarPlot] = []
+
+    def flush() -> None:
+        if scan:
+            rows = RadarScan(sensor_id=scan[0].sensor_id, scan=scan[0].scan, plots=scan)
+            if form == "arrow":
+                batch = of_rows(RadarScanColumns, rows.sensor_id, rows.scan, rows.plots)
+                payload, encoding = columns.encode(batch, arrow=True)
+                out.append(columns.decode_sample(RadarScan, payload, encoding))
+            else:
+                out.append(rows)
+            scan.clear()
+
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            if scan and m.scan != scan[0].scan:
+                flush()
+            scan.append(m)
+        elif isinstance(m, GpsFix):
+            out.append(m)
+    flush()
+    return out
+
+
+@pytest.mark.parametrize("labelled", [True, False], ids=["labelled", "unlabelled"])
+@pytest.mark.parametrize("form", ["rows", "arrow"])
+def test_four_references_in_whole_scans_give_the_plot_by_plot_corrections_and_quality(
+    form, labelled
+):
+    """A scan filed as one batch files every reference's plot (not the first one found), so its
+    corrections, the references' own ones from the three others included, each naming its
+    nearest reference, and the leave-one-out quality are those of the same plots one by one."""
+    messages = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    settings = None
+    if not labelled:
+        messages, settings = unlabelled(messages), known_small_bias(MULTI)
+    one, by_plot = run_engine(MULTI, messages, settings)
+    engine = CorrectionEngine((settings or CorrectionSettings.from_scenario(MULTI)).engine_config())
+    got: list[CorrectedPlot] = []
+    for m in by_scans(messages, form):
+        if isinstance(m, GpsFix):
+            got += take(engine, m, 0.0)
+        else:
+            assert engine.take_scan(m, 0.0) == []
+            got += engine.on_tick(0.0)
+    got += engine.on_tick(1e9)
+    key = lambda p: (p.scan, p.plot_id)  # noqa: E731
+    assert [p.model_dump() for p in sorted(got, key=key)] == [
+        p.model_dump() for p in sorted(by_plot, key=key)
+    ]
+    tenth = [p for p in got if p.scan == 10]
+    assert len(tenth) == 6 and len({p.reference_target_id for p in tenth}) > 1  # the nearest
+    own = [p for p in tenth if p.target_id is not None and p.target_id in "ABCD"]  # gated: named
+    assert len(own) == 4
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own)  # never itself
+    state, want = engine.bias_state("R1"), one.bias_state("R1")
+    assert state.references == ["A", "B", "C", "D"] and state.dropped == {}
+    assert state.quality is not None and state.quality == want.quality
+    assert state.quality.samples == want.quality.samples > 0
