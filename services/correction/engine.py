@@ -286,11 +286,12 @@ class CorrectionEngine:
         z, sigma = wire.plot_arrays(batch, rec.channels)
         corr = apply(scan.calibration, z, sigma, scan.transfer)
         rec.counters[str(corr.status)] += len(batch)
+        ids = scan.reference_ids or (rec.last_reference,)
         rt = scan.calibration.random
-        if rt is None:
-            return [wire.corrected(batch, corr, [rec.last_reference] * len(batch))]
+        if rt is None or len(ids) == 1:
+            return [wire.corrected(batch, corr, [ids[0]] * len(batch))]
         nearest = np.argmin(distance_m(plot_to_cartesian(z), rt.reference), axis=-1)
-        return [wire.corrected(batch, corr, [scan.reference_ids[i] for i in nearest.tolist()])]
+        return [wire.corrected(batch, corr, [ids[i] for i in nearest.tolist()])]
 
     def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[Columns]:
         """A scan whose calibration or correction raised: counted; its plots go out
