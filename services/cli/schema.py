@@ -1,4 +1,4 @@
-"""`errxfer schema`: the wire messages' JSON Schemas, written or checked."""
+"""`errxfer schema`: the wire messages' JSON Schemas and Arrow schemas, written or checked."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p = command(
         sub,
         "schema",
-        "write the wire messages' JSON Schemas to schemas/json/",
+        "write the JSON Schemas (schemas/json/) and Arrow schemas (schemas/arrow/)",
         [
             "errxfer schema  # after changing a message in schemas/messages.py",
             "errxfer schema --check  # CI: exit 1 if a checked-in schema has drifted",
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         stale = jsonschema.drift()
         for name in stale:
-            print(f"schemas/json/{name} differs from its model; run `errxfer schema`")
+            print(f"schemas/{name} differs from its model; run `errxfer schema`")
         return 1 if stale else 0
     for path in jsonschema.write():
         print(f"wrote {path}")

@@ -351,5 +351,5 @@ class ReferenceFinder:
             scan.references[ref_id] = plot
             found_plots[ref_id] = (plot, reg)
         taken = {i for i, _ in chosen.values()}
-        scan.pending = [p for i, p in enumerate(plots) if i not in taken]
+        scan.pending.drop(taken)
         return found_plots, dropped

@@ -325,17 +325,17 @@ def test_a_silent_sensor_is_stale_and_keeps_its_state():
 
 
 def test_corrected_messages_are_valid_and_bad_numbers_raise():
-    from pydantic import ValidationError
-
+    from errxfer.schemas.columns import RadarScanColumns, of_rows
     from errxfer.services.core.correction import Correction, Status
-    from errxfer.services.correction.wire import corrected_plots
+    from errxfer.services.correction.wire import corrected
 
     _, out = run_engine(
         SCENARIO, [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot | GpsFix)]
     )
     for plot in out:
         assert CorrectedPlot.model_validate_json(plot.model_dump_json()) == plot
-    plots = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot)][:2]
+    rows = [m for m in feed(SCENARIO, seed=5) if isinstance(m, RadarPlot)][:2]
+    plots = of_rows(RadarScanColumns, "R1", 0, rows)
     good = np.array([[30_000.0, 0.5], [31_000.0, 0.6]])
     for bad in (np.nan, np.inf):
         z = good.copy()
@@ -349,8 +349,8 @@ def test_corrected_messages_are_valid_and_bad_numbers_raise():
             Status.CORRECTED,
             None,
         )
-        with pytest.raises(ValidationError):
-            corrected_plots(plots, corr, ["T1"] * len(plots))
+        with pytest.raises(ValueError, match="corrected plot 1: not_finite: range_m"):
+            corrected(plots, corr, ["T1"] * len(plots))
 
 
 def test_plots_reordered_within_the_window_are_corrected_as_if_in_order():
@@ -689,3 +689,71 @@ def test_references_auto_takes_every_target_whose_gps_arrives():
     two.take_gps(fix.model_copy(update={"target_id": "B"}), 0.0)
     with pytest.raises(Refused, match="too_many_references"):
         two.take_gps(fix.model_copy(update={"target_id": "C"}), 0.0)
+
+
+def by_scans(messages: list, form: str) -> list:
+    """The feed's GPS fixes as they come, and its plots a scan per message once its last plot is
+    in: a row-wise RadarScan, or its columns read back from Arrow IPC."""
+    from errxfer.schemas import RadarScan, columns
+    from errxfer.schemas.columns import RadarScanColumns, of_rows
+
+    out: list = []
+    scan: list[RadarPlot] = []
+
+    def flush() -> None:
+        if scan:
+            rows = RadarScan(sensor_id=scan[0].sensor_id, scan=scan[0].scan, plots=scan)
+            if form == "arrow":
+                batch = of_rows(RadarScanColumns, rows.sensor_id, rows.scan, rows.plots)
+                payload, encoding = columns.encode(batch, arrow=True)
+                out.append(columns.decode_sample(RadarScan, payload, encoding))
+            else:
+                out.append(rows)
+            scan.clear()
+
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            if scan and m.scan != scan[0].scan:
+                flush()
+            scan.append(m)
+        elif isinstance(m, GpsFix):
+            out.append(m)
+    flush()
+    return out
+
+
+@pytest.mark.parametrize("labelled", [True, False], ids=["labelled", "unlabelled"])
+@pytest.mark.parametrize("form", ["rows", "arrow"])
+def test_four_references_in_whole_scans_give_the_plot_by_plot_corrections_and_quality(
+    form, labelled
+):
+    """A scan filed as one batch files every reference's plot (not the first one found), so its
+    corrections, the references' own ones from the three others included, each naming its
+    nearest reference, and the leave-one-out quality are those of the same plots one by one."""
+    messages = [m for m in feed(MULTI, seed=7) if isinstance(m, RadarPlot | GpsFix)]
+    settings = None
+    if not labelled:
+        messages, settings = unlabelled(messages), known_small_bias(MULTI)
+    one, by_plot = run_engine(MULTI, messages, settings)
+    engine = CorrectionEngine((settings or CorrectionSettings.from_scenario(MULTI)).engine_config())
+    got: list[CorrectedPlot] = []
+    for m in by_scans(messages, form):
+        if isinstance(m, GpsFix):
+            got += take(engine, m, 0.0)
+        else:
+            assert engine.take_scan(m, 0.0) == []
+            got += engine.on_tick(0.0)
+    got += engine.on_tick(1e9)
+    key = lambda p: (p.scan, p.plot_id)  # noqa: E731
+    assert [p.model_dump() for p in sorted(got, key=key)] == [
+        p.model_dump() for p in sorted(by_plot, key=key)
+    ]
+    tenth = [p for p in got if p.scan == 10]
+    assert len(tenth) == 6 and len({p.reference_target_id for p in tenth}) > 1  # the nearest
+    own = [p for p in tenth if p.target_id is not None and p.target_id in "ABCD"]  # gated: named
+    assert len(own) == 4
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own)  # never itself
+    state, want = engine.bias_state("R1"), one.bias_state("R1")
+    assert state.references == ["A", "B", "C", "D"] and state.dropped == {}
+    assert state.quality is not None and state.quality == want.quality
+    assert state.quality.samples == want.quality.samples > 0
