@@ -154,19 +154,17 @@ def optimal_total_gain(
     sv, cr = np.asarray(cov_v, dtype=np.float64), np.asarray(cross_cov, dtype=np.float64)
     w = np.asarray(weight, dtype=np.float64)
     m = cr.shape[-1]
-    lead = np.broadcast_shapes(
-        sv.shape[:-2], cr.shape[:-1], np.shape(c), np.shape(prior_var), w.shape[:-1]
-    )
+    shapes = [sv.shape[:-2], np.shape(c), np.shape(prior_var), w.shape[:-1]]
     if exclude is not None:
-        lead = np.broadcast_shapes(lead, np.shape(exclude)[:-1])
-    scale = np.trace(sv, axis1=-2, axis2=-1) / m
-    scale = np.broadcast_to(scale, lead)
+        shapes.append(np.shape(exclude)[:-1])
+    lead = np.broadcast_shapes(*shapes)  # the matrix's: c differs between plots, it does not
+    scale = np.broadcast_to(np.trace(sv, axis1=-2, axis2=-1) / m, lead)
     p = np.broadcast_to(np.asarray(prior_var, dtype=np.float64), lead)
     rest = np.broadcast_to(prior_share(w), lead)
     cc = np.broadcast_to(np.asarray(c, dtype=np.float64), lead)
     free_lag = np.isfinite(p) & (rest > 0)
     kkt = np.zeros((*lead, m + 2, m + 2))
-    rhs = np.zeros((*lead, m + 2))
+    rhs = np.zeros((*np.broadcast_shapes(lead, cr.shape[:-1]), m + 2))
     kkt[..., :m, :m] = sv / scale[..., None, None]
     kkt[..., :m, m] = kkt[..., m, :m] = 1.0
     inv_p = np.zeros(lead)
@@ -184,7 +182,24 @@ def optimal_total_gain(
         kkt[..., :m, m + 1] = kkt[..., m + 1, :m] = k
         kkt[..., m + 1, m + 1] = np.where(active, 0.0, 1.0)
         rhs[..., m + 1] = np.where(active, own * cc, 0.0)
-    return np.asarray(np.linalg.solve(kkt, rhs[..., None])[..., :m, 0])
+    return solve_shared(kkt, rhs)[..., :m]
+
+
+def solve_shared(a: Array, b: Array) -> Array:
+    """x (..., K) with a·x = b, for matrices a (..., K, K) that broadcast against b (..., K),
+    each distinct matrix factored once: the leading axes where a has length 1 and b does not (a
+    scan's plots, sharing their scan's matrix) become columns of one K x P right-hand side.
+    The numbers are those of one solve per right-hand side (LU with partial pivoting)."""
+    lead = np.broadcast_shapes(a.shape[:-2], b.shape[:-1])
+    nd, k = len(lead), b.shape[-1]
+    a = a.reshape((1,) * (nd + 2 - a.ndim) + a.shape)
+    shared = tuple(i for i in range(nd) if a.shape[i] == 1 and lead[i] > 1)
+    kept = tuple(i for i in range(nd) if i not in shared)
+    kept_shape = tuple(lead[i] for i in kept)
+    mat = np.broadcast_to(a.reshape((*(a.shape[i] for i in kept), k, k)), (*kept_shape, k, k))
+    cols = np.transpose(np.broadcast_to(b, (*lead, k)), (*kept, nd, *shared))  # (kept, K, shared)
+    x = np.linalg.solve(mat, cols.reshape((*kept_shape, k, -1))).reshape(cols.shape)
+    return np.asarray(np.transpose(x, np.argsort((*kept, nd, *shared))))
 
 
 def mmse_gain(

@@ -89,3 +89,37 @@ def test_corrected_variance_matches_a_direct_simulation_of_the_error_model(kappa
     e = n2 - t * v + (t - c) * u
     predicted = tr.corrected_variance(s2**2, [kappa * s1 * s2], [[s1**2 + sg**2]], [t], c - t, p)
     assert np.var(e) == pytest.approx(float(predicted), rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("a_shape", "b_shape"),
+    [((2, 4, 4), (7, 2, 4)), ((3, 1, 2, 4, 4), (5, 2, 4)), ((4, 4), (6, 4)), ((2, 4, 4), (4,))],
+)
+def test_solve_shared_equals_one_solve_per_right_hand_side(a_shape, b_shape):
+    """A matrix shared by many right-hand sides (a scan's plots) factored once gives each the
+    numbers of its own solve."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=a_shape) + 4.0 * np.eye(a_shape[-1])
+    b = rng.normal(size=b_shape)
+    lead = np.broadcast_shapes(a_shape[:-2], b_shape[:-1])
+    aa, bb = np.broadcast_to(a, (*lead, *a_shape[-2:])), np.broadcast_to(b, (*lead, b_shape[-1]))
+    want = np.array([np.linalg.solve(aa[i], bb[i]) for i in np.ndindex(lead)]).reshape(bb.shape)
+    np.testing.assert_allclose(tr.solve_shared(a, b), want, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_optimal_total_gain_of_a_scan_equals_each_plot_alone(m):
+    """The scan's KKT matrix, solved once for all its plots' cross-covariances, gives each plot
+    the total gains of its own (M + 2) system."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(2, m, m))
+    sv = 1e4 * (x @ np.swapaxes(x, -1, -2) + m * np.eye(m))
+    cross = rng.uniform(10.0, 90.0, size=(50, 2, m))
+    c, prior, w = np.array([1.0, 0.98]), np.array([50.0, 80.0]), rng.uniform(0.05, 0.2, (2, m))
+    got = tr.optimal_total_gain(sv, cross, c, prior, w)
+    for i in range(50):
+        want = tr.optimal_total_gain(sv, cross[i], c, prior, w)
+        np.testing.assert_allclose(got[i], want, rtol=1e-12, atol=1e-15)
+    if m == 1:  # the closed form (c₁₂ + C·P⁻)/(var v + P⁻)
+        closed = (cross[..., 0] + c * prior) / (sv[:, 0, 0] + prior)
+        np.testing.assert_allclose(got[..., 0], closed, rtol=1e-12)
