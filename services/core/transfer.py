@@ -157,20 +157,21 @@ def optimal_total_gain(
     shapes = [sv.shape[:-2], np.shape(c), np.shape(prior_var), w.shape[:-1]]
     if exclude is not None:
         shapes.append(np.shape(exclude)[:-1])
-    lead = np.broadcast_shapes(*shapes)  # the matrix's: c differs between plots, it does not
+    lead = np.broadcast_shapes(*shapes)  # the matrix's
     scale = np.broadcast_to(np.trace(sv, axis1=-2, axis2=-1) / m, lead)
     p = np.broadcast_to(np.asarray(prior_var, dtype=np.float64), lead)
     rest = np.broadcast_to(prior_share(w), lead)
     cc = np.broadcast_to(np.asarray(c, dtype=np.float64), lead)
     free_lag = np.isfinite(p) & (rest > 0)
     kkt = np.zeros((*lead, m + 2, m + 2))
-    rhs = np.zeros((*np.broadcast_shapes(lead, cr.shape[:-1]), m + 2))
     kkt[..., :m, :m] = sv / scale[..., None, None]
     kkt[..., :m, m] = kkt[..., m, :m] = 1.0
     inv_p = np.zeros(lead)
     np.divide(scale, p, out=inv_p, where=free_lag)
     kkt[..., m, m] = -inv_p
-    rhs[..., :m] = cr / scale[..., None]
+    scaled = cr / scale[..., None]  # (plots' lead, M): c differs between plots, the matrix does not
+    rhs = np.zeros((*scaled.shape[:-1], m + 2))
+    rhs[..., :m] = scaled
     rhs[..., m] = cc
     if exclude is None:
         kkt[..., m + 1, m + 1] = 1.0
@@ -190,16 +191,22 @@ def solve_shared(a: Array, b: Array) -> Array:
     each distinct matrix factored once: the leading axes where a has length 1 and b does not (a
     scan's plots, sharing their scan's matrix) become columns of one K x P right-hand side.
     The numbers are those of one solve per right-hand side (LU with partial pivoting)."""
-    lead = np.broadcast_shapes(a.shape[:-2], b.shape[:-1])
-    nd, k = len(lead), b.shape[-1]
-    a = a.reshape((1,) * (nd + 2 - a.ndim) + a.shape)
-    shared = tuple(i for i in range(nd) if a.shape[i] == 1 and lead[i] > 1)
-    kept = tuple(i for i in range(nd) if i not in shared)
-    kept_shape = tuple(lead[i] for i in kept)
-    mat = np.broadcast_to(a.reshape((*(a.shape[i] for i in kept), k, k)), (*kept_shape, k, k))
-    cols = np.transpose(np.broadcast_to(b, (*lead, k)), (*kept, nd, *shared))  # (kept, K, shared)
+    nd, k = max(a.ndim - 2, b.ndim - 1), b.shape[-1]
+    a_lead, b_lead = (
+        (1,) * (nd + 2 - a.ndim) + a.shape[:-2],
+        (1,) * (nd + 1 - b.ndim) + b.shape[:-1],
+    )
+    shared = [i for i in range(nd) if a_lead[i] == 1 and b_lead[i] > 1]
+    if not shared:
+        return np.asarray(np.linalg.solve(a, b[..., None])[..., 0])
+    kept = [i for i in range(nd) if i not in shared]
+    order = (*kept, nd, *shared)
+    cols = np.transpose(b.reshape((*b_lead, k)), order)  # (kept..., K, shared...)
+    kept_shape = tuple(max(a_lead[i], b_lead[i]) for i in kept)
+    cols = np.broadcast_to(cols, (*kept_shape, *cols.shape[len(kept) :]))
+    mat = a.reshape((*(a_lead[i] for i in kept), k, k))
     x = np.linalg.solve(mat, cols.reshape((*kept_shape, k, -1))).reshape(cols.shape)
-    return np.asarray(np.transpose(x, np.argsort((*kept, nd, *shared))))
+    return np.asarray(np.transpose(x, np.argsort(order)))
 
 
 def mmse_gain(
