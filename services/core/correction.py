@@ -250,19 +250,19 @@ def apply(
         )
 
     d = distance_m(plot_to_cartesian(z), rt.reference)
-    nearest = np.argmin(d, axis=-1)
+    nearest = _one_hot(np.argmin(d, axis=-1), d.shape[-1])
     rho = config.rho_at(d, z.shape[-1])
+    rho_nearest = _at_nearest(rho, nearest)
     kappa = tr.correlation_coefficient(rho, config.correlation)
     cross = np.swapaxes(
         kappa * rt.reference.sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2
     )
-    random, var, _ = _kriged(rt, config, cross, var2, rho, nearest, None)
+    random, var, _ = _kriged(rt, config, cross, var2, rho_nearest, nearest, None)
     assert scan_cal.estimate_var is not None
     c = per_channel(config.c, z.shape[-1])
     at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
     var = var + np.maximum(systematic_var - at_ref, 0.0)
     z_hat = tr.correct(z, systematic, random)
-    rho_nearest = _at_nearest(rho, nearest)
     return Correction(z_hat, var, systematic, random, rho_nearest, Status.CORRECTED, None, tau)
 
 
@@ -300,12 +300,12 @@ def leave_one_out(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Le
     c = per_channel(config.c, n)
     own = np.eye(m, dtype=bool)
     d = distance_m(ref.gps_m[..., :n], ref)
-    nearest = np.argmin(np.where(own, np.inf, d), axis=-1)
-    rho = config.rho_at(d, n)
+    nearest = _one_hot(np.argmin(np.where(own, np.inf, d), axis=-1), m)
+    rho_nearest = _at_nearest(config.rho_at(d, n), nearest)
     var_n = np.square(ref.sigma)
     cross = np.swapaxes(rt.covariance, -2, -3).copy()  # (*B, M, n, M): cov(nᵢ, vₖ)
     cross[..., np.arange(m), :, np.arange(m)] = np.moveaxis(var_n, -2, 0)
-    random, var, total = _kriged(rt, config, cross, var_n, rho, nearest, own[:, None, :])
+    random, var, total = _kriged(rt, config, cross, var_n, rho_nearest, nearest, own[:, None, :])
     at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
     var = var + np.maximum(c**2 * scan_cal.estimate_var - at_ref, 0.0)
     z_hat = tr.correct(ref.z, c * scan_cal.estimate, random)
@@ -316,9 +316,15 @@ def leave_one_out(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Le
     return LeaveOneOut(z_hat, var, residual, residual_var, nees)
 
 
-def _at_nearest(x: Array, nearest: NDArray[np.intp]) -> Array:
-    """x (*B, N, M, n) at each plot's nearest reference `nearest` (*B, N): (*B, N, n)."""
-    return np.asarray(np.take_along_axis(x, nearest[..., None, None], axis=-2)[..., 0, :])
+def _one_hot(index: NDArray[np.intp], m: int) -> NDArray[np.bool_]:
+    """(*B, N, M), true at each plot's reference `index` (*B, N)."""
+    return np.asarray(np.arange(m) == index[..., None])
+
+
+def _at_nearest(x: Array, nearest: NDArray[np.bool_]) -> Array:
+    """x (*B, N, M, n) at each plot's nearest reference, `nearest` one-hot (*B, N, M): a sum of
+    that one term and zeros, (*B, N, n), exactly the value."""
+    return np.asarray(np.where(nearest[..., None], x, 0.0).sum(axis=-2))
 
 
 def _kriged(
@@ -326,22 +332,22 @@ def _kriged(
     config: TransferConfig[S],
     cross: Array,
     var_target: Array,
-    rho: Array,
-    nearest: NDArray[np.intp],
+    rho_nearest: Array,
+    nearest: NDArray[np.bool_],
     exclude: Array | None,
 ) -> tuple[Array, Array, Array]:
     """The random transfer to targets of noise variance `var_target` (*B, N, n) and covariance
     `cross` (*B, N, n, M) with the references' vᵢ: ε₂ = Σ Gᵢ·ε₁ⁱ and var E (*B, N, n), and the
     total gains T (*B, N, n, M) (`transfer`). The paper's gain is √ρ·C on the `nearest`
-    reference; the kriging's leaves out the reference `exclude` (one-hot (N, 1, M)) names."""
-    n, m = var_target.shape[-1], rt.eps1.shape[-2]
+    reference (one-hot (*B, N, M)), `rho_nearest` (*B, N, n) the ρ to it; the kriging's leaves
+    out the reference `exclude` (one-hot (N, 1, M)) names."""
+    n = var_target.shape[-1]
     c = per_channel(config.c, n)
     cov = rt.covariance[..., None, :, :, :]
     p_prior = rt.prior_var[..., None, :]
     a = np.swapaxes(rt.weight, -1, -2)[..., None, :, :]
     if config.gain is tr.Gain.PAPER:
-        onehot = np.arange(m) == nearest[..., None, None]
-        gain = tr.paper_gain(_at_nearest(rho, nearest), c)[..., None] * onehot
+        gain = tr.paper_gain(rho_nearest, c)[..., None] * nearest[..., None, :]
     else:
         gain = tr.mmse_gain(cov, cross, c, p_prior, a, exclude)
     total, lag = tr.total_gain(gain, c, a)
