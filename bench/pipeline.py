@@ -309,12 +309,13 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
         )
 
 
-def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
+def in_process(plots_per_scan: int, form: str, scans: int, gain: str = "paper") -> dict[str, float]:
     """CPU µs per scan through decode (`columns.decode_sample`, as the service loop), the engine
     (file, settle) and encode (the service's output for the form), in this process (CPU time:
-    what the machine's other load disturbs least). A plot per message is settled one by one."""
+    what the machine's other load disturbs least), with the random-error `gain`. A plot per
+    message is settled one by one."""
     stream = make_stream(scans, plots_per_scan, 1, form)
-    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
+    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None, gain=gain)
     engine = CorrectionEngine(settings.engine_config())
     spent = {"decode": 0.0, "engine": 0.0, "encode": 0.0}
     warm = 3 * (plots_per_scan + 1 if form == "plot" else 2)  # a radar's first plots: one by one
@@ -347,15 +348,18 @@ def in_process(plots_per_scan: int, form: str, scans: int) -> dict[str, float]:
 
 
 def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
+    """Each form at each size with the default gain, and Arrow at the largest with `mmse`
+    (the kriging's solve, once per scan and channel)."""
     print("\nin-process, CPU µs per scan (decode | engine | encode = total; µs per plot)")
-    for form in FORMS:
-        for size in sizes:
-            r = in_process(size, form, max(scans, 8) if size <= 50 else max(scans // 5, 8))
-            total = sum(r.values())
-            print(
-                f"{form:>6} {size:4d} plots | {r['decode']:8.1f} | {r['engine']:8.1f} |"
-                f" {r['encode']:8.1f} = {total:8.1f}; {total / size:6.2f}"
-            )
+    runs = [(form, size, "paper") for form in FORMS for size in sizes]
+    for form, size, gain in [*runs, ("arrow", sizes[-1], "mmse")]:
+        r = in_process(size, form, max(scans, 8) if size <= 50 else max(scans // 5, 8), gain)
+        total = sum(r.values())
+        name = form if gain == "paper" else f"{form} {gain}"
+        print(
+            f"{name:>10} {size:4d} plots | {r['decode']:8.1f} | {r['engine']:8.1f} |"
+            f" {r['encode']:8.1f} = {total:8.1f}; {total / size:6.2f}"
+        )
 
 
 BATCH_CASES = {"batch": "rows", "batch-json": "json", "batch-arrow": "arrow"}
