@@ -147,7 +147,9 @@ def optimal_total_gain(
     i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and L = (C - ΣG)·(1 - a), so
     (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with ΣT = C has a G with
     Gᵢ = 0, and the row is left out). Σ_v and c are scaled by Σ_v's mean variance first, which
-    leaves T as it is and the system well conditioned in any unit (m², rad²).
+    leaves T as it is and the system well conditioned in any unit (m², rad²). The matrix depends
+    on the scan (Σ_v, P⁻, the aᵢ; and the target where `exclude` names one), the right-hand side
+    on each plot (c): `solve_shared` factors each matrix once for all the plots that share it.
 
     One reference: (var v + P⁻)·T = c₁₂ + C·P⁻, today's T* = (c₁₂ + C·P⁻)/(var v + P⁻), and T* = C
     when P⁻ = inf."""
@@ -169,7 +171,7 @@ def optimal_total_gain(
     inv_p = np.zeros(lead)
     np.divide(scale, p, out=inv_p, where=free_lag)
     kkt[..., m, m] = -inv_p
-    scaled = cr / scale[..., None]  # (plots' lead, M): c differs between plots, the matrix does not
+    scaled = cr / scale[..., None]  # the plots' own: their cross-covariances, not the matrix
     rhs = np.zeros((*scaled.shape[:-1], m + 2))
     rhs[..., :m] = scaled
     rhs[..., m] = cc
