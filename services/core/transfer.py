@@ -147,32 +147,33 @@ def optimal_total_gain(
     i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and L = (C - ΣG)·(1 - a), so
     (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with ΣT = C has a G with
     Gᵢ = 0, and the row is left out). Σ_v and c are scaled by Σ_v's mean variance first, which
-    leaves T as it is and the system well conditioned in any unit (m², rad²).
+    leaves T as it is and the system well conditioned in any unit (m², rad²). The matrix depends
+    on the scan (Σ_v, P⁻, the aᵢ; and the target where `exclude` names one), the right-hand side
+    on each plot (c): `solve_shared` factors each matrix once for all the plots that share it.
 
     One reference: (var v + P⁻)·T = c₁₂ + C·P⁻, today's T* = (c₁₂ + C·P⁻)/(var v + P⁻), and T* = C
     when P⁻ = inf."""
     sv, cr = np.asarray(cov_v, dtype=np.float64), np.asarray(cross_cov, dtype=np.float64)
     w = np.asarray(weight, dtype=np.float64)
     m = cr.shape[-1]
-    lead = np.broadcast_shapes(
-        sv.shape[:-2], cr.shape[:-1], np.shape(c), np.shape(prior_var), w.shape[:-1]
-    )
+    shapes = [sv.shape[:-2], np.shape(c), np.shape(prior_var), w.shape[:-1]]
     if exclude is not None:
-        lead = np.broadcast_shapes(lead, np.shape(exclude)[:-1])
-    scale = np.trace(sv, axis1=-2, axis2=-1) / m
-    scale = np.broadcast_to(scale, lead)
+        shapes.append(np.shape(exclude)[:-1])
+    lead = np.broadcast_shapes(*shapes)  # the matrix's
+    scale = np.broadcast_to(np.trace(sv, axis1=-2, axis2=-1) / m, lead)
     p = np.broadcast_to(np.asarray(prior_var, dtype=np.float64), lead)
     rest = np.broadcast_to(prior_share(w), lead)
     cc = np.broadcast_to(np.asarray(c, dtype=np.float64), lead)
     free_lag = np.isfinite(p) & (rest > 0)
     kkt = np.zeros((*lead, m + 2, m + 2))
-    rhs = np.zeros((*lead, m + 2))
     kkt[..., :m, :m] = sv / scale[..., None, None]
     kkt[..., :m, m] = kkt[..., m, :m] = 1.0
     inv_p = np.zeros(lead)
     np.divide(scale, p, out=inv_p, where=free_lag)
     kkt[..., m, m] = -inv_p
-    rhs[..., :m] = cr / scale[..., None]
+    scaled = cr / scale[..., None]  # the plots' own: their cross-covariances, not the matrix
+    rhs = np.zeros((*scaled.shape[:-1], m + 2))
+    rhs[..., :m] = scaled
     rhs[..., m] = cc
     if exclude is None:
         kkt[..., m + 1, m + 1] = 1.0
@@ -184,7 +185,30 @@ def optimal_total_gain(
         kkt[..., :m, m + 1] = kkt[..., m + 1, :m] = k
         kkt[..., m + 1, m + 1] = np.where(active, 0.0, 1.0)
         rhs[..., m + 1] = np.where(active, own * cc, 0.0)
-    return np.asarray(np.linalg.solve(kkt, rhs[..., None])[..., :m, 0])
+    return solve_shared(kkt, rhs)[..., :m]
+
+
+def solve_shared(a: Array, b: Array) -> Array:
+    """x (..., K) with a·x = b, for matrices a (..., K, K) that broadcast against b (..., K),
+    each distinct matrix factored once: the leading axes where a has length 1 and b does not (a
+    scan's plots, sharing their scan's matrix) become columns of one K x P right-hand side.
+    The numbers are those of one solve per right-hand side (LU with partial pivoting)."""
+    nd, k = max(a.ndim - 2, b.ndim - 1), b.shape[-1]
+    a_lead, b_lead = (
+        (1,) * (nd + 2 - a.ndim) + a.shape[:-2],
+        (1,) * (nd + 1 - b.ndim) + b.shape[:-1],
+    )
+    shared = [i for i in range(nd) if a_lead[i] == 1 and b_lead[i] > 1]
+    if not shared:
+        return np.asarray(np.linalg.solve(a, b[..., None])[..., 0])
+    kept = [i for i in range(nd) if i not in shared]
+    order = (*kept, nd, *shared)
+    cols = np.transpose(b.reshape((*b_lead, k)), order)  # (kept..., K, shared...)
+    kept_shape = tuple(max(a_lead[i], b_lead[i]) for i in kept)
+    cols = np.broadcast_to(cols, (*kept_shape, *cols.shape[len(kept) :]))
+    mat = a.reshape((*(a_lead[i] for i in kept), k, k))
+    x = np.linalg.solve(mat, cols.reshape((*kept_shape, k, -1))).reshape(cols.shape)
+    return np.asarray(np.transpose(x, np.argsort(order)))
 
 
 def mmse_gain(
