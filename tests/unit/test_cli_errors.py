@@ -380,8 +380,18 @@ def test_the_calibrator_flags_are_the_registry_s_and_land_in_its_spec():
 
 def test_make_run_installs_only_what_running_needs_and_make_test_the_rest():
     root = Path(__file__).resolve().parents[2]
-    run = subprocess.run(["make", "--no-print-directory", "-n", "-B", "run"], cwd=root, capture_output=True, text=True)
-    test = subprocess.run(["make", "--no-print-directory", "-n", "-B", "lint"], cwd=root, capture_output=True, text=True)
+    run = subprocess.run(
+        ["make", "--no-print-directory", "-n", "-B", "run"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+    )
+    test = subprocess.run(
+        ["make", "--no-print-directory", "-n", "-B", "lint"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+    )
     installs = [line for line in run.stdout.splitlines() if "pip install" in line and "-e" in line]
     assert installs == [".venv/bin/python -m pip install --quiet -e ."], run.stdout
     assert "pip install --quiet -e '.[dev]'" in test.stdout
