@@ -57,10 +57,13 @@ def read_static(path: Path) -> dict[str, dict[str, list]]:
 
 
 def read_views(path: Path) -> dict[str, dict[str, Any]]:
-    """The fullest blueprint's views (the layout only grows): name -> {kind, origin, and any
-    bounds}."""
+    """The fullest blueprint's views: name -> {kind, origin, and any bounds}. The layout only
+    grows (views added, the map's bounds set once it is fitted), and the file lists its
+    blueprints in no particular order: the fullest is the one with the most views, then the
+    most bounds."""
     reader = RrdReader(str(path))
-    return max((_views(reader, store) for store in reader.blueprints()), key=len)
+    views = [_views(reader, store) for store in reader.blueprints()]
+    return max(views, key=lambda v: (len(v), sum(x["bounds"] is not None for x in v.values())))
 
 
 def _views(reader: RrdReader, store) -> dict[str, dict[str, Any]]:
