@@ -164,26 +164,12 @@ def test_whole_scans_give_the_same_corrections_as_plot_by_plot():
     _, by_plot = run_engine(SCENARIO, messages)
     engine = CorrectionEngine(CorrectionSettings.from_scenario(SCENARIO).engine_config())
     got: list[CorrectedPlot] = []
-    scan: list[RadarPlot] = []
-
-    def flush() -> None:
-        if scan:
-            refused = engine.take_scan(
-                RadarScan(sensor_id="R1", scan=scan[0].scan, plots=scan), 0.0
-            )
-            out = engine.on_tick(0.0)
-            assert refused == []
-            got.extend(out)
-            scan.clear()
-
-    for m in messages:
-        if isinstance(m, RadarPlot):
-            if scan and m.scan != scan[0].scan:
-                flush()
-            scan.append(m)
-        elif isinstance(m, GpsFix):
+    for m in by_scans(messages, "rows"):
+        if isinstance(m, RadarScan):
+            assert engine.take_scan(m, 0.0) == []
+            got.extend(engine.on_tick(0.0))
+        else:
             got.extend(take(engine, m, 0.0))
-    flush()
     got.extend(engine.on_tick(1e9))
     key = lambda p: (p.scan, p.plot_id)  # noqa: E731
     assert [p.model_dump() for p in sorted(got, key=key)] == [
