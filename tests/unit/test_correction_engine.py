@@ -411,7 +411,29 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
         after += take(restored, m)
     after += restored.on_tick(1e9)
     assert after
-    assert [p.model_dump() for p in after] == [p.model_dump() for p in whole if p.scan >= 8]
+    # equal to rounding: the file's state was computed on another machine, whose numpy may round
+    # the last bit of a sine or a sum differently (seen: 1 ulp of a bearing)
+    expected = [p for p in whole if p.scan >= 8]
+    assert [_numbers(p) for p in after] == [
+        pytest.approx(_numbers(p), rel=1e-12, abs=1e-12) for p in expected
+    ]
+    assert [_others(p) for p in after] == [_others(p) for p in expected]
+
+
+def _numbers(plot: CorrectedPlot) -> list[float]:
+    """A plot's float fields (its covariance's entries among them), in order."""
+    values = []
+    for value in plot.model_dump().values():
+        if isinstance(value, float):
+            values.append(value)
+        elif isinstance(value, tuple | list):
+            values += [float(x) for row in value for x in row]
+    return values
+
+
+def _others(plot: CorrectedPlot) -> dict[str, object]:
+    """A plot's fields that are not floats: ids, status, reasons, flags."""
+    return {k: v for k, v in plot.model_dump().items() if not isinstance(v, float | tuple | list)}
 
 
 # several references -----------------------------------------------------------------------------
