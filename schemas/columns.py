@@ -249,51 +249,52 @@ class Columns:
     ) -> Columns:
         """The rows of data that the row model would take; the others refused, with the row
         model's reason (the first that applies: missing, not finite, out of range, identifier,
-        repeated). `nulls`: the rows each column has no value in. The numeric bounds are one
-        array comparison over all float columns at once."""
+        repeated). `nulls`: the rows each column has no value in. The numbers are judged at
+        once: every float column (each entry of a matrix) is a row of one block m, good where
+        lo <= m <= hi with each column's bounds made closed (x > a as x >= nextafter(a, +inf),
+        true of the same floats), which NaN never is and an infinity is not either (the widest
+        bounds are the finite floats'). The reasons are sought only when something fails."""
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
             raise DecodeError(
                 "missing_field", "give elevation_rad and sigma_elevation_rad together"
             )
-        n = len(data["plot_id"])
+        refused = tuple(refused)
+        plan = _plan(model)
+        names = tuple(k for k in plan.names if k in data)
+        m = _stack(data, names)
+        bounds = _bounds(model, names, len(m))
+        inside = (m >= bounds.lo) & (m <= bounds.hi)
+        good = bool(inside.all())
+        if not good and nulls:
+            good = bool((inside | (_nulls(data, names, nulls, m.shape) & bounds.nullable)).all())
+        ids = data["plot_id"]
+        n = len(ids)
+        if (
+            good
+            and not refused
+            and not (n and ids.min() < 0)
+            and all(_bad_strings(c, data[c.name]) is None for c in plan.strings if c.name in data)
+            and not (model is RadarScanColumns and len(set(ids.tolist())) < n)
+        ):
+            return cls(model, sensor_id, scan, data)
         checks: list[tuple[np.ndarray, str, str]] = []  # (rows, reason, detail), in order
         for r in refused:
             one = np.zeros(n, dtype=bool)
             one[r.row] = True
             checks.append((one, r.reason, r.detail))
-        plan = _plan(model)
-        names = [k for k in plan.names if k in data]
-        if names:
-            m = np.vstack([data[k] if data[k].ndim == 1 else data[k].T for k in names])
-            idx, ge, gt, le, lt = _bounds(model, tuple((k, _width(data[k])) for k in names))
-            with np.errstate(invalid="ignore"):
-                finite = np.isfinite(m)
-                inside = (m >= ge) & (m > gt) & (m <= le) & (m < lt)
-            ok = bool(inside.all())  # (NaN is never inside)
-            if not ok and nulls:
-                null = np.zeros(m.shape, dtype=bool)
-                row = 0
-                for k in names:
-                    w = _width(data[k])
-                    if k in nulls:
-                        null[row : row + w] = nulls[k]
-                    row += w
-                nullable = plan.nullable[idx, None]
-                ok = bool((inside | (null & nullable)).all())
-            if not ok:
-                if not nulls:
-                    null = np.zeros(m.shape, dtype=bool)
-                for mask, why in (
-                    (null & ~plan.nullable[idx, None], "missing_field"),
-                    (~finite & ~null, "not_finite"),
-                    (~inside & finite & ~null, "out_of_range"),
-                ):
-                    for j in np.flatnonzero(mask.any(axis=1)):
-                        c = plan.columns[idx[j]]
-                        checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
-        ids = data["plot_id"]
+        if not good:
+            null = _nulls(data, names, nulls, m.shape)
+            finite = np.isfinite(m)
+            for mask, why in (
+                (null & ~bounds.nullable, "missing_field"),
+                (~finite & ~null, "not_finite"),
+                (~inside & finite & ~null, "out_of_range"),
+            ):
+                for j in np.flatnonzero(mask.any(axis=1)):
+                    c = plan.columns[bounds.index[j]]
+                    checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
         if (ids < 0).any():
             checks.append((ids < 0, "out_of_range", "plot_id: < 0"))
         for c in plan.strings:
@@ -307,8 +308,6 @@ class Columns:
             again = np.ones(n, dtype=bool)
             again[first] = False
             checks.append((again, "duplicate", "plot_id repeats within the scan"))
-        if not checks:
-            return cls(model, sensor_id, scan, data)
         reason = np.full(n, "", dtype=object)
         detail = np.full(n, "", dtype=object)
         for mask, why, what in checks:
@@ -320,8 +319,8 @@ class Columns:
             RowRefusal(int(i), plot_ids[i] if plot_ids[i] >= 0 else None, reason[i], detail[i])
             for i in np.flatnonzero(bad)
         )
-        good = ~bad
-        kept = {k: v[good] for k, v in data.items()}
+        good_rows = ~bad
+        kept = {k: v[good_rows] for k, v in data.items()}
         return cls(model, sensor_id, scan, kept, out)
 
     def select(self, index: np.ndarray | slice) -> Columns:
@@ -426,41 +425,83 @@ class Columns:
 
 @dataclass(frozen=True)
 class _Plan:
-    """A columnar model's checks as arrays: its numeric columns' bounds, its string columns."""
+    """A columnar model's checks: its float and matrix columns (at most one matrix), its
+    string columns."""
 
     columns: tuple[Column, ...]
     names: tuple[str, ...]
-    ge: np.ndarray
-    gt: np.ndarray
-    le: np.ndarray
-    lt: np.ndarray
-    nullable: np.ndarray
     strings: tuple[Column, ...]
 
 
 @cache
 def _plan(model: type[Message]) -> _Plan:
     cols = tuple(c for c in spec(ROWS[model]) if c.kind in ("float", "matrix"))
-    return _Plan(
-        cols,
-        tuple(c.name for c in cols),
-        np.array([c.ge for c in cols]),
-        np.array([c.gt for c in cols]),
-        np.array([c.le for c in cols]),
-        np.array([c.lt for c in cols]),
-        np.array([c.nullable for c in cols]),
-        tuple(c for c in spec(ROWS[model]) if c.kind == "str"),
-    )
+    assert sum(c.kind == "matrix" for c in cols) <= 1
+    strings = tuple(c for c in spec(ROWS[model]) if c.kind == "str")
+    return _Plan(cols, tuple(c.name for c in cols), strings)
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """The rows of a stacked float block (`_stack`): each row's column (its index in the plan)
+    and, as column vectors, its closed bounds lo <= x <= hi and whether it may be null."""
+
+    index: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    nullable: np.ndarray
 
 
 @cache
-def _bounds(model: type[Message], present: tuple[tuple[str, int], ...]) -> tuple[np.ndarray, ...]:
-    """For the rows of the stacked float columns present (name, width): each row's column
-    index in the plan, and its bounds as column vectors."""
+def _bounds(model: type[Message], names: tuple[str, ...], rows: int) -> _Bounds:
+    """The bounds of the block of the float columns `names` (in the plan's order), `rows`
+    rows: a matrix column takes the rows the others leave. x > gt is x >= nextafter(gt, +inf)
+    and x < lt is x <= nextafter(lt, -inf) for every float x; the defaults (±inf) then bound
+    to the finite floats."""
     plan = _plan(model)
     where = {n: i for i, n in enumerate(plan.names)}
-    idx = np.concatenate([np.full(w, where[n]) for n, w in present])
-    return idx, plan.ge[idx, None], plan.gt[idx, None], plan.le[idx, None], plan.lt[idx, None]
+    width = rows - len(names) + 1
+    idx = np.concatenate(
+        [np.full(width if plan.columns[where[n]].kind == "matrix" else 1, where[n]) for n in names]
+        or [np.zeros(0, dtype=int)]
+    ).astype(int)
+    cols = [plan.columns[i] for i in idx.tolist()]
+    lo = [max(c.ge, math.nextafter(c.gt, math.inf)) for c in cols]
+    hi = [min(c.le, math.nextafter(c.lt, -math.inf)) for c in cols]
+    nullable = [c.nullable for c in cols]
+    return _Bounds(idx, np.array(lo)[:, None], np.array(hi)[:, None], np.array(nullable)[:, None])
+
+
+def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
+    """The float columns `names` as one block, a row each (a matrix column a row per entry)."""
+    rows: list[np.ndarray] = []
+    for k in names:
+        v = data[k]
+        if v.ndim == 1:
+            rows.append(v)
+        else:
+            rows.extend(v.T)
+    if not rows:
+        return np.zeros((0, len(data["plot_id"])))
+    return np.array(rows, dtype=np.float64)
+
+
+def _nulls(
+    data: Mapping[str, np.ndarray],
+    names: tuple[str, ...],
+    nulls: Mapping[str, np.ndarray],
+    shape: tuple[int, ...],
+) -> np.ndarray:
+    """The block's null entries (`_stack`'s rows): a column's null rows in each of its rows."""
+    null = np.zeros(shape, dtype=bool)
+    if nulls:
+        row = 0
+        for k in names:
+            w = _width(data[k])
+            if k in nulls:
+                null[row : row + w] = nulls[k]
+            row += w
+    return null
 
 
 def _width(v: np.ndarray) -> int:
@@ -670,104 +711,187 @@ def encode_json(columns: Columns) -> bytes:
 
 
 def encode_arrow(columns: Columns) -> bytes:
-    """One IPC stream: the message's schema (with its `sensor_id` and `scan`) and one batch."""
-    base = arrow_schema(columns.model)
-    arrays, fields = [], []
-    for c in spec(ROWS[columns.model]):
-        v = columns.data.get(c.name)
-        if v is None:
-            continue
-        if c.kind == "float":
-            null = np.isnan(v) if c.nullable else None
-            arr = pa.array(v, mask=null if null is not None and null.any() else None)
-        elif c.kind == "matrix":
-            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
-            arr = pa.ListArray.from_arrays(offsets, pa.array(v.ravel()))
-        elif c.kind == "int":
-            arr = pa.array(v, type=pa.int64())
+    """One IPC stream: the message's schema (with its `sensor_id` and `scan`) and one batch,
+    each column made from its array as it is (a nullable float's NaN a null), then the end of
+    the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
+    data = columns.data
+    plan = _arrow_out(columns.model, tuple(k for k in _kinds(columns.model) if k in data))
+    arrays = []
+    for name, kind, nullable in plan.columns:
+        v = data[name]
+        if kind == "float":
+            arrays.append(pa.array(v, from_pandas=nullable))
+        elif kind == "int":
+            arrays.append(pa.array(v, type=pa.int64()))
+        elif kind == "str":
+            arrays.append(pa.array(v, type=pa.string()))
         else:
-            arr = pa.array(v.tolist(), type=pa.string())
-        arrays.append(arr)
-        fields.append(base.field(c.name))
-    meta = {**_ARROW_META[columns.model], "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
-    schema = pa.schema(fields, metadata=meta)
-    batch = pa.RecordBatch.from_arrays(arrays, schema=schema)
-    sink = pa.BufferOutputStream()
-    writer = pa.ipc.RecordBatchStreamWriter(sink, schema, options=_IPC_OPTIONS)
-    writer.write_batch(batch)
-    writer.close()
-    return sink.getvalue().to_pybytes()
+            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
+            arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
+    batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
+    meta = {**plan.meta, "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
+    schema = plan.schema.with_metadata(meta)
+    return b"".join((schema.serialize(), batch.serialize(), _END_OF_STREAM))
 
 
-_IPC_OPTIONS = pa.ipc.IpcWriteOptions()
-_ARROW_META = {
-    m: {k.decode(): v.decode() for k, v in arrow_schema(m).metadata.items()} for m in COLUMNAR
-}
+_END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
+
+
+@dataclass(frozen=True)
+class _ArrowOut:
+    """How to write a message with columns `names`: each (name, kind, nullable), the schema
+    of those fields (the contract's, with its metadata), the metadata as text."""
+
+    columns: tuple[tuple[str, Kind, bool], ...]
+    schema: pa.Schema
+    meta: dict[str, str]
+
+
+@cache
+def _arrow_out(model: type[Message], names: tuple[str, ...]) -> _ArrowOut:
+    base = arrow_schema(model)
+    kinds = {c.name: c for c in spec(ROWS[model])}
+    meta = {k.decode(): v.decode() for k, v in base.metadata.items()}
+    return _ArrowOut(
+        tuple((n, kinds[n].kind, kinds[n].nullable) for n in names),
+        pa.schema([base.field(n) for n in names], metadata=meta),
+        meta,
+    )
 
 
 def decode_arrow(model: type[Message], payload: bytes) -> Columns:
-    """A columnar message from an Arrow IPC stream of one batch; DecodeError if not one."""
+    """A columnar message from an Arrow IPC stream of one batch; DecodeError if not one. The
+    float columns come out as one block (`to_tensor`), the others one by one."""
+    batch = _arrow_batch(payload)
+    schema = batch.schema
+    meta = schema.metadata or {}
+    message = meta.get(b"message")
+    if message is not None and message != model.__name__.encode():
+        raise DecodeError("wrong_schema", f"an Arrow {message.decode()}, not {model.__name__}")
     try:
-        batch = pa.ipc.open_stream(payload).read_next_batch()
+        version = int(meta.get(b"schema_version", b"0").decode())
+        scan = int(meta[b"scan"].decode()) if b"scan" in meta else None
+    except ValueError:
+        raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
+    sensor = meta.get(b"sensor_id")
+    doc = {"schema_version": version, "sensor_id": sensor if sensor is None else sensor.decode()}
+    doc["scan"] = scan
+    sensor_id, scan_no = _scalars(doc, model)
+    if batch.num_rows > MAX_ROWS:
+        raise DecodeError("too_large", f"{batch.num_rows} rows > {MAX_ROWS}")
+    plan = _arrow_plan(model, tuple(schema.names))
+    if plan is None or not (schema.equals(plan.schema) or schema.equals(plan.nullable)):
+        batch = _arrow_typed(model, batch)
+        plan = _arrow_plan(model, tuple(batch.schema.names))
+        assert plan is not None
+    if plan.missing is not None:
+        raise DecodeError("missing_field", f"{model.__name__}.{plan.missing}: missing")
+    floats = batch.select(plan.floats)
+    nulls: dict[str, np.ndarray] = {}
+    try:
+        tensor = floats.to_tensor(row_major=False)
+    except pa.ArrowTypeError:  # a null: NaN in the block, and the column's null rows
+        tensor = floats.to_tensor(null_to_nan=True, row_major=False)
+        for name, col in zip(plan.float_names, floats.columns, strict=True):
+            if col.null_count:
+                nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
+    data: dict[str, np.ndarray] = dict(zip(plan.float_names, tensor.to_numpy().T, strict=True))
+    for i, c in plan.others:
+        col = batch.column(i)
+        if col.null_count:
+            nulls[c.name] = col.is_null().to_numpy(zero_copy_only=False)
+        if c.kind == "int":
+            data[c.name] = (col.fill_null(-1) if col.null_count else col).to_numpy()
+        elif c.kind == "str":
+            data[c.name] = np.array(col.to_pylist(), dtype=object)
+        else:
+            data[c.name] = _arrow_matrix(c, col)
+    return Columns.checked(model, sensor_id, scan_no, data, nulls)
+
+
+def _arrow_batch(payload: bytes) -> pa.RecordBatch:
+    """The first batch of an IPC stream: its schema message, then its batch message (the
+    stream reader's way when that fails: a dictionary, say)."""
+    try:
+        stream = pa.BufferReader(payload)
+        schema = pa.ipc.read_schema(pa.ipc.read_message(stream))
+        return pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
+    except (pa.ArrowException, OSError, EOFError):
+        pass
+    try:
+        return pa.ipc.open_stream(payload).read_next_batch()
     except (pa.ArrowInvalid, OSError, StopIteration) as exc:
         raise DecodeError(
             "invalid_arrow", f"not an Arrow IPC stream of a batch: {exc}"[:300]
         ) from None
-    schema = batch.schema
-    meta = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
-    if meta.get("message", model.__name__) != model.__name__:
-        raise DecodeError("wrong_schema", f"an Arrow {meta['message']}, not {model.__name__}")
-    try:
-        version, scan = (
-            int(meta.get("schema_version", "0")),
-            int(meta["scan"]) if "scan" in meta else None,
-        )
-    except ValueError:
-        raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
-    doc = {"schema_version": version, "sensor_id": meta.get("sensor_id"), "scan": scan}
-    sensor_id, scan_no = _scalars(doc, model)
-    if batch.num_rows > MAX_ROWS:
-        raise DecodeError("too_large", f"{batch.num_rows} rows > {MAX_ROWS}")
-    columns, types = _arrow_plan(model)
-    data: dict[str, np.ndarray] = {}
-    nulls: dict[str, np.ndarray] = {}
-    for i, name in enumerate(schema.names):
-        c = columns.get(name)
-        if c is None:
-            raise DecodeError("unknown_field", f"{model.__name__}.{name}: not a column")
-        col = batch.column(i)
-        if col.type != types[name]:
-            numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
-            if not (numeric and c.kind in ("float", "int")):
-                raise DecodeError("wrong_type", f"{name}: {col.type}, not {types[name]}")
-            col = col.cast(types[name])
-        if col.null_count:
-            nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
-            if c.kind == "int":
-                col = col.fill_null(-1)
-        if c.kind in ("float", "int"):
-            data[name] = col.to_numpy(zero_copy_only=False)
-        elif c.kind == "str":
-            data[name] = np.array(col.to_pylist(), dtype=object)
-        else:
-            rows = col.to_pylist()
-            widths = {len(r) for r in rows if r is not None}
-            if len(widths) > 1 or not widths <= {4, 9}:
-                raise DecodeError("wrong_type", f"{name}: rows of 4 or 9 numbers")
-            k = widths.pop() if widths else 4
-            data[name] = np.array(
-                [[math.nan] * k if r is None else r for r in rows], float
-            ).reshape(-1, k)
-    for c in columns.values():
-        if c.name not in data and not c.nullable:
-            raise DecodeError("missing_field", f"{model.__name__}.{c.name}: missing")
-    return Columns.checked(model, sensor_id, scan_no, data, nulls)
+
+
+def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
+    """A matrix column (N, k), k 4 or 9 (a null row NaN)."""
+    if not col.null_count:
+        widths = np.unique(np.diff(col.offsets.to_numpy())).tolist()
+        if len(widths) == 1 and widths[0] in (4, 9):
+            return col.flatten().to_numpy().reshape(-1, widths[0])
+    rows = col.to_pylist()
+    sizes = {len(r) for r in rows if r is not None}
+    if len(sizes) > 1 or not sizes <= {4, 9}:
+        raise DecodeError("wrong_type", f"{c.name}: rows of 4 or 9 numbers")
+    k = sizes.pop() if sizes else 4
+    return np.array([[math.nan] * k if r is None else r for r in rows], float).reshape(-1, k)
+
+
+@dataclass(frozen=True)
+class _ArrowPlan:
+    """How to read a batch whose columns are `names` (each a known column): its schema as the
+    contract's fields (`schema`) or all nullable (`nullable`, a writer's default) without
+    metadata, the float columns' indices (read as one block) and names, the others by index,
+    and the first column the row model needs that is not there."""
+
+    schema: pa.Schema
+    nullable: pa.Schema
+    floats: list[int]
+    float_names: tuple[str, ...]
+    others: tuple[tuple[int, Column], ...]
+    missing: str | None
 
 
 @cache
-def _arrow_plan(model: type[Message]) -> tuple[dict[str, Column], dict[str, pa.DataType]]:
+def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan | None:
+    """The plan of a batch with columns `names`; None if one is not a column."""
     columns = {c.name: c for c in spec(ROWS[model])}
-    return columns, {n: c.arrow_type() for n, c in columns.items()}
+    if any(n not in columns for n in names):
+        return None
+    fields = [pa.field(n, columns[n].arrow_type(), nullable=columns[n].nullable) for n in names]
+    floats = [i for i, n in enumerate(names) if columns[n].kind == "float"]
+    others = tuple((i, columns[n]) for i, n in enumerate(names) if columns[n].kind != "float")
+    missing = [c.name for c in columns.values() if c.name not in names and not c.nullable]
+    return _ArrowPlan(
+        pa.schema(fields),
+        pa.schema([f.with_nullable(True) for f in fields]),
+        floats,
+        tuple(names[i] for i in floats),
+        others,
+        missing[0] if missing else None,
+    )
+
+
+def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
+    """The batch with every column of its column's type (a number cast to the column's number
+    type); DecodeError for a column that is not one, or of a type that is not its own."""
+    columns = {c.name: c for c in spec(ROWS[model])}
+    arrays = []
+    for i, name in enumerate(batch.schema.names):
+        c = columns.get(name)
+        if c is None:
+            raise DecodeError("unknown_field", f"{model.__name__}.{name}: not a column")
+        col, want = batch.column(i), c.arrow_type()
+        if col.type != want:
+            numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
+            if not (numeric and c.kind in ("float", "int")):
+                raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
+            col = col.cast(want)
+        arrays.append(col)
+    return pa.RecordBatch.from_arrays(arrays, names=batch.schema.names)
 
 
 def of_rows(model: type[Message], sensor_id: str, scan: int, rows: Iterable[Message]) -> Columns:
