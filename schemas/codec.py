@@ -13,7 +13,7 @@ from __future__ import annotations
 from functools import cache
 from typing import TypeVar
 
-from pydantic import TypeAdapter, ValidationError
+from pydantic import ValidationError
 
 from errxfer.schemas.messages import Message
 
@@ -53,14 +53,17 @@ class DecodeError(Refused):
 
 
 @cache
-def _adapter(model: type[Message]) -> TypeAdapter[Message]:
-    return TypeAdapter(model)
+def _limit(model: type[Message]) -> int:
+    """The largest payload of a schema: a scan's (with `plots`) or one message's."""
+    return MAX_BATCH_BYTES if "plots" in model.model_fields else MAX_PAYLOAD_BYTES
 
 
 def encode(message: Message) -> bytes:
-    return message.model_dump_json().encode("utf-8")
+    """The message's JSON, as `model_dump_json` writes it (UTF-8)."""
+    return message.__pydantic_serializer__.to_json(message)
 
 
+@cache
 def encoding(model: type[Message]) -> str:
     """The zenoh encoding text of a schema: `application/json;{SchemaName}`."""
     return f"application/json;{model.__name__}"
@@ -80,11 +83,11 @@ def decode(model: type[M], payload: bytes, encoding_text: str | None = None) -> 
         raise DecodeError(
             "wrong_encoding", f"encoding {encoding_text[:100]!r}, not {encoding(model)!r}"
         )
-    limit = MAX_BATCH_BYTES if "plots" in model.model_fields else MAX_PAYLOAD_BYTES
+    limit = _limit(model)
     if len(payload) > limit:
         raise DecodeError("too_large", f"{len(payload)} bytes > {limit}")
     try:
-        message = _adapter(model).validate_json(payload, strict=True)
+        message = model.__pydantic_validator__.validate_json(payload, strict=True)
     except ValidationError as exc:
         first = exc.errors(include_url=False)[0]
         loc = ".".join(str(p) for p in first["loc"])

@@ -342,18 +342,17 @@ class Columns:
         required numbers one array (the columns views of it), the others one each."""
         values = row.__dict__
         numbers, rest = _one_row_plan(model)
-        table = np.array([[values[n] for n in numbers]])
-        data = {n: table[:, i] for i, n in enumerate(numbers)}
-        for c in rest:
-            v = values[c.name]
+        data = dict(zip(numbers, np.array([[values[n] for n in numbers]]).T, strict=True))
+        for name, kind in rest:
+            v = values[name]
             if v is None:
                 continue
-            if c.kind == "str":
-                data[c.name] = np.array([v], dtype=object)
-            elif c.kind == "matrix":
-                data[c.name] = np.array([[x for r in v for x in r]])
+            if kind == "str":
+                data[name] = np.array([v], dtype=object)
+            elif kind == "matrix":
+                data[name] = np.array([[x for r in v for x in r]])
             else:
-                data[c.name] = np.array([v])
+                data[name] = np.array([v])
         return cls(model, values["sensor_id"], values["scan"], data)
 
     def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
@@ -545,11 +544,11 @@ def _floats(v: np.ndarray, nullable: bool) -> list[Any]:
 
 
 @cache
-def _one_row_plan(model: type[Message]) -> tuple[tuple[str, ...], tuple[Column, ...]]:
+def _one_row_plan(model: type[Message]) -> tuple[tuple[str, ...], tuple[tuple[str, Kind], ...]]:
     """A row model's required number columns (one array for a row), and its other columns."""
     columns = spec(ROWS[model])
     numbers = tuple(c.name for c in columns if c.kind == "float" and not c.nullable)
-    return numbers, tuple(c for c in columns if c.name not in numbers)
+    return numbers, tuple((c.name, c.kind) for c in columns if c.name not in numbers)
 
 
 @cache
@@ -636,60 +635,76 @@ def decode_json(model: type[Message], payload: bytes) -> Columns:
 def _from_lists(
     model: type[Message], sensor_id: str, scan: int, lists: dict[str, list[Any]]
 ) -> Columns:
+    """Columns from one list per present column: the types checked strictly, as the row model
+    does (a number for a float, an integer for an int), every column of a kind at once, a
+    value of a wrong type refused with its row; the float columns one block (None NaN)."""
     lengths = {len(v) for v in lists.values()}
     if len(lengths) != 1:
         raise DecodeError("column_length", f"{model.__name__}: columns of lengths {lengths}")
     (n,) = lengths
     if n > MAX_ROWS:
         raise DecodeError("too_large", f"{n} rows > {MAX_ROWS}")
-    data: dict[str, np.ndarray] = {}
-    nulls: dict[str, np.ndarray] = {}
-    wrong: list[RowRefusal] = []
-    for c in spec(ROWS[model]):
-        v = lists.get(c.name)
-        if v is None:
+    present = [c for c in spec(ROWS[model]) if c.name in lists]
+    order = {c.name: i for i, c in enumerate(present)}
+    wrong: list[tuple[int, RowRefusal]] = []  # (column, refusal): the first column first
+    for kind, adapter in _ELEMENTS.items():
+        of_kind = [c for c in present if c.kind == kind]
+        if not of_kind:
             continue
-        try:  # strict, as the row model: a number for a float, an integer for an int
-            v = _ELEMENTS[c.kind].validate_python(v, strict=True)
+        try:
+            adapter.validate_python([lists[c.name] for c in of_kind], strict=True)
         except ValidationError as exc:
-            v = list(v)
             for err in exc.errors(include_url=False):
-                i = err["loc"][0]
+                j, i = err["loc"][:2]
+                assert isinstance(j, int)
                 assert isinstance(i, int)
+                c = of_kind[j]
+                v = lists[c.name] = list(lists[c.name])
                 if v[i] is not None:
                     v[i] = None
-                    wrong.append(RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}"))
-        null: np.ndarray | None = None
-        if c.kind == "float":
-            arr = np.array(v, dtype=np.float64)
-            if np.isnan(arr).any():
-                null = np.array([x is None for x in v], dtype=bool)
-        elif c.kind == "int":
+                    what = RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}")
+                    wrong.append((order[c.name], what))
+    data: dict[str, np.ndarray] = {}
+    nulls: dict[str, np.ndarray] = {}
+    floats = [c.name for c in present if c.kind == "float"]
+    if floats:
+        block = np.array([lists[k] for k in floats], dtype=np.float64).reshape(len(floats), n)
+        data.update(zip(floats, block, strict=True))
+        if np.isnan(block).any():
+            for name in floats:
+                if None in lists[name]:
+                    nulls[name] = np.array([x is None for x in lists[name]], dtype=bool)
+    for c in present:
+        v = lists[c.name]
+        if c.kind == "int":
             arr = np.array(v)
             if arr.dtype != np.int64:
-                null = np.array([x is None for x in v], dtype=bool)
+                nulls[c.name] = np.array([x is None for x in v], dtype=bool)
                 arr = np.array([-1 if x is None else x for x in v], dtype=np.int64)
+            data[c.name] = arr
         elif c.kind == "str":
-            arr = np.array(v, dtype=object)
-        else:
+            data[c.name] = np.array(v, dtype=object)
+        elif c.kind == "matrix":
             widths = {len(r) for r in v if r is not None}
             if len(widths) > 1 or not widths <= {4, 9}:
                 raise DecodeError("wrong_type", f"{c.name}: rows of 4 or 9 numbers")
             k = widths.pop() if widths else 4
             arr = np.array([[math.nan] * k if r is None else r for r in v], float).reshape(-1, k)
-            if np.isnan(arr).any():
-                null = np.array([x is None for x in v], dtype=bool)
-        data[c.name] = arr
-        if null is not None and null.any():
-            nulls[c.name] = null
-    return Columns.checked(model, sensor_id, scan, data, nulls, wrong)
+            if None in v:
+                nulls[c.name] = np.array([x is None for x in v], dtype=bool)
+            data[c.name] = arr
+    data = {c.name: data[c.name] for c in present}  # the model's column order
+    refused = [r for _, r in sorted(wrong, key=lambda w: w[0])]
+    return Columns.checked(
+        model, sensor_id, scan, data, {k: m for k, m in nulls.items() if m.any()}, refused
+    )
 
 
 _ELEMENTS: dict[str, TypeAdapter[Any]] = {
-    "float": TypeAdapter(list[float | None]),
-    "int": TypeAdapter(list[int | None]),
-    "str": TypeAdapter(list[str | None]),
-    "matrix": TypeAdapter(list[list[float] | None]),
+    "float": TypeAdapter(list[list[float | None]]),
+    "int": TypeAdapter(list[list[int | None]]),
+    "str": TypeAdapter(list[list[str | None]]),
+    "matrix": TypeAdapter(list[list[list[float] | None]]),
 }
 
 
@@ -897,17 +912,15 @@ def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
 def of_rows(model: type[Message], sensor_id: str, scan: int, rows: Iterable[Message]) -> Columns:
     """Validated row messages (e.g. a row-wise RadarScan's plots) as columns, checked again
     (cheap) so that every columnar message in memory passed the same checks."""
-    lists: dict[str, list[Any]] = {c.name: [] for c in spec(ROWS[model])}
-    for r in rows:
-        for name, values in lists.items():
-            values.append(getattr(r, name))
+    values = [r.__dict__ for r in rows]
+    lists: dict[str, list[Any]] = {}
     for c in spec(ROWS[model]):
+        column = [v[c.name] for v in values]
+        if c.nullable and column.count(None) == len(column):
+            continue
         if c.kind == "matrix":
-            lists[c.name] = [
-                None if m is None else [x for row in m for x in row] for m in lists[c.name]
-            ]
-        if c.nullable and all(v is None for v in lists[c.name]):
-            del lists[c.name]
+            column = [None if m is None else [x for row in m for x in row] for m in column]
+        lists[c.name] = column
     return _from_lists(model, sensor_id, scan, lists)
 
 
