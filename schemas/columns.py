@@ -380,18 +380,40 @@ class Columns:
         return [dict(zip(names, vals, strict=True)) for vals in zip(*cols.values(), strict=True)]
 
     def row_payloads(self) -> list[bytes]:
-        """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire)."""
-        return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
+        """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire),
+        byte for byte: every field in the model's order, each column's values written by the
+        same serializer once per column (numbers, which hold no comma, split at commas; a
+        string once per distinct value), then a row a `%` of a template of the fields."""
+        n = len(self)
+        if not n:
+            return []
+        template, present = _row_template(self.model, *_present(self))
+        head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
+        head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
+        tokens: list[list[bytes]] = []
+        for name, kind, nullable in present:
+            v = self.data[name]
+            if kind == "str":
+                seen: dict[Any, bytes] = {}
+                tokens.append(
+                    [
+                        seen[s] if s in seen else seen.setdefault(s, pydantic_core.to_json(s))
+                        for s in v.tolist()
+                    ]
+                )
+            elif kind == "matrix":
+                tokens.extend(_json_tokens(col.tolist()) for col in v.T)
+            else:
+                tokens.append(_json_tokens(_floats(v, nullable) if kind == "float" else v.tolist()))
+        row = head.replace(b"%", b"%%") + template
+        return [row % values for values in zip(*tokens, strict=True)]
 
     def row_wise_payload(self) -> bytes:
-        """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`)."""
-        doc = {
-            "schema_version": SCHEMA_VERSION,
-            "sensor_id": self.sensor_id,
-            "scan": self.scan,
-            "plots": self.rows(tuples=False),
-        }
-        return pydantic_core.to_json(doc)
+        """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`), as
+        `pydantic_core.to_json` writes its document: the rows' JSON in a list."""
+        head = f'{{"schema_version":{SCHEMA_VERSION},"sensor_id":'.encode()
+        head += pydantic_core.to_json(self.sensor_id) + f',"scan":{self.scan},"plots":['.encode()
+        return b"".join((head, b",".join(self.row_payloads()), b"]}"))
 
     def row_wise(self) -> Message:
         """The message as its row-wise scan (version 1: `RadarScan`, `CorrectedScan`)."""
@@ -529,6 +551,45 @@ def concat(parts: list[Columns]) -> Columns:
             arrays = [p.column(c.name) for p in parts]
         data[c.name] = np.concatenate(arrays)  # type: ignore[arg-type]
     return Columns(first.model, first.sensor_id, first.scan, data)
+
+
+def _json_tokens(values: list[Any]) -> list[bytes]:
+    """Each value's JSON (numbers or null: no comma in any), as `pydantic_core.to_json`
+    writes it in a list."""
+    return pydantic_core.to_json(values)[1:-1].split(b",")
+
+
+def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
+    """The columns a message has, in the model's order, and the side k of its matrix column
+    (each row k x k; 0 without one)."""
+    names = tuple(k for k in _kinds(columns.model) if k in columns.data)
+    side = 0
+    for k in names:
+        v = columns.data[k]
+        if v.ndim == 2:
+            side = math.isqrt(v.shape[1])
+    return names, side
+
+
+@cache
+def _row_template(
+    model: type[Message], names: tuple[str, ...], side: int
+) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
+    """A row's JSON after its scalars, with a `%s` for each value of a present column
+    (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
+    columns (name, kind, nullable), in the order that fills it."""
+    parts, present = [], []
+    for c in spec(ROWS[model]):
+        if c.name not in names:
+            value = "null"
+        elif c.kind == "matrix":
+            value = "[" + ",".join(["[" + ",".join(["%s"] * side) + "]"] * side) + "]"
+        else:
+            value = "%s"
+        if c.name in names:
+            present.append((c.name, c.kind, c.nullable))
+        parts.append(f',"{c.name}":{value}')
+    return ("".join(parts) + "}").encode(), tuple(present)
 
 
 def _floats(v: np.ndarray, nullable: bool) -> list[Any]:

@@ -22,7 +22,7 @@ from errxfer.schemas.columns import (
     of_rows,
 )
 from errxfer.schemas.jsonschema import ARROW_DIR
-from errxfer.schemas.messages import CorrectedPlot, RadarPlot, RadarScan
+from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, RadarPlot, RadarScan
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
 
 GOOD = {
@@ -260,3 +260,61 @@ def test_tail_shows_an_arrow_scan_as_its_columnar_json():
     )
     assert shown["payload"] == json.loads(encode_json(batch))
     assert shown["payload"]["range_m"] == [1000.0, 1001.0, 1002.0]
+
+
+def test_row_json_is_the_models_byte_for_byte_for_awkward_values():
+    plots = []
+    for i, (r, t, why) in enumerate(
+        (
+            (1e-05, 1e9 + 1e-6, 'a "quoted", 100% odd reason: é, \\ ,'),
+            (0.0, 1.5e-300, "x"),
+            (12345678.123, 0.1 + 0.2, "[[1,2]],{}"),
+        )
+    ):
+        plots.append(
+            CorrectedPlot(
+                sensor_id="R-1.x",
+                scan=7,
+                plot_id=i,
+                t_s=t,
+                target_id=None if i == 1 else f"T{i}",
+                range_m=r,
+                bearing_rad=-0.0,
+                elevation_rad=0.2,
+                covariance=((1e-12, -0.0, 3.0), (0.5, 2e20, 0.0), (0.0, 0.0, 3.0)),
+                systematic_range_m=-1e-7,
+                systematic_bearing_rad=0.0,
+                systematic_elevation_rad=None if i == 2 else 1.0,
+                random_range_m=0.0,
+                random_bearing_rad=0.0,
+                random_elevation_rad=0.0,
+                rho_bearing=0.5 if i else None,
+                status="bias_only",
+                reason=why,
+            )
+        )
+    batch = of_rows(CorrectedScanColumns, "R-1.x", 7, plots)
+    assert batch.row_payloads() == [codec.encode(p) for p in plots]
+    assert batch.row_wise_payload() == codec.encode(
+        CorrectedScan(sensor_id="R-1.x", scan=7, plots=plots)
+    )
+    assert of_rows(CorrectedScanColumns, "R1", 7, []).row_payloads() == []
+
+
+def test_arrow_columns_of_another_number_type_or_nullable_are_read_as_their_own():
+    rows = [dict(GOOD, plot_id=i, range_m=1000.0 + i) for i in range(3)]
+    lists = _lists(rows)
+    meta = {"message": "RadarScanColumns", "schema_version": "2", "sensor_id": "R1", "scan": "7"}
+    arrays = {n: pa.array(v) for n, v in lists.items()}
+    arrays["plot_id"] = pa.array(lists["plot_id"], type=pa.int32())
+    arrays["t_s"] = pa.array([100, 100, 100], type=pa.int64())
+    batch = pa.record_batch(arrays, metadata=meta)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, batch.schema) as writer:
+        writer.write_batch(batch)
+    got = decode_arrow(RadarScanColumns, sink.getvalue().to_pybytes())
+    assert got.messages() == [RadarPlot(**r) for r in rows]
+    assert decode_arrow(RadarScanColumns, encode_arrow(got)).messages() == got.messages()
+    with pytest.raises(codec.DecodeError) as exc:  # a schema and no batch
+        decode_arrow(RadarScanColumns, columns.arrow_schema(RadarScanColumns).serialize())
+    assert exc.value.reason == "invalid_arrow"
