@@ -666,12 +666,14 @@ def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
     return sensor_id, scan
 
 
-def decode_json(model: type[Message], payload: bytes) -> Columns:
-    """A columnar message from its JSON; DecodeError when it is not one."""
-    try:
-        doc = pydantic_core.from_json(payload, allow_inf_nan=True)
-    except ValueError as exc:
-        raise DecodeError("invalid_json", str(exc)[:300]) from None
+def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Columns:
+    """A columnar message from its JSON (`doc`: the payload parsed already); DecodeError when
+    it is not one."""
+    if doc is None:
+        try:
+            doc = pydantic_core.from_json(payload, allow_inf_nan=True)
+        except ValueError as exc:
+            raise DecodeError("invalid_json", str(exc)[:300]) from None
     if not isinstance(doc, dict):
         raise DecodeError("not_an_object", f"{model.__name__}: not a JSON object")
     columns = spec(ROWS[model])
@@ -1008,17 +1010,13 @@ def decode_sample(
     if encoding_text not in (None, "application/json", codec.DEFAULT_ENCODING):
         wanted = f"{codec.encoding(model)!r}, {codec.encoding(columnar)!r} or {ARROW_ENCODING!r}"
         raise DecodeError("wrong_encoding", f"encoding {encoding_text[:100]!r}, not {wanted}")
-    if _version(payload) == COLUMNAR_VERSION:
-        return decode_json(columnar, payload)
-    return codec.decode(model, payload, encoding_text)
-
-
-def _version(payload: bytes) -> object:
-    try:
+    try:  # parsed once: a columnar document goes on as it is
         doc = pydantic_core.from_json(payload, allow_inf_nan=True)
     except ValueError:
-        return None
-    return doc.get("schema_version") if isinstance(doc, dict) else None
+        doc = None
+    if isinstance(doc, dict) and doc.get("schema_version") == COLUMNAR_VERSION:
+        return decode_json(columnar, payload, doc)
+    return codec.decode(model, payload, encoding_text)
 
 
 def encode(columns: Columns, arrow: bool) -> tuple[bytes, str]:
