@@ -342,17 +342,18 @@ class Columns:
         required numbers one array (the columns views of it), the others one each."""
         values = row.__dict__
         numbers, rest = _one_row_plan(model)
-        data = dict(zip(numbers, np.array([[values[n] for n in numbers]]).T, strict=True))
-        for name, kind in rest:
-            v = values[name]
+        table = np.array([[values[n] for n in numbers]])
+        data = {n: table[:, i] for i, n in enumerate(numbers)}
+        for c in rest:
+            v = values[c.name]
             if v is None:
                 continue
-            if kind == "str":
-                data[name] = np.array([v], dtype=object)
-            elif kind == "matrix":
-                data[name] = np.array([[x for r in v for x in r]])
+            if c.kind == "str":
+                data[c.name] = np.array([v], dtype=object)
+            elif c.kind == "matrix":
+                data[c.name] = np.array([[x for r in v for x in r]])
             else:
-                data[name] = np.array([v])
+                data[c.name] = np.array([v])
         return cls(model, values["sensor_id"], values["scan"], data)
 
     def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
@@ -605,11 +606,11 @@ def _floats(v: np.ndarray, nullable: bool) -> list[Any]:
 
 
 @cache
-def _one_row_plan(model: type[Message]) -> tuple[tuple[str, ...], tuple[tuple[str, Kind], ...]]:
+def _one_row_plan(model: type[Message]) -> tuple[tuple[str, ...], tuple[Column, ...]]:
     """A row model's required number columns (one array for a row), and its other columns."""
     columns = spec(ROWS[model])
     numbers = tuple(c.name for c in columns if c.kind == "float" and not c.nullable)
-    return numbers, tuple((c.name, c.kind) for c in columns if c.name not in numbers)
+    return numbers, tuple(c for c in columns if c.name not in numbers)
 
 
 @cache
