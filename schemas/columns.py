@@ -25,7 +25,7 @@ import math
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, lru_cache
 from types import NoneType, UnionType
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
@@ -53,6 +53,7 @@ COLUMNAR_VERSION: Literal[2] = 2
 ARROW_ENCODING = "application/vnd.apache.arrow.stream"
 MAX_ROWS = 10_000
 SCALARS = ("sensor_id", "scan")
+_PLANS = 1024  # plans kept per column set a message has (a sender chooses the set: bounded)
 Kind = Literal["float", "int", "str", "matrix"]
 _IDENTIFIER = TypeAdapter(Identifier)
 _COUNT = TypeAdapter(Count)
@@ -474,7 +475,7 @@ class _Bounds:
     nullable: np.ndarray
 
 
-@cache
+@lru_cache(maxsize=_PLANS)
 def _bounds(model: type[Message], names: tuple[str, ...], rows: int) -> _Bounds:
     """The bounds of the block of the float columns `names` (in the plan's order), `rows`
     rows: a matrix column takes the rows the others leave. x > gt is x >= nextafter(gt, +inf)
@@ -572,7 +573,7 @@ def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
     return names, side
 
 
-@cache
+@lru_cache(maxsize=_PLANS)
 def _row_template(
     model: type[Message], names: tuple[str, ...], side: int
 ) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
@@ -826,7 +827,7 @@ class _ArrowOut:
     meta: dict[str, str]
 
 
-@cache
+@lru_cache(maxsize=_PLANS)
 def _arrow_out(model: type[Message], names: tuple[str, ...]) -> _ArrowOut:
     base = arrow_schema(model)
     kinds = {c.name: c for c in spec(ROWS[model])}
@@ -858,11 +859,11 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
     sensor_id, scan_no = _scalars(doc, model)
     if batch.num_rows > MAX_ROWS:
         raise DecodeError("too_large", f"{batch.num_rows} rows > {MAX_ROWS}")
-    plan = _arrow_plan(model, tuple(schema.names))
+    names = tuple(schema.names)
+    plan = _arrow_plan(model, names) if set(names) <= _kinds(model).keys() else None
     if plan is None or not (schema.equals(plan.schema) or schema.equals(plan.nullable)):
         batch = _arrow_typed(model, batch)
-        plan = _arrow_plan(model, tuple(batch.schema.names))
-        assert plan is not None
+        plan = _arrow_plan(model, names)
     if plan.missing is not None:
         raise DecodeError("missing_field", f"{model.__name__}.{plan.missing}: missing")
     floats = batch.select(plan.floats)
@@ -934,12 +935,10 @@ class _ArrowPlan:
     missing: str | None
 
 
-@cache
-def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan | None:
-    """The plan of a batch with columns `names`; None if one is not a column."""
+@lru_cache(maxsize=_PLANS)
+def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan:
+    """The plan of a batch with columns `names` (each a column)."""
     columns = {c.name: c for c in spec(ROWS[model])}
-    if any(n not in columns for n in names):
-        return None
     fields = [pa.field(n, columns[n].arrow_type(), nullable=columns[n].nullable) for n in names]
     floats = [i for i, n in enumerate(names) if columns[n].kind == "float"]
     others = tuple((i, columns[n]) for i, n in enumerate(names) if columns[n].kind != "float")
