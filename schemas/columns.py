@@ -25,7 +25,7 @@ import math
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, lru_cache
 from types import NoneType, UnionType
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
@@ -53,6 +53,7 @@ COLUMNAR_VERSION: Literal[2] = 2
 ARROW_ENCODING = "application/vnd.apache.arrow.stream"
 MAX_ROWS = 10_000
 SCALARS = ("sensor_id", "scan")
+_PLANS = 1024  # plans kept per column set a message has (a sender chooses the set: bounded)
 Kind = Literal["float", "int", "str", "matrix"]
 _IDENTIFIER = TypeAdapter(Identifier)
 _COUNT = TypeAdapter(Count)
@@ -249,51 +250,52 @@ class Columns:
     ) -> Columns:
         """The rows of data that the row model would take; the others refused, with the row
         model's reason (the first that applies: missing, not finite, out of range, identifier,
-        repeated). `nulls`: the rows each column has no value in. The numeric bounds are one
-        array comparison over all float columns at once."""
+        repeated). `nulls`: the rows each column has no value in. The numbers are judged at
+        once: every float column (each entry of a matrix) is a row of one block m, good where
+        lo <= m <= hi with each column's bounds made closed (x > a as x >= nextafter(a, +inf),
+        true of the same floats), which NaN never is and an infinity is not either (the widest
+        bounds are the finite floats'). The reasons are sought only when something fails."""
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
             raise DecodeError(
                 "missing_field", "give elevation_rad and sigma_elevation_rad together"
             )
-        n = len(data["plot_id"])
+        refused = tuple(refused)
+        plan = _plan(model)
+        names = tuple(k for k in plan.names if k in data)
+        m = _stack(data, names)
+        bounds = _bounds(model, names, len(m))
+        inside = (m >= bounds.lo) & (m <= bounds.hi)
+        good = bool(inside.all())
+        if not good and nulls:
+            good = bool((inside | (_nulls(data, names, nulls, m.shape) & bounds.nullable)).all())
+        ids = data["plot_id"]
+        n = len(ids)
+        if (
+            good
+            and not refused
+            and not (n and ids.min() < 0)
+            and all(_bad_strings(c, data[c.name]) is None for c in plan.strings if c.name in data)
+            and not (model is RadarScanColumns and len(set(ids.tolist())) < n)
+        ):
+            return cls(model, sensor_id, scan, data)
         checks: list[tuple[np.ndarray, str, str]] = []  # (rows, reason, detail), in order
         for r in refused:
             one = np.zeros(n, dtype=bool)
             one[r.row] = True
             checks.append((one, r.reason, r.detail))
-        plan = _plan(model)
-        names = [k for k in plan.names if k in data]
-        if names:
-            m = np.vstack([data[k] if data[k].ndim == 1 else data[k].T for k in names])
-            idx, ge, gt, le, lt = _bounds(model, tuple((k, _width(data[k])) for k in names))
-            with np.errstate(invalid="ignore"):
-                finite = np.isfinite(m)
-                inside = (m >= ge) & (m > gt) & (m <= le) & (m < lt)
-            ok = bool(inside.all())  # (NaN is never inside)
-            if not ok and nulls:
-                null = np.zeros(m.shape, dtype=bool)
-                row = 0
-                for k in names:
-                    w = _width(data[k])
-                    if k in nulls:
-                        null[row : row + w] = nulls[k]
-                    row += w
-                nullable = plan.nullable[idx, None]
-                ok = bool((inside | (null & nullable)).all())
-            if not ok:
-                if not nulls:
-                    null = np.zeros(m.shape, dtype=bool)
-                for mask, why in (
-                    (null & ~plan.nullable[idx, None], "missing_field"),
-                    (~finite & ~null, "not_finite"),
-                    (~inside & finite & ~null, "out_of_range"),
-                ):
-                    for j in np.flatnonzero(mask.any(axis=1)):
-                        c = plan.columns[idx[j]]
-                        checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
-        ids = data["plot_id"]
+        if not good:
+            null = _nulls(data, names, nulls, m.shape)
+            finite = np.isfinite(m)
+            for mask, why in (
+                (null & ~bounds.nullable, "missing_field"),
+                (~finite & ~null, "not_finite"),
+                (~inside & finite & ~null, "out_of_range"),
+            ):
+                for j in np.flatnonzero(mask.any(axis=1)):
+                    c = plan.columns[bounds.index[j]]
+                    checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
         if (ids < 0).any():
             checks.append((ids < 0, "out_of_range", "plot_id: < 0"))
         for c in plan.strings:
@@ -307,8 +309,6 @@ class Columns:
             again = np.ones(n, dtype=bool)
             again[first] = False
             checks.append((again, "duplicate", "plot_id repeats within the scan"))
-        if not checks:
-            return cls(model, sensor_id, scan, data)
         reason = np.full(n, "", dtype=object)
         detail = np.full(n, "", dtype=object)
         for mask, why, what in checks:
@@ -320,8 +320,8 @@ class Columns:
             RowRefusal(int(i), plot_ids[i] if plot_ids[i] >= 0 else None, reason[i], detail[i])
             for i in np.flatnonzero(bad)
         )
-        good = ~bad
-        kept = {k: v[good] for k, v in data.items()}
+        good_rows = ~bad
+        kept = {k: v[good_rows] for k, v in data.items()}
         return cls(model, sensor_id, scan, kept, out)
 
     def select(self, index: np.ndarray | slice) -> Columns:
@@ -382,18 +382,40 @@ class Columns:
         return [dict(zip(names, vals, strict=True)) for vals in zip(*cols.values(), strict=True)]
 
     def row_payloads(self) -> list[bytes]:
-        """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire)."""
-        return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
+        """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire),
+        byte for byte: every field in the model's order, each column's values written by the
+        same serializer once per column (numbers, which hold no comma, split at commas; a
+        string once per distinct value), then a row a `%` of a template of the fields."""
+        n = len(self)
+        if not n:
+            return []
+        template, present = _row_template(self.model, *_present(self))
+        head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
+        head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
+        tokens: list[list[bytes]] = []
+        for name, kind, nullable in present:
+            v = self.data[name]
+            if kind == "str":
+                seen: dict[Any, bytes] = {}
+                tokens.append(
+                    [
+                        seen[s] if s in seen else seen.setdefault(s, pydantic_core.to_json(s))
+                        for s in v.tolist()
+                    ]
+                )
+            elif kind == "matrix":
+                tokens.extend(_json_tokens(col.tolist()) for col in v.T)
+            else:
+                tokens.append(_json_tokens(_floats(v, nullable) if kind == "float" else v.tolist()))
+        row = head.replace(b"%", b"%%") + template
+        return [row % values for values in zip(*tokens, strict=True)]
 
     def row_wise_payload(self) -> bytes:
-        """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`)."""
-        doc = {
-            "schema_version": SCHEMA_VERSION,
-            "sensor_id": self.sensor_id,
-            "scan": self.scan,
-            "plots": self.rows(tuples=False),
-        }
-        return pydantic_core.to_json(doc)
+        """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`), as
+        `pydantic_core.to_json` writes its document: the rows' JSON in a list."""
+        head = f'{{"schema_version":{SCHEMA_VERSION},"sensor_id":'.encode()
+        head += pydantic_core.to_json(self.sensor_id) + f',"scan":{self.scan},"plots":['.encode()
+        return b"".join((head, b",".join(self.row_payloads()), b"]}"))
 
     def row_wise(self) -> Message:
         """The message as its row-wise scan (version 1: `RadarScan`, `CorrectedScan`)."""
@@ -426,41 +448,83 @@ class Columns:
 
 @dataclass(frozen=True)
 class _Plan:
-    """A columnar model's checks as arrays: its numeric columns' bounds, its string columns."""
+    """A columnar model's checks: its float and matrix columns (at most one matrix), its
+    string columns."""
 
     columns: tuple[Column, ...]
     names: tuple[str, ...]
-    ge: np.ndarray
-    gt: np.ndarray
-    le: np.ndarray
-    lt: np.ndarray
-    nullable: np.ndarray
     strings: tuple[Column, ...]
 
 
 @cache
 def _plan(model: type[Message]) -> _Plan:
     cols = tuple(c for c in spec(ROWS[model]) if c.kind in ("float", "matrix"))
-    return _Plan(
-        cols,
-        tuple(c.name for c in cols),
-        np.array([c.ge for c in cols]),
-        np.array([c.gt for c in cols]),
-        np.array([c.le for c in cols]),
-        np.array([c.lt for c in cols]),
-        np.array([c.nullable for c in cols]),
-        tuple(c for c in spec(ROWS[model]) if c.kind == "str"),
-    )
+    assert sum(c.kind == "matrix" for c in cols) <= 1
+    strings = tuple(c for c in spec(ROWS[model]) if c.kind == "str")
+    return _Plan(cols, tuple(c.name for c in cols), strings)
 
 
-@cache
-def _bounds(model: type[Message], present: tuple[tuple[str, int], ...]) -> tuple[np.ndarray, ...]:
-    """For the rows of the stacked float columns present (name, width): each row's column
-    index in the plan, and its bounds as column vectors."""
+@dataclass(frozen=True)
+class _Bounds:
+    """The rows of a stacked float block (`_stack`): each row's column (its index in the plan)
+    and, as column vectors, its closed bounds lo <= x <= hi and whether it may be null."""
+
+    index: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    nullable: np.ndarray
+
+
+@lru_cache(maxsize=_PLANS)
+def _bounds(model: type[Message], names: tuple[str, ...], rows: int) -> _Bounds:
+    """The bounds of the block of the float columns `names` (in the plan's order), `rows`
+    rows: a matrix column takes the rows the others leave. x > gt is x >= nextafter(gt, +inf)
+    and x < lt is x <= nextafter(lt, -inf) for every float x; the defaults (±inf) then bound
+    to the finite floats."""
     plan = _plan(model)
     where = {n: i for i, n in enumerate(plan.names)}
-    idx = np.concatenate([np.full(w, where[n]) for n, w in present])
-    return idx, plan.ge[idx, None], plan.gt[idx, None], plan.le[idx, None], plan.lt[idx, None]
+    width = rows - len(names) + 1
+    idx = np.concatenate(
+        [np.full(width if plan.columns[where[n]].kind == "matrix" else 1, where[n]) for n in names]
+        or [np.zeros(0, dtype=int)]
+    ).astype(int)
+    cols = [plan.columns[i] for i in idx.tolist()]
+    lo = [max(c.ge, math.nextafter(c.gt, math.inf)) for c in cols]
+    hi = [min(c.le, math.nextafter(c.lt, -math.inf)) for c in cols]
+    nullable = [c.nullable for c in cols]
+    return _Bounds(idx, np.array(lo)[:, None], np.array(hi)[:, None], np.array(nullable)[:, None])
+
+
+def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
+    """The float columns `names` as one block, a row each (a matrix column a row per entry)."""
+    rows: list[np.ndarray] = []
+    for k in names:
+        v = data[k]
+        if v.ndim == 1:
+            rows.append(v)
+        else:
+            rows.extend(v.T)
+    if not rows:
+        return np.zeros((0, len(data["plot_id"])))
+    return np.array(rows, dtype=np.float64)
+
+
+def _nulls(
+    data: Mapping[str, np.ndarray],
+    names: tuple[str, ...],
+    nulls: Mapping[str, np.ndarray],
+    shape: tuple[int, ...],
+) -> np.ndarray:
+    """The block's null entries (`_stack`'s rows): a column's null rows in each of its rows."""
+    null = np.zeros(shape, dtype=bool)
+    if nulls:
+        row = 0
+        for k in names:
+            w = _width(data[k])
+            if k in nulls:
+                null[row : row + w] = nulls[k]
+            row += w
+    return null
 
 
 def _width(v: np.ndarray) -> int:
@@ -489,6 +553,45 @@ def concat(parts: list[Columns]) -> Columns:
             arrays = [p.column(c.name) for p in parts]
         data[c.name] = np.concatenate(arrays)  # type: ignore[arg-type]
     return Columns(first.model, first.sensor_id, first.scan, data)
+
+
+def _json_tokens(values: list[Any]) -> list[bytes]:
+    """Each value's JSON (numbers or null: no comma in any), as `pydantic_core.to_json`
+    writes it in a list."""
+    return pydantic_core.to_json(values)[1:-1].split(b",")
+
+
+def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
+    """The columns a message has, in the model's order, and the side k of its matrix column
+    (each row k x k; 0 without one)."""
+    names = tuple(k for k in _kinds(columns.model) if k in columns.data)
+    side = 0
+    for k in names:
+        v = columns.data[k]
+        if v.ndim == 2:
+            side = math.isqrt(v.shape[1])
+    return names, side
+
+
+@lru_cache(maxsize=_PLANS)
+def _row_template(
+    model: type[Message], names: tuple[str, ...], side: int
+) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
+    """A row's JSON after its scalars, with a `%s` for each value of a present column
+    (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
+    columns (name, kind, nullable), in the order that fills it."""
+    parts, present = [], []
+    for c in spec(ROWS[model]):
+        if c.name not in names:
+            value = "null"
+        elif c.kind == "matrix":
+            value = "[" + ",".join(["[" + ",".join(["%s"] * side) + "]"] * side) + "]"
+        else:
+            value = "%s"
+        if c.name in names:
+            present.append((c.name, c.kind, c.nullable))
+        parts.append(f',"{c.name}":{value}')
+    return ("".join(parts) + "}").encode(), tuple(present)
 
 
 def _floats(v: np.ndarray, nullable: bool) -> list[Any]:
@@ -565,12 +668,14 @@ def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
     return sensor_id, scan
 
 
-def decode_json(model: type[Message], payload: bytes) -> Columns:
-    """A columnar message from its JSON; DecodeError when it is not one."""
-    try:
-        doc = pydantic_core.from_json(payload, allow_inf_nan=True)
-    except ValueError as exc:
-        raise DecodeError("invalid_json", str(exc)[:300]) from None
+def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Columns:
+    """A columnar message from its JSON (`doc`: the payload parsed already); DecodeError when
+    it is not one."""
+    if doc is None:
+        try:
+            doc = pydantic_core.from_json(payload, allow_inf_nan=True)
+        except ValueError as exc:
+            raise DecodeError("invalid_json", str(exc)[:300]) from None
     if not isinstance(doc, dict):
         raise DecodeError("not_an_object", f"{model.__name__}: not a JSON object")
     columns = spec(ROWS[model])
@@ -595,60 +700,76 @@ def decode_json(model: type[Message], payload: bytes) -> Columns:
 def _from_lists(
     model: type[Message], sensor_id: str, scan: int, lists: dict[str, list[Any]]
 ) -> Columns:
+    """Columns from one list per present column: the types checked strictly, as the row model
+    does (a number for a float, an integer for an int), every column of a kind at once, a
+    value of a wrong type refused with its row; the float columns one block (None NaN)."""
     lengths = {len(v) for v in lists.values()}
     if len(lengths) != 1:
         raise DecodeError("column_length", f"{model.__name__}: columns of lengths {lengths}")
     (n,) = lengths
     if n > MAX_ROWS:
         raise DecodeError("too_large", f"{n} rows > {MAX_ROWS}")
-    data: dict[str, np.ndarray] = {}
-    nulls: dict[str, np.ndarray] = {}
-    wrong: list[RowRefusal] = []
-    for c in spec(ROWS[model]):
-        v = lists.get(c.name)
-        if v is None:
+    present = [c for c in spec(ROWS[model]) if c.name in lists]
+    order = {c.name: i for i, c in enumerate(present)}
+    wrong: list[tuple[int, RowRefusal]] = []  # (column, refusal): the first column first
+    for kind, adapter in _ELEMENTS.items():
+        of_kind = [c for c in present if c.kind == kind]
+        if not of_kind:
             continue
-        try:  # strict, as the row model: a number for a float, an integer for an int
-            v = _ELEMENTS[c.kind].validate_python(v, strict=True)
+        try:
+            adapter.validate_python([lists[c.name] for c in of_kind], strict=True)
         except ValidationError as exc:
-            v = list(v)
             for err in exc.errors(include_url=False):
-                i = err["loc"][0]
+                j, i = err["loc"][:2]
+                assert isinstance(j, int)
                 assert isinstance(i, int)
+                c = of_kind[j]
+                v = lists[c.name] = list(lists[c.name])
                 if v[i] is not None:
                     v[i] = None
-                    wrong.append(RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}"))
-        null: np.ndarray | None = None
-        if c.kind == "float":
-            arr = np.array(v, dtype=np.float64)
-            if np.isnan(arr).any():
-                null = np.array([x is None for x in v], dtype=bool)
-        elif c.kind == "int":
+                    what = RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}")
+                    wrong.append((order[c.name], what))
+    data: dict[str, np.ndarray] = {}
+    nulls: dict[str, np.ndarray] = {}
+    floats = [c.name for c in present if c.kind == "float"]
+    if floats:
+        block = np.array([lists[k] for k in floats], dtype=np.float64).reshape(len(floats), n)
+        data.update(zip(floats, block, strict=True))
+        if np.isnan(block).any():
+            for name in floats:
+                if None in lists[name]:
+                    nulls[name] = np.array([x is None for x in lists[name]], dtype=bool)
+    for c in present:
+        v = lists[c.name]
+        if c.kind == "int":
             arr = np.array(v)
             if arr.dtype != np.int64:
-                null = np.array([x is None for x in v], dtype=bool)
+                nulls[c.name] = np.array([x is None for x in v], dtype=bool)
                 arr = np.array([-1 if x is None else x for x in v], dtype=np.int64)
+            data[c.name] = arr
         elif c.kind == "str":
-            arr = np.array(v, dtype=object)
-        else:
+            data[c.name] = np.array(v, dtype=object)
+        elif c.kind == "matrix":
             widths = {len(r) for r in v if r is not None}
             if len(widths) > 1 or not widths <= {4, 9}:
                 raise DecodeError("wrong_type", f"{c.name}: rows of 4 or 9 numbers")
             k = widths.pop() if widths else 4
             arr = np.array([[math.nan] * k if r is None else r for r in v], float).reshape(-1, k)
-            if np.isnan(arr).any():
-                null = np.array([x is None for x in v], dtype=bool)
-        data[c.name] = arr
-        if null is not None and null.any():
-            nulls[c.name] = null
-    return Columns.checked(model, sensor_id, scan, data, nulls, wrong)
+            if None in v:
+                nulls[c.name] = np.array([x is None for x in v], dtype=bool)
+            data[c.name] = arr
+    data = {c.name: data[c.name] for c in present}  # the model's column order
+    refused = [r for _, r in sorted(wrong, key=lambda w: w[0])]
+    return Columns.checked(
+        model, sensor_id, scan, data, {k: m for k, m in nulls.items() if m.any()}, refused
+    )
 
 
 _ELEMENTS: dict[str, TypeAdapter[Any]] = {
-    "float": TypeAdapter(list[float | None]),
-    "int": TypeAdapter(list[int | None]),
-    "str": TypeAdapter(list[str | None]),
-    "matrix": TypeAdapter(list[list[float] | None]),
+    "float": TypeAdapter(list[list[float | None]]),
+    "int": TypeAdapter(list[list[int | None]]),
+    "str": TypeAdapter(list[list[str | None]]),
+    "matrix": TypeAdapter(list[list[list[float] | None]]),
 }
 
 
@@ -670,120 +791,199 @@ def encode_json(columns: Columns) -> bytes:
 
 
 def encode_arrow(columns: Columns) -> bytes:
-    """One IPC stream: the message's schema (with its `sensor_id` and `scan`) and one batch."""
-    base = arrow_schema(columns.model)
-    arrays, fields = [], []
-    for c in spec(ROWS[columns.model]):
-        v = columns.data.get(c.name)
-        if v is None:
-            continue
-        if c.kind == "float":
-            null = np.isnan(v) if c.nullable else None
-            arr = pa.array(v, mask=null if null is not None and null.any() else None)
-        elif c.kind == "matrix":
-            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
-            arr = pa.ListArray.from_arrays(offsets, pa.array(v.ravel()))
-        elif c.kind == "int":
-            arr = pa.array(v, type=pa.int64())
+    """One IPC stream: the message's schema (with its `sensor_id` and `scan`) and one batch,
+    each column made from its array as it is (a nullable float's NaN a null), then the end of
+    the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
+    data = columns.data
+    plan = _arrow_out(columns.model, tuple(k for k in _kinds(columns.model) if k in data))
+    arrays = []
+    for name, kind, nullable in plan.columns:
+        v = data[name]
+        if kind == "float":
+            arrays.append(pa.array(v, from_pandas=nullable))
+        elif kind == "int":
+            arrays.append(pa.array(v, type=pa.int64()))
+        elif kind == "str":
+            arrays.append(pa.array(v, type=pa.string()))
         else:
-            arr = pa.array(v.tolist(), type=pa.string())
-        arrays.append(arr)
-        fields.append(base.field(c.name))
-    meta = {**_ARROW_META[columns.model], "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
-    schema = pa.schema(fields, metadata=meta)
-    batch = pa.RecordBatch.from_arrays(arrays, schema=schema)
-    sink = pa.BufferOutputStream()
-    writer = pa.ipc.RecordBatchStreamWriter(sink, schema, options=_IPC_OPTIONS)
-    writer.write_batch(batch)
-    writer.close()
-    return sink.getvalue().to_pybytes()
+            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
+            arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
+    batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
+    meta = {**plan.meta, "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
+    schema = plan.schema.with_metadata(meta)
+    return b"".join((schema.serialize(), batch.serialize(), _END_OF_STREAM))
 
 
-_IPC_OPTIONS = pa.ipc.IpcWriteOptions()
-_ARROW_META = {
-    m: {k.decode(): v.decode() for k, v in arrow_schema(m).metadata.items()} for m in COLUMNAR
-}
+_END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
+
+
+@dataclass(frozen=True)
+class _ArrowOut:
+    """How to write a message with columns `names`: each (name, kind, nullable), the schema
+    of those fields (the contract's, with its metadata), the metadata as text."""
+
+    columns: tuple[tuple[str, Kind, bool], ...]
+    schema: pa.Schema
+    meta: dict[str, str]
+
+
+@lru_cache(maxsize=_PLANS)
+def _arrow_out(model: type[Message], names: tuple[str, ...]) -> _ArrowOut:
+    base = arrow_schema(model)
+    kinds = {c.name: c for c in spec(ROWS[model])}
+    meta = {k.decode(): v.decode() for k, v in base.metadata.items()}
+    return _ArrowOut(
+        tuple((n, kinds[n].kind, kinds[n].nullable) for n in names),
+        pa.schema([base.field(n) for n in names], metadata=meta),
+        meta,
+    )
 
 
 def decode_arrow(model: type[Message], payload: bytes) -> Columns:
-    """A columnar message from an Arrow IPC stream of one batch; DecodeError if not one."""
+    """A columnar message from an Arrow IPC stream of one batch; DecodeError if not one. The
+    float columns come out as one block (`to_tensor`), the others one by one."""
+    batch = _arrow_batch(payload)
+    schema = batch.schema
+    meta = schema.metadata or {}
+    message = meta.get(b"message")
+    if message is not None and message != model.__name__.encode():
+        raise DecodeError("wrong_schema", f"an Arrow {message.decode()}, not {model.__name__}")
     try:
-        batch = pa.ipc.open_stream(payload).read_next_batch()
+        version = int(meta.get(b"schema_version", b"0").decode())
+        scan = int(meta[b"scan"].decode()) if b"scan" in meta else None
+    except ValueError:
+        raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
+    sensor = meta.get(b"sensor_id")
+    doc = {"schema_version": version, "sensor_id": sensor if sensor is None else sensor.decode()}
+    doc["scan"] = scan
+    sensor_id, scan_no = _scalars(doc, model)
+    if batch.num_rows > MAX_ROWS:
+        raise DecodeError("too_large", f"{batch.num_rows} rows > {MAX_ROWS}")
+    names = tuple(schema.names)
+    plan = _arrow_plan(model, names) if set(names) <= _kinds(model).keys() else None
+    if plan is None or not (schema.equals(plan.schema) or schema.equals(plan.nullable)):
+        batch = _arrow_typed(model, batch)
+        plan = _arrow_plan(model, names)
+    if plan.missing is not None:
+        raise DecodeError("missing_field", f"{model.__name__}.{plan.missing}: missing")
+    floats = batch.select(plan.floats)
+    nulls: dict[str, np.ndarray] = {}
+    try:
+        tensor = floats.to_tensor(row_major=False)
+    except pa.ArrowTypeError:  # a null: NaN in the block, and the column's null rows
+        tensor = floats.to_tensor(null_to_nan=True, row_major=False)
+        for name, col in zip(plan.float_names, floats.columns, strict=True):
+            if col.null_count:
+                nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
+    data: dict[str, np.ndarray] = dict(zip(plan.float_names, tensor.to_numpy().T, strict=True))
+    for i, c in plan.others:
+        col = batch.column(i)
+        if col.null_count:
+            nulls[c.name] = col.is_null().to_numpy(zero_copy_only=False)
+        if c.kind == "int":
+            data[c.name] = (col.fill_null(-1) if col.null_count else col).to_numpy()
+        elif c.kind == "str":
+            data[c.name] = np.array(col.to_pylist(), dtype=object)
+        else:
+            data[c.name] = _arrow_matrix(c, col)
+    return Columns.checked(model, sensor_id, scan_no, data, nulls)
+
+
+def _arrow_batch(payload: bytes) -> pa.RecordBatch:
+    """The first batch of an IPC stream: its schema message, then its batch message (the
+    stream reader's way when that fails: a dictionary, say)."""
+    try:
+        stream = pa.BufferReader(payload)
+        schema = pa.ipc.read_schema(pa.ipc.read_message(stream))
+        return pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
+    except (pa.ArrowException, OSError, EOFError):
+        pass
+    try:
+        return pa.ipc.open_stream(payload).read_next_batch()
     except (pa.ArrowInvalid, OSError, StopIteration) as exc:
         raise DecodeError(
             "invalid_arrow", f"not an Arrow IPC stream of a batch: {exc}"[:300]
         ) from None
-    schema = batch.schema
-    meta = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
-    if meta.get("message", model.__name__) != model.__name__:
-        raise DecodeError("wrong_schema", f"an Arrow {meta['message']}, not {model.__name__}")
-    try:
-        version, scan = (
-            int(meta.get("schema_version", "0")),
-            int(meta["scan"]) if "scan" in meta else None,
-        )
-    except ValueError:
-        raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
-    doc = {"schema_version": version, "sensor_id": meta.get("sensor_id"), "scan": scan}
-    sensor_id, scan_no = _scalars(doc, model)
-    if batch.num_rows > MAX_ROWS:
-        raise DecodeError("too_large", f"{batch.num_rows} rows > {MAX_ROWS}")
-    columns, types = _arrow_plan(model)
-    data: dict[str, np.ndarray] = {}
-    nulls: dict[str, np.ndarray] = {}
-    for i, name in enumerate(schema.names):
+
+
+def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
+    """A matrix column (N, k), k 4 or 9 (a null row NaN)."""
+    if not col.null_count:
+        widths = np.unique(np.diff(col.offsets.to_numpy())).tolist()
+        if len(widths) == 1 and widths[0] in (4, 9):
+            return col.flatten().to_numpy().reshape(-1, widths[0])
+    rows = col.to_pylist()
+    sizes = {len(r) for r in rows if r is not None}
+    if len(sizes) > 1 or not sizes <= {4, 9}:
+        raise DecodeError("wrong_type", f"{c.name}: rows of 4 or 9 numbers")
+    k = sizes.pop() if sizes else 4
+    return np.array([[math.nan] * k if r is None else r for r in rows], float).reshape(-1, k)
+
+
+@dataclass(frozen=True)
+class _ArrowPlan:
+    """How to read a batch whose columns are `names` (each a known column): its schema as the
+    contract's fields (`schema`) or all nullable (`nullable`, a writer's default) without
+    metadata, the float columns' indices (read as one block) and names, the others by index,
+    and the first column the row model needs that is not there."""
+
+    schema: pa.Schema
+    nullable: pa.Schema
+    floats: list[int]
+    float_names: tuple[str, ...]
+    others: tuple[tuple[int, Column], ...]
+    missing: str | None
+
+
+@lru_cache(maxsize=_PLANS)
+def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan:
+    """The plan of a batch with columns `names` (each a column)."""
+    columns = {c.name: c for c in spec(ROWS[model])}
+    fields = [pa.field(n, columns[n].arrow_type(), nullable=columns[n].nullable) for n in names]
+    floats = [i for i, n in enumerate(names) if columns[n].kind == "float"]
+    others = tuple((i, columns[n]) for i, n in enumerate(names) if columns[n].kind != "float")
+    missing = [c.name for c in columns.values() if c.name not in names and not c.nullable]
+    return _ArrowPlan(
+        pa.schema(fields),
+        pa.schema([f.with_nullable(True) for f in fields]),
+        floats,
+        tuple(names[i] for i in floats),
+        others,
+        missing[0] if missing else None,
+    )
+
+
+def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
+    """The batch with every column of its column's type (a number cast to the column's number
+    type); DecodeError for a column that is not one, or of a type that is not its own."""
+    columns = {c.name: c for c in spec(ROWS[model])}
+    arrays = []
+    for i, name in enumerate(batch.schema.names):
         c = columns.get(name)
         if c is None:
             raise DecodeError("unknown_field", f"{model.__name__}.{name}: not a column")
-        col = batch.column(i)
-        if col.type != types[name]:
+        col, want = batch.column(i), c.arrow_type()
+        if col.type != want:
             numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
             if not (numeric and c.kind in ("float", "int")):
-                raise DecodeError("wrong_type", f"{name}: {col.type}, not {types[name]}")
-            col = col.cast(types[name])
-        if col.null_count:
-            nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
-            if c.kind == "int":
-                col = col.fill_null(-1)
-        if c.kind in ("float", "int"):
-            data[name] = col.to_numpy(zero_copy_only=False)
-        elif c.kind == "str":
-            data[name] = np.array(col.to_pylist(), dtype=object)
-        else:
-            rows = col.to_pylist()
-            widths = {len(r) for r in rows if r is not None}
-            if len(widths) > 1 or not widths <= {4, 9}:
-                raise DecodeError("wrong_type", f"{name}: rows of 4 or 9 numbers")
-            k = widths.pop() if widths else 4
-            data[name] = np.array(
-                [[math.nan] * k if r is None else r for r in rows], float
-            ).reshape(-1, k)
-    for c in columns.values():
-        if c.name not in data and not c.nullable:
-            raise DecodeError("missing_field", f"{model.__name__}.{c.name}: missing")
-    return Columns.checked(model, sensor_id, scan_no, data, nulls)
-
-
-@cache
-def _arrow_plan(model: type[Message]) -> tuple[dict[str, Column], dict[str, pa.DataType]]:
-    columns = {c.name: c for c in spec(ROWS[model])}
-    return columns, {n: c.arrow_type() for n, c in columns.items()}
+                raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
+            col = col.cast(want)
+        arrays.append(col)
+    return pa.RecordBatch.from_arrays(arrays, names=batch.schema.names)
 
 
 def of_rows(model: type[Message], sensor_id: str, scan: int, rows: Iterable[Message]) -> Columns:
     """Validated row messages (e.g. a row-wise RadarScan's plots) as columns, checked again
     (cheap) so that every columnar message in memory passed the same checks."""
-    lists: dict[str, list[Any]] = {c.name: [] for c in spec(ROWS[model])}
-    for r in rows:
-        for name, values in lists.items():
-            values.append(getattr(r, name))
+    values = [r.__dict__ for r in rows]
+    lists: dict[str, list[Any]] = {}
     for c in spec(ROWS[model]):
+        column = [v[c.name] for v in values]
+        if c.nullable and column.count(None) == len(column):
+            continue
         if c.kind == "matrix":
-            lists[c.name] = [
-                None if m is None else [x for row in m for x in row] for m in lists[c.name]
-            ]
-        if c.nullable and all(v is None for v in lists[c.name]):
-            del lists[c.name]
+            column = [None if m is None else [x for row in m for x in row] for m in column]
+        lists[c.name] = column
     return _from_lists(model, sensor_id, scan, lists)
 
 
@@ -810,17 +1010,13 @@ def decode_sample(
     if encoding_text not in (None, "application/json", codec.DEFAULT_ENCODING):
         wanted = f"{codec.encoding(model)!r}, {codec.encoding(columnar)!r} or {ARROW_ENCODING!r}"
         raise DecodeError("wrong_encoding", f"encoding {encoding_text[:100]!r}, not {wanted}")
-    if _version(payload) == COLUMNAR_VERSION:
-        return decode_json(columnar, payload)
-    return codec.decode(model, payload, encoding_text)
-
-
-def _version(payload: bytes) -> object:
-    try:
+    try:  # parsed once: a columnar document goes on as it is
         doc = pydantic_core.from_json(payload, allow_inf_nan=True)
     except ValueError:
-        return None
-    return doc.get("schema_version") if isinstance(doc, dict) else None
+        doc = None
+    if isinstance(doc, dict) and doc.get("schema_version") == COLUMNAR_VERSION:
+        return decode_json(columnar, payload, doc)
+    return codec.decode(model, payload, encoding_text)
 
 
 def encode(columns: Columns, arrow: bool) -> tuple[bytes, str]:
