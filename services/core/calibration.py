@@ -183,6 +183,9 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
     def estimate(self, state: ForgettingState) -> tuple[Array, Array]:
         return state.mean, _ratio(state.variance_sum, state.weight_sum**2)
 
+    def time_offset_s(self, state: ForgettingState) -> Array:
+        return np.zeros(state.mean.shape[:-1])
+
     def count(self, state: ForgettingState) -> int:
         return state.n
 
@@ -255,6 +258,9 @@ class SlidingWindowMean(Calibrator[WindowState]):
             shape = state.deltas.shape[1:]
             return np.zeros(shape), np.full(shape, np.inf)
         return state.deltas[:m].mean(axis=0), state.variances[:m].sum(axis=0) / m**2
+
+    def time_offset_s(self, state: WindowState) -> Array:
+        return np.zeros(state.deltas.shape[1:-1])
 
     def count(self, state: WindowState) -> int:
         return state.n
@@ -330,6 +336,9 @@ class RandomWalkKalman(Calibrator[KalmanState]):
     def estimate(self, state: KalmanState) -> tuple[Array, Array]:
         return state.bias, state.variance
 
+    def time_offset_s(self, state: KalmanState) -> Array:
+        return np.zeros(state.bias.shape[:-1])
+
     def process_variance(self, dt_s: float, channels: int) -> Array:
         return per_channel(self.process_noise, channels) * dt_s
 
@@ -347,11 +356,11 @@ def gls_weights(covariance: Array) -> tuple[Array, Array]:
 
 
 def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
-    """Per-channel estimates (*B, n) over plots z (*B, *M, n)."""
+    """Per-channel estimates (*B, n) over plots z (*B, *M, n) (read-only views)."""
     lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
     est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
-    zeros = np.zeros(np.broadcast_shapes(np.shape(z), est.shape))
-    return zeros + est, zeros + var
+    shape = np.broadcast_shapes(np.shape(z), est.shape)
+    return np.broadcast_to(est, shape), np.broadcast_to(var, shape)
 
 
 def _ratio(num: Array, den: Array) -> Array:

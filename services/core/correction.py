@@ -22,7 +22,8 @@ eqs. (7)-(9) is applied on top, to the systematic part (`systematic_at`) and in 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Generic, TypeVar
 
@@ -36,6 +37,8 @@ from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
 S = TypeVar("S")
+# a scan's arrays for the random transfer (`_scan_arrays`)
+ScanArrays = tuple[Array, Array, Array, Array, Array, Array, Array]
 
 
 class Status(StrEnum):
@@ -55,6 +58,7 @@ class TransferConfig(Generic[S]):
     rho: tuple[float, float] | None = (0.9, 0.9)
     alpha_per_m: tuple[float, float] | None = None
     c: tuple[float, float] = (1.0, 1.0)
+    _channels: dict[int, Channels] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if (self.rho is None) == (self.alpha_per_m is None):
@@ -65,13 +69,50 @@ class TransferConfig(Generic[S]):
             np.isfinite(a) and a >= 0 for a in self.alpha_per_m
         ):
             raise ValueError(f"alpha must be finite and >= 0, got {self.alpha_per_m}")
+        object.__setattr__(self, "_channels", {n: Channels.of(self, n) for n in (2, 3)})
 
-    def rho_at(self, d: Array, n: int) -> Array:
-        """ρ (..., n) at distances d (...): fixed, or eq. (1)."""
-        if self.rho is not None:
-            return np.broadcast_to(per_channel(self.rho, n), (*d.shape, n)).copy()
-        assert self.alpha_per_m is not None
-        return tr.correlation_from_distance(d, per_channel(self.alpha_per_m, n))
+    def channels(self, n: int) -> Channels:
+        """The per-channel constants for n = 2 or 3 channels (made once, with the config)."""
+        return self._channels[n]
+
+    def rho_at(self, d: Array | None, n: int) -> Array:
+        """ρ at distances d (...), broadcasting to (..., n): a fixed ρ per channel (n,) whatever
+        d (which may then be None), or eq. (1), ρ = exp(-α·d) (..., n)."""
+        ch = self._channels[n]
+        if ch.rho is not None:
+            return ch.rho
+        assert ch.alpha is not None
+        assert d is not None
+        return tr.correlation_from_distance(d, ch.alpha)
+
+    def kappa_at(self, d: Array | None, n: int) -> tuple[Array, Array]:
+        """ρ (`rho_at`) and κ (`transfer.correlation_coefficient`) at distances d (...), each
+        broadcasting to (..., n); a fixed ρ's κ is taken once, with the config."""
+        ch = self._channels[n]
+        rho = self.rho_at(d, n)
+        if ch.kappa is not None:
+            return rho, ch.kappa
+        return rho, tr.correlation_coefficient(rho, self.correlation)
+
+
+@dataclass(frozen=True, slots=True)
+class Channels:
+    """A transfer's constants per channel (n,): C = diag(c) and c², the fixed ρ and its κ, or
+    eq. (1)'s α (`per_channel`: a 3-D radar's elevation takes the bearing's values)."""
+
+    c: Array
+    c2: Array
+    rho: Array | None
+    kappa: Array | None
+    alpha: Array | None
+
+    @staticmethod
+    def of(config: TransferConfig[S], n: int) -> Channels:
+        c = per_channel(config.c, n)
+        rho = None if config.rho is None else per_channel(config.rho, n)
+        kappa = None if rho is None else tr.correlation_coefficient(rho, config.correlation)
+        alpha = None if config.alpha_per_m is None else per_channel(config.alpha_per_m, n)
+        return Channels(c, c**2, rho, kappa, alpha)
 
 
 def distance_m(points_m: Array, reference: Reference) -> Array:
@@ -84,15 +125,16 @@ def distance_m(points_m: Array, reference: Reference) -> Array:
 
 def reference_covariance(config: TransferConfig[S], reference: Reference, var_v: Array) -> Array:
     """Σ_v (*B, n, M, M) of the references' vᵢ = nᵢ - gᵢ per channel: var vᵢ (*B, M, n) on the
-    diagonal, κ(ρ(dᵢⱼ))·σᵢ·σⱼ off it, dᵢⱼ between their GPS positions (GPS errors independent)."""
-    n = reference.z.shape[-1]
-    rho = config.rho_at(distance_m(reference.gps_m[..., :n], reference), n)
-    kappa = tr.correlation_coefficient(rho, config.correlation)
-    cov = kappa * reference.sigma[..., :, None, :] * reference.sigma[..., None, :, :]
-    cov = np.moveaxis(cov, -1, -3).copy()
-    m = var_v.shape[-2]
+    diagonal, κ(ρ(dᵢⱼ))·σᵢ·σⱼ off it, dᵢⱼ between their GPS positions (GPS errors independent;
+    a fixed ρ needs no distance)."""
+    n, m = reference.z.shape[-1], var_v.shape[-2]
+    d = None if config.rho is not None else distance_m(reference.gps_m[..., :n], reference)
+    _, kappa = config.kappa_at(d, n)  # (n,), or (*B, M, M, n)
+    kappa = kappa[:, None, None] if kappa.ndim == 1 else np.moveaxis(kappa, -1, -3)
+    sigma = np.swapaxes(reference.sigma, -1, -2)  # (*B, n, M)
+    cov = kappa * sigma[..., :, None] * sigma[..., None, :]
     cov[..., np.arange(m), np.arange(m)] = np.swapaxes(var_v, -1, -2)
-    return cov
+    return np.asarray(cov)
 
 
 def systematic_at(config: TransferConfig[S], calibration: S, z: Array) -> tuple[Array, Array]:
@@ -101,8 +143,8 @@ def systematic_at(config: TransferConfig[S], calibration: S, z: Array) -> tuple[
     (the paper's offsets: the same for every plot; a declared bias vector: C₁·b with C₁ its
     Jacobian at each plot; a target's time offset is removed from its stamp instead)."""
     own, var = config.calibrator.at(calibration, Geometry(z))
-    c = per_channel(config.c, np.shape(z)[-1])
-    return tr.transfer_systematic(c, own), c**2 * var
+    ch = config.channels(np.shape(z)[-1])
+    return tr.transfer_systematic(ch.c, own), ch.c2 * var
 
 
 def at_reference(
@@ -138,7 +180,9 @@ class Scan:
 
 @dataclass(frozen=True, slots=True)
 class Correction:
-    """Corrected plots (*B, N, 2) and what was subtracted; rho is NaN where no ρ was used."""
+    """Corrected plots (*B, N, 2) and what was subtracted; rho is NaN where no ρ was used;
+    `nearest` (*B, N) each plot's nearest reference (its index on the scan's reference axis),
+    where the scan had references."""
 
     z: Array
     variance: Array
@@ -148,6 +192,7 @@ class Correction:
     status: Status
     reason: str | None
     time_offset_s: Array | float = 0.0  # the radar clock's offset: subtract it from the stamps
+    nearest: NDArray[np.intp] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,7 +213,7 @@ class RandomTransfer:
 class ScanCalibration(Generic[S]):
     """What one scan gives every plot of that scan: the calibration after the scan's update, δ̄₁
     at each reference and its variance (*B, M, n), and the random transfer when the scan had
-    references (status `corrected`)."""
+    references (status `corrected`); the radar clock's offset the calibration holds (s, *B)."""
 
     status: Status
     reason: str | None
@@ -176,6 +221,7 @@ class ScanCalibration(Generic[S]):
     estimate: Array | None = None
     estimate_var: Array | None = None
     random: RandomTransfer | None = None
+    time_offset_s: Array | float = 0.0
 
 
 def calibrate(
@@ -184,20 +230,28 @@ def calibrate(
     t_s: float,
     config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
+    error: tuple[Array, Array] | None = None,
 ) -> tuple[SensorState[S], ScanCalibration[S]]:
     """The paper's steps 2-4 for one scan with M references (*B, M, ...; `stack_references`):
-    δ₁ⁱ (4), the D update with all of them (5, `Calibrator.update_many`), ε₁ⁱ (6)."""
+    δ₁ⁱ (4), the D update with all of them (5, `Calibrator.update_many`), ε₁ⁱ (6). `error` is
+    δ₁ⁱ and var vᵢ (*B, M, n) of eq. (4) when the caller has them already
+    (`reference.reference_error` of these references), so that they are computed once."""
     cal = config.calibrator
     if references is None:
+        tau = cal.time_offset_s(state.calibration)
         if cal.count(state.calibration) == 0:
             reason = f"not calibrated yet; {missing_reason}"
-            return state, ScanCalibration(Status.UNCORRECTED, reason, state.calibration)
-        return state, ScanCalibration(Status.BIAS_ONLY, missing_reason, state.calibration)
+            return state, ScanCalibration(
+                Status.UNCORRECTED, reason, state.calibration, time_offset_s=tau
+            )
+        return state, ScanCalibration(
+            Status.BIAS_ONLY, missing_reason, state.calibration, time_offset_s=tau
+        )
 
     if state.last_update_s is not None and t_s < state.last_update_s:
         raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
     dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
-    delta, var_v = reference_error(references)
+    delta, var_v = reference_error(references) if error is None else error
     cov = reference_covariance(config, references, var_v)
     geometry = Geometry(references.z, references.rate)
     calibration, prior = cal.update_many(state.calibration, delta, cov, dt, geometry)
@@ -210,7 +264,15 @@ def calibrate(
         prior_var=prior.variance,
         weight=prior.weight,
     )
-    scan_cal = ScanCalibration(Status.CORRECTED, None, calibration, estimate, estimate_var, random)
+    scan_cal = ScanCalibration(
+        Status.CORRECTED,
+        None,
+        calibration,
+        estimate,
+        estimate_var,
+        random,
+        cal.time_offset_s(calibration),
+    )
     return SensorState(calibration=calibration, last_update_s=t_s), scan_cal
 
 
@@ -229,54 +291,153 @@ def apply(
     offsets, first order otherwise).
     """
     var2 = np.square(sigma)
-    zeros = np.zeros_like(z)
-    no_rho = np.full_like(z, np.nan)
-    rt = scan_cal.random
-    tau = config.calibrator.time_offset_s(scan_cal.calibration)
-    if scan_cal.status is Status.UNCORRECTED:
-        return Correction(z, var2, zeros, zeros, no_rho, scan_cal.status, scan_cal.reason, tau)
+    status, reason, tau = scan_cal.status, scan_cal.reason, scan_cal.time_offset_s
+    if status is Status.UNCORRECTED:
+        zeros = np.zeros_like(z)
+        return Correction(z, var2, zeros, zeros, np.full_like(z, np.nan), status, reason, tau)
     systematic, systematic_var = systematic_at(config, scan_cal.calibration, z)
+    rt = scan_cal.random
     if rt is None:
+        zeros = np.zeros_like(z)
         z_hat = tr.correct(z, systematic, zeros)
-        return Correction(
-            z_hat,
-            var2 + systematic_var,
-            systematic,
-            zeros,
-            no_rho,
-            scan_cal.status,
-            scan_cal.reason,
-            tau,
-        )
-
-    d = distance_m(plot_to_cartesian(z), rt.reference)
-    nearest = _one_hot(np.argmin(d, axis=-1), d.shape[-1])
-    rho = config.rho_at(d, z.shape[-1])
-    rho_nearest = _at_nearest(rho, nearest)
-    kappa = tr.correlation_coefficient(rho, config.correlation)
-    cross = np.swapaxes(
-        kappa * rt.reference.sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2
+        no_rho = np.full_like(z, np.nan)
+        var = var2 + systematic_var
+        return Correction(z_hat, var, systematic, zeros, no_rho, status, reason, tau)
+    random, var, rho, nearest = _transferred(
+        _scan_arrays(scan_cal), z, sigma, var2, systematic_var, config
     )
-    random, var, _ = _kriged(rt, config, cross, var2, rho_nearest, nearest, None)
-    assert scan_cal.estimate_var is not None
-    c = per_channel(config.c, z.shape[-1])
-    at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
-    var = var + np.maximum(systematic_var - at_ref, 0.0)
     z_hat = tr.correct(z, systematic, random)
-    return Correction(z_hat, var, systematic, random, rho_nearest, Status.CORRECTED, None, tau)
+    return Correction(z_hat, var, systematic, random, rho, status, None, tau, nearest)
+
+
+def apply_scans(
+    scan_cals: Sequence[ScanCalibration[S]],
+    z: Array,
+    sigma: Array,
+    counts: Sequence[int],
+    config: TransferConfig[S],
+) -> list[Correction]:
+    """`apply` to the plots of K scans of one sensor at once (unbatched: no leading B), each
+    plot with its own scan's calibration: z, sigma (N, n) the scans' plots, scan k's `counts[k]`
+    rows after scan k - 1's; one `Correction` per scan, its rows of the one computation.
+
+    The scans are calibrated in order, each from the last (`calibrate`); their corrections are
+    independent given the calibrations, so scan k's calibration arrays (Σ_v, P⁻, the aᵢ, ε₁ⁱ,
+    the references' sigmas and GPS, var δ̄₁) are stacked on a leading axis and taken at each
+    plot (a batch axis B = N of one plot each), and eqs. (7), (11), (13) run once for all of
+    them (the systematic part δ̄₂ = C·δ̄₁ at each plot per scan, its calibrator's own `at`). Scans
+    with M references each go together; without a random transfer, the systematic part alone
+    (`bias_only`), or nothing (`uncorrected`). The numbers are `apply`'s, scan by scan."""
+    if len(counts) != len(scan_cals) or sum(counts) != len(z):
+        raise ValueError(f"{len(z)} plots for scans of {list(counts)} plots")
+    if len(scan_cals) == 1:
+        return [apply(scan_cals[0], z, sigma, config)]
+    edges = np.cumsum([0, *counts]).tolist()
+    spans = [slice(edges[k], edges[k + 1]) for k in range(len(scan_cals))]
+    var2 = np.square(sigma)
+    systematic, systematic_var = np.zeros_like(z), np.zeros_like(z)
+    random, var, rho = np.zeros_like(z), var2.copy(), np.full_like(z, np.nan)
+    nearest = np.zeros(len(z), dtype=np.intp)
+    groups: dict[int, list[int]] = {}  # the scans with a random transfer, by their M
+    for k, sc in enumerate(scan_cals):
+        if sc.status is Status.UNCORRECTED or not counts[k]:
+            continue
+        rows = spans[k]
+        systematic[rows], systematic_var[rows] = systematic_at(config, sc.calibration, z[rows])
+        if sc.random is None:
+            var[rows] += systematic_var[rows]
+        else:
+            groups.setdefault(sc.random.eps1.shape[-2], []).append(k)
+    for scans in groups.values():
+        at = np.concatenate([np.arange(edges[k], edges[k + 1]) for k in scans])
+        which = np.repeat(np.arange(len(scans)), [counts[k] for k in scans])
+        columns = zip(*(_scan_arrays(scan_cals[k]) for k in scans), strict=True)
+        at_plot = tuple(np.stack(column)[which] for column in columns)
+        r, v, p, i = _transferred(
+            at_plot,  # type: ignore[arg-type]
+            z[at, None, :],
+            sigma[at, None, :],
+            var2[at, None, :],
+            systematic_var[at, None, :],
+            config,
+        )
+        random[at], var[at], rho[at], nearest[at] = r[:, 0], v[:, 0], p[:, 0], i[:, 0]
+    z_hat = tr.correct(z, systematic, random)
+    out = []
+    for sc, rows in zip(scan_cals, spans, strict=True):
+        status, reason, tau = sc.status, sc.reason, sc.time_offset_s
+        if status is Status.UNCORRECTED:
+            zeros, no_rho = random[rows], rho[rows]
+            out.append(Correction(z[rows], var2[rows], zeros, zeros, no_rho, status, reason, tau))
+            continue
+        near = None if sc.random is None else nearest[rows]
+        parts = (z_hat[rows], var[rows], systematic[rows], random[rows], rho[rows])
+        out.append(Correction(*parts, status, reason, tau, near))
+    return out
+
+
+def _scan_arrays(scan_cal: ScanCalibration[S]) -> ScanArrays:
+    """A calibrated scan's arrays the random transfer takes (`_transferred`)."""
+    rt = scan_cal.random
+    assert rt is not None
+    assert scan_cal.estimate_var is not None
+    ref = rt.reference
+    return (
+        ref.sigma,
+        ref.gps_m,
+        rt.eps1,
+        rt.covariance,
+        rt.prior_var,
+        rt.weight,
+        scan_cal.estimate_var,
+    )
+
+
+def _transferred(
+    scan: ScanArrays,
+    z: Array,
+    sigma: Array,
+    var2: Array,
+    systematic_var: Array,
+    config: TransferConfig[S],
+) -> tuple[Array, Array, Array, NDArray[np.intp]]:
+    """The random transfer to plots z, sigma (*B, N, n) of a scan whose arrays `scan` are the
+    references' sigmas (*B, M, n) and GPS (*B, M, m), ε₁ⁱ (*B, M, n), Σ_v (*B, n, M, M), P⁻
+    (*B, n), the aᵢ (*B, M, n) and var δ̄₁ at them (*B, M, n): ε₂ (*B, N, n), var E with the
+    systematic part's geometry term (`apply`), ρ to each plot's nearest reference, and its index
+    (*B, N)."""
+    ref_sigma, gps_m, eps1, covariance, prior_var, weight, estimate_var = scan
+    n, m = z.shape[-1], eps1.shape[-2]
+    ch = config.channels(n)
+    points = plot_to_cartesian(z)
+    d = np.linalg.norm(points[..., :, None, :] - gps_m[..., None, :, :n], axis=-1)
+    index = np.argmin(d, axis=-1)
+    nearest = _one_hot(index, m)
+    rho, kappa = config.kappa_at(d, n)
+    rho_nearest = _at_nearest(rho, nearest)
+    cross = np.swapaxes(kappa * ref_sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2)
+    random, var, _ = _kriged(
+        (eps1, covariance, prior_var, weight), config, cross, var2, rho_nearest, nearest, None
+    )
+    at_ref = _at_nearest(ch.c2 * estimate_var[..., None, :, :], nearest)
+    var = var + np.maximum(systematic_var - at_ref, 0.0)
+    return random, var, rho_nearest, index
 
 
 @dataclass(frozen=True, slots=True)
 class LeaveOneOut:
     """Each reference i of a scan corrected from the others (*B, M, n): its corrected plot `z`
     and `variance`, its `residual` against its own GPS (wrapped) and that residual's variance,
-    and `nees` (*B, M), Σ over the n channels of residual² / residual_variance (χ², n dof)."""
+    and `nees` (*B, M), Σ over the n channels of residual² / residual_variance (χ², n dof);
+    `nearest` (*B, M) its nearest other reference (index) and `rho` (*B, M, n) the ρ to it."""
 
     z: Array
     variance: Array
     residual: Array
     residual_variance: Array
     nees: Array
+    nearest: NDArray[np.intp]
+    rho: Array
 
 
 def leave_one_out(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> LeaveOneOut | None:
@@ -297,23 +458,26 @@ def leave_one_out(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Le
     assert scan_cal.estimate_var is not None
     ref = rt.reference
     n, m = ref.z.shape[-1], ref.z.shape[-2]
-    c = per_channel(config.c, n)
+    ch = config.channels(n)
     own = np.eye(m, dtype=bool)
     d = distance_m(ref.gps_m[..., :n], ref)
-    nearest = _one_hot(np.argmin(np.where(own, np.inf, d), axis=-1), m)
-    rho_nearest = _at_nearest(config.rho_at(d, n), nearest)
+    index = np.argmin(np.where(own, np.inf, d), axis=-1)
+    nearest = _one_hot(index, m)
+    rho, _ = config.kappa_at(d, n)
+    rho_nearest = _at_nearest(rho, nearest)
     var_n = np.square(ref.sigma)
     cross = np.swapaxes(rt.covariance, -2, -3).copy()  # (*B, M, n, M): cov(nᵢ, vₖ)
     cross[..., np.arange(m), :, np.arange(m)] = np.moveaxis(var_n, -2, 0)
-    random, var, total = _kriged(rt, config, cross, var_n, rho_nearest, nearest, own[:, None, :])
-    at_ref = _at_nearest(c**2 * scan_cal.estimate_var[..., None, :, :], nearest)
-    var = var + np.maximum(c**2 * scan_cal.estimate_var - at_ref, 0.0)
-    z_hat = tr.correct(ref.z, c * scan_cal.estimate, random)
+    scan = (rt.eps1, rt.covariance, rt.prior_var, rt.weight)
+    random, var, total = _kriged(scan, config, cross, var_n, rho_nearest, nearest, own[:, None, :])
+    est_var = ch.c2 * scan_cal.estimate_var
+    var = var + np.maximum(est_var - _at_nearest(est_var[..., None, :, :], nearest), 0.0)
+    z_hat = tr.correct(ref.z, ch.c * scan_cal.estimate, random)
     residual = tr.wrap_channels(z_hat - cartesian_to_polar(ref.gps_m)[..., :n])
     own_total = np.diagonal(total, axis1=-3, axis2=-1)  # (*B, n, M): Tᵢ of target i
     residual_var = var + (rt.var_v - var_n) * (1.0 - 2.0 * np.swapaxes(own_total, -1, -2))
     nees = np.sum(np.square(residual) / residual_var, axis=-1)
-    return LeaveOneOut(z_hat, var, residual, residual_var, nees)
+    return LeaveOneOut(z_hat, var, residual, residual_var, nees, index, rho_nearest)
 
 
 def _one_hot(index: NDArray[np.intp], m: int) -> NDArray[np.bool_]:
@@ -328,7 +492,7 @@ def _at_nearest(x: Array, nearest: NDArray[np.bool_]) -> Array:
 
 
 def _kriged(
-    rt: RandomTransfer,
+    scan: tuple[Array, Array, Array, Array],
     config: TransferConfig[S],
     cross: Array,
     var_target: Array,
@@ -337,21 +501,22 @@ def _kriged(
     exclude: Array | None,
 ) -> tuple[Array, Array, Array]:
     """The random transfer to targets of noise variance `var_target` (*B, N, n) and covariance
-    `cross` (*B, N, n, M) with the references' vᵢ: ε₂ = Σ Gᵢ·ε₁ⁱ and var E (*B, N, n), and the
+    `cross` (*B, N, n, M) with the references' vᵢ, from a scan's ε₁ⁱ (*B, M, n), Σ_v (*B, n, M,
+    M), P⁻ (*B, n) and aᵢ (*B, M, n) (`scan`): ε₂ = Σ Gᵢ·ε₁ⁱ and var E (*B, N, n), and the
     total gains T (*B, N, n, M) (`transfer`). The paper's gain is √ρ·C on the `nearest`
     reference (one-hot (*B, N, M)), `rho_nearest` (*B, N, n) the ρ to it; the kriging's leaves
     out the reference `exclude` (one-hot (N, 1, M)) names."""
-    n = var_target.shape[-1]
-    c = per_channel(config.c, n)
-    cov = rt.covariance[..., None, :, :, :]
-    p_prior = rt.prior_var[..., None, :]
-    a = np.swapaxes(rt.weight, -1, -2)[..., None, :, :]
+    eps1, covariance, prior_var, weight = scan
+    c = config.channels(var_target.shape[-1]).c
+    cov = covariance[..., None, :, :, :]
+    p_prior = prior_var[..., None, :]
+    a = np.swapaxes(weight, -1, -2)[..., None, :, :]
     if config.gain is tr.Gain.PAPER:
         gain = tr.paper_gain(rho_nearest, c)[..., None] * nearest[..., None, :]
     else:
         gain = tr.mmse_gain(cov, cross, c, p_prior, a, exclude)
     total, lag = tr.total_gain(gain, c, a)
-    random = tr.transfer_random(gain, np.swapaxes(rt.eps1, -1, -2)[..., None, :, :])
+    random = tr.transfer_random(gain, np.swapaxes(eps1, -1, -2)[..., None, :, :])
     return random, tr.corrected_variance(var_target, cross, cov, total, lag, p_prior), total
 
 

@@ -37,9 +37,7 @@ from errxfer.services.core.correction import (
     ScanCalibration,
     Status,
     TransferConfig,
-    distance_m,
 )
-from errxfer.services.core.geometry import per_channel
 from errxfer.services.core.transfer import wrap_channels
 
 Array = NDArray[np.float64]
@@ -174,19 +172,16 @@ def own_correction(
     if rt is None or scan_cal.estimate is None:
         raise ValueError("a leave-one-out needs a scan calibrated with its references")
     ref = rt.reference
-    n, m = ref.z.shape[-1], ref.z.shape[-2]
-    d = distance_m(ref.gps_m[..., :n], ref)
-    nearest = np.argmin(np.where(np.eye(m, dtype=bool), np.inf, d), axis=-1)
-    systematic = per_channel(config.c, n) * scan_cal.estimate
-    rho = config.rho_at(d[np.arange(m), nearest], n)
+    systematic = config.channels(ref.z.shape[-1]).c * scan_cal.estimate
     correction = Correction(
         z=loo.z,
         variance=loo.variance,
         systematic=systematic,
         random=wrap_channels(ref.z - systematic - loo.z),
-        rho=rho,
+        rho=loo.rho,
         status=Status.CORRECTED,
         reason=None,
-        time_offset_s=config.calibrator.time_offset_s(scan_cal.calibration),
+        time_offset_s=scan_cal.time_offset_s,
+        nearest=loo.nearest,
     )
-    return correction, nearest
+    return correction, loo.nearest

@@ -9,7 +9,9 @@ state and its snapshot (`snapshot`):
 - on a tick, each radar's open scans are settled in order (`SensorRecord.in_order`): the scan's
   reference is found, or the reason there is none (`finding.ReferenceFinder`), the core's
   `calibrate` runs once with it, and every plot of the scan, pending or arriving later, goes
-  through the core's `apply` and out as a wire message (`wire`).
+  through the core's `apply_scans` and out as a wire message (`wire`): the pending plots of all
+  the scans of a radar settled in one tick together (each scan calibrated from the last first),
+  each with its own scan's calibration.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
 calibration) with the reason; none of them waits longer than `max_wait_s` (on the service's
@@ -39,15 +41,15 @@ from errxfer.schemas.messages import (
 from errxfer.services.core import quality
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import (
+    Correction,
+    ScanCalibration,
     TransferConfig,
-    apply,
+    apply_scans,
     calibrate,
-    distance_m,
     initial_state,
     leave_one_out,
 )
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
-from errxfer.services.core.geometry import plot_to_cartesian
 from errxfer.services.core.quality import QualityConfig
 from errxfer.services.core.reference import stack_references
 from errxfer.services.core.spatial import (
@@ -61,6 +63,17 @@ from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
 from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
 from errxfer.services.correction.scans import OpenScan, Plots, SensorRecord
+
+
+@dataclass
+class Queued:
+    """A calibrated scan's pending plots, to be corrected with the others of its radar's pass
+    (`CorrectionEngine._emit`): the references its rows name, and its part of the output."""
+
+    scan: OpenScan
+    plots: Plots
+    reference_ids: tuple[str | None, ...]
+    out: list[Columns]
 
 
 @dataclass(frozen=True)
@@ -169,15 +182,23 @@ class CorrectionEngine:
 
     def settle(self, now: float) -> list[Columns]:
         """Settle each radar's open scans in order; stop at the first that must still wait.
-        Returns the corrected plots, a batch of columns (`CorrectedScanColumns`) per scan and
-        call of the core's `apply`."""
+        Each scan is calibrated in turn (from the last), and then the pending plots of all of
+        them go through the core's `apply_scans` together (`_emit`). Returns the corrected plots,
+        a batch of columns (`CorrectedScanColumns`) per scan, in the scans' order."""
         out: list[Columns] = []
         for rec in self.sensors.values():
+            parts: list[list[Columns]] = []
+            queued: list[Queued] = []
             for scan in rec.in_order(now, self.config.max_wait_s, self.skipped):
                 settled = self._settle(rec, scan)
                 if settled is None:
                     break  # it waits, and so do the scans after it
-                out += settled
+                parts.append(settled)
+                if scan.calibration is not None and scan.pending:
+                    ids = scan.reference_ids or (rec.last_reference,)
+                    queued.append(Queued(scan, scan.pending, ids, parts[-1]))
+            self._emit(rec, queued)
+            out += [batch for part in parts for batch in part]
         return out
 
     def idle(self) -> bool:
@@ -196,19 +217,20 @@ class CorrectionEngine:
 
     # a scan's way ----------------------------------------------------------------------------
     def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[Columns] | None:
-        """The scan calibrated, once (None: it waits for more data), and its pending plots
-        corrected; a scan that raises (a bug, an input no check foresaw) is contained, and
-        closes."""
+        """The scan calibrated, once (None: it waits for more data), its references' own
+        corrections returned; its pending plots are corrected after (`_emit`). A scan that
+        raises (a bug, an input no check foresaw) is contained, and closes."""
         try:
             if scan.calibration is None:
                 found = self.finder.find(rec, scan)
                 if found is None:
                     return None
-                return self._calibrate(rec, scan, found) + self._emit(rec, scan, scan.pending)
-            return self._emit(rec, scan, scan.pending)
+                return self._calibrate(rec, scan, found)
+            return []
         except Exception as exc:
             scan.timed_out = True
-            return self._contain(rec, scan, exc)
+            plots, scan.pending = scan.pending, Plots()  # corrected here, not queued
+            return self._contain(rec, scan, exc, plots)
 
     def _calibrate(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[Columns]:
         """The core's `calibrate` with the scan's references (stacked), or with the reason it
@@ -218,10 +240,16 @@ class CorrectionEngine:
         their pairs."""
         self.rejected += found.refused
         used = found.used
-        refs = stack_references([u.reference for u in used]) if used else None
+        refs, error = None, None
+        if used:
+            refs = stack_references([u.reference for u in used])
+            error = (
+                np.stack([u.error[0] for u in used], axis=-2),
+                np.stack([u.error[1] for u in used], axis=-2),
+            )
         scan.transfer = self._transfer(rec)
         rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, scan.transfer, found.reason
+            rec.state, refs, found.t_s, scan.transfer, found.reason, error
         )
         rec.dropped = found.dropped
         if found.dropped:
@@ -274,26 +302,56 @@ class CorrectionEngine:
             self.config.transfer, alpha_per_m=(float(alpha[0]), float(alpha[1])), rho=None
         )
 
-    def _emit(self, rec: SensorRecord, scan: OpenScan, plots: Plots) -> list[Columns]:
-        """The core's `apply` to plots of a calibrated scan, all at once, as wire columns naming
-        each plot's nearest reference of the scan (the sensor's last one when the scan had
-        none)."""
-        if not plots:
-            return []
-        assert scan.calibration is not None
-        assert scan.transfer is not None
-        batch = plots.columns()
-        z, sigma = wire.plot_arrays(batch, rec.channels)
-        corr = apply(scan.calibration, z, sigma, scan.transfer)
-        rec.counters[str(corr.status)] += len(batch)
-        ids = scan.reference_ids or (rec.last_reference,)
-        rt = scan.calibration.random
-        if rt is None or len(ids) == 1:
-            return [wire.corrected(batch, corr, [ids[0]] * len(batch))]
-        nearest = np.argmin(distance_m(plot_to_cartesian(z), rt.reference), axis=-1)
-        return [wire.corrected(batch, corr, [ids[i] for i in nearest.tolist()])]
+    def _emit(self, rec: SensorRecord, queued: list[Queued]) -> None:
+        """The pending plots of calibrated scans of one radar (in order) through the core's
+        `apply_scans`, all at once where they share their transfer, and out as wire columns
+        (each scan's put after its own in `Queued.out`) naming each plot's nearest reference of
+        its scan (the sensor's last one when the scan had none). When that raises, each scan is
+        corrected alone, and the one that raises is contained."""
+        start = 0
+        while start < len(queued):
+            end = start + 1
+            transfer = queued[start].scan.transfer
+            while end < len(queued) and queued[end].scan.transfer is transfer:
+                end += 1
+            group = queued[start:end]
+            try:
+                self._corrected(rec, group)
+            except Exception:
+                for one in group:
+                    try:
+                        self._corrected(rec, [one])
+                    except Exception as exc:
+                        one.scan.timed_out = True
+                        one.out += self._contain(rec, one.scan, exc, one.plots)
+            start = end
 
-    def _contain(self, rec: SensorRecord, scan: OpenScan, exc: Exception) -> list[Columns]:
+    def _corrected(self, rec: SensorRecord, queued: list[Queued]) -> None:
+        """`apply_scans` to queued scans of one transfer, each scan's columns after its own."""
+        transfer = queued[0].scan.transfer
+        assert transfer is not None
+        batches = [q.plots.columns() for q in queued]
+        arrays = [wire.plot_arrays(b, rec.channels) for b in batches]
+        z = arrays[0][0] if len(arrays) == 1 else np.concatenate([a[0] for a in arrays])
+        sigma = arrays[0][1] if len(arrays) == 1 else np.concatenate([a[1] for a in arrays])
+        cals: list[ScanCalibration] = [q.scan.calibration for q in queued]  # type: ignore[misc]
+        corrs = apply_scans(cals, z, sigma, [len(b) for b in batches], transfer)
+        columns = [self._columns(q, b, c) for q, b, c in zip(queued, batches, corrs, strict=True)]
+        for q, b, c, col in zip(queued, batches, corrs, columns, strict=True):
+            rec.counters[str(c.status)] += len(b)
+            q.out.append(col)
+
+    @staticmethod
+    def _columns(queued: Queued, batch: Columns, corr: Correction) -> Columns:
+        """A scan's corrections as wire columns, each row naming its nearest reference."""
+        ids = queued.reference_ids
+        if corr.nearest is None or len(ids) == 1:
+            return wire.corrected(batch, corr, [ids[0]] * len(batch))
+        return wire.corrected(batch, corr, [ids[i] for i in corr.nearest.tolist()])
+
+    def _contain(
+        self, rec: SensorRecord, scan: OpenScan, exc: Exception, plots: Plots
+    ) -> list[Columns]:
         """A scan whose calibration or correction raised: counted; its plots go out
         `bias_only` (or `uncorrected`) with the reason, its reference plot is rejected, and if
         even that fails, every plot of it is rejected."""
@@ -305,9 +363,13 @@ class CorrectionEngine:
         try:
             if scan.calibration is None:
                 self._calibrate(rec, scan, Found(scan.t_s, reason))
-            return self._emit(rec, scan, scan.pending)
+            if not plots:
+                return []
+            one = Queued(scan, plots, scan.reference_ids or (rec.last_reference,), [])
+            self._corrected(rec, [one])
+            return one.out
         except Exception:
-            self.rejected += [(p, refusal) for p in scan.pending]
+            self.rejected += [(p, refusal) for p in plots]
             return []
 
     # sensors ---------------------------------------------------------------------------------
