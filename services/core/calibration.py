@@ -356,15 +356,21 @@ def gls_weights(covariance: Array) -> tuple[Array, Array]:
 
 
 def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
-    """Per-channel estimates (*B, n) over plots z (*B, *M, n) (read-only views)."""
-    lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
-    est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
-    shape = np.broadcast_shapes(np.shape(z), est.shape)
-    return np.broadcast_to(est, shape), np.broadcast_to(var, shape)
+    """Per-channel estimates (*B, n) over plots z (*B, *M, n)."""
+    if est.ndim == 1:  # one sensor: its estimate at every plot
+        shape = np.shape(z)
+    else:
+        lead, n = (1,) * (np.ndim(z) - est.ndim), est.shape[-1]
+        est, var = est.reshape(*est.shape[:-1], *lead, n), var.reshape(*var.shape[:-1], *lead, n)
+        shape = np.broadcast_shapes(np.shape(z), est.shape)
+    out = np.empty((2, *shape))
+    out[0], out[1] = est, var
+    return out[0], out[1]
 
 
 def _ratio(num: Array, den: Array) -> Array:
     """num / den, inf where den is 0 (no sample yet)."""
-    out = np.full(np.broadcast(num, den).shape, np.inf)
+    shape = np.shape(num) if np.shape(num) == np.shape(den) else np.broadcast(num, den).shape
+    out = np.full(shape, np.inf)
     np.divide(num, den, out=out, where=den > 0)
     return out

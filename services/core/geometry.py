@@ -34,10 +34,17 @@ def polar_to_cartesian(
     r = np.asarray(range_m, dtype=np.float64)
     theta = np.asarray(bearing_rad, dtype=np.float64)
     if elevation_rad is None:
-        return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=-1)
+        out = np.empty((*np.broadcast_shapes(r.shape, theta.shape), 2))
+        np.multiply(r, np.cos(theta), out=out[..., 0])
+        np.multiply(r, np.sin(theta), out=out[..., 1])
+        return out
     phi = np.asarray(elevation_rad, dtype=np.float64)
     h = r * np.cos(phi)
-    return np.stack([h * np.cos(theta), h * np.sin(theta), r * np.sin(phi)], axis=-1)
+    out = np.empty((*np.broadcast_shapes(h.shape, theta.shape), 3))
+    np.multiply(h, np.cos(theta), out=out[..., 0])
+    np.multiply(h, np.sin(theta), out=out[..., 1])
+    np.multiply(r, np.sin(phi), out=out[..., 2])
+    return out
 
 
 def cartesian_to_polar(xy_m: ArrayLike) -> Array:
