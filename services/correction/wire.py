@@ -4,13 +4,22 @@ leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns, RadarScanColumns, concat
-from errxfer.schemas.messages import Alpha, BiasParameter, BiasState, Quality, RadarPlot
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, spec
+from errxfer.schemas.messages import (
+    Alpha,
+    BiasParameter,
+    BiasState,
+    CorrectedPlot,
+    Quality,
+    RadarPlot,
+)
 from errxfer.services.core import quality
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
@@ -24,9 +33,14 @@ if TYPE_CHECKING:
 
 def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | None]) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
-    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row),
-    checked as the per-plot model would check each (the guard against a bad number: a row that
-    fails raises, and the engine contains its scan)."""
+    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row).
+
+    The guard against a bad number (a row that fails raises, and the engine contains its scan)
+    checks what the engine made: the corrected stamps and plots within the row model's bounds,
+    every other number it computed finite, ρ in [0, 1] where used, the reason short enough
+    (`_made_fits`). The rest came in checked (the plots' ids, labels and altitudes) or is
+    the engine's own (the references' ids, the status). Only a batch that fails goes through
+    the row model's full check (`Columns.checked`), for its reason."""
     n, channels = corr.z.shape
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
@@ -34,9 +48,10 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     cov[:, :: channels + 1] = corr.variance
     tau = float(corr.time_offset_s)
     names = ("range", "bearing", "elevation")[:channels]
+    t_s = plots.data["t_s"] - tau
     data: dict[str, np.ndarray] = {
         "plot_id": plots.data["plot_id"],
-        "t_s": plots.data["t_s"] - tau,
+        "t_s": t_s,
         "target_id": plots.column("target_id"),
         "covariance": cov,
         "systematic_time_s": np.full(n, tau),
@@ -44,19 +59,20 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
         "status": np.full(n, corr.status.value, dtype=object),
         "reason": np.full(n, corr.reason, dtype=object),
     }
-    nulls: dict[str, np.ndarray] = {}
     altitude = plots.data.get("altitude_m")
     if altitude is not None:
         data["altitude_m"] = altitude
-        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
-    no_rho = np.isnan(corr.rho)  # NaN: no ρ was used
     for i, name in enumerate(names):
         unit = "m" if i == 0 else "rad"
         data[f"{name}_{unit}"] = z[:, i]
         data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
         data[f"random_{name}_{unit}"] = corr.random[:, i]
         data[f"rho_{name}"] = corr.rho[:, i]
-        nulls[f"rho_{name}"] = no_rho[:, i]
+    if _made_fits(t_s, z, (cov, corr.systematic, corr.random), tau, corr.rho, corr.reason):
+        return Columns(CorrectedScanColumns, plots.sensor_id, plots.scan, data)
+    nulls = {f"rho_{name}": np.isnan(corr.rho[:, i]) for i, name in enumerate(names)}
+    if altitude is not None:
+        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
     out = Columns.checked(CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls)
     if out.refused:
         first = out.refused[0]
@@ -64,21 +80,59 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     return out
 
 
+@cache
+def _made_bounds(channels: int) -> tuple[tuple[np.ndarray, ...], int]:
+    """The row model's bounds (ge, gt, le, lt) of what the engine makes within bounds, a
+    corrected plot's stamp and its (range, bearing[, elevation]), as columns for a (1 + n, N);
+    and the reason's longest."""
+    columns = {c.name: c for c in spec(CorrectedPlot)}
+    made = [columns[n] for n in ("t_s", "range_m", "bearing_rad", "elevation_rad")]
+    made = made[: 1 + channels]
+    bounds = tuple(np.array([[getattr(c, b)] for c in made]) for b in ("ge", "gt", "le", "lt"))
+    longest = columns["reason"].max_length
+    assert longest is not None
+    return bounds, longest
+
+
+def _made_fits(
+    t_s: np.ndarray,
+    z: np.ndarray,
+    finite: tuple[np.ndarray, ...],
+    tau: float,
+    rho: np.ndarray,
+    reason: str | None,
+) -> bool:
+    """What the engine made fits the row model (`corrected`): t_s and z within its bounds
+    (NaN never is), the `finite` arrays and τ finite, ρ NaN (not used) or in [0, 1], the
+    reason within its length."""
+    (ge, gt, le, lt), longest = _made_bounds(z.shape[1])
+    m = np.vstack((t_s, z.T))
+    with np.errstate(invalid="ignore"):
+        inside = bool(((m >= ge) & (m > gt) & (m <= le) & (m < lt)).all())
+    return (
+        inside
+        and math.isfinite(tau)
+        and all(bool(np.isfinite(a).all()) for a in finite)
+        and not bool((rho < 0.0).any() or (rho > 1.0).any())
+        and (reason is None or len(reason) <= longest)
+    )
+
+
+Z = {2: ("range_m", "bearing_rad"), 3: ("range_m", "bearing_rad", "elevation_rad")}
+SIGMA = {n: tuple(f"sigma_{name}" for name in names) for n, names in Z.items()}
+
+
 def plot_arrays(
     plots: Columns | Sequence[RadarPlot], channels: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """z and sigma (N, channels) of a batch of plots (or of plots, e.g. a reference's)."""
     if not isinstance(plots, Columns):
-        plots = concat([Columns.of(RadarScanColumns, p) for p in plots])
+        z = [[getattr(p, name) for name in Z[channels]] for p in plots]
+        sigma = [[getattr(p, name) for name in SIGMA[channels]] for p in plots]
+        return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
     d = plots.data
-    if channels == 2:
-        z = np.column_stack((d["range_m"], d["bearing_rad"]))
-        sigma = np.column_stack((d["sigma_range_m"], d["sigma_bearing_rad"]))
-    else:
-        z = np.column_stack((d["range_m"], d["bearing_rad"], d["elevation_rad"]))
-        sigma = np.column_stack(
-            (d["sigma_range_m"], d["sigma_bearing_rad"], d["sigma_elevation_rad"])
-        )
+    z = np.column_stack([d[name] for name in Z[channels]])
+    sigma = np.column_stack([d[name] for name in SIGMA[channels]])
     return z, sigma
 
 
