@@ -184,9 +184,11 @@ def calibrate(
     t_s: float,
     config: TransferConfig[S],
     missing_reason: str = "no reference plot in this scan",
+    error: tuple[Array, Array] | None = None,
 ) -> tuple[SensorState[S], ScanCalibration[S]]:
     """The paper's steps 2-4 for one scan with M references (*B, M, ...; `stack_references`):
-    δ₁ⁱ (4), the D update with all of them (5, `Calibrator.update_many`), ε₁ⁱ (6)."""
+    δ₁ⁱ (4), the D update with all of them (5, `Calibrator.update_many`), ε₁ⁱ (6). `error`:
+    δ₁ⁱ and var vᵢ (*B, M, n) when the caller has them already (`reference_error`)."""
     cal = config.calibrator
     if references is None:
         if cal.count(state.calibration) == 0:
@@ -197,7 +199,7 @@ def calibrate(
     if state.last_update_s is not None and t_s < state.last_update_s:
         raise ValueError(f"scan at t={t_s} s is before the last update at {state.last_update_s} s")
     dt = 0.0 if state.last_update_s is None else t_s - state.last_update_s
-    delta, var_v = reference_error(references)
+    delta, var_v = reference_error(references) if error is None else error
     cov = reference_covariance(config, references, var_v)
     geometry = Geometry(references.z, references.rate)
     calibration, prior = cal.update_many(state.calibration, delta, cov, dt, geometry)

@@ -219,9 +219,12 @@ class CorrectionEngine:
         self.rejected += found.refused
         used = found.used
         refs = stack_references([u.reference for u in used]) if used else None
+        error = None
+        if used:  # δ₁ⁱ, var vᵢ (M, n) as the trust gate computed them
+            error = (np.stack([u.error[0] for u in used]), np.stack([u.error[1] for u in used]))
         scan.transfer = self._transfer(rec)
         rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, scan.transfer, found.reason
+            rec.state, refs, found.t_s, scan.transfer, found.reason, error
         )
         rec.dropped = found.dropped
         if found.dropped:

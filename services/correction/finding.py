@@ -78,13 +78,15 @@ class Trust:
 
 @dataclass(frozen=True)
 class Used:
-    """A reference the scan calibrates with: its id, its plot, the reference (plot and GPS) and
-    the trust gate's verdict on it."""
+    """A reference the scan calibrates with: its id, its plot, the reference (plot and GPS),
+    the trust gate's verdict on it, and its error δ₁ and var v (n,) (eq. (4),
+    `reference_error`), as the gate computed them for `calibrate`."""
 
     target_id: str
     plot: RadarPlot
     reference: Reference
     trust: Trust
+    error: tuple[np.ndarray, np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -191,18 +193,26 @@ class ReferenceFinder:
         built = self._reference(rec, plot, reg)
         if isinstance(built, str):
             return f"reference {plot.target_id}: {built}", None
-        trust = self._trust(rec, plot.target_id, built, plot.t_s)
+        error = reference_error(built)
+        trust = self._trust(rec, plot.target_id, built, error, plot.t_s)
         if trust.reason is not None:
             rec.counters["reference_untrusted"] += 1
             return f"reference {plot.target_id}: {trust.reason}", None
         last = rec.state.last_update_s
         if last is not None and plot.t_s < last:
             return f"scan at t={plot.t_s} s is before the last update at {last} s", None
-        return Used(plot.target_id, plot, built, trust)
+        return Used(plot.target_id, plot, built, trust, error)
 
-    def _trust(self, rec: SensorRecord, ref_id: str, reference: Reference, t_s: float) -> Trust:
-        """Whether a sample of reference `ref_id` is trusted, or why not (a GPS jump, a wrong
-        label), against that reference's own level.
+    def _trust(
+        self,
+        rec: SensorRecord,
+        ref_id: str,
+        reference: Reference,
+        error: tuple[np.ndarray, np.ndarray],
+        t_s: float,
+    ) -> Trust:
+        """Whether a sample of reference `ref_id` (its error δ and var v, `reference_error`) is
+        trusted, or why not (a GPS jump, a wrong label), against that reference's own level.
 
         The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
         geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
@@ -220,7 +230,7 @@ class ReferenceFinder:
         est, est_var = at_reference(
             self.config.transfer, rec.state.calibration, reference.z, reference.rate
         )
-        delta, var_v = reference_error(reference)
+        delta, var_v = error
         innovation, var = wrap_channels(delta - est), var_v + est_var
         known = rec.trust.get(ref_id)
         level = known or self._trust_level.init((rec.channels,))

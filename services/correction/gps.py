@@ -9,6 +9,7 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,7 +34,8 @@ def at_site(
             p = site.local(position_m, frame)
         except ValueError:
             continue
-        r = float(np.hypot(p[0], p[1]) if np.isnan(p[2]) else np.linalg.norm(p))
+        x, y, z = p.tolist()
+        r = math.hypot(x, y) if math.isnan(z) else math.hypot(x, y, z)
         if r < min_range_m:
             return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
     return None

@@ -131,9 +131,10 @@ def plot_arrays(
         sigma = [[getattr(p, name) for name in SIGMA[channels]] for p in plots]
         return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
     d = plots.data
-    z = np.column_stack([d[name] for name in Z[channels]])
-    sigma = np.column_stack([d[name] for name in SIGMA[channels]])
-    return z, sigma
+    return (
+        np.column_stack([d[name] for name in Z[channels]]),
+        np.column_stack([d[name] for name in SIGMA[channels]]),
+    )
 
 
 def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasState:
