@@ -118,15 +118,16 @@ class Epoch:
         periods = self.periods_s
         if s.scan is not None and s.scan > self.scan >= 0 and s.t_s > self.t_s:
             periods = (*periods, (s.t_s - self.t_s) / (s.scan - self.scan))[-PERIODS_KEPT:]
-        return dataclasses.replace(
-            self,
+        return Epoch(  # (built directly: this runs for every sample, and replace is slow)
             t_s=max(self.t_s, s.t_s),
             recv_s=s.recv_s,
             scan=self.scan if s.scan is None else max(self.scan, s.scan),
+            offset=self.offset,
             periods_s=periods,
             position_m=s.position_m if newer else self.position_m,
             sigma_m=s.sigma_m if newer else self.sigma_m,
             count=self.count + (s.t_s > self.t_s),  # samples at a new time confirm
+            first_recv_s=self.first_recv_s,
         )
 
 
@@ -187,31 +188,33 @@ class Source:
 
     def admit_batch(self, t_s: np.ndarray, recv_s: float, scan: int, b: Bounds) -> Admission | None:
         """The admission of a batch of plots of one scan received at once, the plots at data
-        times t_s in order, judged as `admit` judges them one by one, as array operations: the
-        i-th against the epoch its predecessors leave, t_e(i) = max(t_e, t_0..t_(i-1)), received
-        at recv_s, its scan max(k_e, scan), its periods those the first plot leaves. None unless
+        times t_s in order, judged as `admit` judges them one by one: the first against the
+        current epoch (`Epoch.misfit`), the i-th against the epoch its predecessors leave,
+        received at recv_s (no slack), t_e(i) = max(t_e, t_0..t_(i-1)), its scan
+        k₁ = max(k_e, scan) and period P₁ those the first plot leaves. As array operations on
+        a_i = t_i - t_e(i): every |a_i| within J when its extremes are, and since the scan bound
+        grows with a_i, scan <= k₁ + S + max(0, min a)/P₁ bounds every row, and the counter
+        goes back (scan < k₁) with the clock on for some row when max a > 0. None unless
         every plot fits the current epoch (then judge them one by one, exactly)."""
         if not self.epochs or len(t_s) < 2:
             return None
         e = self.epochs[0]
         first = Sample(float(t_s[0]), recv_s, scan)
-        after_first = e.after(first)
-        before = np.maximum.accumulate(np.concatenate(([e.t_s], t_s[:-1])))
-        ahead = t_s - before
-        slack = np.zeros(len(t_s))
-        slack[0] = max(0.0, recv_s - e.recv_s)
-        j = b.max_time_jump_s
-        ok = (-j <= ahead) & (ahead <= j + slack)
-        if e.scan >= 0:
-            period = np.full(len(t_s), _period(after_first))
-            period[0] = _period(e)
-            k_e = np.full(len(t_s), float(after_first.scan))
-            k_e[0] = e.scan
-            most = k_e + b.max_scan_jump + np.maximum(0.0, ahead) / period
-            ok &= ~((scan > most) | ((scan < k_e) & (ahead > 0)))
-        if not ok.all():
+        if e.misfit(first, b) is not None:
             return None
-        return Admission(0, e, first, Sample(float(t_s.max()), recv_s, scan))
+        after_first = e.after(first)
+        before = np.maximum.accumulate(t_s[:-1])
+        ahead = t_s[1:] - np.maximum(before, e.t_s)
+        lo, hi = float(ahead.min()), float(ahead.max())
+        j = b.max_time_jump_s
+        if not (-j <= lo and hi <= j):
+            return None
+        k1 = after_first.scan
+        if k1 >= 0:
+            most = k1 + b.max_scan_jump + max(0.0, lo) / _period(after_first)
+            if scan > most or (scan < k1 and hi > 0):
+                return None
+        return Admission(0, e, first, Sample(max(float(before[-1]), float(t_s[-1])), recv_s, scan))
 
     def scan_of(self, a: Admission) -> int:
         """The service's scan number of an admitted plot."""
