@@ -68,7 +68,7 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
         data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
         data[f"random_{name}_{unit}"] = corr.random[:, i]
         data[f"rho_{name}"] = corr.rho[:, i]
-    if _made_fits(t_s, z, (cov, corr.systematic, corr.random), tau, corr.rho, corr.reason):
+    if n and _made_fits(t_s, z, (cov, corr.systematic, corr.random), tau, corr.rho, corr.reason):
         return Columns(CorrectedScanColumns, plots.sensor_id, plots.scan, data)
     nulls = {f"rho_{name}": np.isnan(corr.rho[:, i]) for i, name in enumerate(names)}
     if altitude is not None:
@@ -80,18 +80,28 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     return out
 
 
+Interval = tuple[float, float, float, float]  # a column's bounds: ge, gt, le, lt
+
+
 @cache
-def _made_bounds(channels: int) -> tuple[tuple[np.ndarray, ...], int]:
-    """The row model's bounds (ge, gt, le, lt) of what the engine makes within bounds, a
-    corrected plot's stamp and its (range, bearing[, elevation]), as columns for a (1 + n, N);
-    and the reason's longest."""
+def _made_bounds(channels: int) -> tuple[tuple[Interval, ...], Interval, int]:
+    """The row model's bounds of a corrected plot's stamp and its range, bearing[, elevation];
+    of ρ; and the reason's longest."""
     columns = {c.name: c for c in spec(CorrectedPlot)}
-    made = [columns[n] for n in ("t_s", "range_m", "bearing_rad", "elevation_rad")]
-    made = made[: 1 + channels]
-    bounds = tuple(np.array([[getattr(c, b)] for c in made]) for b in ("ge", "gt", "le", "lt"))
-    longest = columns["reason"].max_length
+    made = ("t_s", "range_m", "bearing_rad", "elevation_rad")[: 1 + channels]
+    rho, longest = columns["rho_range"], columns["reason"].max_length
     assert longest is not None
-    return bounds, longest
+    return (
+        tuple((columns[n].ge, columns[n].gt, columns[n].le, columns[n].lt) for n in made),
+        (rho.ge, rho.gt, rho.le, rho.lt),
+        longest,
+    )
+
+
+def _inside(lo: float, hi: float, bounds: Interval) -> bool:
+    """Values whose extremes are lo, hi within bounds (NaN never is)."""
+    ge, gt, le, lt = bounds
+    return lo >= ge and lo > gt and hi <= le and hi < lt
 
 
 def _made_fits(
@@ -102,18 +112,20 @@ def _made_fits(
     rho: np.ndarray,
     reason: str | None,
 ) -> bool:
-    """What the engine made fits the row model (`corrected`): t_s and z within its bounds
-    (NaN never is), the `finite` arrays and τ finite, ρ NaN (not used) or in [0, 1], the
-    reason within its length."""
-    (ge, gt, le, lt), longest = _made_bounds(z.shape[1])
-    m = np.vstack((t_s, z.T))
-    with np.errstate(invalid="ignore"):
-        inside = bool(((m >= ge) & (m > gt) & (m <= le) & (m < lt)).all())
+    """What the engine made fits the row model (`corrected`), judged by extremes: t_s and
+    each channel of z within their bounds (a NaN's extremes are NaN), ρ within its own where
+    used (NaN: not used, which `fmin`/`fmax` pass over), the `finite` arrays (N, ·) and τ
+    finite, the reason within its length."""
+    made, rho_bounds, longest = _made_bounds(z.shape[1])
+    lows = [float(t_s.min()), *z.min(axis=0).tolist()]
+    highs = [float(t_s.max()), *z.max(axis=0).tolist()]
+    if not all(_inside(lo, hi, b) for lo, hi, b in zip(lows, highs, made, strict=True)):
+        return False
+    rho_lo, rho_hi = float(np.fmin.reduce(rho, axis=None)), float(np.fmax.reduce(rho, axis=None))
     return (
-        inside
+        (math.isnan(rho_lo) or _inside(rho_lo, rho_hi, rho_bounds))
         and math.isfinite(tau)
-        and all(bool(np.isfinite(a).all()) for a in finite)
-        and not bool((rho < 0.0).any() or (rho > 1.0).any())
+        and bool(np.isfinite(np.concatenate(finite, axis=1)).all())
         and (reason is None or len(reason) <= longest)
     )
 
