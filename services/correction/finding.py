@@ -117,20 +117,26 @@ class ReferenceFinder:
         if candidates is None:
             return None
         plots, dropped = candidates
-        used: list[Used] = []
+        built: list[tuple[RadarPlot, Reference]] = []
         refused: list[tuple[RadarPlot, Refused]] = []
         for ref_id in self.gps.references:
             if ref_id not in plots:
                 continue
             plot, reg = plots[ref_id]
-            verdict = self._registered(rec, plot, reg)
-            if isinstance(verdict, Used):
-                used.append(verdict)
+            made = self._registered(rec, plot, reg)
+            if isinstance(made, Reference):
+                built.append((plot, made))
                 continue
-            reason, refusal = verdict
+            reason, refusal = made
             dropped[ref_id] = reason
             if refusal is not None:
                 refused.append((plot, refusal))
+        used: list[Used] = []
+        for verdict in self._trusted(rec, built):
+            if isinstance(verdict, Used):
+                used.append(verdict)
+            else:
+                dropped[verdict[0]] = verdict[1]
         order = {r: i for i, r in enumerate(self.gps.references)}
         dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
         t_s = max((u.plot.t_s for u in used), default=scan.t_s)
@@ -179,10 +185,9 @@ class ReferenceFinder:
 
     def _registered(
         self, rec: SensorRecord, plot: RadarPlot, reg: Registered
-    ) -> Used | tuple[str, Refused | None]:
+    ) -> Reference | tuple[str, Refused | None]:
         """The reference of a plot with its GPS registered, refused at the radar's site, in the
-        radar's frame, trusted, and not earlier than the sensor's last calibration; or why not
-        (and the refusal, for a GPS at the site)."""
+        radar's frame; or why not (and the refusal, for a GPS at the site)."""
         assert reg.position_m is not None
         assert plot.target_id is not None
         site = [(f"the site of {rec.sensor_id}", self.config.site(rec.sensor_id))]
@@ -193,26 +198,49 @@ class ReferenceFinder:
         built = self._reference(rec, plot, reg)
         if isinstance(built, str):
             return f"reference {plot.target_id}: {built}", None
-        error = reference_error(built)
-        trust = self._trust(rec, plot.target_id, built, error, plot.t_s)
-        if trust.reason is not None:
-            rec.counters["reference_untrusted"] += 1
-            return f"reference {plot.target_id}: {trust.reason}", None
+        return built
+
+    def _trusted(
+        self, rec: SensorRecord, built: list[tuple[RadarPlot, Reference]]
+    ) -> list[Used | tuple[str, str]]:
+        """Each reference (its plot, and the reference built from it) used when trusted
+        (`_trust`) and not earlier than the sensor's last calibration; or its id and why not.
+        Their errors δ₁ⁱ, var vᵢ (eq. (4)) and the estimate δ̄₁ⁱ at their geometry are computed
+        once for all of them, stacked (M, n)."""
+        if not built:
+            return []
+        refs = stack_references([r for _, r in built])
+        delta, var_v = reference_error(refs)
+        est, est_var = at_reference(self.config.transfer, rec.state.calibration, refs.z, refs.rate)
         last = rec.state.last_update_s
-        if last is not None and plot.t_s < last:
-            return f"scan at t={plot.t_s} s is before the last update at {last} s", None
-        return Used(plot.target_id, plot, built, trust, error)
+        out: list[Used | tuple[str, str]] = []
+        for i, (plot, reference) in enumerate(built):
+            ref_id = plot.target_id
+            assert ref_id is not None
+            error = (delta[i], var_v[i])
+            trust = self._trust(rec, ref_id, error, (est[i], est_var[i]), plot.t_s)
+            if trust.reason is not None:
+                rec.counters["reference_untrusted"] += 1
+                out.append((ref_id, f"reference {ref_id}: {trust.reason}"))
+            elif last is not None and plot.t_s < last:
+                out.append(
+                    (ref_id, f"scan at t={plot.t_s} s is before the last update at {last} s")
+                )
+            else:
+                out.append(Used(ref_id, plot, reference, trust, error))
+        return out
 
     def _trust(
         self,
         rec: SensorRecord,
         ref_id: str,
-        reference: Reference,
         error: tuple[np.ndarray, np.ndarray],
+        estimate: tuple[np.ndarray, np.ndarray],
         t_s: float,
     ) -> Trust:
-        """Whether a sample of reference `ref_id` (its error δ and var v, `reference_error`) is
-        trusted, or why not (a GPS jump, a wrong label), against that reference's own level.
+        """Whether a sample of reference `ref_id` (its error δ and var v, `reference_error`; the
+        estimate δ̄ before the update at its geometry and var δ̄, `at_reference`) is trusted, or
+        why not (a GPS jump, a wrong label), against that reference's own level.
 
         The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
         geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
@@ -227,10 +255,7 @@ class ReferenceFinder:
         quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
         (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
         The gate applies once `trust_after` samples are in."""
-        est, est_var = at_reference(
-            self.config.transfer, rec.state.calibration, reference.z, reference.rate
-        )
-        delta, var_v = error
+        (delta, var_v), (est, est_var) = error, estimate
         innovation, var = wrap_channels(delta - est), var_v + est_var
         known = rec.trust.get(ref_id)
         level = known or self._trust_level.init((rec.channels,))
