@@ -106,7 +106,7 @@ class GpsIntake:
         near = at_site(np.array([x, y, z]), frame, sites, self.config.min_site_range_m)
         if near is not None:
             raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
-        source, bounds = self.sources.get(fix.target_id, Source()), self.config.plausibility
+        source, bounds = self.sources.get(fix.target_id) or Source(), self.config.plausibility
         admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
         added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         if added is Added.DUPLICATE:
