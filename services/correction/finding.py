@@ -210,7 +210,12 @@ class ReferenceFinder:
         if not built:
             return []
         refs = stack_references([r for _, r in built])
-        delta, var_v = reference_error(refs)
+        try:
+            delta, var_v = reference_error(refs)
+        except ValueError:  # (a GPS at the site itself): the first such reference's own error
+            for _, reference in built:
+                reference_error(reference)
+            raise
         est, est_var = at_reference(self.config.transfer, rec.state.calibration, refs.z, refs.rate)
         last = rec.state.last_update_s
         out: list[Used | tuple[str, str]] = []
