@@ -240,13 +240,10 @@ class CorrectionEngine:
         their pairs."""
         self.rejected += found.refused
         used = found.used
-        refs, error = None, None
-        if used:
-            refs = stack_references([u.reference for u in used])
-            error = (
-                np.stack([u.error[0] for u in used], axis=-2),
-                np.stack([u.error[1] for u in used], axis=-2),
-            )
+        refs = stack_references([u.reference for u in used]) if used else None
+        error = None
+        if used:  # δ₁ⁱ, var vᵢ (M, n) as the trust gate computed them
+            error = (np.stack([u.error[0] for u in used]), np.stack([u.error[1] for u in used]))
         scan.transfer = self._transfer(rec)
         rec.state, scan.calibration = calibrate(
             rec.state, refs, found.t_s, scan.transfer, found.reason, error

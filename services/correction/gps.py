@@ -9,6 +9,7 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,7 +34,8 @@ def at_site(
             p = site.local(position_m, frame)
         except ValueError:
             continue
-        r = float(np.hypot(p[0], p[1]) if np.isnan(p[2]) else np.linalg.norm(p))
+        x, y, z = p.tolist()
+        r = math.hypot(x, y) if math.isnan(z) else math.hypot(x, y, z)
         if r < min_range_m:
             return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
     return None
@@ -104,7 +106,7 @@ class GpsIntake:
         near = at_site(np.array([x, y, z]), frame, sites, self.config.min_site_range_m)
         if near is not None:
             raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
-        source, bounds = self.sources.get(fix.target_id, Source()), self.config.plausibility
+        source, bounds = self.sources.get(fix.target_id) or Source(), self.config.plausibility
         admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
         added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         if added is Added.DUPLICATE:

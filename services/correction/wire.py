@@ -4,13 +4,22 @@ leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns, RadarScanColumns, concat
-from errxfer.schemas.messages import Alpha, BiasParameter, BiasState, Quality, RadarPlot
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, spec
+from errxfer.schemas.messages import (
+    Alpha,
+    BiasParameter,
+    BiasState,
+    CorrectedPlot,
+    Quality,
+    RadarPlot,
+)
 from errxfer.services.core import quality
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
@@ -24,9 +33,14 @@ if TYPE_CHECKING:
 
 def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | None]) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
-    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row),
-    checked as the per-plot model would check each (the guard against a bad number: a row that
-    fails raises, and the engine contains its scan)."""
+    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row).
+
+    The guard against a bad number (a row that fails raises, and the engine contains its scan)
+    checks what the engine made: the corrected stamps and plots within the row model's bounds,
+    every other number it computed finite, ρ in [0, 1] where used, the reason short enough
+    (`_made_fits`). The rest came in checked (the plots' ids, labels and altitudes) or is
+    the engine's own (the references' ids, the status). Only a batch that fails goes through
+    the row model's full check (`Columns.checked`), for its reason."""
     n, channels = corr.z.shape
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
@@ -34,9 +48,10 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     cov[:, :: channels + 1] = corr.variance
     tau = float(corr.time_offset_s)
     names = ("range", "bearing", "elevation")[:channels]
+    t_s = plots.data["t_s"] - tau
     data: dict[str, np.ndarray] = {
         "plot_id": plots.data["plot_id"],
-        "t_s": plots.data["t_s"] - tau,
+        "t_s": t_s,
         "target_id": plots.column("target_id"),
         "covariance": cov,
         "systematic_time_s": np.full(n, tau),
@@ -44,19 +59,20 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
         "status": np.full(n, corr.status.value, dtype=object),
         "reason": np.full(n, corr.reason, dtype=object),
     }
-    nulls: dict[str, np.ndarray] = {}
     altitude = plots.data.get("altitude_m")
     if altitude is not None:
         data["altitude_m"] = altitude
-        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
-    no_rho = np.isnan(corr.rho)  # NaN: no ρ was used
     for i, name in enumerate(names):
         unit = "m" if i == 0 else "rad"
         data[f"{name}_{unit}"] = z[:, i]
         data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
         data[f"random_{name}_{unit}"] = corr.random[:, i]
         data[f"rho_{name}"] = corr.rho[:, i]
-        nulls[f"rho_{name}"] = no_rho[:, i]
+    if n and _made_fits(t_s, z, (cov, corr.systematic, corr.random), tau, corr.rho, corr.reason):
+        return Columns(CorrectedScanColumns, plots.sensor_id, plots.scan, data)
+    nulls = {f"rho_{name}": np.isnan(corr.rho[:, i]) for i, name in enumerate(names)}
+    if altitude is not None:
+        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
     out = Columns.checked(CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls)
     if out.refused:
         first = out.refused[0]
@@ -64,22 +80,73 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     return out
 
 
+Interval = tuple[float, float, float, float]  # a column's bounds: ge, gt, le, lt
+
+
+@cache
+def _made_bounds(channels: int) -> tuple[tuple[Interval, ...], Interval, int]:
+    """The row model's bounds of a corrected plot's stamp and its range, bearing[, elevation];
+    of ρ; and the reason's longest."""
+    columns = {c.name: c for c in spec(CorrectedPlot)}
+    made = ("t_s", "range_m", "bearing_rad", "elevation_rad")[: 1 + channels]
+    rho, longest = columns["rho_range"], columns["reason"].max_length
+    assert longest is not None
+    return (
+        tuple((columns[n].ge, columns[n].gt, columns[n].le, columns[n].lt) for n in made),
+        (rho.ge, rho.gt, rho.le, rho.lt),
+        longest,
+    )
+
+
+def _inside(lo: float, hi: float, bounds: Interval) -> bool:
+    """Values whose extremes are lo, hi within bounds (NaN never is)."""
+    ge, gt, le, lt = bounds
+    return lo >= ge and lo > gt and hi <= le and hi < lt
+
+
+def _made_fits(
+    t_s: np.ndarray,
+    z: np.ndarray,
+    finite: tuple[np.ndarray, ...],
+    tau: float,
+    rho: np.ndarray,
+    reason: str | None,
+) -> bool:
+    """What the engine made fits the row model (`corrected`), judged by extremes: t_s and
+    each channel of z within their bounds (a NaN's extremes are NaN), ρ within its own where
+    used (NaN: not used, which `fmin`/`fmax` pass over), the `finite` arrays (N, ·) and τ
+    finite, the reason within its length."""
+    made, rho_bounds, longest = _made_bounds(z.shape[1])
+    lows = [float(t_s.min()), *z.min(axis=0).tolist()]
+    highs = [float(t_s.max()), *z.max(axis=0).tolist()]
+    if not all(_inside(lo, hi, b) for lo, hi, b in zip(lows, highs, made, strict=True)):
+        return False
+    rho_lo, rho_hi = float(np.fmin.reduce(rho, axis=None)), float(np.fmax.reduce(rho, axis=None))
+    return (
+        (math.isnan(rho_lo) or _inside(rho_lo, rho_hi, rho_bounds))
+        and math.isfinite(tau)
+        and bool(np.isfinite(np.concatenate(finite, axis=1)).all())
+        and (reason is None or len(reason) <= longest)
+    )
+
+
+Z = {2: ("range_m", "bearing_rad"), 3: ("range_m", "bearing_rad", "elevation_rad")}
+SIGMA = {n: tuple(f"sigma_{name}" for name in names) for n, names in Z.items()}
+
+
 def plot_arrays(
     plots: Columns | Sequence[RadarPlot], channels: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """z and sigma (N, channels) of a batch of plots (or of plots, e.g. a reference's)."""
     if not isinstance(plots, Columns):
-        plots = concat([Columns.of(RadarScanColumns, p) for p in plots])
+        z = [[getattr(p, name) for name in Z[channels]] for p in plots]
+        sigma = [[getattr(p, name) for name in SIGMA[channels]] for p in plots]
+        return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
     d = plots.data
-    if channels == 2:
-        z = np.column_stack((d["range_m"], d["bearing_rad"]))
-        sigma = np.column_stack((d["sigma_range_m"], d["sigma_bearing_rad"]))
-    else:
-        z = np.column_stack((d["range_m"], d["bearing_rad"], d["elevation_rad"]))
-        sigma = np.column_stack(
-            (d["sigma_range_m"], d["sigma_bearing_rad"], d["sigma_elevation_rad"])
-        )
-    return z, sigma
+    return (
+        np.column_stack([d[name] for name in Z[channels]]),
+        np.column_stack([d[name] for name in SIGMA[channels]]),
+    )
 
 
 def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasState:
