@@ -54,6 +54,7 @@ ARROW_ENCODING = "application/vnd.apache.arrow.stream"
 MAX_ROWS = 10_000
 SCALARS = ("sensor_id", "scan")
 _PLANS = 1024  # plans kept per column set a message has (a sender chooses the set: bounded)
+FEW_ROWS = 8  # below this many rows, `row_payloads` writes each row alone (measured faster)
 Kind = Literal["float", "int", "str", "matrix"]
 _IDENTIFIER = TypeAdapter(Identifier)
 _COUNT = TypeAdapter(Count)
@@ -385,10 +386,11 @@ class Columns:
         """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire),
         byte for byte: every field in the model's order, each column's values written by the
         same serializer once per column (numbers, which hold no comma, split at commas; a
-        string once per distinct value), then a row a `%` of a template of the fields."""
+        string once per distinct value), then a row a `%` of a template of the fields; fewer
+        than `FEW_ROWS` rows, each row's dict written by that serializer."""
         n = len(self)
-        if not n:
-            return []
+        if n < FEW_ROWS:  # (a template costs more than it saves for a few rows)
+            return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
         template, present = _row_template(self.model, *_present(self))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
         head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
