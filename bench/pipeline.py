@@ -170,8 +170,14 @@ class Pipeline:
     """A router and one or more systems under test, each in its own process."""
 
     def __init__(
-        self, kind: str, instances: list[list[str]], env_extra: dict[str, str] | None = None
+        self,
+        kind: str,
+        instances: list[list[str]],
+        env_extra: dict[str, str] | None = None,
+        profile: Path | None = None,
     ) -> None:
+        """`profile`: the (single) system under test runs under `profiled`, its main thread's
+        profile written there when it stops."""
         self.endpoint = free_endpoint()
         env = {k: v for k, v in os.environ.items() if not k.startswith("ERRXFER_")}
         env.update(env_extra or {})
@@ -194,6 +200,8 @@ class Pipeline:
                     "off",  # a stream made in advance, replayed at the rate of the case
                 ]
                 args += [a for s in sensors for a in ("--sensor", s)]
+            if profile is not None:
+                args = ["-m", "bench.pipeline", "--profiled", str(profile), "--", *args]
             self.procs.append(self._spawn(args, env))
         self.bus = BusSettings(mode="client", connect=[self.endpoint])
         self.n_instances = len(instances)
@@ -231,9 +239,10 @@ def run_case(
     rate: float | None,
     instances: list[list[str]] | None = None,
     env_extra: dict[str, str] | None = None,
+    profile: Path | None = None,
 ) -> dict[str, float]:
     """Publish the stream (as fast as BLOCK allows, or at `rate` plots/s) and measure."""
-    pipe = Pipeline(kind, instances or [[]], env_extra)
+    pipe = Pipeline(kind, instances or [[]], env_extra, profile)
     try:
         with Node(pipe.bus, "bench") as node:
             assert node.wait_alive(KEYS.alive("correction"), pipe.n_instances, 30.0), (
@@ -362,6 +371,91 @@ def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
         )
 
 
+# the steps of one plot's way through the live service (item 1 of the performance issue), as
+# (label, the file, the function) in its profile: the loop's main thread, CPU time
+STEPS = (
+    ("loop, all", "bus/service.py", "run"),
+    ("  inbox get_many", "bus/inbox.py", "get_many"),
+    ("  take", "bus/service.py", "take"),
+    ("    decode", "schemas/columns.py", "decode_sample"),
+    ("    handle (relay)", "bench/relay.py", "handle"),
+    ("    handle", "correction/service.py", "handle"),
+    ("      engine take_plot", "correction/engine.py", "take_plot"),
+    ("  file plots", "correction/service.py", "_file_plots"),
+    ("    of_rows", "schemas/columns.py", "of_rows"),
+    ("    engine take_plots", "correction/engine.py", "take_plots"),
+    ("    _filed", "correction/service.py", "_filed"),
+    ("  tick", "correction/service.py", "tick"),
+    ("    engine settle", "correction/engine.py", "settle"),
+    ("    _publish", "correction/service.py", "_publish"),
+    ("      latency observe", "prometheus_client/metrics.py", "observe"),
+    ("      row payloads", "schemas/columns.py", "row_payloads"),
+    ("  node publish (relay)", "bus/node.py", "publish"),
+    ("  node publish_raw", "bus/node.py", "publish_raw"),
+    ("    zenoh put", "", "<method 'put' of 'builtins.Publisher' objects>"),
+    ("  node flush", "bus/node.py", "flush"),
+)
+
+
+def profiled(out: str, argv: list[str]) -> None:
+    """`python -m MODULE ARGS` (argv) under cProfile on the calling thread's CPU clock (the
+    service loop's: zenoh's and the drain's threads are not in it), its stats written to `out`
+    when the module returns (a service stops on SIGTERM)."""
+    import cProfile
+    import runpy
+
+    assert argv[0] == "-m", argv
+    sys.argv = [argv[1], *argv[2:]]
+    profile = cProfile.Profile(time.thread_time)
+    profile.enable()
+    try:
+        runpy.run_module(argv[1], run_name="__main__", alter_sys=True)
+    except SystemExit:
+        pass
+    finally:
+        profile.disable()
+        profile.dump_stats(out)
+
+
+def step_costs(path: Path, plots: int) -> dict[str, float]:
+    """CPU µs per plot delivered of each of STEPS in a profile (cumulative: a step includes
+    the steps under it)."""
+    import pstats
+
+    stats: dict[tuple[str, int, str], tuple[int, int, float, float, object]]
+    stats = pstats.Stats(str(path)).stats  # type: ignore[attr-defined]
+    costs: dict[str, float] = {}
+    for label, file, function in STEPS:
+        ct = sum(v[3] for (f, _, fn), v in stats.items() if fn == function and f.endswith(file))
+        if ct:
+            costs[label] = ct / plots * 1e6
+    return costs
+
+
+def show_steps(n_scans: int, pps: int, where: Path) -> None:
+    """One plot per message as fast as BLOCK allows, each system under test profiled; CPU µs
+    per plot of each step (`STEPS`), the profiler's own cost in them."""
+    where.mkdir(parents=True, exist_ok=True)
+    costs = {}
+    for kind in ("relay", "correction"):
+        out = where / f"{kind}.prof"
+        r = run_case(kind, make_stream(n_scans, pps, 1, "plot"), pps, 1, None, profile=out)
+        for _ in range(100):  # written as the process stops (Pipeline.close waits for it)
+            if out.exists():
+                break
+            time.sleep(0.1)
+        costs[kind] = step_costs(out, n_scans * (pps - 1))
+        print(f"  {kind}: {r['out_per_s']:.0f} plots/s under the profiler, profile {out}")
+    print("\nsteps of one plot per message, CPU µs per plot under cProfile (main thread)")
+    print(f"{'step':>26} | {'relay':>8} | {'correction':>10}")
+    for label, _, _ in STEPS:
+        relay, corr = costs["relay"].get(label), costs["correction"].get(label)
+        if relay is None and corr is None:
+            continue
+        cells = [f"{x:8.1f}" if x is not None else f"{'-':>8}" for x in (relay, corr)]
+        print(f"{label:<26} | {cells[0]} | {cells[1]:>10}")
+
+
 BATCH_CASES = {"batch": "rows", "batch-json": "json", "batch-arrow": "arrow"}
 # the performance issue's goals per case: least rate ratio, most CPU ratio, least plots/s
 GOALS: dict[str, tuple[float | None, float | None, float | None]] = {
@@ -410,6 +504,9 @@ CASES = [
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--profiled"]:  # a system under test, profiled (`Pipeline`)
+        return profiled(argv[1], argv[3:])
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -424,6 +521,13 @@ def main(argv: list[str] | None = None) -> None:
         choices=CASES,
         help="run only these cases (repeatable; default all)",
     )
+    parser.add_argument(
+        "--profile",
+        type=Path,
+        metavar="DIR",
+        help="also profile one run of each system under test, one plot per message, and print"
+        " the CPU µs per plot of each step (profiles written to DIR)",
+    )
     args = parser.parse_args(argv)
     cases = set(args.only or CASES)
     pps = args.plots_per_scan
@@ -436,6 +540,8 @@ def main(argv: list[str] | None = None) -> None:
     if "in-process" in cases:
         show_in_process((10, 50, 500), max(8, int(400 * scale)))
     n_scans = max(4, int(800 * scale))  # 40,000 plots at full size
+    if args.profile is not None:
+        show_steps(n_scans, pps, args.profile)
     titles = {
         "rows": "row-wise JSON (RadarScan -> CorrectedScan)",
         "json": "columnar JSON (RadarScanColumns -> CorrectedScanColumns)",

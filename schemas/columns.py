@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from types import NoneType, UnionType
@@ -339,23 +339,33 @@ class Columns:
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
-        """One validated row message (a plot that came alone) as a one-row message: its
-        required numbers one array (the columns views of it), the others one each."""
-        values = row.__dict__
+        """One validated row message (a plot that came alone) as a one-row message
+        (`of_many`)."""
+        return cls.of_many(model, [row])
+
+    @classmethod
+    def of_many(cls, model: type[Message], rows: Sequence[Message]) -> Columns:
+        """Validated row messages of one sensor's scan (plots that came one by one) as one
+        message, not checked again: their required numbers one array (the columns views of
+        it), the others one each. An optional number the first row leaves out is left out: the
+        rows give the same optional numbers (the caller's grouping); a string may be None."""
+        dicts = [r.__dict__ for r in rows]
         numbers, rest = _one_row_plan(model)
-        table = np.array([[values[n] for n in numbers]])
+        table = np.array([[d[n] for n in numbers] for d in dicts])
         data = {n: table[:, i] for i, n in enumerate(numbers)}
+        first = dicts[0]
         for c in rest:
-            v = values[c.name]
-            if v is None:
-                continue
             if c.kind == "str":
-                data[c.name] = np.array([v], dtype=object)
+                values = [d[c.name] for d in dicts]
+                if any(v is not None for v in values):
+                    data[c.name] = np.array(values, dtype=object)
+            elif first[c.name] is None:
+                continue
             elif c.kind == "matrix":
-                data[c.name] = np.array([[x for r in v for x in r]])
+                data[c.name] = np.array([[x for r in d[c.name] for x in r] for d in dicts])
             else:
-                data[c.name] = np.array([v])
-        return cls(model, values["sensor_id"], values["scan"], data)
+                data[c.name] = np.array([d[c.name] for d in dicts])
+        return cls(model, first["sensor_id"], first["scan"], data)
 
     def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
         """Each row as every field of the row model, in its order (None for a null value); a

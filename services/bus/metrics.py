@@ -26,6 +26,7 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, get_args
 
+import numpy as np
 from prometheus_client import CollectorRegistry, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.exposition import start_http_server
@@ -143,8 +144,21 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+        self._bounds = np.array([*LATENCY_BUCKETS_S, np.inf])
         self._server: Any = None
         self._thread: threading.Thread | None = None
+
+    def observe_latency(self, seconds: np.ndarray) -> None:
+        """Observe each latency (s), as `latency.observe` of each in turn would: each counted in
+        the first bucket whose bound is at least it (+Inf for NaN), the sum of them added; one
+        increment per bucket instead of per plot."""
+        hist: Any = self.latency  # its per-bucket counts (not cumulative) and sum
+        last = len(self._bounds) - 1  # NaN sorts past +Inf
+        bucket = np.minimum(np.searchsorted(self._bounds, seconds), last)
+        counts = np.bincount(bucket, minlength=last + 1)
+        for i in np.flatnonzero(counts).tolist():
+            hist._buckets[i].inc(int(counts[i]))
+        hist._sum.inc(float(np.sum(seconds)))
 
     def serve(self, host: str, port: int) -> str:
         """Serve /metrics on host:port (0: a free port); returns its URL. MetricsUnavailable, one

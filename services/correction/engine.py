@@ -141,6 +141,13 @@ class CorrectionEngine:
             raise refused[0][1]
         return filed.pop()
 
+    def take_plots(self, batch: Columns, now: float) -> list[tuple[int, Refused]]:
+        """File plots of one scan that came one by one, as one batch (`take_plot` of each in
+        turn, the scan not completed by them); returns the rows refused, with the refusal."""
+        if not len(batch):
+            return []
+        return self._file(batch, now)[1]
+
     def take_scan(self, scan: RadarScan | Columns, now: float) -> list[tuple[int, Refused]]:
         """File a whole scan (complete by definition) as one batch of columns in its radar's
         open scan (`SensorRecord.file`); returns the plot ids refused, with the refusal."""

@@ -62,8 +62,11 @@ class CorrectionService(Service):
         self._tokens: dict[str, Any] = {}
         self._quality_due: dict[str, Quality] = {}  # each sensor's latest, not yet published
         self._quality_sent: dict[str, tuple[float, bool]] = {}  # when, and with what alarm
-        # (sensor, scan, plot) -> receive time of each plot filed and not yet out (its latency)
-        self._received: dict[tuple[str, int, int], float] = {}
+        # (sensor, scan) -> (when its last plot was filed, plot -> receive time) of each plot
+        # filed and not yet out (its latency), the scan filed into last at the end
+        self._received: dict[tuple[str, int], tuple[float, dict[int, float]]] = {}
+        # plots that came one by one, of one scan and form, not filed yet (`_file_plots`)
+        self._plots: list[tuple[RadarPlot, Received]] = []
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -119,14 +122,47 @@ class CorrectionService(Service):
         t_s = getattr(message, "t_s", now)
         if skew is not None and abs(t_s - received.t_recv) > skew:
             raise Refused("clock_skew", _skew(t_s, skew, received.t_recv))
+        if isinstance(message, RadarPlot):
+            if self._plots and _run(self._plots[0][0]) != _run(message):
+                self._file_plots()
+            self._plots.append((message, received))
+            return
+        self._file_plots()
         with self._lock:
-            if isinstance(message, RadarPlot):
-                self.engine.take_plot(message, now)
-                self._filed(message.sensor_id, message.scan, [message.plot_id], received.t_recv)
-            elif isinstance(message, GpsFix):
+            if isinstance(message, GpsFix):
                 self.engine.take_gps(message, now)
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
+
+    def _file_plots(self) -> None:
+        """File the plots taken one by one since the last call, of one scan, as one batch
+        (`engine.take_plots`: as if filed in turn, each at the first's receive time): called
+        before anything else is filed, and before the tick. Each refused is rejected as it
+        came, alone."""
+        plots, self._plots = self._plots, []
+        if not plots:
+            return
+        first = plots[0][0]
+        try:
+            batch = Columns.of_many(RadarScanColumns, [p for p, _ in plots])
+            with self._lock:
+                refused = self.engine.take_plots(batch, plots[0][1].t_recv)
+        except Refused as exc:  # the sensor's own (too many sensors, another dimension)
+            refused = [(row, exc) for row in range(len(plots))]
+        except Exception as exc:  # a bug costs these plots, not the service
+            for _, received in plots:
+                self.node.reject(received, "internal_error", repr(exc), exc_info=True)
+            return
+        out = set()
+        for row, why in refused:
+            self.node.reject(plots[row][1], why.reason, why.detail)
+            out.add(row)
+        self._filed(
+            first.sensor_id,
+            first.scan,
+            [p.plot_id for i, (p, _) in enumerate(plots) if i not in out],
+            [r.t_recv for i, (_, r) in enumerate(plots) if i not in out],
+        )
 
     def handle_columns(
         self, message: Columns, parsed: Parsed, received: Received, now: float
@@ -142,6 +178,7 @@ class CorrectionService(Service):
     ) -> None:
         """File a scan's plots; each that is refused (its clock, late, implausible) is
         rejected alone, and the others go on."""
+        self._file_plots()
         self._check_key(batch.sensor_id, "a scan", parsed, received)
         skew = self.settings.max_clock_skew_s
         if skew is not None:
@@ -164,28 +201,37 @@ class CorrectionService(Service):
         if refused:
             out = {plot_id for plot_id, _ in refused}
             ids = [i for i in ids if i not in out]
-        self._filed(batch.sensor_id, batch.scan, ids, received.t_recv)
+        self._filed(batch.sensor_id, batch.scan, ids, [received.t_recv] * len(ids))
 
     @staticmethod
     def _check_key(sender: str | None, what: str, parsed: Parsed, received: Received) -> None:
         if parsed.chunks[0] != sender:
             raise Refused("key_mismatch", f"{what} of {sender} on {received.key}")
 
-    def _filed(self, sensor_id: str, scan: int, plot_ids: Iterable[int], t_recv: float) -> None:
-        """Remember when plots came in, until they go out (`_publish`) or never will."""
-        for plot_id in plot_ids:
-            self._received[(sensor_id, scan, plot_id)] = t_recv
+    def _filed(
+        self, sensor_id: str, scan: int, plot_ids: Iterable[int], t_recv: Iterable[float]
+    ) -> None:
+        """Remember when plots came in (each plot's receive time, s), until they go out
+        (`_publish`) or never will."""
+        key = (sensor_id, scan)
+        entry = self._received.pop(key, None)
+        times = {} if entry is None else entry[1]
+        times.update(zip(plot_ids, t_recv, strict=True))
+        if times:
+            self._received[key] = (max(times.values()), times)
 
     def _forget_received(self, now: float) -> None:
         """A plot goes out within `max_wait_s` of its arrival, a tick later at most; one that
         has not within twice that and a second never will (a reference's own plot, a plot
-        refused when its scan was calibrated): forgotten, the oldest first."""
+        refused when its scan was calibrated): forgotten with its scan, once no plot has been
+        filed into it for that long, the oldest first."""
         horizon = now - (2 * self.settings.max_wait_s + 1.0)
         received = self._received
-        while received and next(iter(received.values())) < horizon:
+        while received and next(iter(received.values()))[0] < horizon:
             del received[next(iter(received))]
 
     def tick(self, now: float) -> None:
+        self._file_plots()
         with self._lock:
             out = self.engine.settle(now)
             fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
@@ -211,6 +257,7 @@ class CorrectionService(Service):
 
     def finish(self) -> None:
         """On a graceful stop: every plot still waiting goes out now, then the snapshot."""
+        self._file_plots()
         with self._lock:
             out = self.engine.settle(float("inf"))
         self._publish(out)
@@ -252,12 +299,18 @@ class CorrectionService(Service):
         sensors that send scans, in the form they send (row-wise JSON, columnar JSON, Arrow),
         and row-wise to every other sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[Columns]] = {}
-        sent, latency, received = time.time(), self.metrics.latency, self._received
+        sent, received = time.time(), self._received
+        waited: list[float] = []  # receive times of the plots going out
         for batch in batches:
-            for plot_id in batch.data["plot_id"].tolist():
-                t_recv = received.pop((batch.sensor_id, batch.scan, plot_id), None)
-                if t_recv is not None:
-                    latency.observe(sent - t_recv)
+            entry = received.get((batch.sensor_id, batch.scan))
+            if entry is not None:
+                times = entry[1]
+                for plot_id in batch.data["plot_id"].tolist():
+                    t_recv = times.pop(plot_id, None)
+                    if t_recv is not None:
+                        waited.append(t_recv)
+                if not times:
+                    del received[(batch.sensor_id, batch.scan)]
             if self.settings.scan_outputs or batch.sensor_id in self.scan_form:
                 scans.setdefault((batch.sensor_id, batch.scan), []).append(batch)
             else:
@@ -272,6 +325,13 @@ class CorrectionService(Service):
             else:
                 payload, encoding = columns.encode(batch, arrow=form == "arrow")
             self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
+        if waited:
+            self.metrics.observe_latency(sent - np.array(waited))
+
+
+def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:
+    """What plots filed together share: sensor, scan, and which optional numbers they give."""
+    return plot.sensor_id, plot.scan, plot.elevation_rad is None, plot.altitude_m is None
 
 
 def _skew(t_s: float, skew: float, t_recv: float) -> str:
