@@ -383,6 +383,7 @@ STEPS = (
     ("      engine take_plot", "correction/engine.py", "take_plot"),
     ("  file plots", "correction/service.py", "_file_plots"),
     ("    of_rows", "schemas/columns.py", "of_rows"),
+    ("    Columns.of_many", "schemas/columns.py", "of_many"),
     ("    engine take_plots", "correction/engine.py", "take_plots"),
     ("    _filed", "correction/service.py", "_filed"),
     ("  tick", "correction/service.py", "tick"),
@@ -392,7 +393,9 @@ STEPS = (
     ("      row payloads", "schemas/columns.py", "row_payloads"),
     ("  node publish (relay)", "bus/node.py", "publish"),
     ("  node publish_raw", "bus/node.py", "publish_raw"),
-    ("    zenoh put", "", "<method 'put' of 'builtins.Publisher' objects>"),
+    ("  node publish_many", "bus/node.py", "publish_many"),
+    ("    zenoh put", "~", "<method 'put' of 'builtins.Publisher' objects>"),
+    ("    zenoh put", "~", "<method 'put' of 'builtins.AdvancedPublisher' objects>"),
     ("  node flush", "bus/node.py", "flush"),
 )
 
@@ -428,7 +431,7 @@ def step_costs(path: Path, plots: int) -> dict[str, float]:
     for label, file, function in STEPS:
         ct = sum(v[3] for (f, _, fn), v in stats.items() if fn == function and f.endswith(file))
         if ct:
-            costs[label] = ct / plots * 1e6
+            costs[label] = costs.get(label, 0.0) + ct / plots * 1e6
     return costs
 
 
@@ -448,7 +451,7 @@ def show_steps(n_scans: int, pps: int, where: Path) -> None:
         print(f"  {kind}: {r['out_per_s']:.0f} plots/s under the profiler, profile {out}")
     print("\nsteps of one plot per message, CPU µs per plot under cProfile (main thread)")
     print(f"{'step':>26} | {'relay':>8} | {'correction':>10}")
-    for label, _, _ in STEPS:
+    for label in dict.fromkeys(label for label, _, _ in STEPS):
         relay, corr = costs["relay"].get(label), costs["correction"].get(label)
         if relay is None and corr is None:
             continue

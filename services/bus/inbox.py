@@ -27,6 +27,7 @@ sample goes is the policy, chosen per service on purpose:
 from __future__ import annotations
 
 import heapq
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -152,18 +153,31 @@ class Inbox:
             time.sleep(linger)
         items: list[Received] = []
         with self._cond:
+            heads = self._heads
             while len(items) < most and self._size:
                 key = self._next_key()
                 queue = self._queues[key]
+                # The key's samples in a row while its first is still the oldest first of all
+                # (its stamp and number before the next key's, the heap's top): the order of one
+                # sample a turn, with one turn of the heap and the lengths per run.
+                was = len(queue)
+                take = min(most - len(items), was)
+                stamp, number = heads[0][:2] if heads else (math.inf, 0)
                 items.append(queue.popleft()[2])
-                self._size -= 1
+                taken = 1
+                while taken < take and (
+                    queue[0][0] < stamp or (queue[0][0] == stamp and queue[0][1] < number)
+                ):
+                    items.append(queue.popleft()[2])
+                    taken += 1
+                self._size -= taken
                 if queue:
-                    heapq.heappush(self._heads, (queue[0][0], queue[0][1], key))
+                    heapq.heappush(heads, (queue[0][0], queue[0][1], key))
                 else:
                     del self._queues[key]
                     if self._stamps[key] < items[-1].t_recv:  # caught up with the clock
                         del self._stamps[key]
-                self._resized(key, len(queue) + 1)
+                self._resized(key, was)
         return items
 
     def take_shed(self) -> dict[str, int]:

@@ -19,7 +19,7 @@ import threading
 import time
 import uuid
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Literal
@@ -495,14 +495,22 @@ class Node:
 
     def publish_raw(self, key: str, payload: bytes, encoding: str) -> None:
         """Put a payload as it is (a recording's, one encoded already), with its encoding."""
+        self.publish_many(key, [payload], encoding)
+
+    def publish_many(self, key: str, payloads: Iterable[bytes], encoding: str) -> None:
+        """Put payloads as they are, in turn, on one key, with their encoding: one look-up of
+        the key's publisher for all (a scan's corrected plots, one message each)."""
         enc = self._raw_encodings.get(encoding)
         if enc is None:
             if len(self._raw_encodings) >= PUBLISHER_CACHE:
                 self._raw_encodings.clear()
             enc = self._raw_encodings[encoding] = zenoh.Encoding(encoding)
         pub, counter = self._publisher(key, enc)
-        pub.put(payload, encoding=enc)
-        self.counters[counter] += 1
+        n = 0
+        for payload in payloads:
+            pub.put(payload, encoding=enc)
+            n += 1
+        self.counters[counter] += n
 
     def _publisher(self, key: str, encoding: zenoh.Encoding) -> tuple[Any, str]:
         """The key's publisher, declared on first use (the least recently used go first), and

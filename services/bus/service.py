@@ -39,7 +39,10 @@ class Service(ABC):
     tick_s: ClassVar[float] = 0.05
     batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
     outputs: ClassVar[Literal["block", "drop"]] = "drop"  # a slow consumer never slows a service
-    linger_s: float = 0.0  # once a sample is in, wait this long for more (`Inbox.get_many`)
+    # once a sample is in, wait for more (`Inbox.get_many`) as long as the last pass took, at
+    # most this long: a pass's fixed cost (a tick) is shared by the samples that came meanwhile,
+    # and a sample waits at most as long again as the work it waits for
+    linger_s: float = 0.0
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
         self.bus = bus
@@ -111,9 +114,11 @@ class Service(ABC):
             node.announce(self.describe())
             if ready is not None:
                 ready.set()
+            linger = 0.0
             try:
                 while not stop.is_set():
-                    items = self.inbox.get_many(self.batch_max, self.tick_s, self.linger_s)
+                    items = self.inbox.get_many(self.batch_max, self.tick_s, linger)
+                    started = time.perf_counter()
                     # The service's clock: a sample's own arrival time, or the wall clock when
                     # the inbox is empty, so that a backlog is not mistaken for a silence.
                     for item in items:
@@ -126,6 +131,8 @@ class Service(ABC):
                         )
                         node.counters["internal_error"] += 1
                     node.flush()
+                    if items:
+                        linger = min(self.linger_s, time.perf_counter() - started)
                     with self._progress:
                         self.processed += len(items)
                         self._progress.notify_all()

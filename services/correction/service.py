@@ -315,8 +315,7 @@ class CorrectionService(Service):
                 scans.setdefault((batch.sensor_id, batch.scan), []).append(batch)
             else:
                 key = self.keys.corrected(batch.sensor_id)
-                for payload in batch.row_payloads():
-                    self.node.publish_raw(key, payload, CORRECTED_ENCODING)
+                self.node.publish_many(key, batch.row_payloads(), CORRECTED_ENCODING)
         for (sensor, _), parts in scans.items():
             batch = concat(parts)
             form = self.scan_form.get(sensor, "rows")

@@ -162,8 +162,9 @@ class CorrectionSettings(Sites):
         ge=0,
         le=0.1,
         description=(
-            "once a sample arrives, wait this long for more before correcting: larger"
-            " vectorised batches, at most this much added latency (0: none)"
+            "once a sample arrives, wait for more before correcting as long as the last batch"
+            " took, at most this long: larger vectorised batches, at most this much added"
+            " latency (0: none)"
         ),
     )
     inbox_capacity: int = Field(

@@ -131,27 +131,29 @@ def test_bounded_lets_a_burst_through_per_window_and_summarises_the_rest():
     assert bounded.allow("invalid_json", 1.5, 10)  # a new window
 
 
+@pytest.mark.parametrize(("capacity", "most_takes", "puts"), [(7, 3, 0.6), (30, 20, 0.93)])
 @pytest.mark.parametrize("policy", ["shed", "ring"])
-def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
+def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy, capacity, most_takes, puts):
     """Seeded random puts and takes over five keys against a plain model: per-key lists of
     virtual stamps (the arrival time, or the key's last stamp + 1/rate when it sends faster),
     the oldest stamp taken first, and when full, one of the longest keys (the new sample's, if
-    it is one) gives up its newest (`shed`) or oldest (`ring`)."""
+    it is one) gives up its newest (`shed`) or oldest (`ring`). Takes of up to `most_takes`
+    (a key's samples taken in a row while its first is the oldest), `puts` of the steps puts."""
     rng = np.random.default_rng(11)
     rate = 200.0  # k0 floods at ~180/s of 1,000 samples/s: its stamps run ahead
-    inbox = Inbox(7, policy, key_rate=rate)
+    inbox = Inbox(capacity, policy, key_rate=rate)
     queues: dict[str, list[tuple[float, int]]] = {}
     stamps: dict[str, float] = {}
     shed: Counter[str] = Counter()
     for i in range(3000):
-        if rng.random() < 0.6:
+        if rng.random() < puts:
             key = f"k{int(rng.integers(5)) if rng.random() < 0.5 else 0}"  # k0 floods
             t = 1e-3 * i
             inbox.put(item(i, key, t_recv=t))
             stamps[key] = t if key not in stamps else max(t, stamps[key] + 1 / rate)
             queues.setdefault(key, []).append((stamps[key], i))
             given_up = inbox.take_shed()
-            if sum(map(len, queues.values())) > 7:
+            if sum(map(len, queues.values())) > capacity:
                 most = max(map(len, queues.values()))
                 longest = {k for k in queues if len(queues[k]) == most}
                 [(victim, n)] = given_up.items()
@@ -161,7 +163,7 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy):
                 if not queues[victim]:
                     del queues[victim]
         else:
-            most = int(rng.integers(1, 4))
+            most = int(rng.integers(1, most_takes + 1))
             want: list[tuple[str, int]] = []
             while len(want) < most and queues:
                 key = min(queues, key=lambda k: queues[k][0])
