@@ -12,6 +12,7 @@ import json
 import math
 import time
 from collections import Counter
+from collections.abc import Iterable
 
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -67,6 +68,10 @@ class StandInNode:
         message = columns.decode_sample(model, payload, encoding)
         assert isinstance(message, Message)
         self.published.append((key, message))
+
+    def publish_many(self, key: str, payloads: Iterable[bytes], encoding: str) -> None:
+        for payload in payloads:
+            self.publish_raw(key, payload, encoding)
 
     def token(self, key: str) -> str:
         return key
