@@ -178,3 +178,30 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy, capacity, most_t
         assert len(inbox) == sum(map(len, queues.values()))
     assert sum(shed.values()) == inbox.dropped > 0
     assert shed.most_common(1)[0][0] == "k0"  # the key that floods pays most
+
+
+def test_latencies_observed_at_once_count_as_observed_one_by_one():
+    """`Metrics.observe_latency`: each bucket's count and the sum as `observe` of each gives
+    (values on the bounds, past the last, negative), the sum to rounding."""
+    from prometheus_client import generate_latest
+
+    from errxfer.services.bus.metrics import LATENCY_BUCKETS_S, Metrics
+
+    rng = np.random.default_rng(5)
+    values = np.concatenate([rng.exponential(0.01, 500), LATENCY_BUCKETS_S, [7.0, -1.0]])
+    one, many = Metrics(dict, lambda: 0), Metrics(dict, lambda: 0)
+    for v in values.tolist():
+        one.latency.observe(v)
+    many.observe_latency(values)
+
+    def page(metrics: Metrics) -> dict[str, float]:
+        lines = generate_latest(metrics.registry).decode().splitlines()
+        pairs = (line.rsplit(" ", 1) for line in lines if line.startswith("errxfer_latency"))
+        return {k: float(v) for k, v in pairs if "created" not in k}
+
+    a, b = page(one), page(many)
+    assert a.keys() == b.keys() and len(a) == len(LATENCY_BUCKETS_S) + 3
+    assert {k: v for k, v in a.items() if "sum" not in k} == {
+        k: v for k, v in b.items() if "sum" not in k
+    }
+    assert b["errxfer_latency_seconds_sum"] == pytest.approx(a["errxfer_latency_seconds_sum"])
