@@ -48,6 +48,8 @@ REJECTION_BURST, REJECTION_INTERVAL_S = 5, 1.0  # Rejections per key and reason 
 FLUSH_S = 0.25  # how often summaries and losses go out
 SOURCES = 4096  # publishers whose key a node remembers (to name the key of a gap)
 CHANNEL = 16_384  # samples zenoh holds per subscription for its drain thread (then the link waits)
+HISTORY_TIMEOUT_S = 10.0  # longest a starting subscriber waits for the publishers' caches
+HISTORY_POLL_S = 0.001  # how often the drain looks for replies and samples while it waits
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,10 +254,22 @@ class Node:
         key's samples queue in the transport behind the flood's. So zenoh puts the samples in
         its own channel (no Python on its thread), and a drain thread per subscription moves
         whatever has arrived, in one go, into the inbox, which never waits (it sheds, per key,
-        and `flush` announces what it shed)."""
+        and `flush` announces what it shed).
+
+        With `recovery`, a starting subscriber catches up (`history_s`): it asks every
+        publisher's cache on key_expr once, and the samples that arrive meanwhile wait until the
+        caches have answered; then each publisher's cached samples go in, in their order, and
+        the stream after them, a sample already in (by its publisher's sequence number) not
+        again (`_drain`). This is our query, not zenoh's `history`: in zenoh-ext (1.10) a sample
+        that arrived while the history was being fetched made the subscriber ask that
+        publisher again, and one that came between the end of the first query and the end of
+        that one went out first, the history before it dropped as duplicates, without a `Miss`
+        (a correction restarted mid-stream lost its backlog about one start in fifteen). Gaps
+        after a publisher's first sample are zenoh's to recover (heartbeats), or announce."""
         if inbox not in self._inboxes:
             self._inboxes.append(inbox)
         channel: zenoh.handlers.FifoChannel[zenoh.Sample] = zenoh.handlers.FifoChannel(CHANNEL)
+        history: Any = None
         if not self.settings.recovery:
             sub: Any = self.session.declare_subscriber(key_expr, channel)
         else:
@@ -264,42 +278,85 @@ class Node:
                 key_expr,
                 channel,
                 recovery=zx.RecoveryConfig(heartbeat=True, periodic_queries=None),
-                history=(
-                    zx.HistoryConfig(detect_late_publishers=True, max_age=self.settings.history_s)
-                    if self.settings.history_s > 0
-                    else None
-                ),
                 subscriber_detection=True,
             )
             self._declared.append(
                 sub.sample_miss_listener(lambda miss: self._on_miss(miss, key_expr))
             )
+            if self.settings.history_s > 0:  # asked once subscribed: no sample falls between
+                history = self.session.get(
+                    f"{key_expr}/@adv/**?_time=[now(-{self.settings.history_s:g}s)..]",
+                    zenoh.handlers.FifoChannel(CHANNEL),
+                    target=zenoh.QueryTarget.ALL,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    accept_replies=zenoh.ReplyKeyExpr.ANY,
+                    timeout=HISTORY_TIMEOUT_S,
+                )
         self._declared.append(sub)
         drain = threading.Thread(
-            target=self._drain, args=(sub.handler, inbox), name=f"drain {key_expr}", daemon=True
+            target=self._drain,
+            args=(sub.handler, inbox, history),
+            name=f"drain {key_expr}",
+            daemon=True,
         )
         drain.start()
         self._drains.append(drain)
 
-    def _drain(self, channel: Any, inbox: Inbox) -> None:
-        """Until the subscriber is undeclared: wait for a sample, then take all that are there."""
-        sources = self._sources
+    def _drain(self, channel: Any, inbox: Inbox, history: Any) -> None:
+        """Until the subscriber is undeclared: the history first (`_catch_up`), then wait for a
+        sample and take all that are there."""
+        last: dict[str, int] = {}  # publisher id -> sequence number of its latest sample in
         try:
+            if history is not None:
+                self._catch_up(channel, history, inbox, last)
             while True:
                 sample = channel.recv()
                 while sample is not None:
-                    key = str(sample.key_expr)
-                    inbox.put(
-                        Received(key, sample.payload.to_bytes(), str(sample.encoding), time.time())
-                    )
-                    info = sample.source_info
-                    if info is not None:  # the publisher's id, to name the key of a gap
-                        if len(sources) >= SOURCES:
-                            sources.clear()
-                        sources[str(info.source_id)] = key
+                    self._put(sample, inbox, last)
                     sample = channel.try_recv()
         except zenoh.ZError:  # the channel is closed: its subscriber is gone
             return
+
+    def _catch_up(self, channel: Any, history: Any, inbox: Inbox, last: dict[str, int]) -> None:
+        """Until every cache has answered (or HISTORY_TIMEOUT_S), the samples that arrive wait
+        (moved out of zenoh's channel, which must not fill: the replies come on the same link);
+        then the cached samples, each publisher's in its order, and those that waited."""
+        cached: list[zenoh.Sample] = []
+        waiting: list[zenoh.Sample] = []
+        answered = False
+        while not answered:
+            try:
+                reply = history.try_recv()
+                while reply is not None:
+                    if reply.ok is not None:
+                        cached.append(reply.ok)
+                    reply = history.try_recv()
+            except zenoh.ZError:  # the query is over
+                answered = True
+            _take_all(channel, waiting)
+            if not answered:
+                time.sleep(HISTORY_POLL_S)
+        cached.sort(key=_in_order)
+        for sample in (*cached, *waiting):
+            self._put(sample, inbox, last)
+
+    def _put(self, sample: zenoh.Sample, inbox: Inbox, last: dict[str, int]) -> None:
+        """One sample into the inbox, unless its publisher's sample of that sequence number (or
+        a later one) is in already: history and stream overlap."""
+        key = str(sample.key_expr)
+        info = sample.source_info
+        if info is not None:  # the publisher's id: to drop a repeat, and to name a gap's key
+            source = str(info.source_id)
+            if info.source_sn <= last.get(source, -1):
+                return
+            if len(last) >= SOURCES:
+                last.clear()
+            last[source] = info.source_sn
+            sources = self._sources
+            if len(sources) >= SOURCES:
+                sources.clear()
+            sources[source] = key
+        inbox.put(Received(key, sample.payload.to_bytes(), str(sample.encoding), time.time()))
 
     def _on_miss(self, miss: zx.Miss, key_expr: str) -> None:
         """A gap that recovery could not fill: counted, logged and announced, never silent."""
@@ -582,3 +639,17 @@ def _undeclare(entity: Any) -> None:
         entity.undeclare()
     except Exception:  # already gone with its session: nothing left to release
         log.debug("undeclare of %r failed", entity, exc_info=True)
+
+
+def _take_all(channel: Any, into: list[zenoh.Sample]) -> None:
+    """Move what zenoh's channel holds now into a list (ZError once its subscriber is gone)."""
+    sample = channel.try_recv()
+    while sample is not None:
+        into.append(sample)
+        sample = channel.try_recv()
+
+
+def _in_order(sample: zenoh.Sample) -> tuple[str, int]:
+    """A cached sample's place: by publisher, then its sequence number."""
+    info = sample.source_info
+    return ("", 0) if info is None else (str(info.source_id), info.source_sn)

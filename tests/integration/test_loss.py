@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
+from errxfer.schemas import codec
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import GpsFix, Loss, RadarPlot
+from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.core.geometry import cartesian_to_polar
@@ -114,3 +117,36 @@ def test_samples_zenoh_could_not_recover_are_announced():
         "correction",
     )
     assert lost == 20 - 1 and loss.source  # all but the one the cache held
+
+
+def test_a_subscriber_that_starts_mid_stream_gets_the_history_then_the_stream_in_order(client):
+    """A feed streams plots while a subscriber starts: what the publisher had cached comes as
+    history, then what it sent meanwhile and after, each plot once and in order. (With zenoh's
+    query of each publisher it detects, a plot that came between the end of the first history
+    query and the end of that one went first, and the history before it was dropped.)"""
+    scans = 2_000
+    with Node(client, "feed") as feed, Node(client, "observer") as observer:
+        started = threading.Event()
+
+        def stream() -> None:
+            for scan in range(scans):
+                for p in plots(scan, float(scan)):
+                    feed.publish(KEYS.radar("R1"), p)
+                if scan == 50:
+                    started.set()
+
+        thread = threading.Thread(target=stream)
+        thread.start()
+        try:
+            assert started.wait(TIMEOUT_S)
+            watch = Observer(observer, KEYS.radar("R1"))
+        finally:
+            thread.join(TIMEOUT_S)
+
+        def ended(samples: list[Received]) -> bool:
+            p = codec.decode(RadarPlot, samples[-1].payload) if samples else None
+            return p is not None and (p.scan, p.plot_id) == (scans - 1, 1)
+
+        assert watch.wait_for(ended)
+        got = [codec.decode(RadarPlot, x.payload) for x in watch.samples]
+    assert [(p.scan, p.plot_id) for p in got] == [(k, i) for k in range(scans) for i in range(2)]

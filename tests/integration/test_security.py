@@ -24,9 +24,10 @@ import json5
 import pytest
 import zenoh
 
-from errxfer.schemas import Scenario
+from errxfer.schemas import Scenario, codec
 from errxfer.schemas.keys import Keys
-from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.schemas.messages import CorrectedPlot, GpsFix, RadarPlot
+from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.session import open_session
 from errxfer.services.bus.settings import BusError, BusSettings, InsecureBus
@@ -454,6 +455,11 @@ class Feeds:
         self.nodes[name].publish(key_of(KEYS, m), m)
 
 
+def _scans(samples: list[Received]) -> set[int]:
+    """The scans of the corrected plots received."""
+    return {codec.decode(CorrectedPlot, s.payload).scan for s in samples}
+
+
 def _messages(steps: int, seed: int) -> list[RadarPlot | GpsFix]:
     scenario = Scenario.model_validate({"steps": steps})
     return [m for m in feed(scenario, seed) if isinstance(m, RadarPlot | GpsFix)]
@@ -537,7 +543,10 @@ def test_a_correction_killed_with_sigkill_catches_up_under_the_shipped_acl(tmp_p
                     procs[0].wait(10)
                     restart_at = time.monotonic() + 1.5
                     assert watcher.wait_alive(KEYS.alive("correction"), 0, TIMEOUT_S, exactly=True)
-            assert watch.wait_for(lambda s: len({(x.key, x.payload) for x in s}) >= 40)
+            # Scans 0 and 1 come twice (the first process's, then the second's: no snapshot yet
+            # when it was killed); a count of distinct plots is reached before the last scan is
+            # out whenever the two differ: wait for every scan.
+            assert watch.wait_for(lambda s: _scans(s) >= set(range(40))), _scans(watch.samples)
             got = watch.messages(KEYS.corrected(""), KEYS)
         assert {p.scan for p in got} == set(range(40))  # nothing lost
     finally:
