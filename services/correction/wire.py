@@ -4,19 +4,16 @@ leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns, spec
+from errxfer.schemas.columns import Columns, CorrectedScanColumns
 from errxfer.schemas.messages import (
     Alpha,
     BiasParameter,
     BiasState,
-    CorrectedPlot,
     Quality,
     RadarPlot,
 )
@@ -33,14 +30,10 @@ if TYPE_CHECKING:
 
 def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | None]) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
-    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row).
-
-    The guard against a bad number (a row that fails raises, and the engine contains its scan)
-    checks what the engine made: the corrected stamps and plots within the row model's bounds,
-    every other number it computed finite, ρ in [0, 1] where used, the reason short enough
-    (`_made_fits`). The rest came in checked (the plots' ids, labels and altitudes) or is
-    the engine's own (the references' ids, the status). Only a batch that fails goes through
-    the row model's full check (`Columns.checked`), for its reason."""
+    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row),
+    checked as the per-plot model would check each (`Columns.checked`, its fused block check:
+    the guard against a bad number; a row that fails raises, and the engine contains its
+    scan)."""
     n, channels = corr.z.shape
     z = corr.z.copy()
     z[:, 0] = np.maximum(z[:, 0], 0.0)
@@ -48,10 +41,9 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
     cov[:, :: channels + 1] = corr.variance
     tau = float(corr.time_offset_s)
     names = ("range", "bearing", "elevation")[:channels]
-    t_s = plots.data["t_s"] - tau
     data: dict[str, np.ndarray] = {
         "plot_id": plots.data["plot_id"],
-        "t_s": t_s,
+        "t_s": plots.data["t_s"] - tau,
         "target_id": plots.column("target_id"),
         "covariance": cov,
         "systematic_time_s": np.full(n, tau),
@@ -68,8 +60,6 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
         data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
         data[f"random_{name}_{unit}"] = corr.random[:, i]
         data[f"rho_{name}"] = corr.rho[:, i]
-    if n and _made_fits(t_s, z, (cov, corr.systematic, corr.random), tau, corr.rho, corr.reason):
-        return Columns(CorrectedScanColumns, plots.sensor_id, plots.scan, data)
     nulls = {f"rho_{name}": np.isnan(corr.rho[:, i]) for i, name in enumerate(names)}
     if altitude is not None:
         nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
@@ -78,56 +68,6 @@ def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | No
         first = out.refused[0]
         raise ValueError(f"corrected plot {first.plot_id}: {first.reason}: {first.detail}")
     return out
-
-
-Interval = tuple[float, float, float, float]  # a column's bounds: ge, gt, le, lt
-
-
-@cache
-def _made_bounds(channels: int) -> tuple[tuple[Interval, ...], Interval, int]:
-    """The row model's bounds of a corrected plot's stamp and its range, bearing[, elevation];
-    of ρ; and the reason's longest."""
-    columns = {c.name: c for c in spec(CorrectedPlot)}
-    made = ("t_s", "range_m", "bearing_rad", "elevation_rad")[: 1 + channels]
-    rho, longest = columns["rho_range"], columns["reason"].max_length
-    assert longest is not None
-    return (
-        tuple((columns[n].ge, columns[n].gt, columns[n].le, columns[n].lt) for n in made),
-        (rho.ge, rho.gt, rho.le, rho.lt),
-        longest,
-    )
-
-
-def _inside(lo: float, hi: float, bounds: Interval) -> bool:
-    """Values whose extremes are lo, hi within bounds (NaN never is)."""
-    ge, gt, le, lt = bounds
-    return lo >= ge and lo > gt and hi <= le and hi < lt
-
-
-def _made_fits(
-    t_s: np.ndarray,
-    z: np.ndarray,
-    finite: tuple[np.ndarray, ...],
-    tau: float,
-    rho: np.ndarray,
-    reason: str | None,
-) -> bool:
-    """What the engine made fits the row model (`corrected`), judged by extremes: t_s and
-    each channel of z within their bounds (a NaN's extremes are NaN), ρ within its own where
-    used (NaN: not used, which `fmin`/`fmax` pass over), the `finite` arrays (N, ·) and τ
-    finite, the reason within its length."""
-    made, rho_bounds, longest = _made_bounds(z.shape[1])
-    lows = [float(t_s.min()), *z.min(axis=0).tolist()]
-    highs = [float(t_s.max()), *z.max(axis=0).tolist()]
-    if not all(_inside(lo, hi, b) for lo, hi, b in zip(lows, highs, made, strict=True)):
-        return False
-    rho_lo, rho_hi = float(np.fmin.reduce(rho, axis=None)), float(np.fmax.reduce(rho, axis=None))
-    return (
-        (math.isnan(rho_lo) or _inside(rho_lo, rho_hi, rho_bounds))
-        and math.isfinite(tau)
-        and bool(np.isfinite(np.concatenate(finite, axis=1)).all())
-        and (reason is None or len(reason) <= longest)
-    )
 
 
 Z = {2: ("range_m", "bearing_rad"), 3: ("range_m", "bearing_rad", "elevation_rad")}
