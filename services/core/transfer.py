@@ -93,7 +93,7 @@ def correlation_coefficient(rho: ArrayLike, model: CorrelationModel) -> Array:
 
 def separate(delta: ArrayLike, systematic: ArrayLike) -> Array:
     """Eq. (6): ε₁(k) = δ₁(k) - δ̄₁(k)."""
-    return _wrapped(np.subtract(delta, systematic, dtype=np.float64))
+    return wrap_channels(np.subtract(delta, systematic, dtype=np.float64))
 
 
 def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
@@ -109,13 +109,7 @@ def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
     """Eq. (13): ẑ₂(k) = z₂(k) - δ̄₂(k) - ε₂(k)."""
-    return _wrapped(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
-
-
-def _wrapped(v: Array) -> Array:
-    """`wrap_channels` in place, on a new array of its caller's."""
-    v[..., BEARING] = wrap_angle(v[..., BEARING])
-    return v
+    return wrap_channels(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
 
 
 def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
