@@ -115,14 +115,11 @@ def make_stream(scans: int, plots_per_scan: int, sensors: int, form: str) -> Str
     return Stream(messages, counts, out_index, n_plots)
 
 
-def plot_index(sensor: str, scan: int, plot_id: int, plots_per_scan: int, sensors: int) -> int:
-    s = int(sensor[1:]) - 1
-    return (scan * sensors + s) * (plots_per_scan - 1) + plot_id - 1
-
-
 class Sink:
     """Arrival times of corrected plots (and of relayed plots: the relay returns the reference's
-    too, which are not counted), on this process's perf_counter."""
+    too, which are not counted), on this process's perf_counter. A sample's plots are marked
+    as one array (`_arrived`), so that the sink keeps up with the relay's scans of hundreds of
+    plots."""
 
     def __init__(self, session: zenoh.Session, n: int, plots_per_scan: int, sensors: int) -> None:
         self.arrived = np.full(n, np.nan)
@@ -142,23 +139,43 @@ class Sink:
             batch = pa.ipc.open_stream(payload).read_next_batch()
             meta = batch.schema.metadata
             sensor, scan = meta[b"sensor_id"].decode(), int(meta[b"scan"])
-            found = [(sensor, scan, i) for i in batch.column("plot_id").to_pylist()]
+            ids = batch.column("plot_id").to_numpy()
         elif encoding.endswith("Columns"):
             doc = json.loads(payload)
-            found = [(doc["sensor_id"], doc["scan"], i) for i in doc["plot_id"]]
+            sensor, scan, ids = doc["sensor_id"], doc["scan"], np.asarray(doc["plot_id"])
         else:
             doc = json.loads(payload)
-            found = [(p["sensor_id"], p["scan"], p["plot_id"]) for p in doc.get("plots", [doc])]
-        for sensor, scan, plot_id in found:
-            if plot_id == 0:
-                continue  # the reference (only the relay sends it back)
-            i = plot_index(sensor, scan, plot_id, self.pps, self.sensors)
-            if np.isnan(self.arrived[i]):
-                self.arrived[i] = now
-                self.count += 1
+            plots = doc.get("plots", [doc])
+            if not plots:
+                return
+            sensor, scan = plots[0]["sensor_id"], plots[0]["scan"]
+            ids = [p["plot_id"] for p in plots]
+        self._arrived(sensor, scan, ids, now)
         self.last = now
         if self.count >= len(self.arrived):
             self.done.set()
+
+    def _arrived(
+        self, sensor: str, scan: int, plot_ids: list[int] | np.ndarray, now: float
+    ) -> None:
+        """Mark the plots of one scan (but the reference's, plot 0) that arrived first now: plot
+        i of sensor R{s + 1}'s scan k is number (k * sensors + s) * (plots_per_scan - 1) + i - 1
+        (`make_stream`'s numbering). A scan's as one array; a plot alone (the per-plot wire,
+        tens of thousands a second) without numpy's cost per call, several µs."""
+        s = int(sensor[1:]) - 1
+        first = (scan * self.sensors + s) * (self.pps - 1) - 1
+        arrived = self.arrived
+        if len(plot_ids) == 1:
+            plot_id = int(plot_ids[0])
+            if plot_id and arrived[first + plot_id] != arrived[first + plot_id]:  # NaN: not yet
+                arrived[first + plot_id] = now
+                self.count += 1
+            return
+        ids = np.asarray(plot_ids)
+        index = first + ids[ids != 0]
+        new = index[np.isnan(arrived[index])]
+        arrived[new] = now
+        self.count += new.size  # (a message holds each of its plots once)
 
     def wait(self, idle_s: float = 5.0) -> None:
         while not self.done.wait(0.2):

@@ -143,14 +143,18 @@ class Inbox:
     def get_many(self, most: int, timeout: float, linger: float = 0.0) -> list[Received]:
         """Up to `most` samples already queued, oldest virtual stamp first (the module
         docstring), waiting at most `timeout` seconds for the first;
-        with `linger`, once one is there and fewer than `most`, `linger` seconds more for others
-        to join it (one sleep, not a wake-up per sample): fewer, larger batches downstream."""
+        with `linger`, once one is there and fewer than `most`, others may join it until the
+        oldest has waited `linger` seconds since its arrival (its stamp; one sleep, not a
+        wake-up per sample): fewer, larger batches downstream, and no sample held back for
+        company longer than `linger`, however long it already waited for the caller."""
         with self._cond:
             if not self._size:
                 self._cond.wait(timeout)
             short = 0 < self._size < most
-        if linger > 0 and short:
-            time.sleep(linger)
+            # the oldest first's stamp (a stale one, left by a `ring` drop, is older: less wait)
+            hold = min(linger, linger - (time.time() - self._heads[0][0])) if short else 0.0
+        if hold > 0:
+            time.sleep(hold)
         items: list[Received] = []
         with self._cond:
             heads = self._heads

@@ -13,6 +13,7 @@ key, not the others.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -39,9 +40,10 @@ class Service(ABC):
     tick_s: ClassVar[float] = 0.05
     batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
     outputs: ClassVar[Literal["block", "drop"]] = "drop"  # a slow consumer never slows a service
-    # once a sample is in, wait for more (`Inbox.get_many`) as long as the last pass took, at
-    # most this long: a pass's fixed cost (a tick) is shared by the samples that came meanwhile,
-    # and a sample waits at most as long again as the work it waits for
+    # once a sample is in, let more join it (`Inbox.get_many`) until it has waited as long as
+    # the last pass took, at most this long: a pass's fixed cost (a tick) is shared by the
+    # samples that came meanwhile, and a sample waits at most as long again as the work it
+    # waits for (one that came during the last pass has waited already: none more)
     linger_s: float = 0.0
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
@@ -114,6 +116,12 @@ class Service(ABC):
             node.announce(self.describe())
             if ready is not None:
                 ready.set()
+            # A long-running loop: what start-up made (modules, settings, state loaded) is
+            # moved out of the collector's generations, so that a full collection scans only
+            # what the service made since (tens of ms of pause otherwise, measured at 2,000
+            # plots/s), the garbage of start-up collected first.
+            gc.collect()
+            gc.freeze()
             linger = 0.0
             try:
                 while not stop.is_set():
@@ -138,6 +146,7 @@ class Service(ABC):
                         self._progress.notify_all()
                 self.finish()
             finally:
+                gc.unfreeze()  # (a process that goes on, a test's, collects them again)
                 self.inbox.close()
                 self._node = None
 

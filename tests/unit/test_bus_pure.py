@@ -1,6 +1,8 @@
 """The bus's configuration, keys and inbox, without a network."""
 
 import json
+import threading
+import time
 from collections import Counter
 
 import numpy as np
@@ -90,6 +92,22 @@ def test_inbox_takes_samples_in_the_order_they_arrived_across_keys():
     for n, (key, i) in enumerate(arrived):
         inbox.put(item(i, key, t_recv=1e-3 * n))  # 1,000 samples/s in all
     assert payloads(inbox.get_many(1000, 0)) == arrived
+
+
+def test_linger_holds_a_sample_only_until_it_has_waited_that_long_since_its_arrival():
+    """`get_many(linger=...)` lets others join the oldest sample until it is `linger` old: one
+    that arrived a minute ago is not held again for a 30 s linger (without that rule the take
+    would sleep 30 s and miss the join's 10 s), and a later one is taken with it."""
+    inbox = Inbox(100, "shed")
+    now = time.time()
+    inbox.put(item(0, t_recv=now - 60.0))
+    inbox.put(item(1, t_recv=now - 40.0))
+    got: list[list[Received]] = []
+    taker = threading.Thread(target=lambda: got.append(inbox.get_many(10, 1.0, linger=30.0)))
+    taker.start()
+    taker.join(10.0)
+    assert not taker.is_alive()
+    assert [payloads(g) for g in got] == [[("k", 0), ("k", 1)]]
 
 
 def test_a_key_above_its_rate_goes_after_the_others_arriving_meanwhile():
