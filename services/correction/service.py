@@ -67,6 +67,7 @@ class CorrectionService(Service):
         self._received: dict[tuple[str, int], tuple[float, dict[int, float]]] = {}
         # plots that came one by one, of one scan and form, not filed yet (`_file_plots`)
         self._plots: list[tuple[RadarPlot, Received]] = []
+        self._plots_run: tuple[str, int, bool, bool] | None = None  # what they share (`_run`)
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -123,8 +124,10 @@ class CorrectionService(Service):
         if skew is not None and abs(t_s - received.t_recv) > skew:
             raise Refused("clock_skew", _skew(t_s, skew, received.t_recv))
         if isinstance(message, RadarPlot):
-            if self._plots and _run(self._plots[0][0]) != _run(message):
+            run = _run(message)
+            if self._plots and run != self._plots_run:
                 self._file_plots()
+            self._plots_run = run
             self._plots.append((message, received))
             return
         self._file_plots()
