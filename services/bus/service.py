@@ -112,16 +112,16 @@ class Service(ABC):
             for key_expr in self.subscriptions():
                 node.subscribe(key_expr, self.inbox)
             self.setup(node)
-            node.declare_alive()
-            node.announce(self.describe())
-            if ready is not None:
-                ready.set()
             # A long-running loop: what start-up made (modules, settings, state loaded) is
             # moved out of the collector's generations, so that a full collection scans only
             # what the service made since (tens of ms of pause otherwise, measured at 2,000
             # plots/s), the garbage of start-up collected first.
             gc.collect()
             gc.freeze()
+            node.declare_alive()
+            node.announce(self.describe())
+            if ready is not None:
+                ready.set()
             linger = 0.0
             try:
                 while not stop.is_set():
