@@ -137,12 +137,13 @@ def optimal_total_gain(
     Per channel: `cov_v` Σ_v (..., M, M), `cross_cov` c (..., M), `c` C (...), `prior_var` P⁻
     (...) and `weight` the aᵢ (..., M). The Lagrange conditions are the (M + 2) system
 
-        [ Σ_v   1      k ] [ T  ]   [ c    ]
-        [ 1ᵀ   -1/P⁻   0 ] [ λ  ] = [ C    ]      (λ = P⁻·(1ᵀT - C), i.e. L = -λ/P⁻)
-        [ kᵀ    0      0 ] [ μ  ]   [ aᵢ·C ]
+        [ Σ_v     1    k ] [ T  ]   [ c     ]
+        [ P⁻·1ᵀ  -1    0 ] [ λ  ] = [ P⁻·C  ]      (λ = P⁻·(1ᵀT - C), i.e. L = -λ/P⁻)
+        [ kᵀ      0    0 ] [ μ  ]   [ aᵢ·C  ]
 
-    The second row leaves L free at the cost L²·P⁻, or holds L = 0 where P⁻ = inf or a = Σ aᵢ = 1
-    (no earlier sample in δ̄: L = (C - ΣG)·(1 - a) = 0 whatever G). The third row, only where
+    The second row (1ᵀT - λ/P⁻ = C, scaled by P⁻ so that P⁻ = 0, a prior without error, gives
+    λ = 0 and no division) leaves L free at the cost L²·P⁻, or is 1ᵀT = C, holding L = 0, where
+    P⁻ = inf or a = Σ aᵢ = 1 (no earlier sample in δ̄: L = (C - ΣG)·(1 - a) = 0 whatever G). The third row, only where
     `exclude` (one-hot (..., M)) names a reference i and a < 1, is Gᵢ = 0 (the target is reference
     i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and L = (C - ΣG)·(1 - a), so
     (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with ΣT = C has a G with
@@ -167,14 +168,15 @@ def optimal_total_gain(
     free_lag = np.isfinite(p) & (rest > 0)
     kkt = np.zeros((*lead, m + 2, m + 2))
     kkt[..., :m, :m] = sv / scale[..., None, None]
-    kkt[..., :m, m] = kkt[..., m, :m] = 1.0
-    inv_p = np.zeros(lead)
-    np.divide(scale, p, out=inv_p, where=free_lag)
-    kkt[..., m, m] = -inv_p
+    row = np.ones(lead)  # the second row's factor: P⁻ (scaled) where L is free
+    np.divide(p, scale, out=row, where=free_lag)
+    kkt[..., :m, m] = 1.0
+    kkt[..., m, :m] = row[..., None]
+    kkt[..., m, m] = np.where(free_lag, -1.0, 0.0)
     scaled = cr / scale[..., None]  # the plots' own: their cross-covariances, not the matrix
     rhs = np.zeros((*scaled.shape[:-1], m + 2))
     rhs[..., :m] = scaled
-    rhs[..., m] = cc
+    rhs[..., m] = row * cc
     if exclude is None:
         kkt[..., m + 1, m + 1] = 1.0
     else:

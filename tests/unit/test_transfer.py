@@ -1,7 +1,13 @@
+import warnings
+
 import numpy as np
 import pytest
 
 from errxfer.services.core import transfer as tr
+from errxfer.services.core.biasmodel import BiasModel
+from errxfer.services.core.correction import TransferConfig, apply, calibrate, initial_state
+from errxfer.services.core.geometry import cartesian_to_polar
+from errxfer.services.core.reference import Reference, stack_references
 
 C = np.array([1.0, 1.0])
 
@@ -123,3 +129,37 @@ def test_optimal_total_gain_of_a_scan_equals_each_plot_alone(m):
     if m == 1:  # the closed form (c₁₂ + C·P⁻)/(var v + P⁻)
         closed = (cross[..., 0] + c * prior) / (sv[:, 0, 0] + prior)
         np.testing.assert_allclose(got[..., 0], closed, rtol=1e-12)
+
+
+def test_a_prior_without_error_leaves_the_lagrange_row_without_a_division():
+    """P⁻ = 0 (a bias parameter not declared: its channel's calibration is exact) with a < 1:
+    the calibration error costs nothing, λ = 0, so Σ_v·T* = c, without a division by P⁻."""
+    sv = np.array([[[4.0, 1.0], [1.0, 3.0]]])
+    cross = np.array([[1.5, 0.5]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = tr.optimal_total_gain(sv, cross, 1.0, 0.0, [[0.2, 0.3]])
+    np.testing.assert_allclose(t, np.linalg.solve(sv[0], cross[0])[None], rtol=1e-12)
+
+
+def test_a_3d_bias_model_with_the_mmse_gain_corrects_without_a_warning():
+    """A declared bias vector without an elevation parameter leaves that channel's P⁻ at 0; the
+    minimum-variance gain then takes T* = Σ_v⁻¹·c there, finite, and no warning is raised."""
+    cfg = TransferConfig(BiasModel(), gain=tr.Gain.MMSE, rho=(0.9, 0.7))
+    sigma = np.array([100.0, 0.001, 0.0015])
+    rng = np.random.default_rng(3)
+    state = initial_state(cfg, channels=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for k in range(3):
+            refs = []
+            for i in range(2):
+                p = np.array([20_000.0 + 4_000 * i, 30_000.0 + 6_000 * i, 2_000.0])
+                z = cartesian_to_polar(p) + np.array([120.0, 0.003, 0.0]) + rng.normal(0, sigma)
+                refs.append(Reference(z=z, sigma=sigma, gps_m=p, gps_sigma_m=np.asarray(2.0)))
+            state, sc = calibrate(state, stack_references(refs), float(k), cfg)
+            assert sc.random is not None
+            assert sc.random.prior_var[2] == 0.0
+            plots = cartesian_to_polar(np.array([[25_000.0, 35_000.0, 3_000.0]]))
+            corr = apply(sc, plots, sigma[None], cfg)
+            assert np.all(np.isfinite(corr.z)) and np.all(np.isfinite(corr.variance))
