@@ -112,6 +112,13 @@ class Calibrator(ABC, Generic[S]):
         """δ̄ and var δ̄ at plots z (*B, *M, n): the per-channel estimate (*B, n), C = I."""
         return _broadcast(*self.estimate(state), geometry.z)
 
+    @property
+    def uniform(self) -> bool:
+        """Whether `at` is the per-channel `estimate` at every plot whatever its geometry (C = I),
+        so that a scan's systematic part is the same for all its plots: unless `at` is
+        overridden (a declared bias vector, C its Jacobian at each plot)."""
+        return type(self).at is Calibrator.at
+
     def offsets(self, state: S) -> tuple[Array, Array]:
         """The constant offset per channel (range, bearing(, elevation)) and its variance."""
         return self.estimate(state)
@@ -350,7 +357,10 @@ def gls_weights(covariance: Array) -> tuple[Array, Array]:
     """The GLS weights w = Σ⁻¹·1 / (1ᵀ·Σ⁻¹·1) (..., M) of M samples of one quantity with
     covariance Σ (..., M, M), and the variance 1 / (1ᵀ·Σ⁻¹·1) (...) of their mean wᵀ·δ."""
     cov = np.asarray(covariance, dtype=np.float64)
-    x = np.linalg.solve(cov, np.ones((*cov.shape[:-1], 1)))[..., 0]
+    if cov.shape[-1] == 1:  # one sample: Σ⁻¹·1 = 1/Σ, the 1 x 1 solve's own quotient
+        x = np.divide(1.0, cov[..., 0])
+    else:
+        x = np.linalg.solve(cov, np.ones((*cov.shape[:-1], 1)))[..., 0]
     total = x.sum(axis=-1)
     return x / total[..., None], 1.0 / total
 
@@ -370,7 +380,7 @@ def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
 
 def _ratio(num: Array, den: Array) -> Array:
     """num / den, inf where den is 0 (no sample yet)."""
-    shape = np.shape(num) if np.shape(num) == np.shape(den) else np.broadcast(num, den).shape
-    out = np.full(shape, np.inf)
+    out = np.empty(np.broadcast(num, den).shape)
+    out.fill(np.inf)
     np.divide(num, den, out=out, where=den > 0)
     return out

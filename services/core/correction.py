@@ -10,7 +10,10 @@ At each scan with references (the paper's steps 2-7; `calibrate` does 2-4, `appl
   δ₁ⁱ from eq. (4) -> one D update with all of them, eq. (5) -> ε₁ⁱ, eq. (6) -> δ̄₂ = C·δ̄₁,
   eq. (7) -> ε₂ = Σ Gᵢ·ε₁ⁱ, eq. (11) -> ẑ₂ = z₂ - δ̄₂ - ε₂, eq. (13), with var E from `transfer`.
 Without a reference: `bias_only`, ẑ₂ = z₂ - C·δ̄₁ with var σ₂² + C²·var δ̄₁; before any
-calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂². With two references or more,
+calibration: `uncorrected`, ẑ₂ = z₂ with var σ₂². What every plot of a scan takes from it
+whatever the plot (δ̄₂ where the calibrator's C is I, and the gains that a fixed ρ makes those of
+each plot's nearest reference) is made once, when the scan is calibrated (`prepare`), so that
+`apply` does per plot only what the plot changes. With two references or more,
 `leave_one_out` corrects each from the others: a sample of the correction's error, truth-free.
 
 The calibrator is any `calibration.Calibrator[S]`: one of the paper's per-channel operators D, or
@@ -25,7 +28,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Generic, TypeVar
+from typing import Any, Generic, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,8 +40,6 @@ from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
 S = TypeVar("S")
-# a scan's arrays for the random transfer (`_scan_arrays`)
-ScanArrays = tuple[Array, Array, Array, Array, Array, Array, Array]
 
 
 class Status(StrEnum):
@@ -209,11 +210,49 @@ class RandomTransfer:
     weight: Array
 
 
+class ScanArrays(NamedTuple):
+    """A calibrated scan's arrays that its plots' random transfer takes (`_transferred`), each
+    with the scan's batch shape *B first, None where the transfer has no use for it: the
+    references' GPS (*B, M, m), for each plot's nearest; C²·var δ̄₁ at them (*B, M, n), for the
+    geometry term where the calibrator's own C is not I (`Calibrator.uniform`). With gains of
+    each plot's own (the kriging's, or ρ from each plot's distance): the references' sigmas and
+    ε₁ⁱ (*B, M, n), Σ_v (*B, n, M, M), P⁻ (*B, n) and the aᵢ (*B, M, n). With gains that are
+    those of its nearest reference j alone (the paper's at a fixed ρ, G = √ρ·C on j), per j
+    (*B, M, n): ε₂ = Σ Gᵢ·ε₁ⁱ (`random`), Σᵢ Tᵢ·κ·σᵢ (`cross`: Σᵢ Tᵢ·cᵢ of a plot of sigma σ₂
+    is σ₂ times it) and Tᵀ·Σ_v·T + L²·P⁻ (`variance`), so that the plot's var E is
+    σ₂² - 2·σ₂·cross + variance (`transfer.corrected_variance`)."""
+
+    gps_m: Array
+    estimate_var: Array | None
+    ref_sigma: Array | None = None
+    eps1: Array | None = None
+    covariance: Array | None = None
+    prior_var: Array | None = None
+    weight: Array | None = None
+    random: Array | None = None
+    cross: Array | None = None
+    variance: Array | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """What a calibrated scan gives each of its plots whatever the plot, made once when the scan
+    is calibrated (`prepare`), for the transfer `config`: δ̄₂ = C·δ̄₁ and its variance C²·var δ̄₁
+    (*B, 1, n) where the calibrator's own C is I (`Calibrator.uniform`; else None, each plot's
+    own: `systematic_at`), and the random transfer's arrays (None without a reference)."""
+
+    config: TransferConfig[Any]
+    systematic: Array | None
+    systematic_var: Array | None
+    transfer: ScanArrays | None
+
+
 @dataclass(frozen=True, slots=True)
 class ScanCalibration(Generic[S]):
     """What one scan gives every plot of that scan: the calibration after the scan's update, δ̄₁
     at each reference and its variance (*B, M, n), and the random transfer when the scan had
-    references (status `corrected`); the radar clock's offset the calibration holds (s, *B)."""
+    references (status `corrected`); the radar clock's offset the calibration holds (s, *B);
+    what its plots take from it, made once for each transfer it is applied with (`_prepared`)."""
 
     status: Status
     reason: str | None
@@ -222,6 +261,7 @@ class ScanCalibration(Generic[S]):
     estimate_var: Array | None = None
     random: RandomTransfer | None = None
     time_offset_s: Array | float = 0.0
+    prepared: dict[int, Prepared] = field(default_factory=dict, repr=False, compare=False)
 
 
 def calibrate(
@@ -276,6 +316,95 @@ def calibrate(
     return SensorState(calibration=calibration, last_update_s=t_s), scan_cal
 
 
+def prepare(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Prepared:
+    """What every plot of a calibrated scan takes from it (`Prepared`), for the transfer
+    `config`: the systematic part where it is the same at every plot (`_scan_systematic`), and
+    the random transfer's arrays with the gains made once where a fixed ρ makes them those of
+    the nearest reference (`_nearest_gains`)."""
+    systematic, systematic_var = _scan_systematic(scan_cal, config) or (None, None)
+    if scan_cal.random is None:
+        return Prepared(config, systematic, systematic_var, None)
+    arrays = _nearest_gains(_scan_arrays(scan_cal, config), config)
+    return Prepared(config, systematic, systematic_var, arrays)
+
+
+def _prepared(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Prepared:
+    """The scan's `Prepared` for the transfer `config`, made at its first use and kept in the
+    scan's `prepared` (by the transfer's identity) for the plots that come after."""
+    made = scan_cal.prepared.get(id(config))
+    if made is None or made.config is not config:
+        made = scan_cal.prepared[id(config)] = prepare(scan_cal, config)
+    return made
+
+
+def _scan_systematic(
+    scan_cal: ScanCalibration[S], config: TransferConfig[S]
+) -> tuple[Array, Array] | None:
+    """δ̄₂ = C·δ̄₁ and C²·var δ̄₁ (*B, 1, n), the same at every plot of the scan where the
+    calibrator's own C is I (`Calibrator.uniform`: δ̄₁ at the scan's first reference where it
+    has references, else its estimate); None where each plot has its own (`systematic_at`)."""
+    cal = config.calibrator
+    if not cal.uniform:
+        return None
+    if scan_cal.estimate is None or scan_cal.estimate_var is None:
+        own, var = (x[..., None, :] for x in cal.estimate(scan_cal.calibration))
+    else:
+        own, var = scan_cal.estimate[..., :1, :], scan_cal.estimate_var[..., :1, :]
+    ch = config.channels(own.shape[-1])
+    return tr.transfer_systematic(ch.c, own), ch.c2 * var
+
+
+def _scan_arrays(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> ScanArrays:
+    """A scan's arrays for the random transfer (`ScanArrays`), with gains of each plot's own."""
+    rt = scan_cal.random
+    assert rt is not None
+    assert scan_cal.estimate_var is not None
+    c2 = config.channels(rt.eps1.shape[-1]).c2
+    est_var = None if config.calibrator.uniform else c2 * scan_cal.estimate_var
+    ref = rt.reference
+    return ScanArrays(
+        ref.gps_m, est_var, ref.sigma, rt.eps1, rt.covariance, rt.prior_var, rt.weight
+    )
+
+
+def _nearest_gains(scan: ScanArrays, config: TransferConfig[S]) -> ScanArrays:
+    """`scan` (*B, ...) with the gains that are the nearest reference's alone made once, per
+    reference j (`ScanArrays`), where the gain is the paper's at a fixed ρ: `_kriged` of one
+    target nearest to each reference j in turn, without noise (σ₂ = 0: var E less σ₂² - 2·Tᵀc);
+    else `scan` as it is (the gains are each plot's own)."""
+    if scan.eps1 is None or scan.ref_sigma is None:
+        return scan
+    lead, (m, n) = scan.eps1.shape[:-2], scan.eps1.shape[-2:]
+    ch = config.channels(n)
+    if config.gain is not tr.Gain.PAPER or ch.rho is None or ch.kappa is None:
+        return scan
+    assert scan.covariance is not None
+    assert scan.prior_var is not None
+    assert scan.weight is not None
+    each = np.eye(m, dtype=bool)  # target j's nearest reference is j
+    no_cross, no_var = np.zeros((*lead, m, n, m)), np.zeros((*lead, m, n))
+    arrays = (scan.eps1, scan.covariance, scan.prior_var, scan.weight)
+    random, variance, total = _kriged(arrays, config, no_cross, no_var, ch.rho, each, None)
+    kappa_sigma = ch.kappa[:, None] * np.swapaxes(scan.ref_sigma, -1, -2)  # κ·σᵢ (*B, n, M)
+    cross = (total * kappa_sigma[..., None, :, :]).sum(axis=-1)
+    return ScanArrays(scan.gps_m, scan.estimate_var, random=random, cross=cross, variance=variance)
+
+
+def _systematic(prepared: Prepared, calibration: S, z: Array) -> tuple[Array, Array]:
+    """δ̄₂ and its variance at plots z (*B, N, n): the scan's own where it is the same at every
+    plot, else each plot's (`systematic_at`)."""
+    if prepared.systematic is None or prepared.systematic_var is None:
+        return systematic_at(prepared.config, calibration, z)
+    return _full(prepared.systematic, z.shape), _full(prepared.systematic_var, z.shape)
+
+
+def _full(x: Array, shape: tuple[int, ...]) -> Array:
+    """x broadcast to `shape`, a new array."""
+    out = np.empty(shape)
+    out[...] = x
+    return out
+
+
 def apply(
     scan_cal: ScanCalibration[S], z: Array, sigma: Array, config: TransferConfig[S]
 ) -> Correction:
@@ -295,16 +424,16 @@ def apply(
     if status is Status.UNCORRECTED:
         zeros = np.zeros_like(z)
         return Correction(z, var2, zeros, zeros, np.full_like(z, np.nan), status, reason, tau)
-    systematic, systematic_var = systematic_at(config, scan_cal.calibration, z)
-    rt = scan_cal.random
-    if rt is None:
+    prepared = _prepared(scan_cal, config)
+    systematic, systematic_var = _systematic(prepared, scan_cal.calibration, z)
+    if prepared.transfer is None:
         zeros = np.zeros_like(z)
         z_hat = tr.correct(z, systematic, zeros)
         no_rho = np.full_like(z, np.nan)
         var = var2 + systematic_var
         return Correction(z_hat, var, systematic, zeros, no_rho, status, reason, tau)
     random, var, rho, nearest = _transferred(
-        _scan_arrays(scan_cal), z, sigma, var2, systematic_var, config
+        prepared.transfer, z, sigma, var2, systematic_var, config
     )
     z_hat = tr.correct(z, systematic, random)
     return Correction(z_hat, var, systematic, random, rho, status, None, tau, nearest)
@@ -322,11 +451,11 @@ def apply_scans(
     rows after scan k - 1's; one `Correction` per scan, its rows of the one computation.
 
     The scans are calibrated in order, each from the last (`calibrate`); their corrections are
-    independent given the calibrations, so scan k's calibration arrays (Σ_v, P⁻, the aᵢ, ε₁ⁱ,
-    the references' sigmas and GPS, var δ̄₁) are stacked on a leading axis and taken at each
-    plot (a batch axis B = N of one plot each), and eqs. (7), (11), (13) run once for all of
-    them (the systematic part δ̄₂ = C·δ̄₁ at each plot per scan, its calibrator's own `at`). Scans
-    with M references each go together; without a random transfer, the systematic part alone
+    independent given the calibrations, so scan k's arrays (`ScanArrays`, made when it was
+    calibrated: `prepare`) are stacked on a leading axis and taken at each plot (a batch axis
+    B = N of one plot each), and eqs. (7), (11), (13) run once for all of them (the systematic
+    part δ̄₂ = C·δ̄₁ at each plot per scan: the scan's own, or its calibrator's `at`). Scans with
+    M references each go together; without a random transfer, the systematic part alone
     (`bias_only`), or nothing (`uncorrected`). The numbers are `apply`'s, scan by scan."""
     if len(counts) != len(scan_cals) or sum(counts) != len(z):
         raise ValueError(f"{len(z)} plots for scans of {list(counts)} plots")
@@ -342,8 +471,11 @@ def apply_scans(
     for k, sc in enumerate(scan_cals):
         if sc.status is Status.UNCORRECTED or not counts[k]:
             continue
-        rows = spans[k]
-        systematic[rows], systematic_var[rows] = systematic_at(config, sc.calibration, z[rows])
+        rows, own = spans[k], _scan_systematic(sc, config)
+        if own is None:
+            systematic[rows], systematic_var[rows] = systematic_at(config, sc.calibration, z[rows])
+        else:
+            systematic[rows], systematic_var[rows] = own
         if sc.random is None:
             var[rows] += systematic_var[rows]
         else:
@@ -351,10 +483,9 @@ def apply_scans(
     for scans in groups.values():
         at = np.concatenate([np.arange(edges[k], edges[k + 1]) for k in scans])
         which = np.repeat(np.arange(len(scans)), [counts[k] for k in scans])
-        columns = zip(*(_scan_arrays(scan_cals[k]) for k in scans), strict=True)
-        at_plot = tuple(np.stack(column)[which] for column in columns)
+        at_plot = _at_plots([_scan_arrays(scan_cals[k], config) for k in scans], which, config)
         r, v, p, i = _transferred(
-            at_plot,  # type: ignore[arg-type]
+            at_plot,
             z[at, None, :],
             sigma[at, None, :],
             var2[at, None, :],
@@ -376,21 +507,16 @@ def apply_scans(
     return out
 
 
-def _scan_arrays(scan_cal: ScanCalibration[S]) -> ScanArrays:
-    """A calibrated scan's arrays the random transfer takes (`_transferred`)."""
-    rt = scan_cal.random
-    assert rt is not None
-    assert scan_cal.estimate_var is not None
-    ref = rt.reference
-    return (
-        ref.sigma,
-        ref.gps_m,
-        rt.eps1,
-        rt.covariance,
-        rt.prior_var,
-        rt.weight,
-        scan_cal.estimate_var,
-    )
+def _at_plots(
+    scans: Sequence[ScanArrays], which: NDArray[np.intp], config: TransferConfig[S]
+) -> ScanArrays:
+    """The arrays of K scans (unbatched) stacked on a leading axis, their nearest reference's
+    gains made for all of them at once (`_nearest_gains`), and taken at each plot, of scan
+    `which` (N,): a batch axis B = N."""
+    columns = zip(*scans, strict=True)
+    stack = ScanArrays._make(None if c[0] is None else np.stack(c) for c in columns)
+    gains = _nearest_gains(stack, config)
+    return ScanArrays._make(None if x is None else x[which] for x in gains)
 
 
 def _transferred(
@@ -401,27 +527,47 @@ def _transferred(
     systematic_var: Array,
     config: TransferConfig[S],
 ) -> tuple[Array, Array, Array, NDArray[np.intp]]:
-    """The random transfer to plots z, sigma (*B, N, n) of a scan whose arrays `scan` are the
-    references' sigmas (*B, M, n) and GPS (*B, M, m), ε₁ⁱ (*B, M, n), Σ_v (*B, n, M, M), P⁻
-    (*B, n), the aᵢ (*B, M, n) and var δ̄₁ at them (*B, M, n): ε₂ (*B, N, n), var E with the
-    systematic part's geometry term (`apply`), ρ to each plot's nearest reference, and its index
-    (*B, N)."""
-    ref_sigma, gps_m, eps1, covariance, prior_var, weight, estimate_var = scan
-    n, m = z.shape[-1], eps1.shape[-2]
+    """The random transfer to plots z, sigma (*B, N, n) of a scan whose arrays are `scan`
+    (`ScanArrays`): ε₂ (*B, N, n), var E with the systematic part's geometry term (`apply`), ρ
+    to each plot's nearest reference, and its index (*B, N). The nearest is by distance, but
+    where there is one reference and a fixed ρ (no distance needed)."""
+    n, m = z.shape[-1], scan.gps_m.shape[-2]
     ch = config.channels(n)
-    points = plot_to_cartesian(z)
-    d = np.linalg.norm(points[..., :, None, :] - gps_m[..., None, :, :n], axis=-1)
-    index = np.argmin(d, axis=-1)
-    nearest = _one_hot(index, m)
-    rho, kappa = config.kappa_at(d, n)
-    rho_nearest = _at_nearest(rho, nearest)
-    cross = np.swapaxes(kappa * ref_sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2)
-    random, var, _ = _kriged(
-        (eps1, covariance, prior_var, weight), config, cross, var2, rho_nearest, nearest, None
-    )
-    at_ref = _at_nearest(ch.c2 * estimate_var[..., None, :, :], nearest)
-    var = var + np.maximum(systematic_var - at_ref, 0.0)
+    d = None
+    if m == 1 and ch.rho is not None:
+        index = np.zeros(z.shape[:-1], dtype=np.intp)
+    else:
+        points = plot_to_cartesian(z)
+        d = np.linalg.norm(points[..., :, None, :] - scan.gps_m[..., None, :, :n], axis=-1)
+        index = np.argmin(d, axis=-1)
+    if scan.random is not None and scan.cross is not None and scan.variance is not None:
+        random = _take(scan.random, index)  # the nearest reference's gains alone: `prepare`
+        var = var2 - 2.0 * sigma * _take(scan.cross, index) + _take(scan.variance, index)
+        rho_nearest = _full(config.rho_at(None, n), z.shape)
+    else:
+        assert scan.ref_sigma is not None
+        assert scan.eps1 is not None
+        assert scan.covariance is not None
+        assert scan.prior_var is not None
+        assert scan.weight is not None
+        nearest = _one_hot(index, m)
+        rho, kappa = config.kappa_at(d, n)
+        rho_nearest = _at_nearest(rho, nearest)
+        cross = np.swapaxes(
+            kappa * scan.ref_sigma[..., None, :, :] * sigma[..., :, None, :], -1, -2
+        )
+        arrays = (scan.eps1, scan.covariance, scan.prior_var, scan.weight)
+        random, var, _ = _kriged(arrays, config, cross, var2, rho_nearest, nearest, None)
+    if scan.estimate_var is not None:
+        var = var + np.maximum(systematic_var - _take(scan.estimate_var, index), 0.0)
     return random, var, rho_nearest, index
+
+
+def _take(x: Array, index: NDArray[np.intp]) -> Array:
+    """x (*B, M, n) at each plot's reference `index` (*B, N): (*B, N, n)."""
+    if x.shape[-2] == 1:
+        return _full(x, (*index.shape, x.shape[-1]))
+    return np.asarray(np.take_along_axis(x, index[..., None], axis=-2))
 
 
 @dataclass(frozen=True, slots=True)

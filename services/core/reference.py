@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from errxfer.services.core.geometry import cartesian_to_polar
 from errxfer.services.core.transfer import wrap_channels
@@ -38,6 +38,14 @@ class Reference:
     gps_sigma_z_m: Array | None = None
 
 
+def stacked(arrays: Sequence[ArrayLike], axis: int) -> Array:
+    """`np.stack` of arrays on a new `axis` (-1 or -2); of one array, a view of it with that axis
+    (length 1) added, no copy."""
+    if len(arrays) == 1:
+        return np.expand_dims(np.asarray(arrays[0]), axis)
+    return np.stack(arrays, axis=axis)
+
+
 def stack_references(refs: Sequence[Reference]) -> Reference:
     """One-reference References (arrays (*B, n), gps_sigma_m (*B)) stacked on a new reference
     axis M just before the channel axis; a missing rate is 0 and a missing vertical GPS sigma
@@ -46,17 +54,17 @@ def stack_references(refs: Sequence[Reference]) -> Reference:
         raise ValueError("no reference to stack")
     rate = None
     if any(r.rate is not None for r in refs):
-        rate = np.stack([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], axis=-2)
+        rate = stacked([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], -2)
     sigma_z = None
     if any(r.gps_sigma_z_m is not None for r in refs):
-        sigma_z = np.stack(
-            [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], axis=-1
+        sigma_z = stacked(
+            [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], -1
         )
     return Reference(
-        z=np.stack([r.z for r in refs], axis=-2),
-        sigma=np.stack([r.sigma for r in refs], axis=-2),
-        gps_m=np.stack([r.gps_m for r in refs], axis=-2),
-        gps_sigma_m=np.stack([np.asarray(r.gps_sigma_m) for r in refs], axis=-1),
+        z=stacked([r.z for r in refs], -2),
+        sigma=stacked([r.sigma for r in refs], -2),
+        gps_m=stacked([r.gps_m for r in refs], -2),
+        gps_sigma_m=stacked([r.gps_sigma_m for r in refs], -1),
         rate=rate,
         gps_sigma_z_m=sigma_z,
     )

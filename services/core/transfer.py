@@ -104,7 +104,7 @@ def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
 def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
     """Eq. (11) with the gains made explicit, over M references: ε₂(k) = Σᵢ Gᵢ(k)·ε₁ⁱ(k), per
     channel; `gain` and `random_ref` carry the reference axis M last (one reference: G·ε₁)."""
-    return np.asarray(np.sum(np.asarray(gain) * np.asarray(random_ref), axis=-1))
+    return np.asarray((np.asarray(gain) * np.asarray(random_ref)).sum(axis=-1))
 
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
@@ -120,7 +120,7 @@ def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
 def prior_share(weight: ArrayLike) -> Array:
     """1 - a, a = Σ aᵢ over the last axis: the prior's share in δ̄; 0 where a is 1 to rounding
     (1e-12: the GLS weights of a first sample sum to 1 only so), no earlier sample in δ̄."""
-    rest = 1.0 - np.sum(np.asarray(weight, dtype=np.float64), axis=-1)
+    rest = 1.0 - np.asarray(weight, dtype=np.float64).sum(axis=-1)
     return np.where(rest > 1e-12, rest, 0.0)
 
 
@@ -143,14 +143,15 @@ def optimal_total_gain(
 
     The second row (1ᵀT - λ/P⁻ = C, scaled by P⁻ so that P⁻ = 0, a prior without error, gives
     λ = 0 and no division) leaves L free at the cost L²·P⁻, or is 1ᵀT = C, holding L = 0, where
-    P⁻ = inf or a = Σ aᵢ = 1 (no earlier sample in δ̄: L = (C - ΣG)·(1 - a) = 0 whatever G). The third row, only where
-    `exclude` (one-hot (..., M)) names a reference i and a < 1, is Gᵢ = 0 (the target is reference
-    i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and L = (C - ΣG)·(1 - a), so
-    (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with ΣT = C has a G with
-    Gᵢ = 0, and the row is left out). Σ_v and c are scaled by Σ_v's mean variance first, which
-    leaves T as it is and the system well conditioned in any unit (m², rad²). The matrix depends
-    on the scan (Σ_v, P⁻, the aᵢ; and the target where `exclude` names one), the right-hand side
-    on each plot (c): `solve_shared` factors each matrix once for all the plots that share it.
+    P⁻ = inf or a = Σ aᵢ = 1 (no earlier sample in δ̄: L = (C - ΣG)·(1 - a) = 0 whatever G).
+    The third row, only where `exclude` (one-hot (..., M)) names a reference i and a < 1, is
+    Gᵢ = 0 (the target is reference i, corrected from the others): Tᵢ = (C - ΣG)·aᵢ and
+    L = (C - ΣG)·(1 - a), so (1 - a)·Tᵢ - aᵢ·L = 0, k = (1 - a)·eᵢ + aᵢ·1 (at a = 1 every T with
+    ΣT = C has a G with Gᵢ = 0, and the row is left out). Σ_v and c are scaled by Σ_v's mean
+    variance first, which leaves T as it is and the system well conditioned in any unit (m²,
+    rad²). The matrix depends on the scan (Σ_v, P⁻, the aᵢ; and the target where `exclude` names
+    one), the right-hand side on each plot (c): `solve_shared` factors each matrix once for all
+    the plots that share it.
 
     One reference: (var v + P⁻)·T = c₁₂ + C·P⁻, today's T* = (c₁₂ + C·P⁻)/(var v + P⁻), and T* = C
     when P⁻ = inf."""
@@ -271,6 +272,5 @@ def corrected_variance(
     calib = np.zeros(np.broadcast(lag_a, p).shape)
     np.multiply(lag_a**2, p, out=calib, where=lag_a != 0)
     quad = np.einsum("...i,...ij,...j->...", t, np.asarray(cov_v, dtype=np.float64), t)
-    return np.asarray(
-        np.asarray(var_target) - 2.0 * np.sum(t * np.asarray(cross_cov), axis=-1) + quad + calib
-    )
+    cross = np.asarray(cross_cov, dtype=np.float64)
+    return np.asarray(np.asarray(var_target) - 2.0 * (t * cross).sum(axis=-1) + quad + calib)
