@@ -313,8 +313,9 @@ class CorrectionEngine:
         """The pending plots of calibrated scans of one radar (in order) through the core's
         `apply_scans`, all at once where they share their transfer, and out as wire columns
         (each scan's put after its own in `Queued.out`) naming each plot's nearest reference of
-        its scan (the sensor's last one when the scan had none). When that raises, each scan is
-        corrected alone, and the one that raises is contained."""
+        its scan (the sensor's last one when the scan had none). A scan whose correction or
+        columns raise is contained there and then (`_contain`), and the others go out; when the
+        computation of them all raises, each scan is computed alone."""
         start = 0
         while start < len(queued):
             end = start + 1
@@ -322,31 +323,44 @@ class CorrectionEngine:
             while end < len(queued) and queued[end].scan.transfer is transfer:
                 end += 1
             group = queued[start:end]
+            together: list[tuple[Columns, Correction]] | None
             try:
-                self._corrected(rec, group)
+                batches = [q.plots.columns() for q in group]
+                corrs = self._corrections(rec, group, batches)
+                together = list(zip(batches, corrs, strict=True))
             except Exception:
-                for one in group:
-                    try:
-                        self._corrected(rec, [one])
-                    except Exception as exc:
-                        one.scan.timed_out = True
-                        one.out += self._contain(rec, one.scan, exc, one.plots)
+                together = None
+            for k, one in enumerate(group):
+                try:
+                    if together is None:
+                        batch = one.plots.columns()
+                        corr = self._corrections(rec, [one], [batch])[0]
+                    else:
+                        batch, corr = together[k]
+                    one.out.append(self._out(rec, one, batch, corr))
+                except Exception as exc:
+                    one.scan.timed_out = True
+                    one.out += self._contain(rec, one.scan, exc, one.plots)
             start = end
 
-    def _corrected(self, rec: SensorRecord, queued: list[Queued]) -> None:
-        """`apply_scans` to queued scans of one transfer, each scan's columns after its own."""
+    @staticmethod
+    def _corrections(
+        rec: SensorRecord, queued: list[Queued], batches: list[Columns]
+    ) -> list[Correction]:
+        """`apply_scans` to the plots `batches` of queued scans of one transfer."""
         transfer = queued[0].scan.transfer
         assert transfer is not None
-        batches = [q.plots.columns() for q in queued]
         arrays = [wire.plot_arrays(b, rec.channels) for b in batches]
         z = arrays[0][0] if len(arrays) == 1 else np.concatenate([a[0] for a in arrays])
         sigma = arrays[0][1] if len(arrays) == 1 else np.concatenate([a[1] for a in arrays])
         cals: list[ScanCalibration] = [q.scan.calibration for q in queued]  # type: ignore[misc]
-        corrs = apply_scans(cals, z, sigma, [len(b) for b in batches], transfer)
-        columns = [self._columns(q, b, c) for q, b, c in zip(queued, batches, corrs, strict=True)]
-        for q, b, c, col in zip(queued, batches, corrs, columns, strict=True):
-            rec.counters[str(c.status)] += len(b)
-            q.out.append(col)
+        return apply_scans(cals, z, sigma, [len(b) for b in batches], transfer)
+
+    def _out(self, rec: SensorRecord, queued: Queued, batch: Columns, corr: Correction) -> Columns:
+        """A scan's corrections as wire columns (`_columns`), counted."""
+        columns = self._columns(queued, batch, corr)
+        rec.counters[str(corr.status)] += len(batch)
+        return columns
 
     @staticmethod
     def _columns(queued: Queued, batch: Columns, corr: Correction) -> Columns:
@@ -373,8 +387,8 @@ class CorrectionEngine:
             if not plots:
                 return []
             one = Queued(scan, plots, scan.reference_ids or (rec.last_reference,), [])
-            self._corrected(rec, [one])
-            return one.out
+            batch = plots.columns()
+            return [self._out(rec, one, batch, self._corrections(rec, [one], [batch])[0])]
         except Exception:
             self.rejected += [(p, refusal) for p in plots]
             return []

@@ -171,3 +171,63 @@ def test_the_engine_settles_queued_scans_together_with_the_numbers_of_one_a_tick
                 assert a.pop(name) == pytest.approx(b.pop(name), rel=0, abs=1e-12)
         assert a == b
     assert together.bias_state("R1") == one.bias_state("R1")
+
+
+def test_a_scan_that_raises_among_queued_scans_is_contained_at_once_and_the_others_go_out(
+    monkeypatch,
+):
+    """Scan 20's columns raise (a stand-in for a bug no check foresaw) in a tick that settles 16
+    scans: it is contained there (counted, its plots rejected, as its re-correction raises too),
+    the other scans of its tick go out from the one computation of them all, with the messages of
+    one tick per scan, and no scan is corrected twice."""
+    from errxfer.schemas import CorrectedPlot, GpsFix
+    from errxfer.services.correction import engine as engine_module
+    from errxfer.services.correction.engine import CorrectionEngine
+    from errxfer.services.correction.settings import CorrectionSettings
+    from errxfer.services.simulator.feed import feed
+    from tests.unit.test_correction_engine import SCENARIO, by_scans
+
+    class Failing(CorrectionEngine):
+        @staticmethod
+        def _columns(queued, batch, corr):
+            if queued.scan.scan == 20:
+                raise RuntimeError("a bug")
+            return CorrectionEngine._columns(queued, batch, corr)
+
+    scans_applied: list[int] = []
+
+    def counted(scan_cals, *args):
+        scans_applied.append(len(scan_cals))
+        return apply_scans(scan_cals, *args)
+
+    monkeypatch.setattr(engine_module, "apply_scans", counted)
+    messages = by_scans(feed(SCENARIO, seed=3), "arrow")
+    config = CorrectionSettings.from_scenario(SCENARIO).engine_config()
+    one, together = Failing(config), Failing(config)
+    alone: list[CorrectedPlot] = []
+    batched: list[CorrectedPlot] = []
+    scans = 0
+    for m in messages:
+        if isinstance(m, GpsFix):
+            one.take_gps(m, 0.0)
+            together.take_gps(m, 0.0)
+            continue
+        one.take_scan(m, 0.0)
+        alone += one.on_tick(0.0)
+        scans_applied.clear()
+        together.take_scan(m, 0.0)
+        scans += 1
+        if scans % 16 == 0:
+            batched += together.on_tick(0.0)
+            if scans == 32:  # the tick of scans 16 to 31
+                assert scans_applied == [16, 1]  # all at once, then scan 20's containment
+    batched += together.on_tick(1e9)
+    assert scans > 32
+    assert [p.model_dump() for p in batched] == [p.model_dump() for p in alone]
+    assert not [p for p in batched if p.scan == 20]
+    rejected = [(p.scan, p.plot_id, r.reason) for p, r in together.rejected]
+    assert rejected == [(p.scan, p.plot_id, r.reason) for p, r in one.rejected]
+    assert rejected
+    assert {(k, reason) for k, _, reason in rejected} == {(20, "internal_error")}
+    assert together.bias_state("R1").counters["internal_error"] == 1
+    assert together.bias_state("R1") == one.bias_state("R1")
