@@ -261,7 +261,9 @@ class ScanCalibration(Generic[S]):
     estimate_var: Array | None = None
     random: RandomTransfer | None = None
     time_offset_s: Array | float = 0.0
-    prepared: dict[int, Prepared] = field(default_factory=dict, repr=False, compare=False)
+    prepared: dict[int, Prepared] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )  # not carried over by `dataclasses.replace`, whose copy may differ
 
 
 def calibrate(
