@@ -363,7 +363,7 @@ class CorrectionEngine:
         reason = f"internal error in scan {scan.scan}: {exc!r}"[:400]
         refusal = Refused("internal_error", reason)
         if scan.calibration is None:
-            self.rejected += [(plot, refusal) for plot in scan.references.values()]
+            self.rejected += [(ref.plot(), refusal) for ref in scan.references.values()]
         try:
             if scan.calibration is None:
                 self._calibrate(rec, scan, Found(scan.t_s, reason))

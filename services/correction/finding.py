@@ -45,9 +45,8 @@ from errxfer.services.core.reference import (
 )
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
-from errxfer.services.correction.gps import GpsIntake, at_site
-from errxfer.services.correction.scans import OpenScan, SensorRecord
-from errxfer.services.correction.wire import plot_arrays
+from errxfer.services.correction.gps import GpsIntake, near_site
+from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -76,17 +75,22 @@ class Trust:
         return dataclasses.replace(self.level, mean=self.level.mean - (estimate - self.estimate))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Used:
     """A reference the scan calibrates with: its id, its plot, the reference (plot and GPS),
     the trust gate's verdict on it, and its error δ₁ and var v (n,) (eq. (4),
     `reference_error`), as the gate computed them for `calibrate`."""
 
     target_id: str
-    plot: RadarPlot
+    row: ReferencePlot
     reference: Reference
     trust: Trust
     error: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def plot(self) -> RadarPlot:
+        """Its plot as its wire message (built on each call)."""
+        return self.row.plot()
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,7 @@ class ReferenceFinder:
         if candidates is None:
             return None
         plots, dropped = candidates
-        built: list[tuple[RadarPlot, Reference]] = []
+        built: list[tuple[ReferencePlot, Reference]] = []
         refused: list[tuple[RadarPlot, Refused]] = []
         for ref_id in self.gps.references:
             if ref_id not in plots:
@@ -130,16 +134,17 @@ class ReferenceFinder:
             reason, refusal = made
             dropped[ref_id] = reason
             if refusal is not None:
-                refused.append((plot, refusal))
+                refused.append((plot.plot(), refusal))
         used: list[Used] = []
         for verdict in self._trusted(rec, built):
             if isinstance(verdict, Used):
                 used.append(verdict)
             else:
                 dropped[verdict[0]] = verdict[1]
-        order = {r: i for i, r in enumerate(self.gps.references)}
-        dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
-        t_s = max((u.plot.t_s for u in used), default=scan.t_s)
+        if len(dropped) > 1:
+            order = {r: i for i, r in enumerate(self.gps.references)}
+            dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
+        t_s = max((u.row.t_s for u in used), default=scan.t_s)
         reason = (
             "" if used else summary(list(dropped.values())) or f"no reference in scan {scan.scan}"
         )
@@ -147,7 +152,7 @@ class ReferenceFinder:
 
     def _labelled(
         self, scan: OpenScan
-    ) -> tuple[dict[str, tuple[RadarPlot, Registered]], dict[str, str]] | None:
+    ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references' plots of a labelled scan with their GPS registered, and the ones
         without; None to wait (a configured reference's plot may still come, or a reference's
         GPS). A reference taken as it came (`auto_references`) is used when its plot is in the
@@ -159,10 +164,10 @@ class ReferenceFinder:
             self.config.auto_references or any(r not in scan.references for r in refs)
         ):
             return None
-        plots: dict[str, tuple[RadarPlot, Registered]] = {}
+        plots: dict[str, tuple[ReferencePlot, Registered]] = {}
         dropped = {r: f"no plot of reference {r} in scan {scan.scan}" for r in refs}
         for ref_id, plot in scan.references.items():
-            reg = self.gps.at(ref_id, plot)
+            reg = self.gps.at(ref_id, plot.t_s)
             if self._waits(ref_id, reg, scan):
                 return None
             if reg.verdict is Verdict.OK:
@@ -184,24 +189,25 @@ class ReferenceFinder:
         )
 
     def _registered(
-        self, rec: SensorRecord, plot: RadarPlot, reg: Registered
+        self, rec: SensorRecord, plot: ReferencePlot, reg: Registered
     ) -> Reference | tuple[str, Refused | None]:
         """The reference of a plot with its GPS registered, refused at the radar's site, in the
         radar's frame; or why not (and the refusal, for a GPS at the site)."""
         assert reg.position_m is not None
-        assert plot.target_id is not None
-        site = [(f"the site of {rec.sensor_id}", self.config.site(rec.sensor_id))]
-        near = at_site(reg.position_m, reg.frame, site, self.config.min_site_range_m)
-        if near is not None:  # defended at intake too (`GpsIntake.take`)
-            reason = f"reference {plot.target_id}: GPS {near}"
-            return reason, Refused("at_site", reason)
+        local = self._local(rec, reg.position_m, reg)
+        if not isinstance(local, str):
+            name, least = f"the site of {rec.sensor_id}", self.config.min_site_range_m
+            near = near_site(local, name, least)
+            if near is not None:  # defended at intake too (`GpsIntake.take`)
+                reason = f"reference {plot.target_id}: GPS {near}"
+                return reason, Refused("at_site", reason)
         built = self._reference(rec, plot, reg)
         if isinstance(built, str):
             return f"reference {plot.target_id}: {built}", None
         return built
 
     def _trusted(
-        self, rec: SensorRecord, built: list[tuple[RadarPlot, Reference]]
+        self, rec: SensorRecord, built: list[tuple[ReferencePlot, Reference]]
     ) -> list[Used | tuple[str, str]]:
         """Each reference (its plot, and the reference built from it) used when trusted
         (`_trust`) and not earlier than the sensor's last calibration; or its id and why not.
@@ -220,17 +226,14 @@ class ReferenceFinder:
         last = rec.state.last_update_s
         out: list[Used | tuple[str, str]] = []
         for i, (plot, reference) in enumerate(built):
-            ref_id = plot.target_id
-            assert ref_id is not None
+            ref_id, t_s = plot.target_id, plot.t_s
             error = (delta[i], var_v[i])
-            trust = self._trust(rec, ref_id, error, (est[i], est_var[i]), plot.t_s)
+            trust = self._trust(rec, ref_id, error, (est[i], est_var[i]), t_s)
             if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
                 out.append((ref_id, f"reference {ref_id}: {trust.reason}"))
-            elif last is not None and plot.t_s < last:
-                out.append(
-                    (ref_id, f"scan at t={plot.t_s} s is before the last update at {last} s")
-                )
+            elif last is not None and t_s < last:
+                out.append((ref_id, f"scan at t={t_s} s is before the last update at {last} s"))
             else:
                 out.append(Used(ref_id, plot, reference, trust, error))
         return out
@@ -280,9 +283,21 @@ class ReferenceFinder:
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
         return Trust(f"{reason} not used", level, est)
 
-    def _reference(self, rec: SensorRecord, plot: RadarPlot, reg: Registered) -> Reference | str:
+    def _local(
+        self, rec: SensorRecord, position_m: np.ndarray, reg: Registered
+    ) -> np.ndarray | str:
+        """A position (3,) in the frame of the fix `reg` in the radar's own east-north-up frame
+        (site subtracted, or the geodetic fix converted), or why that cannot be."""
+        try:
+            return self.config.site(rec.sensor_id).local(position_m, reg.frame)
+        except ValueError as exc:
+            return str(exc)
+
+    def _reference(
+        self, rec: SensorRecord, plot: ReferencePlot, reg: Registered
+    ) -> Reference | str:
         """The reference's plot and its registered GPS fix in the radar's own east-north-up
-        frame (site subtracted, or the geodetic fix converted), or why that cannot be.
+        frame (`_local`), or why that cannot be.
 
         A 3-D radar, and a 2-D one whose range is slant range (unless in `ground_range`), get
         the fix's 3-D position: the reference's slant range then comes from its height against
@@ -299,25 +314,27 @@ class ReferenceFinder:
             position = np.array([position[0], position[1], cfg.default_altitude_m])
             v_mps = None if v_mps is None else np.array([v_mps[0], v_mps[1], 0.0])
             sigma_z = cfg.sigma_default_altitude_m
-        site = cfg.site(sensor_id)
+        local = self._local(rec, position, reg)
+        if isinstance(local, str):
+            return local
+        p = local[:dims]
         try:
-            p = site.local(position, reg.frame)[:dims]
-            v = None if v_mps is None else site.local_velocity(v_mps, reg.frame)[:dims]
+            v = None if v_mps is None else cfg.site(sensor_id).local_velocity(v_mps, reg.frame)
         except ValueError as exc:
             return str(exc)
-        z, sigma = plot_arrays([plot], channels)
+        z, sigma = plot.arrays(channels)
         return Reference(
-            z=z[0],
-            sigma=sigma[0],
+            z=z,
+            sigma=sigma,
             gps_m=p,
             gps_sigma_m=np.asarray(reg.sigma_m),
-            rate=None if v is None else polar_rate(p, v)[:channels],
+            rate=None if v is None else polar_rate(p, v[:dims])[:channels],
             gps_sigma_z_m=None if sigma_z is None else np.asarray(sigma_z),
         )
 
     def _gate(
         self, rec: SensorRecord, scan: OpenScan
-    ) -> tuple[dict[str, tuple[RadarPlot, Registered]], dict[str, str]] | None:
+    ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references among an unlabelled scan's plots (taken out of its pending plots and
         labelled), and why the others have none; None to wait for GPS.
 
@@ -337,14 +354,16 @@ class ReferenceFinder:
             return {}, {r: reason for r in self.config.references}
         cal = self.config.transfer.calibrator
         calibrated = cal.count(rec.state.calibration) > 0
+        batch = plots.columns()
+        times = batch.data["t_s"].tolist()
         chosen: dict[str, tuple[int, Registered]] = {}
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
-            regs = [self.gps.at(ref_id, p) for p in plots]
+            regs = [self.gps.at(ref_id, t_s) for t_s in times]
             if any(self._waits(ref_id, r, scan) for r in regs):
                 return None
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
-            found = [self._reference(rec, plots[i], regs[i]) for i in ok]
+            found = [self._reference(rec, ReferencePlot(batch, i, ref_id), regs[i]) for i in ok]
             usable = [(i, f) for i, f in zip(ok, found, strict=True) if isinstance(f, Reference)]
             if not usable:
                 detail = next((f for f in found if isinstance(f, str)), regs[0].detail)
@@ -387,7 +406,7 @@ class ReferenceFinder:
             del chosen[ref_id]
         found_plots = {}
         for ref_id, (i, reg) in chosen.items():
-            plot = plots[i].model_copy(update={"target_id": ref_id})
+            plot = ReferencePlot(batch, i, ref_id)
             scan.references[ref_id] = plot
             found_plots[ref_id] = (plot, reg)
         taken = {i for i, _ in chosen.values()}

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.messages import GpsFix, RadarPlot
+from errxfer.schemas.messages import GpsFix
 from errxfer.services.core.frames import Frame, Site, geodetic_to_ecef
 from errxfer.services.core.registration import Added, Fix, GpsHistory, Registered
 from errxfer.services.correction.plausibility import Sample, Source
@@ -34,10 +34,19 @@ def at_site(
             p = site.local(position_m, frame)
         except ValueError:
             continue
-        x, y, z = p.tolist()
-        r = math.hypot(x, y) if math.isnan(z) else math.hypot(x, y, z)
-        if r < min_range_m:
-            return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
+        near = near_site(p, name, min_range_m)
+        if near is not None:
+            return near
+    return None
+
+
+def near_site(local_m: np.ndarray, name: str, min_range_m: float) -> str | None:
+    """Where a position (3,) in a site's own frame (z NaN if unknown) lies within `min_range_m`
+    of it, the range r = |p| (horizontal without a height), or None."""
+    x, y, z = local_m.tolist()
+    r = math.hypot(x, y) if math.isnan(z) else math.hypot(x, y, z)
+    if r < min_range_m:
+        return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
     return None
 
 
@@ -55,10 +64,10 @@ class GpsIntake:
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = cal.needs_rates
 
-    def at(self, reference_id: str, plot: RadarPlot) -> Registered:
-        """The reference's GPS registered to the plot's time (`registration`)."""
+    def at(self, reference_id: str, t_s: float) -> Registered:
+        """The reference's GPS registered to a plot's time t_s (`registration`)."""
         history = self.histories[reference_id]
-        return history.at(plot.t_s, self.config.max_gps_age_s, self._rates)
+        return history.at(t_s, self.config.max_gps_age_s, self._rates)
 
     def silent(self, reference_id: str, at_s: float) -> bool:
         """The reference's GPS has stopped: a fix of it came once, but none in the

@@ -34,6 +34,7 @@ from errxfer.services.core.correction import ScanCalibration, SensorState, Trans
 from errxfer.services.core.quality import QualityState
 from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
+from errxfer.services.correction.wire import SIGMA, Z
 
 
 class Plots:
@@ -78,6 +79,40 @@ class Plots:
         return batch.select(keep)
 
 
+@dataclass(frozen=True, slots=True)
+class ReferencePlot:
+    """A reference's plot in its scan: row `row` of a batch of the scan's columns, as reference
+    `target_id`'s (its own label, or the reference the gate found it to be). Its numbers are
+    read from the columns; its `RadarPlot` is built only where a message needs one."""
+
+    batch: Columns
+    row: int
+    target_id: str
+
+    @property
+    def t_s(self) -> float:
+        return float(self.batch.data["t_s"][self.row])
+
+    @property
+    def scan(self) -> int:
+        """The radar's own number of its scan."""
+        return self.batch.scan
+
+    def arrays(self, channels: int) -> tuple[np.ndarray, np.ndarray]:
+        """z and sigma (channels,): range m, bearing rad[, elevation rad] and their sigmas."""
+        d, i = self.batch.data, self.row
+        z = np.array([d[name][i] for name in Z[channels]])
+        return z, np.array([d[name][i] for name in SIGMA[channels]])
+
+    def plot(self) -> RadarPlot:
+        """The plot as its wire message, labelled as the reference's."""
+        plot = self.batch.row(self.row)
+        assert isinstance(plot, RadarPlot)
+        if plot.target_id != self.target_id:
+            plot = plot.model_copy(update={"target_id": self.target_id})
+        return plot
+
+
 @dataclass
 class OpenScan:
     """One scan still open: its references' plots (once found), the plots waiting for its
@@ -88,7 +123,7 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)
-    references: dict[str, RadarPlot] = field(default_factory=dict)
+    references: dict[str, ReferencePlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
     timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
@@ -195,9 +230,7 @@ class SensorRecord:
         if not rows:
             return batch
         for t, i in rows.items():
-            plot = batch.row(i)
-            assert isinstance(plot, RadarPlot)
-            scan.references[t] = plot
+            scan.references[t] = ReferencePlot(batch, i, t)
         return Plots.without(batch, list(rows.values()))
 
     def _rows(
