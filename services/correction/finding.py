@@ -111,6 +111,9 @@ class ReferenceFinder:
         self.config = config
         self.gps = gps
         self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
+        # γ of the trust gate and of the association gate, per number of channels
+        self._trust_gate = {n: gate_threshold(config.trust_gate_probability, n) for n in (2, 3)}
+        self._gate_threshold = {n: gate_threshold(config.gate_probability, n) for n in (2, 3)}
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
@@ -264,20 +267,23 @@ class ReferenceFinder:
         (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
         The gate applies once `trust_after` samples are in."""
         (delta, var_v), (est, est_var) = error, estimate
-        innovation, var = wrap_channels(delta - est), var_v + est_var
         known = rec.trust.get(ref_id)
         level = known or self._trust_level.init((rec.channels,))
         cal = self.config.transfer.calibrator
-        if cal.count(rec.state.calibration) == 0:  # no estimate yet: no innovation
+        count = cal.count(rec.state.calibration)
+        if count == 0:  # no estimate yet: no innovation
             return Trust(None, level, est)
-        taken = Trust(None, self._trust_level.update(level, innovation, var, 0.0)[0], est)
-        if cal.count(rec.state.calibration) < self.config.trust_after or known is None:
+        innovation, var = wrap_channels(delta - est), var_v + est_var
+        updated, prior = self._trust_level.update(level, innovation, var, 0.0)
+        taken = Trust(None, updated, est)
+        if count < self.config.trust_after or known is None:
             return taken
-        m, var_m = self._trust_level.estimate(level)
+        # the level before this sample, m and var m: as the update took them (P⁻ its variance)
+        m, var_m = level.mean, prior.variance
         last = rec.state.last_update_s
         drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
         d2 = float(np.sum(np.square(innovation - m) / (var + var_m + drift)))
-        gate = gate_threshold(self.config.trust_gate_probability, rec.channels)
+        gate = self._trust_gate[rec.channels]
         if d2 <= gate:
             return taken
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
@@ -383,7 +389,7 @@ class ReferenceFinder:
             var = var_v + est_var
             result = clearly_nearest(
                 mahalanobis2(innovation, diagonal_covariance(var)),
-                gate_threshold(self.config.gate_probability, rec.channels),
+                self._gate_threshold[rec.channels],
                 self.config.gate_margin,
             )
             if result.index is not None:

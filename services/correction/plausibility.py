@@ -48,7 +48,7 @@ PERIODS_KEPT = 8  # recent scan periods of an epoch, for the median
 GPS_SIGMAS = 5.0  # GPS noise allowed on top of the speed bound, in sigmas
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Bounds:
     max_time_jump_s: float
     max_scan_jump: int
@@ -60,7 +60,7 @@ class Bounds:
 UNBOUNDED = Bounds(math.inf, 2**62, math.inf, 1, 0.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Sample:
     """What the guard needs of a plot or a fix."""
 
@@ -71,7 +71,7 @@ class Sample:
     sigma_m: float = 0.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Epoch:
     t_s: float
     recv_s: float
@@ -137,14 +137,15 @@ def _distance(a: tuple[float, float, float], b: tuple[float, float, float]) -> f
     return math.hypot(a[0] - b[0], a[1] - b[1], 0.0 if math.isnan(dz) else dz)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Admission:
-    """A sample found plausible: in epoch `index` (-1: a new one, made by confirmation)."""
+    """A sample found plausible: in epoch `index` (-1: a new one, made by confirmation), the
+    epoch as it is before the sample (a batch's: once its first plot is in, `sample` its
+    latest)."""
 
     index: int
     epoch: Epoch
     sample: Sample
-    last: Sample | None = None  # a batch's: its latest sample, after `sample` (its first)
 
 
 @dataclass
@@ -182,8 +183,7 @@ class Source:
             self.candidate = None
         else:
             self.epochs.pop(a.index)
-            epoch = a.epoch.after(a.sample)
-            self.epochs.insert(0, epoch if a.last is None else epoch.after(a.last))
+            self.epochs.insert(0, a.epoch.after(a.sample))
             self.candidate = None
 
     def admit_batch(self, t_s: np.ndarray, recv_s: float, scan: int, b: Bounds) -> Admission | None:
@@ -214,7 +214,8 @@ class Source:
             most = k1 + b.max_scan_jump + max(0.0, lo) / _period(after_first)
             if scan > most or (scan < k1 and hi > 0):
                 return None
-        return Admission(0, e, first, Sample(max(float(before[-1]), float(t_s[-1])), recv_s, scan))
+        latest = Sample(max(float(before[-1]), float(t_s[-1])), recv_s, scan)
+        return Admission(0, after_first, latest)
 
     def scan_of(self, a: Admission) -> int:
         """The service's scan number of an admitted plot."""
