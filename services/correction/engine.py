@@ -51,7 +51,6 @@ from errxfer.services.core.correction import (
 )
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
 from errxfer.services.core.quality import QualityConfig
-from errxfer.services.core.reference import stack_references
 from errxfer.services.core.spatial import (
     alpha_estimate,
     alpha_fit_init,
@@ -247,13 +246,9 @@ class CorrectionEngine:
         their pairs."""
         self.rejected += found.refused
         used = found.used
-        refs = stack_references([u.reference for u in used]) if used else None
-        error = None
-        if used:  # δ₁ⁱ, var vᵢ (M, n) as the trust gate computed them
-            error = (np.stack([u.error[0] for u in used]), np.stack([u.error[1] for u in used]))
         scan.transfer = self._transfer(rec)
-        rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, scan.transfer, found.reason, error
+        rec.state, scan.calibration = calibrate(  # δ₁ⁱ, var vᵢ (M, n) as the trust gate had them
+            rec.state, found.references, found.t_s, scan.transfer, found.reason, found.error
         )
         rec.dropped = found.dropped
         if found.dropped:

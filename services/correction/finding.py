@@ -77,15 +77,12 @@ class Trust:
 
 @dataclass(frozen=True, slots=True)
 class Used:
-    """A reference the scan calibrates with: its id, its plot, the reference (plot and GPS),
-    the trust gate's verdict on it, and its error δ₁ and var v (n,) (eq. (4),
-    `reference_error`), as the gate computed them for `calibrate`."""
+    """A reference the scan calibrates with: its id, its plot, and the trust gate's verdict on
+    it."""
 
     target_id: str
     row: ReferencePlot
-    reference: Reference
     trust: Trust
-    error: tuple[np.ndarray, np.ndarray]
 
     @property
     def plot(self) -> RadarPlot:
@@ -97,13 +94,17 @@ class Used:
 class Found:
     """What a scan calibrates with: its references (`used`, configured order) at t_s (the latest
     of their plots' times), the configured references not used and why (`dropped`), and the
-    plots to reject; `reason` says why there is none when `used` is empty."""
+    plots to reject; `reason` says why there is none when `used` is empty. `references` are the
+    used ones stacked (M, n) for `calibrate`, and `error` their errors δ₁ⁱ and var vᵢ (M, n)
+    (eq. (4), `reference_error`), as the trust gate computed them (None without one)."""
 
     t_s: float
     reason: str = ""
     used: tuple[Used, ...] = ()
     dropped: dict[str, str] = dataclasses.field(default_factory=dict)
     refused: tuple[tuple[RadarPlot, Refused], ...] = ()
+    references: Reference | None = None
+    error: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class ReferenceFinder:
@@ -139,11 +140,16 @@ class ReferenceFinder:
             if refusal is not None:
                 refused.append((plot.plot(), refusal))
         used: list[Used] = []
-        for verdict in self._trusted(rec, built):
+        verdicts, stacked, error = self._trusted(rec, built)
+        for verdict in verdicts:
             if isinstance(verdict, Used):
                 used.append(verdict)
             else:
                 dropped[verdict[0]] = verdict[1]
+        if len(used) < len(built):  # the used ones' rows of the stacks
+            rows = [i for i, v in enumerate(verdicts) if isinstance(v, Used)]
+            stacked = stack_references([built[i][1] for i in rows]) if rows else None
+            error = (error[0][rows], error[1][rows]) if rows and error else None
         if len(dropped) > 1:
             order = {r: i for i, r in enumerate(self.gps.references)}
             dropped = dict(sorted(dropped.items(), key=lambda kv: order[kv[0]]))
@@ -151,7 +157,7 @@ class ReferenceFinder:
         reason = (
             "" if used else summary(list(dropped.values())) or f"no reference in scan {scan.scan}"
         )
-        return Found(t_s, reason, tuple(used), dropped, tuple(refused))
+        return Found(t_s, reason, tuple(used), dropped, tuple(refused), stacked, error)
 
     def _labelled(
         self, scan: OpenScan
@@ -211,13 +217,16 @@ class ReferenceFinder:
 
     def _trusted(
         self, rec: SensorRecord, built: list[tuple[ReferencePlot, Reference]]
-    ) -> list[Used | tuple[str, str]]:
+    ) -> tuple[
+        list[Used | tuple[str, str]], Reference | None, tuple[np.ndarray, np.ndarray] | None
+    ]:
         """Each reference (its plot, and the reference built from it) used when trusted
         (`_trust`) and not earlier than the sensor's last calibration; or its id and why not.
         Their errors δ₁ⁱ, var vᵢ (eq. (4)) and the estimate δ̄₁ⁱ at their geometry are computed
-        once for all of them, stacked (M, n)."""
+        once for all of them, stacked (M, n): returned with the verdicts, the references
+        stacked and their errors."""
         if not built:
-            return []
+            return [], None, None
         refs = stack_references([r for _, r in built])
         try:
             delta, var_v = reference_error(refs)
@@ -228,7 +237,7 @@ class ReferenceFinder:
         est, est_var = at_reference(self.config.transfer, rec.state.calibration, refs.z, refs.rate)
         last = rec.state.last_update_s
         out: list[Used | tuple[str, str]] = []
-        for i, (plot, reference) in enumerate(built):
+        for i, (plot, _) in enumerate(built):
             ref_id, t_s = plot.target_id, plot.t_s
             error = (delta[i], var_v[i])
             trust = self._trust(rec, ref_id, error, (est[i], est_var[i]), t_s)
@@ -238,8 +247,8 @@ class ReferenceFinder:
             elif last is not None and t_s < last:
                 out.append((ref_id, f"scan at t={t_s} s is before the last update at {last} s"))
             else:
-                out.append(Used(ref_id, plot, reference, trust, error))
-        return out
+                out.append(Used(ref_id, plot, trust))
+        return out, refs, (delta, var_v)
 
     def _trust(
         self,
