@@ -46,20 +46,28 @@ def stack_references(refs: Sequence[Reference]) -> Reference:
         raise ValueError("no reference to stack")
     rate = None
     if any(r.rate is not None for r in refs):
-        rate = np.stack([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], axis=-2)
+        rate = _stack([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], -2)
     sigma_z = None
     if any(r.gps_sigma_z_m is not None for r in refs):
-        sigma_z = np.stack(
-            [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], axis=-1
+        sigma_z = _stack(
+            [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], -1
         )
     return Reference(
-        z=np.stack([r.z for r in refs], axis=-2),
-        sigma=np.stack([r.sigma for r in refs], axis=-2),
-        gps_m=np.stack([r.gps_m for r in refs], axis=-2),
-        gps_sigma_m=np.stack([np.asarray(r.gps_sigma_m) for r in refs], axis=-1),
+        z=_stack([r.z for r in refs], -2),
+        sigma=_stack([r.sigma for r in refs], -2),
+        gps_m=_stack([r.gps_m for r in refs], -2),
+        gps_sigma_m=_stack([r.gps_sigma_m for r in refs], -1),
         rate=rate,
         gps_sigma_z_m=sigma_z,
     )
+
+
+def _stack(arrays: list[Array], axis: int) -> Array:
+    """`np.stack(arrays, axis)`; with the new axis first (unbatched references), the same
+    array made by one `np.array` call (np.stack costs several times more on a few numbers)."""
+    if np.ndim(arrays[0]) + 1 + axis == 0:
+        return np.array(arrays, dtype=np.float64)
+    return np.stack([np.asarray(a) for a in arrays], axis=axis)
 
 
 def polar_rate(p_m: Array, v_mps: Array) -> Array:

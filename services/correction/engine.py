@@ -178,7 +178,7 @@ class CorrectionEngine:
     def _file(self, batch: Columns, now: float) -> tuple[set[int], list[tuple[int, Refused]]]:
         rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2)
         cfg = self.config
-        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.references)
+        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.histories.keys())
 
     def on_tick(self, now: float) -> list[CorrectedPlot]:
         """`settle`, plot by plot (built, not validated again: `wire.corrected` checks them)."""

@@ -291,7 +291,7 @@ class ReferenceFinder:
         m, var_m = level.mean, prior.variance
         last = rec.state.last_update_s
         drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
-        d2 = float(np.sum(np.square(innovation - m) / (var + var_m + drift)))
+        d2 = float((np.square(innovation - m) / (var + var_m + drift)).sum())
         gate = self._trust_gate[rec.channels]
         if d2 <= gate:
             return taken

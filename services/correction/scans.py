@@ -21,7 +21,7 @@ judged as its plots would be one by one (`Source.admit_batch`); when that is not
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,8 +101,8 @@ class ReferencePlot:
     def arrays(self, channels: int) -> tuple[np.ndarray, np.ndarray]:
         """z and sigma (channels,): range m, bearing rad[, elevation rad] and their sigmas."""
         d, i = self.batch.data, self.row
-        z = np.array([d[name][i] for name in Z[channels]])
-        return z, np.array([d[name][i] for name in SIGMA[channels]])
+        z = np.array([float(d[name][i]) for name in Z[channels]])
+        return z, np.array([float(d[name][i]) for name in SIGMA[channels]])
 
     def plot(self) -> RadarPlot:
         """The plot as its wire message, labelled as the reference's."""
@@ -166,7 +166,7 @@ class SensorRecord:
         now: float,
         bounds: Bounds,
         reorder_scans: int,
-        references: tuple[str, ...],
+        references: Collection[str],
     ) -> tuple[set[int], list[tuple[int, Refused]]]:
         """File a batch of plots of one scan in its open scan (a later scan completes the
         earlier ones), each reference's (first) plot as that reference's in its scan; a plot is
@@ -213,13 +213,13 @@ class SensorRecord:
             labels = targets.tolist()
             scan.labelled |= any(t is not None for t in labels)
             if scan.calibration is None:
-                batch = self._take_references(scan, batch, labels, set(references))
+                batch = self._take_references(scan, batch, labels, references)
         scan.pending.add(batch)
         return {k}, []
 
     @staticmethod
     def _take_references(
-        scan: OpenScan, batch: Columns, labels: list[str | None], references: set[str]
+        scan: OpenScan, batch: Columns, labels: list[str | None], references: Collection[str]
     ) -> Columns:
         """Each configured reference's first plot filed as that reference's in its scan (out
         of the batch); the rest of the batch, to wait for the scan's calibration."""
@@ -239,7 +239,7 @@ class SensorRecord:
         now: float,
         bounds: Bounds,
         reorder_scans: int,
-        references: tuple[str, ...],
+        references: Collection[str],
     ) -> tuple[set[int], list[tuple[int, Refused]]]:
         """A batch filed one row at a time (exactly as plots that came alone)."""
         filed: set[int] = set()
