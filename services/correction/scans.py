@@ -225,7 +225,7 @@ class SensorRecord:
         of the batch); the rest of the batch, to wait for the scan's calibration."""
         rows: dict[str, int] = {}
         for i, t in enumerate(labels):
-            if t in references and t not in scan.references and t not in rows:
+            if t is not None and t in references and t not in scan.references and t not in rows:
                 rows[t] = i
         if not rows:
             return batch
