@@ -15,7 +15,8 @@ For every configured reference:
    reference that stopped sending is dropped then.
 3. Its trust gate (a level per sensor and reference): a sample whose error steps outside the
    chi-square gate around that reference's recent samples' level, once `trust_after` samples are
-   in, is not used (a GPS jump is not trusted; a slow drift is tracked).
+   in, is not used (a GPS jump is not trusted; a slow drift is tracked); a reference with no
+   level yet is judged against the sensor's estimate, within the configured bias prior.
 
 A reference that fails any step is dropped from this scan, with the reason; the others are used.
 What comes out is a `Found`: the references for the scan's one `calibrate` (in the configured
@@ -115,6 +116,10 @@ class ReferenceFinder:
         # γ of the trust gate and of the association gate, per number of channels
         self._trust_gate = {n: gate_threshold(config.trust_gate_probability, n) for n in (2, 3)}
         self._gate_threshold = {n: gate_threshold(config.gate_probability, n) for n in (2, 3)}
+        # a new reference's level before its first sample: 0, of the bias prior's variance
+        self._new_level_var = {
+            n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
+        }
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
@@ -274,7 +279,14 @@ class ReferenceFinder:
         with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
         quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
         (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
-        The gate applies once `trust_after` samples are in."""
+        The gate applies once the sensor has `trust_after` samples in.
+
+        A reference with no level yet (new, or never used) is gated against the sensor's
+        estimate alone: m = 0 with the configured bias prior's variance (`gate_prior_sigma`²:
+        how far a bias the calibrator does not model may put a genuine reference off it) as
+        var m, so that a spoofed first sample does not become the level the later ones are
+        judged by. So that a genuine reference beyond that prior is not refused forever, its
+        `trust_after`-th consecutive sample refused so is taken (`SensorRecord.untrusted`)."""
         (delta, var_v), (est, est_var) = error, estimate
         known = rec.trust.get(ref_id)
         level = known or self._trust_level.init((rec.channels,))
@@ -285,14 +297,26 @@ class ReferenceFinder:
         innovation, var = wrap_channels(delta - est), var_v + est_var
         updated, prior = self._trust_level.update(level, innovation, var, 0.0)
         taken = Trust(None, updated, est)
-        if count < self.config.trust_after or known is None:
+        if count < self.config.trust_after:
             return taken
-        # the level before this sample, m and var m: as the update took them (P⁻ its variance)
-        m, var_m = level.mean, prior.variance
+        # the level before this sample, m and var m, as the update took them (P⁻); a new
+        # reference's m is 0 (its level's init), its var m the bias prior's
+        m = level.mean
+        var_m = self._new_level_var[rec.channels] if known is None else prior.variance
         last = rec.state.last_update_s
         drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
         d2 = float((np.square(innovation - m) / (var + var_m + drift)).sum())
         gate = self._trust_gate[rec.channels]
+        if known is None:
+            refused = rec.untrusted.pop(ref_id, 0) + (d2 > gate)
+            if d2 <= gate or refused >= self.config.trust_after:
+                return taken
+            rec.untrusted[ref_id] = refused
+            reason = (
+                f"reference error {d2:.1f} > {gate:.1f} (d2) off the sensor's estimate, a new"
+                f" reference ({refused}/{self.config.trust_after}): spoofed?"
+            )
+            return Trust(f"{reason} not used", level, est)
         if d2 <= gate:
             return taken
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"

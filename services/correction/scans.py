@@ -148,6 +148,8 @@ class SensorRecord:
     counters: Counter[str] = field(default_factory=Counter)
     # per reference: the level of the innovations used, for its trust gate
     trust: dict[str, ForgettingState] = field(default_factory=dict)
+    # per reference without a level yet: its consecutive samples the trust gate refused
+    untrusted: dict[str, int] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
     references: tuple[str, ...] = ()  # the references of its last calibrated scan
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
