@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from errxfer.services.core.geometry import cartesian_to_polar
 from errxfer.services.core.transfer import wrap_channels
@@ -38,14 +38,6 @@ class Reference:
     gps_sigma_z_m: Array | None = None
 
 
-def stacked(arrays: Sequence[ArrayLike], axis: int) -> Array:
-    """`np.stack` of arrays on a new `axis` (-1 or -2); of one array, a view of it with that axis
-    (length 1) added, no copy."""
-    if len(arrays) == 1:
-        return np.expand_dims(np.asarray(arrays[0]), axis)
-    return np.stack(arrays, axis=axis)
-
-
 def stack_references(refs: Sequence[Reference]) -> Reference:
     """One-reference References (arrays (*B, n), gps_sigma_m (*B)) stacked on a new reference
     axis M just before the channel axis; a missing rate is 0 and a missing vertical GPS sigma
@@ -54,20 +46,31 @@ def stack_references(refs: Sequence[Reference]) -> Reference:
         raise ValueError("no reference to stack")
     rate = None
     if any(r.rate is not None for r in refs):
-        rate = stacked([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], -2)
+        rate = _stack([np.zeros_like(r.z) if r.rate is None else r.rate for r in refs], -2)
     sigma_z = None
     if any(r.gps_sigma_z_m is not None for r in refs):
-        sigma_z = stacked(
+        sigma_z = _stack(
             [r.gps_sigma_m if r.gps_sigma_z_m is None else r.gps_sigma_z_m for r in refs], -1
         )
     return Reference(
-        z=stacked([r.z for r in refs], -2),
-        sigma=stacked([r.sigma for r in refs], -2),
-        gps_m=stacked([r.gps_m for r in refs], -2),
-        gps_sigma_m=stacked([r.gps_sigma_m for r in refs], -1),
+        z=_stack([r.z for r in refs], -2),
+        sigma=_stack([r.sigma for r in refs], -2),
+        gps_m=_stack([r.gps_m for r in refs], -2),
+        gps_sigma_m=_stack([r.gps_sigma_m for r in refs], -1),
         rate=rate,
         gps_sigma_z_m=sigma_z,
     )
+
+
+def _stack(arrays: list[Array], axis: int) -> Array:
+    """`np.stack(arrays, axis)`: of one array, a view of it with that axis (length 1) added, no
+    copy; with the new axis first (unbatched references), the same array made by one `np.array`
+    call (np.stack costs several times more on a few numbers)."""
+    if len(arrays) == 1:
+        return np.expand_dims(np.asarray(arrays[0]), axis)
+    if np.ndim(arrays[0]) + 1 + axis == 0:
+        return np.array(arrays, dtype=np.float64)
+    return np.stack([np.asarray(a) for a in arrays], axis=axis)
 
 
 def polar_rate(p_m: Array, v_mps: Array) -> Array:

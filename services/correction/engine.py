@@ -51,7 +51,6 @@ from errxfer.services.core.correction import (
 )
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
 from errxfer.services.core.quality import QualityConfig
-from errxfer.services.core.reference import stack_references, stacked
 from errxfer.services.core.spatial import (
     alpha_estimate,
     alpha_fit_init,
@@ -179,7 +178,7 @@ class CorrectionEngine:
     def _file(self, batch: Columns, now: float) -> tuple[set[int], list[tuple[int, Refused]]]:
         rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2)
         cfg = self.config
-        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.references)
+        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.histories.keys())
 
     def on_tick(self, now: float) -> list[CorrectedPlot]:
         """`settle`, plot by plot (built, not validated again: `wire.corrected` checks them)."""
@@ -247,16 +246,9 @@ class CorrectionEngine:
         their pairs."""
         self.rejected += found.refused
         used = found.used
-        refs = stack_references([u.reference for u in used]) if used else None
-        error = None
-        if used:  # δ₁ⁱ, var vᵢ (M, n) as the trust gate computed them
-            error = (
-                stacked([u.error[0] for u in used], -2),
-                stacked([u.error[1] for u in used], -2),
-            )
         scan.transfer = self._transfer(rec)
-        rec.state, scan.calibration = calibrate(
-            rec.state, refs, found.t_s, scan.transfer, found.reason, error
+        rec.state, scan.calibration = calibrate(  # δ₁ⁱ, var vᵢ (M, n) as the trust gate had them
+            rec.state, found.references, found.t_s, scan.transfer, found.reason, found.error
         )
         rec.dropped = found.dropped
         if found.dropped:
@@ -380,7 +372,7 @@ class CorrectionEngine:
         reason = f"internal error in scan {scan.scan}: {exc!r}"[:400]
         refusal = Refused("internal_error", reason)
         if scan.calibration is None:
-            self.rejected += [(plot, refusal) for plot in scan.references.values()]
+            self.rejected += [(ref.plot(), refusal) for ref in scan.references.values()]
         try:
             if scan.calibration is None:
                 self._calibrate(rec, scan, Found(scan.t_s, reason))

@@ -21,7 +21,7 @@ judged as its plots would be one by one (`Source.admit_batch`); when that is not
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +34,7 @@ from errxfer.services.core.correction import ScanCalibration, SensorState, Trans
 from errxfer.services.core.quality import QualityState
 from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
+from errxfer.services.correction.wire import SIGMA, Z
 
 
 class Plots:
@@ -78,6 +79,40 @@ class Plots:
         return batch.select(keep)
 
 
+@dataclass(frozen=True, slots=True)
+class ReferencePlot:
+    """A reference's plot in its scan: row `row` of a batch of the scan's columns, as reference
+    `target_id`'s (its own label, or the reference the gate found it to be). Its numbers are
+    read from the columns; its `RadarPlot` is built only where a message needs one."""
+
+    batch: Columns
+    row: int
+    target_id: str
+
+    @property
+    def t_s(self) -> float:
+        return float(self.batch.data["t_s"][self.row])
+
+    @property
+    def scan(self) -> int:
+        """The radar's own number of its scan."""
+        return self.batch.scan
+
+    def arrays(self, channels: int) -> tuple[np.ndarray, np.ndarray]:
+        """z and sigma (channels,): range m, bearing rad[, elevation rad] and their sigmas."""
+        d, i = self.batch.data, self.row
+        z = np.array([float(d[name][i]) for name in Z[channels]])
+        return z, np.array([float(d[name][i]) for name in SIGMA[channels]])
+
+    def plot(self) -> RadarPlot:
+        """The plot as its wire message, labelled as the reference's."""
+        plot = self.batch.row(self.row)
+        assert isinstance(plot, RadarPlot)
+        if plot.target_id != self.target_id:
+            plot = plot.model_copy(update={"target_id": self.target_id})
+        return plot
+
+
 @dataclass
 class OpenScan:
     """One scan still open: its references' plots (once found), the plots waiting for its
@@ -88,7 +123,7 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)
-    references: dict[str, RadarPlot] = field(default_factory=dict)
+    references: dict[str, ReferencePlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
     timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
@@ -113,6 +148,8 @@ class SensorRecord:
     counters: Counter[str] = field(default_factory=Counter)
     # per reference: the level of the innovations used, for its trust gate
     trust: dict[str, ForgettingState] = field(default_factory=dict)
+    # per reference without a level yet: its consecutive samples the trust gate refused
+    untrusted: dict[str, int] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
     references: tuple[str, ...] = ()  # the references of its last calibrated scan
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why
@@ -131,7 +168,7 @@ class SensorRecord:
         now: float,
         bounds: Bounds,
         reorder_scans: int,
-        references: tuple[str, ...],
+        references: Collection[str],
     ) -> tuple[set[int], list[tuple[int, Refused]]]:
         """File a batch of plots of one scan in its open scan (a later scan completes the
         earlier ones), each reference's (first) plot as that reference's in its scan; a plot is
@@ -178,26 +215,24 @@ class SensorRecord:
             labels = targets.tolist()
             scan.labelled |= any(t is not None for t in labels)
             if scan.calibration is None:
-                batch = self._take_references(scan, batch, labels, set(references))
+                batch = self._take_references(scan, batch, labels, references)
         scan.pending.add(batch)
         return {k}, []
 
     @staticmethod
     def _take_references(
-        scan: OpenScan, batch: Columns, labels: list[str | None], references: set[str]
+        scan: OpenScan, batch: Columns, labels: list[str | None], references: Collection[str]
     ) -> Columns:
         """Each configured reference's first plot filed as that reference's in its scan (out
         of the batch); the rest of the batch, to wait for the scan's calibration."""
         rows: dict[str, int] = {}
         for i, t in enumerate(labels):
-            if t in references and t not in scan.references and t not in rows:
+            if t is not None and t in references and t not in scan.references and t not in rows:
                 rows[t] = i
         if not rows:
             return batch
         for t, i in rows.items():
-            plot = batch.row(i)
-            assert isinstance(plot, RadarPlot)
-            scan.references[t] = plot
+            scan.references[t] = ReferencePlot(batch, i, t)
         return Plots.without(batch, list(rows.values()))
 
     def _rows(
@@ -206,7 +241,7 @@ class SensorRecord:
         now: float,
         bounds: Bounds,
         reorder_scans: int,
-        references: tuple[str, ...],
+        references: Collection[str],
     ) -> tuple[set[int], list[tuple[int, Refused]]]:
         """A batch filed one row at a time (exactly as plots that came alone)."""
         filed: set[int] = set()
