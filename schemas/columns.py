@@ -248,6 +248,7 @@ class Columns:
         data: dict[str, np.ndarray],
         nulls: dict[str, np.ndarray],
         refused: Iterable[RowRefusal] = (),
+        block: np.ndarray | None = None,
     ) -> Columns:
         """The rows of data that the row model would take; the others refused, with the row
         model's reason (the first that applies: missing, not finite, out of range, identifier,
@@ -255,7 +256,9 @@ class Columns:
         once: every float column (each entry of a matrix) is a row of one block m, good where
         lo <= m <= hi with each column's bounds made closed (x > a as x >= nextafter(a, +inf),
         true of the same floats), which NaN never is and an infinity is not either (the widest
-        bounds are the finite floats'). The reasons are sought only when something fails."""
+        bounds are the finite floats'). The reasons are sought only when something fails.
+        `block`: that block already (`stack_rows`; data's float columns views of its rows),
+        when the caller wrote the columns into it, to spare the copy."""
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
@@ -264,8 +267,8 @@ class Columns:
             )
         refused = tuple(refused)
         plan = _plan(model)
-        names = tuple(k for k in plan.names if k in data)
-        m = _stack(data, names)
+        names, strings = _judged(model, tuple(data))
+        m = _stack(data, names) if block is None else block
         bounds = _bounds(model, names, len(m))
         inside = (m >= bounds.lo) & (m <= bounds.hi)
         good = bool(inside.all())
@@ -277,8 +280,8 @@ class Columns:
             good
             and not refused
             and not (n and ids.min() < 0)
-            and all(_bad_strings(c, data[c.name]) is None for c in plan.strings if c.name in data)
-            and not (model is RadarScanColumns and len(set(ids.tolist())) < n)
+            and all(_bad_strings(c, data[c.name]) is None for c in strings)
+            and not (model is RadarScanColumns and _repeats(ids))
         ):
             return cls(model, sensor_id, scan, data)
         checks: list[tuple[np.ndarray, str, str]] = []  # (rows, reason, detail), in order
@@ -299,19 +302,16 @@ class Columns:
                     checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
         if (ids < 0).any():
             checks.append((ids < 0, "out_of_range", "plot_id: < 0"))
-        for c in plan.strings:
-            v = data.get(c.name)
-            if v is not None:
-                bad = _bad_strings(c, v)
-                if bad is not None:
-                    checks.append((bad, _string_reason(c), f"{c.name}: not allowed"))
-        if model is RadarScanColumns and len(set(ids.tolist())) < n:
+        for c in strings:
+            bad = _bad_strings(c, data[c.name])
+            if bad is not None:
+                checks.append((bad, _string_reason(c), f"{c.name}: not allowed"))
+        if model is RadarScanColumns and _repeats(ids):
             _, first = np.unique(ids, return_index=True)
             again = np.ones(n, dtype=bool)
             again[first] = False
             checks.append((again, "duplicate", "plot_id repeats within the scan"))
-        reason = np.full(n, "", dtype=object)
-        detail = np.full(n, "", dtype=object)
+        reason, detail = filled(n, ""), filled(n, "")
         for mask, why, what in checks:
             new = mask & (reason == "")
             reason[new], detail[new] = why, what
@@ -336,7 +336,7 @@ class Columns:
         if v is not None:
             return v
         n = len(self)
-        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else np.full(n, None)
+        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else filled(n, None)
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
@@ -347,13 +347,13 @@ class Columns:
     @classmethod
     def of_many(cls, model: type[Message], rows: Sequence[Message]) -> Columns:
         """Validated row messages of one sensor's scan (plots that came one by one) as one
-        message, not checked again: their required numbers one array (the columns views of
-        it), the others one each. An optional number the first row leaves out is left out: the
+        message, not checked again: their required numbers one array (the columns its rows),
+        the others one each. An optional number the first row leaves out is left out: the
         rows give the same optional numbers (the caller's grouping); a string may be None."""
         dicts = [r.__dict__ for r in rows]
         numbers, rest = _one_row_plan(model)
-        table = np.array([[d[n] for n in numbers] for d in dicts])
-        data = {n: table[:, i] for i, n in enumerate(numbers)}
+        table = np.array([[d[n] for d in dicts] for n in numbers])
+        data = dict(zip(numbers, table, strict=True))
         first = dicts[0]
         for c in rest:
             if c.kind == "str":
@@ -368,9 +368,10 @@ class Columns:
                 data[c.name] = np.array([d[c.name] for d in dicts])
         return cls(model, first["sensor_id"], first["scan"], data)
 
-    def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
+    def rows(self, json: bool = False) -> list[dict[str, Any]]:
         """Each row as every field of the row model, in its order (None for a null value); a
-        matrix as nested tuples (the model's), or lists (`tuples` False: the same JSON)."""
+        matrix as nested tuples (the model's). `json`: as the JSON writer takes them (`_JSON`),
+        a matrix as lists and a null float left NaN, which it writes null: the same JSON."""
         n = len(self)
         cols: dict[str, list[Any]] = {
             "schema_version": [SCHEMA_VERSION] * n,
@@ -381,12 +382,12 @@ class Columns:
             v = self.data.get(c.name)
             if v is None:
                 cols[c.name] = [None] * n
-            elif c.kind == "float":
+            elif c.kind == "float" and not json:
                 cols[c.name] = _floats(v, c.nullable)
             elif c.kind == "matrix":
                 k = math.isqrt(v.shape[1])
                 nested = v.reshape(n, k, k).tolist()
-                cols[c.name] = [tuple(map(tuple, m)) for m in nested] if tuples else nested
+                cols[c.name] = nested if json else [tuple(map(tuple, m)) for m in nested]
             else:
                 cols[c.name] = v.tolist()
         names = list(cols)
@@ -400,12 +401,12 @@ class Columns:
         than `FEW_ROWS` rows, each row's dict written by that serializer."""
         n = len(self)
         if n < FEW_ROWS:  # (a template costs more than it saves for a few rows)
-            return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
+            return [_json(r) for r in self.rows(json=True)]
         template, present = _row_template(self.model, *_present(self))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
         head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
         tokens: list[list[bytes]] = []
-        for name, kind, nullable in present:
+        for name, kind in present:
             v = self.data[name]
             if kind == "str":
                 seen: dict[Any, bytes] = {}
@@ -418,7 +419,7 @@ class Columns:
             elif kind == "matrix":
                 tokens.extend(_json_tokens(col.tolist()) for col in v.T)
             else:
-                tokens.append(_json_tokens(_floats(v, nullable) if kind == "float" else v.tolist()))
+                tokens.append(_json_tokens(v.tolist()))
         row = head.replace(b"%", b"%%") + template
         return [row % values for values in zip(*tokens, strict=True)]
 
@@ -476,6 +477,25 @@ def _plan(model: type[Message]) -> _Plan:
     return _Plan(cols, tuple(c.name for c in cols), strings)
 
 
+@lru_cache(maxsize=_PLANS)
+def _judged(
+    model: type[Message], keys: tuple[str, ...]
+) -> tuple[tuple[str, ...], tuple[Column, ...]]:
+    """Of a message with the columns `keys`: its float and matrix columns (the plan's order),
+    and its string columns."""
+    plan = _plan(model)
+    return tuple(k for k in plan.names if k in keys), tuple(
+        c for c in plan.strings if c.name in keys
+    )
+
+
+def _repeats(ids: np.ndarray) -> bool:
+    """Whether a plot id repeats (not when they increase, the usual order: checked first)."""
+    if len(ids) < 2 or bool((ids[1:] > ids[:-1]).all()):
+        return False
+    return len(set(ids.tolist())) < len(ids)
+
+
 @dataclass(frozen=True)
 class _Bounds:
     """The rows of a stacked float block (`_stack`): each row's column (its index in the plan)
@@ -505,6 +525,26 @@ def _bounds(model: type[Message], names: tuple[str, ...], rows: int) -> _Bounds:
     hi = [min(c.le, math.nextafter(c.lt, -math.inf)) for c in cols]
     nullable = [c.nullable for c in cols]
     return _Bounds(idx, np.array(lo)[:, None], np.array(hi)[:, None], np.array(nullable)[:, None])
+
+
+def stack_rows(model: type[Message], widths: Mapping[str, int]) -> dict[str, tuple[int, int]]:
+    """The rows (start, stop) of each float column in the block `Columns.checked` judges, of
+    a message with the float columns of `widths` (a matrix column's entries a row each): the
+    model's order."""
+    rows, row = {}, 0
+    for k in _plan(model).names:
+        if k in widths:
+            rows[k] = (row, row + widths[k])
+            row += widths[k]
+    return rows
+
+
+def filled(n: int, value: Any) -> np.ndarray:
+    """A column of n rows of one object (a string, None): `np.full` of an object is many times
+    slower."""
+    column = np.empty(n, dtype=object)
+    column.fill(value)
+    return column
 
 
 def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
@@ -567,10 +607,17 @@ def concat(parts: list[Columns]) -> Columns:
     return Columns(first.model, first.sensor_id, first.scan, data)
 
 
+def _json(value: Any) -> bytes:
+    """The JSON of columns' values, as `pydantic_core.to_json` writes the model's fields: a
+    NaN, a null float in the columns (a checked column holds no other NaN and no infinity),
+    written null, as None is."""
+    return pydantic_core.to_json(value, inf_nan_mode="null")
+
+
 def _json_tokens(values: list[Any]) -> list[bytes]:
-    """Each value's JSON (numbers or null: no comma in any), as `pydantic_core.to_json`
-    writes it in a list."""
-    return pydantic_core.to_json(values)[1:-1].split(b",")
+    """Each value's JSON (numbers or null: no comma in any), as `_json` writes it in a
+    list."""
+    return _json(values)[1:-1].split(b",")
 
 
 def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
@@ -588,10 +635,10 @@ def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
 @lru_cache(maxsize=_PLANS)
 def _row_template(
     model: type[Message], names: tuple[str, ...], side: int
-) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
+) -> tuple[bytes, tuple[tuple[str, Kind], ...]]:
     """A row's JSON after its scalars, with a `%s` for each value of a present column
     (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
-    columns (name, kind, nullable), in the order that fills it."""
+    columns (name, kind), in the order that fills it."""
     parts, present = [], []
     for c in spec(ROWS[model]):
         if c.name not in names:
@@ -601,7 +648,7 @@ def _row_template(
         else:
             value = "%s"
         if c.name in names:
-            present.append((c.name, c.kind, c.nullable))
+            present.append((c.name, c.kind))
         parts.append(f',"{c.name}":{value}')
     return ("".join(parts) + "}").encode(), tuple(present)
 
@@ -635,17 +682,17 @@ def _string_reason(c: Column) -> str:
     return "bad_identifier" if c.pattern is not None else "out_of_range"
 
 
-_good_strings: dict[str, set[str]] = {}  # strings that passed, per column (bounded)
+_good_strings: dict[str, set[str | None]] = {}  # strings that passed, per column (bounded)
 
 
 def _bad_strings(c: Column, values: np.ndarray) -> np.ndarray | None:
     """Rows whose string breaks the column's pattern, choices or length (None passes); None
     when every row passes (the usual case: a set lookup of strings seen before)."""
-    good = _good_strings.setdefault(c.name, set())
-    seen = set(values.tolist())
-    seen.discard(None)
-    if seen <= good:
+    good = _good_strings.setdefault(c.name, {None})
+    listed = values.tolist()
+    if good.issuperset(listed):
         return None
+    seen = set(listed)
     pattern = re.compile(c.pattern) if c.pattern is not None else None
     bad_ones = set()
     for s in seen - good:
@@ -660,7 +707,7 @@ def _bad_strings(c: Column, values: np.ndarray) -> np.ndarray | None:
             good.add(s)
     if not bad_ones:
         return None
-    return np.array([s in bad_ones for s in values.tolist()], dtype=bool)
+    return np.array([s in bad_ones for s in listed], dtype=bool)
 
 
 # JSON -------------------------------------------------------------------------------------------
@@ -795,8 +842,8 @@ def encode_json(columns: Columns) -> bytes:
         v = columns.data.get(c.name)
         if v is None:
             continue
-        doc[c.name] = _floats(v, c.nullable) if c.kind == "float" else v.tolist()
-    return pydantic_core.to_json(doc)
+        doc[c.name] = v.tolist()
+    return _json(doc)
 
 
 # Arrow ------------------------------------------------------------------------------------------
@@ -895,7 +942,7 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
         if c.kind == "int":
             data[c.name] = (col.fill_null(-1) if col.null_count else col).to_numpy()
         elif c.kind == "str":
-            data[c.name] = np.array(col.to_pylist(), dtype=object)
+            data[c.name] = col.to_numpy(zero_copy_only=False)
         else:
             data[c.name] = _arrow_matrix(c, col)
     return Columns.checked(model, sensor_id, scan_no, data, nulls)
@@ -920,10 +967,11 @@ def _arrow_batch(payload: bytes) -> pa.RecordBatch:
 
 def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
     """A matrix column (N, k), k 4 or 9 (a null row NaN)."""
-    if not col.null_count:
-        widths = np.unique(np.diff(col.offsets.to_numpy())).tolist()
-        if len(widths) == 1 and widths[0] in (4, 9):
-            return col.flatten().to_numpy().reshape(-1, widths[0])
+    if not col.null_count and len(col):
+        widths = np.diff(col.offsets.to_numpy())
+        k = int(widths[0])
+        if k in (4, 9) and bool((widths == k).all()):
+            return col.flatten().to_numpy().reshape(-1, k)
     rows = col.to_pylist()
     sizes = {len(r) for r in rows if r is not None}
     if len(sizes) > 1 or not sizes <= {4, 9}:

@@ -292,7 +292,7 @@ class CorrectionEngine:
         plots = of_rows(
             RadarScanColumns, rec.sensor_id, found.used[0].plot.scan, [u.plot for u in found.used]
         )
-        return [wire.corrected(plots, corr, [ids[i] for i in nearest.tolist()])]
+        return [wire.corrected(plots, corr, ids, nearest)]
 
     def _transfer(self, rec: SensorRecord) -> TransferConfig:
         """The transfer a scan of the sensor uses: the configured one, or with the α fitted
@@ -349,9 +349,7 @@ class CorrectionEngine:
     def _columns(queued: Queued, batch: Columns, corr: Correction) -> Columns:
         """A scan's corrections as wire columns, each row naming its nearest reference."""
         ids = queued.reference_ids
-        if corr.nearest is None or len(ids) == 1:
-            return wire.corrected(batch, corr, [ids[0]] * len(batch))
-        return wire.corrected(batch, corr, [ids[i] for i in corr.nearest.tolist()])
+        return wire.corrected(batch, corr, ids, None if len(ids) == 1 else corr.nearest)
 
     def _contain(
         self, rec: SensorRecord, scan: OpenScan, exc: Exception, plots: Plots

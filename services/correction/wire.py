@@ -5,11 +5,13 @@ leave-one-out quality as `Quality`."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, filled, stack_rows
 from errxfer.schemas.messages import (
     Alpha,
     BiasParameter,
@@ -28,46 +30,107 @@ if TYPE_CHECKING:
     from errxfer.services.correction.scans import SensorRecord
 
 
-def corrected(plots: Columns, corr: Correction, reference_ids: Sequence[str | None]) -> Columns:
+def corrected(
+    plots: Columns,
+    corr: Correction,
+    references: Sequence[str | None],
+    nearest: np.ndarray | None = None,
+) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
-    diagonal covariance (row-major), each row naming its reference (`reference_ids`, by row),
-    checked as the per-plot model would check each (`Columns.checked`, its fused block check:
-    the guard against a bad number; a row that fails raises, and the engine contains its
-    scan)."""
+    diagonal covariance (row-major), each row naming its reference, `references[nearest[row]]`
+    (`references[0]` for every row without `nearest`); checked as the per-plot model would
+    check each (`Columns.checked`: the guard against a bad number; a row that fails raises, and
+    the engine contains its scan). The float columns are written once, into the block that the
+    check judges (`_layout`), each column a view of its rows."""
     n, channels = corr.z.shape
-    z = corr.z.copy()
-    z[:, 0] = np.maximum(z[:, 0], 0.0)
-    cov = np.zeros((n, channels * channels))
-    cov[:, :: channels + 1] = corr.variance
-    tau = float(corr.time_offset_s)
-    names = ("range", "bearing", "elevation")[:channels]
-    data: dict[str, np.ndarray] = {
-        "plot_id": plots.data["plot_id"],
-        "t_s": plots.data["t_s"] - tau,
-        "target_id": plots.column("target_id"),
-        "covariance": cov,
-        "systematic_time_s": np.full(n, tau),
-        "reference_target_id": np.array(reference_ids, dtype=object),
-        "status": np.full(n, corr.status.value, dtype=object),
-        "reason": np.full(n, corr.reason, dtype=object),
-    }
     altitude = plots.data.get("altitude_m")
+    at = _layout(channels, altitude is not None)
+    tau = float(corr.time_offset_s)
+    block = np.empty((at.rows, n))
+    np.subtract(plots.data["t_s"], tau, out=block[at.t])
+    block[at.z] = corr.z.T
+    np.maximum(block[at.z.start], 0.0, out=block[at.z.start])  # a range is never negative
     if altitude is not None:
-        data["altitude_m"] = altitude
-    for i, name in enumerate(names):
-        unit = "m" if i == 0 else "rad"
-        data[f"{name}_{unit}"] = z[:, i]
-        data[f"systematic_{name}_{unit}"] = corr.systematic[:, i]
-        data[f"random_{name}_{unit}"] = corr.random[:, i]
-        data[f"rho_{name}"] = corr.rho[:, i]
-    nulls = {f"rho_{name}": np.isnan(corr.rho[:, i]) for i, name in enumerate(names)}
+        block[at.altitude] = altitude
+    block[at.covariance] = 0.0
+    block[at.covariance][:: channels + 1] = corr.variance.T
+    block[at.systematic] = corr.systematic.T
+    block[at.tau] = tau
+    block[at.random] = corr.random.T
+    rho = block[at.rho]
+    rho[:] = corr.rho.T
+    one = (*block[: at.covariance.start], *block[at.covariance.stop :])  # views, a row each
+    data: dict[str, np.ndarray] = dict(zip(at.names, one, strict=True))
+    data["covariance"] = block[at.covariance].T
+    data["plot_id"] = plots.data["plot_id"]
+    data["target_id"] = plots.column("target_id")
+    data["reference_target_id"] = (
+        filled(n, references[0]) if nearest is None else np.array(references, object)[nearest]
+    )
+    data["status"] = filled(n, corr.status.value)
+    data["reason"] = filled(n, corr.reason)
+    nulls = dict(zip(at.rho_names, np.isnan(rho), strict=True))  # rho: none without ε₂
     if altitude is not None:
         nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
-    out = Columns.checked(CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls)
+    out = Columns.checked(
+        CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls, block=block
+    )
     if out.refused:
         first = out.refused[0]
         raise ValueError(f"corrected plot {first.plot_id}: {first.reason}: {first.detail}")
     return out
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a batch's corrections lie in the block of its float columns, stacked as
+    `Columns.checked` stacks them (`stack_rows`: the model's order, a row per column, the
+    covariance's c² entries a row each): t_s, z (c), the altitude, the covariance, systematic
+    (c), systematic_time_s, random (c), rho (c); the names of the rows but the covariance's,
+    and of rho's."""
+
+    rows: int
+    names: tuple[str, ...]
+    rho_names: tuple[str, ...]
+    t: int
+    z: slice
+    altitude: int
+    covariance: slice
+    systematic: slice
+    tau: int
+    random: slice
+    rho: slice
+
+
+@cache
+def _layout(channels: int, altitude: bool) -> _Layout:
+    names = [name for name, _ in _CHANNELS[:channels]]
+    z = [f"{name}_{unit}" for name, unit in _CHANNELS[:channels]]
+    groups: dict[str, list[str]] = {
+        "t": ["t_s"],
+        "z": z,
+        "altitude": ["altitude_m"] if altitude else [],
+        "covariance": ["covariance"],
+        "systematic": [f"systematic_{k}" for k in z],
+        "tau": ["systematic_time_s"],
+        "random": [f"random_{k}" for k in z],
+        "rho": [f"rho_{k}" for k in names],
+    }
+    widths = {
+        k: channels * channels if k == "covariance" else 1 for g in groups.values() for k in g
+    }
+    rows = stack_rows(CorrectedScanColumns, widths)
+    at: dict[str, Any] = {}
+    for group, columns in groups.items():
+        whole = slice(rows[columns[0]][0], rows[columns[-1]][1]) if columns else slice(0, 0)
+        assert whole.stop - whole.start == sum(widths[k] for k in columns), group  # one run
+        at[group] = whole.start if group in ("t", "altitude", "tau") else whole
+    one = tuple(k for k in rows if k != "covariance")  # rows, in order, but the covariance's
+    rows_in_all = max(stop for _, stop in rows.values())
+    return _Layout(rows=rows_in_all, names=one, rho_names=tuple(groups["rho"]), **at)
+
+
+_CHANNELS = (("range", "m"), ("bearing", "rad"), ("elevation", "rad"))
 
 
 Z = {2: ("range_m", "bearing_rad"), 3: ("range_m", "bearing_rad", "elevation_rad")}

@@ -101,12 +101,12 @@ def test_corrected_refuses_exactly_what_the_row_model_refuses(bad):
     corr, tau = _correction(**bad)
     plots = of_rows(RadarScanColumns, "R1", 0, ROWS)
     if not _row_model_refuses(corr, tau):
-        out = corrected(plots, corr, ["T0"] * 3)
+        out = corrected(plots, corr, ["T0"])
         assert not out.refused
         assert out.data["plot_id"].tolist() == [0, 1, 2]
         return
     with pytest.raises(ValueError, match=r"corrected plot \d: (not_finite|out_of_range): "):
-        corrected(plots, corr, ["T0"] * 3)
+        corrected(plots, corr, ["T0"])
 
 
 def test_a_reason_longer_than_the_row_model_allows_is_refused():
@@ -115,7 +115,7 @@ def test_a_reason_longer_than_the_row_model_allows_is_refused():
         corr.z, corr.variance, corr.systematic, corr.random, corr.rho, Status.BIAS_ONLY, "x" * 501
     )
     with pytest.raises(ValueError, match="corrected plot 0: out_of_range: reason"):
-        corrected(of_rows(RadarScanColumns, "R1", 0, ROWS), corr, ["T0"] * 3)
+        corrected(of_rows(RadarScanColumns, "R1", 0, ROWS), corr, ["T0"])
 
 
 def test_plot_arrays_of_plots_and_of_their_columns_agree():
@@ -123,3 +123,20 @@ def test_plot_arrays_of_plots_and_of_their_columns_agree():
     zc, sigmac = plot_arrays(of_rows(RadarScanColumns, "R1", 0, ROWS), 2)
     assert np.array_equal(z, zc) and np.array_equal(sigma, sigmac)
     assert z.tolist() == [[p.range_m, p.bearing_rad] for p in ROWS]
+
+
+def test_each_row_names_its_nearest_reference_and_the_columns_are_the_corrections():
+    corr, _ = _correction()
+    plots = of_rows(RadarScanColumns, "R1", 0, ROWS)
+    out = corrected(plots, corr, ("T0", "T2"), np.array([1, 0, 1]))
+    assert out.data["reference_target_id"].tolist() == ["T2", "T0", "T2"]
+    assert corrected(plots, corr, ("T0",)).data["reference_target_id"].tolist() == ["T0"] * 3
+    d = out.data
+    assert d["range_m"].tolist() == corr.z[:, 0].tolist()
+    assert d["bearing_rad"].tolist() == corr.z[:, 1].tolist()
+    assert d["covariance"].tolist() == [np.diag(v).ravel().tolist() for v in corr.variance]
+    assert d["systematic_bearing_rad"].tolist() == corr.systematic[:, 1].tolist()
+    assert d["random_range_m"].tolist() == corr.random[:, 0].tolist()
+    assert np.array_equal(d["rho_range"], corr.rho[:, 0], equal_nan=True)
+    assert d["t_s"].tolist() == [5.0] * 3 and d["systematic_time_s"].tolist() == [0.0] * 3
+    assert [p.rho_range for p in out.messages()] == [0.9, None, 0.0]
