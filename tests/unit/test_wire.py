@@ -139,4 +139,4 @@ def test_each_row_names_its_nearest_reference_and_the_columns_are_the_correction
     assert d["random_range_m"].tolist() == corr.random[:, 0].tolist()
     assert np.array_equal(d["rho_range"], corr.rho[:, 0], equal_nan=True)
     assert d["t_s"].tolist() == [5.0] * 3 and d["systematic_time_s"].tolist() == [0.0] * 3
-    assert [p.rho_range for p in out.messages()] == [0.9, None, 0.0]
+    assert [row["rho_range"] for row in out.rows()] == [0.9, None, 0.0]
