@@ -368,10 +368,9 @@ class Columns:
                 data[c.name] = np.array([d[c.name] for d in dicts])
         return cls(model, first["sensor_id"], first["scan"], data)
 
-    def rows(self, json: bool = False) -> list[dict[str, Any]]:
+    def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
         """Each row as every field of the row model, in its order (None for a null value); a
-        matrix as nested tuples (the model's). `json`: as the JSON writer takes them (`_JSON`),
-        a matrix as lists and a null float left NaN, which it writes null: the same JSON."""
+        matrix as nested tuples (the model's), or lists (`tuples` False: the same JSON)."""
         n = len(self)
         cols: dict[str, list[Any]] = {
             "schema_version": [SCHEMA_VERSION] * n,
@@ -382,12 +381,12 @@ class Columns:
             v = self.data.get(c.name)
             if v is None:
                 cols[c.name] = [None] * n
-            elif c.kind == "float" and not json:
+            elif c.kind == "float":
                 cols[c.name] = _floats(v, c.nullable)
             elif c.kind == "matrix":
                 k = math.isqrt(v.shape[1])
                 nested = v.reshape(n, k, k).tolist()
-                cols[c.name] = nested if json else [tuple(map(tuple, m)) for m in nested]
+                cols[c.name] = [tuple(map(tuple, m)) for m in nested] if tuples else nested
             else:
                 cols[c.name] = v.tolist()
         names = list(cols)
@@ -401,12 +400,12 @@ class Columns:
         than `FEW_ROWS` rows, each row's dict written by that serializer."""
         n = len(self)
         if n < FEW_ROWS:  # (a template costs more than it saves for a few rows)
-            return [_json(r) for r in self.rows(json=True)]
+            return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
         template, present = _row_template(self.model, *_present(self))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
         head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
         tokens: list[list[bytes]] = []
-        for name, kind in present:
+        for name, kind, nullable in present:
             v = self.data[name]
             if kind == "str":
                 seen: dict[Any, bytes] = {}
@@ -419,7 +418,7 @@ class Columns:
             elif kind == "matrix":
                 tokens.extend(_json_tokens(col.tolist()) for col in v.T)
             else:
-                tokens.append(_json_tokens(v.tolist()))
+                tokens.append(_json_tokens(_floats(v, nullable) if kind == "float" else v.tolist()))
         row = head.replace(b"%", b"%%") + template
         return [row % values for values in zip(*tokens, strict=True)]
 
@@ -607,17 +606,10 @@ def concat(parts: list[Columns]) -> Columns:
     return Columns(first.model, first.sensor_id, first.scan, data)
 
 
-def _json(value: Any) -> bytes:
-    """The JSON of columns' values, as `pydantic_core.to_json` writes the model's fields: a
-    NaN, a null float in the columns (a checked column holds no other NaN and no infinity),
-    written null, as None is."""
-    return pydantic_core.to_json(value, inf_nan_mode="null")
-
-
 def _json_tokens(values: list[Any]) -> list[bytes]:
-    """Each value's JSON (numbers or null: no comma in any), as `_json` writes it in a
-    list."""
-    return _json(values)[1:-1].split(b",")
+    """Each value's JSON (numbers or null: no comma in any), as `pydantic_core.to_json`
+    writes it in a list."""
+    return pydantic_core.to_json(values)[1:-1].split(b",")
 
 
 def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
@@ -635,10 +627,10 @@ def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
 @lru_cache(maxsize=_PLANS)
 def _row_template(
     model: type[Message], names: tuple[str, ...], side: int
-) -> tuple[bytes, tuple[tuple[str, Kind], ...]]:
+) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
     """A row's JSON after its scalars, with a `%s` for each value of a present column
     (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
-    columns (name, kind), in the order that fills it."""
+    columns (name, kind, nullable), in the order that fills it."""
     parts, present = [], []
     for c in spec(ROWS[model]):
         if c.name not in names:
@@ -648,7 +640,7 @@ def _row_template(
         else:
             value = "%s"
         if c.name in names:
-            present.append((c.name, c.kind))
+            present.append((c.name, c.kind, c.nullable))
         parts.append(f',"{c.name}":{value}')
     return ("".join(parts) + "}").encode(), tuple(present)
 
@@ -842,8 +834,8 @@ def encode_json(columns: Columns) -> bytes:
         v = columns.data.get(c.name)
         if v is None:
             continue
-        doc[c.name] = v.tolist()
-    return _json(doc)
+        doc[c.name] = _floats(v, c.nullable) if c.kind == "float" else v.tolist()
+    return pydantic_core.to_json(doc)
 
 
 # Arrow ------------------------------------------------------------------------------------------
@@ -854,7 +846,7 @@ def encode_arrow(columns: Columns) -> bytes:
     each column made from its array as it is (a nullable float's NaN a null), then the end of
     the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
     data = columns.data
-    plan = _arrow_out(columns.model, tuple(k for k in _kinds(columns.model) if k in data))
+    plan = _arrow_out(columns.model, tuple(data))
     arrays = []
     for name, kind, nullable in plan.columns:
         v = data[name]
@@ -878,7 +870,7 @@ _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, l
 
 @dataclass(frozen=True)
 class _ArrowOut:
-    """How to write a message with columns `names`: each (name, kind, nullable), the schema
+    """How to write a message's columns: each (name, kind, nullable), the schema
     of those fields (the contract's, with its metadata), the metadata as text."""
 
     columns: tuple[tuple[str, Kind, bool], ...]
@@ -887,7 +879,9 @@ class _ArrowOut:
 
 
 @lru_cache(maxsize=_PLANS)
-def _arrow_out(model: type[Message], names: tuple[str, ...]) -> _ArrowOut:
+def _arrow_out(model: type[Message], keys: tuple[str, ...]) -> _ArrowOut:
+    """The plan of a message whose columns are `keys` (in any order: written in the model's)."""
+    names = tuple(k for k in _kinds(model) if k in keys)
     base = arrow_schema(model)
     kinds = {c.name: c for c in spec(ROWS[model])}
     meta = {k.decode(): v.decode() for k, v in base.metadata.items()}
