@@ -352,7 +352,8 @@ class Columns:
         rows give the same optional numbers (the caller's grouping); a string may be None."""
         dicts = [r.__dict__ for r in rows]
         numbers, rest = _one_row_plan(model)
-        table = np.array([[d[n] for d in dicts] for n in numbers])
+        flat = [d[n] for n in numbers for d in dicts]  # column by column
+        table = np.fromiter(flat, np.float64, len(flat)).reshape(len(numbers), len(dicts))
         data = dict(zip(numbers, table, strict=True))
         first = dicts[0]
         for c in rest:
