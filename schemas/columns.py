@@ -248,6 +248,7 @@ class Columns:
         data: dict[str, np.ndarray],
         nulls: dict[str, np.ndarray],
         refused: Iterable[RowRefusal] = (),
+        block: np.ndarray | None = None,
     ) -> Columns:
         """The rows of data that the row model would take; the others refused, with the row
         model's reason (the first that applies: missing, not finite, out of range, identifier,
@@ -255,7 +256,9 @@ class Columns:
         once: every float column (each entry of a matrix) is a row of one block m, good where
         lo <= m <= hi with each column's bounds made closed (x > a as x >= nextafter(a, +inf),
         true of the same floats), which NaN never is and an infinity is not either (the widest
-        bounds are the finite floats'). The reasons are sought only when something fails."""
+        bounds are the finite floats'). The reasons are sought only when something fails.
+        `block`: that block already (`stack_rows`; data's float columns views of its rows),
+        when the caller wrote the columns into it, to spare the copy."""
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
@@ -264,8 +267,8 @@ class Columns:
             )
         refused = tuple(refused)
         plan = _plan(model)
-        names = tuple(k for k in plan.names if k in data)
-        m = _stack(data, names)
+        names, strings = _judged(model, tuple(data))
+        m = _stack(data, names) if block is None else block
         bounds = _bounds(model, names, len(m))
         inside = (m >= bounds.lo) & (m <= bounds.hi)
         good = bool(inside.all())
@@ -277,8 +280,8 @@ class Columns:
             good
             and not refused
             and not (n and ids.min() < 0)
-            and all(_bad_strings(c, data[c.name]) is None for c in plan.strings if c.name in data)
-            and not (model is RadarScanColumns and len(set(ids.tolist())) < n)
+            and all(_bad_strings(c, data[c.name]) is None for c in strings)
+            and not (model is RadarScanColumns and _repeats(ids))
         ):
             return cls(model, sensor_id, scan, data)
         checks: list[tuple[np.ndarray, str, str]] = []  # (rows, reason, detail), in order
@@ -299,19 +302,16 @@ class Columns:
                     checks.append((mask[j], why, f"{c.name}: {_what(c, why)}"))
         if (ids < 0).any():
             checks.append((ids < 0, "out_of_range", "plot_id: < 0"))
-        for c in plan.strings:
-            v = data.get(c.name)
-            if v is not None:
-                bad = _bad_strings(c, v)
-                if bad is not None:
-                    checks.append((bad, _string_reason(c), f"{c.name}: not allowed"))
-        if model is RadarScanColumns and len(set(ids.tolist())) < n:
+        for c in strings:
+            bad = _bad_strings(c, data[c.name])
+            if bad is not None:
+                checks.append((bad, _string_reason(c), f"{c.name}: not allowed"))
+        if model is RadarScanColumns and _repeats(ids):
             _, first = np.unique(ids, return_index=True)
             again = np.ones(n, dtype=bool)
             again[first] = False
             checks.append((again, "duplicate", "plot_id repeats within the scan"))
-        reason = np.full(n, "", dtype=object)
-        detail = np.full(n, "", dtype=object)
+        reason, detail = filled(n, ""), filled(n, "")
         for mask, why, what in checks:
             new = mask & (reason == "")
             reason[new], detail[new] = why, what
@@ -336,7 +336,7 @@ class Columns:
         if v is not None:
             return v
         n = len(self)
-        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else np.full(n, None)
+        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else filled(n, None)
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
@@ -347,13 +347,14 @@ class Columns:
     @classmethod
     def of_many(cls, model: type[Message], rows: Sequence[Message]) -> Columns:
         """Validated row messages of one sensor's scan (plots that came one by one) as one
-        message, not checked again: their required numbers one array (the columns views of
-        it), the others one each. An optional number the first row leaves out is left out: the
+        message, not checked again: their required numbers one array (the columns its rows),
+        the others one each. An optional number the first row leaves out is left out: the
         rows give the same optional numbers (the caller's grouping); a string may be None."""
         dicts = [r.__dict__ for r in rows]
         numbers, rest = _one_row_plan(model)
-        table = np.array([[d[n] for n in numbers] for d in dicts])
-        data = {n: table[:, i] for i, n in enumerate(numbers)}
+        flat = [d[n] for n in numbers for d in dicts]  # column by column
+        table = np.fromiter(flat, np.float64, len(flat)).reshape(len(numbers), len(dicts))
+        data = dict(zip(numbers, table, strict=True))
         first = dicts[0]
         for c in rest:
             if c.kind == "str":
@@ -476,6 +477,25 @@ def _plan(model: type[Message]) -> _Plan:
     return _Plan(cols, tuple(c.name for c in cols), strings)
 
 
+@lru_cache(maxsize=_PLANS)
+def _judged(
+    model: type[Message], keys: tuple[str, ...]
+) -> tuple[tuple[str, ...], tuple[Column, ...]]:
+    """Of a message with the columns `keys`: its float and matrix columns (the plan's order),
+    and its string columns."""
+    plan = _plan(model)
+    return tuple(k for k in plan.names if k in keys), tuple(
+        c for c in plan.strings if c.name in keys
+    )
+
+
+def _repeats(ids: np.ndarray) -> bool:
+    """Whether a plot id repeats (not when they increase, the usual order: checked first)."""
+    if len(ids) < 2 or bool((ids[1:] > ids[:-1]).all()):
+        return False
+    return len(set(ids.tolist())) < len(ids)
+
+
 @dataclass(frozen=True)
 class _Bounds:
     """The rows of a stacked float block (`_stack`): each row's column (its index in the plan)
@@ -505,6 +525,26 @@ def _bounds(model: type[Message], names: tuple[str, ...], rows: int) -> _Bounds:
     hi = [min(c.le, math.nextafter(c.lt, -math.inf)) for c in cols]
     nullable = [c.nullable for c in cols]
     return _Bounds(idx, np.array(lo)[:, None], np.array(hi)[:, None], np.array(nullable)[:, None])
+
+
+def stack_rows(model: type[Message], widths: Mapping[str, int]) -> dict[str, tuple[int, int]]:
+    """The rows (start, stop) of each float column in the block `Columns.checked` judges, of
+    a message with the float columns of `widths` (a matrix column's entries a row each): the
+    model's order."""
+    rows, row = {}, 0
+    for k in _plan(model).names:
+        if k in widths:
+            rows[k] = (row, row + widths[k])
+            row += widths[k]
+    return rows
+
+
+def filled(n: int, value: Any) -> np.ndarray:
+    """A column of n rows of one object (a string, None): `np.full` of an object is many times
+    slower."""
+    column = np.empty(n, dtype=object)
+    column.fill(value)
+    return column
 
 
 def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
@@ -635,17 +675,17 @@ def _string_reason(c: Column) -> str:
     return "bad_identifier" if c.pattern is not None else "out_of_range"
 
 
-_good_strings: dict[str, set[str]] = {}  # strings that passed, per column (bounded)
+_good_strings: dict[str, set[str | None]] = {}  # strings that passed, per column (bounded)
 
 
 def _bad_strings(c: Column, values: np.ndarray) -> np.ndarray | None:
     """Rows whose string breaks the column's pattern, choices or length (None passes); None
     when every row passes (the usual case: a set lookup of strings seen before)."""
-    good = _good_strings.setdefault(c.name, set())
-    seen = set(values.tolist())
-    seen.discard(None)
-    if seen <= good:
+    good = _good_strings.setdefault(c.name, {None})
+    listed = values.tolist()
+    if good.issuperset(listed):
         return None
+    seen = set(listed)
     pattern = re.compile(c.pattern) if c.pattern is not None else None
     bad_ones = set()
     for s in seen - good:
@@ -660,7 +700,7 @@ def _bad_strings(c: Column, values: np.ndarray) -> np.ndarray | None:
             good.add(s)
     if not bad_ones:
         return None
-    return np.array([s in bad_ones for s in values.tolist()], dtype=bool)
+    return np.array([s in bad_ones for s in listed], dtype=bool)
 
 
 # JSON -------------------------------------------------------------------------------------------
@@ -807,7 +847,7 @@ def encode_arrow(columns: Columns) -> bytes:
     each column made from its array as it is (a nullable float's NaN a null), then the end of
     the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
     data = columns.data
-    plan = _arrow_out(columns.model, tuple(k for k in _kinds(columns.model) if k in data))
+    plan = _arrow_out(columns.model, tuple(data))
     arrays = []
     for name, kind, nullable in plan.columns:
         v = data[name]
@@ -831,7 +871,7 @@ _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, l
 
 @dataclass(frozen=True)
 class _ArrowOut:
-    """How to write a message with columns `names`: each (name, kind, nullable), the schema
+    """How to write a message's columns: each (name, kind, nullable), the schema
     of those fields (the contract's, with its metadata), the metadata as text."""
 
     columns: tuple[tuple[str, Kind, bool], ...]
@@ -840,7 +880,9 @@ class _ArrowOut:
 
 
 @lru_cache(maxsize=_PLANS)
-def _arrow_out(model: type[Message], names: tuple[str, ...]) -> _ArrowOut:
+def _arrow_out(model: type[Message], keys: tuple[str, ...]) -> _ArrowOut:
+    """The plan of a message whose columns are `keys` (in any order: written in the model's)."""
+    names = tuple(k for k in _kinds(model) if k in keys)
     base = arrow_schema(model)
     kinds = {c.name: c for c in spec(ROWS[model])}
     meta = {k.decode(): v.decode() for k, v in base.metadata.items()}
@@ -895,7 +937,7 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
         if c.kind == "int":
             data[c.name] = (col.fill_null(-1) if col.null_count else col).to_numpy()
         elif c.kind == "str":
-            data[c.name] = np.array(col.to_pylist(), dtype=object)
+            data[c.name] = col.to_numpy(zero_copy_only=False)
         else:
             data[c.name] = _arrow_matrix(c, col)
     return Columns.checked(model, sensor_id, scan_no, data, nulls)
@@ -920,10 +962,11 @@ def _arrow_batch(payload: bytes) -> pa.RecordBatch:
 
 def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
     """A matrix column (N, k), k 4 or 9 (a null row NaN)."""
-    if not col.null_count:
-        widths = np.unique(np.diff(col.offsets.to_numpy())).tolist()
-        if len(widths) == 1 and widths[0] in (4, 9):
-            return col.flatten().to_numpy().reshape(-1, widths[0])
+    if not col.null_count and len(col):
+        widths = np.diff(col.offsets.to_numpy())
+        k = int(widths[0])
+        if k in (4, 9) and bool((widths == k).all()):
+            return col.flatten().to_numpy().reshape(-1, k)
     rows = col.to_pylist()
     sizes = {len(r) for r in rows if r is not None}
     if len(sizes) > 1 or not sizes <= {4, 9}:
