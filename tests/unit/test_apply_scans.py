@@ -132,7 +132,6 @@ def test_the_engine_settles_queued_scans_together_with_the_numbers_of_one_a_tick
     """A tick that finds several scans of a radar ready (a service under load takes all that is
     queued) corrects them as one tick per scan would: the same messages, in the scans' order
     (with the paper's gain exactly, with the kriging's to rounding)."""
-    from errxfer.schemas import CorrectedPlot, GpsFix
     from errxfer.services.correction.engine import CorrectionEngine
     from errxfer.services.correction.settings import CorrectionSettings
     from errxfer.services.simulator.feed import feed
@@ -142,21 +141,7 @@ def test_the_engine_settles_queued_scans_together_with_the_numbers_of_one_a_tick
     messages = by_scans(feed(spec, seed=3), "arrow")
     config = CorrectionSettings.from_scenario(spec).engine_config()
     one, together = CorrectionEngine(config), CorrectionEngine(config)
-    alone: list[CorrectedPlot] = []
-    batched: list[CorrectedPlot] = []
-    scans = 0
-    for m in messages:
-        if isinstance(m, GpsFix):
-            one.take_gps(m, 0.0)
-            together.take_gps(m, 0.0)
-            continue
-        assert one.take_scan(m, 0.0) == []
-        alone += one.on_tick(0.0)
-        assert together.take_scan(m, 0.0) == []
-        scans += 1
-        if scans % queued == 0:
-            batched += together.on_tick(0.0)
-    batched += together.on_tick(1e9)
+    alone, batched, scans = _ticked(messages, one, together, queued)
     alone += one.on_tick(1e9)
     assert scans > queued and len(alone) > 100
     assert len(batched) == len(alone)
@@ -180,7 +165,6 @@ def test_a_scan_that_raises_among_queued_scans_is_contained_at_once_and_the_othe
     scans: it is contained there (counted, its plots rejected, as its re-correction raises too),
     the other scans of its tick go out from the one computation of them all, with the messages of
     one tick per scan, and no scan is corrected twice."""
-    from errxfer.schemas import CorrectedPlot, GpsFix
     from errxfer.services.correction import engine as engine_module
     from errxfer.services.correction.engine import CorrectionEngine
     from errxfer.services.correction.settings import CorrectionSettings
@@ -204,24 +188,12 @@ def test_a_scan_that_raises_among_queued_scans_is_contained_at_once_and_the_othe
     messages = by_scans(feed(SCENARIO, seed=3), "arrow")
     config = CorrectionSettings.from_scenario(SCENARIO).engine_config()
     one, together = Failing(config), Failing(config)
-    alone: list[CorrectedPlot] = []
-    batched: list[CorrectedPlot] = []
-    scans = 0
-    for m in messages:
-        if isinstance(m, GpsFix):
-            one.take_gps(m, 0.0)
-            together.take_gps(m, 0.0)
-            continue
-        one.take_scan(m, 0.0)
-        alone += one.on_tick(0.0)
-        scans_applied.clear()
-        together.take_scan(m, 0.0)
-        scans += 1
-        if scans % 16 == 0:
-            batched += together.on_tick(0.0)
-            if scans == 32:  # the tick of scans 16 to 31
-                assert scans_applied == [16, 1]  # all at once, then scan 20's containment
-    batched += together.on_tick(1e9)
+
+    def ticked(scans: int) -> None:
+        if scans == 32:  # the tick of scans 16 to 31
+            assert scans_applied == [16, 1]  # all at once, then scan 20's containment
+
+    alone, batched, scans = _ticked(messages, one, together, 16, scans_applied.clear, ticked)
     assert scans > 32
     assert [p.model_dump() for p in batched] == [p.model_dump() for p in alone]
     assert not [p for p in batched if p.scan == 20]
@@ -231,3 +203,29 @@ def test_a_scan_that_raises_among_queued_scans_is_contained_at_once_and_the_othe
     assert {(k, reason) for k, _, reason in rejected} == {(20, "internal_error")}
     assert together.bias_state("R1").counters["internal_error"] == 1
     assert together.bias_state("R1") == one.bias_state("R1")
+
+
+def _ticked(messages, one, together, queued, before_scan=None, after_tick=None):
+    """The messages into two engines: `one` ticked after every scan, `together` after every
+    `queued` scans (`after_tick(scans)` then) and once more at the end; `before_scan()` before
+    each scan goes into `together`. Returns both engines' corrected plots and the scans fed."""
+    from errxfer.schemas import GpsFix
+
+    alone, batched, scans = [], [], 0
+    for m in messages:
+        if isinstance(m, GpsFix):
+            one.take_gps(m, 0.0)
+            together.take_gps(m, 0.0)
+            continue
+        assert one.take_scan(m, 0.0) == []
+        alone += one.on_tick(0.0)
+        if before_scan is not None:
+            before_scan()
+        assert together.take_scan(m, 0.0) == []
+        scans += 1
+        if scans % queued == 0:
+            batched += together.on_tick(0.0)
+            if after_tick is not None:
+                after_tick(scans)
+    batched += together.on_tick(1e9)
+    return alone, batched, scans
