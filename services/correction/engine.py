@@ -285,7 +285,7 @@ class CorrectionEngine:
         corr, nearest = quality.own_correction(scan.calibration, loo, scan.transfer)
         rec.counters[str(corr.status)] += len(ids)
         plots = of_rows(
-            RadarScanColumns, rec.sensor_id, found.used[0].plot.scan, [u.plot for u in found.used]
+            RadarScanColumns, rec.sensor_id, found.used[0].row.scan, [u.plot for u in found.used]
         )
         return [wire.corrected(plots, corr, ids, nearest)]
 
