@@ -31,14 +31,18 @@ import numpy as np
 import pyarrow as pa
 import zenoh
 
+from bench.relay import Relay
 from errxfer.schemas import codec, columns
 from errxfer.schemas.columns import RadarScanColumns
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import GpsFix, RadarPlot, RadarScan
+from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
+from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.core.geometry import cartesian_to_polar
 from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.demo import free_endpoint
 
@@ -338,46 +342,68 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
 def in_process(plots_per_scan: int, form: str, scans: int, gain: str = "paper") -> dict[str, float]:
     """CPU µs per scan through decode (`columns.decode_sample`, as the service loop), the engine
     (file, settle) and encode (the service's output for the form), in this process (CPU time:
-    what the machine's other load disturbs least), with the random-error `gain`. A plot per
-    message is settled one by one."""
+    what the machine's other load disturbs least), with the random-error `gain`. A scan per
+    message (a plot per message: `in_service`)."""
     stream = make_stream(scans, plots_per_scan, 1, form)
     settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None, gain=gain)
     engine = CorrectionEngine(settings.engine_config())
     spent = {"decode": 0.0, "engine": 0.0, "encode": 0.0}
-    warm = 3 * (plots_per_scan + 1 if form == "plot" else 2)  # a radar's first plots: one by one
     for n, (key, payload, encoding, _) in enumerate(stream.messages):
         t0 = time.process_time()
         message = columns.decode_sample(KEYS.schema(key), payload, encoding)  # type: ignore[arg-type]
         t1 = time.process_time()
         if isinstance(message, GpsFix):
             engine.take_gps(message, 0.0)
-        elif isinstance(message, RadarPlot):
-            engine.take_plot(message, 0.0)
         else:
             assert isinstance(message, RadarScan | columns.Columns)
             engine.take_scan(message, 0.0)
         out = engine.settle(0.0)
         t2 = time.process_time()
         for batch in out:
-            if form == "plot":
-                batch.row_payloads()
-            elif form == "rows":
+            if form == "rows":
                 batch.row_wise_payload()
             else:
                 columns.encode(batch, arrow=form == "arrow")
         t3 = time.process_time()
-        if n >= warm:
+        if n >= 6:  # a radar's first 3 scans (and their fixes) warm it up
             for phase, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 spent[phase] += dt
     timed = scans - 3
     return {k: v / timed * 1e6 for k, v in spent.items()}
 
 
+def in_service(kind: str, plots_per_scan: int, scans: int, batch: int) -> float:
+    """CPU µs per plot out of one plot per message the way a service takes them, the correction
+    (`kind`) or the relay beside it: its own pass (`Service.serve`: each sample decoded and
+    handled; for the correction the plots of a pass filed a run of one scan at a time, then one
+    tick: settle, the corrected plots' payloads, their puts), over `batch` samples a pass (what
+    the loop finds queued: 1 at a trickle, `batch_max` under a backlog), on a real node (peer,
+    127.0.0.1, its puts heard by no one). CPU time of the process (zenoh's threads too)."""
+    stream = make_stream(scans, plots_per_scan, 1, "plot")
+    bus = BusSettings(mode="peer", listen=[free_endpoint()], connect=[])
+    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
+    service = CorrectionService(settings, bus, "bench") if kind == "correction" else Relay(bus)
+    t0 = time.time()
+    items = [
+        Received(key, payload, encoding, t0 + n * 1e-5)
+        for n, (key, payload, encoding, _) in enumerate(stream.messages)
+    ]
+    warm = 3 * (plots_per_scan + 1)  # a radar's first 3 scans, and their fixes
+    with service.opened():
+        service.serve(items[:warm])
+        cpu = time.process_time()
+        for i in range(warm, len(items), batch):
+            service.serve(items[i : i + batch])
+        cpu = time.process_time() - cpu
+    return cpu / ((scans - 3) * (plots_per_scan - 1)) * 1e6
+
+
 def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
-    """Each form at each size with the default gain, and Arrow at the largest with `mmse`
-    (the kriging's solve, once per scan and channel)."""
+    """Each scan form at each size with the default gain, and Arrow at the largest with `mmse`
+    (the kriging's solve, once per scan and channel); then a plot per message through the
+    service's pass, at several samples a pass."""
     print("\nin-process, CPU µs per scan (decode | engine | encode = total; µs per plot)")
-    runs = [(form, size, "paper") for form in FORMS for size in sizes]
+    runs = [(form, size, "paper") for form in FORMS[1:] for size in sizes]
     for form, size, gain in [*runs, ("arrow", sizes[-1], "mmse")]:
         r = in_process(size, form, max(scans, 8) if size <= 50 else max(scans // 5, 8), gain)
         total = sum(r.values())
@@ -386,6 +412,16 @@ def show_in_process(sizes: tuple[int, ...], scans: int) -> None:
             f"{name:>10} {size:4d} plots | {r['decode']:8.1f} | {r['engine']:8.1f} |"
             f" {r['encode']:8.1f} = {total:8.1f}; {total / size:6.2f}"
         )
+    print("\na plot per message, the service's own pass (`Service.serve`), CPU µs per plot out")
+    for batch in PASS_SIZES:
+        cpu = {k: in_service(k, 50, max(scans, 8), batch) for k in ("relay", "correction")}
+        print(
+            f"{batch:4d} samples a pass | relay {cpu['relay']:6.1f} | correction"
+            f" {cpu['correction']:6.1f} ({cpu['correction'] / cpu['relay']:.2f} x)"
+        )
+
+
+PASS_SIZES = (1, 4, 16, 64, Service.batch_max)  # samples a pass of the loop: a trickle to a backlog
 
 
 # the steps of one plot's way through the live service (item 1 of the performance issue), as

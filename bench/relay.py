@@ -21,6 +21,9 @@ class Relay(Service):
     name = "correction"  # it stands where the correction service stands: same keys, same waits
     policy = "shed"
 
+    def __init__(self, bus: BusSettings, inbox_capacity: int = 100_000) -> None:
+        super().__init__(bus, inbox_capacity, "relay")
+
     def subscriptions(self) -> list[str]:
         return [self.keys.radar(), self.keys.radar_scan()]
 
@@ -44,9 +47,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--connect", required=True)
     args = parser.parse_args()
-    Relay(BusSettings(mode="client", connect=[args.connect]), 100_000, "relay").run(
-        stop_on_signals()
-    )
+    Relay(BusSettings(mode="client", connect=[args.connect])).run(stop_on_signals())
 
 
 if __name__ == "__main__":

@@ -54,7 +54,6 @@ ARROW_ENCODING = "application/vnd.apache.arrow.stream"
 MAX_ROWS = 10_000
 SCALARS = ("sensor_id", "scan")
 _PLANS = 1024  # plans kept per column set a message has (a sender chooses the set: bounded)
-FEW_ROWS = 8  # below this many rows, `row_payloads` writes each row alone (measured faster)
 Kind = Literal["float", "int", "str", "matrix"]
 _IDENTIFIER = TypeAdapter(Identifier)
 _COUNT = TypeAdapter(Count)
@@ -395,31 +394,37 @@ class Columns:
 
     def row_payloads(self) -> list[bytes]:
         """Each row's JSON, as the row model's `model_dump_json` writes it (the per-plot wire),
-        byte for byte: every field in the model's order, each column's values written by the
-        same serializer once per column (numbers, which hold no comma, split at commas; a
-        string once per distinct value), then a row a `%` of a template of the fields; fewer
-        than `FEW_ROWS` rows, each row's dict written by that serializer."""
+        byte for byte: a row a `%` of a template of the fields (`_row_template`), its values
+        written by the same serializer in a few calls for all rows: the numbers of every float
+        and matrix column in one list, written at once (NaN, a null value, as null) and split
+        at its commas (a number holds none); a string once per distinct value."""
         n = len(self)
-        if n < FEW_ROWS:  # (a template costs more than it saves for a few rows)
-            return [pydantic_core.to_json(r) for r in self.rows(tuples=False)]
-        template, present = _row_template(self.model, *_present(self))
+        if not n:
+            return []
+        data = self.data
+        template, present = _row_template(self.model, tuple(data), _side(self))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
         head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
-        tokens: list[list[bytes]] = []
-        for name, kind, nullable in present:
-            v = self.data[name]
-            if kind == "str":
-                seen: dict[Any, bytes] = {}
-                tokens.append(
-                    [
-                        seen[s] if s in seen else seen.setdefault(s, pydantic_core.to_json(s))
-                        for s in v.tolist()
-                    ]
-                )
+        numbers: list[float] = []
+        for name, kind in present:
+            if kind == "float":
+                numbers += data[name].tolist()
             elif kind == "matrix":
-                tokens.extend(_json_tokens(col.tolist()) for col in v.T)
+                numbers += data[name].T.ravel().tolist()
+        written = pydantic_core.to_json(numbers).replace(b"NaN", b"null")[1:-1].split(b",")
+        tokens: list[list[bytes]] = []
+        at = 0
+        for name, kind in present:
+            if kind == "float" or kind == "matrix":
+                for _ in range(1 if kind == "float" else data[name].shape[1]):
+                    tokens.append(written[at : at + n])
+                    at += n
+            elif kind == "str":
+                values = data[name].tolist()
+                seen = {s: pydantic_core.to_json(s) for s in set(values)}
+                tokens.append([seen[s] for s in values])
             else:
-                tokens.append(_json_tokens(_floats(v, nullable) if kind == "float" else v.tolist()))
+                tokens.append(pydantic_core.to_json(data[name].tolist())[1:-1].split(b","))
         row = head.replace(b"%", b"%%") + template
         return [row % values for values in zip(*tokens, strict=True)]
 
@@ -607,31 +612,27 @@ def concat(parts: list[Columns]) -> Columns:
     return Columns(first.model, first.sensor_id, first.scan, data)
 
 
-def _json_tokens(values: list[Any]) -> list[bytes]:
-    """Each value's JSON (numbers or null: no comma in any), as `pydantic_core.to_json`
-    writes it in a list."""
-    return pydantic_core.to_json(values)[1:-1].split(b",")
+def _side(columns: Columns) -> int:
+    """The side k of a message's matrix column (each row k x k; 0 without one)."""
+    for name in _matrices(columns.model):
+        v = columns.data.get(name)
+        if v is not None:
+            return math.isqrt(v.shape[1])
+    return 0
 
 
-def _present(columns: Columns) -> tuple[tuple[str, ...], int]:
-    """The columns a message has, in the model's order, and the side k of its matrix column
-    (each row k x k; 0 without one)."""
-    names = tuple(k for k in _kinds(columns.model) if k in columns.data)
-    side = 0
-    for k in names:
-        v = columns.data[k]
-        if v.ndim == 2:
-            side = math.isqrt(v.shape[1])
-    return names, side
+@cache
+def _matrices(model: type[Message]) -> tuple[str, ...]:
+    return tuple(c.name for c in spec(ROWS[model]) if c.kind == "matrix")
 
 
 @lru_cache(maxsize=_PLANS)
 def _row_template(
     model: type[Message], names: tuple[str, ...], side: int
-) -> tuple[bytes, tuple[tuple[str, Kind, bool], ...]]:
+) -> tuple[bytes, tuple[tuple[str, Kind], ...]]:
     """A row's JSON after its scalars, with a `%s` for each value of a present column
     (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
-    columns (name, kind, nullable), in the order that fills it."""
+    columns (name, kind), in the order that fills it."""
     parts, present = [], []
     for c in spec(ROWS[model]):
         if c.name not in names:
@@ -641,7 +642,7 @@ def _row_template(
         else:
             value = "%s"
         if c.name in names:
-            present.append((c.name, c.kind, c.nullable))
+            present.append((c.name, c.kind))
         parts.append(f',"{c.name}":{value}')
     return ("".join(parts) + "}").encode(), tuple(present)
 

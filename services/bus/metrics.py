@@ -22,6 +22,7 @@ What `errxfer state` holds, as metric families:
 from __future__ import annotations
 
 import threading
+from bisect import bisect_left
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, get_args
@@ -47,6 +48,7 @@ LABELLED = (
 #: Latency buckets, s: a plot goes out in milliseconds, or waits up to `max_wait_s` (1 s) for
 #: its reference.
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+FEW_LATENCIES = 16  # fewer latencies than this are bucketed in Python (numpy's cost per call)
 
 
 class MetricsUnavailable(OSError):
@@ -145,20 +147,33 @@ class Metrics:
             registry=self.registry,
         )
         self._bounds = np.array([*LATENCY_BUCKETS_S, np.inf])
+        self._bound_list = self._bounds.tolist()
         self._server: Any = None
         self._thread: threading.Thread | None = None
 
-    def observe_latency(self, seconds: np.ndarray) -> None:
+    def observe_latency(self, seconds: list[float]) -> None:
         """Observe each latency (s), as `latency.observe` of each in turn would: each counted in
         the first bucket whose bound is at least it (+Inf for NaN), the sum of them added; one
-        increment per bucket instead of per plot."""
+        increment per bucket instead of per plot. A few found by bisection, without numpy's
+        cost per call; many by one search."""
         hist: Any = self.latency  # its per-bucket counts (not cumulative) and sum
         last = len(self._bounds) - 1  # NaN sorts past +Inf
-        bucket = np.minimum(np.searchsorted(self._bounds, seconds), last)
-        counts = np.bincount(bucket, minlength=last + 1)
-        for i in np.flatnonzero(counts).tolist():
-            hist._buckets[i].inc(int(counts[i]))
-        hist._sum.inc(float(np.sum(seconds)))
+        found: dict[int, int] = {}  # bucket -> how many
+        if len(seconds) < FEW_LATENCIES:
+            bounds = self._bound_list
+            for x in seconds:
+                i = last if x != x else bisect_left(bounds, x)
+                found[i] = found.get(i, 0) + 1
+            total = sum(seconds)
+        else:
+            values = np.array(seconds)
+            counts = np.bincount(np.minimum(np.searchsorted(self._bounds, values), last))
+            seen = np.flatnonzero(counts)
+            found = dict(zip(seen.tolist(), counts[seen].tolist(), strict=True))
+            total = float(np.sum(values))
+        for i, n in found.items():
+            hist._buckets[i].inc(n)
+        hist._sum.inc(total)
 
     def serve(self, host: str, port: int) -> str:
         """Serve /metrics on host:port (0: a free port); returns its URL. MetricsUnavailable, one

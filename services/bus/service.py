@@ -19,7 +19,8 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import ClassVar, Literal
 
 from errxfer.schemas import codec, columns
@@ -99,6 +100,25 @@ class Service(ABC):
         """Called once on shutdown, before the session closes."""
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
+        with self.opened():
+            if ready is not None:
+                ready.set()
+            linger = 0.0
+            while not stop.is_set():
+                items = self.inbox.get_many(self.batch_max, self.tick_s, linger)
+                started = time.perf_counter()
+                self.serve(items)
+                if items:
+                    linger = min(self.linger_s, time.perf_counter() - started)
+                with self._progress:
+                    self.processed += len(items)
+                    self._progress.notify_all()
+            self.finish()
+
+    @contextmanager
+    def opened(self) -> Iterator[Node]:
+        """The service's node, open, subscribed, set up and announced, for the loop (`run`) or
+        a caller that hands it samples itself (`serve`, in-process benchmarks); closed after."""
         with Node(
             self.bus,
             self.name,
@@ -120,35 +140,26 @@ class Service(ABC):
             gc.freeze()
             node.declare_alive()
             node.announce(self.describe())
-            if ready is not None:
-                ready.set()
-            linger = 0.0
             try:
-                while not stop.is_set():
-                    items = self.inbox.get_many(self.batch_max, self.tick_s, linger)
-                    started = time.perf_counter()
-                    # The service's clock: a sample's own arrival time, or the wall clock when
-                    # the inbox is empty, so that a backlog is not mistaken for a silence.
-                    for item in items:
-                        self.take(item, item.t_recv)
-                    try:
-                        self.tick(items[-1].t_recv if items else time.time())
-                    except Exception:  # a bug costs a tick, not the service
-                        node.say(
-                            "tick", logging.ERROR, "%s failed in its tick", self.name, exc_info=True
-                        )
-                        node.counters["internal_error"] += 1
-                    node.flush()
-                    if items:
-                        linger = min(self.linger_s, time.perf_counter() - started)
-                    with self._progress:
-                        self.processed += len(items)
-                        self._progress.notify_all()
-                self.finish()
+                yield node
             finally:
                 gc.unfreeze()  # (a process that goes on, a test's, collects them again)
                 self.inbox.close()
                 self._node = None
+
+    def serve(self, items: list[Received]) -> None:
+        """One pass of the loop: each sample taken (`take`), then the tick, then what the pass
+        said and lost flushed. The service's clock: a sample's own arrival time, or the wall
+        clock when there is none, so that a backlog is not mistaken for a silence."""
+        node = self.node
+        for item in items:
+            self.take(item, item.t_recv)
+        try:
+            self.tick(items[-1].t_recv if items else time.time())
+        except Exception:  # a bug costs a tick, not the service
+            node.say("tick", logging.ERROR, "%s failed in its tick", self.name, exc_info=True)
+            node.counters["internal_error"] += 1
+        node.flush()
 
     def take(self, item: Received, now: float) -> None:
         """One raw sample: decoded by its key's schema, then `handle`d; refused ones rejected."""

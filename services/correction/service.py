@@ -65,8 +65,10 @@ class CorrectionService(Service):
         # (sensor, scan) -> (when its last plot was filed, plot -> receive time) of each plot
         # filed and not yet out (its latency), the scan filed into last at the end
         self._received: dict[tuple[str, int], tuple[float, dict[int, float]]] = {}
-        # plots that came one by one, of one scan and form, not filed yet (`_file_plots`)
-        self._plots: list[tuple[RadarPlot, Received]] = []
+        # plots that came one by one, of one scan and form, not filed yet (`_file_plots`), and
+        # each one's sample
+        self._plots: list[RadarPlot] = []
+        self._plots_received: list[Received] = []
         self._plots_run: tuple[str, int, bool, bool] | None = None  # what they share (`_run`)
 
     def subscriptions(self) -> list[str]:
@@ -112,8 +114,11 @@ class CorrectionService(Service):
             return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
-        """File one message; `tick`, after the batch, corrects what can be corrected. A row-wise
-        scan goes in as its columns (`handle_columns`)."""
+        """File one message; `tick`, after the batch, corrects what can be corrected. A plot is
+        kept to be filed with the others of its run (`_take_plot`); a row-wise scan goes in as
+        its columns (`handle_columns`)."""
+        if isinstance(message, RadarPlot):
+            return self._take_plot(message, parsed, received)
         if isinstance(message, RadarScan):
             batch = of_rows(RadarScanColumns, message.sensor_id, message.scan, message.plots)
             return self._take_scan(batch, parsed, received, now, "rows")
@@ -123,13 +128,6 @@ class CorrectionService(Service):
         t_s = getattr(message, "t_s", now)
         if skew is not None and abs(t_s - received.t_recv) > skew:
             raise Refused("clock_skew", _skew(t_s, skew, received.t_recv))
-        if isinstance(message, RadarPlot):
-            run = _run(message)
-            if self._plots and run != self._plots_run:
-                self._file_plots()
-            self._plots_run = run
-            self._plots.append((message, received))
-            return
         self._file_plots()
         with self._lock:
             if isinstance(message, GpsFix):
@@ -137,35 +135,47 @@ class CorrectionService(Service):
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
 
+    def _take_plot(self, plot: RadarPlot, parsed: Parsed, received: Received) -> None:
+        """A plot that came alone, its key and clock checked, kept with the plots before it of
+        the same run (`_run`), the run before it filed first when this one starts another."""
+        self._check_key(plot.sensor_id, "RadarPlot", parsed, received)
+        skew = self.settings.max_clock_skew_s
+        if skew is not None and abs(plot.t_s - received.t_recv) > skew:
+            raise Refused("clock_skew", _skew(plot.t_s, skew, received.t_recv))
+        run = _run(plot)
+        if run != self._plots_run:
+            self._file_plots()
+            self._plots_run = run
+        self._plots.append(plot)
+        self._plots_received.append(received)
+
     def _file_plots(self) -> None:
         """File the plots taken one by one since the last call, of one scan, as one batch
         (`engine.take_plots`: as if filed in turn, each at the first's receive time): called
         before anything else is filed, and before the tick. Each refused is rejected as it
         came, alone."""
-        plots, self._plots = self._plots, []
+        plots, came = self._plots, self._plots_received
         if not plots:
             return
-        first = plots[0][0]
+        self._plots, self._plots_received = [], []
         try:
-            batch = Columns.of_many(RadarScanColumns, [p for p, _ in plots])
+            batch = Columns.of_many(RadarScanColumns, plots)
             with self._lock:
-                refused = self.engine.take_plots(batch, plots[0][1].t_recv)
+                refused = self.engine.take_plots(batch, came[0].t_recv)
         except Refused as exc:  # the sensor's own (too many sensors, another dimension)
             refused = [(row, exc) for row in range(len(plots))]
         except Exception as exc:  # a bug costs these plots, not the service
-            for _, received in plots:
+            for received in came:
                 self.node.reject(received, "internal_error", repr(exc), exc_info=True)
             return
-        out = set()
-        for row, why in refused:
-            self.node.reject(plots[row][1], why.reason, why.detail)
-            out.add(row)
-        self._filed(
-            first.sensor_id,
-            first.scan,
-            [p.plot_id for i, (p, _) in enumerate(plots) if i not in out],
-            [r.t_recv for i, (_, r) in enumerate(plots) if i not in out],
-        )
+        ids, times = [p.plot_id for p in plots], [r.t_recv for r in came]
+        if refused:
+            for row, why in refused:
+                self.node.reject(came[row], why.reason, why.detail)
+            out = {row for row, _ in refused}
+            ids = [i for row, i in enumerate(ids) if row not in out]
+            times = [t for row, t in enumerate(times) if row not in out]
+        self._filed(plots[0].sensor_id, plots[0].scan, ids, times)
 
     def handle_columns(
         self, message: Columns, parsed: Parsed, received: Received, now: float
@@ -328,7 +338,7 @@ class CorrectionService(Service):
                 payload, encoding = columns.encode(batch, arrow=form == "arrow")
             self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
         if waited:
-            self.metrics.observe_latency(sent - np.array(waited))
+            self.metrics.observe_latency([sent - t for t in waited])
 
 
 def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:

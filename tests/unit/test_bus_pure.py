@@ -200,17 +200,19 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy, capacity, most_t
 
 def test_latencies_observed_at_once_count_as_observed_one_by_one():
     """`Metrics.observe_latency`: each bucket's count and the sum as `observe` of each gives
-    (values on the bounds, past the last, negative), the sum to rounding."""
+    (values on the bounds, past the last, negative), the sum to rounding; a few at once and
+    many."""
     from prometheus_client import generate_latest
 
     from errxfer.services.bus.metrics import LATENCY_BUCKETS_S, Metrics
 
     rng = np.random.default_rng(5)
-    values = np.concatenate([rng.exponential(0.01, 500), LATENCY_BUCKETS_S, [7.0, -1.0]])
+    values = np.concatenate([LATENCY_BUCKETS_S, [7.0, -1.0], rng.exponential(0.01, 500)])
     one, many = Metrics(dict, lambda: 0), Metrics(dict, lambda: 0)
     for v in values.tolist():
         one.latency.observe(v)
-    many.observe_latency(values)
+    many.observe_latency(values[:20].tolist())  # a few (bisected), then many (one search)
+    many.observe_latency(values[20:].tolist())
 
     def page(metrics: Metrics) -> dict[str, float]:
         lines = generate_latest(metrics.registry).decode().splitlines()

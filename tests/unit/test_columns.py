@@ -13,7 +13,6 @@ import pytest
 from errxfer.schemas import codec, columns
 from errxfer.schemas.columns import (
     ARROW_ENCODING,
-    FEW_ROWS,
     CorrectedScanColumns,
     RadarScanColumns,
     decode_arrow,
@@ -295,13 +294,12 @@ def test_row_json_is_the_models_byte_for_byte_for_awkward_values():
             )
         )
     plots += [p.model_copy(update={"plot_id": p.plot_id + 3 * k}) for k in (1, 2) for p in plots]
-    for few in (plots[:3], plots):  # each row alone (fewer than FEW_ROWS), and by the template
+    for few in (plots[:1], plots[:3], plots):
         batch = of_rows(CorrectedScanColumns, "R-1.x", 7, few)
         assert batch.row_payloads() == [codec.encode(p) for p in few]
         assert batch.row_wise_payload() == codec.encode(
             CorrectedScan(sensor_id="R-1.x", scan=7, plots=few)
         )
-    assert len(plots) >= FEW_ROWS
     assert of_rows(CorrectedScanColumns, "R1", 7, []).row_payloads() == []
 
 
