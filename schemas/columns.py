@@ -271,7 +271,7 @@ class Columns:
         m = _stack(data, names) if block is None else block
         bounds = _bounds(model, names, len(m))
         inside = (m >= bounds.lo) & (m <= bounds.hi)
-        good = bool(inside.all())
+        good = np.count_nonzero(inside) == inside.size  # (`all` costs more on a few rows)
         if not good and nulls:
             good = bool((inside | (_nulls(data, names, nulls, m.shape) & bounds.nullable)).all())
         ids = data["plot_id"]
@@ -596,7 +596,11 @@ def concat(parts: list[Columns]) -> Columns:
     first = parts[0]
     if len(parts) == 1:
         return first
-    data: dict[str, np.ndarray] = {}
+    keys = first.data.keys()
+    if all(p.data.keys() == keys for p in parts):  # the usual case: a column an array each
+        data = {k: np.concatenate([p.data[k] for p in parts]) for k in keys}
+        return Columns(first.model, first.sensor_id, first.scan, data)
+    data = {}
     for c in spec(ROWS[first.model]):
         arrays = [p.data.get(c.name) for p in parts]
         if all(a is None for a in arrays):

@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from statistics import median
 
 import numpy as np
@@ -118,16 +119,16 @@ class Epoch:
         periods = self.periods_s
         if s.scan is not None and s.scan > self.scan >= 0 and s.t_s > self.t_s:
             periods = (*periods, (s.t_s - self.t_s) / (s.scan - self.scan))[-PERIODS_KEPT:]
-        return Epoch(  # (built directly: this runs for every sample, and replace is slow)
-            t_s=max(self.t_s, s.t_s),
-            recv_s=s.recv_s,
-            scan=self.scan if s.scan is None else max(self.scan, s.scan),
-            offset=self.offset,
-            periods_s=periods,
-            position_m=s.position_m if newer else self.position_m,
-            sigma_m=s.sigma_m if newer else self.sigma_m,
-            count=self.count + (s.t_s > self.t_s),  # samples at a new time confirm
-            first_recv_s=self.first_recv_s,
+        return Epoch(  # (built directly, by position: this runs for every sample)
+            s.t_s if s.t_s > self.t_s else self.t_s,  # max(), as it takes the first of ties
+            s.recv_s,
+            self.scan if s.scan is None or s.scan < self.scan else s.scan,
+            self.offset,
+            periods,
+            s.position_m if newer else self.position_m,
+            s.sigma_m if newer else self.sigma_m,
+            self.count + (s.t_s > self.t_s),  # samples at a new time confirm
+            self.first_recv_s,
         )
 
 
@@ -181,6 +182,9 @@ class Source:
         if a.index < 0:
             self.epochs = [a.epoch, *self.epochs][:2]
             self.candidate = None
+        elif a.index == 0:
+            self.epochs[0] = a.epoch.after(a.sample)
+            self.candidate = None
         else:
             self.epochs.pop(a.index)
             self.epochs.insert(0, a.epoch.after(a.sample))
@@ -205,7 +209,7 @@ class Source:
         after_first = e.after(first)
         before = np.maximum.accumulate(t_s[:-1])
         ahead = t_s[1:] - np.maximum(before, e.t_s)
-        lo, hi = float(ahead.min()), float(ahead.max())
+        lo, hi = float(np.minimum.reduce(ahead)), float(np.maximum.reduce(ahead))
         j = b.max_time_jump_s
         if not (-j <= lo and hi <= j):
             return None
@@ -224,7 +228,13 @@ class Source:
 
 
 def _period(e: Epoch) -> float:
-    return median(e.periods_s) if e.periods_s else math.inf
+    return _median(e.periods_s) if e.periods_s else math.inf
+
+
+@lru_cache(maxsize=256)
+def _median(periods_s: tuple[float, ...]) -> float:
+    """The median of an epoch's recent periods (the same few for all its plots: kept)."""
+    return median(periods_s)
 
 
 def _renumbered(epoch: Epoch, s: Sample, next_scan: int) -> Epoch:

@@ -176,14 +176,16 @@ class SensorRecord:
         filed in (the plots' own, unless the radar's counter was reset or jumped) and the plots
         refused, by row."""
         t_s = batch.data["t_s"]
-        admission = self.source.admit_batch(t_s, now, batch.scan, bounds)
-        if admission is None and len(batch) > 1:
+        n = len(t_s)
+        source = self.source
+        admission = source.admit_batch(t_s, now, batch.scan, bounds) if n > 1 else None
+        if admission is None and n > 1:
             return self._rows(batch, now, bounds, reorder_scans, references)
         try:
             if admission is None:
                 sample = Sample(float(t_s[0]), now, batch.scan)
-                admission = self.source.admit(sample, bounds, self.next_scan)
-            k = self.source.scan_of(admission)
+                admission = source.admit(sample, bounds, self.next_scan)
+            k = source.scan_of(admission)
             if k <= self.closed_through:
                 raise Refused(
                     "late",
@@ -193,27 +195,28 @@ class SensorRecord:
             scan = self.open.get(k)
             ids = batch.data["plot_id"].tolist()
             if scan is not None and not scan.seen.isdisjoint(ids):
-                if len(batch) > 1:
+                if n > 1:
                     return self._rows(batch, now, bounds, reorder_scans, references)
                 raise Refused(
                     "duplicate",
                     f"plot {ids[0]} of scan {batch.scan} of {batch.sensor_id} again",
                 )
         except Refused as exc:
-            return set(), [(row, exc) for row in range(len(batch))]
-        self.source.commit(admission)
+            return set(), [(row, exc) for row in range(n)]
+        source.commit(admission)
         for j, open_scan in self.open.items():
             if j < k - reorder_scans:
                 open_scan.complete = True
         if scan is None:
             scan = self.open[k] = OpenScan(k, opened_at=now, t_s=float(t_s[0]))
         scan.seen.update(ids)
-        self.counters["plots"] += len(ids)
+        self.counters["plots"] += n
         self.last_plot_recv_s = now
         targets = batch.data.get("target_id")
         if targets is not None:
             labels = targets.tolist()
-            scan.labelled |= any(t is not None for t in labels)
+            if not scan.labelled:
+                scan.labelled = any(t is not None for t in labels)
             if scan.calibration is None:
                 batch = self._take_references(scan, batch, labels, references)
         scan.pending.add(batch)
@@ -225,15 +228,15 @@ class SensorRecord:
     ) -> Columns:
         """Each configured reference's first plot filed as that reference's in its scan (out
         of the batch); the rest of the batch, to wait for the scan's calibration."""
-        rows: dict[str, int] = {}
-        for i, t in enumerate(labels):
-            if t is not None and t in references and t not in scan.references and t not in rows:
-                rows[t] = i
-        if not rows:
+        found = set(labels).intersection(references).difference(scan.references)
+        if not found:
             return batch
-        for t, i in rows.items():
+        rows = sorted(labels.index(t) for t in found)  # each one's first row, in row order
+        for i in rows:
+            t = labels[i]
+            assert t is not None
             scan.references[t] = ReferencePlot(batch, i, t)
-        return Plots.without(batch, list(rows.values()))
+        return Plots.without(batch, rows)
 
     def _rows(
         self,

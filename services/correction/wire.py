@@ -69,7 +69,8 @@ def corrected(
     )
     data["status"] = filled(n, corr.status.value)
     data["reason"] = filled(n, corr.reason)
-    nulls = dict(zip(at.rho_names, np.isnan(rho), strict=True))  # rho: none without ε₂
+    no_rho = np.isnan(rho)  # rho: none without ε₂
+    nulls = dict(zip(at.rho_names, no_rho, strict=True)) if np.count_nonzero(no_rho) else {}
     if altitude is not None:
         nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
     out = Columns.checked(
