@@ -713,15 +713,25 @@ _JSON_TYPES = {"float": (float, int), "int": (int,), "str": (str,), "matrix": (l
 
 
 def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
+    """A columnar message's sensor_id and scan, validated strictly (a sensor_id that passed
+    before, and a scan that is an int >= 0, at once)."""
     if doc.get("schema_version") != COLUMNAR_VERSION:
         raise DecodeError("unknown_schema_version", f"{model.__name__}.schema_version must be 2")
+    sensor_id, scan = doc.get("sensor_id"), doc.get("scan")
+    if type(sensor_id) is str and sensor_id in _good_sensors and type(scan) is int and scan >= 0:
+        return sensor_id, scan
     try:
         sensor_id = _IDENTIFIER.validate_python(doc.get("sensor_id"), strict=True)
         scan = _COUNT.validate_python(doc.get("scan"), strict=True)
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
         raise DecodeError("schema", f"{model.__name__}: {err['msg']}") from None
+    if len(_good_sensors) < 100_000:
+        _good_sensors.add(sensor_id)
     return sensor_id, scan
+
+
+_good_sensors: set[str] = set()  # sensor ids that passed (bounded)
 
 
 def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Columns:
@@ -851,7 +861,8 @@ def encode_arrow(columns: Columns) -> bytes:
     each column made from its array as it is (a nullable float's NaN a null), then the end of
     the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
     data = columns.data
-    plan = _arrow_out(columns.model, tuple(data))
+    keys = tuple(data)
+    plan = _arrow_out(columns.model, keys)
     arrays = []
     for name, kind, nullable in plan.columns:
         v = data[name]
@@ -865,12 +876,22 @@ def encode_arrow(columns: Columns) -> bytes:
             offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
     batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
-    meta = {**plan.meta, "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
-    schema = plan.schema.with_metadata(meta)
-    return b"".join((schema.serialize(), batch.serialize(), _END_OF_STREAM))
+    head = _schema_message(columns.model, keys, columns.sensor_id, columns.scan)
+    return b"".join((head, batch.serialize(), _END_OF_STREAM))
 
 
 _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
+
+
+@lru_cache(maxsize=64)
+def _schema_message(
+    model: type[Message], keys: tuple[str, ...], sensor_id: str, scan: int
+) -> bytes:
+    """The schema message of a stream of these columns of one sensor's scan (kept for the few
+    latest scans: the parts of a scan that is written as its plots come share it)."""
+    plan = _arrow_out(model, keys)
+    meta = {**plan.meta, "sensor_id": sensor_id, "scan": str(scan)}
+    return plan.schema.with_metadata(meta).serialize().to_pybytes()
 
 
 @dataclass(frozen=True)

@@ -172,6 +172,8 @@ class CorrectionEngine:
         for k in filed:
             if k in rec.open:
                 rec.open[k].complete = True
+        if not refused:
+            return []
         ids = scan.data["plot_id"].tolist()
         return [(ids[row], exc) for row, exc in refused]
 

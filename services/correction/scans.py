@@ -76,7 +76,7 @@ class Plots:
         """A batch without these rows."""
         keep = np.ones(len(batch), dtype=bool)
         keep[rows] = False
-        return batch.select(keep)
+        return batch.select(np.flatnonzero(keep))  # (indices: cheaper than a mask a column)
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,20 +215,26 @@ class SensorRecord:
         targets = batch.data.get("target_id")
         if targets is not None:
             labels = targets.tolist()
-            if not scan.labelled:
-                scan.labelled = any(t is not None for t in labels)
-            if scan.calibration is None:
-                batch = self._take_references(scan, batch, labels, references)
+            names = set(labels)
+            names.discard(None)
+            scan.labelled |= bool(names)
+            if scan.calibration is None and names:
+                batch = self._take_references(scan, batch, labels, names, references)
         scan.pending.add(batch)
         return {k}, []
 
     @staticmethod
     def _take_references(
-        scan: OpenScan, batch: Columns, labels: list[str | None], references: Collection[str]
+        scan: OpenScan,
+        batch: Columns,
+        labels: list[str | None],
+        names: set[str],
+        references: Collection[str],
     ) -> Columns:
         """Each configured reference's first plot filed as that reference's in its scan (out
-        of the batch); the rest of the batch, to wait for the scan's calibration."""
-        found = set(labels).intersection(references).difference(scan.references)
+        of the batch: its rows' `labels`, the labels in it `names`); the rest of the batch, to
+        wait for the scan's calibration."""
+        found = names.intersection(references).difference(scan.references)
         if not found:
             return batch
         rows = sorted(labels.index(t) for t in found)  # each one's first row, in row order

@@ -46,13 +46,13 @@ def corrected(
     altitude = plots.data.get("altitude_m")
     at = _layout(channels, altitude is not None)
     tau = float(corr.time_offset_s)
-    block = np.empty((at.rows, n))
+    block = np.zeros((at.rows, n))  # (the covariance off its diagonal)
     np.subtract(plots.data["t_s"], tau, out=block[at.t])
     block[at.z] = corr.z.T
-    np.maximum(block[at.z.start], 0.0, out=block[at.z.start])  # a range is never negative
+    range_m = block[at.z.start]
+    np.maximum(range_m, 0.0, out=range_m)  # a range is never negative
     if altitude is not None:
         block[at.altitude] = altitude
-    block[at.covariance] = 0.0
     block[at.covariance][:: channels + 1] = corr.variance.T
     block[at.systematic] = corr.systematic.T
     block[at.tau] = tau
