@@ -745,8 +745,7 @@ def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Column
     if not isinstance(doc, dict):
         raise DecodeError("not_an_object", f"{model.__name__}: not a JSON object")
     columns = spec(ROWS[model])
-    known = {"schema_version", *SCALARS, *(c.name for c in columns)}
-    unknown = sorted(set(doc) - known)
+    unknown = sorted(doc.keys() - _fields(model))
     if unknown:
         raise DecodeError("unknown_field", f"{model.__name__}.{unknown[0]}: not a column")
     sensor_id, scan = _scalars(doc, model)
@@ -763,6 +762,26 @@ def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Column
     return _from_lists(model, sensor_id, scan, lists)
 
 
+@cache
+def _fields(model: type[Message]) -> frozenset[str]:
+    """The fields of a columnar message: its scalars and its columns."""
+    return frozenset(("schema_version", *SCALARS, *(c.name for c in spec(ROWS[model]))))
+
+
+@lru_cache(maxsize=_PLANS)
+def _list_plan(
+    model: type[Message], names: tuple[str, ...]
+) -> tuple[tuple[Column, ...], tuple[tuple[TypeAdapter[Any], tuple[Column, ...]], ...]]:
+    """Of a message with the columns `names`: those columns (the model's order), and those of
+    each kind with the kind's validator."""
+    present = tuple(c for c in spec(ROWS[model]) if c.name in names)
+    kinds = tuple(
+        (adapter, tuple(c for c in present if c.kind == kind))
+        for kind, adapter in _ELEMENTS.items()
+    )
+    return present, tuple((adapter, cs) for adapter, cs in kinds if cs)
+
+
 def _from_lists(
     model: type[Message], sensor_id: str, scan: int, lists: dict[str, list[Any]]
 ) -> Columns:
@@ -775,13 +794,9 @@ def _from_lists(
     (n,) = lengths
     if n > MAX_ROWS:
         raise DecodeError("too_large", f"{n} rows > {MAX_ROWS}")
-    present = [c for c in spec(ROWS[model]) if c.name in lists]
-    order = {c.name: i for i, c in enumerate(present)}
+    present, of_kinds = _list_plan(model, tuple(lists))
     wrong: list[tuple[int, RowRefusal]] = []  # (column, refusal): the first column first
-    for kind, adapter in _ELEMENTS.items():
-        of_kind = [c for c in present if c.kind == kind]
-        if not of_kind:
-            continue
+    for adapter, of_kind in of_kinds:
         try:
             adapter.validate_python([lists[c.name] for c in of_kind], strict=True)
         except ValidationError as exc:
@@ -794,7 +809,7 @@ def _from_lists(
                 if v[i] is not None:
                     v[i] = None
                     what = RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}")
-                    wrong.append((order[c.name], what))
+                    wrong.append((present.index(c), what))
     data: dict[str, np.ndarray] = {}
     nulls: dict[str, np.ndarray] = {}
     floats = [c.name for c in present if c.kind == "float"]

@@ -74,9 +74,10 @@ class Plots:
     @staticmethod
     def without(batch: Columns, rows: list[int]) -> Columns:
         """A batch without these rows."""
-        keep = np.ones(len(batch), dtype=bool)
+        keep = np.empty(len(batch), dtype=bool)
+        keep.fill(True)  # (np.ones costs more, on a scan's few rows)
         keep[rows] = False
-        return batch.select(np.flatnonzero(keep))  # (indices: cheaper than a mask a column)
+        return batch.select(keep)
 
 
 @dataclass(frozen=True, slots=True)
