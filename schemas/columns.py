@@ -270,7 +270,7 @@ class Columns:
         m = _stack(data, names) if block is None else block
         bounds = _bounds(model, names, len(m))
         inside = (m >= bounds.lo) & (m <= bounds.hi)
-        good = bool(inside.all())
+        good = np.count_nonzero(inside) == inside.size  # (`all` costs more on a few rows)
         if not good and nulls:
             good = bool((inside | (_nulls(data, names, nulls, m.shape) & bounds.nullable)).all())
         ids = data["plot_id"]
@@ -601,7 +601,11 @@ def concat(parts: list[Columns]) -> Columns:
     first = parts[0]
     if len(parts) == 1:
         return first
-    data: dict[str, np.ndarray] = {}
+    keys = first.data.keys()
+    if all(p.data.keys() == keys for p in parts):  # the usual case: a column an array each
+        data = {k: np.concatenate([p.data[k] for p in parts]) for k in keys}
+        return Columns(first.model, first.sensor_id, first.scan, data)
+    data = {}
     for c in spec(ROWS[first.model]):
         arrays = [p.data.get(c.name) for p in parts]
         if all(a is None for a in arrays):
@@ -710,15 +714,25 @@ _JSON_TYPES = {"float": (float, int), "int": (int,), "str": (str,), "matrix": (l
 
 
 def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
+    """A columnar message's sensor_id and scan, validated strictly (a sensor_id that passed
+    before, and a scan that is an int >= 0, at once)."""
     if doc.get("schema_version") != COLUMNAR_VERSION:
         raise DecodeError("unknown_schema_version", f"{model.__name__}.schema_version must be 2")
+    sensor_id, scan = doc.get("sensor_id"), doc.get("scan")
+    if type(sensor_id) is str and sensor_id in _good_sensors and type(scan) is int and scan >= 0:
+        return sensor_id, scan
     try:
         sensor_id = _IDENTIFIER.validate_python(doc.get("sensor_id"), strict=True)
         scan = _COUNT.validate_python(doc.get("scan"), strict=True)
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
         raise DecodeError("schema", f"{model.__name__}: {err['msg']}") from None
+    if len(_good_sensors) < 100_000:
+        _good_sensors.add(sensor_id)
     return sensor_id, scan
+
+
+_good_sensors: set[str] = set()  # sensor ids that passed (bounded)
 
 
 def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Columns:
@@ -732,8 +746,7 @@ def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Column
     if not isinstance(doc, dict):
         raise DecodeError("not_an_object", f"{model.__name__}: not a JSON object")
     columns = spec(ROWS[model])
-    known = {"schema_version", *SCALARS, *(c.name for c in columns)}
-    unknown = sorted(set(doc) - known)
+    unknown = sorted(doc.keys() - _fields(model))
     if unknown:
         raise DecodeError("unknown_field", f"{model.__name__}.{unknown[0]}: not a column")
     sensor_id, scan = _scalars(doc, model)
@@ -750,6 +763,26 @@ def decode_json(model: type[Message], payload: bytes, doc: Any = None) -> Column
     return _from_lists(model, sensor_id, scan, lists)
 
 
+@cache
+def _fields(model: type[Message]) -> frozenset[str]:
+    """The fields of a columnar message: its scalars and its columns."""
+    return frozenset(("schema_version", *SCALARS, *(c.name for c in spec(ROWS[model]))))
+
+
+@lru_cache(maxsize=_PLANS)
+def _list_plan(
+    model: type[Message], names: tuple[str, ...]
+) -> tuple[tuple[Column, ...], tuple[tuple[TypeAdapter[Any], tuple[Column, ...]], ...]]:
+    """Of a message with the columns `names`: those columns (the model's order), and those of
+    each kind with the kind's validator."""
+    present = tuple(c for c in spec(ROWS[model]) if c.name in names)
+    kinds = tuple(
+        (adapter, tuple(c for c in present if c.kind == kind))
+        for kind, adapter in _ELEMENTS.items()
+    )
+    return present, tuple((adapter, cs) for adapter, cs in kinds if cs)
+
+
 def _from_lists(
     model: type[Message], sensor_id: str, scan: int, lists: dict[str, list[Any]]
 ) -> Columns:
@@ -762,13 +795,9 @@ def _from_lists(
     (n,) = lengths
     if n > MAX_ROWS:
         raise DecodeError("too_large", f"{n} rows > {MAX_ROWS}")
-    present = [c for c in spec(ROWS[model]) if c.name in lists]
-    order = {c.name: i for i, c in enumerate(present)}
+    present, of_kinds = _list_plan(model, tuple(lists))
     wrong: list[tuple[int, RowRefusal]] = []  # (column, refusal): the first column first
-    for kind, adapter in _ELEMENTS.items():
-        of_kind = [c for c in present if c.kind == kind]
-        if not of_kind:
-            continue
+    for adapter, of_kind in of_kinds:
         try:
             adapter.validate_python([lists[c.name] for c in of_kind], strict=True)
         except ValidationError as exc:
@@ -781,7 +810,7 @@ def _from_lists(
                 if v[i] is not None:
                     v[i] = None
                     what = RowRefusal(i, None, "wrong_type", f"{c.name}: {err['msg']}")
-                    wrong.append((order[c.name], what))
+                    wrong.append((present.index(c), what))
     data: dict[str, np.ndarray] = {}
     nulls: dict[str, np.ndarray] = {}
     floats = [c.name for c in present if c.kind == "float"]
@@ -848,7 +877,8 @@ def encode_arrow(columns: Columns) -> bytes:
     each column made from its array as it is (a nullable float's NaN a null), then the end of
     the stream: what `RecordBatchStreamWriter` writes, byte for byte."""
     data = columns.data
-    plan = _arrow_out(columns.model, tuple(data))
+    keys = tuple(data)
+    plan = _arrow_out(columns.model, keys)
     arrays = []
     for name, kind, nullable in plan.columns:
         v = data[name]
@@ -862,12 +892,22 @@ def encode_arrow(columns: Columns) -> bytes:
             offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
     batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
-    meta = {**plan.meta, "sensor_id": columns.sensor_id, "scan": str(columns.scan)}
-    schema = plan.schema.with_metadata(meta)
-    return b"".join((schema.serialize(), batch.serialize(), _END_OF_STREAM))
+    head = _schema_message(columns.model, keys, columns.sensor_id, columns.scan)
+    return b"".join((head, batch.serialize(), _END_OF_STREAM))
 
 
 _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
+
+
+@lru_cache(maxsize=64)
+def _schema_message(
+    model: type[Message], keys: tuple[str, ...], sensor_id: str, scan: int
+) -> bytes:
+    """The schema message of a stream of these columns of one sensor's scan (kept for the few
+    latest scans: the parts of a scan that is written as its plots come share it)."""
+    plan = _arrow_out(model, keys)
+    meta = {**plan.meta, "sensor_id": sensor_id, "scan": str(scan)}
+    return plan.schema.with_metadata(meta).serialize().to_pybytes()
 
 
 @dataclass(frozen=True)
