@@ -13,7 +13,7 @@ degrees: `to_bearing` and `from_bearing` convert either way for each `AzimuthCon
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
@@ -60,12 +60,19 @@ class Site:
 
     local_m: tuple[float, ...] | None = (0.0, 0.0, 0.0)
     geodetic: tuple[float, float, float] | None = None
+    # local_m as (x, y, z), z 0 when not given: what `local` subtracts, made once
+    _origin: Array | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.local_m is None and self.geodetic is None:
             raise ValueError("give the site locally, geodetically, or both")
         if self.local_m is not None and len(self.local_m) not in (2, 3):
             raise ValueError(f"a local site is (x, y) or (x, y, z), got {self.local_m}")
+        if self.local_m is not None:
+            origin = np.zeros(3)
+            origin[: len(self.local_m)] = self.local_m
+            origin.flags.writeable = False
+            object.__setattr__(self, "_origin", origin)
 
     def local(self, position: ArrayLike, frame: Frame) -> Array:
         """A position (..., 3) in `frame` -> the site's ENU (..., 3)."""
@@ -76,11 +83,9 @@ class Site:
             lat, lon, alt = self.geodetic
             enu = pymap3d.ecef2enu(p[..., 0], p[..., 1], p[..., 2], lat, lon, alt)
             return np.stack(enu, axis=-1).astype(np.float64)
-        if self.local_m is None:
+        if self._origin is None:
             raise ValueError("a fix in the local frame needs the site's local position")
-        origin = np.zeros(3)
-        origin[: len(self.local_m)] = self.local_m
-        return p - origin
+        return p - self._origin
 
     def local_velocity(self, v: ArrayLike, frame: Frame) -> Array:
         """A velocity (..., 3) in `frame` -> the site's ENU axes."""

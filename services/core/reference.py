@@ -8,8 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from errxfer.services.core.geometry import cartesian_to_polar
-from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.core.geometry import wrap_angle
 
 Array = NDArray[np.float64]
 
@@ -67,10 +66,24 @@ def _stack(arrays: list[Array], axis: int) -> Array:
     copy; with the new axis first (unbatched references), the same array made by one `np.array`
     call (np.stack costs several times more on a few numbers)."""
     if len(arrays) == 1:
-        return np.expand_dims(np.asarray(arrays[0]), axis)
+        a = np.asarray(arrays[0])
+        return a[(..., None) + (slice(None),) * (-axis - 1)]
     if np.ndim(arrays[0]) + 1 + axis == 0:
         return np.array(arrays, dtype=np.float64)
     return np.stack([np.asarray(a) for a in arrays], axis=axis)
+
+
+def select(ref: Reference, index: int | list[int]) -> Reference:
+    """The references `index` of stacked ones (`stack_references`), on the reference axis M: a
+    list keeps the axis (those rows, in that order), an int removes it (that one reference)."""
+    return Reference(
+        z=ref.z[..., index, :],
+        sigma=ref.sigma[..., index, :],
+        gps_m=ref.gps_m[..., index, :],
+        gps_sigma_m=ref.gps_sigma_m[..., index],
+        rate=None if ref.rate is None else ref.rate[..., index, :],
+        gps_sigma_z_m=None if ref.gps_sigma_z_m is None else ref.gps_sigma_z_m[..., index],
+    )
 
 
 def polar_rate(p_m: Array, v_mps: Array) -> Array:
@@ -95,28 +108,39 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
     δ_φ1 = φ₁ - atan2(z₁, d₁) (d the ground range). A 2-D radar given a 3-D GPS position
     measures slant range: δ_r1 = r₁ - √(x₁² + y₁² + z₁²), and its bearing as above.
 
+    (r = √(d² + z²) and θ, φ by atan2 in every quadrant: the paper's θ = arcsin(y / r) is only
+    right for x >= 0; `geometry.cartesian_to_polar`.)
+
     Returns δ₁ (..., n) and var v (..., n): the plot's variance plus the GPS error seen in each
     channel. With a 2-D position an isotropic σ_g gives σ_g² in range and σ_g²/r² in bearing;
     with a 3-D one, with vertical σ_z, σ_g²·cos²φ + σ_z²·sin²φ in range, σ_g²/d² in bearing and
-    (σ_g²·sin²φ + σ_z²·cos²φ)/r² in elevation.
+    (σ_g²·sin²φ + σ_z²·cos²φ)/r² in elevation, where cos²φ = d²/r² and sin²φ = z²/r².
     """
-    polar = cartesian_to_polar(ref.gps_m)
-    if np.any(polar[..., 0] <= 0):
+    p = np.asarray(ref.gps_m, dtype=np.float64)
+    x, y = p[..., 0], p[..., 1]
+    d2 = x * x + y * y
+    three = p.shape[-1] == 3
+    z2 = p[..., 2] * p[..., 2] if three else 0.0
+    r2 = d2 + z2
+    r = np.sqrt(r2)
+    if r.size and np.fmin.reduce(r, axis=None) <= 0:
         raise ValueError(f"GPS position at the radar site: {ref.gps_m}")
-    n = ref.z.shape[-1]
-    delta = wrap_channels(ref.z - polar[..., :n])
-    g2 = np.square(np.asarray(ref.gps_sigma_m, dtype=np.float64))
-    r = polar[..., 0]
-    if polar.shape[-1] == 2:
-        gps_var = np.empty(polar.shape)
-        gps_var[..., 0] = g2
-        gps_var[..., 1] = g2 / r**2
-    else:
-        g2 = g2 * np.ones_like(r)
-        sz = ref.gps_sigma_m if ref.gps_sigma_z_m is None else ref.gps_sigma_z_m
-        z2 = np.square(np.asarray(sz, dtype=np.float64)) * np.ones_like(r)
-        c2, s2 = np.cos(polar[..., 2]) ** 2, np.sin(polar[..., 2]) ** 2
-        gps_var = np.stack(
-            [g2 * c2 + z2 * s2, g2 / (r**2 * c2), (g2 * s2 + z2 * c2) / r**2], axis=-1
-        )
-    return delta, np.square(ref.sigma) + gps_var[..., :n]
+    plot = np.asarray(ref.z, dtype=np.float64)
+    n = plot.shape[-1]
+    delta = np.empty(np.broadcast_shapes(plot.shape, (*r.shape, n)))
+    np.subtract(plot[..., 0], r, out=delta[..., 0])
+    delta[..., 1] = wrap_angle(plot[..., 1] - np.arctan2(y, x))
+    if n == 3:
+        np.subtract(plot[..., 2], np.arctan2(p[..., 2], np.sqrt(d2)), out=delta[..., 2])
+    var = np.empty(delta.shape)
+    np.square(ref.sigma, out=var)
+    g2 = np.square(ref.gps_sigma_m)
+    var[..., 1] += g2 / d2
+    if not three:
+        var[..., 0] += g2
+        return delta, var
+    s2 = g2 if ref.gps_sigma_z_m is None else np.square(ref.gps_sigma_z_m)
+    var[..., 0] += (g2 * d2 + s2 * z2) / r2
+    if n == 3:
+        var[..., 2] += (g2 * z2 + s2 * d2) / (r2 * r2)
+    return delta, var

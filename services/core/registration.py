@@ -16,6 +16,7 @@ correction can say it in the `bias_only` reason.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -131,7 +132,7 @@ class GpsHistory:
             hi += 1
         fixes = [self._fixes[i] for i in range(lo, hi + 1)]
         t = np.array([f.t_s for f in fixes])
-        xy = np.array([f.position for f in fixes])
+        xy = np.array([(f.x_m, f.y_m, f.z_m) for f in fixes])
         dt = t - t.mean()
         return np.asarray((dt @ (xy - xy.mean(axis=0))) / (dt @ dt))
 
@@ -164,9 +165,12 @@ class GpsHistory:
                 Verdict.STALE, detail=f"GPS fixes {worst:.3f} s from the plot (max {max_age_s} s)"
             )
         w = (t_s - fi.t_s) / (fj.t_s - fi.t_s)
-        position = (1 - w) * fi.position + w * fj.position
-        sigma = float(np.hypot((1 - w) * fi.sigma_m, w * fj.sigma_m))
-        sigma_z = float(np.hypot((1 - w) * fi.vertical_sigma_m, w * fj.vertical_sigma_m))
+        u = 1.0 - w
+        position = np.array(
+            [u * fi.x_m + w * fj.x_m, u * fi.y_m + w * fj.y_m, u * fi.z_m + w * fj.z_m]
+        )
+        sigma = math.hypot(u * fi.sigma_m, w * fj.sigma_m)
+        sigma_z = math.hypot(u * fi.vertical_sigma_m, w * fj.vertical_sigma_m)
         return self._registered(position, sigma, sigma_z, v)
 
     def _registered(

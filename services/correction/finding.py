@@ -27,6 +27,7 @@ reference's GPS at the radar's site).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -38,16 +39,12 @@ from errxfer.services.core.association import clearly_nearest, gate_threshold, m
 from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
 from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
-from errxfer.services.core.reference import (
-    Reference,
-    polar_rate,
-    reference_error,
-    stack_references,
-)
+from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.correction.gps import GpsIntake, near_site
 from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
+from errxfer.services.correction.wire import SIGMA, Z
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -130,22 +127,22 @@ class ReferenceFinder:
         if candidates is None:
             return None
         plots, dropped = candidates
-        built: list[tuple[ReferencePlot, Reference]] = []
+        ids = [r for r in self.gps.references if r in plots]
+        items = [plots[r] for r in ids]
         refused: list[tuple[RadarPlot, Refused]] = []
-        for ref_id in self.gps.references:
-            if ref_id not in plots:
-                continue
-            plot, reg = plots[ref_id]
-            made = self._registered(rec, plot, reg)
-            if isinstance(made, Reference):
-                built.append((plot, made))
-                continue
-            reason, refusal = made
-            dropped[ref_id] = reason
-            if refusal is not None:
-                refused.append((plot.plot(), refusal))
+        plot_arrays = np.array([plot.arrays(rec.channels) for plot, _ in items]).reshape(
+            len(items), 2, rec.channels
+        )
+        z, sigma = plot_arrays[:, 0], plot_arrays[:, 1]
+        refs, kept, failed = self._built(rec, [reg for _, reg in items], z, sigma, True)
+        for i, (why, at_site) in sorted(failed.items()):
+            plot = items[i][0]
+            dropped[ids[i]] = reason = f"reference {plot.target_id}: {why}"
+            if at_site:
+                refused.append((plot.plot(), Refused("at_site", reason)))
+        built = [items[i][0] for i in kept]
         used: list[Used] = []
-        verdicts, stacked, error = self._trusted(rec, built)
+        verdicts, error = self._trusted(rec, built, refs)
         for verdict in verdicts:
             if isinstance(verdict, Used):
                 used.append(verdict)
@@ -153,7 +150,7 @@ class ReferenceFinder:
                 dropped[verdict[0]] = verdict[1]
         if len(used) < len(built):  # the used ones' rows of the stacks
             rows = [i for i, v in enumerate(verdicts) if isinstance(v, Used)]
-            stacked = stack_references([built[i][1] for i in rows]) if rows else None
+            refs = select(refs, rows) if rows and refs is not None else None
             error = (error[0][rows], error[1][rows]) if rows and error else None
         if len(dropped) > 1:
             order = {r: i for i, r in enumerate(self.gps.references)}
@@ -162,7 +159,7 @@ class ReferenceFinder:
         reason = (
             "" if used else summary(list(dropped.values())) or f"no reference in scan {scan.scan}"
         )
-        return Found(t_s, reason, tuple(used), dropped, tuple(refused), stacked, error)
+        return Found(t_s, reason, tuple(used), dropped, tuple(refused), refs, error)
 
     def _labelled(
         self, scan: OpenScan
@@ -202,50 +199,112 @@ class ReferenceFinder:
             and not self.gps.silent(ref_id, scan.opened_at)
         )
 
-    def _registered(
-        self, rec: SensorRecord, plot: ReferencePlot, reg: Registered
-    ) -> Reference | tuple[str, Refused | None]:
-        """The reference of a plot with its GPS registered, refused at the radar's site, in the
-        radar's frame; or why not (and the refusal, for a GPS at the site)."""
-        assert reg.position_m is not None
-        local = self._local(rec, reg.position_m, reg)
-        if not isinstance(local, str):
-            name, least = f"the site of {rec.sensor_id}", self.config.min_site_range_m
-            near = near_site(local, name, least)
-            if near is not None:  # defended at intake too (`GpsIntake.take`)
-                reason = f"reference {plot.target_id}: GPS {near}"
-                return reason, Refused("at_site", reason)
-        built = self._reference(rec, plot, reg)
-        if isinstance(built, str):
-            return f"reference {plot.target_id}: {built}", None
-        return built
+    def _built(
+        self,
+        rec: SensorRecord,
+        regs: list[Registered],
+        z: np.ndarray,
+        sigma: np.ndarray,
+        site_check: bool,
+    ) -> tuple[Reference | None, list[int], dict[int, tuple[str, bool]]]:
+        """The references of k plots, z and sigma (k, n), with their GPS registered (`regs`, each
+        OK), in the radar's own east-north-up frame: stacked (k', n) for those that can be built,
+        with their indices among the k; and for the others why not (and whether that is their GPS
+        at the radar's site, within `min_site_range_m`, checked with `site_check`: a refusal).
+
+        A 3-D radar, and a 2-D one whose range is slant range (unless in `ground_range`), get
+        the fix's 3-D position: the reference's slant range then comes from its height against
+        the site's. A local fix without a height takes `default_altitude_m` (its sigma
+        `sigma_default_altitude_m`, its climb 0); a 3-D radar needs the fix's own.
+
+        Each position is converted into the radar's frame once (`Site.local`, the fixes of a
+        frame together), as the reference will use it; the site's distance is checked on it,
+        horizontally for a fix without a height of its own (a default altitude does not take a
+        fix away from the site; a local fix's x, y do not depend on its height)."""
+        cfg, channels, k = self.config, rec.channels, len(regs)
+        failed: dict[int, tuple[str, bool]] = {}
+        if not k:
+            return None, [], failed
+        dims = 2 if channels == 2 and rec.sensor_id in cfg.ground_range else 3
+        site = cfg.site(rec.sensor_id)
+        rows: list[tuple[float, ...]] = []  # x, y, z in the fix's frame, σ, σ_z
+        own_height: list[bool] = []
+        velocities: list[np.ndarray | None] = []
+        for i, reg in enumerate(regs):
+            assert reg.position_m is not None
+            assert reg.sigma_m is not None
+            x, y, height = reg.position_m.tolist()
+            own = not math.isnan(height)
+            v_mps, sz = reg.v_mps, reg.sigma_z_m
+            if dims == 3 and not own:
+                if channels == 3:
+                    failed[i] = ("a 3-D radar needs GPS fixes with a height (z_m or alt_m)", False)
+                else:
+                    height, sz = cfg.default_altitude_m, cfg.sigma_default_altitude_m
+                    v_mps = None if v_mps is None else np.array([v_mps[0], v_mps[1], 0.0])
+            rows.append((x, y, height, reg.sigma_m, reg.sigma_m if sz is None else sz))
+            own_height.append(own)
+            velocities.append(v_mps)
+        table, frames = np.array(rows), [reg.frame for reg in regs]
+        groups = dict.fromkeys(frames)
+        local = np.empty((k, 3)) if len(groups) > 1 else table[:, :3]
+        for frame in groups:
+            members = [i for i, f in enumerate(frames) if f is frame]
+            try:
+                if len(groups) == 1:  # all at once
+                    local = site.local(local, frame)
+                else:
+                    local[members] = site.local(table[members, :3], frame)
+            except ValueError as exc:
+                failed.update({i: (str(exc), False) for i in members if i not in failed})
+                continue
+            for i in members if site_check else ():
+                lx, ly, lz = local[i].tolist()
+                lz = lz if own_height[i] else math.nan
+                at = near_site(lx, ly, lz, f"the site of {rec.sensor_id}", cfg.min_site_range_m)
+                if at is not None:  # defended at intake too (`GpsIntake.take`)
+                    failed[i] = (f"GPS {at}", True)
+        kept = [i for i in range(k) if i not in failed]
+        if not kept:
+            return None, kept, failed
+        if len(kept) < k:
+            local, z, sigma, table = local[kept], z[kept], sigma[kept], table[kept]
+        p = local[:, :dims]
+        rate = None
+        if any(velocities[i] is not None for i in kept):
+            v = np.zeros((len(kept), 3))
+            for j, i in enumerate(kept):
+                vi = velocities[i]
+                if vi is not None:
+                    v[j] = site.local_velocity(vi, frames[i])
+            rate = polar_rate(p, v[:, :dims])[:, :channels]
+            rate[[velocities[i] is None for i in kept]] = 0.0
+        reference = Reference(z, sigma, p, table[:, 3], rate, table[:, 4])
+        return reference, kept, failed
 
     def _trusted(
-        self, rec: SensorRecord, built: list[tuple[ReferencePlot, Reference]]
-    ) -> tuple[
-        list[Used | tuple[str, str]], Reference | None, tuple[np.ndarray, np.ndarray] | None
-    ]:
-        """Each reference (its plot, and the reference built from it) used when trusted
-        (`_trust`) and not earlier than the sensor's last calibration; or its id and why not.
-        Their errors δ₁ⁱ, var vᵢ (eq. (4)) and the estimate δ̄₁ⁱ at their geometry are computed
-        once for all of them, stacked (M, n): returned with the verdicts, the references
-        stacked and their errors."""
-        if not built:
-            return [], None, None
-        refs = stack_references([r for _, r in built])
+        self, rec: SensorRecord, plots: list[ReferencePlot], refs: Reference | None
+    ) -> tuple[list[Used | tuple[str, str]], tuple[np.ndarray, np.ndarray] | None]:
+        """Each reference (its plot, and its row of the references built from them, `refs`)
+        used when trusted (`_trust`) and not earlier than the sensor's last calibration; or its
+        id and why not. Their errors δ₁ⁱ, var vᵢ (eq. (4)), the estimate δ̄₁ⁱ at their geometry
+        and their innovations are computed once for all of them, stacked (M, n): returned with
+        the verdicts, the errors."""
+        if refs is None:
+            return [], None
         try:
             delta, var_v = reference_error(refs)
         except ValueError:  # (a GPS at the site itself): the first such reference's own error
-            for _, reference in built:
-                reference_error(reference)
+            for i in range(len(plots)):
+                reference_error(select(refs, i))
             raise
         est, est_var = at_reference(self.config.transfer, rec.state.calibration, refs.z, refs.rate)
+        innovation, var = wrap_channels(delta - est), var_v + est_var
         last = rec.state.last_update_s
         out: list[Used | tuple[str, str]] = []
-        for i, (plot, _) in enumerate(built):
+        for i, plot in enumerate(plots):
             ref_id, t_s = plot.target_id, plot.t_s
-            error = (delta[i], var_v[i])
-            trust = self._trust(rec, ref_id, error, (est[i], est_var[i]), t_s)
+            trust = self._trust(rec, ref_id, (innovation[i], var[i]), est[i], t_s)
             if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
                 out.append((ref_id, f"reference {ref_id}: {trust.reason}"))
@@ -253,19 +312,20 @@ class ReferenceFinder:
                 out.append((ref_id, f"scan at t={t_s} s is before the last update at {last} s"))
             else:
                 out.append(Used(ref_id, plot, trust))
-        return out, refs, (delta, var_v)
+        return out, (delta, var_v)
 
     def _trust(
         self,
         rec: SensorRecord,
         ref_id: str,
-        error: tuple[np.ndarray, np.ndarray],
-        estimate: tuple[np.ndarray, np.ndarray],
+        innovation: tuple[np.ndarray, np.ndarray],
+        est: np.ndarray,
         t_s: float,
     ) -> Trust:
-        """Whether a sample of reference `ref_id` (its error δ and var v, `reference_error`; the
-        estimate δ̄ before the update at its geometry and var δ̄, `at_reference`) is trusted, or
-        why not (a GPS jump, a wrong label), against that reference's own level.
+        """Whether a sample of reference `ref_id` (its innovation ν = δ - δ̄, wrapped, and its
+        var v + var δ̄: its error δ and var v, `reference_error`, against the estimate δ̄ before
+        the update at its geometry, `est`, and var δ̄, `at_reference`) is trusted, or why not (a
+        GPS jump, a wrong label), against that reference's own level.
 
         The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
         geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
@@ -287,15 +347,14 @@ class ReferenceFinder:
         var m, so that a spoofed first sample does not become the level the later ones are
         judged by. So that a genuine reference beyond that prior is not refused forever, its
         `trust_after`-th consecutive sample refused so is taken (`SensorRecord.untrusted`)."""
-        (delta, var_v), (est, est_var) = error, estimate
         known = rec.trust.get(ref_id)
         level = known or self._trust_level.init((rec.channels,))
         cal = self.config.transfer.calibrator
         count = cal.count(rec.state.calibration)
         if count == 0:  # no estimate yet: no innovation
             return Trust(None, level, est)
-        innovation, var = wrap_channels(delta - est), var_v + est_var
-        updated, prior = self._trust_level.update(level, innovation, var, 0.0)
+        nu, var = innovation
+        updated, prior = self._trust_level.update(level, nu, var, 0.0)
         taken = Trust(None, updated, est)
         if count < self.config.trust_after:
             return taken
@@ -305,7 +364,12 @@ class ReferenceFinder:
         var_m = self._new_level_var[rec.channels] if known is None else prior.variance
         last = rec.state.last_update_s
         drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
-        d2 = float((np.square(innovation - m) / (var + var_m + drift)).sum())
+        d2 = sum(
+            (a - b) ** 2 / (v + w + q)
+            for a, b, v, w, q in zip(
+                nu.tolist(), m.tolist(), var.tolist(), var_m.tolist(), drift.tolist(), strict=True
+            )
+        )
         gate = self._trust_gate[rec.channels]
         if known is None:
             refused = rec.untrusted.pop(ref_id, 0) + (d2 > gate)
@@ -321,55 +385,6 @@ class ReferenceFinder:
             return taken
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
         return Trust(f"{reason} not used", level, est)
-
-    def _local(
-        self, rec: SensorRecord, position_m: np.ndarray, reg: Registered
-    ) -> np.ndarray | str:
-        """A position (3,) in the frame of the fix `reg` in the radar's own east-north-up frame
-        (site subtracted, or the geodetic fix converted), or why that cannot be."""
-        try:
-            return self.config.site(rec.sensor_id).local(position_m, reg.frame)
-        except ValueError as exc:
-            return str(exc)
-
-    def _reference(
-        self, rec: SensorRecord, plot: ReferencePlot, reg: Registered
-    ) -> Reference | str:
-        """The reference's plot and its registered GPS fix in the radar's own east-north-up
-        frame (`_local`), or why that cannot be.
-
-        A 3-D radar, and a 2-D one whose range is slant range (unless in `ground_range`), get
-        the fix's 3-D position: the reference's slant range then comes from its height against
-        the site's. A local fix without a height takes `default_altitude_m` (its sigma
-        `sigma_default_altitude_m`, its climb 0); a 3-D radar needs the fix's own."""
-        assert reg.position_m is not None
-        assert reg.sigma_m is not None
-        cfg, sensor_id, channels = self.config, rec.sensor_id, rec.channels
-        dims = 2 if channels == 2 and sensor_id in cfg.ground_range else 3
-        position, v_mps, sigma_z = reg.position_m, reg.v_mps, reg.sigma_z_m
-        if dims == 3 and not np.isfinite(position[2]):
-            if channels == 3:
-                return "a 3-D radar needs GPS fixes with a height (z_m or alt_m)"
-            position = np.array([position[0], position[1], cfg.default_altitude_m])
-            v_mps = None if v_mps is None else np.array([v_mps[0], v_mps[1], 0.0])
-            sigma_z = cfg.sigma_default_altitude_m
-        local = self._local(rec, position, reg)
-        if isinstance(local, str):
-            return local
-        p = local[:dims]
-        try:
-            v = None if v_mps is None else cfg.site(sensor_id).local_velocity(v_mps, reg.frame)
-        except ValueError as exc:
-            return str(exc)
-        z, sigma = plot.arrays(channels)
-        return Reference(
-            z=z,
-            sigma=sigma,
-            gps_m=p,
-            gps_sigma_m=np.asarray(reg.sigma_m),
-            rate=None if v is None else polar_rate(p, v[:dims])[:channels],
-            gps_sigma_z_m=None if sigma_z is None else np.asarray(sigma_z),
-        )
 
     def _gate(
         self, rec: SensorRecord, scan: OpenScan
@@ -395,6 +410,9 @@ class ReferenceFinder:
         calibrated = cal.count(rec.state.calibration) > 0
         batch = plots.columns()
         times = batch.data["t_s"].tolist()
+        z = np.column_stack([batch.data[name] for name in Z[rec.channels]]).astype(np.float64)
+        sigma = np.column_stack([batch.data[name] for name in SIGMA[rec.channels]])
+        sigma = sigma.astype(np.float64)
         chosen: dict[str, tuple[int, Registered]] = {}
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
@@ -402,14 +420,14 @@ class ReferenceFinder:
             if any(self._waits(ref_id, r, scan) for r in regs):
                 return None
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
-            found = [self._reference(rec, ReferencePlot(batch, i, ref_id), regs[i]) for i in ok]
-            usable = [(i, f) for i, f in zip(ok, found, strict=True) if isinstance(f, Reference)]
-            if not usable:
-                detail = next((f for f in found if isinstance(f, str)), regs[0].detail)
+            candidates, kept, failed = self._built(
+                rec, [regs[i] for i in ok], z[ok], sigma[ok], False
+            )
+            if candidates is None:
+                detail = failed[min(failed)][0] if failed else regs[0].detail
                 dropped[ref_id] = f"reference {ref_id}: {detail}"
                 continue
-            ok = [i for i, _ in usable]
-            candidates = stack_references([f for _, f in usable])
+            ok = [ok[j] for j in kept]
             delta, var_v = reference_error(candidates)
             if calibrated:
                 est, est_var = at_reference(

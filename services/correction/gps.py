@@ -34,16 +34,16 @@ def at_site(
             p = site.local(position_m, frame)
         except ValueError:
             continue
-        near = near_site(p, name, min_range_m)
+        x, y, z = p.tolist()
+        near = near_site(x, y, z, name, min_range_m)
         if near is not None:
             return near
     return None
 
 
-def near_site(local_m: np.ndarray, name: str, min_range_m: float) -> str | None:
-    """Where a position (3,) in a site's own frame (z NaN if unknown) lies within `min_range_m`
-    of it, the range r = |p| (horizontal without a height), or None."""
-    x, y, z = local_m.tolist()
+def near_site(x: float, y: float, z: float, name: str, min_range_m: float) -> str | None:
+    """Where a position (x, y, z) in a site's own frame (z NaN if unknown) lies within
+    `min_range_m` of it, the range r = |p| (horizontal without a height), or None."""
     r = math.hypot(x, y) if math.isnan(z) else math.hypot(x, y, z)
     if r < min_range_m:
         return f"{r:.1f} m from {name} (within {min_range_m:g} m)"
