@@ -127,7 +127,8 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
         raise ValueError(f"GPS position at the radar site: {ref.gps_m}")
     plot = np.asarray(ref.z, dtype=np.float64)
     n = plot.shape[-1]
-    delta = np.empty(np.broadcast_shapes(plot.shape, (*r.shape, n)))
+    shape = (*r.shape, n)
+    delta = np.empty(shape if plot.shape == shape else np.broadcast_shapes(plot.shape, shape))
     np.subtract(plot[..., 0], r, out=delta[..., 0])
     delta[..., 1] = wrap_angle(plot[..., 1] - np.arctan2(y, x))
     if n == 3:

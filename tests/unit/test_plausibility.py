@@ -108,12 +108,12 @@ def test_a_reference_at_the_site_found_when_calibrating_is_rejected_and_its_scan
 
 
 class FailingFinder(ReferenceFinder):
-    """A stand-in for a bug no check foresaw: building scan 20's reference raises."""
+    """A stand-in for a bug no check foresaw: judging scan 20's reference raises."""
 
-    def _reference(self, rec, plot, reg):
-        if plot.scan == 20:
+    def _trusted(self, rec, plots, refs):
+        if any(plot.scan == 20 for plot in plots):
             raise RuntimeError("a bug")
-        return super()._reference(rec, plot, reg)
+        return super()._trusted(rec, plots, refs)
 
 
 def test_an_exception_in_a_scan_is_contained_to_that_scan():
