@@ -70,7 +70,9 @@ class Trust:
         this geometry (`estimate`: δ̄₁ at this reference after the scan's update), so that it
         stays the level of the innovations against the estimate in use (a parameter switched
         on moves the estimate at once; the level moves with it)."""
-        return dataclasses.replace(self.level, mean=self.level.mean - (estimate - self.estimate))
+        level = self.level
+        mean = level.mean - (estimate - self.estimate)
+        return ForgettingState(level.weight_sum, level.variance_sum, mean, level.n)
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,14 +178,16 @@ class ReferenceFinder:
         ):
             return None
         plots: dict[str, tuple[ReferencePlot, Registered]] = {}
-        dropped = {r: f"no plot of reference {r} in scan {scan.scan}" for r in refs}
-        for ref_id, plot in scan.references.items():
+        found = scan.references
+        dropped = {
+            r: f"no plot of reference {r} in scan {scan.scan}" for r in refs if r not in found
+        }
+        for ref_id, plot in found.items():
             reg = self.gps.at(ref_id, plot.t_s)
             if self._waits(ref_id, reg, scan):
                 return None
             if reg.verdict is Verdict.OK:
                 plots[ref_id] = (plot, reg)
-                dropped.pop(ref_id, None)
             else:
                 dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
         return plots, dropped
@@ -399,7 +403,8 @@ class ReferenceFinder:
         reference is the plot in the chi-square gate that is clearly the nearest
         (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
         not wrong. A plot that two references choose is neither's (they are too close to tell
-        apart in this scan)."""
+        apart in this scan). The reference's GPS is registered once to each distinct plot time
+        (a feed that stamps its plots with the scan's time needs one registration a scan)."""
         if not (scan.complete or scan.timed_out):
             return None
         plots = scan.pending
@@ -416,9 +421,10 @@ class ReferenceFinder:
         chosen: dict[str, tuple[int, Registered]] = {}
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
-            regs = [self.gps.at(ref_id, t_s) for t_s in times]
-            if any(self._waits(ref_id, r, scan) for r in regs):
+            at = {t_s: self.gps.at(ref_id, t_s) for t_s in dict.fromkeys(times)}  # once a time
+            if any(self._waits(ref_id, r, scan) for r in at.values()):
                 return None
+            regs = [at[t_s] for t_s in times]
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
             candidates, kept, failed = self._built(
                 rec, [regs[i] for i in ok], z[ok], sigma[ok], False
