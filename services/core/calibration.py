@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from functools import cache
 from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
@@ -90,7 +91,13 @@ class Calibrator(ABC, Generic[S]):
 
         taken by `update` as one sample of that variance. Its weight a splits as aᵢ = a·wᵢ (the
         Prior's weight is (*B, M, n), its variance P⁻ (*B, n)): δ̄ = (1 - a)·δ̄⁻ + Σ aᵢ·δᵢ. N
-        independent references of equal variance cut var δ_s, and so the estimate's, N-fold."""
+        independent references of equal variance cut var δ_s, and so the estimate's, N-fold.
+        One reference (M = 1) is its own GLS mean: w = 1, var δ_s = Σ_v, a₁ = a, no solve."""
+        if delta.shape[-2] == 1:
+            state, prior = self.update(
+                state, delta[..., 0, :], covariance[..., 0, 0], dt_s, geometry
+            )
+            return state, Prior(prior.variance, prior.weight[..., None, :])
         w, var = gls_weights(covariance)
         fused = np.einsum("...cm,...mc->...c", w, delta)
         state, prior = self.update(state, fused, var, dt_s, geometry)
@@ -178,17 +185,18 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
         geometry: Geometry | None = None,
     ) -> tuple[ForgettingState, Prior]:
         lam = self.factor
-        prior_var = _ratio(state.variance_sum, state.weight_sum**2)
-        a_prev = lam * state.weight_sum
-        weight_sum = a_prev + 1.0
+        weight_sum = lam * state.weight_sum + 1.0
         weight = 1.0 / weight_sum
         mean = state.mean + weight * (delta - state.mean)
         variance_sum = lam**2 * state.variance_sum + variance
         new = ForgettingState(weight_sum, variance_sum, mean, state.n + 1)
-        return new, Prior(variance=prior_var, weight=weight)
+        return new, Prior(variance=self.estimate(state)[1], weight=weight)
 
     def estimate(self, state: ForgettingState) -> tuple[Array, Array]:
-        return state.mean, _ratio(state.variance_sum, state.weight_sum**2)
+        """δ̄ and var δ̄ = B/A² (inf before the first sample; A >= 1 after it)."""
+        if state.n == 0:
+            return state.mean, np.full(state.mean.shape, np.inf)
+        return state.mean, state.variance_sum / np.square(state.weight_sum)
 
     def time_offset_s(self, state: ForgettingState) -> Array:
         return np.zeros(state.mean.shape[:-1])
@@ -333,8 +341,7 @@ class RandomWalkKalman(Calibrator[KalmanState]):
     ) -> tuple[KalmanState, Prior]:
         if dt_s < 0:
             raise ValueError(f"time step must be >= 0, got {dt_s}")
-        q = per_channel(self.process_noise, state.variance.shape[-1])
-        p_prior = state.variance + q * dt_s
+        p_prior = state.variance + self.process_variance(dt_s, state.variance.shape[-1])
         gain = p_prior / (p_prior + variance)
         bias = state.bias + gain * (delta - state.bias)
         new = KalmanState(bias=bias, variance=(1.0 - gain) * p_prior, n=state.n + 1)
@@ -347,10 +354,18 @@ class RandomWalkKalman(Calibrator[KalmanState]):
         return np.zeros(state.bias.shape[:-1])
 
     def process_variance(self, dt_s: float, channels: int) -> Array:
-        return per_channel(self.process_noise, channels) * dt_s
+        return _per_channel(self.process_noise, channels) * dt_s
 
     def count(self, state: KalmanState) -> int:
         return state.n
+
+
+@cache
+def _per_channel(values: tuple[float, float], n: int) -> Array:
+    """`per_channel` of a configured (range, bearing) pair, made once per pair and n (read-only)."""
+    out = per_channel(values, n)
+    out.flags.writeable = False
+    return out
 
 
 def gls_weights(covariance: Array) -> tuple[Array, Array]:
@@ -376,11 +391,3 @@ def _broadcast(est: Array, var: Array, z: Array) -> tuple[Array, Array]:
     out = np.empty((2, *shape))
     out[0], out[1] = est, var
     return out[0], out[1]
-
-
-def _ratio(num: Array, den: Array) -> Array:
-    """num / den, inf where den is 0 (no sample yet)."""
-    out = np.empty(np.broadcast(num, den).shape)
-    out.fill(np.inf)
-    np.divide(num, den, out=out, where=den > 0)
-    return out

@@ -127,8 +127,10 @@ def distance_m(points_m: Array, reference: Reference) -> Array:
 def reference_covariance(config: TransferConfig[S], reference: Reference, var_v: Array) -> Array:
     """Σ_v (*B, n, M, M) of the references' vᵢ = nᵢ - gᵢ per channel: var vᵢ (*B, M, n) on the
     diagonal, κ(ρ(dᵢⱼ))·σᵢ·σⱼ off it, dᵢⱼ between their GPS positions (GPS errors independent;
-    a fixed ρ needs no distance)."""
+    a fixed ρ needs no distance; one reference: its var v₁ alone)."""
     n, m = reference.z.shape[-1], var_v.shape[-2]
+    if m == 1:
+        return np.swapaxes(var_v, -1, -2)[..., None]
     d = None if config.rho is not None else distance_m(reference.gps_m[..., :n], reference)
     _, kappa = config.kappa_at(d, n)  # (n,), or (*B, M, M, n)
     kappa = kappa[:, None, None] if kappa.ndim == 1 else np.moveaxis(kappa, -1, -3)

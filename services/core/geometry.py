@@ -17,13 +17,14 @@ Array = NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
 
 
-def wrap_angle(angle_rad: ArrayLike) -> Array:
-    """Wrap an angle or an angle difference to (-π, π].
+def wrap_angle(angle_rad: ArrayLike, out: Array | None = None) -> Array:
+    """Wrap an angle or an angle difference to (-π, π] (into `out` if given: it may be the
+    angle itself).
 
     a - 2π·ceil((a - π) / 2π): π stays π, and -π maps to π.
     """
     a = np.asarray(angle_rad, dtype=np.float64)
-    return a - TWO_PI * np.ceil((a - np.pi) / TWO_PI)
+    return np.subtract(a, TWO_PI * np.ceil((a - np.pi) / TWO_PI), out=out)
 
 
 def polar_to_cartesian(

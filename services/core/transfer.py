@@ -66,8 +66,13 @@ class CorrelationModel(StrEnum):
 
 def wrap_channels(v: ArrayLike) -> Array:
     """Wrap the bearing channel (index 1 of the last axis) to (-π, π]; range is left as it is."""
-    out = np.array(v, dtype=np.float64)
-    out[..., BEARING] = wrap_angle(out[..., BEARING])
+    return _wrapped(np.array(v, dtype=np.float64))
+
+
+def _wrapped(out: Array) -> Array:
+    """`out` (a new array) with its bearing channel wrapped in place (`wrap_channels`)."""
+    bearing = out[..., BEARING]
+    wrap_angle(bearing, out=bearing)
     return out
 
 
@@ -93,7 +98,7 @@ def correlation_coefficient(rho: ArrayLike, model: CorrelationModel) -> Array:
 
 def separate(delta: ArrayLike, systematic: ArrayLike) -> Array:
     """Eq. (6): ε₁(k) = δ₁(k) - δ̄₁(k)."""
-    return wrap_channels(np.subtract(delta, systematic, dtype=np.float64))
+    return _wrapped(np.subtract(delta, systematic, dtype=np.float64))
 
 
 def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
@@ -109,7 +114,7 @@ def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
     """Eq. (13): ẑ₂(k) = z₂(k) - δ̄₂(k) - ε₂(k)."""
-    return wrap_channels(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
+    return _wrapped(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
 
 
 def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
