@@ -129,15 +129,20 @@ def reference_covariance(config: TransferConfig[S], reference: Reference, var_v:
     diagonal, κ(ρ(dᵢⱼ))·σᵢ·σⱼ off it, dᵢⱼ between their GPS positions (GPS errors independent;
     a fixed ρ needs no distance; one reference: its var v₁ alone)."""
     n, m = reference.z.shape[-1], var_v.shape[-2]
+    var = var_v.swapaxes(-1, -2)  # (*B, n, M)
     if m == 1:
-        return np.swapaxes(var_v, -1, -2)[..., None]
-    d = None if config.rho is not None else distance_m(reference.gps_m[..., :n], reference)
-    _, kappa = config.kappa_at(d, n)  # (n,), or (*B, M, M, n)
-    kappa = kappa[:, None, None] if kappa.ndim == 1 else np.moveaxis(kappa, -1, -3)
-    sigma = np.swapaxes(reference.sigma, -1, -2)  # (*B, n, M)
+        return var[..., None]
+    ch = config.channels(n)
+    if ch.kappa is None:
+        _, kappa = config.kappa_at(distance_m(reference.gps_m[..., :n], reference), n)
+        kappa = np.moveaxis(kappa, -1, -3)  # (*B, n, M, M)
+    else:
+        kappa = ch.kappa[:, None, None]
+    sigma = reference.sigma.swapaxes(-1, -2)  # (*B, n, M)
     cov = kappa * sigma[..., :, None] * sigma[..., None, :]
-    cov[..., np.arange(m), np.arange(m)] = np.swapaxes(var_v, -1, -2)
-    return np.asarray(cov)
+    diagonal = np.arange(m)
+    cov[..., diagonal, diagonal] = var
+    return cov
 
 
 def systematic_at(config: TransferConfig[S], calibration: S, z: Array) -> tuple[Array, Array]:
@@ -345,17 +350,23 @@ def _scan_systematic(
     scan_cal: ScanCalibration[S], config: TransferConfig[S]
 ) -> tuple[Array, Array] | None:
     """δ̄₂ = C·δ̄₁ and C²·var δ̄₁ (*B, 1, n), the same at every plot of the scan where the
-    calibrator's own C is I (`Calibrator.uniform`: δ̄₁ at the scan's first reference where it
-    has references, else its estimate); None where each plot has its own (`systematic_at`)."""
+    calibrator's own C is I (`Calibrator.uniform`, δ̄₁ its `_scan_estimate`); None where each
+    plot has its own (`systematic_at`)."""
     cal = config.calibrator
     if not cal.uniform:
         return None
-    if scan_cal.estimate is None or scan_cal.estimate_var is None:
-        own, var = (x[..., None, :] for x in cal.estimate(scan_cal.calibration))
-    else:
-        own, var = scan_cal.estimate[..., :1, :], scan_cal.estimate_var[..., :1, :]
+    own, var = _scan_estimate(scan_cal, cal)
     ch = config.channels(own.shape[-1])
     return tr.transfer_systematic(ch.c, own), ch.c2 * var
+
+
+def _scan_estimate(scan_cal: ScanCalibration[S], cal: Calibrator[S]) -> tuple[Array, Array]:
+    """δ̄₁ and var δ̄₁ (*B, 1, n) of a calibrator whose own C is I: at the scan's first
+    reference where it has references, else the calibration's estimate."""
+    if scan_cal.estimate is None or scan_cal.estimate_var is None:
+        own, var = cal.estimate(scan_cal.calibration)
+        return own[..., None, :], var[..., None, :]
+    return scan_cal.estimate[..., :1, :], scan_cal.estimate_var[..., :1, :]
 
 
 def _scan_arrays(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> ScanArrays:
@@ -395,11 +406,12 @@ def _nearest_gains(scan: ScanArrays, config: TransferConfig[S]) -> ScanArrays:
 
 
 def _systematic(prepared: Prepared, calibration: S, z: Array) -> tuple[Array, Array]:
-    """δ̄₂ and its variance at plots z (*B, N, n): the scan's own where it is the same at every
-    plot, else each plot's (`systematic_at`)."""
+    """δ̄₂ (*B, N, n) and its variance at plots z (*B, N, n): the scan's own where it is the
+    same at every plot (its variance (*B, 1, n) then, which broadcasts so), else each plot's
+    (`systematic_at`)."""
     if prepared.systematic is None or prepared.systematic_var is None:
         return systematic_at(prepared.config, calibration, z)
-    return _full(prepared.systematic, z.shape), _full(prepared.systematic_var, z.shape)
+    return _full(prepared.systematic, z.shape), prepared.systematic_var
 
 
 def _full(x: Array, shape: tuple[int, ...]) -> Array:
@@ -465,29 +477,28 @@ def apply_scans(
         raise ValueError(f"{len(z)} plots for scans of {list(counts)} plots")
     if len(scan_cals) == 1:
         return [apply(scan_cals[0], z, sigma, config)]
+    k_scans = len(scan_cals)
     edges = np.cumsum([0, *counts]).tolist()
-    spans = [slice(edges[k], edges[k + 1]) for k in range(len(scan_cals))]
+    spans = [slice(edges[k], edges[k + 1]) for k in range(k_scans)]
+    which = np.repeat(np.arange(k_scans), counts)  # each plot's scan
     var2 = np.square(sigma)
-    systematic, systematic_var = np.zeros_like(z), np.zeros_like(z)
-    random, var, rho = np.zeros_like(z), var2.copy(), np.full_like(z, np.nan)
+    systematic, systematic_var = _systematic_of_scans(scan_cals, config, z, which, spans)
+    random, var, rho = np.zeros_like(z), var2 + systematic_var, np.full_like(z, np.nan)
     nearest = np.zeros(len(z), dtype=np.intp)
     groups: dict[int, list[int]] = {}  # the scans with a random transfer, by their M
     for k, sc in enumerate(scan_cals):
-        if sc.status is Status.UNCORRECTED or not counts[k]:
-            continue
-        rows, own = spans[k], _scan_systematic(sc, config)
-        if own is None:
-            systematic[rows], systematic_var[rows] = systematic_at(config, sc.calibration, z[rows])
-        else:
-            systematic[rows], systematic_var[rows] = own
-        if sc.random is None:
-            var[rows] += systematic_var[rows]
-        else:
+        if sc.random is not None and counts[k]:
             groups.setdefault(sc.random.eps1.shape[-2], []).append(k)
     for scans in groups.values():
-        at = np.concatenate([np.arange(edges[k], edges[k + 1]) for k in scans])
-        which = np.repeat(np.arange(len(scans)), [counts[k] for k in scans])
-        at_plot = _at_plots([_scan_arrays(scan_cals[k], config) for k in scans], which, config)
+        at: slice | NDArray[np.intp]
+        if len(scans) == k_scans:  # all of them: every plot, in order
+            at, of_group = slice(None), which
+        else:
+            position = np.full(k_scans, -1)
+            position[scans] = np.arange(len(scans))
+            at = np.flatnonzero(position[which] >= 0)
+            of_group = position[which[at]]
+        at_plot = _at_plots([_scan_arrays(scan_cals[k], config) for k in scans], of_group, config)
         r, v, p, i = _transferred(
             at_plot,
             z[at, None, :],
@@ -509,6 +520,35 @@ def apply_scans(
         parts = (z_hat[rows], var[rows], systematic[rows], random[rows], rho[rows])
         out.append(Correction(*parts, status, reason, tau, near))
     return out
+
+
+def _systematic_of_scans(
+    scan_cals: Sequence[ScanCalibration[S]],
+    config: TransferConfig[S],
+    z: Array,
+    which: NDArray[np.intp],
+    spans: list[slice],
+) -> tuple[Array, Array]:
+    """δ̄₂ and C²·var δ̄₁ (N, n) at plots z of K scans (unbatched), each plot of scan `which`
+    (N,), rows `spans[k]` of scan k: 0 for a scan not calibrated yet. Where the calibrator's
+    own C is I, the scans' δ̄₁ (`_scan_estimate`) stacked (K, n) and taken at each plot; else
+    each scan's plots' own (`systematic_at`)."""
+    cal = config.calibrator
+    ch = config.channels(z.shape[-1])
+    if cal.uniform:
+        none = np.zeros((1, z.shape[-1]))
+        own = [
+            (none, none) if sc.status is Status.UNCORRECTED else _scan_estimate(sc, cal)
+            for sc in scan_cals
+        ]
+        est = np.concatenate([e for e, _ in own])
+        est_var = np.concatenate([v for _, v in own])
+        return tr.transfer_systematic(ch.c, est)[which], (ch.c2 * est_var)[which]
+    systematic, systematic_var = np.zeros_like(z), np.zeros_like(z)
+    for sc, rows in zip(scan_cals, spans, strict=True):
+        if sc.status is not Status.UNCORRECTED and rows.stop > rows.start:
+            systematic[rows], systematic_var[rows] = systematic_at(config, sc.calibration, z[rows])
+    return systematic, systematic_var
 
 
 def _at_plots(
@@ -546,7 +586,8 @@ def _transferred(
         index = np.argmin(d, axis=-1)
     if scan.random is not None and scan.cross is not None and scan.variance is not None:
         random = _take(scan.random, index)  # the nearest reference's gains alone: `prepare`
-        var = var2 - 2.0 * sigma * _take(scan.cross, index) + _take(scan.variance, index)
+        cross, variance = _take(scan.cross, index, False), _take(scan.variance, index, False)
+        var = var2 - 2.0 * sigma * cross + variance
         rho_nearest = _full(config.rho_at(None, n), z.shape)
     else:
         assert scan.ref_sigma is not None
@@ -567,10 +608,11 @@ def _transferred(
     return random, var, rho_nearest, index
 
 
-def _take(x: Array, index: NDArray[np.intp]) -> Array:
-    """x (*B, M, n) at each plot's reference `index` (*B, N): (*B, N, n)."""
+def _take(x: Array, index: NDArray[np.intp], full: bool = True) -> Array:
+    """x (*B, M, n) at each plot's reference `index` (*B, N): (*B, N, n), a new array; with one
+    reference and not `full`, x itself (*B, 1, n), which broadcasts so (for arithmetic)."""
     if x.shape[-2] == 1:
-        return _full(x, (*index.shape, x.shape[-1]))
+        return _full(x, (*index.shape, x.shape[-1])) if full else x
     return np.asarray(np.take_along_axis(x, index[..., None], axis=-2))
 
 
