@@ -101,7 +101,7 @@ class Calibrator(ABC, Generic[S]):
         w, var = gls_weights(covariance)
         fused = np.einsum("...cm,...mc->...c", w, delta)
         state, prior = self.update(state, fused, var, dt_s, geometry)
-        return state, Prior(prior.variance, prior.weight[..., None, :] * np.swapaxes(w, -1, -2))
+        return state, Prior(prior.variance, prior.weight[..., None, :] * w.swapaxes(-1, -2))
 
     @abstractmethod
     def estimate(self, state: S) -> tuple[Array, Array]: ...

@@ -304,7 +304,7 @@ def calibrate(
     cov = reference_covariance(config, references, var_v)
     geometry = Geometry(references.z, references.rate)
     calibration, prior = cal.update_many(state.calibration, delta, cov, dt, geometry)
-    estimate, estimate_var = at_reference(config, calibration, references.z, references.rate)
+    estimate, estimate_var = cal.at(calibration, geometry)  # `at_reference`
     random = RandomTransfer(
         reference=references,
         eps1=tr.separate(delta, estimate),
