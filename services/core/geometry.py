@@ -17,14 +17,13 @@ Array = NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
 
 
-def wrap_angle(angle_rad: ArrayLike, out: Array | None = None) -> Array:
-    """Wrap an angle or an angle difference to (-π, π] (into `out` if given: it may be the
-    angle itself).
+def wrap_angle(angle_rad: ArrayLike) -> Array:
+    """Wrap an angle or an angle difference to (-π, π].
 
     a - 2π·ceil((a - π) / 2π): π stays π, and -π maps to π.
     """
     a = np.asarray(angle_rad, dtype=np.float64)
-    return np.subtract(a, TWO_PI * np.ceil((a - np.pi) / TWO_PI), out=out)
+    return a - TWO_PI * np.ceil((a - np.pi) / TWO_PI)
 
 
 def polar_to_cartesian(

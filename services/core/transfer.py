@@ -70,9 +70,8 @@ def wrap_channels(v: ArrayLike) -> Array:
 
 
 def _wrapped(out: Array) -> Array:
-    """`out` (a new array) with its bearing channel wrapped in place (`wrap_channels`)."""
-    bearing = out[..., BEARING]
-    wrap_angle(bearing, out=bearing)
+    """`out` (a new array) with its bearing channel wrapped (`wrap_channels`), in it."""
+    out[..., BEARING] = wrap_angle(out[..., BEARING])
     return out
 
 
