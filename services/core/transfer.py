@@ -66,7 +66,11 @@ class CorrelationModel(StrEnum):
 
 def wrap_channels(v: ArrayLike) -> Array:
     """Wrap the bearing channel (index 1 of the last axis) to (-π, π]; range is left as it is."""
-    out = np.array(v, dtype=np.float64)
+    return _wrapped(np.array(v, dtype=np.float64))
+
+
+def _wrapped(out: Array) -> Array:
+    """`out` (a new array) with its bearing channel wrapped (`wrap_channels`), in it."""
     out[..., BEARING] = wrap_angle(out[..., BEARING])
     return out
 
@@ -93,7 +97,7 @@ def correlation_coefficient(rho: ArrayLike, model: CorrelationModel) -> Array:
 
 def separate(delta: ArrayLike, systematic: ArrayLike) -> Array:
     """Eq. (6): ε₁(k) = δ₁(k) - δ̄₁(k)."""
-    return wrap_channels(np.subtract(delta, systematic, dtype=np.float64))
+    return _wrapped(np.subtract(delta, systematic, dtype=np.float64))
 
 
 def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
@@ -109,7 +113,7 @@ def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
     """Eq. (13): ẑ₂(k) = z₂(k) - δ̄₂(k) - ε₂(k)."""
-    return wrap_channels(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
+    return _wrapped(np.subtract(np.subtract(z, systematic, dtype=np.float64), random))
 
 
 def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
@@ -269,8 +273,7 @@ def corrected_variance(
     t = np.asarray(total, dtype=np.float64)
     lag_a = np.asarray(lag, dtype=np.float64)
     p = np.asarray(prior_var, dtype=np.float64)
-    calib = np.zeros(np.broadcast(lag_a, p).shape)
-    np.multiply(lag_a**2, p, out=calib, where=lag_a != 0)
+    calib = lag_a**2 * np.where(lag_a != 0, p, 0.0)  # 0 where L = 0, whatever P⁻ (inf)
     quad = np.einsum("...i,...ij,...j->...", t, np.asarray(cov_v, dtype=np.float64), t)
     cross = np.asarray(cross_cov, dtype=np.float64)
     return np.asarray(np.asarray(var_target) - 2.0 * (t * cross).sum(axis=-1) + quad + calib)
