@@ -248,6 +248,7 @@ class Columns:
         nulls: dict[str, np.ndarray],
         refused: Iterable[RowRefusal] = (),
         block: np.ndarray | None = None,
+        valid: frozenset[str] = frozenset(),
     ) -> Columns:
         """The rows of data that the row model would take; the others refused, with the row
         model's reason (the first that applies: missing, not finite, out of range, identifier,
@@ -257,7 +258,10 @@ class Columns:
         true of the same floats), which NaN never is and an infinity is not either (the widest
         bounds are the finite floats'). The reasons are sought only when something fails.
         `block`: that block already (`stack_rows`; data's float columns views of its rows),
-        when the caller wrote the columns into it, to spare the copy."""
+        when the caller wrote the columns into it, to spare the copy. `valid`: the plot_id and
+        string columns the caller took from a message checked so already, or made of values
+        that cannot break the model (an enum's): not judged again (the float block always
+        is)."""
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
@@ -266,7 +270,7 @@ class Columns:
             )
         refused = tuple(refused)
         plan = _plan(model)
-        names, strings = _judged(model, tuple(data))
+        names, strings = _judged(model, tuple(data), valid)
         m = _stack(data, names) if block is None else block
         bounds = _bounds(model, names, len(m))
         inside = (m >= bounds.lo) & (m <= bounds.hi)
@@ -278,7 +282,7 @@ class Columns:
         if (
             good
             and not refused
-            and not (n and ids.min() < 0)
+            and ("plot_id" in valid or not (n and ids.min() < 0))
             and all(_bad_strings(c, data[c.name]) is None for c in strings)
             and not (model is RadarScanColumns and _repeats(ids))
         ):
@@ -484,13 +488,13 @@ def _plan(model: type[Message]) -> _Plan:
 
 @lru_cache(maxsize=_PLANS)
 def _judged(
-    model: type[Message], keys: tuple[str, ...]
+    model: type[Message], keys: tuple[str, ...], valid: frozenset[str]
 ) -> tuple[tuple[str, ...], tuple[Column, ...]]:
     """Of a message with the columns `keys`: its float and matrix columns (the plan's order),
-    and its string columns."""
+    and its string columns to judge (those not `valid`)."""
     plan = _plan(model)
     return tuple(k for k in plan.names if k in keys), tuple(
-        c for c in plan.strings if c.name in keys
+        c for c in plan.strings if c.name in keys and c.name not in valid
     )
 
 

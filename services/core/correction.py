@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cache
 from typing import Any, Generic, NamedTuple, TypeVar
 
 import numpy as np
@@ -98,13 +99,15 @@ class TransferConfig(Generic[S]):
 
 @dataclass(frozen=True, slots=True)
 class Channels:
-    """A transfer's constants per channel (n,): C = diag(c) and c², the fixed ρ and its κ, or
-    eq. (1)'s α (`per_channel`: a 3-D radar's elevation takes the bearing's values)."""
+    """A transfer's constants per channel (n,): C = diag(c) and c², the fixed ρ, its κ and the
+    paper's gain √ρ·C (eqs. (11)-(12)), or eq. (1)'s α (`per_channel`: a 3-D radar's elevation
+    takes the bearing's values)."""
 
     c: Array
     c2: Array
     rho: Array | None
     kappa: Array | None
+    gain: Array | None
     alpha: Array | None
 
     @staticmethod
@@ -112,8 +115,9 @@ class Channels:
         c = per_channel(config.c, n)
         rho = None if config.rho is None else per_channel(config.rho, n)
         kappa = None if rho is None else tr.correlation_coefficient(rho, config.correlation)
+        gain = None if rho is None else tr.paper_gain(rho, c)
         alpha = None if config.alpha_per_m is None else per_channel(config.alpha_per_m, n)
-        return Channels(c, c**2, rho, kappa, alpha)
+        return Channels(c, c**2, rho, kappa, gain, alpha)
 
 
 def distance_m(points_m: Array, reference: Reference) -> Array:
@@ -385,24 +389,31 @@ def _scan_arrays(scan_cal: ScanCalibration[S], config: TransferConfig[S]) -> Sca
 def _nearest_gains(scan: ScanArrays, config: TransferConfig[S]) -> ScanArrays:
     """`scan` (*B, ...) with the gains that are the nearest reference's alone made once, per
     reference j (`ScanArrays`), where the gain is the paper's at a fixed ρ: `_kriged` of one
-    target nearest to each reference j in turn, without noise (σ₂ = 0: var E less σ₂² - 2·Tᵀc);
-    else `scan` as it is (the gains are each plot's own)."""
+    target nearest to each reference j in turn, without noise (σ₂ = 0: var E less σ₂² - 2·Tᵀc,
+    terms not computed); else `scan` as it is (the gains are each plot's own)."""
     if scan.eps1 is None or scan.ref_sigma is None:
         return scan
-    lead, (m, n) = scan.eps1.shape[:-2], scan.eps1.shape[-2:]
+    m, n = scan.eps1.shape[-2:]
     ch = config.channels(n)
     if config.gain is not tr.Gain.PAPER or ch.rho is None or ch.kappa is None:
         return scan
     assert scan.covariance is not None
     assert scan.prior_var is not None
     assert scan.weight is not None
-    each = np.eye(m, dtype=bool)  # target j's nearest reference is j
-    no_cross, no_var = np.zeros((*lead, m, n, m)), np.zeros((*lead, m, n))
+    each = _identity(m)  # target j's nearest reference is j
     arrays = (scan.eps1, scan.covariance, scan.prior_var, scan.weight)
-    random, variance, total = _kriged(arrays, config, no_cross, no_var, ch.rho, each, None)
-    kappa_sigma = ch.kappa[:, None] * np.swapaxes(scan.ref_sigma, -1, -2)  # κ·σᵢ (*B, n, M)
+    random, variance, total = _kriged(arrays, config, None, None, None, each, None)
+    kappa_sigma = ch.kappa[:, None] * scan.ref_sigma.swapaxes(-1, -2)  # κ·σᵢ (*B, n, M)
     cross = (total * kappa_sigma[..., None, :, :]).sum(axis=-1)
     return ScanArrays(scan.gps_m, scan.estimate_var, random=random, cross=cross, variance=variance)
+
+
+@cache
+def _identity(m: int) -> NDArray[np.bool_]:
+    """The one-hot (M, M) of M targets each nearest to its own reference (read-only: shared)."""
+    each = np.eye(m, dtype=bool)
+    each.flags.writeable = False
+    return each
 
 
 def _systematic(prepared: Prepared, calibration: S, z: Array) -> tuple[Array, Array]:
@@ -686,9 +697,9 @@ def _at_nearest(x: Array, nearest: NDArray[np.bool_]) -> Array:
 def _kriged(
     scan: tuple[Array, Array, Array, Array],
     config: TransferConfig[S],
-    cross: Array,
-    var_target: Array,
-    rho_nearest: Array,
+    cross: Array | None,
+    var_target: Array | None,
+    rho_nearest: Array | None,
     nearest: NDArray[np.bool_],
     exclude: Array | None,
 ) -> tuple[Array, Array, Array]:
@@ -696,19 +707,25 @@ def _kriged(
     `cross` (*B, N, n, M) with the references' vᵢ, from a scan's ε₁ⁱ (*B, M, n), Σ_v (*B, n, M,
     M), P⁻ (*B, n) and aᵢ (*B, M, n) (`scan`): ε₂ = Σ Gᵢ·ε₁ⁱ and var E (*B, N, n), and the
     total gains T (*B, N, n, M) (`transfer`). The paper's gain is √ρ·C on the `nearest`
-    reference (one-hot (*B, N, M)), `rho_nearest` (*B, N, n) the ρ to it; the kriging's leaves
-    out the reference `exclude` (one-hot (N, 1, M)) names."""
+    reference (one-hot (*B, N, M)), `rho_nearest` (*B, N, n) the ρ to it (None: the transfer's
+    fixed ρ, whose gain is made once, `Channels.gain`); the kriging's leaves out the reference
+    `exclude` (one-hot (N, 1, M)) names. `cross` and `var_target` None: targets without noise
+    (zero variance and covariance: var E without their terms, `transfer.corrected_variance`)."""
     eps1, covariance, prior_var, weight = scan
-    c = config.channels(var_target.shape[-1]).c
+    ch = config.channels(eps1.shape[-1])
+    c = ch.c
     cov = covariance[..., None, :, :, :]
     p_prior = prior_var[..., None, :]
-    a = np.swapaxes(weight, -1, -2)[..., None, :, :]
+    a = weight.swapaxes(-1, -2)[..., None, :, :]
     if config.gain is tr.Gain.PAPER:
-        gain = tr.paper_gain(rho_nearest, c)[..., None] * nearest[..., None, :]
+        paper = ch.gain if rho_nearest is None else tr.paper_gain(rho_nearest, c)
+        assert paper is not None
+        gain = paper[..., None] * nearest[..., None, :]
     else:
+        assert cross is not None
         gain = tr.mmse_gain(cov, cross, c, p_prior, a, exclude)
     total, lag = tr.total_gain(gain, c, a)
-    random = tr.transfer_random(gain, np.swapaxes(eps1, -1, -2)[..., None, :, :])
+    random = tr.transfer_random(gain, eps1.swapaxes(-1, -2)[..., None, :, :])
     return random, tr.corrected_variance(var_target, cross, cov, total, lag, p_prior), total
 
 

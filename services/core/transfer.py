@@ -258,8 +258,8 @@ def total_gain(gain: ArrayLike, c: ArrayLike, weight: ArrayLike) -> tuple[Array,
 
 
 def corrected_variance(
-    var_target: ArrayLike,
-    cross_cov: ArrayLike,
+    var_target: ArrayLike | None,
+    cross_cov: ArrayLike | None,
     cov_v: ArrayLike,
     total: ArrayLike,
     lag: ArrayLike,
@@ -269,11 +269,16 @@ def corrected_variance(
     T (..., M), `cov_v` Σ_v (..., M, M), `lag` L and `prior_var` P⁻ (...).
 
     The last term vanishes where L = 0 (including P⁻ = inf, the first sample). One reference:
-    σ₂² - 2·T·c₁₂ + T²·var v + (T - C)²·P⁻."""
+    σ₂² - 2·T·c₁₂ + T²·var v + (T - C)²·P⁻. `var_target` and `cross_cov` None: a target
+    without noise (σ₂ = 0, c = 0), whose first two terms are zero and not computed."""
     t = np.asarray(total, dtype=np.float64)
     lag_a = np.asarray(lag, dtype=np.float64)
     p = np.asarray(prior_var, dtype=np.float64)
     calib = lag_a**2 * np.where(lag_a != 0, p, 0.0)  # 0 where L = 0, whatever P⁻ (inf)
     quad = np.einsum("...i,...ij,...j->...", t, np.asarray(cov_v, dtype=np.float64), t)
+    if cross_cov is None:
+        assert var_target is None
+        return np.asarray(quad + calib)
+    assert var_target is not None
     cross = np.asarray(cross_cov, dtype=np.float64)
     return np.asarray(np.asarray(var_target) - 2.0 * (t * cross).sum(axis=-1) + quad + calib)

@@ -4,7 +4,7 @@ leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import TYPE_CHECKING, Any
@@ -74,12 +74,17 @@ def corrected(
     if altitude is not None:
         nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
     out = Columns.checked(
-        CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls, block=block
+        CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls, block=block, valid=_VALID
     )
     if out.refused:
         first = out.refused[0]
         raise ValueError(f"corrected plot {first.plot_id}: {first.reason}: {first.detail}")
     return out
+
+
+_VALID = frozenset(("plot_id", "target_id", "status"))
+"""The columns `corrected` takes from the checked plots as they are, and the status, a
+`Status` (each one a `PlotStatus`: tests/unit/test_wire.py): not judged again."""
 
 
 @dataclass(frozen=True)
@@ -147,10 +152,16 @@ def plot_arrays(
         sigma = [[getattr(p, name) for name in SIGMA[channels]] for p in plots]
         return np.array(z, dtype=np.float64), np.array(sigma, dtype=np.float64)
     d = plots.data
-    return (
-        np.column_stack([d[name] for name in Z[channels]]),
-        np.column_stack([d[name] for name in SIGMA[channels]]),
-    )
+    return _stacked(d, Z[channels]), _stacked(d, SIGMA[channels])
+
+
+def _stacked(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
+    """The columns `names` side by side (N, len(names)), C order (`np.column_stack`'s, for
+    less: written column by column)."""
+    out = np.empty((len(data["plot_id"]), len(names)))
+    for k, name in enumerate(names):
+        out[:, k] = data[name]
+    return out
 
 
 def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasState:

@@ -165,8 +165,8 @@ def method_table() -> list[tuple[str, str]]:
 
 def test_the_readme_method_table_names_the_functions_a_scan_runs():
     """Every function the table points an equation at runs in `step` (what the streaming
-    correction runs as `calibrate` and `apply`): with each gain, a fixed ρ and ρ = exp(-α·d),
-    a per-channel calibrator and the bias model."""
+    correction runs as `calibrate` and `apply`) or in making its transfer: with each gain, a
+    fixed ρ and ρ = exp(-α·d), a per-channel calibrator and the bias model."""
     pairs = method_table()
     assert len(pairs) >= 12
     for module, _ in pairs:
@@ -177,15 +177,15 @@ def test_the_readme_method_table_names_the_functions_a_scan_runs():
         if event == "call" and Path(frame.f_code.co_filename).resolve().parent == CORE:
             called.add((Path(frame.f_code.co_filename).name, frame.f_code.co_name))
 
-    configs = [
-        config(rho=(0.9, 0.9)),
-        TransferConfig(
-            calibrator=RandomWalkKalman(), gain=Gain.MMSE, rho=None, alpha_per_m=(1e-4, 1e-4)
-        ),
-        TransferConfig(calibrator=BiasModel()),
-    ]
-    sys.setprofile(profile)
+    sys.setprofile(profile)  # from the transfer's making on (its constants: `Channels`)
     try:
+        configs = [
+            config(rho=(0.9, 0.9)),
+            TransferConfig(
+                calibrator=RandomWalkKalman(), gain=Gain.MMSE, rho=None, alpha_per_m=(1e-4, 1e-4)
+            ),
+            TransferConfig(calibrator=BiasModel()),
+        ]
         for cfg in configs:
             state = initial_state(cfg)
             for k in range(2):

@@ -1,12 +1,15 @@
 """The correction's wire columns: what the engine made is refused exactly as the row model would
 refuse it, with its reason, though only what the engine computed is checked."""
 
+from typing import get_args
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from errxfer.schemas import CorrectedPlot, RadarPlot
 from errxfer.schemas.columns import RadarScanColumns, of_rows
+from errxfer.schemas.messages import PlotStatus
 from errxfer.services.core.correction import Correction, Status
 from errxfer.services.correction.wire import corrected, plot_arrays
 
@@ -140,3 +143,16 @@ def test_each_row_names_its_nearest_reference_and_the_columns_are_the_correction
     assert np.array_equal(d["rho_range"], corr.rho[:, 0], equal_nan=True)
     assert d["t_s"].tolist() == [5.0] * 3 and d["systematic_time_s"].tolist() == [0.0] * 3
     assert [row["rho_range"] for row in out.rows()] == [0.9, None, 0.0]
+
+
+def test_the_columns_not_judged_again_cannot_break_the_row_model():
+    """`corrected` skips the checks of plot_id, target_id (the checked plots' own columns, as
+    they are) and status (a `Status`, each a `PlotStatus`); the reference ids are judged."""
+    assert {s.value for s in Status} == set(get_args(PlotStatus))
+    corr, _ = _correction()
+    plots = of_rows(RadarScanColumns, "R1", 0, ROWS)
+    out = corrected(plots, corr, ("T0",))
+    assert out.data["plot_id"] is plots.data["plot_id"]
+    assert out.data["target_id"] is plots.data["target_id"]
+    with pytest.raises(ValueError, match="corrected plot 0: bad_identifier: reference_target_id"):
+        corrected(plots, corr, ("not an id!",))
