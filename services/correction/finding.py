@@ -42,7 +42,7 @@ from errxfer.services.core.geometry import diagonal_covariance, per_channel
 from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
-from errxfer.services.correction.gps import GpsIntake, near_site
+from errxfer.services.correction.gps import GpsIntake, near_site, overhead
 from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
 from errxfer.services.correction.wire import SIGMA, Z
 
@@ -224,7 +224,11 @@ class ReferenceFinder:
         Each position is converted into the radar's frame once (`Site.local`, the fixes of a
         frame together), as the reference will use it; the site's distance is checked on it,
         horizontally for a fix without a height of its own (a default altitude does not take a
-        fix away from the site; a local fix's x, y do not depend on its height)."""
+        fix away from the site; a local fix's x, y do not depend on its height). A fix with a
+        height above the site, within `min_site_range_m` of it across the ground (a reference
+        flying over the radar), is not used either (`overhead`): its bearing is undefined there
+        (the GPS's bearing variance σ_g²/d² grows without bound), and a sample of it would
+        leave the estimate's variance infinite for good; not a refusal, the fix is genuine."""
         cfg, channels, k = self.config, rec.channels, len(regs)
         failed: dict[int, tuple[str, bool]] = {}
         if not k:
@@ -262,12 +266,17 @@ class ReferenceFinder:
             except ValueError as exc:
                 failed.update({i: (str(exc), False) for i in members if i not in failed})
                 continue
-            for i in members if site_check else ():
+            site_name = f"the site of {rec.sensor_id}"
+            for i in members:
                 lx, ly, lz = local[i].tolist()
                 lz = lz if own_height[i] else math.nan
-                at = near_site(lx, ly, lz, f"the site of {rec.sensor_id}", cfg.min_site_range_m)
+                at = near_site(lx, ly, lz, site_name, cfg.min_site_range_m) if site_check else None
                 if at is not None:  # defended at intake too (`GpsIntake.take`)
                     failed[i] = (f"GPS {at}", True)
+                elif own_height[i] and i not in failed:
+                    over = overhead(lx, ly, site_name, cfg.min_site_range_m)
+                    if over is not None:
+                        failed[i] = (over, False)
         kept = [i for i in range(k) if i not in failed]
         if not kept:
             return None, kept, failed

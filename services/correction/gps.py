@@ -41,6 +41,19 @@ def at_site(
     return None
 
 
+def overhead(x: float, y: float, name: str, min_range_m: float) -> str | None:
+    """Where a position (x, y) in a site's own frame, with a height, lies above the site: within
+    `min_range_m` of it across the ground d = √(x² + y²) (and at d = 0 whatever the bound, where
+    a bearing is no number), the reason a reference is not used there; or None."""
+    d = math.hypot(x, y)
+    if d < min_range_m or d == 0.0:
+        return (
+            f"GPS {d:.1f} m from {name} across the ground (within {min_range_m:g} m):"
+            " overhead, its bearing undefined"
+        )
+    return None
+
+
 def near_site(x: float, y: float, z: float, name: str, min_range_m: float) -> str | None:
     """Where a position (x, y, z) in a site's own frame (z NaN if unknown) lies within
     `min_range_m` of it, the range r = |p| (horizontal without a height), or None."""

@@ -151,3 +151,62 @@ def test_a_new_reference_off_beyond_the_prior_is_taken_at_its_trust_after_th_sam
     state = engine.bias_state("R1")
     assert state.references == ["T1", "T2"]
     assert state.counters["reference_untrusted"] == TRUST_AFTER - 1
+
+
+# -- a reference flying over the radar -----------------------------------------------------------
+@pytest.mark.parametrize("channels", [2, 3])
+def test_a_reference_flying_over_the_radar_is_not_used_overhead_and_loses_nothing(channels):
+    """A reference at 3 km height crosses straight over the site (y = 0 at scan 30): where it
+    is within min_site_range_m (100 m) across the ground its bearing is undefined (σ_g²/d²
+    without bound), so those scans go bias_only with the reason instead of leaving the
+    estimate's variance infinite; every plot comes out, none is rejected, later scans are
+    corrected and the state stays finite."""
+    engine = CorrectionEngine(
+        CorrectionSettings(references=["T1"], max_clock_skew_s=None).engine_config()
+    )
+    height, speed = 3000.0, 60.0
+    statuses: dict[int, set[str]] = {}
+    reasons: dict[int, set[str]] = {}
+    for k in range(60):
+        y1 = (k - 30) * speed
+        engine.take_gps(
+            GpsFix(target_id="T1", t_s=float(k), x_m=0.0, y_m=y1, z_m=height, sigma_m=1.0), 0.0
+        )
+        for i, (x, y) in enumerate([(0.0, y1), (5000.0, y1), (-8000.0, 4000.0)]):
+            slant = math.sqrt(x * x + y * y + height * height)
+            bearing = math.atan2(y, x) if (x, y) != (0.0, 0.0) else 0.0
+            extra = {}
+            if channels == 3:
+                ground = math.hypot(x, y)
+                extra = {"elevation_rad": math.atan2(height, ground), "sigma_elevation_rad": 0.001}
+            engine.take_plot(
+                RadarPlot(
+                    sensor_id="R1",
+                    scan=k,
+                    plot_id=i,
+                    t_s=float(k),
+                    target_id=f"T{i + 1}",
+                    range_m=slant + BIAS[0],
+                    bearing_rad=bearing + BIAS[1],
+                    sigma_range_m=SIGMA[0],
+                    sigma_bearing_rad=SIGMA[1],
+                    **extra,
+                ),
+                0.0,
+            )
+        for p in engine.on_tick(0.0):
+            statuses.setdefault(p.scan, set()).add(p.status)
+            reasons.setdefault(p.scan, set()).add(p.reason or "")
+    assert engine.rejected == []
+    assert sorted(statuses) == list(range(60))  # every scan's two targets out
+    over = {k for k in range(60) if abs((k - 30) * speed) < 100.0}  # scans 29, 30, 31
+    assert over == {29, 30, 31}
+    for k in over:
+        assert statuses[k] == {"bias_only"}
+        (reason,) = reasons[k]
+        assert "overhead, its bearing undefined" in reason
+    assert all(statuses[k] == {"corrected"} for k in range(1, 60) if k not in over)
+    state = engine.bias_state("R1")
+    assert state.counters["references_dropped"] == len(over)
+    assert state.variance_bearing_rad2 is not None
+    assert math.isfinite(state.variance_bearing_rad2)
