@@ -44,7 +44,7 @@ from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.correction.gps import GpsIntake, near_site, overhead
 from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
-from errxfer.services.correction.wire import SIGMA, Z
+from errxfer.services.correction.wire import plot_arrays
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -424,9 +424,7 @@ class ReferenceFinder:
         calibrated = cal.count(rec.state.calibration) > 0
         batch = plots.columns()
         times = batch.data["t_s"].tolist()
-        z = np.column_stack([batch.data[name] for name in Z[rec.channels]]).astype(np.float64)
-        sigma = np.column_stack([batch.data[name] for name in SIGMA[rec.channels]])
-        sigma = sigma.astype(np.float64)
+        z, sigma = plot_arrays(batch, rec.channels)
         chosen: dict[str, tuple[int, Registered]] = {}
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
