@@ -261,7 +261,14 @@ class Columns:
         when the caller wrote the columns into it, to spare the copy. `valid`: the plot_id and
         string columns the caller took from a message checked so already, or made of values
         that cannot break the model (an enum's): not judged again (the float block always
-        is)."""
+        is). A nullable column null in every row is one left out (a 2-D radar's elevation
+        written from the full Arrow schema): dropped, so that it does not make a 3-D radar."""
+        if nulls and any(len(m) and m.all() for m in nulls.values()):
+            empty = {k for k, m in nulls.items() if len(m) and m.all() and k in _nullable(model)}
+            if empty:
+                data = {k: v for k, v in data.items() if k not in empty}
+                nulls = {k: m for k, m in nulls.items() if k not in empty}
+                block = None
         if model is RadarScanColumns and (
             ("elevation_rad" in data) != ("sigma_elevation_rad" in data)
         ):
@@ -476,6 +483,12 @@ class _Plan:
     columns: tuple[Column, ...]
     names: tuple[str, ...]
     strings: tuple[Column, ...]
+
+
+@cache
+def _nullable(model: type[Message]) -> frozenset[str]:
+    """The columns of a columnar message that may be null (or left out)."""
+    return frozenset(c.name for c in spec(ROWS[model]) if c.nullable)
 
 
 @cache
@@ -719,8 +732,9 @@ _JSON_TYPES = {"float": (float, int), "int": (int,), "str": (str,), "matrix": (l
 
 def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
     """A columnar message's sensor_id and scan, validated strictly (a sensor_id that passed
-    before, and a scan that is an int >= 0, at once)."""
-    if doc.get("schema_version") != COLUMNAR_VERSION:
+    before, and a scan that is an int >= 0, at once). A `schema_version` left out is the
+    model's default, 2, as its JSON Schema says: the encoding (or Arrow) declared the form."""
+    if doc.get("schema_version", COLUMNAR_VERSION) != COLUMNAR_VERSION:
         raise DecodeError("unknown_schema_version", f"{model.__name__}.schema_version must be 2")
     sensor_id, scan = doc.get("sensor_id"), doc.get("scan")
     if type(sensor_id) is str and sensor_id in _good_sensors and type(scan) is int and scan >= 0:
@@ -948,7 +962,7 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
     if message is not None and message != model.__name__.encode():
         raise DecodeError("wrong_schema", f"an Arrow {message.decode()}, not {model.__name__}")
     try:
-        version = int(meta.get(b"schema_version", b"0").decode())
+        version = int(meta.get(b"schema_version", b"%d" % COLUMNAR_VERSION).decode())
         scan = int(meta[b"scan"].decode()) if b"scan" in meta else None
     except ValueError:
         raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None

@@ -320,3 +320,45 @@ def test_arrow_columns_of_another_number_type_or_nullable_are_read_as_their_own(
     with pytest.raises(codec.DecodeError) as exc:  # a schema and no batch
         decode_arrow(RadarScanColumns, columns.arrow_schema(RadarScanColumns).serialize())
     assert exc.value.reason == "invalid_arrow"
+
+
+def test_a_scan_written_from_the_published_schemas_alone_is_read_as_its_rows():
+    """What a client builds from schemas/json and schemas/arrow: the JSON without the optional
+    `schema_version` (its default is 2) under its declared encoding; the Arrow batch of the
+    .arrow file's every column, a 2-D radar's elevation all null, or with no metadata but
+    `sensor_id` and `scan`. Each is the same 2-D scan as its rows."""
+    rows = [dict(GOOD, plot_id=i, range_m=1000.0 + i) for i in range(3)]
+    want = [RadarPlot(**r) for r in rows]
+    doc = {"sensor_id": "R1", "scan": 7, **_lists(rows)}
+    for encoding in ("application/json;RadarScanColumns", ARROW_ENCODING):
+        if encoding == ARROW_ENCODING:
+            schema = pa.ipc.read_schema(pa.memory_map(str(ARROW_DIR / "RadarScanColumns.arrow")))
+            arrays = [pa.array(doc.get(f.name, [None] * 3), type=f.type) for f in schema]
+            meta = {**schema.metadata, b"sensor_id": b"R1", b"scan": b"7"}
+            batch = pa.record_batch(arrays, schema=schema.with_metadata(meta))
+            sink = pa.BufferOutputStream()
+            with pa.ipc.new_stream(sink, batch.schema) as writer:
+                writer.write_batch(batch)
+            payloads = [sink.getvalue().to_pybytes(), _arrow(_lists(rows))]
+            bare = pa.record_batch(
+                {n: pa.array(v) for n, v in _lists(rows).items()},
+                metadata={"sensor_id": "R1", "scan": "7"},
+            )
+            sink = pa.BufferOutputStream()
+            with pa.ipc.new_stream(sink, bare.schema) as writer:
+                writer.write_batch(bare)
+            payloads.append(sink.getvalue().to_pybytes())
+        else:
+            payloads = [json.dumps(doc).encode()]
+            nulls = {"elevation_rad": [None] * 3, "sigma_elevation_rad": [None] * 3}
+            payloads.append(json.dumps({**doc, **nulls}).encode())
+        for payload in payloads:
+            got = columns.decode_sample(RadarScan, payload, encoding)
+            assert isinstance(got, columns.Columns)
+            assert "elevation_rad" not in got.data  # a 2-D scan
+            assert got.messages() == want
+    with pytest.raises(codec.DecodeError) as exc:  # a version from the future is not taken
+        columns.decode_sample(
+            RadarScan, json.dumps({**doc, "schema_version": 3}).encode(), "application/json"
+        )
+    assert exc.value.reason == "unknown_schema_version"
