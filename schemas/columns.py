@@ -154,6 +154,12 @@ def spec(row: type[Message]) -> tuple[Column, ...]:
     return tuple(out)
 
 
+RowMajor = (
+    tuple[float, float, float, float]
+    | tuple[float, float, float, float, float, float, float, float, float]
+)  # a 2x2 or 3x3 matrix column's value per plot
+
+
 def _model(row: type[Message], name: str, doc: str) -> type[Message]:
     fields: dict[str, Any] = {
         "schema_version": (
@@ -164,8 +170,15 @@ def _model(row: type[Message], name: str, doc: str) -> type[Message]:
         "scan": (Count, ...),
     }
     for c in spec(row):
-        column = list[c.annotation]  # type: ignore[name-defined]
         text = f"one value per plot: {c.description or c.name}"
+        column: Any
+        if c.kind == "matrix":  # the wire's row-major form, as Arrow's list<double> has it
+            column = list[RowMajor]
+            text += "; each row-major, 4 or 9 numbers"
+        else:  # each value with the row field's own bounds
+            meta = row.model_fields[c.name].metadata
+            item = Annotated[(c.annotation, *meta)] if meta else c.annotation
+            column = list[item]  # type: ignore[valid-type]
         if c.nullable:
             fields[c.name] = (column | None, Field(default=None, description=text))
         else:
