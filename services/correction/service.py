@@ -253,7 +253,7 @@ class CorrectionService(Service):
         self._publish_quality(now)
         self._forget_received(now)
         for sensor, first, last in skipped:
-            self.node.lost_scans(self.keys.radar(sensor), first, last)
+            self.node.lost_scans(self._feed_key(sensor), first, last)
         self._reject_refused(now)
         self._sensor_liveliness(fresh)
         if self.snapshot_path is not None and now >= self._next_snapshot:
@@ -297,6 +297,10 @@ class CorrectionService(Service):
                 self._quality_sent[sensor] = (now, quality.alarm)
                 del self._quality_due[sensor]
 
+    def _feed_key(self, sensor: str) -> str:
+        """The key a sensor's plots come on: radar_scan/ once it has sent a scan, else radar/."""
+        return self.keys.radar_scan(sensor) if sensor in self.scan_form else self.keys.radar(sensor)
+
     def _reject_refused(self, now: float) -> None:
         """Rejections of the plots the engine refused only when their scan was calibrated (a
         reference at the radar site, a scan that failed): each as it came on its key."""
@@ -304,7 +308,7 @@ class CorrectionService(Service):
             refused, self.engine.rejected = self.engine.rejected, []
         for plot, exc in refused:
             payload = codec.encode(plot)
-            received = Received(self.keys.radar(plot.sensor_id), payload, RADAR_ENCODING, now)
+            received = Received(self._feed_key(plot.sensor_id), payload, RADAR_ENCODING, now)
             self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
 
     def _publish(self, batches: list[Columns]) -> None:
