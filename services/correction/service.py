@@ -84,7 +84,10 @@ class CorrectionService(Service):
         return (
             f"sensors {', '.join(s.sensors) or 'all'}, references {', '.join(s.references)},"
             f" gain {s.gain} ({correlation.model}, {rho_text}), calibrator {s.calibrator.kind};"
-            f" {super().describe()}; publishes {self.keys.corrected()}, answers {self.keys.state()}"
+            f" {super().describe()}; publishes {self.keys.corrected()},"
+            f" {self.keys.corrected_scan()}, {self.keys.quality()},"
+            f" {self.keys.rejected(self.name)}, {self.keys.missed(self.name)},"
+            f" answers {self.keys.state()}"
         )
 
     def sensor_readings(self) -> Mapping[str, SensorReading]:
