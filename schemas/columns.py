@@ -186,13 +186,24 @@ def _model(row: type[Message], name: str, doc: str) -> type[Message]:
     return create_model(name, __base__=Message, __doc__=doc, **fields)
 
 
+_FORMS = (
+    " As JSON (`application/json;{name}`), or as an Arrow IPC stream of one record batch"
+    " (`application/vnd.apache.arrow.stream`) of the columns of `schemas/arrow/{name}.arrow`, with"
+    " `sensor_id` and `scan` (decimal) as strings in the schema's metadata. A column of an"
+    " optional field may be left out, or null in any row."
+)
 RadarScanColumns = _model(
-    RadarPlot, "RadarScanColumns", "Every plot of one scan of one sensor, one column per field."
+    RadarPlot,
+    "RadarScanColumns",
+    "Every plot of one scan of one sensor, one column per field of RadarPlot, on"
+    " `radar_scan/{sensor_id}`." + _FORMS.format(name="RadarScanColumns"),
 )
 CorrectedScanColumns = _model(
     CorrectedPlot,
     "CorrectedScanColumns",
-    "The corrected plots of one scan of one sensor, one column per field of CorrectedPlot.",
+    "The corrected plots of one scan of one sensor, one column per field of CorrectedPlot, on"
+    " `corrected_scan/{sensor_id}`, in the form the scan came in."
+    + _FORMS.format(name="CorrectedScanColumns"),
 )
 ROWS: dict[type[Message], type[Message]] = {
     RadarScanColumns: RadarPlot,

@@ -70,7 +70,11 @@ class Message(BaseModel):
 
 
 class RadarPlot(Message):
-    """One detection of one radar in one scan."""
+    """One detection of one radar in one scan, on `radar/{sensor_id}` (that key's sensor, else
+    `key_mismatch`). `t_s` is the time of measurement, near the wall clock (a correction takes
+    only plots within its `max_clock_skew_s`, 180 s, of its own clock: `clock_skew`).
+    `elevation_rad` and `sigma_elevation_rad` come together or not at all (else `schema`), and
+    every plot of a radar has them, or none does (`dimension_mismatch`)."""
 
     sensor_id: Identifier
     scan: Count = Field(description="scan number, increasing by one per antenna revolution")
@@ -81,10 +85,12 @@ class RadarPlot(Message):
     )
     range_m: RangeM
     bearing_rad: BearingRad
-    sigma_range_m: SigmaM
-    sigma_bearing_rad: SigmaRad
+    sigma_range_m: SigmaM = Field(description="1σ of range_m's random error, m")
+    sigma_bearing_rad: SigmaRad = Field(description="1σ of bearing_rad's random error, rad")
     elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
-    sigma_elevation_rad: SigmaRad | None = None
+    sigma_elevation_rad: SigmaRad | None = Field(
+        default=None, description="1σ of elevation_rad's random error, rad (3-D radars only)"
+    )
     altitude_m: AltitudeM | None = Field(
         default=None,
         description=(
@@ -101,8 +107,14 @@ class RadarPlot(Message):
 
 
 class GpsFix(Message):
-    """A GPS position of a reference target: local (x, y[, z]) in the common frame, or WGS-84
-    (lat, lon, alt)."""
+    """A GPS position of a reference target, on `gps/{target_id}`: local (x_m, y_m, and z_m if
+    known) in the common frame, or WGS-84 (lat_deg, lon_deg and alt_m, all three): one frame
+    (else `schema`), the same for every fix of a target (`frame_mismatch`). `t_s` is the time of
+    the fix, near the wall clock as a RadarPlot's. The correction registers a reference plot by
+    interpolating between the fixes around its time, each within `max_gps_age_s` (1 s) of it (or
+    one at its very time): send fixes at least that often, and each before the plot, or within
+    `max_wait_s` (1 s) after it. Fixes of a target that is not a reference are `not_a_reference`
+    (unless the correction runs with `--reference auto`)."""
 
     target_id: Identifier
     t_s: TimeS
@@ -144,7 +156,13 @@ class TruthState(Message):
 
 
 class CorrectedPlot(Message):
-    """A radar plot after error transfer and correction, eq. (13), with its covariance."""
+    """A radar plot after error transfer and correction, eq. (13), with its covariance, on
+    `corrected/{sensor_id}` (a plot that came one per message). Its plot's measurement is
+    range_m + systematic_range_m + random_range_m (so too bearing, wrapped into (-π, π], and
+    elevation; t_s + systematic_time_s). `status`: `corrected`, eq. (13), both parts
+    subtracted; `bias_only`, the systematic part alone (no usable reference in this scan);
+    `uncorrected`, the plot as it came (before the sensor's first calibration); `reason` says
+    why when not `corrected`."""
 
     sensor_id: Identifier
     scan: Count
@@ -164,17 +182,19 @@ class CorrectedPlot(Message):
     )
     systematic_range_m: float = Field(description="δ̄₂ subtracted from range, eq. (7)")
     systematic_bearing_rad: float = Field(description="δ̄₂ subtracted from bearing, eq. (7)")
-    systematic_elevation_rad: float | None = None
+    systematic_elevation_rad: float | None = Field(default=None, description="3-D radars only")
     systematic_time_s: float = Field(
         default=0.0, description="the radar clock's offset subtracted from t_s (bias model only)"
     )
     random_range_m: float = Field(description="ε₂ subtracted from range, eq. (11)")
     random_bearing_rad: float = Field(description="ε₂ subtracted from bearing, eq. (11)")
-    random_elevation_rad: float | None = None
+    random_elevation_rad: float | None = Field(default=None, description="3-D radars only")
     rho_range: Rho | None = Field(default=None, description="ρ_r used; none if no ε₂")
     rho_bearing: Rho | None = Field(default=None, description="ρ_θ used; none if no ε₂")
-    rho_elevation: Rho | None = None
-    reference_target_id: Identifier | None = None
+    rho_elevation: Rho | None = Field(default=None, description="3-D radars only")
+    reference_target_id: Identifier | None = Field(
+        default=None, description="the reference (the nearest) the random part came from"
+    )
     status: PlotStatus
     reason: str | None = Field(default=None, max_length=500, description="why not `corrected`")
 
@@ -333,7 +353,10 @@ class Rejection(Message):
     service: Identifier
     key: str = Field(max_length=1000, description="the key expression the message came on")
     reason: Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,63}$")] = Field(
-        description="machine-readable reason, e.g. `invalid_json`, `schema`, `stale`"
+        description=(
+            "machine-readable reason, e.g. `invalid_json`, `wrong_type`, `out_of_range`, `schema`"
+            " (a rule across fields); the README's Reliability section lists them"
+        )
     )
     detail: str = Field(max_length=2000, description="human-readable explanation")
     payload_prefix: str = Field(max_length=1024, description="start of the payload, decoded")
@@ -346,7 +369,9 @@ class Rejection(Message):
 
 
 class RadarScan(Message):
-    """Every plot of one scan of one sensor in one message: the batched form of RadarPlot."""
+    """Every plot of one scan of one sensor in one message: the batched form of RadarPlot, on
+    `radar_scan/{sensor_id}`. Every plot's sensor_id and scan are the scan's, and its plot ids
+    unique (else `schema`)."""
 
     sensor_id: Identifier
     scan: Count
@@ -368,7 +393,9 @@ class RadarScan(Message):
 
 
 class CorrectedScan(Message):
-    """The corrected plots of one scan of one sensor: the batched form of CorrectedPlot."""
+    """The corrected plots of one scan of one sensor: the batched form of CorrectedPlot, on
+    `corrected_scan/{sensor_id}`. A scan's plots may come in more than one message (those
+    corrected at different times): join them by sensor_id, scan and plot_id."""
 
     sensor_id: Identifier
     scan: Count
@@ -385,7 +412,8 @@ class Loss(Message):
     `unrecovered`: a gap in a publisher's samples that zenoh's recovery could not fill (`source`
     is that publisher); `shed`: samples the service's inbox gave up because their key sent more
     than its share; `scans_skipped`: scan numbers `first_scan`..`last_scan` of a sensor that never
-    reached the correction.
+    reached the correction (a gap in a feed's scan numbers, or scans sent while the correction
+    was down), `key` the sensor's feed key.
     """
 
     service: Identifier
