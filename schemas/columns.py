@@ -188,7 +188,8 @@ def _model(row: type[Message], name: str, doc: str) -> type[Message]:
 
 _FORMS = (
     " As JSON (`application/json;{name}`), or as an Arrow IPC stream of one record batch"
-    " (`application/vnd.apache.arrow.stream`) of the columns of `schemas/arrow/{name}.arrow`, with"
+    " (`application/vnd.apache.arrow.stream`; several batches are read as one) of the columns of"
+    " `schemas/arrow/{name}.arrow`, with"
     " `sensor_id` and `scan` (decimal) as strings in the schema's metadata. A column of an"
     " optional field may be left out, or null in any row."
 )
@@ -1027,20 +1028,26 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
 
 
 def _arrow_batch(payload: bytes) -> pa.RecordBatch:
-    """The first batch of an IPC stream: its schema message, then its batch message (the
-    stream reader's way when that fails: a dictionary, say)."""
+    """The scan of an IPC stream as one batch: its schema message, then its batch message, and
+    nothing after but the end-of-stream marker (8 bytes); else the stream reader's way (a
+    dictionary, say, or a scan a writer split into several batches: joined, none dropped)."""
     try:
         stream = pa.BufferReader(payload)
         schema = pa.ipc.read_schema(pa.ipc.read_message(stream))
-        return pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
+        batch = pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
+        if stream.tell() >= len(payload) - 8:
+            return batch
     except (pa.ArrowException, OSError, EOFError):
         pass
     try:
-        return pa.ipc.open_stream(payload).read_next_batch()
-    except (pa.ArrowInvalid, OSError, StopIteration) as exc:
+        batches = pa.ipc.open_stream(payload).read_all().combine_chunks().to_batches()
+    except (pa.ArrowInvalid, OSError) as exc:
         raise DecodeError(
             "invalid_arrow", f"not an Arrow IPC stream of a batch: {exc}"[:300]
         ) from None
+    if len(batches) != 1:
+        raise DecodeError("invalid_arrow", "not an Arrow IPC stream of a batch: no batch")
+    return batches[0]
 
 
 def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:

@@ -362,3 +362,25 @@ def test_a_scan_written_from_the_published_schemas_alone_is_read_as_its_rows():
             RadarScan, json.dumps({**doc, "schema_version": 3}).encode(), "application/json"
         )
     assert exc.value.reason == "unknown_schema_version"
+
+
+def test_an_arrow_scan_split_into_several_batches_is_read_whole():
+    """A writer may split a table into several record batches (`write_table` of a chunked
+    table): every plot is read, none dropped after the first batch."""
+    rows = [dict(GOOD, plot_id=i, range_m=1000.0 + i) for i in range(5)]
+    meta = {"sensor_id": "R1", "scan": "7"}
+    table = pa.table({n: pa.array(v) for n, v in _lists(rows).items()}).replace_schema_metadata(
+        meta
+    )
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        for batch in table.to_batches(max_chunksize=2):
+            writer.write_batch(batch)
+    got = decode_arrow(RadarScanColumns, sink.getvalue().to_pybytes())
+    assert got.messages() == [RadarPlot(**r) for r in rows]
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema):
+        pass  # a schema, no batch
+    with pytest.raises(codec.DecodeError) as exc:
+        decode_arrow(RadarScanColumns, sink.getvalue().to_pybytes())
+    assert exc.value.reason == "invalid_arrow"
