@@ -207,16 +207,25 @@ class Client:
             doc = {"sensor_id": sensor, "scan": scan, **columns(plots)}
             self.validate("RadarScanColumns", doc, "the feed's own scan")
             self.put(f"radar_scan/{sensor}", doc, "application/json;RadarScanColumns")
-        else:  # Arrow: every column of the .arrow file, a 2-D radar's elevation all null
-            self.put(f"radar_scan/{sensor}", self.arrow_scan(sensor, scan, plots), ARROW)
+        else:  # Arrow: every column of the .arrow file, a 2-D radar's elevation all null;
+            # every other scan written as two record batches (read as one scan)
+            payload = self.arrow_scan(sensor, scan, plots, batch_rows=2 if scan % 2 else None)
+            self.put(f"radar_scan/{sensor}", payload, ARROW)
         return plots
 
-    def arrow_scan(self, sensor: str, scan: int, plots: list[dict[str, Any]]) -> bytes:
+    def arrow_scan(
+        self, sensor: str, scan: int, plots: list[dict[str, Any]], batch_rows: int | None
+    ) -> bytes:
         schema = self.arrow["RadarScanColumns"]
         cols = columns(plots)
         arrays = [pa.array(cols.get(f.name, [None] * len(plots)), f.type) for f in schema]
         meta = {**(schema.metadata or {}), b"sensor_id": sensor.encode(), b"scan": b"%d" % scan}
-        return ipc(pa.record_batch(arrays, schema=schema.with_metadata(meta)))
+        table = pa.Table.from_arrays(arrays, schema=schema.with_metadata(meta))
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, table.schema) as writer:
+            for batch in table.to_batches(max_chunksize=batch_rows):
+                writer.write_batch(batch)
+        return sink.getvalue().to_pybytes()
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
@@ -252,13 +261,6 @@ def _rows(doc: dict[str, Any]) -> list[dict[str, Any]]:
         {"sensor_id": doc["sensor_id"], "scan": doc["scan"], **{k: doc[k][i] for k in names}}
         for i in range(n)
     ]
-
-
-def ipc(batch: pa.RecordBatch) -> bytes:
-    sink = pa.BufferOutputStream()
-    with pa.ipc.new_stream(sink, batch.schema) as writer:
-        writer.write_batch(batch)
-    return sink.getvalue().to_pybytes()
 
 
 def mistakes(c: Client, scan: int, t: float) -> list[tuple[str, dict[str, Any] | bytes, Any]]:
