@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache, lru_cache
 from types import NoneType, UnionType
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
@@ -1144,8 +1144,10 @@ def decode_sample(
     plain or undeclared JSON told apart by its `schema_version`. Every other key is
     `codec.decode`'s, which refuses Arrow."""
     columnar = FORM.get(model)
-    if columnar is None or encoding_text == codec.encoding(model):
+    if columnar is None:
         return codec.decode(model, payload, encoding_text)
+    if encoding_text == codec.encoding(model):
+        return _row_wise(model, payload, encoding_text)
     if len(payload) > codec.MAX_BATCH_BYTES:
         raise DecodeError("too_large", f"{len(payload)} bytes > {codec.MAX_BATCH_BYTES}")
     if encoding_text == ARROW_ENCODING:
@@ -1161,7 +1163,50 @@ def decode_sample(
         doc = None
     if isinstance(doc, dict) and doc.get("schema_version") == COLUMNAR_VERSION:
         return decode_json(columnar, payload, doc)
-    return codec.decode(model, payload, encoding_text)
+    return _row_wise(model, payload, encoding_text)
+
+
+def _row_wise(model: type[Message], payload: bytes, encoding_text: str | None) -> Message | Columns:
+    """A row-wise scan (`model` in FORM): the message; or, when the fault is some of its plots
+    alone, its columns with those plots refused (each with the reason it would have on its own,
+    a plot of another sensor or scan `schema`) and the others kept, as in the columnar forms:
+    a bad plot costs itself, not its scan. `schema_version` 1 says that it came as rows."""
+    try:
+        return codec.decode(model, payload, encoding_text)
+    except DecodeError as whole:
+        if whole.reason in ("too_large", "wrong_encoding", "invalid_json"):
+            raise
+        try:
+            doc = pydantic_core.from_json(payload, allow_inf_nan=True)
+            rows = doc["plots"]
+            empty = pydantic_core.to_json({**doc, "plots": []})
+        except (ValueError, TypeError, KeyError):
+            raise whole from None
+        if not isinstance(rows, list) or len(rows) > MAX_ROWS:
+            raise whole from None
+        scan: Any = codec.decode(model, empty)  # a fault of the scan's own: refused whole
+        row_model = ROWS[FORM[model]]
+        sensor_id, scan_no = scan.sensor_id, scan.scan
+        plots, refused = [], []
+        for i, row in enumerate(rows):
+            plot_id = row.get("plot_id") if isinstance(row, dict) else None
+            plot_id = plot_id if type(plot_id) is int and plot_id >= 0 else None
+            try:
+                plot: Any = codec.decode(
+                    row_model, pydantic_core.to_json(row, inf_nan_mode="constants")
+                )
+            except DecodeError as exc:
+                refused.append(RowRefusal(i, plot_id, exc.reason, exc.detail))
+                continue
+            if (plot.sensor_id, plot.scan) != (sensor_id, scan_no):
+                detail = f"not of sensor {sensor_id} scan {scan_no}"
+                refused.append(RowRefusal(i, plot_id, "schema", detail))
+                continue
+            plots.append(plot)
+        batch = of_rows(FORM[model], sensor_id, scan_no, plots)  # repeated plot ids refused
+        if not refused and not batch.refused:
+            raise whole from None
+        return replace(batch, refused=(*refused, *batch.refused), schema_version=SCHEMA_VERSION)
 
 
 def encode(columns: Columns, arrow: bool) -> tuple[bytes, str]:

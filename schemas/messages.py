@@ -370,8 +370,9 @@ class Rejection(Message):
 
 class RadarScan(Message):
     """Every plot of one scan of one sensor in one message: the batched form of RadarPlot, on
-    `radar_scan/{sensor_id}`. Every plot's sensor_id and scan are the scan's, and its plot ids
-    unique (else `schema`)."""
+    `radar_scan/{sensor_id}`. Every plot's sensor_id and scan are the scan's (else that plot is
+    refused, `schema`), and its plot ids unique (a repeat: `duplicate`); a plot that fails is
+    refused alone, the others go on."""
 
     sensor_id: Identifier
     scan: Count

@@ -323,8 +323,29 @@ def run(c: Client) -> dict[str, Any]:
     for _, payload, _ in cases:
         c.put("radar/R1", payload, "application/json;RadarPlot")
     c.scan("R3", SKIPPED, t)
+    # a row-wise scan with one bad plot: that plot refused alone, the others corrected
+    rows = [c.plot("R2", k, i, target, t) for i, target in enumerate(TARGETS)]
+    rows[-1]["bearing_rad"] = 200.0
+    c.put(
+        "radar_scan/R2", {"sensor_id": "R2", "scan": k, "plots": rows}, "application/json;RadarScan"
+    )
+    kept = {(k, i) for i in range(len(rows) - 1)}
     n_bad = sum(1 for *_, reason in cases if reason is not None)
-    c.wait(lambda: len(c.rejections("radar/R1")) >= before + n_bad and bool(c.got["missed"]))
+    c.wait(
+        lambda: (
+            len(c.rejections("radar/R1")) >= before + n_bad
+            and bool(c.got["missed"])
+            and bool(c.rejections("radar_scan/R2"))
+            and kept <= c.plots_out("R2").keys()
+        )
+    )
+    bad_row = {
+        "rejected": [r["reason"] for r in c.rejections("radar_scan/R2")],
+        "kept": len(kept & c.plots_out("R2").keys()),
+        "as rows": all("plots" in d for key, d in c.got["corrected_scan"] if key.endswith("/R2")),
+    }
+    if bad_row != {"rejected": ["out_of_range"], "kept": len(kept), "as rows": True}:
+        c.problem(f"a row-wise scan with a bad plot: {bad_row}")
     answered = [r["reason"] for r in c.rejections("radar/R1")[before:]]
     out = c.plots_out("R1")
     verdicts = {}
@@ -382,6 +403,7 @@ def run(c: Client) -> dict[str, Any]:
             },
             "statuses": sorted({p["status"] for s in SITES for p in c.plots_out(s).values()}),
             "mistakes": verdicts,
+            "bad_row": bad_row,
             "losses": [m for _, m in c.got["missed"]],
             "quality": sorted({q["sensor_id"] for _, q in c.got["quality"]}),
             "states": {

@@ -15,6 +15,7 @@ from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import ARROW_ENCODING, Columns, RadarScanColumns, concat, of_rows
 from errxfer.schemas.keys import Parsed
 from errxfer.schemas.messages import (
+    SCHEMA_VERSION,
     BiasState,
     CorrectedPlot,
     CorrectedScan,
@@ -187,6 +188,8 @@ class CorrectionService(Service):
         if message.model is not RadarScanColumns:
             raise Refused("unexpected_schema", f"{message.model.__name__} on {received.key}")
         form: ScanForm = "arrow" if received.encoding == ARROW_ENCODING else "json"
+        if message.schema_version == SCHEMA_VERSION:  # rows, some of its plots refused
+            form = "rows"
         self._take_scan(message, parsed, received, now, form)
 
     def _take_scan(

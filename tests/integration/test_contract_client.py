@@ -77,6 +77,12 @@ def test_a_client_from_the_contract_alone_feeds_and_reads_every_form():
     # the mistakes: the harmless ones corrected, the others answered with their reason
     for name, verdict in summary["mistakes"].items():
         assert verdict is not None, name
+    # a row-wise scan's bad plot costs itself, not its scan, which comes back as rows
+    assert summary["bad_row"] == {
+        "rejected": ["out_of_range"],
+        "kept": targets - 1,
+        "as rows": True,
+    }
     # the scan R3 skipped, on the key R3 sends on
     (loss,) = summary["losses"]
     assert loss["cause"] == "scans_skipped"

@@ -384,3 +384,34 @@ def test_an_arrow_scan_split_into_several_batches_is_read_whole():
     with pytest.raises(codec.DecodeError) as exc:
         decode_arrow(RadarScanColumns, sink.getvalue().to_pybytes())
     assert exc.value.reason == "invalid_arrow"
+
+
+def test_a_row_wise_scan_with_bad_plots_keeps_its_good_ones():
+    """A RadarScan whose fault is some of its plots: each refused alone with the reason it would
+    have on radar/ (another scan's plot: `schema`; a repeated plot id: `duplicate`), the others
+    kept, marked as rows (schema_version 1); a fault of the scan itself still refuses it whole."""
+    rows = [dict(GOOD, plot_id=i, range_m=1000.0 + i) for i in range(6)]
+    rows[1]["range_m"] = -5.0
+    rows[2]["plot_id"] = 2.0
+    rows[3]["scan"] = 8
+    rows[5]["plot_id"] = 4
+    doc = {"sensor_id": "R1", "scan": 7, "plots": rows}
+    for encoding in ("application/json;RadarScan", None):
+        got = columns.decode_sample(RadarScan, json.dumps(doc).encode(), encoding)
+        assert isinstance(got, columns.Columns)
+        assert got.schema_version == 1
+        assert got.messages() == [RadarPlot(**rows[0]), RadarPlot(**rows[4])]
+        assert [(r.plot_id, r.reason) for r in got.refused] == [
+            (1, "out_of_range"),
+            (None, "wrong_type"),
+            (3, "schema"),
+            (4, "duplicate"),
+        ]
+    for whole, reason in (
+        ({**doc, "scan": -1}, "out_of_range"),
+        ({**doc, "colour": 1}, "unknown_field"),
+        ({**doc, "plots": 5}, "wrong_type"),
+    ):
+        with pytest.raises(codec.DecodeError) as exc:
+            columns.decode_sample(RadarScan, json.dumps(whole).encode(), None)
+        assert exc.value.reason == reason
