@@ -295,16 +295,22 @@ class BiasState(Message):
     """A sensor's calibration state: the systematic error estimate δ̄₁, eq. (5)."""
 
     sensor_id: Identifier
-    calibrator: str
+    calibrator: str = Field(description="the calibrator's kind, e.g. `cumulative`, `bias_model`")
     reference_target_id: Identifier | None = None
-    range_m: float
-    bearing_rad: float
+    range_m: float = Field(
+        description="the range offset δ̄₁ in the radar's plots, m; 0 before a sample"
+    )
+    bearing_rad: float = Field(
+        description="the bearing offset δ̄₁, rad, counter-clockwise from east"
+    )
     variance_range_m2: float | None = Field(ge=0.0, description="none before the first sample")
     variance_bearing_rad2: float | None = Field(ge=0.0, description="none before the first sample")
     elevation_rad: float | None = Field(default=None, description="3-D radars only")
     variance_elevation_rad2: float | None = Field(default=None, ge=0.0)
-    samples: Count
-    last_update_t_s: TimeS | None = None
+    samples: Count = Field(description="reference samples the estimate has taken")
+    last_update_t_s: TimeS | None = Field(
+        default=None, description="t_s of the last scan it calibrated on"
+    )
     counters: dict[str, Count] = Field(default_factory=dict, description="service counters")
     stale: bool = Field(default=False, description="no plot from the sensor for a while")
     last_plot_recv_s: TimeS | None = Field(
