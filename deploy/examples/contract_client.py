@@ -310,7 +310,8 @@ def run(c: Client) -> dict[str, Any]:
     every = {s: {(k, i) for (s2, k, i) in sent if s2 == s} for s in SITES}
     # with two references, each reference's plot comes back too, from the other
     if not c.wait(lambda: all(every[s] <= c.plots_out(s).keys() for s in SITES)):
-        c.problem(f"not every plot came back: { ({s: len(c.plots_out(s)) for s in SITES}) }")
+        counts = {s: len(c.plots_out(s)) for s in SITES}
+        c.problem(f"not every plot came back: {counts}")
 
     # the mistakes, on R1's next scan; R3 skips a scan (a Loss)
     k = SCANS
@@ -331,9 +332,11 @@ def run(c: Client) -> dict[str, Any]:
     )
     kept = {(k, i) for i in range(len(rows) - 1)}
     n_bad = sum(1 for *_, reason in cases if reason is not None)
+    good = {(k, p["plot_id"]) for _, p, reason in cases if reason is None and isinstance(p, dict)}
     c.wait(
         lambda: (
             len(c.rejections("radar/R1")) >= before + n_bad
+            and good <= c.plots_out("R1").keys()
             and bool(c.got["missed"])
             and bool(c.rejections("radar_scan/R2"))
             and kept <= c.plots_out("R2").keys()
