@@ -301,6 +301,8 @@ class Columns:
                 "missing_field", "give elevation_rad and sigma_elevation_rad together"
             )
         refused = tuple(refused)
+        if model is RadarScanColumns and "elevation_rad" in data and nulls:
+            refused += _flat_rows(data, nulls)
         plan = _plan(model)
         names, strings = _judged(model, tuple(data), valid)
         m = _stack(data, names) if block is None else block
@@ -508,6 +510,29 @@ class _Plan:
     columns: tuple[Column, ...]
     names: tuple[str, ...]
     strings: tuple[Column, ...]
+
+
+def _flat_rows(
+    data: Mapping[str, np.ndarray], nulls: Mapping[str, np.ndarray]
+) -> tuple[RowRefusal, ...]:
+    """The rows of a 3-D radar's scan (it has elevations) without an elevation or its sigma:
+    each refused alone, as a 2-D plot of a 3-D radar is on radar/ (else its NaN elevation
+    would fail its scan's correction, its neighbours with it)."""
+    n = len(data["plot_id"])
+    flat = np.zeros(n, dtype=bool)
+    for name in ("elevation_rad", "sigma_elevation_rad"):
+        if name in nulls:
+            flat |= nulls[name]
+    ids = data["plot_id"].tolist()
+    return tuple(
+        RowRefusal(
+            int(i),
+            ids[i] if ids[i] >= 0 else None,
+            "dimension_mismatch",
+            "a 2-D plot in a 3-D radar's scan",
+        )
+        for i in np.flatnonzero(flat)
+    )
 
 
 @cache

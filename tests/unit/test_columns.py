@@ -415,3 +415,21 @@ def test_a_row_wise_scan_with_bad_plots_keeps_its_good_ones():
         with pytest.raises(codec.DecodeError) as exc:
             columns.decode_sample(RadarScan, json.dumps(whole).encode(), None)
         assert exc.value.reason == reason
+
+
+def test_a_plot_without_elevation_in_a_3d_scan_is_refused_alone():
+    """A 3-D radar's scan (it has elevations) with a row that has none: that row refused as a
+    2-D plot of a 3-D radar is (`dimension_mismatch`), in JSON and Arrow; its neighbours kept."""
+    rows = [
+        dict(GOOD, plot_id=i, range_m=1000.0 + i, elevation_rad=0.03, sigma_elevation_rad=5e-4)
+        for i in range(3)
+    ]
+    rows[1].update(elevation_rad=None, sigma_elevation_rad=None)
+    lists = _lists(rows)
+    doc = {"schema_version": 2, "sensor_id": "R1", "scan": 7, **lists}
+    for got in (
+        decode_json(RadarScanColumns, json.dumps(doc).encode()),
+        decode_arrow(RadarScanColumns, _arrow(lists)),
+    ):
+        assert got.messages() == [RadarPlot(**rows[0]), RadarPlot(**rows[2])]
+        assert [(r.plot_id, r.reason) for r in got.refused] == [(1, "dimension_mismatch")]
