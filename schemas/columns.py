@@ -946,14 +946,16 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
     meta = schema.metadata or {}
     message = meta.get(b"message")
     if message is not None and message != model.__name__.encode():
-        raise DecodeError("wrong_schema", f"an Arrow {message.decode()}, not {model.__name__}")
+        what = message.decode(errors="replace")[:100]
+        raise DecodeError("wrong_schema", f"an Arrow {what}, not {model.__name__}")
     try:
         version = int(meta.get(b"schema_version", b"0").decode())
         scan = int(meta[b"scan"].decode()) if b"scan" in meta else None
     except ValueError:
         raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
     sensor = meta.get(b"sensor_id")
-    doc = {"schema_version": version, "sensor_id": sensor if sensor is None else sensor.decode()}
+    sensor_id = sensor if sensor is None else sensor.decode(errors="replace")  # then refused
+    doc = {"schema_version": version, "sensor_id": sensor_id}
     doc["scan"] = scan
     sensor_id, scan_no = _scalars(doc, model)
     if batch.num_rows > MAX_ROWS:
@@ -989,20 +991,45 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
 
 
 def _arrow_batch(payload: bytes) -> pa.RecordBatch:
-    """The first batch of an IPC stream: its schema message, then its batch message (the
-    stream reader's way when that fails: a dictionary, say)."""
+    """The rows of an IPC stream as one batch, checked (`_checked`). The usual stream, its
+    schema message and one batch message (and the end marker), is read message by message, each
+    only when of the type it must be (pyarrow takes any message for a schema without looking,
+    and a forged type crashes the process); any other (several batches, a dictionary) by the
+    stream reader, its batches joined (a writer makes one of each chunk of a table)."""
     try:
         stream = pa.BufferReader(payload)
-        schema = pa.ipc.read_schema(pa.ipc.read_message(stream))
-        return pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
-    except (pa.ArrowException, OSError, EOFError):
+        head = pa.ipc.read_message(stream)
+        if head.type == "schema":
+            schema = pa.ipc.read_schema(head)
+            body = pa.ipc.read_message(stream)
+            if body.type == "record batch" and len(payload) - stream.tell() <= len(_END_OF_STREAM):
+                return _checked(pa.ipc.read_record_batch(body, schema))
+    except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError):
         pass
     try:
-        return pa.ipc.open_stream(payload).read_next_batch()
-    except (pa.ArrowInvalid, OSError, StopIteration) as exc:
-        raise DecodeError(
-            "invalid_arrow", f"not an Arrow IPC stream of a batch: {exc}"[:300]
-        ) from None
+        batches = list(pa.ipc.open_stream(payload))
+        if len(batches) > 1:
+            table = pa.Table.from_batches(batches)
+            batches = [
+                pa.RecordBatch.from_arrays(
+                    [c.combine_chunks() for c in table.columns], schema=table.schema
+                )
+            ]
+        if batches:
+            return _checked(batches[0])
+        why = "a schema and no batch"
+    except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError) as exc:
+        why = str(exc)
+    raise DecodeError("invalid_arrow", f"not an Arrow IPC stream of a batch: {why}"[:300])
+
+
+def _checked(batch: pa.RecordBatch) -> pa.RecordBatch:
+    """A batch whose buffers hold what its messages say (`validate(full=True)`: pyarrow reads
+    a batch's offsets and lengths as the stream gives them, and a stream that lies about them
+    would be read out of bounds) and whose column names are text."""
+    batch.validate(full=True)
+    _ = batch.schema.names  # UnicodeDecodeError unless UTF-8
+    return batch
 
 
 def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
@@ -1067,7 +1094,10 @@ def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
             numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
             if not (numeric and c.kind in ("float", "int")):
                 raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
-            col = col.cast(want)
+            try:
+                col = col.cast(want)  # safe: a value the column's type cannot hold is refused
+            except pa.ArrowInvalid as exc:
+                raise DecodeError("wrong_type", f"{name}: {exc}"[:300]) from None
         arrays.append(col)
     return pa.RecordBatch.from_arrays(arrays, names=batch.schema.names)
 

@@ -1,0 +1,278 @@
+"""Hostile payloads on the radar keys, each found by probing the decoders and the correction's
+handler with what a faulty feed or an attacker may send: every one is refused with a specific
+reason (or, where it is a good scan in a form the contract did not foresee, taken whole), never
+a crash of the process, never an `internal_error`, and the good plots around it are corrected
+exactly as without it.
+
+A crash is looked for in a child process, so that a regression fails its test rather than
+ending the run.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from errxfer.schemas import codec
+from errxfer.schemas.codec import DecodeError
+from errxfer.schemas.columns import (
+    ARROW_ENCODING,
+    RadarScanColumns,
+    decode_arrow,
+    encode_arrow,
+    of_rows,
+)
+from errxfer.schemas.messages import CorrectedPlot, RadarPlot
+from errxfer.services.bus.inbox import Received
+from tests.unit.test_fuzz import CLEAN, GOOD_ITEMS, NOW, service
+
+ROOT = Path(__file__).resolve().parents[2]
+PLOT = RadarPlot(
+    sensor_id="R1",
+    scan=5,
+    plot_id=0,
+    t_s=1000.0,
+    range_m=1e4,
+    bearing_rad=0.3,
+    sigma_range_m=50.0,
+    sigma_bearing_rad=1e-3,
+    target_id="T2",
+    altitude_m=100.0,
+)
+
+
+def scan(n: int = 5, first_id: int = 0):
+    plots = [
+        PLOT.model_copy(update={"plot_id": first_id + i, "target_id": None if i % 2 else "T2"})
+        for i in range(n)
+    ]
+    return of_rows(RadarScanColumns, "R1", 5, plots)
+
+
+def stream(table: pa.Table | pa.RecordBatch) -> bytes:
+    """An IPC stream as a client's writer makes it (one batch per chunk of a table)."""
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        if isinstance(table, pa.Table):
+            writer.write_table(table)
+        else:
+            writer.write_batch(table)
+    return sink.getvalue().to_pybytes()
+
+
+def table() -> pa.Table:
+    return pa.ipc.open_stream(encode_arrow(scan())).read_all()
+
+
+def retyped(name: str, values: pa.Array) -> bytes:
+    t = table()
+    return stream(t.set_column(t.schema.get_field_index(name), name, values))
+
+
+def in_child(code: str) -> subprocess.CompletedProcess[str]:
+    """Run code in a fresh interpreter (a crash there is its exit status, not ours)."""
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+# -- Arrow: a forged or corrupt stream never crashes the process ----------------------------------
+def forged_type() -> bytes:
+    """A good scan whose first message claims a type no IPC message has (its header's union
+    type byte changed; found by asking pyarrow which byte makes it `unknown`). pyarrow 27 read
+    it as a schema without looking, and the process died (SIGSEGV)."""
+    good = encode_arrow(scan())
+    for i in range(8, 64):
+        for value in (0, 89, 224):
+            bad = good[:i] + bytes([value]) + good[i + 1 :]
+            try:
+                if pa.ipc.read_message(pa.BufferReader(bad)).type == "unknown":
+                    return bad
+            except (pa.ArrowException, OSError):
+                continue
+    raise AssertionError("no header type byte found")
+
+
+def mutated(seed: int, count: int) -> list[bytes]:
+    """Seeded corruptions of a good scan: a few bytes, or an int32 or int64 (a length, an
+    offset, a count) set to a value that lies."""
+    good = encode_arrow(scan())
+    rnd = random.Random(seed)
+    out = []
+    for _ in range(count):
+        b = bytearray(good)
+        for _ in range(rnd.randint(1, 4)):
+            i, u = rnd.randrange(len(b) - 8), rnd.random()
+            if u < 0.5:
+                b[i] = rnd.randrange(256)
+            elif u < 0.8:
+                b[i : i + 8] = struct.pack("<q", rnd.choice([0, -1, 5, 1000, 2**31, 2**62]))
+            else:
+                b[i : i + 4] = struct.pack("<i", rnd.choice([0, -1, 1, 8, 64, 2**31 - 1]))
+        out.append(bytes(b))
+    return out
+
+
+def decoded_or_refused(payloads: list[bytes]) -> list[str]:
+    """Each payload decoded ("ok") or refused (its reason); anything else raises."""
+    reasons = []
+    for payload in payloads:
+        try:
+            columns = decode_arrow(RadarScanColumns, payload)
+            for v in columns.data.values():
+                v.tolist()
+            reasons.append("ok")
+        except DecodeError as exc:
+            reasons.append(exc.reason)
+    return reasons
+
+
+def test_a_forged_message_type_is_refused_not_a_crash():
+    done = in_child(
+        """
+        from tests.unit.test_hostile_input import decoded_or_refused, forged_type
+        print(decoded_or_refused([forged_type()]))
+        """
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "['invalid_arrow']"
+
+
+def test_corrupt_arrow_streams_are_refused_never_a_crash():
+    """6,000 seeded corruptions (before: the process died within the first few thousand, on a
+    forged message type or on string offsets read out of bounds)."""
+    done = in_child(
+        """
+        from collections import Counter
+        from tests.unit.test_hostile_input import decoded_or_refused, mutated
+        print(dict(Counter(decoded_or_refused(mutated(1, 3000) + mutated(2, 3000)))))
+        """
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    reasons = eval(done.stdout)  # a dict's repr, of our own child
+    assert set(reasons) <= {
+        "ok",
+        "invalid_arrow",
+        "unknown_field",
+        "unknown_schema_version",
+        "wrong_schema",
+        "schema",
+        "missing_field",
+        "wrong_type",
+    }
+    assert reasons["invalid_arrow"] > 1000
+
+
+def lying_offsets() -> bytes:
+    """A good scan whose string column's last offset points far outside its data."""
+    good = encode_arrow(scan())
+    offsets = table().column("target_id").chunk(0).buffers()[1].to_pybytes()
+    assert good.count(offsets) == 1
+    at = good.index(offsets) + 4 * 5  # the last of the 5 rows' 6 offsets
+    return good[:at] + struct.pack("<i", 2**31 - 1) + good[at + 4 :]
+
+
+def test_lying_offsets_are_refused_not_a_crash():
+    """Before: its strings were read out of bounds (SIGSEGV)."""
+    done = in_child(
+        """
+        from tests.unit.test_hostile_input import decoded_or_refused, lying_offsets
+        print(decoded_or_refused([lying_offsets()]))
+        """
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "['invalid_arrow']"
+
+
+# -- Arrow: a column no int64 holds, text that is not UTF-8 --------------------------------------
+@pytest.mark.parametrize(
+    "values",
+    [
+        pa.array([0.0, 1.5, 2.0, 3.0, 4.0]),
+        pa.array([0.0, float("nan"), 2.0, 3.0, 4.0]),
+        pa.array([0, 2**63, 2, 3, 4], pa.uint64()),
+    ],
+    ids=["fraction", "nan", "uint64"],
+)
+def test_a_plot_id_column_no_int64_holds_is_wrong_type(values):
+    with pytest.raises(DecodeError) as refused:
+        decode_arrow(RadarScanColumns, retyped("plot_id", values))
+    assert refused.value.reason == "wrong_type"
+
+
+def test_an_integer_plot_id_column_of_another_width_is_taken():
+    columns = decode_arrow(RadarScanColumns, retyped("plot_id", pa.array(range(5), pa.uint32())))
+    assert columns.data["plot_id"].tolist() == [0, 1, 2, 3, 4]
+    assert columns.data["plot_id"].dtype == np.int64
+
+
+def test_text_that_is_not_utf8_is_refused_with_its_reason():
+    good = encode_arrow(scan())
+    cases = {
+        b"range_m": (b"\xffange_m", "invalid_arrow"),  # a column's name
+        b"R1": (b"\xff\xfe", "schema"),  # the sensor_id in the metadata
+        b"RadarScanColumns": (b"\xffadarScanColumns", "wrong_schema"),  # the message's name
+    }
+    for text, (bad_text, reason) in cases.items():
+        assert good.count(text) >= 1
+        with pytest.raises(DecodeError) as refused:
+            decode_arrow(RadarScanColumns, good.replace(text, bad_text))
+        assert refused.value.reason == reason, text
+
+
+# -- Arrow: a stream of several batches is read whole ----------------------------------
+def test_a_stream_of_several_batches_is_read_whole():
+    """A client's writer makes a batch per chunk of its table: before, every row after the first
+    batch was dropped, silently."""
+    two = pa.concat_tables(
+        [table(), pa.ipc.open_stream(encode_arrow(scan(3, first_id=10))).read_all()]
+    )
+    columns = decode_arrow(RadarScanColumns, stream(two))
+    assert columns.data["plot_id"].tolist() == [0, 1, 2, 3, 4, 10, 11, 12]
+    assert columns.refused == ()
+    assert (columns.sensor_id, columns.scan) == ("R1", 5)
+
+
+# -- through the correction's handler ----------------------------------------------------------
+AT = next(i for i, (key, _) in enumerate(GOOD_ITEMS) if i >= 40 and "/radar/" in key)
+
+
+def handled(bad: list[tuple[str, bytes, str]], after: int = AT):
+    """The good stream with the bad samples (key, payload, encoding) after its `after`-th."""
+    svc, node = service()
+    items = [(k, p, codec.DEFAULT_ENCODING) for k, p in GOOD_ITEMS]
+    items[after + 1 : after + 1] = bad
+    for i, (key, payload, encoding) in enumerate(items):
+        now = NOW + i * 1e-4
+        svc.take(Received(key, payload, encoding, now), now)
+        svc.tick(now)
+    svc.tick(NOW + 1e6)
+    corrected = [m for _, m in node.published if isinstance(m, CorrectedPlot)]
+    return corrected, node
+
+
+def test_hostile_arrow_scans_are_rejected_and_the_good_stream_goes_on():
+    key = GOOD_ITEMS[AT][0].replace("/radar/", "/radar_scan/")
+    bad = [
+        (key, payload, ARROW_ENCODING)
+        for payload in (
+            retyped("plot_id", pa.array([0.0, 1.5, 2.0, 3.0, 4.0])),
+            encode_arrow(scan()).replace(b"R1", b"\xff\xfe"),
+            encode_arrow(scan()).replace(b"range_m", b"\xffange_m"),
+        )
+    ]
+    corrected, node = handled(bad)
+    assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
+    assert [r.reason for r in node.rejections] == ["wrong_type", "schema", "invalid_arrow"]
