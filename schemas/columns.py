@@ -39,6 +39,7 @@ from pydantic.fields import FieldInfo
 from errxfer.schemas import codec
 from errxfer.schemas.codec import DecodeError
 from errxfer.schemas.messages import (
+    INT64_MAX,
     SCHEMA_VERSION,
     CorrectedPlot,
     CorrectedScan,
@@ -723,7 +724,12 @@ def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
     if doc.get("schema_version") != COLUMNAR_VERSION:
         raise DecodeError("unknown_schema_version", f"{model.__name__}.schema_version must be 2")
     sensor_id, scan = doc.get("sensor_id"), doc.get("scan")
-    if type(sensor_id) is str and sensor_id in _good_sensors and type(scan) is int and scan >= 0:
+    if (
+        type(sensor_id) is str
+        and sensor_id in _good_sensors
+        and type(scan) is int
+        and 0 <= scan <= INT64_MAX
+    ):
         return sensor_id, scan
     try:
         sensor_id = _IDENTIFIER.validate_python(doc.get("sensor_id"), strict=True)
@@ -829,9 +835,25 @@ def _from_lists(
         v = lists[c.name]
         if c.kind == "int":
             arr = np.array(v)
-            if arr.dtype != np.int64:
+            if arr.dtype != np.int64:  # a null, or a number no int64 holds: its row refused
+                wide = {
+                    i
+                    for i, x in enumerate(v)
+                    if x is not None and not -INT64_MAX - 1 <= x <= INT64_MAX
+                }
+                wrong += [
+                    (
+                        present.index(c),
+                        RowRefusal(
+                            i, None, "out_of_range", f"{c.name}: {_what(c, 'out_of_range')}"
+                        ),
+                    )
+                    for i in sorted(wide)
+                ]
                 nulls[c.name] = np.array([x is None for x in v], dtype=bool)
-                arr = np.array([-1 if x is None else x for x in v], dtype=np.int64)
+                arr = np.array(
+                    [-1 if x is None or i in wide else x for i, x in enumerate(v)], dtype=np.int64
+                )
             data[c.name] = arr
         elif c.kind == "str":
             data[c.name] = np.array(v, dtype=object)

@@ -45,7 +45,8 @@ AltitudeM = Annotated[
 AzimuthConventionName = Literal["east_ccw_rad", "east_ccw_deg", "north_cw_rad", "north_cw_deg"]
 SpeedMps = Annotated[float, Field(ge=-1.0e5, le=1.0e5)]
 Rho = Annotated[float, Field(ge=0.0, le=1.0)]
-Count = Annotated[int, Field(ge=0)]
+INT64_MAX = 2**63 - 1  # the wire's integers are 64-bit (an Arrow column's int64)
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
 Matrix2 = tuple[tuple[float, float], tuple[float, float]]
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 Matrix4 = tuple[

@@ -10,6 +10,7 @@ ending the run.
 
 from __future__ import annotations
 
+import json
 import random
 import struct
 import subprocess
@@ -27,10 +28,13 @@ from errxfer.schemas.columns import (
     ARROW_ENCODING,
     RadarScanColumns,
     decode_arrow,
+    decode_json,
+    decode_sample,
     encode_arrow,
+    encode_json,
     of_rows,
 )
-from errxfer.schemas.messages import CorrectedPlot, RadarPlot
+from errxfer.schemas.messages import CorrectedPlot, RadarPlot, RadarScan
 from errxfer.services.bus.inbox import Received
 from tests.unit.test_fuzz import CLEAN, GOOD_ITEMS, NOW, service
 
@@ -245,6 +249,32 @@ def test_a_stream_of_several_batches_is_read_whole():
     assert (columns.sensor_id, columns.scan) == ("R1", 5)
 
 
+# -- integers beyond 64 bits --------------------------------------------------------------------
+@pytest.mark.parametrize("big", [2**63, 2**64, 10**30])
+def test_integers_beyond_64_bits_are_out_of_range(big):
+    """The wire's integers are int64 (an Arrow column's): beyond, a plot is `out_of_range`, a
+    columnar scan's row alone (before: an OverflowError, `internal_error` for the whole scan)."""
+    for field in ("plot_id", "scan"):
+        doc = json.loads(codec.encode(PLOT)) | {field: big}
+        with pytest.raises(DecodeError) as refused:
+            codec.decode(RadarPlot, json.dumps(doc).encode())
+        assert refused.value.reason == "out_of_range"
+    rows = json.loads(codec.encode(RadarScan(sensor_id="R1", scan=5, plots=[PLOT])))
+    rows["plots"][0]["plot_id"] = big
+    with pytest.raises(DecodeError) as refused:
+        decode_sample(RadarScan, json.dumps(rows).encode(), None)
+    assert refused.value.reason == "out_of_range"
+    doc = json.loads(encode_json(scan()))
+    doc["plot_id"][2] = big
+    columns = decode_json(RadarScanColumns, json.dumps(doc).encode())
+    assert columns.data["plot_id"].tolist() == [0, 1, 3, 4]
+    assert [(r.row, r.reason) for r in columns.refused] == [(2, "out_of_range")]
+    doc = json.loads(encode_json(scan())) | {"scan": big}
+    with pytest.raises(DecodeError) as refused:
+        decode_json(RadarScanColumns, json.dumps(doc).encode())
+    assert refused.value.reason == "schema"
+
+
 # -- through the correction's handler ----------------------------------------------------------
 AT = next(i for i, (key, _) in enumerate(GOOD_ITEMS) if i >= 40 and "/radar/" in key)
 
@@ -261,6 +291,16 @@ def handled(bad: list[tuple[str, bytes, str]], after: int = AT):
     svc.tick(NOW + 1e6)
     corrected = [m for _, m in node.published if isinstance(m, CorrectedPlot)]
     return corrected, node
+
+
+def test_a_plot_id_beyond_64_bits_is_rejected_and_its_neighbours_go_out_whole():
+    """Before: the plot was taken, and its scan's plot ids came out as floats ("plot_id":1.0),
+    which no subscriber decodes (the stand-in node decodes every payload it is given)."""
+    key, payload = GOOD_ITEMS[AT]
+    doc = json.loads(payload) | {"plot_id": 2**63, "target_id": None}
+    corrected, node = handled([(key, json.dumps(doc).encode(), codec.DEFAULT_ENCODING)])
+    assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
+    assert [r.reason for r in node.rejections] == ["out_of_range"]
 
 
 def test_hostile_arrow_scans_are_rejected_and_the_good_stream_goes_on():
