@@ -89,7 +89,7 @@ class CorrectionService(Service):
 
     def sensor_readings(self) -> Mapping[str, SensorReading]:
         with self._lock:
-            states = [self.engine.bias_state(s) for s in list(self.engine.sensors)]
+            states = self._states(None)
         return {s.sensor_id: SensorReading(s.counters, s.samples) for s in states}
 
     def setup(self, node: Node) -> None:
@@ -104,14 +104,27 @@ class CorrectionService(Service):
 
     def bias_states(self) -> dict[str, BiasState]:
         with self._lock:
+            states = self._states(time.time())
             counters = dict(self.node.counters)
-            states = {}
-            now = time.time()
-            for sensor_id in list(self.engine.sensors):
-                state = self.engine.bias_state(sensor_id, now)
-                merged = {**counters, **state.counters}
-                states[self.keys.state(sensor_id)] = state.model_copy(update={"counters": merged})
-            return states
+            return {
+                self.keys.state(state.sensor_id): state.model_copy(
+                    update={"counters": {**counters, **state.counters}}
+                )
+                for state in states
+            }
+
+    def _states(self, now: float | None) -> list[BiasState]:
+        """Each sensor's `BiasState` (the caller holds the lock). A sensor whose state makes
+        none (a number not finite, a bug's) is left out, logged and counted as an
+        `internal_error`: the others still answer the query and the metrics."""
+        states = []
+        for sensor_id in list(self.engine.sensors):
+            try:
+                states.append(self.engine.bias_state(sensor_id, now))
+            except ValueError:  # pydantic's ValidationError
+                self.counters["internal_error"] += 1
+                log.error("the state of %s makes no BiasState: left out", sensor_id, exc_info=True)
+        return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         """File one message; `tick`, after the batch, corrects what can be corrected. A plot is

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import types
 import typing
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from errxfer.services.core.calibration import ForgettingState
-from errxfer.services.core.correction import SensorState
+from errxfer.services.core.correction import SensorState, initial_state
 from errxfer.services.core.registration import Fix, GpsHistory
 from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
 from errxfer.services.correction.engine import CorrectionEngine
@@ -117,6 +118,12 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     template = type(cal.init((2,)))
     for sid, s in doc["sensors"].items():
         state = SensorState(from_plain(template, s["calibration"]), s["last_update_s"])
+        trust = s.get("trust")
+        if not _finite([s["calibration"], trust]):
+            # A state a bug made (a reference over the radar made the bearing variance
+            # infinite, before 879092d): kept, it would fail every later plot of the sensor.
+            log.warning("snapshot: the calibration of %s is not finite: it starts afresh", sid)
+            state, trust = initial_state(config.transfer, channels=s["channels"]), None
         rec = SensorRecord(
             sid,
             state,
@@ -126,10 +133,9 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             source=Source([from_plain(Epoch, e) for e in s.get("epochs", [])]),
         )
         rec.counters.update(s["counters"])
-        trust = s.get("trust")
         if doc["format"] == 1:  # one level for the sensor: each reference's
             trust = {} if trust is None else dict.fromkeys(config.references, trust)
-        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in trust.items()}
+        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in (trust or {}).items()}
         if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
             kept = s.get("alpha_fit")
             fit = from_plain(AlphaFit, kept) if kept is not None else None
@@ -147,6 +153,15 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     for ref, epochs in doc.get("gps_epochs", {}).items():
         if ref in engine.gps.histories:
             engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+
+
+def _finite(data: Any) -> bool:
+    """Whether every number in plain data (`plain`'s) is finite."""
+    if isinstance(data, dict):
+        return all(_finite(v) for v in data.values())
+    if isinstance(data, list):
+        return all(_finite(v) for v in data)
+    return not isinstance(data, float) or math.isfinite(data)
 
 
 # the file ------------------------------------------------------------------------------------
