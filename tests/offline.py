@@ -32,7 +32,7 @@ def offline_corrections(
     """(sensor, scan, plot_id) -> (corrected z, variance, status), the references found by label:
     each scan calibrated once with every reference whose GPS registers (in the scenario's order,
     at the latest of their plots' times), the other plots corrected by `apply`, and with two or
-    more references each reference's own plot by `leave_one_out`."""
+    more references each reference's own plot by `leave_one_out` (one not used, by `apply`)."""
     cfg = transfer_config(scenario)
     reference_ids = [t.id for t in scenario.references]
     history = {r: GpsHistory(1_000_000) for r in reference_ids}
@@ -62,7 +62,9 @@ def offline_corrections(
                             gps_sigma_m=np.asarray(reg.sigma_m),
                         )
                     )
-            others = [p for p in scan if p.target_id not in reference_ids]
+            # with several references, one not used in the scan is a target of it like any other
+            kept = {p.target_id for p in used} if len(reference_ids) > 1 else set(reference_ids)
+            others = [p for p in scan if p.target_id not in kept]
             t_s = max((p.t_s for p in used), default=scan[0].t_s)
             reference = stack_references(refs) if refs else None
             state, scan_cal = calibrate(state, reference, t_s, cfg)

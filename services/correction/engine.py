@@ -255,6 +255,7 @@ class CorrectionEngine:
         rec.dropped = found.dropped
         if found.dropped:
             rec.counters["references_dropped"] += len(found.dropped)
+            self._as_targets(scan, found)
         scan.reference_ids = rec.references = tuple(u.target_id for u in used)
         if not used:
             return []
@@ -267,6 +268,20 @@ class CorrectionEngine:
         if rec.alpha_fit is not None:
             rec.alpha_fit = alpha_fit_update(rec.alpha_fit, pair_samples(scan.calibration.random))
         return self._leave_one_out(rec, scan, found)
+
+    def _as_targets(self, scan: OpenScan, found: Found) -> None:
+        """With several references, one dropped from the scan (its GPS silent or jumping, its
+        trust gate) while its plot is in it is a target of the scan like any other: its plot
+        goes back to the pending ones, corrected from the references used (or `bias_only`
+        with the reason), never lost without a word. A plot refused (`at_site`) is rejected
+        instead; with one reference its plot is never published, used or not."""
+        if len(self.gps.references) < 2:
+            return
+        refused = {plot.target_id for plot, _ in found.refused}
+        for ref_id in found.dropped:
+            ref = scan.references.get(ref_id)
+            if ref is not None and ref_id not in refused:
+                scan.pending.add(ref.batch.select(slice(ref.row, ref.row + 1)))
 
     def _leave_one_out(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[Columns]:
         """Each reference's plot corrected from the scan's other references (`leave_one_out`),

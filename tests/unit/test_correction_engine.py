@@ -462,7 +462,7 @@ def test_engine_equals_the_offline_core_with_four_references():
     messages = feed(MULTI, seed=7)
     want = offline_corrections(MULTI, messages)
     engine, got = run_engine(MULTI, messages)
-    assert len(got) == len(want) == 6 * 40 - 4  # scan 0 has no GPS yet: its references wait
+    assert len(got) == len(want) == 6 * 40  # scan 0 has no GPS yet: its references uncorrected
     by_id = {(p.sensor_id, p.scan, p.plot_id): p for p in got}
     assert len(by_id) == len(got)
     for key, (z, var, status) in want.items():
@@ -532,7 +532,10 @@ def test_a_reference_that_jumps_or_stops_is_dropped_and_the_others_carry_on():
     assert engine.bias_state("R1").counters["reference_untrusted"] >= 1
     last = engine.bias_state("R1")
     assert last.references == ["A", "B", "C"] and "no GPS fix after the plot" in last.dropped["D"]
-    assert not any(p.target_id == "C" and 20 <= p.scan <= 24 for p in got)  # not from a jump
+    # while dropped, C's plot is a target of its scan like X: corrected from A, B and D
+    jumped = [p for p in got if p.target_id == "C" and 20 <= p.scan <= 24]
+    assert len(jumped) == 5 and {p.status for p in jumped} == {"corrected"}
+    assert {p.reference_target_id for p in jumped} <= {"A", "B", "D"}
     # X waits for D's GPS in the scans just after it stopped (31 and 32, till their time-out);
     # once D has been silent for max_gps_age_s + max_wait_s (2 s), its scans wait for it no more
     held = {p.scan: out_at[p.scan] - p.t_s for p in x}
@@ -622,9 +625,12 @@ def test_an_unlabelled_feed_gates_each_reference_and_gives_the_labelled_numbers(
     by_u = {(p.scan, p.plot_id): p for p in got_u}
     for a in got_l:
         b = by_u[(a.scan, a.plot_id)]
-        assert (a.status, a.target_id, a.reference_target_id) == (
+        # a reference's plot is labelled by the gate that found it; in scan 0 (no GPS yet) none
+        # is found, and its plot goes out as it came, unlabelled
+        label = (None if a.scan == 0 else a.target_id) if a.target_id in "ABCD" else b.target_id
+        assert (a.status, label, a.reference_target_id) == (
             b.status,
-            b.target_id if a.target_id in "ABCD" else a.target_id,
+            b.target_id,
             b.reference_target_id,
         )
         assert a.range_m == pytest.approx(b.range_m, abs=1e-9)
