@@ -219,8 +219,9 @@ class CorrectionService(Service):
                     self.node.reject(received, "clock_skew", detail)
                 batch = batch.select(~off)
         with self._lock:
-            self.scan_form[batch.sensor_id] = form
             refused = self.engine.take_scan(batch, now)
+            if len(refused) < len(batch):  # (a scan of which nothing was taken leaves no trace)
+                self.scan_form[batch.sensor_id] = form
         for plot_id, exc in refused:
             self.node.reject(received, exc.reason, f"plot {plot_id}: {exc.detail}")
         ids = batch.data["plot_id"].tolist()

@@ -316,3 +316,24 @@ def test_hostile_arrow_scans_are_rejected_and_the_good_stream_goes_on():
     corrected, node = handled(bad)
     assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
     assert [r.reason for r in node.rejections] == ["wrong_type", "schema", "invalid_arrow"]
+
+
+def test_a_scan_of_which_nothing_is_taken_leaves_the_sensors_outputs_as_they_were():
+    """A radar_scan whose every plot is refused (its clock, its scan number) once switched the
+    sensor's answers to corrected scans for good: its per-plot feed's plots went out on
+    corrected_scan/ in Arrow, and a subscriber of corrected/ got none of them any more."""
+    key = GOOD_ITEMS[AT][0].replace("/radar/", "/radar_scan/")
+    plot = RadarPlot.model_validate_json(GOOD_ITEMS[AT][1])
+    ahead = [plot.model_copy(update={"scan": plot.scan + 1000, "plot_id": i}) for i in range(3)]
+    bad = [
+        (key, encode_arrow(scan()), ARROW_ENCODING),  # t_s 1000: clock_skew, every plot
+        (
+            key,
+            encode_arrow(of_rows(RadarScanColumns, "R1", plot.scan + 1000, ahead)),
+            ARROW_ENCODING,
+        ),
+    ]
+    corrected, node = handled(bad)
+    assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
+    assert not [key for key, _ in node.published if "/corrected_scan/" in key]
+    assert {r.reason for r in node.rejections} == {"clock_skew", "scan_jump"}
