@@ -344,15 +344,26 @@ class CorrectionService(Service):
                 key = self.keys.corrected(batch.sensor_id)
                 self.node.publish_many(key, batch.row_payloads(), CORRECTED_ENCODING)
         for (sensor, _), parts in scans.items():
-            batch = concat(parts)
-            form = self.scan_form.get(sensor, "rows")
-            if form == "rows":
-                payload, encoding = batch.row_wise_payload(), CORRECTED_SCAN_ENCODING
-            else:
-                payload, encoding = columns.encode(batch, arrow=form == "arrow")
-            self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
+            for payload, encoding in _answers(concat(parts), self.scan_form.get(sensor, "rows")):
+                self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
         if waited:
             self.metrics.observe_latency([sent - t for t in waited])
+
+
+def _answers(batch: Columns, form: ScanForm) -> list[tuple[bytes, str]]:
+    """A scan's corrections as payloads of its form, each one a subscriber decodes (at most
+    `MAX_ROWS` rows and `MAX_BATCH_BYTES`): one, unless the scan is larger (a corrected plot
+    takes 2-3 times its plot's bytes, and a scan's plots may come in several messages): then
+    its halves, in order, as a scan's parts."""
+    if form == "rows":
+        payload, encoding = batch.row_wise_payload(), CORRECTED_SCAN_ENCODING
+    else:
+        payload, encoding = columns.encode(batch, arrow=form == "arrow")
+    n = len(batch)
+    if n < 2 or (n <= columns.MAX_ROWS and len(payload) <= codec.MAX_BATCH_BYTES):
+        return [(payload, encoding)]
+    half = slice(0, n // 2), slice(n // 2, n)
+    return [a for part in half for a in _answers(batch.select(part), form)]
 
 
 def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:

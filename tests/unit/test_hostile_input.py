@@ -26,6 +26,7 @@ from errxfer.schemas import codec
 from errxfer.schemas.codec import DecodeError
 from errxfer.schemas.columns import (
     ARROW_ENCODING,
+    Columns,
     RadarScanColumns,
     decode_arrow,
     decode_json,
@@ -34,7 +35,7 @@ from errxfer.schemas.columns import (
     encode_json,
     of_rows,
 )
-from errxfer.schemas.messages import CorrectedPlot, RadarPlot, RadarScan
+from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, RadarPlot, RadarScan
 from errxfer.services.bus.inbox import Received
 from tests.unit.test_fuzz import CLEAN, GOOD_ITEMS, NOW, service
 
@@ -337,3 +338,57 @@ def test_a_scan_of_which_nothing_is_taken_leaves_the_sensors_outputs_as_they_wer
     assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
     assert not [key for key, _ in node.published if "/corrected_scan/" in key]
     assert {r.reason for r in node.rejections} == {"clock_skew", "scan_jump"}
+
+
+@pytest.mark.parametrize("form", ["rows", "arrow"])
+def test_a_large_scan_is_answered_in_parts_each_one_decodes(form):
+    """A scan's plots in two messages taken together (6,000 plots each; rows: 5,000), each
+    within the limits: before, the answer was one message of 12,000 rows (arrow) or 6.4 MB
+    (rows), which every subscriber refuses as too_large; now it is the scan's parts, each within
+    `MAX_ROWS` and `MAX_BATCH_BYTES`, every plot in one of them once."""
+    key, payload = GOOD_ITEMS[AT]
+    plot = RadarPlot.model_validate_json(payload)
+    after = next(  # the scan's last plot: the big parts come before the next scan's first
+        i
+        for i in range(AT, len(GOOD_ITEMS))
+        if f'"scan":{plot.scan + 1},' in GOOD_ITEMS[i][1].decode()
+    )
+    n = 5_000 if form == "rows" else 6_000
+    parts = []
+    for k in range(2):
+        many = [
+            plot.model_copy(update={"plot_id": 1000 + k * n + i, "target_id": None})
+            for i in range(n)
+        ]
+        if form == "rows":
+            sample = codec.encode(RadarScan(sensor_id="R1", scan=plot.scan, plots=many))
+            parts.append((sample, codec.encoding(RadarScan)))
+        else:
+            sample = encode_arrow(of_rows(RadarScanColumns, "R1", plot.scan, many))
+            parts.append((sample, ARROW_ENCODING))
+    svc, node = service()
+    answers: list[tuple[int, list[int]]] = []  # each answer's bytes and plot ids
+
+    def keep(key: str, payload: bytes, encoding: str) -> None:
+        if "/corrected_scan/" in key:
+            m = decode_sample(CorrectedScan, payload, encoding)  # raises if too large
+            if isinstance(m, CorrectedScan):
+                answers.append((len(payload), [p.plot_id for p in m.plots]))
+            else:
+                assert isinstance(m, Columns)
+                answers.append((len(payload), m.data["plot_id"].tolist()))
+
+    node.publish_raw = keep  # type: ignore[method-assign]
+    scan_key = key.replace("/radar/", "/radar_scan/")
+    for i, (good_key, good) in enumerate(GOOD_ITEMS):
+        now = NOW + i * 1e-4
+        if i == after:
+            for sample, encoding in parts:  # taken together, then the tick
+                svc.take(Received(scan_key, sample, encoding, now), now)
+        svc.take(Received(good_key, good, codec.DEFAULT_ENCODING, now), now)
+        svc.tick(now)
+    svc.tick(NOW + 1e6)
+    assert node.rejections == []
+    ids = [i for _, got in answers for i in got if i >= 1000]
+    assert sorted(ids) == list(range(1000, 1000 + 2 * n))
+    assert len(answers) > 2 and max(size for size, _ in answers) <= codec.MAX_BATCH_BYTES
