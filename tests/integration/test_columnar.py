@@ -198,8 +198,9 @@ def test_four_references_in_arrow_scans_with_their_quality_and_latency(client, o
         np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
         np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-9)
     own = [p for p in got if p.target_id is not None and p.target_id in "ABCD"]
-    assert len(own) == 4 * (MULTI.steps - 1)
-    assert all(p.reference_target_id not in (None, p.target_id) for p in own)
+    assert len(own) == 4 * MULTI.steps  # scan 0's (no GPS yet) out uncorrected, as targets'
+    assert all(p.reference_target_id not in (None, p.target_id) for p in own if p.scan > 0)
+    assert {p.status for p in own if p.scan == 0} == {"uncorrected"}
     quality = watch.messages(KEYS.quality(""), KEYS)[-1]
     assert isinstance(quality, Quality) and quality.references == ["A", "B", "C", "D"]
     assert quality == state.quality and quality.samples > 0

@@ -40,7 +40,8 @@ def test_streamed_corrections_equal_the_offline_core_with_four_references(client
         assert plot.status == status
         np.testing.assert_allclose([plot.range_m, plot.bearing_rad], z, rtol=0, atol=1e-9)
         np.testing.assert_allclose([plot.covariance[0][0], plot.covariance[1][1]], var, rtol=1e-9)
-    assert sum(p.target_id in "ABCD" for p in got) == 4 * (MULTI.steps - 1)
+    # every reference plot, scan 0's too (no GPS yet: out uncorrected, as any target's)
+    assert sum(p.target_id in "ABCD" for p in got) == 4 * MULTI.steps
 
 
 def stream_quality(client, observe, correlation: dict) -> tuple[list[Quality], BiasState]:
