@@ -10,6 +10,7 @@ ending the run.
 
 from __future__ import annotations
 
+import ast
 import json
 import random
 import struct
@@ -166,7 +167,7 @@ def test_corrupt_arrow_streams_are_refused_never_a_crash():
         """
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    reasons = eval(done.stdout)  # a dict's repr, of our own child
+    reasons = ast.literal_eval(done.stdout)
     assert set(reasons) <= {
         "ok",
         "invalid_arrow",
