@@ -39,6 +39,7 @@ from pydantic.fields import FieldInfo
 from errxfer.schemas import codec
 from errxfer.schemas.codec import DecodeError
 from errxfer.schemas.messages import (
+    INT64_MAX,
     SCHEMA_VERSION,
     CorrectedPlot,
     CorrectedScan,
@@ -787,7 +788,12 @@ def _scalars(doc: dict[str, Any], model: type[Message]) -> tuple[str, int]:
     if doc.get("schema_version", COLUMNAR_VERSION) != COLUMNAR_VERSION:
         raise DecodeError("unknown_schema_version", f"{model.__name__}.schema_version must be 2")
     sensor_id, scan = doc.get("sensor_id"), doc.get("scan")
-    if type(sensor_id) is str and sensor_id in _good_sensors and type(scan) is int and scan >= 0:
+    if (
+        type(sensor_id) is str
+        and sensor_id in _good_sensors
+        and type(scan) is int
+        and 0 <= scan <= INT64_MAX
+    ):
         return sensor_id, scan
     try:
         sensor_id = _IDENTIFIER.validate_python(doc.get("sensor_id"), strict=True)
@@ -893,9 +899,25 @@ def _from_lists(
         v = lists[c.name]
         if c.kind == "int":
             arr = np.array(v)
-            if arr.dtype != np.int64:
+            if arr.dtype != np.int64:  # a null, or a number no int64 holds: its row refused
+                wide = {
+                    i
+                    for i, x in enumerate(v)
+                    if x is not None and not -INT64_MAX - 1 <= x <= INT64_MAX
+                }
+                wrong += [
+                    (
+                        present.index(c),
+                        RowRefusal(
+                            i, None, "out_of_range", f"{c.name}: {_what(c, 'out_of_range')}"
+                        ),
+                    )
+                    for i in sorted(wide)
+                ]
                 nulls[c.name] = np.array([x is None for x in v], dtype=bool)
-                arr = np.array([-1 if x is None else x for x in v], dtype=np.int64)
+                arr = np.array(
+                    [-1 if x is None or i in wide else x for i, x in enumerate(v)], dtype=np.int64
+                )
             data[c.name] = arr
         elif c.kind == "str":
             data[c.name] = np.array(v, dtype=object)
@@ -1010,14 +1032,16 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
     meta = schema.metadata or {}
     message = meta.get(b"message")
     if message is not None and message != model.__name__.encode():
-        raise DecodeError("wrong_schema", f"an Arrow {message.decode()}, not {model.__name__}")
+        what = message.decode(errors="replace")[:100]
+        raise DecodeError("wrong_schema", f"an Arrow {what}, not {model.__name__}")
     try:
         version = int(meta.get(b"schema_version", b"%d" % COLUMNAR_VERSION).decode())
         scan = int(meta[b"scan"].decode()) if b"scan" in meta else None
     except ValueError:
         raise DecodeError("schema", f"{model.__name__}: metadata not an integer") from None
     sensor = meta.get(b"sensor_id")
-    doc = {"schema_version": version, "sensor_id": sensor if sensor is None else sensor.decode()}
+    sensor_id = sensor if sensor is None else sensor.decode(errors="replace")  # then refused
+    doc = {"schema_version": version, "sensor_id": sensor_id}
     doc["scan"] = scan
     sensor_id, scan_no = _scalars(doc, model)
     if batch.num_rows > MAX_ROWS:
@@ -1053,26 +1077,45 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
 
 
 def _arrow_batch(payload: bytes) -> pa.RecordBatch:
-    """The scan of an IPC stream as one batch: its schema message, then its batch message, and
-    nothing after but the end-of-stream marker (8 bytes); else the stream reader's way (a
-    dictionary, say, or a scan a writer split into several batches: joined, none dropped)."""
+    """The rows of an IPC stream as one batch, checked (`_checked`). The usual stream, its
+    schema message and one batch message (and the end marker), is read message by message, each
+    only when of the type it must be (pyarrow takes any message for a schema without looking,
+    and a forged type crashes the process); any other (several batches, a dictionary) by the
+    stream reader, its batches joined (a writer makes one of each chunk of a table)."""
     try:
         stream = pa.BufferReader(payload)
-        schema = pa.ipc.read_schema(pa.ipc.read_message(stream))
-        batch = pa.ipc.read_record_batch(pa.ipc.read_message(stream), schema)
-        if stream.tell() >= len(payload) - 8:
-            return batch
-    except (pa.ArrowException, OSError, EOFError):
+        head = pa.ipc.read_message(stream)
+        if head.type == "schema":
+            schema = pa.ipc.read_schema(head)
+            body = pa.ipc.read_message(stream)
+            if body.type == "record batch" and len(payload) - stream.tell() <= len(_END_OF_STREAM):
+                return _checked(pa.ipc.read_record_batch(body, schema))
+    except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError):
         pass
     try:
-        batches = pa.ipc.open_stream(payload).read_all().combine_chunks().to_batches()
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise DecodeError(
-            "invalid_arrow", f"not an Arrow IPC stream of a batch: {exc}"[:300]
-        ) from None
-    if len(batches) != 1:
-        raise DecodeError("invalid_arrow", "not an Arrow IPC stream of a batch: no batch")
-    return batches[0]
+        batches = list(pa.ipc.open_stream(payload))
+        if len(batches) > 1:
+            table = pa.Table.from_batches(batches)
+            batches = [
+                pa.RecordBatch.from_arrays(
+                    [c.combine_chunks() for c in table.columns], schema=table.schema
+                )
+            ]
+        if batches:
+            return _checked(batches[0])
+        why = "a schema and no batch"
+    except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError) as exc:
+        why = str(exc)
+    raise DecodeError("invalid_arrow", f"not an Arrow IPC stream of a batch: {why}"[:300])
+
+
+def _checked(batch: pa.RecordBatch) -> pa.RecordBatch:
+    """A batch whose buffers hold what its messages say (`validate(full=True)`: pyarrow reads
+    a batch's offsets and lengths as the stream gives them, and a stream that lies about them
+    would be read out of bounds) and whose column names are text."""
+    batch.validate(full=True)
+    _ = batch.schema.names  # UnicodeDecodeError unless UTF-8
+    return batch
 
 
 def _arrow_matrix(c: Column, col: pa.ListArray) -> np.ndarray:
@@ -1137,7 +1180,10 @@ def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
             numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
             if not (numeric and c.kind in ("float", "int")):
                 raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
-            col = col.cast(want)
+            try:
+                col = col.cast(want)  # safe: a value the column's type cannot hold is refused
+            except pa.ArrowInvalid as exc:
+                raise DecodeError("wrong_type", f"{name}: {exc}"[:300]) from None
         arrays.append(col)
     return pa.RecordBatch.from_arrays(arrays, names=batch.schema.names)
 

@@ -93,7 +93,7 @@ class CorrectionService(Service):
 
     def sensor_readings(self) -> Mapping[str, SensorReading]:
         with self._lock:
-            states = [self.engine.bias_state(s) for s in list(self.engine.sensors)]
+            states = self._states(None)
         return {s.sensor_id: SensorReading(s.counters, s.samples) for s in states}
 
     def setup(self, node: Node) -> None:
@@ -108,14 +108,27 @@ class CorrectionService(Service):
 
     def bias_states(self) -> dict[str, BiasState]:
         with self._lock:
+            states = self._states(time.time())
             counters = dict(self.node.counters)
-            states = {}
-            now = time.time()
-            for sensor_id in list(self.engine.sensors):
-                state = self.engine.bias_state(sensor_id, now)
-                merged = {**counters, **state.counters}
-                states[self.keys.state(sensor_id)] = state.model_copy(update={"counters": merged})
-            return states
+            return {
+                self.keys.state(state.sensor_id): state.model_copy(
+                    update={"counters": {**counters, **state.counters}}
+                )
+                for state in states
+            }
+
+    def _states(self, now: float | None) -> list[BiasState]:
+        """Each sensor's `BiasState` (the caller holds the lock). A sensor whose state makes
+        none (a number not finite, a bug's) is left out, logged and counted as an
+        `internal_error`: the others still answer the query and the metrics."""
+        states = []
+        for sensor_id in list(self.engine.sensors):
+            try:
+                states.append(self.engine.bias_state(sensor_id, now))
+            except ValueError:  # pydantic's ValidationError
+                self.counters["internal_error"] += 1
+                log.error("the state of %s makes no BiasState: left out", sensor_id, exc_info=True)
+        return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         """File one message; `tick`, after the batch, corrects what can be corrected. A plot is
@@ -212,8 +225,9 @@ class CorrectionService(Service):
                     self.node.reject(received, "clock_skew", detail)
                 batch = batch.select(~off)
         with self._lock:
-            self.scan_form[batch.sensor_id] = form
             refused = self.engine.take_scan(batch, now)
+            if len(refused) < len(batch):  # (a scan of which nothing was taken leaves no trace)
+                self.scan_form[batch.sensor_id] = form
         for plot_id, exc in refused:
             self.node.reject(received, exc.reason, f"plot {plot_id}: {exc.detail}")
         ids = batch.data["plot_id"].tolist()
@@ -340,15 +354,26 @@ class CorrectionService(Service):
                 key = self.keys.corrected(batch.sensor_id)
                 self.node.publish_many(key, batch.row_payloads(), CORRECTED_ENCODING)
         for (sensor, _), parts in scans.items():
-            batch = concat(parts)
-            form = self.scan_form.get(sensor, "rows")
-            if form == "rows":
-                payload, encoding = batch.row_wise_payload(), CORRECTED_SCAN_ENCODING
-            else:
-                payload, encoding = columns.encode(batch, arrow=form == "arrow")
-            self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
+            for payload, encoding in _answers(concat(parts), self.scan_form.get(sensor, "rows")):
+                self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
         if waited:
             self.metrics.observe_latency([sent - t for t in waited])
+
+
+def _answers(batch: Columns, form: ScanForm) -> list[tuple[bytes, str]]:
+    """A scan's corrections as payloads of its form, each one a subscriber decodes (at most
+    `MAX_ROWS` rows and `MAX_BATCH_BYTES`): one, unless the scan is larger (a corrected plot
+    takes 2-3 times its plot's bytes, and a scan's plots may come in several messages): then
+    its halves, in order, as a scan's parts."""
+    if form == "rows":
+        payload, encoding = batch.row_wise_payload(), CORRECTED_SCAN_ENCODING
+    else:
+        payload, encoding = columns.encode(batch, arrow=form == "arrow")
+    n = len(batch)
+    if n < 2 or (n <= columns.MAX_ROWS and len(payload) <= codec.MAX_BATCH_BYTES):
+        return [(payload, encoding)]
+    half = slice(0, n // 2), slice(n // 2, n)
+    return [a for part in half for a in _answers(batch.select(part), form)]
 
 
 def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:
