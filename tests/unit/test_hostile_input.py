@@ -263,9 +263,9 @@ def test_integers_beyond_64_bits_are_out_of_range(big):
         assert refused.value.reason == "out_of_range"
     rows = json.loads(codec.encode(RadarScan(sensor_id="R1", scan=5, plots=[PLOT])))
     rows["plots"][0]["plot_id"] = big
-    with pytest.raises(DecodeError) as refused:
-        decode_sample(RadarScan, json.dumps(rows).encode(), None)
-    assert refused.value.reason == "out_of_range"
+    taken = decode_sample(RadarScan, json.dumps(rows).encode(), None)  # the plot alone refused
+    assert isinstance(taken, Columns) and len(taken) == 0
+    assert [(r.row, r.reason) for r in taken.refused] == [(0, "out_of_range")]
     doc = json.loads(encode_json(scan()))
     doc["plot_id"][2] = big
     columns = decode_json(RadarScanColumns, json.dumps(doc).encode())
