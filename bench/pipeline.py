@@ -11,7 +11,10 @@ reference's plot, then the others, so no plot waits for its reference; a latency
 time from a plot's put to its corrected sample's arrival, both on this process's clock.
 Each case prints medians over its runs and the ratio to the relay measured in the same run;
 `CPU µs` is the CPU time (user + system) the system under test spent per plot delivered, a
-figure that the machine's other load disturbs far less than a rate.
+figure that the machine's other load disturbs far less than a rate, and `loop | drain | zenoh`
+where it went (`Pipeline.thread_cpu_s`): the service loop's thread, the node's drain threads,
+zenoh's own threads. The relay and the correction join the bus with the same settings (the
+defaults: advanced publishers and subscribers, recovery on), so the two differ by their own work.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from errxfer.schemas import codec, columns
 from errxfer.schemas.columns import RadarScanColumns
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import GpsFix, RadarPlot, RadarScan
+from errxfer.schemas.scenario import Correlation
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
@@ -48,6 +52,7 @@ from errxfer.services.demo import free_endpoint
 
 KEYS = Keys()
 PLOT_ENCODING = codec.encoding(RadarPlot)
+RHO = 0.9  # the correction's rho, live (`--rho`) and in-process alike
 PY = sys.executable
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -216,7 +221,7 @@ class Pipeline:
                     "--reference",
                     "T1",
                     "--rho",
-                    "0.9",
+                    str(RHO),
                     "--max-clock-skew",
                     "off",  # a stream made in advance, replayed at the rate of the case
                 ]
@@ -235,12 +240,25 @@ class Pipeline:
 
     def cpu_s(self) -> float:
         """CPU time (user + system) used so far by the systems under test, not the router."""
-        tick = os.sysconf("SC_CLK_TCK")
-        total = 0.0
+        return sum(_cpu_s(Path(f"/proc/{p.pid}/stat")) for p in self.procs[1:])
+
+    def thread_cpu_s(self) -> dict[str, float]:
+        """The same by thread, in THREADS: `loop`, the process's main thread (the service
+        loop's); `drain`, its other Python threads (a thread started by Python keeps its
+        parent's name: the node's drain threads, one per subscription); `zenoh`, the threads
+        that zenoh's runtime names (rx, tx, app, net: the links, the timers). A thread gone
+        before the second reading takes its time with it (none do in a case)."""
+        spent = dict.fromkeys(THREADS, 0.0)
         for p in self.procs[1:]:
-            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
-        return total
+            main = Path(f"/proc/{p.pid}/comm").read_text()
+            for task in Path(f"/proc/{p.pid}/task").iterdir():
+                try:
+                    comm, cpu = (task / "comm").read_text(), _cpu_s(task / "stat")
+                except OSError:  # gone meanwhile
+                    continue
+                role = "loop" if task.name == str(p.pid) else "drain" if comm == main else "zenoh"
+                spent[role] += cpu
+        return spent
 
     def close(self) -> None:
         for p in reversed(self.procs):
@@ -250,6 +268,15 @@ class Pipeline:
                 p.wait(10)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+THREADS = ("loop", "drain", "zenoh")  # `Pipeline.thread_cpu_s`
+
+
+def _cpu_s(stat: Path) -> float:
+    """utime + stime of a /proc stat file (a process's or a thread's), s."""
+    fields = stat.read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run_case(
@@ -276,7 +303,7 @@ def run_case(
                     assert node.wait_subscribed(key, 30.0)
             publishers: dict[str, zenoh.Publisher] = {}
             sent = np.full(stream.n_out, np.nan)
-            cpu0 = pipe.cpu_s()
+            cpu0, threads0 = pipe.cpu_s(), pipe.thread_cpu_s()
             t0 = time.perf_counter()
             n_sent = 0
             for (key, payload, encoding, first), count in zip(
@@ -299,10 +326,11 @@ def run_case(
                     n_sent += count
             t_sent = time.perf_counter() - t0
             sink.wait()
-            cpu = pipe.cpu_s() - cpu0
+            cpu, threads = pipe.cpu_s() - cpu0, pipe.thread_cpu_s()
             latency = (sink.arrived - sent) * 1e3
             ok = ~np.isnan(latency)
             t_all = np.nanmax(sink.arrived) - t0
+            delivered = max(int(ok.sum()), 1)
             return {
                 "sent_per_s": n_sent / t_sent,
                 "out_per_s": int(ok.sum()) / t_all,
@@ -310,7 +338,8 @@ def run_case(
                 "p50_ms": float(np.percentile(latency[ok], 50)),
                 "p99_ms": float(np.percentile(latency[ok], 99)),
                 "max_ms": float(latency[ok].max()),
-                "cpu_us": cpu / max(int(ok.sum()), 1) * 1e6,
+                "cpu_us": cpu / delivered * 1e6,
+                **{f"{t}_us": (threads[t] - threads0[t]) / delivered * 1e6 for t in THREADS},
             }
     finally:
         pipe.close()
@@ -324,7 +353,11 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
     print(f"\n{title}")
     heads = ("sent/s", "out/s", "lost", "p50 ms", "p99 ms", "max ms", "CPU µs")
     widths = (9, 9, 5, 7, 7, 7, 6)
-    print(f"{'':>22} | " + " | ".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True)))
+    print(
+        f"{'':>22} | "
+        + " | ".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True))
+        + " = loop | drain | zenoh"
+    )
     for name, r in rows.items():
         ratio = (
             f"  ({r['out_per_s'] / rows[base]['out_per_s']:.2f} x {base},"
@@ -335,7 +368,8 @@ def show(title: str, rows: dict[str, dict[str, float]], base: str = "relay") -> 
         print(
             f"{name:>22} | {r['sent_per_s']:9.0f} | {r['out_per_s']:9.0f} | {r['lost']:5.0f} | "
             f"{r['p50_ms']:7.2f} | {r['p99_ms']:7.2f} | {r['max_ms']:7.1f} | "
-            f"{r['cpu_us']:6.1f}{ratio}"
+            f"{r['cpu_us']:6.1f} = {r['loop_us']:4.1f} | {r['drain_us']:5.1f} |"
+            f" {r['zenoh_us']:5.1f}{ratio}"
         )
 
 
@@ -345,7 +379,9 @@ def in_process(plots_per_scan: int, form: str, scans: int, gain: str = "paper") 
     what the machine's other load disturbs least), with the random-error `gain`. A scan per
     message (a plot per message: `in_service`)."""
     stream = make_stream(scans, plots_per_scan, 1, form)
-    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None, gain=gain)
+    settings = CorrectionSettings(
+        references=["T1"], correlation=Correlation(rho=RHO), max_clock_skew_s=None, gain=gain
+    )
     engine = CorrectionEngine(settings.engine_config())
     spent = {"decode": 0.0, "engine": 0.0, "encode": 0.0}
     for n, (key, payload, encoding, _) in enumerate(stream.messages):
@@ -378,23 +414,37 @@ def in_service(kind: str, plots_per_scan: int, scans: int, batch: int) -> float:
     handled; for the correction the plots of a pass filed a run of one scan at a time, then one
     tick: settle, the corrected plots' payloads, their puts), over `batch` samples a pass (what
     the loop finds queued: 1 at a trickle, `batch_max` under a backlog), on a real node (peer,
-    127.0.0.1, its puts heard by no one). CPU time of the process (zenoh's threads too)."""
+    127.0.0.1), its puts heard by a subscriber in a second session (as live: a put that no
+    one hears costs less), with the settings of the live case (rho; the relay is not given
+    the GPS fixes, which it does not subscribe to). CPU time of the calling thread: the
+    figure to hold against the live case's `loop` column (what the live loop spends beyond
+    its pass is the bus's: waiting for samples, the hand-over between threads)."""
     stream = make_stream(scans, plots_per_scan, 1, "plot")
-    bus = BusSettings(mode="peer", listen=[free_endpoint()], connect=[])
-    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
+    endpoint = free_endpoint()
+    bus = BusSettings(mode="peer", listen=[endpoint], connect=[])
+    settings = CorrectionSettings(
+        references=["T1"], correlation=Correlation(rho=RHO), max_clock_skew_s=None
+    )
     service = CorrectionService(settings, bus, "bench") if kind == "correction" else Relay(bus)
+    fixes = kind == "correction"  # (the relay does not subscribe to GPS)
     t0 = time.time()
     items = [
         Received(key, payload, encoding, t0 + n * 1e-5)
         for n, (key, payload, encoding, _) in enumerate(stream.messages)
+        if fixes or KEYS.schema(key) is not GpsFix
     ]
-    warm = 3 * (plots_per_scan + 1)  # a radar's first 3 scans, and their fixes
-    with service.opened():
+    warm = 3 * (plots_per_scan + fixes)  # a radar's first 3 scans (and their fixes)
+    hearer = BusSettings(mode="peer", connect=[endpoint])
+    with service.opened() as node, Node(hearer, "bench") as other:
+        # zenoh keeps the last sample only, on its own thread: no Python per sample here
+        sub = other.session.declare_subscriber(KEYS.corrected(), zenoh.handlers.RingChannel(1))
+        assert node.wait_subscribed(KEYS.corrected("R1"), 30.0)
         service.serve(items[:warm])
-        cpu = time.process_time()
+        cpu = time.thread_time()
         for i in range(warm, len(items), batch):
             service.serve(items[i : i + batch])
-        cpu = time.process_time() - cpu
+        cpu = time.thread_time() - cpu
+        sub.undeclare()
     return cpu / ((scans - 3) * (plots_per_scan - 1)) * 1e6
 
 
