@@ -31,17 +31,20 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass
-from typing import Literal
+from collections.abc import Iterable
+from typing import Literal, NamedTuple
 
 Policy = Literal["shed", "ring"]
 
 KEY_RATE = 20_000.0  # samples/s a key may send and still be taken in arrival order
 
 
-@dataclass(frozen=True, slots=True)
-class Received:
-    """One sample as it came off the bus: key, payload bytes, encoding text, receive time (s)."""
+class Received(NamedTuple):
+    """One sample as it came off the bus: key, payload bytes, encoding text, receive time (s).
+
+    A named tuple, not a frozen dataclass: one is made for every sample, on the drain's thread,
+    and a frozen dataclass's `__init__` (an `object.__setattr__` per field) costs more than
+    twice as much (0.6 against 0.25 µs)."""
 
     key: str
     payload: bytes
@@ -72,43 +75,56 @@ class Inbox:
 
     def put(self, item: Received) -> None:
         """Queue a sample under its key, never waiting; when full, the longest queue sheds."""
+        self.put_many((item,))
+
+    def put_many(self, items: Iterable[Received]) -> None:
+        """Queue samples in turn, each as `put` would, under one hold of the lock and with one
+        wake-up of the taker: what a drain moves at once (zenoh's channel emptied)."""
         with self._cond:
             if self._closed:
                 return
-            queue = self._queues.get(item.key)
-            if queue is None:
-                queue = self._queues[item.key] = deque()
-            last = self._stamps.get(item.key)
-            stamp = item.t_recv if last is None else max(item.t_recv, last + self._spacing)
-            self._stamps[item.key] = stamp
-            entry = (stamp, self._arrived, item)
-            if not queue:
-                heapq.heappush(self._heads, (stamp, self._arrived, item.key))
-            queue.append(entry)
-            self._arrived += 1
-            self._resized(item.key, len(queue) - 1)
-            self._size += 1
-            self.accepted += 1
-            if self._size > self.capacity:
-                # The new sample's key first among the longest: a flood pays for itself.
-                longest = self._by_length[self._longest]
-                victim = item.key if item.key in longest else next(iter(longest))
-                self._give_up(victim)
+            queues, stamps, spacing = self._queues, self._stamps, self._spacing
+            for item in items:
+                key = item.key
+                queue = queues.get(key)
+                if queue is None:
+                    queue = queues[key] = deque()
+                last = stamps.get(key)
+                stamp = item.t_recv if last is None else max(item.t_recv, last + spacing)
+                stamps[key] = stamp
+                if not queue:
+                    heapq.heappush(self._heads, (stamp, self._arrived, key))
+                queue.append((stamp, self._arrived, item))
+                self._arrived += 1
+                self._resized(key, len(queue) - 1)
+                self._size += 1
+                self.accepted += 1
+                if self._size > self.capacity:
+                    # The new sample's key first among the longest: a flood pays for itself.
+                    longest = self._by_length[self._longest]
+                    self._give_up(key if key in longest else next(iter(longest)))
             self._cond.notify()
 
     def _resized(self, key: str, was: int) -> None:
-        """Move key from the keys of queue length `was` to those of its length now."""
-        now = len(self._queues[key]) if key in self._queues else 0
-        if was:
-            self._by_length[was].discard(key)
-            if not self._by_length[was]:
-                del self._by_length[was]
-        if now:
-            self._by_length.setdefault(now, set()).add(key)
-        if now > self._longest:
-            self._longest = now
-        while self._longest and self._longest not in self._by_length:
-            self._longest -= 1
+        """Move key from the keys of queue length `was` to those of its length now; a key alone
+        at its length takes its set along (a key alone, growing: no set made per sample)."""
+        queue = self._queues.get(key)
+        now = len(queue) if queue else 0
+        by_length = self._by_length
+        if was and now and now not in by_length and len(by_length[was]) == 1:
+            by_length[now] = by_length.pop(was)
+        else:
+            if was:
+                keys = by_length[was]
+                keys.discard(key)
+                if not keys:
+                    del by_length[was]
+            if now:
+                by_length.setdefault(now, set()).add(key)
+        longest = max(self._longest, now)
+        while longest and longest not in by_length:
+            longest -= 1
+        self._longest = longest
 
     def _give_up(self, key: str) -> None:
         queue = self._queues[key]

@@ -198,6 +198,31 @@ def test_inbox_agrees_with_a_plain_model_of_fair_queues(policy, capacity, most_t
     assert shed.most_common(1)[0][0] == "k0"  # the key that floods pays most
 
 
+@pytest.mark.parametrize("policy", ["shed", "ring"])
+def test_samples_put_at_once_are_queued_and_shed_as_if_put_one_by_one(policy):
+    """A drain moves what zenoh's channel holds in one `put_many`: seeded runs of samples over
+    three keys (k0 flooding), each run put at once in one inbox and one by one in another,
+    leave the two alike: the same samples shed per key, the same taken in the same order."""
+    rng = np.random.default_rng(5)
+    one, many = Inbox(20, policy, key_rate=200.0), Inbox(20, policy, key_rate=200.0)
+    n = 0
+    for _ in range(300):
+        size = int(rng.integers(1, 12))
+        run = [
+            item(n + j, f"k{int(rng.integers(3)) if rng.random() < 0.5 else 0}", 1e-3 * (n + j))
+            for j in range(size)
+        ]
+        n += size
+        for sample in run:
+            one.put(sample)
+        many.put_many(run)
+        assert one.take_shed() == many.take_shed()
+        most = int(rng.integers(1, 8))
+        assert payloads(one.get_many(most, 0)) == payloads(many.get_many(most, 0))
+        assert len(one) == len(many)
+    assert one.dropped == many.dropped > 0
+
+
 def test_latencies_observed_at_once_count_as_observed_one_by_one():
     """`Metrics.observe_latency`: each bucket's count and the sum as `observe` of each gives
     (values on the bounds, past the last, negative), the sum to rounding; a few at once and
