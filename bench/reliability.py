@@ -28,7 +28,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -73,19 +73,20 @@ class Watch(Inbox):
         self.announced: Counter[str] = Counter()  # samples (scans for scans_skipped), by cause
         self.lock = threading.Condition()
 
-    def put(self, item: Received) -> None:
-        doc = json.loads(item.payload)
-        with self.lock:
-            if "/rejected/" in item.key:
-                self.rejected[doc["reason"]] += 1 + doc.get("suppressed", 0)
-            elif "/missed/" in item.key:
-                self.announced[doc["cause"]] += doc["samples"]
-            else:
-                self.corrected.setdefault(
-                    (doc["sensor_id"], doc["scan"], doc["plot_id"]),
-                    (doc["status"], time.monotonic()),
-                )
-            self.lock.notify_all()
+    def put_many(self, items: Iterable[Received]) -> None:  # (`put` comes here too)
+        for item in items:
+            doc = json.loads(item.payload)
+            with self.lock:
+                if "/rejected/" in item.key:
+                    self.rejected[doc["reason"]] += 1 + doc.get("suppressed", 0)
+                elif "/missed/" in item.key:
+                    self.announced[doc["cause"]] += doc["samples"]
+                else:
+                    self.corrected.setdefault(
+                        (doc["sensor_id"], doc["scan"], doc["plot_id"]),
+                        (doc["status"], time.monotonic()),
+                    )
+                self.lock.notify_all()
 
     def wait(self, plots: set[Plot], timeout_s: float) -> None:
         with self.lock:

@@ -50,6 +50,7 @@ SOURCES = 4096  # publishers whose key a node remembers (to name the key of a ga
 CHANNEL = 16_384  # samples zenoh holds per subscription for its drain thread (then the link waits)
 HISTORY_TIMEOUT_S = 10.0  # longest a starting subscriber waits for the publishers' caches
 HISTORY_POLL_S = 0.001  # how often the drain looks for replies and samples while it waits
+DRAIN_BATCH = 256  # samples a drain moves into the inbox at once, at most (Service.batch_max)
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,16 +305,20 @@ class Node:
 
     def _drain(self, channel: Any, inbox: Inbox, history: Any) -> None:
         """Until the subscriber is undeclared: the history first (`_catch_up`), then wait for a
-        sample and take all that are there."""
+        sample and move all that are there (up to DRAIN_BATCH) into the inbox at once: one hold
+        of its lock and one wake-up of the loop for them all."""
         last: dict[str, int] = {}  # publisher id -> sequence number of its latest sample in
         try:
             if history is not None:
                 self._catch_up(channel, history, inbox, last)
             while True:
-                sample = channel.recv()
-                while sample is not None:
-                    self._put(sample, inbox, last)
+                samples = [channel.recv()]
+                while len(samples) < DRAIN_BATCH:
                     sample = channel.try_recv()
+                    if sample is None:
+                        break
+                    samples.append(sample)
+                inbox.put_many(self._received(samples, last))
         except zenoh.ZError:  # the channel is closed: its subscriber is gone
             return
 
@@ -337,26 +342,30 @@ class Node:
             if not answered:
                 time.sleep(HISTORY_POLL_S)
         cached.sort(key=_in_order)
-        for sample in (*cached, *waiting):
-            self._put(sample, inbox, last)
+        inbox.put_many(self._received([*cached, *waiting], last))
 
-    def _put(self, sample: zenoh.Sample, inbox: Inbox, last: dict[str, int]) -> None:
-        """One sample into the inbox, unless its publisher's sample of that sequence number (or
-        a later one) is in already: history and stream overlap."""
-        key = str(sample.key_expr)
-        info = sample.source_info
-        if info is not None:  # the publisher's id: to drop a repeat, and to name a gap's key
-            source = str(info.source_id)
-            if info.source_sn <= last.get(source, -1):
-                return
-            if len(last) >= SOURCES:
-                last.clear()
-            last[source] = info.source_sn
-            sources = self._sources
-            if len(sources) >= SOURCES:
-                sources.clear()
-            sources[source] = key
-        inbox.put(Received(key, sample.payload.to_bytes(), str(sample.encoding), time.time()))
+    def _received(self, samples: list[zenoh.Sample], last: dict[str, int]) -> list[Received]:
+        """The samples as they go into the inbox, received now, but a sample whose publisher's
+        sample of that sequence number (or a later one) is in already: history and stream
+        overlap."""
+        now = time.time()
+        sources = self._sources
+        out = []
+        for sample in samples:
+            key = str(sample.key_expr)
+            info = sample.source_info
+            if info is not None:  # the publisher's id: to drop a repeat, and to name a gap's key
+                source, sn = str(info.source_id), info.source_sn
+                if sn <= last.get(source, -1):
+                    continue
+                if len(last) >= SOURCES:
+                    last.clear()
+                last[source] = sn
+                if len(sources) >= SOURCES:
+                    sources.clear()
+                sources[source] = key
+            out.append(Received(key, sample.payload.to_bytes(), str(sample.encoding), now))
+        return out
 
     def _on_miss(self, miss: zx.Miss, key_expr: str) -> None:
         """A gap that recovery could not fill: counted, logged and announced, never silent."""

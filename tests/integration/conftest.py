@@ -9,7 +9,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
 import pytest
@@ -109,8 +109,9 @@ class _Tap(Inbox):
         super().__init__(1, "ring")
         self.observer = observer
 
-    def put(self, item: Received) -> None:
-        self.observer.add(item)
+    def put_many(self, items: Iterable[Received]) -> None:  # (`put` comes here too)
+        for item in items:
+            self.observer.add(item)
 
 
 @pytest.fixture
