@@ -100,8 +100,8 @@ class Node:
         self.counters: Counter[str] = counters if counters is not None else Counter()
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
-        # key -> (Publisher or AdvancedPublisher, its counter)
-        self._publishers: OrderedDict[str, tuple[Any, str]] = OrderedDict()
+        # key -> (Publisher or AdvancedPublisher, its counter, the encoding it was declared with)
+        self._publishers: OrderedDict[str, tuple[Any, str, str]] = OrderedDict()
         self._encodings: dict[type[Message], zenoh.Encoding] = {}
         self._raw_encodings: dict[str, zenoh.Encoding] = {}
         self._lock = threading.Lock()
@@ -227,7 +227,7 @@ class Node:
         self.metrics.close()
         if self._session is None:
             return
-        for pub, _ in self._publishers.values():
+        for pub, *_ in self._publishers.values():
             _undeclare(pub)
         self._publishers.clear()
         for entity in reversed(self._declared):
@@ -555,7 +555,7 @@ class Node:
         `drop` (a service's outputs): a slow consumer loses its own samples at its own link and
         never slows the service; the service's own rate is far below what the router moves.
         """
-        pub, counter = self._publisher(key, self._encoding(type(message)))
+        pub, counter, _ = self._publisher(key, self._encoding(type(message)))
         pub.put(codec.encode(message))
         self.counters[counter] += 1
 
@@ -565,28 +565,32 @@ class Node:
 
     def publish_many(self, key: str, payloads: Iterable[bytes], encoding: str) -> None:
         """Put payloads as they are, in turn, on one key, with their encoding: one look-up of
-        the key's publisher for all (a scan's corrected plots, one message each)."""
+        the key's publisher for all (a scan's corrected plots, one message each). The encoding
+        goes with each put only when it is not the one the publisher was declared with (a
+        quarter of a put's cost on the caller's thread)."""
         enc = self._raw_encodings.get(encoding)
         if enc is None:
             if len(self._raw_encodings) >= PUBLISHER_CACHE:
                 self._raw_encodings.clear()
             enc = self._raw_encodings[encoding] = zenoh.Encoding(encoding)
-        pub, counter = self._publisher(key, enc)
+        pub, counter, declared = self._publisher(key, enc)
+        other = {} if encoding == declared else {"encoding": enc}
         n = 0
         for payload in payloads:
-            pub.put(payload, encoding=enc)
+            pub.put(payload, **other)
             n += 1
         self.counters[counter] += n
 
-    def _publisher(self, key: str, encoding: zenoh.Encoding) -> tuple[Any, str]:
-        """The key's publisher, declared on first use (the least recently used go first), and
-        the counter of what it publishes."""
+    def _publisher(self, key: str, encoding: zenoh.Encoding) -> tuple[Any, str, str]:
+        """The key's publisher, declared on first use with `encoding` (the least recently used
+        go first), the counter of what it publishes, and the encoding it was declared with."""
         with self._lock:
             entry = self._publishers.get(key)
             if entry is None:
                 parsed = self.keys.parse(key)
                 counter = f"published.{parsed.kind if parsed else key}"
-                entry = self._publishers[key] = (self._declare_publisher(key, encoding), counter)
+                pub = self._declare_publisher(key, encoding)
+                entry = self._publishers[key] = (pub, counter, str(encoding))
                 if len(self._publishers) > PUBLISHER_CACHE:
                     _undeclare(self._publishers.popitem(last=False)[1][0])
             else:
