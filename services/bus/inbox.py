@@ -32,19 +32,17 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Iterable
-from typing import Literal, NamedTuple
+from dataclasses import dataclass
+from typing import Literal
 
 Policy = Literal["shed", "ring"]
 
 KEY_RATE = 20_000.0  # samples/s a key may send and still be taken in arrival order
 
 
-class Received(NamedTuple):
-    """One sample as it came off the bus: key, payload bytes, encoding text, receive time (s).
-
-    A named tuple, not a frozen dataclass: one is made for every sample, on the drain's thread,
-    and a frozen dataclass's `__init__` (an `object.__setattr__` per field) costs more than
-    twice as much (0.6 against 0.25 µs)."""
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One sample as it came off the bus: key, payload bytes, encoding text, receive time (s)."""
 
     key: str
     payload: bytes
