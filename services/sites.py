@@ -41,7 +41,7 @@ class Sites(BaseSettings):
     """Where each radar stands, what its range means and how high a target without a height is
     (each service's settings add their own env prefix)."""
 
-    model_config = SettingsConfigDict(extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(extra="forbid", frozen=True)
 
     sites: dict[Identifier, tuple[float, float] | tuple[float, float, float]] = Field(
         default_factory=dict,

@@ -85,7 +85,7 @@ class BusSettings(BaseSettings):
     it on.
     """
 
-    model_config = SettingsConfigDict(env_prefix="ERRXFER_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_", extra="forbid", frozen=True)
 
     mode: Literal["peer", "client", "router"] = Field(default="client", description="zenoh mode")
     connect: list[Endpoint] = Field(

@@ -32,7 +32,7 @@ RECORD = frozenset(vars(logging.makeLogRecord({}))) | {"message", "asctime"}
 class LogSettings(BaseSettings):
     """How the commands log."""
 
-    model_config = SettingsConfigDict(env_prefix="ERRXFER_LOG_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_LOG_", extra="forbid", frozen=True)
 
     format: Literal["text", "json"] = Field(
         default="text",

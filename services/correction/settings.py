@@ -31,7 +31,7 @@ AUTO = "auto"  # in `references`: every target whose GPS arrives is a reference 
 class CorrectionSettings(Sites):
     """How the correction service corrects. Validated once, at start-up."""
 
-    model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="forbid", frozen=True)
 
     references: list[Identifier] = Field(
         default_factory=lambda: ["T1"],

@@ -27,7 +27,7 @@ from errxfer.services.tracker.engine import TrackerConfig, TrackerEngine
 class TrackerSettings(MapSites):
     """The tracker's tuning. Validated once, at start-up."""
 
-    model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="forbid", frozen=True)
 
     accel_sigma_mps2: float = Field(default=0.3, ge=0, description="white-noise acceleration, m/s²")
     initial_speed_sigma_mps: float = Field(

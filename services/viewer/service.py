@@ -115,7 +115,7 @@ LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first
 class ViewerSettings(MapSites):
     """Where the viewer logs and how often. Sinks combine freely; with none, nothing is kept."""
 
-    model_config = SettingsConfigDict(env_prefix="ERRXFER_VIEW_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ERRXFER_VIEW_", extra="forbid", frozen=True)
 
     save: Path | None = Field(default=None, description="write the recording to this .rrd file")
     connect: str | None = Field(

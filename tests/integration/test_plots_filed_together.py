@@ -10,6 +10,7 @@ from errxfer.schemas import codec
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import CorrectedPlot, GpsFix, Message, RadarPlot, Rejection
+from errxfer.schemas.scenario import Correlation
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.core.geometry import cartesian_to_polar
@@ -72,7 +73,9 @@ def key_of(message: Message) -> str:
 
 
 def test_plots_taken_in_one_pass_go_out_as_filed_one_by_one(client, observe):
-    settings = CorrectionSettings(references=["T1"], rho=0.9, max_clock_skew_s=None)
+    settings = CorrectionSettings(
+        references=["T1"], correlation=Correlation(rho=0.9), max_clock_skew_s=None
+    )
     messages = stream()
     end = T0 + 1e-4 * len(messages)
 

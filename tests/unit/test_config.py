@@ -5,9 +5,16 @@ import dataclasses
 import typing
 
 import pytest
+from pydantic import ValidationError
 
 from errxfer.schemas.scenario import CalibratorSpec, Scenario
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.cli.logs import LogSettings
 from errxfer.services.config import CALIBRATORS, calibrator, transfer_config
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.sites import Sites
+from errxfer.services.tracker.service import TrackerSettings
+from errxfer.services.viewer.service import ViewerSettings
 
 SPECS = typing.get_args(typing.get_args(CalibratorSpec)[0])
 KINDS = [spec.model_fields["kind"].default for spec in SPECS]
@@ -60,3 +67,18 @@ def test_a_scenario_files_calibrator_reaches_the_core_as_written(given):
         got = getattr(core, name)
         assert (list(got) if isinstance(got, tuple) else got) == value, name
     assert core == calibrator(scenario.calibrator)
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [CorrectionSettings, BusSettings, TrackerSettings, ViewerSettings, LogSettings, Sites],
+)
+def test_a_misspelt_setting_is_refused_not_ignored(settings, monkeypatch):
+    """Every service's settings refuse a name they do not have (a `rho=` given to the
+    correction, whose field is `correlation`, was dropped without a word); the environment is
+    still read by name, so another service's variables beside them do no harm."""
+    monkeypatch.setenv("ERRXFER_CORRECT_NO_SUCH_SETTING", "1")
+    monkeypatch.setenv("ERRXFER_NO_SUCH_SETTING", "1")
+    settings()
+    with pytest.raises(ValidationError, match="no_such_setting"):
+        settings(no_such_setting=1)
