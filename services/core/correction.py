@@ -404,7 +404,7 @@ def _nearest_gains(scan: ScanArrays, config: TransferConfig[S]) -> ScanArrays:
     arrays = (scan.eps1, scan.covariance, scan.prior_var, scan.weight)
     random, variance, total = _kriged(arrays, config, None, None, None, each, None)
     kappa_sigma = ch.kappa[:, None] * scan.ref_sigma.swapaxes(-1, -2)  # κ·σᵢ (*B, n, M)
-    cross = (total * kappa_sigma[..., None, :, :]).sum(axis=-1)
+    cross = tr.sum_last(total * kappa_sigma[..., None, :, :])
     return ScanArrays(scan.gps_m, scan.estimate_var, random=random, cross=cross, variance=variance)
 
 

@@ -121,7 +121,7 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
     d2 = x * x + y * y
     three = p.shape[-1] == 3
     z2 = p[..., 2] * p[..., 2] if three else 0.0
-    r2 = d2 + z2
+    r2 = d2 + z2 if three else d2
     r = np.sqrt(r2)
     if r.size and np.fmin.reduce(r, axis=None) <= 0:
         raise ValueError(f"GPS position at the radar site: {ref.gps_m}")

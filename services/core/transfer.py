@@ -69,6 +69,13 @@ def wrap_channels(v: ArrayLike) -> Array:
     return _wrapped(np.array(v, dtype=np.float64))
 
 
+def sum_last(x: Array) -> Array:
+    """Σ over the last axis (the reference axis M of the gain functions' arrays): of one term,
+    that term itself (a view; the same number a reduction gives, without its cost, several
+    times a ufunc's, on the few numbers of one scan)."""
+    return x[..., 0] if x.shape[-1] == 1 else np.add.reduce(x, axis=-1)
+
+
 def _wrapped(out: Array) -> Array:
     """`out` (a new array) with its bearing channel wrapped (`wrap_channels`), in it."""
     out[..., BEARING] = wrap_angle(out[..., BEARING])
@@ -108,7 +115,7 @@ def transfer_systematic(c: ArrayLike, systematic_ref: ArrayLike) -> Array:
 def transfer_random(gain: ArrayLike, random_ref: ArrayLike) -> Array:
     """Eq. (11) with the gains made explicit, over M references: ε₂(k) = Σᵢ Gᵢ(k)·ε₁ⁱ(k), per
     channel; `gain` and `random_ref` carry the reference axis M last (one reference: G·ε₁)."""
-    return np.asarray((np.asarray(gain) * np.asarray(random_ref)).sum(axis=-1))
+    return np.asarray(sum_last(np.asarray(gain) * np.asarray(random_ref)))
 
 
 def correct(z: ArrayLike, systematic: ArrayLike, random: ArrayLike) -> Array:
@@ -124,7 +131,7 @@ def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
 def prior_share(weight: ArrayLike) -> Array:
     """1 - a, a = Σ aᵢ over the last axis: the prior's share in δ̄; 0 where a is 1 to rounding
     (1e-12: the GLS weights of a first sample sum to 1 only so), no earlier sample in δ̄."""
-    rest = 1.0 - np.asarray(weight, dtype=np.float64).sum(axis=-1)
+    rest = 1.0 - sum_last(np.asarray(weight, dtype=np.float64))
     return np.where(rest > 1e-12, rest, 0.0)
 
 
@@ -253,7 +260,7 @@ def total_gain(gain: ArrayLike, c: ArrayLike, weight: ArrayLike) -> tuple[Array,
     scan's vᵢ in what is subtracted from z₂, and L = (C - ΣG)·(1 - a), that of the prior's error
     u⁻; Σ Tᵢ + L = C. One reference: T = C·a + G·(1 - a), L = C - T."""
     g, w = np.asarray(gain, dtype=np.float64), np.asarray(weight, dtype=np.float64)
-    rest = np.asarray(c) - g.sum(axis=-1)
+    rest = np.asarray(c) - sum_last(g)
     return g + rest[..., None] * w, rest * prior_share(w)
 
 
@@ -275,10 +282,15 @@ def corrected_variance(
     lag_a = np.asarray(lag, dtype=np.float64)
     p = np.asarray(prior_var, dtype=np.float64)
     calib = lag_a**2 * np.where(lag_a != 0, p, 0.0)  # 0 where L = 0, whatever P⁻ (inf)
-    quad = np.einsum("...i,...ij,...j->...", t, np.asarray(cov_v, dtype=np.float64), t)
+    cov = np.asarray(cov_v, dtype=np.float64)
+    # Tᵀ·Σ_v·T; of one reference T₁·Σ_v,11·T₁, the einsum's own product without its set-up
+    if t.shape[-1] == 1:
+        quad = (t * cov[..., 0] * t)[..., 0]
+    else:
+        quad = np.einsum("...i,...ij,...j->...", t, cov, t)
     if cross_cov is None:
         assert var_target is None
         return np.asarray(quad + calib)
     assert var_target is not None
     cross = np.asarray(cross_cov, dtype=np.float64)
-    return np.asarray(np.asarray(var_target) - 2.0 * (t * cross).sum(axis=-1) + quad + calib)
+    return np.asarray(np.asarray(var_target) - 2.0 * sum_last(t * cross) + quad + calib)

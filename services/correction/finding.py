@@ -41,7 +41,7 @@ from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
 from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
-from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.core.transfer import separate
 from errxfer.services.correction.gps import GpsIntake, near_site, overhead
 from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
 from errxfer.services.correction.wire import plot_arrays
@@ -132,10 +132,10 @@ class ReferenceFinder:
         ids = [r for r in self.gps.references if r in plots]
         items = [plots[r] for r in ids]
         refused: list[tuple[RadarPlot, Refused]] = []
-        plot_arrays = np.array([plot.arrays(rec.channels) for plot, _ in items]).reshape(
+        values = np.array([plot.values(rec.channels) for plot, _ in items]).reshape(
             len(items), 2, rec.channels
         )
-        z, sigma = plot_arrays[:, 0], plot_arrays[:, 1]
+        z, sigma = values[:, 0], values[:, 1]
         refs, kept, failed = self._built(rec, [reg for _, reg in items], z, sigma, True)
         for i, (why, at_site) in sorted(failed.items()):
             plot = items[i][0]
@@ -312,7 +312,7 @@ class ReferenceFinder:
                 reference_error(select(refs, i))
             raise
         est, est_var = at_reference(self.config.transfer, rec.state.calibration, refs.z, refs.rate)
-        innovation, var = wrap_channels(delta - est), var_v + est_var
+        innovation, var = separate(delta, est), var_v + est_var  # ν = δ - δ̄, wrapped
         last = rec.state.last_update_s
         out: list[Used | tuple[str, str]] = []
         for i, plot in enumerate(plots):
@@ -449,7 +449,7 @@ class ReferenceFinder:
             else:
                 prior = per_channel(self.config.gate_prior_sigma, rec.channels)
                 est, est_var = np.zeros(rec.channels), np.square(prior)
-            innovation = wrap_channels(delta - est)
+            innovation = separate(delta, est)
             var = var_v + est_var
             result = clearly_nearest(
                 mahalanobis2(innovation, diagonal_covariance(var)),

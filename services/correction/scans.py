@@ -99,11 +99,11 @@ class ReferencePlot:
         """The radar's own number of its scan."""
         return self.batch.scan
 
-    def arrays(self, channels: int) -> tuple[np.ndarray, np.ndarray]:
-        """z and sigma (channels,): range m, bearing rad[, elevation rad] and their sigmas."""
+    def values(self, channels: int) -> list[float]:
+        """z then sigma (2·channels numbers): range m, bearing rad[, elevation rad] and their
+        sigmas, as floats (for the caller to make one array of several plots' at once)."""
         d, i = self.batch.data, self.row
-        z = np.array([float(d[name][i]) for name in Z[channels]])
-        return z, np.array([float(d[name][i]) for name in SIGMA[channels]])
+        return [float(d[name][i]) for name in Z[channels] + SIGMA[channels]]
 
     def plot(self) -> RadarPlot:
         """The plot as its wire message, labelled as the reference's."""
