@@ -185,10 +185,13 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
         geometry: Geometry | None = None,
     ) -> tuple[ForgettingState, Prior]:
         lam = self.factor
-        weight_sum = lam * state.weight_sum + 1.0
+        a, b = state.weight_sum, state.variance_sum
+        if lam != 1.0:  # (λ = 1, the cumulative mean: λ·A and λ²·B are A and B)
+            a, b = lam * a, lam**2 * b
+        weight_sum = a + 1.0
         weight = 1.0 / weight_sum
         mean = state.mean + weight * (delta - state.mean)
-        variance_sum = lam**2 * state.variance_sum + variance
+        variance_sum = b + variance
         new = ForgettingState(weight_sum, variance_sum, mean, state.n + 1)
         return new, Prior(variance=self.estimate(state)[1], weight=weight)
 

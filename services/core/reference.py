@@ -135,13 +135,16 @@ def reference_error(ref: Reference) -> tuple[Array, Array]:
         np.subtract(plot[..., 2], np.arctan2(p[..., 2], np.sqrt(d2)), out=delta[..., 2])
     var = np.empty(delta.shape)
     np.square(ref.sigma, out=var)
+    # each channel's view added to in place (`var[..., k] += x` would also write it back)
+    var_r, var_b = var[..., 0], var[..., 1]
     g2 = np.square(ref.gps_sigma_m)
-    var[..., 1] += g2 / d2
+    var_b += g2 / d2
     if not three:
-        var[..., 0] += g2
+        var_r += g2
         return delta, var
     s2 = g2 if ref.gps_sigma_z_m is None else np.square(ref.gps_sigma_z_m)
-    var[..., 0] += (g2 * d2 + s2 * z2) / r2
+    var_r += (g2 * d2 + s2 * z2) / r2
     if n == 3:
-        var[..., 2] += (g2 * z2 + s2 * d2) / (r2 * r2)
+        var_e = var[..., 2]
+        var_e += (g2 * z2 + s2 * d2) / (r2 * r2)
     return delta, var

@@ -207,8 +207,8 @@ class Source:
         if e.misfit(first, b) is not None:
             return None
         after_first = e.after(first)
-        before = np.maximum.accumulate(t_s[:-1])
-        ahead = t_s[1:] - np.maximum(before, e.t_s)
+        latest_t = np.maximum.accumulate(t_s)  # t_0..t_i's latest, at each i
+        ahead = t_s[1:] - np.maximum(latest_t[:-1], e.t_s)
         lo, hi = float(np.minimum.reduce(ahead)), float(np.maximum.reduce(ahead))
         j = b.max_time_jump_s
         if not (-j <= lo and hi <= j):
@@ -218,7 +218,7 @@ class Source:
             most = k1 + b.max_scan_jump + max(0.0, lo) / _period(after_first)
             if scan > most or (scan < k1 and hi > 0):
                 return None
-        latest = Sample(max(float(before[-1]), float(t_s[-1])), recv_s, scan)
+        latest = Sample(float(latest_t[-1]), recv_s, scan)
         return Admission(0, after_first, latest)
 
     def scan_of(self, a: Admission) -> int:

@@ -69,12 +69,19 @@ class Plots:
     def drop(self, rows: set[int]) -> None:
         """The plots at these rows taken out (a reference's, found by gating)."""
         if rows:
-            self._parts = [Plots.without(self.columns(), list(rows))]
+            self._parts = [Plots.without(self.columns(), sorted(rows))]
 
     @staticmethod
     def without(batch: Columns, rows: list[int]) -> Columns:
-        """A batch without these rows."""
-        keep = np.empty(len(batch), dtype=bool)
+        """A batch without these rows (in order): where they are its first or its last rows (a
+        reference's plot first in its scan), the others are one run, taken as a slice (views
+        of the columns, no copy); else by a mask."""
+        n, k = len(batch), len(rows)
+        if rows == list(range(k)):
+            return batch.select(slice(k, n))
+        if rows == list(range(n - k, n)):
+            return batch.select(slice(0, n - k))
+        keep = np.empty(n, dtype=bool)
         keep.fill(True)  # (np.ones costs more, on a scan's few rows)
         keep[rows] = False
         return batch.select(keep)
@@ -123,7 +130,8 @@ class OpenScan:
     opened_at: float
     t_s: float  # the data time of its first plot
     pending: Plots = field(default_factory=Plots)
-    seen: set[int] = field(default_factory=set)
+    seen: set[int] = field(default_factory=set)  # its plot ids (those `filed`, once asked)
+    filed: list[np.ndarray] = field(default_factory=list)  # plot id columns not in `seen` yet
     references: dict[str, ReferencePlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
@@ -131,6 +139,14 @@ class OpenScan:
     calibration: ScanCalibration | None = None
     reference_ids: tuple[str, ...] = ()  # the references its calibration used
     transfer: TransferConfig | None = None  # the transfer it was calibrated with
+
+    def repeats(self, ids: list[int]) -> bool:
+        """Whether one of these plot ids is in the scan already. The ids filed are put in
+        `seen` only when a later batch of the scan asks (a scan that came whole never does)."""
+        for column in self.filed:
+            self.seen.update(column.tolist())
+        self.filed.clear()
+        return not self.seen.isdisjoint(ids)
 
 
 @dataclass
@@ -194,8 +210,8 @@ class SensorRecord:
                     f" (through {self.closed_through})",
                 )
             scan = self.open.get(k)
-            ids = batch.data["plot_id"].tolist()
-            if scan is not None and not scan.seen.isdisjoint(ids):
+            ids = batch.data["plot_id"]
+            if scan is not None and scan.repeats(ids.tolist()):
                 if n > 1:
                     return self._rows(batch, now, bounds, reorder_scans, references)
                 raise Refused(
@@ -210,7 +226,7 @@ class SensorRecord:
                 open_scan.complete = True
         if scan is None:
             scan = self.open[k] = OpenScan(k, opened_at=now, t_s=float(t_s[0]))
-        scan.seen.update(ids)
+        scan.filed.append(ids)
         self.counters["plots"] += n
         self.last_plot_recv_s = now
         targets = batch.data.get("target_id")
