@@ -267,8 +267,9 @@ class ReferenceFinder:
                 failed.update({i: (str(exc), False) for i in members if i not in failed})
                 continue
             site_name = f"the site of {rec.sensor_id}"
+            positions = local.tolist()
             for i in members:
-                lx, ly, lz = local[i].tolist()
+                lx, ly, lz = positions[i]
                 lz = lz if own_height[i] else math.nan
                 at = near_site(lx, ly, lz, site_name, cfg.min_site_range_m) if site_check else None
                 if at is not None:  # defended at intake too (`GpsIntake.take`)
