@@ -401,36 +401,29 @@ class Columns:
         byte for byte: a row a `%` of a template of the fields (`_row_template`), its values
         written by the same serializer in a few calls for all rows: the numbers of every float
         and matrix column in one list, written at once (NaN, a null value, as null) and split
-        at its commas (a number holds none); a string once per distinct value."""
+        at its commas (a number holds none), each column's n values then a slot of the
+        template; a string as written before (`_json_strings`)."""
         n = len(self)
         if not n:
             return []
         data = self.data
-        template, present = _row_template(self.model, tuple(data), _side(self))
+        row = _row_template(self.model, tuple(data), _side(self))
+        numbers: list[float] = []
+        for name in row.numbers:
+            v = data[name]
+            numbers += (v if v.ndim == 1 else v.T.ravel()).tolist()
+        written = pydantic_core.to_json(numbers).replace(b"NaN", b"null")[1:-1].split(b",")
+        pool = [written[k : k + n] for k in range(0, len(written), n)]  # a slot each
+        for name, kind in row.others:
+            values = data[name].tolist()
+            if kind == "str":
+                pool.append([_json_string(s) for s in values])
+            else:
+                pool.append(pydantic_core.to_json(values)[1:-1].split(b","))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
         head += pydantic_core.to_json(self.sensor_id) + b',"scan":' + str(self.scan).encode()
-        numbers: list[float] = []
-        for name, kind in present:
-            if kind == "float":
-                numbers += data[name].tolist()
-            elif kind == "matrix":
-                numbers += data[name].T.ravel().tolist()
-        written = pydantic_core.to_json(numbers).replace(b"NaN", b"null")[1:-1].split(b",")
-        tokens: list[list[bytes]] = []
-        at = 0
-        for name, kind in present:
-            if kind == "float" or kind == "matrix":
-                for _ in range(1 if kind == "float" else data[name].shape[1]):
-                    tokens.append(written[at : at + n])
-                    at += n
-            elif kind == "str":
-                values = data[name].tolist()
-                seen = {s: pydantic_core.to_json(s) for s in set(values)}
-                tokens.append([seen[s] for s in values])
-            else:
-                tokens.append(pydantic_core.to_json(data[name].tolist())[1:-1].split(b","))
-        row = head.replace(b"%", b"%%") + template
-        return [row % values for values in zip(*tokens, strict=True)]
+        template = head.replace(b"%", b"%%") + row.template
+        return [template % values for values in zip(*[pool[i] for i in row.order], strict=True)]
 
     def row_wise_payload(self) -> bytes:
         """The JSON of the row-wise scan (version 1: `RadarScan`, `CorrectedScan`), as
@@ -634,25 +627,60 @@ def _matrices(model: type[Message]) -> tuple[str, ...]:
     return tuple(c.name for c in spec(ROWS[model]) if c.kind == "matrix")
 
 
+@dataclass(frozen=True)
+class _RowTemplate:
+    """A row's JSON after its scalars, with a `%s` for each value of a present column (a k x k
+    matrix's k*k, row-major) and null for an absent one; the present float and
+    matrix columns (`numbers`), whose values fill the first slots of a pool, a slot per
+    number of a row; the other present columns (name, kind), a slot each after those; and
+    the pool's slot that fills each `%s` in turn (`order`)."""
+
+    template: bytes
+    numbers: tuple[str, ...]
+    others: tuple[tuple[str, Kind], ...]
+    order: tuple[int, ...]
+
+
 @lru_cache(maxsize=_PLANS)
-def _row_template(
-    model: type[Message], names: tuple[str, ...], side: int
-) -> tuple[bytes, tuple[tuple[str, Kind], ...]]:
-    """A row's JSON after its scalars, with a `%s` for each value of a present column
-    (`names`; a k x k matrix's k*k, row-major) and null for an absent one; and the present
-    columns (name, kind), in the order that fills it."""
-    parts, present = [], []
+def _row_template(model: type[Message], names: tuple[str, ...], side: int) -> _RowTemplate:
+    """The template of a row of a message with the columns `names` (`_RowTemplate`)."""
+    parts: list[str] = []
+    numbers: list[str] = []
+    others: list[tuple[str, Kind]] = []
+    slots: list[tuple[int, int]] = []  # per `%s`: (0, k) the k-th number, (1, k) the k-th other
     for c in spec(ROWS[model]):
         if c.name not in names:
             value = "null"
         elif c.kind == "matrix":
             value = "[" + ",".join(["[" + ",".join(["%s"] * side) + "]"] * side) + "]"
+            slots += [(0, len(slots) - len(others) + k) for k in range(side * side)]
+            numbers.append(c.name)
+        elif c.kind == "float":
+            value = "%s"
+            slots.append((0, len(slots) - len(others)))
+            numbers.append(c.name)
         else:
             value = "%s"
-        if c.name in names:
-            present.append((c.name, c.kind))
+            slots.append((1, len(others)))
+            others.append((c.name, c.kind))
         parts.append(f',"{c.name}":{value}')
-    return ("".join(parts) + "}").encode(), tuple(present)
+    width = len(slots) - len(others)  # slots of numbers
+    order = tuple(k if kind == 0 else width + k for kind, k in slots)
+    template = ("".join(parts) + "}").encode()
+    return _RowTemplate(template, tuple(numbers), tuple(others), order)
+
+
+_json_strings: dict[str | None, bytes] = {None: b"null"}  # strings written, their JSON (bounded)
+
+
+def _json_string(s: str | None) -> bytes:
+    """A string's JSON as pydantic writes it (null for None), from those written before."""
+    written = _json_strings.get(s)
+    if written is None:
+        written = pydantic_core.to_json(s)
+        if len(_json_strings) < 100_000:
+            _json_strings[s] = written
+    return written
 
 
 def _floats(v: np.ndarray, nullable: bool) -> list[Any]:
