@@ -59,8 +59,7 @@ def corrected(
     block[at.random] = corr.random.T
     rho = block[at.rho]
     rho[:] = corr.rho.T
-    one = (*block[: at.covariance.start], *block[at.covariance.stop :])  # views, a row each
-    data: dict[str, np.ndarray] = dict(zip(at.names, one, strict=True))
+    data = {name: block[row] for name, row in at.rows_of}  # views (an index: cheaper)
     data["covariance"] = block[at.covariance].T
     data["plot_id"] = plots.data["plot_id"]
     data["target_id"] = plots.column("target_id")
@@ -92,11 +91,11 @@ class _Layout:
     """Where a batch's corrections lie in the block of its float columns, stacked as
     `Columns.checked` stacks them (`stack_rows`: the model's order, a row per column, the
     covariance's c² entries a row each): t_s, z (c), the altitude, the covariance, systematic
-    (c), systematic_time_s, random (c), rho (c); the names of the rows but the covariance's,
-    and of rho's."""
+    (c), systematic_time_s, random (c), rho (c); the name and row of each but the
+    covariance's, and the names of rho's."""
 
     rows: int
-    names: tuple[str, ...]
+    rows_of: tuple[tuple[str, int], ...]
     rho_names: tuple[str, ...]
     t: int
     z: slice
@@ -131,9 +130,9 @@ def _layout(channels: int, altitude: bool) -> _Layout:
         whole = slice(rows[columns[0]][0], rows[columns[-1]][1]) if columns else slice(0, 0)
         assert whole.stop - whole.start == sum(widths[k] for k in columns), group  # one run
         at[group] = whole.start if group in ("t", "altitude", "tau") else whole
-    one = tuple(k for k in rows if k != "covariance")  # rows, in order, but the covariance's
+    one = tuple((k, start) for k, (start, _) in rows.items() if k != "covariance")
     rows_in_all = max(stop for _, stop in rows.values())
-    return _Layout(rows=rows_in_all, names=one, rho_names=tuple(groups["rho"]), **at)
+    return _Layout(rows=rows_in_all, rows_of=one, rho_names=tuple(groups["rho"]), **at)
 
 
 _CHANNELS = (("range", "m"), ("bearing", "rad"), ("elevation", "rad"))
