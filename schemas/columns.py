@@ -357,7 +357,7 @@ class Columns:
         numbers, rest = _one_row_plan(model)
         flat = [d[n] for n in numbers for d in dicts]  # column by column
         table = np.fromiter(flat, np.float64, len(flat)).reshape(len(numbers), len(dicts))
-        data = dict(zip(numbers, table, strict=True))
+        data = {name: table[k] for k, name in enumerate(numbers)}  # (an index: cheaper views)
         first = dicts[0]
         for c in rest:
             if c.kind == "str":
