@@ -718,7 +718,9 @@ _good_strings: dict[str, set[str | None]] = {}  # strings that passed, per colum
 def _bad_strings(c: Column, values: np.ndarray) -> np.ndarray | None:
     """Rows whose string breaks the column's pattern, choices or length (None passes); None
     when every row passes (the usual case: a set lookup of strings seen before)."""
-    good = _good_strings.setdefault(c.name, {None})
+    good = _good_strings.get(c.name)
+    if good is None:
+        good = _good_strings[c.name] = {None}
     listed = values.tolist()
     if good.issuperset(listed):
         return None
