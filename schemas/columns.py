@@ -412,12 +412,13 @@ class Columns:
         for name in row.numbers:
             v = data[name]
             numbers += (v if v.ndim == 1 else v.T.ravel()).tolist()
-        written = pydantic_core.to_json(numbers).replace(b"NaN", b"null")[1:-1].split(b",")
+        written = pydantic_core.to_json(numbers, inf_nan_mode="null")[1:-1].split(b",")
         pool = [written[k : k + n] for k in range(0, len(written), n)]  # a slot each
+        known = _json_strings.get
         for name, kind in row.others:
             values = data[name].tolist()
             if kind == "str":
-                pool.append([_json_string(s) for s in values])
+                pool.append([known(s) or _json_string(s) for s in values])
             else:
                 pool.append(pydantic_core.to_json(values)[1:-1].split(b","))
         head = b"".join((b'{"schema_version":', str(SCHEMA_VERSION).encode(), b',"sensor_id":'))
