@@ -414,7 +414,7 @@ class Columns:
             numbers += (v if v.ndim == 1 else v.T.ravel()).tolist()
         written = pydantic_core.to_json(numbers, inf_nan_mode="null")[1:-1].split(b",")
         pool = [written[k : k + n] for k in range(0, len(written), n)]  # a slot each
-        known = _json_strings.get
+        known = _json_strings.get  # (looked up inline: a call per string costs more)
         for name, kind in row.others:
             values = data[name].tolist()
             if kind == "str":
@@ -671,16 +671,20 @@ def _row_template(model: type[Message], names: tuple[str, ...], side: int) -> _R
     return _RowTemplate(template, tuple(numbers), tuple(others), order)
 
 
-_json_strings: dict[str | None, bytes] = {None: b"null"}  # strings written, their JSON (bounded)
+_JSON_STRINGS = 4096  # strings whose JSON is kept (ids, statuses, a scan's reasons)
+_json_strings: dict[str | None, bytes] = {None: b"null"}  # strings written, their JSON
 
 
 def _json_string(s: str | None) -> bytes:
-    """A string's JSON as pydantic writes it (null for None), from those written before."""
+    """A string's JSON as pydantic writes it (null for None), from those written before (the
+    same few, mostly: kept, all forgotten when there are too many)."""
     written = _json_strings.get(s)
     if written is None:
         written = pydantic_core.to_json(s)
-        if len(_json_strings) < 100_000:
-            _json_strings[s] = written
+        if len(_json_strings) >= _JSON_STRINGS:
+            _json_strings.clear()
+            _json_strings[None] = b"null"
+        _json_strings[s] = written
     return written
 
 

@@ -197,6 +197,16 @@ def test_row_payloads_are_the_row_models_json_byte_for_byte():
         assert decode(CorrectedScanColumns, encode(corrected)).messages() == [c]
 
 
+def test_strings_are_written_as_the_serializer_writes_them_past_the_cache_bound():
+    """`_json_string` keeps the JSON of the strings it wrote, and forgets them all when it holds
+    too many: each string, None and one with quotes, written as `to_json` writes it, before
+    and after."""
+    strings = [None, 'a "quoted" reason, with a comma', *[f"r{i}" for i in range(5000)]]
+    for s in [*strings, *strings[:3]]:
+        assert columns._json_string(s) == pydantic_core.to_json(s)
+    assert len(columns._json_strings) <= columns._JSON_STRINGS
+
+
 def test_the_arrow_schemas_are_the_row_models_fields_and_their_files_read_back():
     for model, row in ((RadarScanColumns, RadarPlot), (CorrectedScanColumns, CorrectedPlot)):
         schema = columns.arrow_schema(model)
