@@ -904,8 +904,8 @@ def encode_json(columns: Columns) -> bytes:
         v = columns.data.get(c.name)
         if v is None:
             continue
-        doc[c.name] = v.tolist()
-    return pydantic_core.to_json(doc, inf_nan_mode="null")  # a float's NaN: its null
+        doc[c.name] = _floats(v, c.nullable) if c.kind == "float" else v.tolist()
+    return pydantic_core.to_json(doc)
 
 
 # Arrow ------------------------------------------------------------------------------------------
