@@ -106,8 +106,11 @@ def stream(node: Node, sent: dict[tuple[int, int], float], first: int, scans: in
         time.sleep(max(0.0, t0 + (k - first + 1) / RATE_SCANS - time.monotonic()))
 
 
-def unique(watch: Observer, key_prefix: str) -> set[bytes]:
-    return {s.payload for s in watch.on(key_prefix)}
+def payloads(watch: Observer, key_prefix: str) -> list[bytes]:
+    """Each message once: the node under the watch drops a publisher's repeat (its sample from
+    the cache and live) by its sequence number. Two messages may be equal byte for byte (two
+    refusals of the same junk received in one drain: the same text, the same time)."""
+    return [s.payload for s in watch.on(key_prefix)]
 
 
 def latencies(
@@ -206,10 +209,9 @@ def test_a_flood_on_one_radar_costs_only_that_radar(
 
         # Every flood sample is refused or shed, and both are told on the bus: Rejections bounded
         # per key and reason, each counting those held back since the last; Losses for the shed.
-        # (a message can arrive twice, live and from the publisher's cache: each counts once)
         def told(samples: list[Received]) -> bool:
-            rejections = [codec.decode(Rejection, p) for p in unique(watch, KEYS.rejected(""))]
-            losses = [codec.decode(Loss, p) for p in unique(watch, KEYS.missed(""))]
+            rejections = [codec.decode(Rejection, p) for p in payloads(watch, KEYS.rejected(""))]
+            losses = [codec.decode(Loss, p) for p in payloads(watch, KEYS.missed(""))]
             refused = len(rejections) + sum(r.suppressed for r in rejections)
             shed = sum(x.samples for x in losses if x.cause == "shed")
             counters = correction.counters
@@ -219,7 +221,7 @@ def test_a_flood_on_one_radar_costs_only_that_radar(
         # (the flooder puts with congestion control DROP: zenoh may drop some on the way)
         assert correction.counters["rejected"] + correction.counters["shed"] >= 0.9 * flood
         assert (correction.counters["shed"] > 0) == (capacity < 1000)  # 64: shorter than a burst
-        lost = {codec.decode(Loss, p).key for p in unique(watch, KEYS.missed(""))}
+        lost = {codec.decode(Loss, p).key for p in payloads(watch, KEYS.missed(""))}
         assert lost <= {KEYS.radar("R1")}  # only the flood's key lost anything
         rejections = watch.on(KEYS.rejected(""))
         windows = FLOOD_S / REJECTION_INTERVAL_S + 3
