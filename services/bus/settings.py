@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import difflib
 import ipaddress
+import os
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, StringConstraints
+from pydantic import Field, SecretStr, StringConstraints, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Endpoint = Annotated[
@@ -28,6 +30,40 @@ QUEUES = {
 #: A password of this form is an example, not a secret (every password once shipped ended so).
 EXAMPLE_PASSWORD_SUFFIX = "-example-password"
 PLAIN_PROTOCOLS = frozenset({"tcp", "udp", "ws"})  # readable on the wire
+
+
+#: The env prefix of every settings model (the bus's is the shortest: a variable under a longer
+#: one is that model's), and the variables under them that are no setting.
+PREFIXES = ("ERRXFER_", "ERRXFER_CORRECT_", "ERRXFER_TRACK_", "ERRXFER_VIEW_", "ERRXFER_LOG_")
+NOT_SETTINGS = frozenset({"ERRXFER_COMMAND"})  # the systemd unit's command line
+
+
+def unknown_variables(model: type[BaseSettings], environ: Mapping[str, str]) -> list[str]:
+    """The variables under `model`'s env prefix (not a longer prefix's) that name none of its
+    settings, each with the nearest that does, if one is near: a misspelt variable would else
+    be dropped without a word (the environment is read field by field)."""
+    prefix = str(model.model_config.get("env_prefix", "")).upper()
+    longer = tuple(p for p in PREFIXES if p != prefix and p.startswith(prefix))
+    known = [f"{prefix}{name}".upper() for name in model.model_fields]
+    unknown = []
+    for name in sorted(k.upper() for k in environ):
+        ours = name.startswith(prefix) and not name.startswith(longer)
+        if ours and name not in known and name not in NOT_SETTINGS:
+            near = difflib.get_close_matches(name, known, n=1)
+            unknown.append(f"{name} (did you mean {near[0]}?)" if near else name)
+    return unknown
+
+
+class StrictSettings(BaseSettings):
+    """Settings that refuse a variable under their env prefix that names none of them, as they
+    refuse a keyword argument that does (`extra="forbid"`)."""
+
+    @model_validator(mode="after")
+    def _every_variable_a_setting(self) -> StrictSettings:
+        unknown = unknown_variables(type(self), os.environ)
+        if unknown:
+            raise ValueError(f"{', '.join(unknown)}: not a setting ({type(self).__name__})")
+        return self
 
 
 class BusError(Exception):
@@ -76,7 +112,7 @@ def check_endpoints(endpoints: Iterable[str]) -> None:
         )
 
 
-class BusSettings(BaseSettings):
+class BusSettings(StrictSettings):
     """Where and how a service joins the zenoh bus.
 
     Flags (`--mode`, `--connect`, `--listen`, `--zenoh-config`, `--root`) override ERRXFER_*

@@ -19,8 +19,9 @@ from datetime import UTC, datetime
 from typing import Literal
 
 from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
 
+from errxfer.services.bus.settings import StrictSettings
 from errxfer.services.cli.options import given, setting
 
 TEXT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -29,7 +30,7 @@ STARTUP = "errxfer.startup"
 RECORD = frozenset(vars(logging.makeLogRecord({}))) | {"message", "asctime"}
 
 
-class LogSettings(BaseSettings):
+class LogSettings(StrictSettings):
     """How the commands log."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_LOG_", extra="forbid", frozen=True)

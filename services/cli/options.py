@@ -159,7 +159,7 @@ def validation_text(exc: ValidationError, args: argparse.Namespace | None = None
                 else:
                     where = (flag or ".".join(loc[:n])) + rest
                 break
-        said.setdefault(where, f"{where}: {_words(error)}")
+        said.setdefault(where, f"{where}: {_words(error)}" if where else _words(error))
     return "; ".join(said.values())
 
 

@@ -17,6 +17,7 @@ from errxfer.schemas.scenario import (
     GainName,
     Scenario,
 )
+from errxfer.services.bus.settings import StrictSettings
 from errxfer.services.config import make_transfer_config
 from errxfer.services.core.frames import AzimuthConvention
 from errxfer.services.core.quality import QualityConfig
@@ -28,7 +29,7 @@ LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only
 AUTO = "auto"  # in `references`: every target whose GPS arrives is a reference too
 
 
-class CorrectionSettings(Sites):
+class CorrectionSettings(Sites, StrictSettings):
     """How the correction service corrects. Validated once, at start-up."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_CORRECT_", extra="forbid", frozen=True)

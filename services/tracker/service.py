@@ -17,14 +17,14 @@ from errxfer.schemas.messages import (
 from errxfer.schemas.scenario import Scenario
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.service import Service
-from errxfer.services.bus.settings import BusSettings
+from errxfer.services.bus.settings import BusSettings, StrictSettings
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.tracking import CvModel
 from errxfer.services.sites import MapSites, scenario_sites
 from errxfer.services.tracker.engine import TrackerConfig, TrackerEngine
 
 
-class TrackerSettings(MapSites):
+class TrackerSettings(MapSites, StrictSettings):
     """The tracker's tuning. Validated once, at start-up."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_TRACK_", extra="forbid", frozen=True)

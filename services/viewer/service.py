@@ -67,7 +67,7 @@ from errxfer.schemas.messages import (
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
-from errxfer.services.bus.settings import BusSettings
+from errxfer.services.bus.settings import BusSettings, StrictSettings
 from errxfer.services.core.frames import local_to_geodetic
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
@@ -112,7 +112,7 @@ NORTH_UP = rr.Transform3D(scale=(1.0, -1.0, 1.0))
 LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first it has
 
 
-class ViewerSettings(MapSites):
+class ViewerSettings(MapSites, StrictSettings):
     """Where the viewer logs and how often. Sinks combine freely; with none, nothing is kept."""
 
     model_config = SettingsConfigDict(env_prefix="ERRXFER_VIEW_", extra="forbid", frozen=True)

@@ -69,16 +69,32 @@ def test_a_scenario_files_calibrator_reaches_the_core_as_written(given):
     assert core == calibrator(scenario.calibrator)
 
 
-@pytest.mark.parametrize(
-    "settings",
-    [CorrectionSettings, BusSettings, TrackerSettings, ViewerSettings, LogSettings, Sites],
-)
-def test_a_misspelt_setting_is_refused_not_ignored(settings, monkeypatch):
+MODELS = [CorrectionSettings, BusSettings, TrackerSettings, ViewerSettings, LogSettings]
+
+
+@pytest.mark.parametrize("settings", [*MODELS, Sites])
+def test_a_misspelt_setting_is_refused_not_ignored(settings):
     """Every service's settings refuse a name they do not have (a `rho=` given to the
-    correction, whose field is `correlation`, was dropped without a word); the environment is
-    still read by name, so another service's variables beside them do no harm."""
-    monkeypatch.setenv("ERRXFER_CORRECT_NO_SUCH_SETTING", "1")
-    monkeypatch.setenv("ERRXFER_NO_SUCH_SETTING", "1")
+    correction, whose field is `correlation`, was dropped without a word)."""
     settings()
     with pytest.raises(ValidationError, match="no_such_setting"):
         settings(no_such_setting=1)
+
+
+@pytest.mark.parametrize("settings", MODELS)
+def test_a_misspelt_variable_is_refused_with_the_setting_it_is_near(settings, monkeypatch):
+    """A variable under a model's prefix that names none of its settings stops it (read field
+    by field, the environment would drop it without a word); another model's variable, under
+    a longer prefix, and the systemd unit's ERRXFER_COMMAND, are not its business."""
+    prefix = settings.model_config["env_prefix"]
+    field = sorted(settings.model_fields)[0]
+    for other in ("ERRXFER_CORRECT_X", "ERRXFER_TRACK_X", "ERRXFER_VIEW_X", "ERRXFER_LOG_X"):
+        if other.removesuffix("X") != prefix:
+            monkeypatch.setenv(other, "1")
+    monkeypatch.setenv("ERRXFER_COMMAND", "correct")
+    settings()
+    misspelt = f"{prefix}{field}S".upper()
+    monkeypatch.setenv(misspelt, "1")
+    with pytest.raises(ValidationError) as refused:
+        settings()
+    assert f"{misspelt} (did you mean {prefix}{field.upper()}?)" in str(refused.value)
