@@ -35,6 +35,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Literal
 
+from errxfer.services.bus import clock
+
 Policy = Literal["shed", "ring"]
 
 KEY_RATE = 20_000.0  # samples/s a key may send and still be taken in arrival order
@@ -166,7 +168,7 @@ class Inbox:
                 self._cond.wait(timeout)
             short = 0 < self._size < most
             # the oldest first's stamp (a stale one, left by a `ring` drop, is older: less wait)
-            hold = min(linger, linger - (time.time() - self._heads[0][0])) if short else 0.0
+            hold = min(linger, linger - (clock.now() - self._heads[0][0])) if short else 0.0
         if hold > 0:
             time.sleep(hold)
         items: list[Received] = []

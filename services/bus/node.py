@@ -30,6 +30,7 @@ import zenoh.ext as zx
 from errxfer.schemas import codec
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import Loss, LossCause, Message, Rejection
+from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Inbox, Received
 from errxfer.services.bus.metrics import Metrics
 from errxfer.services.bus.ratelimit import Bounded
@@ -72,7 +73,7 @@ class _Refusal:
             detail=self.detail[:2000],
             payload_prefix=self.payload_prefix,
             payload_bytes=self.payload_bytes,
-            t_s=self.t_recv,
+            t_s=clock.wall(self.t_recv),
             suppressed=suppressed,
         )
 
@@ -348,7 +349,7 @@ class Node:
         """The samples as they go into the inbox, received now, but a sample whose publisher's
         sample of that sequence number (or a later one) is in already: history and stream
         overlap."""
-        now = time.time()
+        now = clock.now()
         sources = self._sources
         out = []
         for sample in samples:
@@ -407,7 +408,7 @@ class Node:
         """Log, at a bounded rate per topic (e.g. a rejection reason); the rest are counted and
         summarised in one line when the interval ends. `fields` go on the record (a JSON log
         line's keys: `reason`, `key`)."""
-        now = time.time()
+        now = clock.now()
         self._log_summaries(now)
         if self._logs.allow(topic, now):
             log.log(level, msg, *args, exc_info=exc_info, extra={"service": self.service, **fields})
@@ -434,7 +435,7 @@ class Node:
         """Publish what is due (every FLUSH_S seconds): the losses found, what the inboxes shed,
         the Rejections held back (one per key and reason, with their count), log summaries.
         Called by the service loop; publishes on the calling thread."""
-        now = time.time()
+        now = clock.now()
         if now < self._next_flush:
             return
         self._next_flush = now + FLUSH_S
@@ -487,7 +488,7 @@ class Node:
             first_scan=first_scan,
             last_scan=last_scan,
             source=source,
-            t_s=now,
+            t_s=clock.wall(now),
         )
 
     def answer(self, key_expr: str, provide: Callable[[], Mapping[str, Message]]) -> None:
@@ -514,7 +515,7 @@ class Node:
             if reply.ok is not None:
                 s = reply.ok
                 inbox.put(
-                    Received(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), time.time())
+                    Received(str(s.key_expr), s.payload.to_bytes(), str(s.encoding), clock.now())
                 )
 
         self.session.get(selector, on_reply, timeout=timeout_s)
@@ -645,7 +646,7 @@ class Node:
             len(received.payload),
             received.t_recv,
         )
-        if self._rejections.allow((received.key, reason), time.time(), refusal):
+        if self._rejections.allow((received.key, reason), clock.now(), refusal):
             self.publish(self.keys.rejected(self.service), refusal.rejection(self.service, 0))
 
     def _encoding(self, model: type[Message]) -> zenoh.Encoding:

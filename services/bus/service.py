@@ -27,6 +27,7 @@ from errxfer.schemas import codec, columns
 from errxfer.schemas.columns import Columns
 from errxfer.schemas.keys import SCHEMAS, Keys, Parsed
 from errxfer.schemas.messages import Message
+from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Inbox, Policy, Received
 from errxfer.services.bus.metrics import Metrics, SensorReading
 from errxfer.services.bus.node import Node
@@ -149,13 +150,13 @@ class Service(ABC):
 
     def serve(self, items: list[Received]) -> None:
         """One pass of the loop: each sample taken (`take`), then the tick, then what the pass
-        said and lost flushed. The service's clock: a sample's own arrival time, or the wall
-        clock when there is none, so that a backlog is not mistaken for a silence."""
+        said and lost flushed. The service's clock (`clock.now`): a sample's own arrival time, or
+        the clock's time when there is none, so that a backlog is not mistaken for a silence."""
         node = self.node
         for item in items:
             self.take(item, item.t_recv)
         try:
-            self.tick(items[-1].t_recv if items else time.time())
+            self.tick(items[-1].t_recv if items else clock.now())
         except Exception:  # a bug costs a tick, not the service
             node.say("tick", logging.ERROR, "%s failed in its tick", self.name, exc_info=True)
             node.counters["internal_error"] += 1

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
@@ -25,6 +24,7 @@ from errxfer.schemas.messages import (
     RadarPlot,
     RadarScan,
 )
+from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
@@ -108,7 +108,7 @@ class CorrectionService(Service):
 
     def bias_states(self) -> dict[str, BiasState]:
         with self._lock:
-            states = self._states(time.time())
+            states = self._states(clock.now())
             counters = dict(self.node.counters)
             return {
                 self.keys.state(state.sensor_id): state.model_copy(
@@ -142,9 +142,11 @@ class CorrectionService(Service):
         sender = getattr(message, "sensor_id", None) or getattr(message, "target_id", None)
         self._check_key(sender, type(message).__name__, parsed, received)
         skew = self.settings.max_clock_skew_s
-        t_s = getattr(message, "t_s", now)
-        if skew is not None and abs(t_s - received.t_recv) > skew:
-            raise Refused("clock_skew", _skew(t_s, skew, received.t_recv))
+        if skew is not None:
+            at = clock.wall(received.t_recv)  # (the senders' clock is a wall clock)
+            t_s = getattr(message, "t_s", at)
+            if abs(t_s - at) > skew:
+                raise Refused("clock_skew", _skew(t_s, skew, at))
         self._file_plots()
         with self._lock:
             if isinstance(message, GpsFix):
@@ -157,8 +159,8 @@ class CorrectionService(Service):
         the same run (`_run`), the run before it filed first when this one starts another."""
         self._check_key(plot.sensor_id, "RadarPlot", parsed, received)
         skew = self.settings.max_clock_skew_s
-        if skew is not None and abs(plot.t_s - received.t_recv) > skew:
-            raise Refused("clock_skew", _skew(plot.t_s, skew, received.t_recv))
+        if skew is not None and abs(plot.t_s - (at := clock.wall(received.t_recv))) > skew:
+            raise Refused("clock_skew", _skew(plot.t_s, skew, at))
         run = _run(plot)
         if run != self._plots_run:
             self._file_plots()
@@ -214,14 +216,15 @@ class CorrectionService(Service):
         self._check_key(batch.sensor_id, "a scan", parsed, received)
         skew = self.settings.max_clock_skew_s
         if skew is not None:
-            off = np.abs(batch.data["t_s"] - received.t_recv) > skew
+            at = clock.wall(received.t_recv)
+            off = np.abs(batch.data["t_s"] - at) > skew
             if off.any():
                 for plot_id, t_s in zip(
                     batch.data["plot_id"][off].tolist(),
                     batch.data["t_s"][off].tolist(),
                     strict=True,
                 ):
-                    detail = f"plot {plot_id}: {_skew(t_s, skew, received.t_recv)}"
+                    detail = f"plot {plot_id}: {_skew(t_s, skew, at)}"
                     self.node.reject(received, "clock_skew", detail)
                 batch = batch.select(~off)
         with self._lock:
@@ -295,7 +298,7 @@ class CorrectionService(Service):
             out = self.engine.settle(float("inf"))
         self._publish(out)
         self._publish_quality(float("inf"))
-        self._reject_refused(time.time())
+        self._reject_refused(clock.now())
         if self.snapshot_path is not None:
             with self._lock:
                 snapshot.save(self.engine, self.snapshot_path)
@@ -336,7 +339,7 @@ class CorrectionService(Service):
         sensors that send scans, in the form they send (row-wise JSON, columnar JSON, Arrow),
         and row-wise to every other sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[Columns]] = {}
-        sent, received = time.time(), self._received
+        sent, received = clock.now(), self._received
         waited: list[float] = []  # receive times of the plots going out
         for batch in batches:
             entry = received.get((batch.sensor_id, batch.scan))

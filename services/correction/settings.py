@@ -140,7 +140,7 @@ class CorrectionSettings(Sites, StrictSettings):
         default=180.0,
         gt=0,
         description="refuse plots and fixes whose t_s is further than this from the receive time"
-        " (the service's clock), s; None (`--max-clock-skew off`) for data on its own clock:"
+        " (the wall clock), s; None (`--max-clock-skew off`) for data on its own clock:"
         " simulations (`from_scenario`) and replays of old recordings",
     )
     state_dir: Path | None = Field(
