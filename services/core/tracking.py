@@ -109,10 +109,23 @@ def batch_init(model: CvModel, z_xy: Array, r_xy: Array) -> tuple[Array, Array]:
     return model.initial(z_xy, r_xy)
 
 
-def batch_predict(model: CvModel, x: Array, p: Array, dt_s: float) -> tuple[Array, Array]:
-    """x = F·x, P = F·P·Fᵀ + Q, for x (M, 4), P (M, 4, 4)."""
-    f = model.transition(dt_s)
-    return x @ f.T, f @ p @ f.T + model.process_noise(dt_s)
+def batch_predict(model: CvModel, x: Array, p: Array, dt_s: float | Array) -> tuple[Array, Array]:
+    """x = F·x, P = F·P·Fᵀ + Q, for x (M, 4), P (M, 4, 4), over one Δt, or each filter over its
+    own (dt_s of shape (M,): F and Q of the module's equations, a stack of them)."""
+    if np.ndim(dt_s) == 0:
+        f = model.transition(float(dt_s))
+        return x @ f.T, f @ p @ f.T + model.process_noise(float(dt_s))
+    dt = np.asarray(dt_s, dtype=np.float64)
+    f = np.tile(np.eye(4), (len(dt), 1, 1))
+    f[:, 0, 1] = f[:, 2, 3] = dt
+    q = np.zeros_like(f)
+    var = model.accel_sigma_mps2**2
+    for i in POSITION:  # σ_a²·[[Δt⁴/4, Δt³/2], [Δt³/2, Δt²]] per dimension
+        q[:, i, i] = 0.25 * dt**4 * var
+        q[:, i, i + 1] = q[:, i + 1, i] = 0.5 * dt**3 * var
+        q[:, i + 1, i + 1] = dt**2 * var
+    ft = np.swapaxes(f, -1, -2)
+    return np.einsum("mij,mj->mi", f, x), f @ p @ ft + q
 
 
 def batch_update(x: Array, p: Array, z_xy: Array, r_xy: Array) -> tuple[Array, Array]:

@@ -106,14 +106,16 @@ class TrackerEngine:
         free = [trk for trk in free if trk.filter.t_s <= t_s]
         if not free:
             return None
-        d2 = []
-        for trk in free:
-            x, p = batch_predict(
-                self.config.model, trk.filter.x[None], trk.filter.P[None], t_s - trk.filter.t_s
-            )
-            s = H @ p[0] @ H.T + r
-            d2.append(float(mahalanobis2(z - H @ x[0], s)))
-        i = nearest_in_gate(np.array(d2), self.config.gate_chi2)
+        # every free track predicted to t_s at once (one by one, a scan of n unlabelled plots
+        # cost n² predictions at ~30 µs each: 300 plots, 9 s of CPU a scan)
+        x, p = batch_predict(
+            self.config.model,
+            np.array([trk.filter.kf.x[:, 0] for trk in free]),
+            np.array([trk.filter.kf.P for trk in free]),
+            np.array([t_s - trk.filter.t_s for trk in free]),
+        )
+        d2 = mahalanobis2(z - x @ H.T, H @ p @ H.T + r)
+        i = nearest_in_gate(d2, self.config.gate_chi2)
         return None if i is None else free[i]
 
     @staticmethod

@@ -1,0 +1,81 @@
+"""The tracker under many unlabelled plots a scan (clutter, or a feed that makes them up): each
+plot is gated against every free track at once (`batch_predict` over each track's own Δt), so a
+scan of n plots costs n vectorised gates, not n² filter predictions (before: 300 plots far
+apart, 9 s of CPU a scan, 18 s the next, as the tracks piled up)."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+
+from errxfer.services.core.association import mahalanobis2
+from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict
+from errxfer.services.tracker.engine import TrackerEngine
+from errxfer.services.tracker.service import TrackerSettings
+
+MODEL = CvModel(accel_sigma_mps2=2.0, initial_speed_sigma_mps=300.0)
+
+
+def test_batch_predict_over_each_filters_own_dt_is_filterpys_predict() -> None:
+    rng = np.random.default_rng(3)
+    tracks = []
+    for _ in range(20):
+        r = np.diag(rng.uniform(10.0, 1e4, 2))
+        trk = CvTrack(MODEL, rng.normal(0, 1e4, 2), r, rng.uniform(0, 50))
+        trk.predict_to(trk.t_s + rng.uniform(0, 5))
+        trk.update(trk.x[[0, 2]] + rng.normal(0, 30, 2), r)
+        tracks.append(trk)
+    t = 60.0
+    x, p = batch_predict(
+        MODEL,
+        np.array([trk.x for trk in tracks]),
+        np.array([trk.P for trk in tracks]),
+        np.array([t - trk.t_s for trk in tracks]),
+    )
+    for i, trk in enumerate(tracks):
+        want = copy.deepcopy(trk)
+        want.predict_to(t)
+        np.testing.assert_allclose(x[i], want.x, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(p[i], want.P, rtol=1e-12, atol=1e-9)
+
+
+def test_association_is_the_per_track_gate() -> None:
+    """The plot goes to the free track of least Mahalanobis distance, as each track's own
+    filterpy prediction gives it: targets a few hundred metres apart, seeded."""
+    rng = np.random.default_rng(5)
+    engine = TrackerEngine(TrackerSettings().engine_config())
+    truth = rng.uniform(0, 3_000.0, (40, 2))
+    r = np.eye(2) * 50.0**2
+    for scan in range(4):
+        picture = engine.pictures.get(("R1", "raw"))
+        before = {} if picture is None else {k: copy.deepcopy(t) for k, t in picture.tracks.items()}
+        for z0 in truth:
+            z = z0 + 20.0 * scan + rng.normal(0, 50.0, 2)
+            t_s = scan * 4.0 + float(rng.uniform(0, 0.1))
+            free = [(k, t) for k, t in before.items() if t.last_scan < scan and t.filter.t_s <= t_s]
+            d2 = []
+            for _, trk in free:
+                f = copy.deepcopy(trk.filter)
+                f.predict_to(t_s)
+                d2.append(float(mahalanobis2(z - H @ f.x, H @ f.P @ H.T + r)))
+            engine.on_measurement("R1", "raw", scan, t_s, None, z, r)
+            picture = engine.pictures[("R1", "raw")]
+            if free and min(d2) <= engine.config.gate_chi2:
+                best = free[int(np.argmin(d2))][0]
+                assert picture.tracks[best].last_scan == scan
+                del before[best]
+
+
+def test_a_scan_of_hundreds_of_unlabelled_plots_costs_milliseconds_each() -> None:
+    engine = TrackerEngine(TrackerSettings().engine_config())
+    r = np.eye(2) * 100.0
+    start = time.process_time()
+    for scan in range(3):
+        for i in range(300):  # far from every track: each starts one, none is taken
+            z = np.array([i * 10_000.0, scan * 1e6])
+            engine.on_measurement("R1", "raw", scan, float(scan), None, z, r)
+    cpu_s = time.process_time() - start
+    assert len(engine.pictures[("R1", "raw")].tracks) == 900
+    assert cpu_s < 4.0, f"{cpu_s:.1f} s of CPU for 900 plots"  # before: 27 s
