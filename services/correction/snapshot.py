@@ -110,13 +110,16 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     """Restore what `export_state` gave; refuse a snapshot of another configuration."""
     config = engine.config
     cal = config.transfer.calibrator
-    if doc.get("format") not in READS or doc.get("calibrator") != cal.kind:
+    if doc.get("format") not in READS:
+        raise ValueError(f"snapshot of format {doc.get('format')!r}, not one of {READS}")
+    if doc.get("calibrator") != cal.kind:
         raise ValueError(f"snapshot of calibrator {doc.get('calibrator')!r}, not {cal.kind!r}")
     if sorted(doc.get("references", [])) != sorted(config.references):
         got, wanted = doc.get("references"), list(config.references)
         raise ValueError(f"snapshot of references {got}, not {wanted}")
     template = type(cal.init((2,)))
     for sid, s in doc["sensors"].items():
+        _check_sensor(sid, s, cal)
         state = SensorState(from_plain(template, s["calibration"]), s["last_update_s"])
         trust = s.get("trust")
         if not _finite([s["calibration"], trust]):
@@ -155,6 +158,55 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
 
 
+def _check_sensor(sid: str, s: dict[str, Any], cal: Any) -> None:
+    """A sensor's entry as `export_state` writes it, or ValueError: 2 or 3 channels, a
+    calibration of the shapes a new one of the calibrator `cal` has with those channels, whole
+    numbers where they are counted. A hand-edited value that is not would otherwise be taken,
+    and fail every later plot of the sensor."""
+    channels = s.get("channels")
+    if channels not in (2, 3):
+        raise ValueError(f"sensor {sid}: channels {channels!r}, not 2 or 3")
+    if not _same_shape(s.get("calibration"), plain(cal.init((channels,)))):
+        raise ValueError(f"sensor {sid}: a calibration not of {s['channels']} channels' shapes")
+    through = s.get("closed_through")
+    if type(through) is not int or not -1 <= through < 2**62:
+        raise ValueError(f"sensor {sid}: closed_through {through!r}, not a scan number")
+    counters = s.get("counters")
+    if not isinstance(counters, dict) or any(
+        type(n) is not int or n < 0 for n in counters.values()
+    ):
+        raise ValueError(f"sensor {sid}: counters not whole numbers")
+    last = s.get("last_update_s")
+    if last is not None and not isinstance(last, int | float):
+        raise ValueError(f"sensor {sid}: last_update_s {last!r}, not a time")
+
+
+def _same_shape(got: Any, want: Any) -> bool:
+    """Whether plain data `got` has the structure of `want`: the same keys, lists of the same
+    lengths, numbers where numbers are (a null where either is, the value not judged)."""
+    if isinstance(want, dict):
+        return (
+            isinstance(got, dict)
+            and got.keys() == want.keys()
+            and all(_same_shape(got[k], want[k]) for k in want)
+        )
+    if isinstance(want, list):
+        return (
+            isinstance(got, list)
+            and len(got) == len(want)
+            and all(_same_shape(g, w) for g, w in zip(got, want, strict=True))
+        )
+    if got is None or want is None:
+        return True
+    if _number(want):
+        return _number(got)
+    return type(got) is type(want)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _finite(data: Any) -> bool:
     """Whether every number in plain data (`plain`'s) is finite."""
     if isinstance(data, dict):
@@ -188,6 +240,17 @@ def load(engine: CorrectionEngine, path: Path) -> bool:
     """Restore the engine from path if there is a snapshot; False if there is none."""
     if not path.is_file():
         return False
-    import_state(engine, json.loads(path.read_text(encoding="utf-8")))
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(doc, dict):
+            raise ValueError("not a JSON object")
+        import_state(engine, doc)
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, IndexError) as exc:
+        # (a file cut short, corrupt, of another version or configuration, edited by hand):
+        # refused whole, the service not started on half of it, in one line that says so
+        engine.sensors.clear()
+        raise ValueError(
+            f"the snapshot {path} cannot be restored: {exc!r}; move it away to start afresh"
+        ) from exc
     log.info("restored %d sensors from %s", len(engine.sensors), path)
     return True
