@@ -73,10 +73,15 @@ class TrackerEngine:
         """Take one plot (position and covariance in the common frame); the updated track's state,
         or None while the track is unconfirmed or the plot is out of time order."""
         picture = self.pictures.setdefault((sensor_id, source), Picture())
-        if scan > picture.scan:
+        if scan != picture.scan:
+            # a track is dropped once the scan is more than `max_missed_scans` from its last
+            # update either way: ahead (it coasted), or behind (the radar's counter was reset,
+            # or one plot's scan number was junk: tracking only newer scans, every track would
+            # stay for good, and every unlabelled plot start one more)
             picture.scan = scan
             limit = self.config.max_missed_scans
-            for tid in [t for t, trk in picture.tracks.items() if scan - trk.last_scan - 1 > limit]:
+            gone = [t for t, trk in picture.tracks.items() if abs(scan - trk.last_scan) - 1 > limit]
+            for tid in gone:
                 del picture.tracks[tid]
         track = self._associate(picture, scan, t_s, target_id, z_xy, r_xy)
         if track is None:

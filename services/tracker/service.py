@@ -83,6 +83,11 @@ class TrackerService(Service):
         return f"{super().describe()}; publishes {self.keys.tracks()}"
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        """Track a plot (or each of a scan's) as its sensor's, that sensor the one its key names:
+        a feed that may put on radar/R1 alone must not make tracks of R2."""
+        sender = getattr(message, "sensor_id", None)
+        if sender != parsed.chunks[0]:
+            raise Refused("key_mismatch", f"{type(message).__name__} of {sender} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
             for plot in message.plots:
                 self.handle(plot, parsed, received, now)

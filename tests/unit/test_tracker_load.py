@@ -79,3 +79,37 @@ def test_a_scan_of_hundreds_of_unlabelled_plots_costs_milliseconds_each() -> Non
     cpu_s = time.process_time() - start
     assert len(engine.pictures[("R1", "raw")].tracks) == 900
     assert cpu_s < 4.0, f"{cpu_s:.1f} s of CPU for 900 plots"  # before: 27 s
+
+
+def test_one_junk_scan_number_does_not_keep_every_later_track() -> None:
+    """A plot whose scan number is junk (2⁶²: a counter glitch, or a feed's lie), then 50 scans
+    of 20 labelled targets, new ones each scan: the tracks that have missed at most
+    `max_missed_scans` scans stay (the current scan's and the 3 + 1 before), not all 1,000
+    (before: tracks were dropped only on a scan after the latest)."""
+    engine = TrackerEngine(TrackerSettings().engine_config())
+    r = np.eye(2) * 100.0
+    engine.on_measurement("R1", "raw", 2**62, 0.0, "X", np.zeros(2), r)
+    for scan in range(50):
+        for i in range(20):
+            z = np.array([i * 1e4, 0.0])
+            engine.on_measurement("R1", "raw", scan, float(scan), f"T{scan}_{i}", z, r)
+    kept = engine.pictures[("R1", "raw")].tracks
+    assert len(kept) == 20 * (engine.config.max_missed_scans + 2)
+    assert "X" not in kept
+
+
+def test_a_radar_whose_counter_is_reset_is_tracked_on() -> None:
+    """Scans 0..19, then the radar reboots and counts from 0 again: its unlabelled targets are
+    tracked on (published again once confirmed), and no track of before the reset is left."""
+    engine = TrackerEngine(TrackerSettings().engine_config())
+    r = np.eye(2) * 25.0
+    targets = np.array([[0.0, 0.0], [5_000.0, 0.0], [0.0, 5_000.0]])
+    published = []
+    for n, scan in enumerate([*range(20), *range(10)]):
+        for z in targets + [10.0 * n, 0.0]:
+            state = engine.on_measurement("R1", "raw", scan, 4.0 * n, None, z, r)
+            published.append((n, state is not None))
+    picture = engine.pictures[("R1", "raw")]
+    assert len(picture.tracks) == len(targets)
+    assert all(trk.last_scan == 9 for trk in picture.tracks.values())
+    assert all(ok for n, ok in published if n >= 20 + engine.config.confirm_updates)

@@ -1,0 +1,47 @@
+"""The tracker takes a plot as the sensor's its key names, over real zenoh: a plot of R2 put on
+radar/R1 (what a feed allowed to put on radar/R1 alone can send under the router's access
+control) is refused as `key_mismatch` and makes no track of R2; before, the tracker took it and
+published tracks/R2/raw/... as R2's. A plot of R1 on its own key is tracked."""
+
+from __future__ import annotations
+
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import RadarPlot, Rejection, TrackState
+from errxfer.services.bus.node import Node
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.tracker.service import TrackerService, TrackerSettings
+
+from .conftest import running
+
+KEYS = Keys()
+
+
+def plot(sensor: str, target: str) -> RadarPlot:
+    return RadarPlot(
+        sensor_id=sensor,
+        scan=0,
+        plot_id=0,
+        t_s=1.0,
+        target_id=target,
+        range_m=30_000.0,
+        bearing_rad=0.5,
+        sigma_range_m=100.0,
+        sigma_bearing_rad=0.001,
+    )
+
+
+def test_a_plot_of_another_sensor_on_a_feeds_key_is_refused(client: BusSettings, observe) -> None:
+    tracker = TrackerService(TrackerSettings(), client)
+    watch = observe(f"{KEYS.root}/tracks/**", KEYS.rejected("**"))
+    with running(tracker), Node(client, "feed") as feed:
+        feed.publish(KEYS.radar("R1"), plot("R2", "FORGED"))
+        feed.publish(KEYS.radar("R1"), plot("R1", "T1"))
+        assert watch.wait_for(lambda s: len(s) >= 2, 10.0)
+        assert tracker.wait_until(lambda: tracker.processed >= 2, 10.0)
+    tracks = watch.messages(f"{KEYS.root}/tracks/", KEYS)
+    assert [(t.sensor_id, t.target_id) for t in tracks if isinstance(t, TrackState)] == [
+        ("R1", "T1")
+    ]
+    (rejection,) = watch.messages(KEYS.rejected(""), KEYS)
+    assert isinstance(rejection, Rejection)
+    assert (rejection.reason, rejection.key) == ("key_mismatch", KEYS.radar("R1"))
