@@ -126,3 +126,17 @@ class Keys:
     def schema(self, key: str) -> type[Message] | None:
         parsed = self.parse(key)
         return SCHEMAS[parsed.kind][0] if parsed and parsed.kind in SCHEMAS else None
+
+
+def subject(message: Message) -> tuple[str, ...]:
+    """The chunks after the kind of the key a message belongs on: its sensor's id (plots,
+    scans, states, Quality), its target's (fixes, truth), its track's (sensor, source, target),
+    or its service's (Rejection, Loss). A message on a key that names another is not that
+    one's: a feed allowed to put on radar/R1 alone must not speak for R2."""
+    if isinstance(message, TrackState):
+        return (message.sensor_id, message.source, message.target_id)
+    if isinstance(message, GpsFix | TruthState):
+        return (message.target_id,)
+    if isinstance(message, Rejection | Loss):
+        return (message.service,)
+    return (getattr(message, "sensor_id", ""),)

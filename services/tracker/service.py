@@ -6,7 +6,7 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.keys import Parsed
+from errxfer.schemas.keys import Parsed, subject
 from errxfer.schemas.messages import (
     CorrectedPlot,
     CorrectedScan,
@@ -85,9 +85,9 @@ class TrackerService(Service):
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
         """Track a plot (or each of a scan's) as its sensor's, that sensor the one its key names:
         a feed that may put on radar/R1 alone must not make tracks of R2."""
-        sender = getattr(message, "sensor_id", None)
-        if sender != parsed.chunks[0]:
-            raise Refused("key_mismatch", f"{type(message).__name__} of {sender} on {received.key}")
+        if subject(message) != parsed.chunks:
+            what = "/".join(subject(message))
+            raise Refused("key_mismatch", f"{type(message).__name__} of {what} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
             for plot in message.plots:
                 self.handle(plot, parsed, received, now)

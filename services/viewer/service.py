@@ -50,7 +50,8 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from errxfer.schemas import codec
-from errxfer.schemas.keys import Parsed
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.keys import Parsed, subject
 from errxfer.schemas.messages import (
     BiasState,
     CorrectedPlot,
@@ -334,6 +335,10 @@ class ViewerService(Service):
 
     # input -----------------------------------------------------------------------------------
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
+        """Draw a message as its key's (`subject`): a plot of R2 put on radar/R1 is refused."""
+        if subject(message) != parsed.chunks:
+            what = "/".join(subject(message))
+            raise Refused("key_mismatch", f"{type(message).__name__} of {what} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
             for plot in message.plots:
                 self.handle(plot, parsed, received, now)

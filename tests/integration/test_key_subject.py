@@ -1,7 +1,8 @@
-"""The tracker takes a plot as the sensor's its key names, over real zenoh: a plot of R2 put on
-radar/R1 (what a feed allowed to put on radar/R1 alone can send under the router's access
-control) is refused as `key_mismatch` and makes no track of R2; before, the tracker took it and
-published tracks/R2/raw/... as R2's. A plot of R1 on its own key is tracked."""
+"""The tracker and the viewer take a message as that of the sensor (target, track) its key names
+(`keys.subject`), over real zenoh: a plot of R2 put on radar/R1 (what a feed allowed to put on
+radar/R1 alone can send under the router's access control) is refused as `key_mismatch`; before,
+the tracker took it and published tracks/R2/raw/... as R2's, and the viewer drew it as R2's.
+A plot of R1 on its own key is taken."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from errxfer.schemas.messages import RadarPlot, Rejection, TrackState
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.settings import BusSettings
 from errxfer.services.tracker.service import TrackerService, TrackerSettings
+from errxfer.services.viewer.service import ViewerService, ViewerSettings
 
 from .conftest import running
 
@@ -45,3 +47,19 @@ def test_a_plot_of_another_sensor_on_a_feeds_key_is_refused(client: BusSettings,
     (rejection,) = watch.messages(KEYS.rejected(""), KEYS)
     assert isinstance(rejection, Rejection)
     assert (rejection.reason, rejection.key) == ("key_mismatch", KEYS.radar("R1"))
+
+
+def test_the_viewer_draws_no_plot_of_another_sensor_on_a_feeds_key(
+    client: BusSettings, observe, tmp_path
+) -> None:
+    viewer = ViewerService(ViewerSettings(save=tmp_path / "view.rrd"), client)
+    watch = observe(KEYS.rejected("viewer"))
+    with running(viewer), Node(client, "feed") as feed:
+        feed.publish(KEYS.radar("R1"), plot("R2", "FORGED"))
+        feed.publish(KEYS.radar("R1"), plot("R1", "T1"))
+        assert watch.wait_for(lambda s: len(s) >= 1, 10.0)
+        assert viewer.wait_until(lambda: viewer.processed >= 2, 10.0)
+    (rejection,) = watch.messages(KEYS.rejected(""), KEYS)
+    assert isinstance(rejection, Rejection)
+    assert (rejection.reason, rejection.key) == ("key_mismatch", KEYS.radar("R1"))
+    assert viewer.seen["radar"] == 1
