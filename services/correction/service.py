@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 RADAR_ENCODING = codec.encoding(RadarPlot)
 CORRECTED_ENCODING = codec.encoding(CorrectedPlot)
 CORRECTED_SCAN_ENCODING = codec.encoding(CorrectedScan)
+STATE_REUSE = 9.0  # a `state/` answer is reused for this many times what it took to make
 ScanForm = Literal["rows", "json", "arrow"]  # how a sensor sends its scans, and gets them back
 
 
@@ -61,6 +62,8 @@ class CorrectionService(Service):
         )
         self._next_snapshot = 0.0
         self._tokens: dict[str, Any] = {}
+        self._answer: tuple[float, float, dict[str, BiasState]] | None = None  # when, how long
+        # it is good for, and the answer (`bias_states`)
         self._quality_due: dict[str, Quality] = {}  # each sensor's latest, not yet published
         self._quality_sent: dict[str, tuple[float, bool]] = {}  # when, and with what alarm
         # (sensor, scan) -> (when its last plot was filed, plot -> receive time) of each plot
@@ -107,15 +110,27 @@ class CorrectionService(Service):
         node.answer(self.keys.state(), self.bias_states)
 
     def bias_states(self) -> dict[str, BiasState]:
+        """Every sensor's state, by its key: the `state/` queryable's answer. Made again only
+        once the last one is older than `STATE_REUSE` times what making it took (on the
+        service's clock), so that a flood of queries (any reader may ask) holds the engine's
+        lock, which the loop needs, a tenth of the time at most, however many sensors: a few
+        ms old with ten sensors, 0.2 s with a thousand. Before, each query made every state
+        afresh under the lock: 25 ms for 1,000 sensors, and a reader asking 40 times a second
+        held the loop up all the time."""
         with self._lock:
-            states = self._states(clock.now())
+            start = clock.now()
+            if self._answer is not None and start - self._answer[0] < self._answer[1]:
+                return self._answer[2]
+            states = self._states(start)
             counters = dict(self.node.counters)
-            return {
+            answer = {
                 self.keys.state(state.sensor_id): state.model_copy(
                     update={"counters": {**counters, **state.counters}}
                 )
                 for state in states
             }
+            self._answer = (start, STATE_REUSE * (clock.now() - start), answer)
+            return answer
 
     def _states(self, now: float | None) -> list[BiasState]:
         """Each sensor's `BiasState` (the caller holds the lock). A sensor whose state makes
