@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import TrackState
 from errxfer.services.core.association import mahalanobis2, nearest_in_gate
 from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict
@@ -31,6 +32,12 @@ class TrackerConfig:
     gate_chi2: float
     max_missed_scans: int
     confirm_updates: int
+    # bounds on what made-up ids can fill (a feed that labels each plot anew, in one scan that
+    # never ends; a track holds ~4 kB): tracks per picture (a feed's flood fills its own), all
+    # tracks, and pictures ((sensor, source)); beyond, a new one is refused
+    max_tracks: int = 10_000
+    max_all_tracks: int = 100_000
+    max_pictures: int = 20_000
 
     def __post_init__(self) -> None:
         if self.gate_chi2 <= 0 or self.max_missed_scans < 0 or self.confirm_updates < 1:
@@ -59,6 +66,7 @@ class TrackerEngine:
     def __init__(self, config: TrackerConfig) -> None:
         self.config = config
         self.pictures: dict[tuple[str, str], Picture] = {}
+        self.tracks = 0  # over all pictures
 
     def on_measurement(
         self,
@@ -72,7 +80,11 @@ class TrackerEngine:
     ) -> TrackState | None:
         """Take one plot (position and covariance in the common frame); the updated track's state,
         or None while the track is unconfirmed or the plot is out of time order."""
-        picture = self.pictures.setdefault((sensor_id, source), Picture())
+        picture = self.pictures.get((sensor_id, source))
+        if picture is None:
+            if len(self.pictures) >= self.config.max_pictures:
+                raise Refused("too_many_sensors", f"already {len(self.pictures)} (sensor, source)")
+            picture = self.pictures[(sensor_id, source)] = Picture()
         if scan != picture.scan:
             # a track is dropped once the scan is more than `max_missed_scans` from its last
             # update either way: ahead (it coasted), or behind (the radar's counter was reset,
@@ -83,14 +95,23 @@ class TrackerEngine:
             gone = [t for t, trk in picture.tracks.items() if abs(scan - trk.last_scan) - 1 > limit]
             for tid in gone:
                 del picture.tracks[tid]
+            self.tracks -= len(gone)
         track = self._associate(picture, scan, t_s, target_id, z_xy, r_xy)
         if track is None:
+            if len(picture.tracks) >= self.config.max_tracks or (
+                self.tracks >= self.config.max_all_tracks
+            ):
+                raise Refused(
+                    "too_many_tracks",
+                    f"{sensor_id} ({source}) has {len(picture.tracks)} tracks, all {self.tracks}",
+                )
             tid = target_id if target_id is not None else f"{sensor_id}.{source}.{picture.next_id}"
             picture.next_id += target_id is None
             track = Track(
                 tid, target_id is not None, CvTrack(self.config.model, z_xy, r_xy, t_s), scan
             )
             picture.tracks[tid] = track
+            self.tracks += 1
         else:
             if t_s < track.filter.t_s:
                 return None

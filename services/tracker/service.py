@@ -89,8 +89,11 @@ class TrackerService(Service):
             what = "/".join(subject(message))
             raise Refused("key_mismatch", f"{type(message).__name__} of {what} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
-            for plot in message.plots:
-                self.handle(plot, parsed, received, now)
+            for plot in message.plots:  # a plot refused costs itself, not its scan
+                try:
+                    self.handle(plot, parsed, received, now)
+                except Refused as exc:
+                    self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
         if not isinstance(message, RadarPlot | CorrectedPlot):
             raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")

@@ -6,10 +6,12 @@ apart, 9 s of CPU a scan, 18 s the next, as the tracks piled up)."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 
 import numpy as np
 
+from errxfer.schemas.codec import Refused
 from errxfer.services.core.association import mahalanobis2
 from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict
 from errxfer.services.tracker.engine import TrackerEngine
@@ -113,3 +115,28 @@ def test_a_radar_whose_counter_is_reset_is_tracked_on() -> None:
     assert len(picture.tracks) == len(targets)
     assert all(trk.last_scan == 9 for trk in picture.tracks.values())
     assert all(ok for n, ok in published if n >= 20 + engine.config.confirm_updates)
+
+
+def test_a_feed_that_labels_each_plot_anew_fills_its_own_tracks_alone() -> None:
+    """One scan that never ends, each plot a new target id: the sensor holds `max_tracks`
+    tracks at most, the rest refused (`too_many_tracks`); a target tracked before is still
+    updated, and another sensor still starts tracks. Before: a track each, without bound (30,000
+    plots, 127 MB; ~4 kB a track)."""
+    config = dataclasses.replace(TrackerSettings().engine_config(), max_tracks=50)
+    engine = TrackerEngine(config)
+    r = np.eye(2) * 100.0
+    assert engine.on_measurement("R1", "raw", 5, 1.0, "REAL", np.zeros(2), r) is not None
+    reasons = []
+    for i in range(200):
+        try:
+            engine.on_measurement("R1", "raw", 5, 1.0, f"X{i}", np.array([i * 1e3, 0.0]), r)
+        except Refused as exc:
+            reasons.append(exc.reason)
+    assert len(engine.pictures[("R1", "raw")].tracks) == 50
+    assert reasons == ["too_many_tracks"] * 151
+    state = engine.on_measurement("R1", "raw", 5, 2.0, "REAL", np.array([1.0, 0.0]), r)
+    assert state is not None and state.updates == 2
+    assert engine.on_measurement("R2", "raw", 0, 1.0, "T1", np.zeros(2), r) is not None
+    assert engine.tracks == 51
+    engine.on_measurement("R1", "raw", 10, 3.0, "REAL", np.array([2.0, 0.0]), r)
+    assert engine.tracks == 2  # the scan moved on: R1's made-up tracks dropped, and counted out
