@@ -125,7 +125,10 @@ class CorrectionService(Service):
             counters = dict(self.node.counters)
             answer = {
                 self.keys.state(state.sensor_id): state.model_copy(
-                    update={"counters": {**counters, **state.counters}}
+                    update={
+                        "counters": {**counters, **state.counters},
+                        "last_plot_recv_s": _wall(state.last_plot_recv_s),
+                    }
                 )
                 for state in states
             }
@@ -397,6 +400,11 @@ def _answers(batch: Columns, form: ScanForm) -> list[tuple[bytes, str]]:
 def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:
     """What plots filed together share: sensor, scan, and which optional numbers they give."""
     return plot.sensor_id, plot.scan, plot.elevation_rad is None, plot.altitude_m is None
+
+
+def _wall(t: float | None) -> float | None:
+    """A time of the service's clock as the wall clock's, for a message (`clock.wall`)."""
+    return None if t is None else clock.wall(t)
 
 
 def _skew(t_s: float, skew: float, t_recv: float) -> str:

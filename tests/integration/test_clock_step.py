@@ -4,7 +4,8 @@ resumed): the correction's time-outs and intervals run on the service's clock
 step's length. Here the process's wall clock (`time.time`) steps back an hour mid-stream, over
 real zenoh: a scan that waits for its reference still times out `max_wait_s` later, the
 Rejections of a key whose burst is spent come again once their window ends, and the snapshot is
-still written every `snapshot_interval_s`."""
+still written every `snapshot_interval_s`; the times the service puts on its messages are the
+wall clock's."""
 
 from __future__ import annotations
 
@@ -63,8 +64,12 @@ def test_a_scan_waiting_for_its_reference_times_out_after_a_step_back(
         step_wall_clock(monkeypatch, STEP_S)
         # (read from the wall clock, the scan opened an hour after every tick's time)
         assert watch.wait_for(lambda s: len(s) >= 1, WAIT_S), "the scan waits for the step"
+        state = service.bias_states()[KEYS.state("R1")]
     (out,) = watch.messages(KEYS.corrected(""), KEYS)
     assert isinstance(out, CorrectedPlot) and (out.scan, out.plot_id) == (0, 0)
+    # the times on messages are the wall clock's, as it reads now (stepped)
+    assert state.last_plot_recv_s is not None
+    assert abs(state.last_plot_recv_s - time.time()) < 60.0
 
 
 def test_rejections_of_a_spent_burst_come_again_after_a_step_back(
