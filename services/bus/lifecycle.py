@@ -36,7 +36,8 @@ def paced(
         if speed is not None:
             start = start or (time.monotonic(), t_s(item))
             due = start[0] + (t_s(item) - start[1]) / speed
-            if stop.wait(max(0.0, due - time.monotonic())):
+            # (a wait longer than the platform's longest is one of those: no OverflowError)
+            if stop.wait(min(threading.TIMEOUT_MAX, max(0.0, due - time.monotonic()))):
                 return
         elif stop.is_set():
             return

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import IO
 
 FORMAT = 1
+MAX_T_S = 1.0e10  # the messages' times' bound (`TimeS`): a replay paced by a time beyond waits
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,7 +55,10 @@ def from_line(text: str, where: str) -> Record:
             if "payload" in line
             else base64.b64decode(line["payload_b64"], validate=True)
         )
-        return Record(float(line["t_s"]), str(line["key"]), str(line["encoding"]), payload)
+        t_s = float(line["t_s"])
+        if not 0.0 <= t_s <= MAX_T_S:  # (NaN too)
+            raise ValueError(f"t_s {t_s} is not a time of 0..{MAX_T_S:g} s")
+        return Record(t_s, str(line["key"]), str(line["encoding"]), payload)
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise RecordingError(f"{where}: not a recorded sample ({exc!r})") from None
 

@@ -29,3 +29,13 @@ def test_items_come_at_their_times_over_the_speed_and_stop_ends_them():
     assert stopped() == [10.0, 10.2]
     assert list(paced(times, lambda t: t, None, stop)) == []  # stopped: not one more
     assert list(paced(times, lambda t: t, None, threading.Event())) == times  # None: at once
+
+
+def test_a_time_further_than_the_platform_can_wait_is_waited_for_until_stopped():
+    """Two items 10¹² s apart at speed 1 (a recording with a time gone wrong): the second waits
+    (until stopped, here from another thread), never an OverflowError out of the replay."""
+    stop = threading.Event()
+    timer = threading.Timer(0.05, stop.set)
+    timer.start()
+    assert list(paced([0.0, 1e12], lambda t: t, 1.0, stop)) == [0.0]
+    timer.join()
