@@ -27,6 +27,7 @@ reference's GPS at the radar's site).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -36,18 +37,20 @@ import numpy as np
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
-from errxfer.services.core.calibration import ExponentialForgetting, ForgettingState
 from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
 from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import separate
+from errxfer.services.core.trend import TrendState, predict, shifted, update
 from errxfer.services.correction.gps import GpsIntake, near_site, overhead
 from errxfer.services.correction.scans import OpenScan, ReferencePlot, SensorRecord
 from errxfer.services.correction.wire import plot_arrays
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
+
+log = logging.getLogger(__name__)
 
 
 def summary(reasons: list[str], most: int = 3) -> str:
@@ -59,20 +62,19 @@ def summary(reasons: list[str], most: int = 3) -> str:
 @dataclass(frozen=True)
 class Trust:
     """The trust gate's verdict on a reference sample: why it is not used (None: it is), the
-    level of the innovations with it taken in, and the estimate δ̄ its innovation was taken from."""
+    level of the innovations with it taken in (a local linear trend, `trend`), and the estimate
+    δ̄ its innovation was taken from."""
 
     reason: str | None
-    level: ForgettingState
+    level: TrendState
     estimate: np.ndarray
 
-    def after(self, estimate: np.ndarray) -> ForgettingState:
+    def after(self, estimate: np.ndarray) -> TrendState:
         """The level once the sample is used: shifted by what the update moved the estimate at
         this geometry (`estimate`: δ̄₁ at this reference after the scan's update), so that it
         stays the level of the innovations against the estimate in use (a parameter switched
         on moves the estimate at once; the level moves with it)."""
-        level = self.level
-        mean = level.mean - (estimate - self.estimate)
-        return ForgettingState(level.weight_sum, level.variance_sum, mean, level.n)
+        return shifted(self.level, estimate - self.estimate)
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +113,7 @@ class ReferenceFinder:
     def __init__(self, config: EngineConfig, gps: GpsIntake) -> None:
         self.config = config
         self.gps = gps
-        self._trust_level = ExponentialForgetting(1.0 - 1.0 / config.trust_memory)
+        self._trust_factor = 1.0 - 1.0 / config.trust_memory  # λ of the trust gate's level
         # γ of the trust gate and of the association gate, per number of channels
         self._trust_gate = {n: gate_threshold(config.trust_gate_probability, n) for n in (2, 3)}
         self._gate_threshold = {n: gate_threshold(config.gate_probability, n) for n in (2, 3)}
@@ -343,17 +345,30 @@ class ReferenceFinder:
 
         The sample's innovation ν = δ - δ̄ (the estimate before the update, at this plot's
         geometry, of variance var v + var δ̄) is compared with the level m of the innovations of
-        the samples used lately: their mean with exponential forgetting over `trust_memory`
-        samples, of variance var m. Whatever bias the calibrator leaves unmodelled (a gain, a
-        clock offset: a drift d(t)) moves ν slowly, and m follows it; a GPS jump is a step of
-        many σ between consecutive samples. So the gate is
+        the samples used lately, predicted at the sample's time: a local linear trend (`trend`:
+        a line through them by least squares with exponential forgetting over `trust_memory`
+        samples, its value at t and its variance var m). Whatever bias the calibrator leaves
+        unmodelled (a gain, a clock offset, an attitude error: a drift d(t) the geometry moves
+        smoothly) moves ν smoothly, and the line follows it at its rate, with no lag behind a
+        ramp (a constant level lags a ramp of slope s by s·(N - 1) samples: a 2 s clock offset
+        on a reference passing 20 km off at 200 m/s outran it, and every later sample was
+        refused); a GPS jump or a spoof is a step of many σ between consecutive samples, as far
+        off the line as off a constant. So the gate is
 
-            d² = Σ (ν - m)² / (var v + var δ̄ + var m + q·Δt) <= γ
+            d² = Σ (ν - m(t))² / (var v + var δ̄ + var m(t) + q·Δt) <= γ
 
         with q·Δt the calibrator's own process noise since its last sample, γ the chi-square
-        quantile of `trust_gate_probability`. A sample used shifts m by what its update moved δ̄
-        (`Trust.after`); a sample not used leaves m as it was, so a jump that persists stays out.
-        The gate applies once the sensor has `trust_after` samples in.
+        quantile of `trust_gate_probability`. A sample used shifts the line by what its update
+        moved δ̄ (`Trust.after`); a sample not used leaves it as it was, so a jump that persists
+        stays out: while samples are refused in a row, var m is the line's at the first of them
+        (the line's own uncertainty grows as (t - t₀)² var ṁ, and a step of 200 m, 10 σ, got in
+        after 23 s of it; time spent refused is no evidence for the refused). The gate applies
+        once the sensor has `trust_after` samples in.
+
+        A known reference refused `trust_after` times in a row is not taken back on its own (a
+        spoof that persists would be): it is said, once a run of refusals (a warning, the
+        sensor's `reference_held_out` counter), and each refusal's reason says for how long
+        (`SensorRecord.refused`), so that an operator sees a reference out for good.
 
         A reference with no level yet (new, or never used) is gated against the sensor's
         estimate alone: m = 0 with the configured bias prior's variance (`gate_prior_sigma`²:
@@ -362,20 +377,23 @@ class ReferenceFinder:
         judged by. So that a genuine reference beyond that prior is not refused forever, its
         `trust_after`-th consecutive sample refused so is taken (`SensorRecord.untrusted`)."""
         known = rec.trust.get(ref_id)
-        level = known or self._trust_level.init((rec.channels,))
+        level = known or TrendState.empty(rec.channels)
         cal = self.config.transfer.calibrator
         count = cal.count(rec.state.calibration)
         if count == 0:  # no estimate yet: no innovation
             return Trust(None, level, est)
         nu, var = innovation
-        updated, prior = self._trust_level.update(level, nu, var, 0.0)
-        taken = Trust(None, updated, est)
+        taken = Trust(None, update(level, nu, var, t_s, self._trust_factor), est)
         if count < self.config.trust_after:
             return taken
-        # the level before this sample, m and var m, as the update took them (P⁻); a new
-        # reference's m is 0 (its level's init), its var m the bias prior's
-        m = level.mean
-        var_m = self._new_level_var[rec.channels] if known is None else prior.variance
+        # the level before this sample at its time, m(t), and var m at the start of the run of
+        # refusals it may continue (at t without one); a new reference's m is 0, its var m the
+        # bias prior's
+        m, var_m = predict(level, t_s)
+        if known is None:
+            var_m = self._new_level_var[rec.channels]
+        elif ref_id in rec.refused:
+            var_m = predict(level, min(rec.refused[ref_id][1], t_s))[1]
         last = rec.state.last_update_s
         drift = cal.process_variance(0.0 if last is None else max(t_s - last, 0.0), rec.channels)
         d2 = sum(
@@ -396,9 +414,27 @@ class ReferenceFinder:
             )
             return Trust(f"{reason} not used", level, est)
         if d2 <= gate:
+            rec.refused.pop(ref_id, None)
             return taken
+        return Trust(self._held_out(rec, ref_id, t_s, d2, gate), level, est)
+
+    def _held_out(self, rec: SensorRecord, ref_id: str, t_s: float, d2: float, gate: float) -> str:
+        """Why a known reference's sample is refused; its run of refusals counted, and said once
+        it reaches `trust_after` (a warning, `reference_held_out`)."""
+        n, since = rec.refused.get(ref_id, (0, t_s))
+        rec.refused[ref_id] = (n := n + 1, since)
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
-        return Trust(f"{reason} not used", level, est)
+        if n < self.config.trust_after:
+            return f"{reason} not used"
+        held = (
+            f"{reason} not used, {n} samples in a row since t={since:.3f} s: a GPS jump that"
+            " persists, or a bias the calibrator does not model (a radar clock, a range gain)"
+            " moving faster than the level follows; not taken back on its own"
+        )
+        if n == self.config.trust_after:
+            rec.counters["reference_held_out"] += 1
+            log.warning("sensor %s: %s", rec.sensor_id, held)
+        return held
 
     def _gate(
         self, rec: SensorRecord, scan: OpenScan

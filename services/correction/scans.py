@@ -29,10 +29,10 @@ import numpy as np
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import Columns, concat
 from errxfer.schemas.messages import Quality, RadarPlot
-from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
 from errxfer.services.core.quality import QualityState
 from errxfer.services.core.spatial import AlphaFit
+from errxfer.services.core.trend import TrendState
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
 from errxfer.services.correction.wire import SIGMA, Z
 
@@ -164,9 +164,11 @@ class SensorRecord:
     last_reference: str | None = None
     counters: Counter[str] = field(default_factory=Counter)
     # per reference: the level of the innovations used, for its trust gate
-    trust: dict[str, ForgettingState] = field(default_factory=dict)
+    trust: dict[str, TrendState] = field(default_factory=dict)
     # per reference without a level yet: its consecutive samples the trust gate refused
     untrusted: dict[str, int] = field(default_factory=dict)
+    # per reference with one: its consecutive samples refused, and the time of the first
+    refused: dict[str, tuple[int, float]] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
     references: tuple[str, ...] = ()  # the references of its last calibrated scan
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why

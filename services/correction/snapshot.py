@@ -6,7 +6,8 @@ history and epochs; scans still open are not kept (a graceful stop flushes them 
 piece of it is a frozen dataclass of arrays, numbers and enums, written and read by one codec
 (`plain`, `from_plain`) that the dataclass's own field types drive. The document is format 2;
 format 1 (one trust level per sensor, before several references) is read too, its level taken
-as each reference's.
+as each reference's; a trust level from before it had a trend (a forgotten mean) is read as a
+level with no trend.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -28,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import SensorState, initial_state
 from errxfer.services.core.registration import Fix, GpsHistory
 from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
+from errxfer.services.core.trend import TrendState
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
@@ -135,7 +136,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
         rec.counters.update(s["counters"])
         if doc["format"] == 1:  # one level for the sensor: each reference's
             trust = {} if trust is None else dict.fromkeys(config.references, trust)
-        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in (trust or {}).items()}
+        rec.trust = {ref: _level(t, s["last_update_s"]) for ref, t in (trust or {}).items()}
         if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
             kept = s.get("alpha_fit")
             fit = from_plain(AlphaFit, kept) if kept is not None else None
@@ -153,6 +154,21 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
     for ref, epochs in doc.get("gps_epochs", {}).items():
         if ref in engine.gps.histories:
             engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+
+
+def _level(data: dict[str, Any], last_update_s: float | None) -> TrendState:
+    """A reference's trust level (`TrendState`); a snapshot from before the level had a trend
+    holds the forgotten mean (A, B, m: `ForgettingState`), read as a level with no trend."""
+    if "weight_sum" not in data:
+        return from_plain(TrendState, data)
+    weight_sum = np.asarray(data["weight_sum"], dtype=np.float64).reshape(-1)
+    return TrendState.constant(
+        0.0 if last_update_s is None else last_update_s,
+        float(weight_sum[0]) if weight_sum.size else 0.0,
+        np.asarray(data["variance_sum"], dtype=np.float64),
+        np.asarray(data["mean"], dtype=np.float64),
+        int(data["n"]),
+    )
 
 
 def _finite(data: Any) -> bool:

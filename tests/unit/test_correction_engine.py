@@ -8,6 +8,7 @@ import pytest
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import Quality
+from errxfer.services.core.trend import predict
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
@@ -386,7 +387,8 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     """A snapshot file as the engine wrote it before its split into roles (format 1: a 3-D bias
     model with its `in_use` flags, ECEF fixes, a trust level and clock epochs, after scans 0..7)
     restores into today's engine, is written back the same in format 2 (its trust level as its
-    one reference's), and corrects scans 8.. exactly as an engine that ran the whole feed."""
+    one reference's, a level with no trend of the same mean and variance), and corrects scans
+    8.. exactly as an engine that ran the whole feed."""
     import json
     from pathlib import Path
 
@@ -402,10 +404,18 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     restored = CorrectionEngine(settings.engine_config())
     assert snapshot.load(restored, path)
     old = json.loads(path.read_text())
-    for sensor in old["sensors"].values():
-        sensor["trust"] = {"T1": sensor["trust"]}
+    written = json.loads(json.dumps(snapshot.export_state(restored)))
+    for sid, sensor in old["sensors"].items():
+        level = sensor.pop("trust")
+        trend = restored.sensors[sid].trust["T1"]
+        mean, var = predict(trend, sensor["last_update_s"] + 1.0)  # no trend: the same later
+        a, b = np.asarray(level["weight_sum"]), np.asarray(level["variance_sum"])
+        assert mean.tolist() == pytest.approx(level["mean"], rel=1e-12)
+        assert var.tolist() == pytest.approx((b / a**2).tolist(), rel=1e-12)
+        assert trend.n == level["n"]
+        del written["sensors"][sid]["trust"]
         sensor["alpha_fit"] = None
-    assert json.loads(json.dumps(snapshot.export_state(restored))) == {**old, "format": 2}
+    assert written == {**old, "format": 2}
     after: list[CorrectedPlot] = []
     for m in messages[cut:]:
         after += take(restored, m)

@@ -4,9 +4,14 @@ engine: what a reference's trajectory, its GPS or its radar's feed did, and what
 
 from __future__ import annotations
 
+import contextlib
+import re
 from collections import Counter
 
+import pytest
+
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas.codec import Refused
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
@@ -57,3 +62,75 @@ def test_a_reference_whose_gps_stops_among_several_keeps_its_plots_out():
     assert {p.reference_target_id for p in silent} <= {"T1", "T4"}
     assert Counter(p.status for p in out if p.scan > 0) == {"corrected": 4 * 59}
     assert engine.bias_state("R1").references == ["T1", "T3", "T4"]
+
+
+def _clock(kind: str, offset_s: float = 2.0, steps: int = 145) -> Scenario:
+    """A reference passing 20 km from the radar at 200 m/s (closest at scan 72), a target
+    beside it, a radar clock `offset_s` ahead of GPS: a bias `cumulative` does not model, whose
+    reference error drifts over the pass (the bearing's by up to τ·v/d = 0.02 rad)."""
+    return Scenario.model_validate(
+        {
+            "steps": steps,
+            "correlation": {"rho": 0.9},
+            "calibrator": {"kind": kind},
+            "targets": [
+                {
+                    "id": "T1",
+                    "reference": True,
+                    "start_m": [20000, 14500],
+                    "velocity_mps": [0, -200],
+                },
+                {"id": "T2", "start_m": [21000, 14000], "velocity_mps": [0, -200]},
+            ],
+            "sensors": [
+                {
+                    "id": "R1",
+                    "noise": {"sigma_range_m": 20.0, "sigma_bearing_rad": 0.0002},
+                    "bias": {"range_m": 80.0, "bearing_rad": 0.002, "time_offset_s": offset_s},
+                }
+            ],
+            "feed": {"truth": False},
+        }
+    )
+
+
+def _run(scenario: Scenario, messages: list) -> tuple[CorrectionEngine, list[CorrectedPlot]]:
+    engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+    out: list[CorrectedPlot] = []
+    for m in messages:
+        with contextlib.suppress(Refused):  # the jump's first fixes: implausible_speed
+            out += take(engine, m, now=m.t_s)
+    return engine, out + engine.on_tick(now=1e9)
+
+
+@pytest.mark.parametrize("kind", ["cumulative", "kalman", "bias_model"])
+def test_an_unmodelled_clock_offset_is_followed_not_locked_out(kind):
+    """Before, the trust gate's level (a forgotten mean) lagged the drift, a sample refused left
+    it behind, and every later one was refused: 124 of 145 plots `bias_only` under each of
+    these. The level as a line follows the drift: every plot after the first is corrected."""
+    scenario = _clock(kind)
+    engine, out = _run(scenario, feed(scenario, seed=3))
+    assert Counter(p.status for p in out) == {"uncorrected": 1, "corrected": 144}
+    assert "reference_untrusted" not in engine.bias_state("R1").counters
+
+
+@pytest.mark.parametrize("jump_m", [200.0, 1000.0])
+def test_a_gps_jump_that_persists_stays_out_and_is_said(jump_m, caplog):
+    """T1's fixes 200 m (10 σ of the range) or 1 km east from t = 40 s on, 160 scans: never taken
+    back (before a refused run's own time widened the gate, the 200 m step got in after 23 s);
+    held out once it has been refused `trust_after` (10) times in a row: counted once, a
+    warning once, and the reason says since when."""
+    scenario = _clock("cumulative", offset_s=0.0, steps=200)
+    messages = [
+        m.model_copy(update={"x_m": m.x_m + jump_m}) if isinstance(m, GpsFix) and m.t_s >= 40 else m
+        for m in feed(scenario, seed=3)
+    ]
+    with caplog.at_level("WARNING", logger="errxfer.services.correction.finding"):
+        engine, out = _run(scenario, messages)
+    after = Counter(p.status for p in out if p.t_s >= 41.0)  # (at 40 the fix before it serves)
+    assert after == {"bias_only": 159}
+    state = engine.bias_state("R1")
+    assert state.counters["reference_held_out"] == 1
+    assert re.search(r"1(59|60) samples in a row since t=4[01].000 s", state.dropped["T1"])
+    held = [r for r in caplog.records if "in a row since" in r.getMessage()]
+    assert len(held) == 1 and "10 samples in a row" in held[0].getMessage()
