@@ -34,8 +34,20 @@ RangeM = Annotated[float, Field(ge=0.0, le=1.0e8, description="slant range, m")]
 BearingRad = Annotated[
     float, Field(gt=-math.pi, le=math.pi, description="bearing, rad, CCW from x, in (-π, π]")
 ]
-SigmaM = Annotated[float, Field(gt=0.0, le=1.0e6)]
-SigmaRad = Annotated[float, Field(gt=0.0, le=math.pi)]
+# The smallest sigmas a measurement can truly have: no radar ranges, and no GPS fixes, to better
+# than a millimetre, nor measures an angle to better than a microradian (0.2"; the finest
+# instrumentation radars hold some 50 µrad). A sigma below is a fault of the feed, and believed,
+# it made a sample's information 1e18 and more, which the calibration's solve could not hold
+# beside the others' (a singular matrix), and the trust gate refuse every honest sample after it.
+MIN_SIGMA_M = 1.0e-3
+MIN_SIGMA_RAD = 1.0e-6
+SigmaM = Annotated[
+    float, Field(ge=MIN_SIGMA_M, le=1.0e6, description="1σ, m: at least 1 mm (`MIN_SIGMA_M`)")
+]
+SigmaRad = Annotated[
+    float,
+    Field(ge=MIN_SIGMA_RAD, le=math.pi, description="1σ, rad: at least 1 µrad (`MIN_SIGMA_RAD`)"),
+]
 ElevationRad = Annotated[
     float, Field(ge=-math.pi / 2, le=math.pi / 2, description="elevation, rad, up from horizontal")
 ]

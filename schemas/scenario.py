@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from errxfer.schemas.messages import Identifier
+from errxfer.schemas.messages import MIN_SIGMA_M, MIN_SIGMA_RAD, Identifier
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 PerChannel = Annotated[tuple[float, float], Field(description="[range channel, bearing channel]")]
@@ -73,9 +73,11 @@ class TargetSpec(_Model):
 class Noise(_Model):
     """The radar's random measurement error sigmas."""
 
-    sigma_range_m: float = Field(default=100.0, gt=0)
-    sigma_bearing_rad: float = Field(default=0.001, gt=0)
-    sigma_elevation_rad: float = Field(default=0.001, gt=0, description="3-D radars only")
+    sigma_range_m: float = Field(default=100.0, ge=MIN_SIGMA_M)
+    sigma_bearing_rad: float = Field(default=0.001, ge=MIN_SIGMA_RAD)
+    sigma_elevation_rad: float = Field(
+        default=0.001, ge=MIN_SIGMA_RAD, description="3-D radars only"
+    )
 
 
 class Bias(_Model):
@@ -96,7 +98,9 @@ class Bias(_Model):
 
 
 class Gps(_Model):
-    sigma_m: float = Field(default=1.0, gt=0, description="GPS error sigma in each of x and y, m")
+    sigma_m: float = Field(
+        default=1.0, ge=MIN_SIGMA_M, description="GPS error sigma in each of x and y, m"
+    )
 
 
 class Correlation(_Model):

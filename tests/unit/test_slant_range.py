@@ -70,9 +70,9 @@ AIRLINER = {
         {"id": "T1", "reference": True, "start_m": [0, 120_000], "altitude_m": 10_000},
         {"id": "T2", "start_m": [100_000, 0], "altitude_m": 8_000, "climb_mps": 10},
     ],
-    "noise": {"sigma_range_m": 1e-6, "sigma_bearing_rad": 1e-9},
+    "noise": {"sigma_range_m": 1e-3, "sigma_bearing_rad": 1e-6},  # the contract's least
     "radar": {"z_m": 200.0},
-    "gps": {"sigma_m": 1e-6},
+    "gps": {"sigma_m": 1e-3},
 }
 
 
@@ -82,7 +82,7 @@ def test_the_simulator_s_2d_radar_measures_slant_range_at_height_with_mode_c():
     m = simulate(scenario, 1, np.random.default_rng(0))
     dh = m.height - 200.0  # type: ignore[operator]
     ground = np.hypot(*np.moveaxis(m.truth[..., :2], -1, 0))
-    np.testing.assert_allclose(m.z[0, ..., 0], np.hypot(ground, dh), atol=1e-3)
+    np.testing.assert_allclose(m.z[0, ..., 0], np.hypot(ground, dh), atol=1e-2)
     messages = feed(scenario, 1)
     plots = [x for x in messages if isinstance(x, RadarPlot)]
     assert {p.altitude_m for p in plots if p.target_id == "T1"} == {10_000.0}
@@ -118,9 +118,9 @@ def test_the_correction_takes_the_default_height_for_a_fix_without_one_and_groun
     t = np.arange(5.0)
     ground = np.hypot(*states_at(scenario, t)[:, 0, :2].T)
     excess = np.mean(np.hypot(ground, 10_000.0 - 200.0) - ground)
-    assert range_offset(messages) == pytest.approx(0.0, abs=1e-3)
-    assert range_offset(flat_fixes, default_altitude_m=10_000.0) == pytest.approx(0.0, abs=1e-3)
-    assert range_offset(messages, ground_range=["R1"]) == pytest.approx(excess, rel=1e-6)
+    assert range_offset(messages) == pytest.approx(0.0, abs=1e-2)
+    assert range_offset(flat_fixes, default_altitude_m=10_000.0) == pytest.approx(0.0, abs=1e-2)
+    assert range_offset(messages, ground_range=["R1"]) == pytest.approx(excess, abs=1e-2)
 
 
 @pytest.mark.parametrize(
