@@ -16,14 +16,18 @@ state and its snapshot (`snapshot`):
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
 calibration) with the reason; none of them waits longer than `max_wait_s` (on the service's
 clock) for its reference. A sensor without plots for `stale_after_s` is stale; its state is
-kept. A scan whose calibration or correction raises is contained: its plots go out with the
-reason, the plot that caused it is rejected (`rejected`, for the service to answer), and later
-scans flow.
+kept. The table's cost follows the active sensors (`_sensor`): a tick visits only the sensors
+with an open scan, and a sensor never calibrated, with nothing open and no plot for
+`evict_after_s`, leaves it (logged, counted), so that a flood of made-up ids passes. A scan
+whose calibration or correction raises is contained: its plots go out with the reason, the plot
+that caused it is rejected (`rejected`, for the service to answer), and later scans flow.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +67,8 @@ from errxfer.services.correction.gps import GpsIntake
 from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
 from errxfer.services.correction.scans import OpenScan, Plots, SensorRecord
 
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class Queued:
@@ -95,6 +101,7 @@ class EngineConfig:
     stale_after_s: float
     reorder_scans: int
     max_sensors: int = 10_000
+    evict_after_s: float = 60.0  # a sensor never calibrated, idle this long, leaves the table
     ground_range: frozenset[str] = frozenset()  # 2-D sensors whose range is not slant range
     default_altitude_m: float = 0.0  # the reference's height when its GPS fix has none
     sigma_default_altitude_m: float = 0.0
@@ -135,6 +142,14 @@ class CorrectionEngine:
         self.rejected: list[tuple[RadarPlot, Refused]] = []
         # each sensor's latest quality since the service took them, for it to publish
         self.qualities: dict[str, Quality] = {}
+        # the sensor table's bookkeeping (`_sensor`): the sensors with open scans (those a tick
+        # visits), and by their latest plot, the oldest first, all of them and those never
+        # calibrated (the ones that may be evicted); the engine's own counters
+        self._due: dict[str, None] = {}
+        self._recent: dict[str, None] = {}
+        self._unproven: dict[str, None] = {}
+        self.counters: Counter[str] = Counter()
+        self._ordinal = 0  # the next new sensor's place in the table's order
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
@@ -178,9 +193,11 @@ class CorrectionEngine:
         return [(ids[row], exc) for row, exc in refused]
 
     def _file(self, batch: Columns, now: float) -> tuple[set[int], list[tuple[int, Refused]]]:
-        rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2)
+        rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2, now)
         cfg = self.config
-        return rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.histories.keys())
+        filed = rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.histories.keys())
+        self._touch(rec)
+        return filed
 
     def on_tick(self, now: float) -> list[CorrectedPlot]:
         """`settle`, plot by plot (built, not validated again: `wire.corrected` checks them)."""
@@ -194,7 +211,8 @@ class CorrectionEngine:
         them go through the core's `apply_scans` together (`_emit`). Returns the corrected plots,
         a batch of columns (`CorrectedScanColumns`) per scan, in the scans' order."""
         out: list[Columns] = []
-        for rec in self.sensors.values():
+        self._evict(now)
+        for rec in self._visits():
             parts: list[list[Columns]] = []
             queued: list[Queued] = []
             for scan in rec.in_order(now, self.config.max_wait_s, self.skipped):
@@ -207,11 +225,22 @@ class CorrectionEngine:
                     queued.append(Queued(scan, scan.pending, ids, parts[-1]))
             self._emit(rec, queued)
             out += [batch for part in parts for batch in part]
+            if not rec.open:
+                del self._due[rec.sensor_id]
         return out
 
     def idle(self) -> bool:
         """No plot is waiting for its reference."""
-        return not any(rec.waiting() for rec in self.sensors.values())
+        return not any(self.sensors[s].waiting() for s in self._due)
+
+    def fresh(self, now: float) -> list[str]:
+        """The sensors not stale (`stale`), found from the latest backwards: O(fresh ones)."""
+        out = []
+        for sensor_id in reversed(self._recent):
+            if self.stale(sensor_id, now):
+                break
+            out.append(sensor_id)
+        return out
 
     # state for the queryable -----------------------------------------------------------------
     def stale(self, sensor_id: str, now: float) -> bool:
@@ -263,6 +292,7 @@ class CorrectionEngine:
         assert scan.calibration.random is not None
         rec.last_reference = used[0].target_id
         rec.counters["references"] += 1
+        self._unproven.pop(rec.sensor_id, None)  # calibrated: never evicted
         for i, u in enumerate(used):
             rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
         if rec.alpha_fit is not None:
@@ -401,13 +431,23 @@ class CorrectionEngine:
             return []
 
     # sensors ---------------------------------------------------------------------------------
-    def _sensor(self, sensor_id: str, channels: int) -> SensorRecord:
+    def _sensor(self, sensor_id: str, channels: int, now: float) -> SensorRecord:
+        """The sensor's record, a new one for a new sensor while the table has room: at
+        `max_sensors`, the never calibrated one idle longest, with nothing open, leaves it for
+        the new one (a flood of made-up ids cannot lock a new radar out; a calibrated sensor is
+        never evicted), else the new sensor is refused (`too_many_sensors`)."""
         rec = self.sensors.get(sensor_id)
         if rec is None:
-            if len(self.sensors) >= self.config.max_sensors:
-                raise Refused("too_many_sensors", f"already {len(self.sensors)} sensors")
+            if len(self.sensors) >= self.config.max_sensors and not self._evict(now, 1):
+                raise Refused(
+                    "too_many_sensors",
+                    f"already {len(self.sensors)} sensors, none evictable (each calibrated, or"
+                    " with an open scan)",
+                )
             state = initial_state(self.config.transfer, channels=channels)
             rec = self.sensors[sensor_id] = SensorRecord(sensor_id, state, channels)
+            rec.ordinal = self._ordinal
+            self._ordinal += 1
             if self.config.fit_alpha:
                 rec.alpha_fit = alpha_fit_init(channels, self.config.transfer.correlation)
         elif rec.channels != channels:
@@ -417,6 +457,64 @@ class CorrectionEngine:
                 f"a {kind[channels]} plot of {sensor_id}, a {kind[rec.channels]} radar",
             )
         return rec
+
+    def _touch(self, rec: SensorRecord) -> None:
+        """After a batch filed: the sensor is due (if a scan is open), and the latest active."""
+        sensor_id = rec.sensor_id
+        if rec.open:
+            self._due[sensor_id] = None
+        self._recent.pop(sensor_id, None)
+        self._recent[sensor_id] = None
+        if sensor_id in self._unproven or self._never_calibrated(rec):
+            self._unproven.pop(sensor_id, None)
+            self._unproven[sensor_id] = None
+
+    def _never_calibrated(self, rec: SensorRecord) -> bool:
+        return rec.last_reference is None and not self.config.transfer.calibrator.count(
+            rec.state.calibration
+        )
+
+    def adopt(self, rec: SensorRecord) -> None:
+        """A sensor restored (`snapshot`) into the table; one never calibrated may be evicted
+        as any other (its idle time unknown: at the first tick, unless it has sent by then)."""
+        self.sensors[rec.sensor_id] = rec
+        rec.ordinal = self._ordinal
+        self._ordinal += 1
+        if self._never_calibrated(rec):
+            self._unproven[rec.sensor_id] = None
+
+    def _visits(self) -> list[SensorRecord]:
+        """The sensors a tick settles: those with an open scan, in the table's order."""
+        recs = [self.sensors[s] for s in self._due]
+        return sorted(recs, key=lambda r: r.ordinal) if len(recs) > 1 else recs
+
+    def _evict(self, now: float, least: int = 0) -> int:
+        """Sensors never calibrated, with no open scan, leave the table, the longest idle first:
+        each idle `evict_after_s` or more, and at least `least` of them whatever their idle
+        time (to make room). Logged, counted (`sensors_evicted`); returns how many."""
+        horizon = now - self.config.evict_after_s
+        gone: list[str] = []
+        for sensor_id in self._unproven:
+            rec = self.sensors[sensor_id]
+            last = rec.last_plot_recv_s
+            if len(gone) >= least and last is not None and last > horizon:
+                break
+            if not rec.open:
+                gone.append(sensor_id)
+        for sensor_id in gone:
+            del self.sensors[sensor_id], self._unproven[sensor_id]
+            self._recent.pop(sensor_id, None)  # (one restored may have sent nothing)
+            self.qualities.pop(sensor_id, None)
+        if gone:
+            self.counters["sensors_evicted"] += len(gone)
+            log.warning(
+                "%d sensors never calibrated, idle, left the table (%s%s); %d kept",
+                len(gone),
+                ", ".join(gone[:3]),
+                ", ..." if len(gone) > 3 else "",
+                len(self.sensors),
+            )
+        return len(gone)
 
     def _sites_in_use(self) -> list[tuple[str, Site]]:
         """The configured sites, and the origin while some radar has none (or none is given)."""

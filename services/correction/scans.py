@@ -175,6 +175,7 @@ class SensorRecord:
     quality_state: QualityState = field(default_factory=QualityState)
     quality: Quality | None = None  # its wire message after its last scan with a leave-one-out
     alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
+    ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
 
     @property
     def next_scan(self) -> int:

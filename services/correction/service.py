@@ -109,7 +109,7 @@ class CorrectionService(Service):
     def bias_states(self) -> dict[str, BiasState]:
         with self._lock:
             states = self._states(time.time())
-            counters = dict(self.node.counters)
+            counters = {**self.node.counters, **self.engine.counters}
             return {
                 self.keys.state(state.sensor_id): state.model_copy(
                     update={"counters": {**counters, **state.counters}}
@@ -267,7 +267,7 @@ class CorrectionService(Service):
         self._file_plots()
         with self._lock:
             out = self.engine.settle(now)
-            fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
+            fresh = set(self.engine.fresh(now))
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
         self._publish_quality(now)

@@ -131,6 +131,15 @@ class CorrectionSettings(Sites, StrictSettings):
     stale_after_s: float = Field(
         default=5.0, gt=0, description="a sensor without plots this long is stale (state kept)"
     )
+    evict_after_s: float = Field(
+        default=60.0,
+        gt=0,
+        description=(
+            "a sensor never calibrated and without plots this long leaves the table (logged,"
+            " counted as sensors_evicted): a flood of made-up sensor ids costs only while it"
+            " lasts, and a new radar is taken after it; a calibrated sensor is kept"
+        ),
+    )
     trust_after: int = Field(
         default=10,
         ge=1,
@@ -280,6 +289,7 @@ class CorrectionSettings(Sites, StrictSettings):
             gps_history=self.gps_history,
             trust_after=self.trust_after,
             stale_after_s=self.stale_after_s,
+            evict_after_s=self.evict_after_s,
             reorder_scans=self.reorder_scans,
             ground_range=frozenset(self.ground_range),
             default_altitude_m=self.default_altitude_m,

@@ -145,7 +145,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
                 if fit is None
                 else dataclasses.replace(fit, pairs=fit.pairs.astype(np.int64))
             )
-        engine.sensors[sid] = rec
+        engine.adopt(rec)
     kept = [r for r in doc["gps"] if r in config.references or config.auto_references]
     for ref in kept[: config.max_references]:  # an `auto` one's only when still taken
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))
