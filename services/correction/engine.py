@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -143,11 +144,13 @@ class CorrectionEngine:
         # each sensor's latest quality since the service took them, for it to publish
         self.qualities: dict[str, Quality] = {}
         # the sensor table's bookkeeping (`_sensor`): the sensors with open scans (those a tick
-        # visits), and by their latest plot, the oldest first, all of them and those never
-        # calibrated (the ones that may be evicted); the engine's own counters
+        # visits), and by their latest batch offered, the oldest first, each with the time of
+        # it (the latest `now` so far: never decreasing along the dict), all of them and those
+        # never calibrated (the ones that may be evicted); the engine's own counters
         self._due: dict[str, None] = {}
-        self._recent: dict[str, None] = {}
-        self._unproven: dict[str, None] = {}
+        self._recent: dict[str, float] = {}
+        self._unproven: dict[str, float] = {}
+        self._clock = -math.inf  # the latest `now` a batch came at
         self.counters: Counter[str] = Counter()
         self._ordinal = 0  # the next new sensor's place in the table's order
 
@@ -196,7 +199,7 @@ class CorrectionEngine:
         rec = self._sensor(batch.sensor_id, 3 if "elevation_rad" in batch.data else 2, now)
         cfg = self.config
         filed = rec.file(batch, now, cfg.plausibility, cfg.reorder_scans, self.gps.histories.keys())
-        self._touch(rec)
+        self._touch(rec, now)
         return filed
 
     def on_tick(self, now: float) -> list[CorrectedPlot]:
@@ -234,12 +237,17 @@ class CorrectionEngine:
         return not any(self.sensors[s].waiting() for s in self._due)
 
     def fresh(self, now: float) -> list[str]:
-        """The sensors not stale (`stale`), found from the latest backwards: O(fresh ones)."""
+        """The sensors not stale (`stale`), found from the latest backwards: O(fresh ones). A
+        sensor's last plot came at or before its time in `_recent`, and those times never
+        decrease along it, so every sensor before the first time beyond `stale_after_s` is
+        stale too."""
+        horizon = now - self.config.stale_after_s
         out = []
-        for sensor_id in reversed(self._recent):
-            if self.stale(sensor_id, now):
+        for sensor_id, t in reversed(self._recent.items()):
+            if t < horizon:
                 break
-            out.append(sensor_id)
+            if not self.stale(sensor_id, now):
+                out.append(sensor_id)
         return out
 
     # state for the queryable -----------------------------------------------------------------
@@ -458,16 +466,18 @@ class CorrectionEngine:
             )
         return rec
 
-    def _touch(self, rec: SensorRecord) -> None:
-        """After a batch filed: the sensor is due (if a scan is open), and the latest active."""
+    def _touch(self, rec: SensorRecord, now: float) -> None:
+        """After a batch offered (filed or refused): the sensor is due (if a scan is open), and
+        the latest active."""
         sensor_id = rec.sensor_id
         if rec.open:
             self._due[sensor_id] = None
+        self._clock = t = max(self._clock, now)
         self._recent.pop(sensor_id, None)
-        self._recent[sensor_id] = None
+        self._recent[sensor_id] = t
         if sensor_id in self._unproven or self._never_calibrated(rec):
             self._unproven.pop(sensor_id, None)
-            self._unproven[sensor_id] = None
+            self._unproven[sensor_id] = t
 
     def _never_calibrated(self, rec: SensorRecord) -> bool:
         return rec.last_reference is None and not self.config.transfer.calibrator.count(
@@ -481,7 +491,7 @@ class CorrectionEngine:
         rec.ordinal = self._ordinal
         self._ordinal += 1
         if self._never_calibrated(rec):
-            self._unproven[rec.sensor_id] = None
+            self._unproven[rec.sensor_id] = -math.inf
 
     def _visits(self) -> list[SensorRecord]:
         """The sensors a tick settles: those with an open scan, in the table's order."""
@@ -494,12 +504,10 @@ class CorrectionEngine:
         time (to make room). Logged, counted (`sensors_evicted`); returns how many."""
         horizon = now - self.config.evict_after_s
         gone: list[str] = []
-        for sensor_id in self._unproven:
-            rec = self.sensors[sensor_id]
-            last = rec.last_plot_recv_s
-            if len(gone) >= least and last is not None and last > horizon:
+        for sensor_id, last in self._unproven.items():
+            if len(gone) >= least and last > horizon:
                 break
-            if not rec.open:
+            if not self.sensors[sensor_id].open:
                 gone.append(sensor_id)
         for sensor_id in gone:
             del self.sensors[sensor_id], self._unproven[sensor_id]

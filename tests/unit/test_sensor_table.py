@@ -107,3 +107,16 @@ def test_a_tick_costs_the_sensors_with_something_due_not_the_table():
     assert not any(rec.open for rec in full.sensors.values())
     assert tick_cpu(full, T0 + 3.0) <= max(20 * tick_cpu(empty, T0 + 3.0), 1e-3)
     assert len(full.sensors) == 10_000
+
+
+def test_the_fresh_sensors_are_found_whatever_was_refused_last():
+    """B's plot at 4 s, then A's repeat of its plot of 0 s refused at 6 s: at 8 s (stale after
+    5 s) B is fresh, A is not; a refused batch moves A to the latest, but not its last plot."""
+    engine = _engine()
+    engine.take_plot(_plot("A", 0, T0), T0)
+    engine.take_plot(_plot("B", 0, T0 + 4.0), T0 + 4.0)
+    with pytest.raises(Refused):
+        engine.take_plot(_plot("A", 0, T0), T0 + 6.0)
+    assert engine.fresh(T0 + 8.0) == ["B"]
+    assert sorted(engine.fresh(T0 + 4.5)) == ["A", "B"]
+    assert engine.fresh(T0 + 20.0) == []
