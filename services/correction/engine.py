@@ -241,12 +241,13 @@ class CorrectionEngine:
         sensor's last plot came at or before its time in `_recent`, and those times never
         decrease along it, so every sensor before the first time beyond `stale_after_s` is
         stale too."""
-        horizon = now - self.config.stale_after_s
+        after, sensors = self.config.stale_after_s, self.sensors
         out = []
         for sensor_id, t in reversed(self._recent.items()):
-            if t < horizon:
+            if now - t > after:
                 break
-            if not self.stale(sensor_id, now):
+            last = sensors[sensor_id].last_plot_recv_s  # not `stale` (inline: a call each)
+            if last is not None and now - last <= after:
                 out.append(sensor_id)
         return out
 
