@@ -153,6 +153,8 @@ class CorrectionEngine:
         self._clock = -math.inf  # the latest `now` a batch came at
         self.counters: Counter[str] = Counter()
         self._ordinal = 0  # the next new sensor's place in the table's order
+        self._evicted: list[str] = []  # the first few evicted since the last tick, and how many
+        self._evicted_n = 0
 
     # inputs ----------------------------------------------------------------------------------
     # `take_*` file a message; `on_tick` calibrates what it can and returns the corrected plots.
@@ -215,6 +217,7 @@ class CorrectionEngine:
         a batch of columns (`CorrectedScanColumns`) per scan, in the scans' order."""
         out: list[Columns] = []
         self._evict(now)
+        self._said()
         for rec in self._visits():
             parts: list[list[Columns]] = []
             queued: list[Queued] = []
@@ -516,14 +519,22 @@ class CorrectionEngine:
             self.qualities.pop(sensor_id, None)
         if gone:
             self.counters["sensors_evicted"] += len(gone)
+            self._evicted += gone[: 3 - len(self._evicted)]
+            self._evicted_n += len(gone)
+        return len(gone)
+
+    def _said(self) -> None:
+        """The sensors evicted since the last tick, in one log line (a flood at a full table
+        evicts one a new id: a line each would flood the log)."""
+        if self._evicted_n:
             log.warning(
                 "%d sensors never calibrated, idle, left the table (%s%s); %d kept",
-                len(gone),
-                ", ".join(gone[:3]),
-                ", ..." if len(gone) > 3 else "",
+                self._evicted_n,
+                ", ".join(self._evicted),
+                ", ..." if self._evicted_n > len(self._evicted) else "",
                 len(self.sensors),
             )
-        return len(gone)
+            self._evicted, self._evicted_n = [], 0
 
     def _sites_in_use(self) -> list[tuple[str, Site]]:
         """The configured sites, and the origin while some radar has none (or none is given)."""

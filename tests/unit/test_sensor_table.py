@@ -52,10 +52,11 @@ def _flood(engine: CorrectionEngine, n: int, t_s: float) -> None:
 
 
 def test_a_flood_of_made_up_ids_leaves_the_table_and_a_new_radar_is_taken(caplog):
-    """1,000 made-up ids at a cap of 1,000 beside a calibrated R1: a new radar, R9, is taken
-    at once (the never calibrated one idle longest leaves for it; before, `too_many_sensors`
-    until the state was cleared), every made-up one leaves `evict_after_s` after its plot
-    (said once in the log, counted), the calibrated R1 stays, and the snapshot keeps R1 and R9."""
+    """1,000 made-up ids at a cap of 1,001 beside a calibrated R1: new radars, R9..R13, are
+    taken at once (the never calibrated one idle longest leaves for each; before,
+    `too_many_sensors` until the state was cleared), every made-up one leaves `evict_after_s`
+    after its plot (said in the log once a tick, counted), the calibrated R1 stays, and the
+    snapshot keeps R1 and the new ones."""
     engine = _engine(max_sensors=1001, evict_after_s=60.0)
     _calibrate(engine, "R1", T0)
     _flood(engine, 1000, T0 + 1.0)
@@ -63,15 +64,19 @@ def test_a_flood_of_made_up_ids_leaves_the_table_and_a_new_radar_is_taken(caplog
     engine.settle(T0 + 3.0)  # their scans time out; nothing idle long enough yet
     assert len(engine.sensors) == 1001
     with caplog.at_level("WARNING", logger="errxfer.services.correction.engine"):
-        engine.take_plot(_plot("R9", 0, T0 + 3.0), T0 + 3.0)  # the table is full
-        assert "R9" in engine.sensors and "junk0" not in engine.sensors
+        for k in range(5):  # the table is full: each new one takes an idle one's place
+            engine.take_plot(_plot(f"R{9 + k}", 0, T0 + 3.0), T0 + 3.0)
+        assert "R9" in engine.sensors and "junk4" not in engine.sensors
+        engine.settle(T0 + 3.5)
         engine.settle(T0 + 62.0)
-    assert sorted(engine.sensors) == ["R1", "R9"]
+    assert sorted(engine.sensors) == ["R1", "R10", "R11", "R12", "R13", "R9"]
     assert engine.counters["sensors_evicted"] == 1000
-    said = [r.getMessage() for r in caplog.records]
-    assert len(said) == 2 and "999 sensors never calibrated" in said[1]
-    assert sorted(snapshot.export_state(engine)["sensors"]) == ["R1", "R9"]
-    engine.settle(T0 + 10_000.0)  # R9 idle and never calibrated: it goes too; R1 never
+    said = [r.getMessage() for r in caplog.records]  # one line a tick, not one an eviction
+    assert len(said) == 2
+    assert said[0].startswith("5 sensors never calibrated, idle, left the table (junk0,")
+    assert said[1].startswith("995 sensors never calibrated")
+    assert len(snapshot.export_state(engine)["sensors"]) == 6
+    engine.settle(T0 + 10_000.0)  # R9.. idle and never calibrated: they go too; R1 never
     assert sorted(engine.sensors) == ["R1"]
 
 
