@@ -122,7 +122,7 @@ class CorrectionService(Service):
             if self._answer is not None and start - self._answer[0] < self._answer[1]:
                 return self._answer[2]
             states = self._states(start)
-            counters = dict(self.node.counters)
+            counters = {**self.node.counters, **self.engine.counters}
             answer = {
                 self.keys.state(state.sensor_id): state.model_copy(
                     update={
@@ -288,7 +288,7 @@ class CorrectionService(Service):
         self._file_plots()
         with self._lock:
             out = self.engine.settle(now)
-            fresh = {s for s in self.engine.sensors if not self.engine.stale(s, now)}
+            fresh = set(self.engine.fresh(now))
             skipped, self.engine.skipped = self.engine.skipped, []
         self._publish(out)
         self._publish_quality(now)

@@ -6,7 +6,8 @@ history and epochs; scans still open are not kept (a graceful stop flushes them 
 piece of it is a frozen dataclass of arrays, numbers and enums, written and read by one codec
 (`plain`, `from_plain`) that the dataclass's own field types drive. The document is format 2;
 format 1 (one trust level per sensor, before several references) is read too, its level taken
-as each reference's.
+as each reference's; a trust level from before it had a trend (a forgotten mean) is read as a
+level with no trend.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -28,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from errxfer.services.core.calibration import ForgettingState
 from errxfer.services.core.correction import SensorState, initial_state
 from errxfer.services.core.registration import Fix, GpsHistory
 from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
+from errxfer.services.core.trend import TrendState
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
@@ -138,7 +139,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
         rec.counters.update(s["counters"])
         if doc["format"] == 1:  # one level for the sensor: each reference's
             trust = {} if trust is None else dict.fromkeys(config.references, trust)
-        rec.trust = {ref: from_plain(ForgettingState, t) for ref, t in (trust or {}).items()}
+        rec.trust = {ref: _level(t, s["last_update_s"]) for ref, t in (trust or {}).items()}
         if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
             kept = s.get("alpha_fit")
             fit = from_plain(AlphaFit, kept) if kept is not None else None
@@ -147,7 +148,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
                 if fit is None
                 else dataclasses.replace(fit, pairs=fit.pairs.astype(np.int64))
             )
-        engine.sensors[sid] = rec
+        engine.adopt(rec)
     kept = [r for r in doc["gps"] if r in config.references or config.auto_references]
     for ref in kept[: config.max_references]:  # an `auto` one's only when still taken
         history = engine.gps.histories.setdefault(ref, GpsHistory(config.gps_history))
@@ -205,6 +206,21 @@ def _same_shape(got: Any, want: Any) -> bool:
 
 def _number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _level(data: dict[str, Any], last_update_s: float | None) -> TrendState:
+    """A reference's trust level (`TrendState`); a snapshot from before the level had a trend
+    holds the forgotten mean (A, B, m: `ForgettingState`), read as a level with no trend."""
+    if "weight_sum" not in data:
+        return from_plain(TrendState, data)
+    weight_sum = np.asarray(data["weight_sum"], dtype=np.float64).reshape(-1)
+    return TrendState.constant(
+        0.0 if last_update_s is None else last_update_s,
+        float(weight_sum[0]) if weight_sum.size else 0.0,
+        np.asarray(data["variance_sum"], dtype=np.float64),
+        np.asarray(data["mean"], dtype=np.float64),
+        int(data["n"]),
+    )
 
 
 def _finite(data: Any) -> bool:
