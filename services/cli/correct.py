@@ -170,6 +170,16 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     setting(
         p,
         S,
+        "acquire_scans",
+        "--acquire-scans",
+        type=int,
+        metavar="N",
+        help="before the first calibration, an unlabelled reference's gated plots of N scans"
+        " must agree before one is used (1: the first)",
+    )
+    setting(
+        p,
+        S,
         "trust_gate_probability",
         "--trust-gate-probability",
         type=float,

@@ -104,6 +104,7 @@ class EngineConfig:
     fit_alpha: bool = False  # α of eq. (1) fitted online per sensor (`spatial`)
     auto_references: bool = False  # every target whose GPS arrives is a reference too
     max_references: int = 64
+    acquire_scans: int = 3  # an unlabelled reference's first plots: this many must agree
     quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __post_init__(self) -> None:
@@ -113,6 +114,8 @@ class EngineConfig:
             raise ValueError("max GPS age and max wait must be positive")
         for p in (self.gate_probability, self.trust_gate_probability):
             gate_threshold(p, 2)  # a probability in (0, 1)
+        if self.acquire_scans < 1:
+            raise ValueError(f"acquire_scans must be >= 1, got {self.acquire_scans}")
         if self.gate_margin <= 0 or min(self.gate_prior_sigma) < 0:
             raise ValueError("the gate's margin must be > 0 and its prior sigmas >= 0")
 

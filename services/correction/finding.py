@@ -119,6 +119,9 @@ class ReferenceFinder:
         self._new_level_var = {
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
         }
+        # (sensor, reference) -> the errors δ and var v of its gated plots that agree so far,
+        # before the sensor's first calibration (`_acquired`)
+        self._acquiring: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
@@ -413,7 +416,10 @@ class ReferenceFinder:
         reference is the plot in the chi-square gate that is clearly the nearest
         (`clearly_nearest`, by `gate_margin`): clutter close beside it makes the scan ambiguous,
         not wrong. A plot that two references choose is neither's (they are too close to tell
-        apart in this scan). The reference's GPS is registered once to each distinct plot time
+        apart in this scan). Before the first calibration a plot so found is used only once
+        `acquire_scans` scans have given one whose errors agree (`_acquired`): the first gate is
+        wide, and a bias beyond its prior leaves the reference out of it while a clutter plot
+        may be alone in it. The reference's GPS is registered once to each distinct plot time
         (a feed that stamps its plots with the scan's time needs one registration a scan)."""
         if not (scan.complete or scan.timed_out):
             return None
@@ -458,7 +464,16 @@ class ReferenceFinder:
                 self.config.gate_margin,
             )
             if result.index is not None:
-                chosen[ref_id] = (ok[result.index], regs[ok[result.index]])
+                j = result.index
+                if calibrated or self._acquired(rec, ref_id, delta[j], var_v[j]):
+                    chosen[ref_id] = (ok[j], regs[ok[j]])
+                    continue
+                agree = len(self._acquiring[(rec.sensor_id, ref_id)])
+                dropped[ref_id] = (
+                    f"reference {ref_id} acquiring: its gated plots of {agree} of the"
+                    f" {self.config.acquire_scans} scans it needs agree"
+                )
+                rec.counters["reference_acquiring"] += 1
                 continue
             what = "ambiguous" if result.in_gate > 1 else "gated out"
             dropped[ref_id] = (
@@ -483,3 +498,35 @@ class ReferenceFinder:
         taken = {i for i, _ in chosen.values()}
         scan.pending.drop(taken)
         return found_plots, dropped
+
+    def _acquired(self, rec: SensorRecord, ref_id: str, delta: np.ndarray, var: np.ndarray) -> bool:
+        """Whether the gated plot of an uncalibrated sensor's reference, of error δ (eq. (4)) and
+        var v, confirms the plots gated before it: it is used once `acquire_scans` of them agree.
+
+        The reference's errors are its radar's bias plus noise, the same bias from scan to scan;
+        a clutter plot's error is wherever the clutter fell in the gate. So the errors kept so
+        far, of inverse-variance mean δ̄ₐ and var δ̄ₐ = 1 / Σ (1 / vⱼ), take δ when
+
+            d² = Σ (δ - δ̄ₐ)² / (v + var δ̄ₐ) <= γ     (the association gate's chi-square)
+
+        and are replaced by δ alone otherwise (a run of clutter, or clutter before the
+        reference came into the gate). A scan whose gate held no plot, or an ambiguous one,
+        leaves them as they are (Pd < 1). Two clutter plots of independent scans agreeing in
+        a gate of the radar's covariance, out of the prior's, is rare; three, rarer still."""
+        key = (rec.sensor_id, ref_id)
+        kept = self._acquiring.get(key, [])
+        if kept:
+            first = kept[0][0]
+            weights = np.array([1.0 / v for _, v in kept])
+            offsets = np.array([separate(d, first) for d, _ in kept])
+            var_mean = 1.0 / weights.sum(axis=0)
+            mean = first + var_mean * (weights * offsets).sum(axis=0)
+            d2 = float(np.sum(np.square(separate(delta, mean)) / (var + var_mean)))
+            if d2 > self._gate_threshold[rec.channels]:
+                kept = []
+        kept = [*kept, (np.asarray(delta, dtype=np.float64), np.asarray(var, dtype=np.float64))]
+        if len(kept) >= self.config.acquire_scans:
+            self._acquiring.pop(key, None)
+            return True
+        self._acquiring[key] = kept
+        return False

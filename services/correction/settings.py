@@ -96,6 +96,17 @@ class CorrectionSettings(Sites, StrictSettings):
             " alone in the gate"
         ),
     )
+    acquire_scans: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description=(
+            "before the first calibration, an unlabelled reference's gated plot is used once the"
+            " gated plots of this many scans (not necessarily consecutive) have errors that agree"
+            " with each other: a clutter plot alone in the wide first gate (the bias beyond"
+            " `gate_prior_sigma`) never makes the calibration (1: the first gated plot)"
+        ),
+    )
     trust_gate_probability: float = Field(
         default=0.99999,
         gt=0,
@@ -273,6 +284,7 @@ class CorrectionSettings(Sites, StrictSettings):
             gate_probability=self.gate_probability,
             gate_prior_sigma=self.gate_prior_sigma,
             gate_margin=self.gate_margin,
+            acquire_scans=self.acquire_scans,
             trust_gate_probability=self.trust_gate_probability,
             trust_memory=self.trust_memory,
             max_gps_age_s=self.max_gps_age_s,

@@ -43,8 +43,9 @@ SCENARIO = Scenario.model_validate(
 def known_small_bias(scenario: Scenario) -> CorrectionSettings:
     """The paper's formation flies T2 500 m from the reference: a first-start bias prior of
     a few hundred metres cannot tell them apart (ambiguous, rightly), so these unlabelled runs
-    say the bias is known to be small (the gate holds the radar covariance alone)."""
-    return CorrectionSettings.from_scenario(scenario, gate_prior_sigma=(0.0, 0.0))
+    say the bias is known to be small (the gate holds the radar covariance alone), and take
+    the first plot found at once, as a labelled feed's (`acquire_scans` 1)."""
+    return CorrectionSettings.from_scenario(scenario, gate_prior_sigma=(0.0, 0.0), acquire_scans=1)
 
 
 def test_engine_equals_the_offline_core_for_a_labelled_feed():
