@@ -97,6 +97,15 @@ class Bias(_Model):
 
 class Gps(_Model):
     sigma_m: float = Field(default=1.0, gt=0, description="GPS error sigma in each of x and y, m")
+    lever_arm_m: float = Field(
+        default=0.0,
+        ge=-1000,
+        le=1000,
+        description=(
+            "the GPS antenna this far ahead of the radar's reflecting centre along the heading,"
+            " m (the feed's fixes; the radar measures the centre)"
+        ),
+    )
 
 
 class Correlation(_Model):
@@ -259,6 +268,25 @@ class FeedSpec(_Model):
         default=2000.0, gt=0, description="clutter within this of a target"
     )
     truth: bool = Field(default=True, description="publish TruthState at each scan")
+    rotating: bool = Field(
+        default=False,
+        description=(
+            "a rotating radar: each plot is measured and stamped when the beam, turning clockwise"
+            " from north once a scan, passes its target, t_k + (azimuth / 2π)·dt_s, not at t_k"
+        ),
+    )
+    detection_probability: float = Field(
+        default=1.0,
+        gt=0,
+        le=1,
+        description="Pd: each target's plot (a reference's too) is in a scan with this probability",
+    )
+    gps_latency_s: float = Field(
+        default=0.0,
+        ge=0,
+        le=3600,
+        description="GPS fixes come this long after their time, behind the plots of that time, s",
+    )
     mode_c: bool = Field(
         default=False,
         description=(

@@ -1,14 +1,18 @@
 """A Scenario as the messages live feeds would send, in time order (pure: no IO).
 
 Per sensor and scan k at t_k = start + k·Δt: one RadarPlot per target (the core's measurement
-model, `scenario.simulate`) and Poisson(`clutter_per_scan`) clutter plots without a
-target_id, uniformly within `clutter_radius_m` of a random target; the scan's plots in a random
-order. A 2-D radar's range is the slant range when the scenario has heights (the GPS fixes then
-carry one), and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C).
-Target labels only when the feed labels them. GpsFix of every reference at the feed's rate and
-phase, from `start + phase` to one period past the last scan, each with its own errors.
-TruthState of every target at each scan. One seed gives the same feed every time; each sensor
-has its own noise.
+model, `scenario.simulate`), each present with probability `detection_probability` (Pd), and
+Poisson(`clutter_per_scan`) clutter plots without a target_id, uniformly within
+`clutter_radius_m` of a random target; the scan's plots in a random order. A `rotating` radar
+stamps each plot at its detection time within the scan, when its beam (clockwise from north)
+passes the plot, the target measured there (`detection_times`); else every plot at t_k. A 2-D
+radar's range is the slant range when the scenario has heights (the GPS fixes then carry one),
+and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C). Target labels
+only when the feed labels them. GpsFix of every reference at the feed's rate and phase, from
+`start + phase` to one period past the last scan (its end, rotating), each with its own errors,
+its antenna `gps.lever_arm_m` ahead of the reflecting centre the radar sees, and each in the
+feed `gps_latency_s` after its time (behind the plots of that time). TruthState of every target
+at each scan. One seed gives the same feed every time; each sensor has its own noise.
 """
 
 from __future__ import annotations
@@ -16,12 +20,15 @@ from __future__ import annotations
 import numpy as np
 
 from errxfer.schemas.messages import GpsFix, RadarPlot, TruthState
-from errxfer.schemas.scenario import Scenario
+from errxfer.schemas.scenario import Scenario, SensorSpec
 from errxfer.services.core.frames import local_to_geodetic
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.simulator.scenario import (
+    Measurements,
+    detection_times,
     has_height,
     heights_at,
+    positions_at,
     radar_polar,
     reference_indices,
     relative_to_site,
@@ -40,8 +47,12 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     events: list[tuple[float, int, int, RadarPlot | GpsFix | TruthState]] = []
     slant = has_height(scenario)
 
+    dt = scenario.dt_s
+    latency = scenario.feed.gps_latency_s
+
     def add(message: RadarPlot | GpsFix | TruthState) -> None:
-        events.append((message.t_s, ORDER[type(message)], len(events), message))
+        arrives = message.t_s + (latency if isinstance(message, GpsFix) else 0.0)
+        events.append((arrives, ORDER[type(message)], len(events), message))
 
     for j, sensor in enumerate(sensors):
         m = simulate(scenario, 1, np.random.default_rng(seeds[2 * j]), sensor)
@@ -51,11 +62,19 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         n = 3 if sensor.elevation else 2
         mode_c = scenario.feed.mode_c and n == 2
         assert m.height is not None
+        z_all, height, t_plot = m.z[0], m.height, np.repeat(m.t_s[:, None], len(m.height[0]), 1)
+        if scenario.feed.rotating:
+            t_plot, z_all, height = _rotated(scenario, sensor, m, n, slant)
+        pd = scenario.feed.detection_probability
+        detected = np.ones(height.shape, dtype=bool)
+        if pd < 1.0:  # its own draws: a feed with Pd = 1 stays as it was
+            pd_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1 << 20, j)))
+            detected = pd_rng.uniform(size=height.shape) < pd
         for k, t_rel in enumerate(m.t_s):
-            t = start + float(t_rel)
-            plots: list[tuple[np.ndarray, str | None, float | None]] = [
-                (m.z[0, k, i], tg.id, float(m.height[k, i]) if mode_c else None)
+            plots: list[tuple[np.ndarray, str | None, float | None, float]] = [
+                (z_all[k, i], tg.id, float(height[k, i]) if mode_c else None, t_plot[k, i])
                 for i, tg in enumerate(scenario.targets)
+                if detected[k, i]
             ]
             for _ in range(rng.poisson(scenario.feed.clutter_per_scan)):
                 near_id = rng.integers(len(scenario.targets))
@@ -64,15 +83,18 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
                 angle = rng.uniform(-np.pi, np.pi)
                 p = near + radius * np.array([np.cos(angle), np.sin(angle), 0.0])
                 rel = relative_to_site(scenario, sensor, p)
-                plots.append((wrap_channels(radar_polar(rel, n, slant)), None, None))
+                seen = t_rel
+                if scenario.feed.rotating:  # the beam passes it at its azimuth too
+                    seen += np.mod(np.arctan2(rel[0], rel[1]), 2 * np.pi) / (2 * np.pi) * dt
+                plots.append((wrap_channels(radar_polar(rel, n, slant)), None, None, seen))
             for plot_id, i in enumerate(rng.permutation(len(plots))):
-                z, target, altitude = plots[i]
+                z, target, altitude, t_seen = plots[i]
                 add(
                     RadarPlot(
                         sensor_id=sensor.id,
                         scan=k,
                         plot_id=plot_id,
-                        t_s=t,
+                        t_s=start + float(t_seen),
                         target_id=target if scenario.feed.labelled else None,
                         range_m=float(z[0]),
                         bearing_rad=float(z[1]),
@@ -102,15 +124,19 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
                 )
 
     period = 1.0 / scenario.feed.gps_rate_hz
-    last = float(t_truth[-1]) + period
+    # to a period past the last scan's end: a rotating radar's last plots come up to Δt after it
+    last = float(t_truth[-1]) + (dt if scenario.feed.rotating else 0.0) + period
     t_gps: np.ndarray = scenario.feed.gps_phase_s + period * np.arange(
         int(np.floor((last - scenario.feed.gps_phase_s) / period)) + 1
     )
     grng = np.random.default_rng(seeds[-1])
-    pos = (
-        states_at(scenario, t_gps)[:, refs, :2]
-        + grng.standard_normal((len(t_gps), len(refs), 2)) * scenario.gps.sigma_m
-    )
+    states = states_at(scenario, t_gps)[:, refs]
+    pos = states[..., :2] + grng.standard_normal((len(t_gps), len(refs), 2)) * scenario.gps.sigma_m
+    if scenario.gps.lever_arm_m:  # the antenna ahead of the reflecting centre, along the heading
+        speed = np.linalg.norm(states[..., 2:], axis=-1, keepdims=True)
+        velocity = states[..., 2:]
+        heading = np.divide(velocity, speed, out=np.zeros_like(velocity), where=speed > 0)
+        pos = pos + scenario.gps.lever_arm_m * heading
     heights = heights_at(scenario, t_gps)[:, refs]
     three_d = any(s.elevation for s in sensors) or slant
     if three_d:  # drawn after the horizontal noise: a flat 2-D scenario's fixes stay as they were
@@ -140,3 +166,23 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
             )
     events.sort(key=lambda e: (e[0], e[1], e[2]))
     return [e[3] for e in events]
+
+
+def _rotated(
+    scenario: Scenario, sensor: SensorSpec, m: Measurements, n: int, slant: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rotating radar's plots: each target's detection time in its scan
+    (`detection_times`), the scan's measurement moved to it, z + h(p(t_d - τ)) - h(p(t_k - τ))
+    with h the radar's polar measurement (the range gain on it), so that the noise and the bias
+    are the scan's, and the targets' heights then (Mode C). Times from the first scan."""
+    t_k = np.repeat(m.t_s[:, None], len(scenario.targets), 1)
+    t_d = detection_times(scenario, sensor, m.t_s)
+
+    def seen(t: np.ndarray) -> np.ndarray:
+        p = positions_at(scenario, t - sensor.bias.time_offset_s)
+        polar = radar_polar(relative_to_site(scenario, sensor, p), n, slant)
+        polar[..., 0] *= 1.0 + sensor.bias.range_gain
+        return polar
+
+    z = wrap_channels(m.z[0] + wrap_channels(seen(t_d) - seen(t_k)))
+    return t_d, z, positions_at(scenario, t_d)[..., 2]

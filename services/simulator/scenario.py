@@ -211,6 +211,39 @@ def simulate(
     )
 
 
+def detection_times(
+    scenario: Scenario, sensor: SensorSpec, t_s: Array, iterations: int = 6
+) -> Array:
+    """(len(t), T): when a rotating radar's beam, turning clockwise from north once a scan,
+    passes each target in the scan that begins at t_k: the t with
+
+        t = t_k + (a(t) / 2π)·Δt,    a(t) ∈ [0, 2π) the target's azimuth clockwise from north
+
+    in the radar's own frame, of the target it sees at t (at t - τ with a time offset τ,
+    `simulate`'s convention). Solved by fixed-point iteration from t_k: each step shrinks the
+    error by the target's angular rate times Δt/2π (5e-3 for an airliner at 100 km in a 12 s
+    scan), so a few steps leave nanoseconds; a target just west of north may be seen at the
+    scan's very end."""
+    t_k = np.asarray(t_s, dtype=np.float64)[:, None]
+    t = np.broadcast_to(t_k, (t_k.shape[0], len(scenario.targets))).copy()
+    for _ in range(iterations):
+        rel = relative_to_site(
+            scenario, sensor, positions_at(scenario, t - sensor.bias.time_offset_s)
+        )
+        azimuth = np.mod(np.arctan2(rel[..., 0], rel[..., 1]), 2 * np.pi)
+        t = t_k + azimuth / (2 * np.pi) * scenario.dt_s
+    return t
+
+
+def positions_at(scenario: Scenario, t_s: Array) -> Array:
+    """Positions (K, T, 3) [x, y, h] in the common frame, target i at its own times t[:, i]."""
+    t = np.asarray(t_s, dtype=np.float64)
+    xy = np.stack([flight(tg, t[:, i])[:, :2] for i, tg in enumerate(scenario.targets)], axis=1)
+    h0 = np.array([tg.altitude_m for tg in scenario.targets])
+    climb = np.array([tg.climb_mps for tg in scenario.targets])
+    return np.concatenate([xy, (h0 + t * climb)[..., None]], axis=-1)
+
+
 def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Array:
     """Common-frame positions (..., 3) in the radar's own east-north-up frame: the site
     subtracted, or, with a geodetic origin, through WGS-84 into the site's tangent plane."""
