@@ -137,6 +137,17 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
             " (the bus's, for sensors not given), east_ccw_deg, north_cw_rad or north_cw_deg",
         ),
     )
+    p.add_argument(
+        "--lever-arm",
+        action="append",
+        metavar="REFERENCE=M",
+        help=setting_help(
+            S,
+            "lever_arm_m",
+            "the reference's GPS antenna M metres ahead of its reflecting centre along its"
+            " track (repeatable): its fixes are moved back by it",
+        ),
+    )
     setting(
         p,
         S,
@@ -322,6 +333,9 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
     azimuth = pairs(args.azimuth, "--azimuth", "SENSOR=CONVENTION")
     if azimuth:
         values["azimuth"] = azimuth
+    lever = pairs(args.lever_arm, "--lever-arm", "REFERENCE=M")
+    if lever:
+        values["lever_arm_m"] = lever
     correlation: dict[str, object] = {}
     if args.correlation:
         correlation["model"] = args.correlation

@@ -99,6 +99,7 @@ class EngineConfig:
     default_altitude_m: float = 0.0  # the reference's height when its GPS fix has none
     sigma_default_altitude_m: float = 0.0
     azimuth: dict[str, AzimuthConvention] = field(default_factory=dict)  # sensor -> its own
+    lever_arm_m: dict[str, float] = field(default_factory=dict)  # reference -> antenna ahead, m
     plausibility: Bounds = UNBOUNDED
     min_site_range_m: float = 0.0
     fit_alpha: bool = False  # α of eq. (1) fitted online per sensor (`spatial`)

@@ -9,6 +9,7 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING
 
@@ -78,9 +79,21 @@ class GpsIntake:
         self._rates = cal.needs_rates
 
     def at(self, reference_id: str, t_s: float) -> Registered:
-        """The reference's GPS registered to a plot's time t_s (`registration`)."""
+        """The reference's GPS registered to a plot's time t_s (`registration`), at its radar
+        reflecting centre: with a lever arm L (`lever_arm_m`, the antenna L ahead along the
+        track) the position p - L·v/|v|, v its GPS velocity there (in the fixes' frame, a local
+        fix without a height horizontally), which a single fix does not give: then as it is."""
         history = self.histories[reference_id]
-        return history.at(t_s, self.config.max_gps_age_s, self._rates)
+        lever = self.config.lever_arm_m.get(reference_id, 0.0)
+        reg = history.at(t_s, self.config.max_gps_age_s, self._rates or bool(lever))
+        if not lever or reg.position_m is None or reg.v_mps is None:
+            return reg
+        v = np.nan_to_num(reg.v_mps)
+        speed = float(np.linalg.norm(v))
+        position = reg.position_m - lever * v / speed if speed > 0 else reg.position_m
+        return dataclasses.replace(
+            reg, position_m=position, v_mps=reg.v_mps if self._rates else None
+        )
 
     def silent(self, reference_id: str, at_s: float) -> bool:
         """The reference's GPS has stopped: a fix of it came once, but none in the

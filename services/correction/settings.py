@@ -71,6 +71,14 @@ class CorrectionSettings(Sites, StrictSettings):
             " BiasState reports the bearing offset in it too"
         ),
     )
+    lever_arm_m: dict[Identifier, Annotated[float, Field(ge=-1000, le=1000)]] = Field(
+        default_factory=dict,
+        description=(
+            "each reference's GPS antenna this far ahead of its radar reflecting centre along its"
+            " track, m: each fix registered to a plot is moved back by it along the reference's"
+            " GPS velocity (30 m is 2 mrad across at 15 km)"
+        ),
+    )
     gate_probability: float = Field(
         default=0.999,
         gt=0,
@@ -297,6 +305,7 @@ class CorrectionSettings(Sites, StrictSettings):
             default_altitude_m=self.default_altitude_m,
             sigma_default_altitude_m=self.sigma_default_altitude_m,
             azimuth=dict(self.azimuth),
+            lever_arm_m=dict(self.lever_arm_m),
             plausibility=Bounds(
                 max_time_jump_s=self.max_time_jump_s,
                 max_scan_jump=self.max_scan_jump,

@@ -311,3 +311,89 @@ def test_a_12_s_rotating_radar_with_pd_gps_latency_and_a_lever_arm_is_corrected_
         assert p.status == q.status
         assert p.range_m == pytest.approx(q.range_m, abs=1e-9)
         assert p.bearing_rad == pytest.approx(q.bearing_rad, abs=1e-12)
+
+
+def short_range(lever_arm_m: float) -> Scenario:
+    """A 1 s short-range radar (20 m, 0.5 mrad), 300 m and 0.23° off; the reference at 15 km
+    in a holding pattern at 1.5 km (standard-rate turns), 1 Hz GPS whose antenna is
+    `lever_arm_m` ahead of the reflecting centre; a target in a 3-g turn at 16 km; Pd 0.9."""
+    hold = [{"duration_s": 20.0}, {"duration_s": 60.0, "turn_rate_rad_per_s": STANDARD_RATE}]
+    return Scenario.model_validate(
+        {
+            "steps": 200,
+            "dt_s": 1.0,
+            "bias": {"range_m": 300.0, "bearing_rad": 0.004},
+            "noise": {"sigma_range_m": 20.0, "sigma_bearing_rad": 0.0005},
+            "correlation": {"rho": 0.0},
+            "gps": {"lever_arm_m": lever_arm_m, "sigma_m": 2.0},
+            "feed": {
+                "gps_rate_hz": 1.0,
+                "gps_phase_s": 0.3,
+                "truth": False,
+                "rotating": True,
+                "detection_probability": 0.9,
+            },
+            "targets": [
+                {
+                    "id": "T1",
+                    "reference": True,
+                    "start_m": [8e3, 12e3],
+                    "velocity_mps": [-120, 0],
+                    "legs": hold * 3,
+                    "altitude_m": 1500,
+                },
+                {
+                    "id": "T2",
+                    "start_m": [-15e3, 5e3],
+                    "velocity_mps": [100, 60],
+                    "altitude_m": 2000,
+                    "legs": [
+                        {"duration_s": 50.0},
+                        {"duration_s": 30.0, "turn_rate_rad_per_s": 3 * 9.80665 / 117},
+                    ],
+                },
+            ],
+        }
+    )
+
+
+def target_errors(scenario: Scenario, out: list[CorrectedPlot]) -> tuple[np.ndarray, np.ndarray]:
+    """T2's corrected (range, bearing) errors against truth at each plot's time, and their NEES."""
+    got = [p for p in out if p.target_id == "T2" and p.status == "corrected"]
+    e = []
+    for p in got:
+        x, y = states_at(scenario, np.array([p.t_s]))[0, 1, :2]
+        e.append([p.range_m - np.sqrt(x * x + y * y + 2000.0**2), p.bearing_rad - np.arctan2(y, x)])
+    errors = np.array(e)
+    inv = np.linalg.inv([p.covariance for p in got])
+    return errors, np.einsum("ki,kij,kj->k", errors, inv, errors)
+
+
+def test_a_gps_antenna_ahead_of_the_reflecting_centre_is_moved_back_along_the_track():
+    """At 15 km a 60 m lever arm is 4 mrad across, 8 of the radar's bearing sigmas, turning with
+    the heading in every turn of the holding pattern: before, the trust gate took it for GPS
+    jumps (62 of 179 samples refused), the bearing offset settled 3.1 mrad off, the target's
+    bearing RMSE was 3.28 mrad against 0.48 and its NEES 43 (30 m: 1.09 mrad, NEES 5.3). With `lever_arm_m` the fixes are moved back along the GPS velocity
+    to the centre the radar sees: the correction is the one of an antenna at the centre (to
+    the heading's own noise: 1.5 m and 0.08 mrad after 20 scans, 4 sd), its NEES in its band."""
+    at_centre = short_range(0.0)
+    _, want, _ = rotating_run(at_centre, 1, max_wait_s=4.0)
+    ahead = short_range(60.0)
+    unset, _, _ = rotating_run(ahead, 1, max_wait_s=4.0)
+    assert unset.bias_state("R1").counters["reference_untrusted"] > 50  # the fault, unset
+    engine, got, _ = rotating_run(ahead, 1, max_wait_s=4.0, lever_arm_m={"T1": 60.0})
+    assert "reference_untrusted" not in engine.bias_state("R1").counters
+    by_key = {(p.scan, p.plot_id): p for p in want}
+    assert len(got) == len(want)
+    for p in got:
+        q = by_key[(p.scan, p.plot_id)]
+        assert p.status == q.status
+        # the heading from 1 Hz fixes of 2 m is 0.02 rad off: 1.4 m of 60 m a sample, averaged
+        # over the calibration's samples
+        close = (1.5, 8e-5) if p.scan >= 20 else (4.0, 3e-4)  # 4 sd of it
+        assert abs(p.range_m - q.range_m) < close[0]
+        assert abs(p.bearing_rad - q.bearing_rad) < close[1]
+    errors, nees = target_errors(ahead, got)
+    lo, hi = chi2.ppf([0.005, 0.995], 2 * len(nees)) / len(nees)
+    assert lo < np.mean(nees) < hi, np.mean(nees)
+    assert np.sqrt(np.mean(errors[:, 1] ** 2)) < 0.0005 * 1.15
