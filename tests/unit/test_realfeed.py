@@ -373,9 +373,10 @@ def test_a_gps_antenna_ahead_of_the_reflecting_centre_is_moved_back_along_the_tr
     """At 15 km a 60 m lever arm is 4 mrad across, 8 of the radar's bearing sigmas, turning with
     the heading in every turn of the holding pattern: before, the trust gate took it for GPS
     jumps (62 of 179 samples refused), the bearing offset settled 3.1 mrad off, the target's
-    bearing RMSE was 3.28 mrad against 0.48 and its NEES 43 (30 m: 1.09 mrad, NEES 5.3). With `lever_arm_m` the fixes are moved back along the GPS velocity
-    to the centre the radar sees: the correction is the one of an antenna at the centre (to
-    the heading's own noise: 1.5 m and 0.08 mrad after 20 scans, 4 sd), its NEES in its band."""
+    bearing RMSE was 3.28 mrad against 0.48 and its NEES 43 (30 m: 1.09 mrad, NEES 5.3).
+    With `lever_arm_m` the fixes are moved back along the GPS velocity to the centre the radar
+    sees: the correction is the one of an antenna at the centre (to the heading's own noise:
+    1.5 m and 0.08 mrad after 20 scans, 4 sd), its NEES in its band."""
     at_centre = short_range(0.0)
     _, want, _ = rotating_run(at_centre, 1, max_wait_s=4.0)
     ahead = short_range(60.0)
