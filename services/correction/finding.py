@@ -120,7 +120,8 @@ class ReferenceFinder:
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
         }
         # (sensor, reference) -> the errors δ and var v of its gated plots that agree so far,
-        # before the sensor's first calibration (`_acquired`)
+        # before the sensor's first calibration (`_acquired`; not in the snapshot: a restart
+        # before the first calibration acquires anew)
         self._acquiring: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
