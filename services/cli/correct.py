@@ -137,6 +137,17 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
             " (the bus's, for sensors not given), east_ccw_deg, north_cw_rad or north_cw_deg",
         ),
     )
+    p.add_argument(
+        "--lever-arm",
+        action="append",
+        metavar="REFERENCE=M",
+        help=setting_help(
+            S,
+            "lever_arm_m",
+            "the reference's GPS antenna M metres ahead of its reflecting centre along its"
+            " track (repeatable): its fixes are moved back by it",
+        ),
+    )
     setting(
         p,
         S,
@@ -166,6 +177,16 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         metavar="D2",
         help="the nearest plot in the gate is the reference when every other one's d² exceeds"
         " its own by D2 (2·ln 100; inf: only a plot alone in the gate)",
+    )
+    setting(
+        p,
+        S,
+        "acquire_scans",
+        "--acquire-scans",
+        type=int,
+        metavar="N",
+        help="before the first calibration, an unlabelled reference's gated plots of N scans"
+        " must agree before one is used (1: the first)",
     )
     setting(
         p,
@@ -312,6 +333,9 @@ def correction_settings(args: argparse.Namespace) -> CorrectionSettings:
     azimuth = pairs(args.azimuth, "--azimuth", "SENSOR=CONVENTION")
     if azimuth:
         values["azimuth"] = azimuth
+    lever = pairs(args.lever_arm, "--lever-arm", "REFERENCE=M")
+    if lever:
+        values["lever_arm_m"] = lever
     correlation: dict[str, object] = {}
     if args.correlation:
         correlation["model"] = args.correlation

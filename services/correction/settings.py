@@ -71,6 +71,14 @@ class CorrectionSettings(Sites, StrictSettings):
             " BiasState reports the bearing offset in it too"
         ),
     )
+    lever_arm_m: dict[Identifier, Annotated[float, Field(ge=-1000, le=1000)]] = Field(
+        default_factory=dict,
+        description=(
+            "each reference's GPS antenna this far ahead of its radar reflecting centre along its"
+            " track, m: each fix registered to a plot is moved back by it along the reference's"
+            " GPS velocity (30 m is 2 mrad across at 15 km)"
+        ),
+    )
     gate_probability: float = Field(
         default=0.999,
         gt=0,
@@ -94,6 +102,17 @@ class CorrectionSettings(Sites, StrictSettings):
             "an unlabelled reference is the nearest plot in its gate when every other one's d²"
             " exceeds its own by this (2·ln of a likelihood ratio: 9.2 for 100); inf: only a plot"
             " alone in the gate"
+        ),
+    )
+    acquire_scans: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description=(
+            "before the first calibration, an unlabelled reference's gated plot is used once the"
+            " gated plots of this many scans (not necessarily consecutive) have errors that agree"
+            " with each other: a clutter plot alone in the wide first gate (the bias beyond"
+            " `gate_prior_sigma`) never makes the calibration (1: the first gated plot)"
         ),
     )
     trust_gate_probability: float = Field(
@@ -282,6 +301,7 @@ class CorrectionSettings(Sites, StrictSettings):
             gate_probability=self.gate_probability,
             gate_prior_sigma=self.gate_prior_sigma,
             gate_margin=self.gate_margin,
+            acquire_scans=self.acquire_scans,
             trust_gate_probability=self.trust_gate_probability,
             trust_memory=self.trust_memory,
             max_gps_age_s=self.max_gps_age_s,
@@ -295,6 +315,7 @@ class CorrectionSettings(Sites, StrictSettings):
             default_altitude_m=self.default_altitude_m,
             sigma_default_altitude_m=self.sigma_default_altitude_m,
             azimuth=dict(self.azimuth),
+            lever_arm_m=dict(self.lever_arm_m),
             plausibility=Bounds(
                 max_time_jump_s=self.max_time_jump_s,
                 max_scan_jump=self.max_scan_jump,
