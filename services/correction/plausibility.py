@@ -9,7 +9,9 @@ t_e its latest data time) when
 
 (the data clock may not step by more than J, but runs on while the source is silent), and for a
 radar plot of scan k, with k_e the epoch's highest scan and P the median of its recent scan
-periods,
+periods (each the data time from the first plot of one scan to the first of the next, per scan:
+a radar that stamps each plot at its own detection time spreads a scan over its period, and the
+time from a scan's last plot to the next's first is only the gap between two targets),
 
     k <= k_e + S + max(0, t - t_e) / P                     S = max_scan_jump (P unknown: S alone)
     not (k < k_e and t > t_e)                              (the counter went back, the clock on)
@@ -83,11 +85,12 @@ class Epoch:
     sigma_m: float = 0.0
     count: int = 1
     first_recv_s: float = 0.0  # a candidate's first sample's receive time
+    scan_t_s: float = math.nan  # the data time of the first plot of its highest scan
 
     @classmethod
     def of(cls, s: Sample) -> Epoch:
         scan = -1 if s.scan is None else s.scan
-        return cls(s.t_s, s.recv_s, scan, 0, (), s.position_m, s.sigma_m, 1, s.recv_s)
+        return cls(s.t_s, s.recv_s, scan, 0, (), s.position_m, s.sigma_m, 1, s.recv_s, s.t_s)
 
     def misfit(self, s: Sample, b: Bounds) -> tuple[str, str] | None:
         """Why s does not fit this epoch (reason, detail), or None."""
@@ -117,8 +120,12 @@ class Epoch:
         """The epoch once s is accepted in it."""
         newer = s.t_s >= self.t_s
         periods = self.periods_s
-        if s.scan is not None and s.scan > self.scan >= 0 and s.t_s > self.t_s:
-            periods = (*periods, (s.t_s - self.t_s) / (s.scan - self.scan))[-PERIODS_KEPT:]
+        scan_t_s = self.scan_t_s
+        if s.scan is not None and s.scan > self.scan:
+            scan_t_s = s.t_s
+            start = self.t_s if math.isnan(self.scan_t_s) else self.scan_t_s  # (an old snapshot's)
+            if self.scan >= 0 and s.t_s > start:
+                periods = (*periods, (s.t_s - start) / (s.scan - self.scan))[-PERIODS_KEPT:]
         return Epoch(  # (built directly, by position: this runs for every sample)
             s.t_s if s.t_s > self.t_s else self.t_s,  # max(), as it takes the first of ties
             s.recv_s,
@@ -129,6 +136,7 @@ class Epoch:
             s.sigma_m if newer else self.sigma_m,
             self.count + (s.t_s > self.t_s),  # samples at a new time confirm
             self.first_recv_s,
+            scan_t_s,
         )
 
 
@@ -220,6 +228,12 @@ class Source:
                 return None
         latest = Sample(float(latest_t[-1]), recv_s, scan)
         return Admission(0, after_first, latest)
+
+    @property
+    def period_s(self) -> float:
+        """The source's scan period (the median of its current epoch's recent periods, on the
+        data clock; inf while unknown)."""
+        return _period(self.epochs[0]) if self.epochs else math.inf
 
     def scan_of(self, a: Admission) -> int:
         """The service's scan number of an admitted plot."""
