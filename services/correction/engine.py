@@ -14,11 +14,11 @@ state and its snapshot (`snapshot`):
   each with its own scan's calibration.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
-calibration) with the reason; none of them waits longer than `max_wait_s` (on the service's
-clock) for its reference. A sensor without plots for `stale_after_s` is stale; its state is
-kept. A scan whose calibration or correction raises is contained: its plots go out with the
-reason, the plot that caused it is rejected (`rejected`, for the service to answer), and later
-scans flow.
+calibration) with the reason; none of them waits for its reference longer than its scan's
+time-out (`max_wait_s` after its last plot or its next scan's due time, on the service's clock:
+`scans`). A sensor without plots for `stale_after_s` is stale; its state is kept. A scan whose
+calibration or correction raises is contained: its plots go out with the reason, the plot that
+caused it is rejected (`rejected`, for the service to answer), and later scans flow.
 """
 
 from __future__ import annotations

@@ -5,8 +5,21 @@ against the radar's recent plots, which also give the service's number of its sc
 refused as `late` when its scan is closed already, as a `duplicate` when its plot_id is in its
 scan already. A scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots
 of a scan that arrive after later scans began, within that window, are filed as if in order), or
-at once for a scan that came as one message; it times out `max_wait_s` (on the service's clock)
-after it opened.
+at once for a scan that came as one message. Otherwise it times out `max_wait_s` after the later
+of its last plot's arrival and its next scan's due time, on the service's clock:
+
+    timed out  <=>  now - max(r_last, r_open + P) >= max_wait_s
+
+with r_open, r_last the arrival of its first and its latest plot and P the radar's scan period
+when its first plot came (`Source.period_s`: the median of its recent periods on the data clock;
+unknown on a radar's first scan: then its last plot alone). A scan still receiving plots is not
+over, nor is one whose radar is still turning through it: a rotating radar that sends each plot
+at its own detection time spreads a scan over its period P, a plot after every target it passes,
+with gaps between two that can be most of P; a time-out from the scan's first plot alone closed
+a 12 s radar's scans a second in, and refused the rest of each as `late`. A feed that stops has
+its last scan time out `max_wait_s` after its last plot or its due time; a radar that sends
+whole scans, or one plot per message on a 1 s radar, has its scans completed by the next one,
+as before.
 Scans are settled in order, the oldest first, and close in order: a scan closes once it is
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
@@ -20,6 +33,7 @@ judged as its plots would be one by one (`Source.admit_batch`); when that is not
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
@@ -129,13 +143,15 @@ class OpenScan:
     scan: int
     opened_at: float
     t_s: float  # the data time of its first plot
+    due_at: float  # when its next scan is due: opened_at + the radar's period (if known)
+    last_at: float  # when its latest plot was filed
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)  # its plot ids (those `filed`, once asked)
     filed: list[np.ndarray] = field(default_factory=list)  # plot id columns not in `seen` yet
     references: dict[str, ReferencePlot] = field(default_factory=dict)
     labelled: bool = False
     complete: bool = False
-    timed_out: bool = False  # waited `max_wait_s` with no earlier scan open, or failed
+    timed_out: bool = False  # waited out (`SensorRecord.in_order`) or failed
     calibration: ScanCalibration | None = None
     reference_ids: tuple[str, ...] = ()  # the references its calibration used
     transfer: TransferConfig | None = None  # the transfer it was calibrated with
@@ -225,7 +241,10 @@ class SensorRecord:
             if j < k - reorder_scans:
                 open_scan.complete = True
         if scan is None:
-            scan = self.open[k] = OpenScan(k, opened_at=now, t_s=float(t_s[0]))
+            period = source.period_s
+            due = now + period if period < math.inf else now
+            scan = self.open[k] = OpenScan(k, now, float(t_s[0]), due, now)
+        scan.last_at = now
         scan.filed.append(ids)
         self.counters["plots"] += n
         self.last_plot_recv_s = now
@@ -289,14 +308,16 @@ class SensorRecord:
     def in_order(
         self, now: float, max_wait_s: float, skipped: list[tuple[str, int, int]]
     ) -> Iterator[OpenScan]:
-        """The open scans, the oldest first, each with `timed_out` set, for the caller to
-        settle (its calibration set, its pending plots corrected) or to stop at. A settled scan
-        then closes, unless an earlier one is still open; numbers skipped before it are counted
-        and go in `skipped` (sensor, first, last)."""
+        """The open scans, the oldest first, each with `timed_out` set (`max_wait_s` after
+        the later of its last plot and its next scan's due time, and no earlier scan open), for
+        the caller to settle (its calibration set, its pending plots corrected) or to stop at.
+        A settled scan then closes, unless an earlier one is still open; numbers skipped before
+        it are counted and go in `skipped` (sensor, first, last)."""
         earlier_open = False
         for k in sorted(self.open):
             scan = self.open[k]
-            scan.timed_out = not earlier_open and now - scan.opened_at >= max_wait_s
+            waited = now - max(scan.last_at, scan.due_at)
+            scan.timed_out = not earlier_open and waited >= max_wait_s
             yield scan
             scan.pending = Plots()
             earlier_open |= not (scan.complete or scan.timed_out)

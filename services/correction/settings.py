@@ -118,7 +118,11 @@ class CorrectionSettings(Sites, StrictSettings):
         default=1.0, gt=0, description="GPS fixes used within this of a plot"
     )
     max_wait_s: float = Field(
-        default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
+        default=1.0,
+        ge=0,
+        description="a scan not completed by the next one's plot times out this long after the"
+        " later of its last plot and its next scan's due time (its first plot plus the radar's"
+        " scan period, once known), its plots waiting for their reference till then",
     )
     reorder_scans: int = Field(
         default=0,

@@ -1,0 +1,260 @@
+"""How long a scan of plots that come one per message stays open: until `max_wait_s` after the
+later of its last plot's arrival and its next scan's due time (its opening plus the radar's
+period), or until a later scan's plot comes.
+
+A long-range rotating radar (12 s a scan) sends each plot at its own detection time, when its
+beam, turning clockwise from north, passes the target: t_k + (azimuth / 2π)·12 s. The targets
+stand still, so that a plot measured at the scan's time (the simulator's) is the same plot
+measured at its detection time, and its reference's GPS registers to it exactly. The engine is
+driven with explicit times (`now`), a tick every 0.25 s and after every message, as the
+service's ticks."""
+
+import math
+
+import numpy as np
+import pytest
+
+from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
+from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import RadarScanColumns, of_rows
+from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.settings import CorrectionSettings
+from errxfer.services.simulator.feed import feed
+
+PERIOD_S = 12.0
+TICK_S = 0.25
+
+
+def scenario(period_s: float, steps: int) -> Scenario:
+    """A radar at the origin, four targets standing 30-60 km out at four azimuths (clockwise
+    from north: 20°, 110°, 200°, 290°, so 3 s of a 12 s scan apart), the reference T1 the third
+    the beam passes, GPS at 1 Hz."""
+    return Scenario.model_validate(
+        {
+            "steps": steps,
+            "dt_s": period_s,
+            "bias": {"range_m": 80.0, "bearing_rad": 0.002},
+            "correlation": {"rho": 0.9},
+            "feed": {"gps_rate_hz": 1.0, "start_s": 100.0},
+            "targets": [
+                {"id": "T1", "reference": True, "start_m": at(200.0, 40_000.0)},
+                {"id": "T2", "start_m": at(20.0, 30_000.0)},
+                {"id": "T3", "start_m": at(110.0, 50_000.0)},
+                {"id": "T4", "start_m": at(290.0, 60_000.0)},
+            ],
+        }
+    )
+
+
+def at(azimuth_deg: float, range_m: float) -> tuple[float, float]:
+    a = math.radians(azimuth_deg)
+    return (range_m * math.sin(a), range_m * math.cos(a))
+
+
+def rotating(messages: list, period_s: float) -> list[RadarPlot | GpsFix]:
+    """Each plot stamped at its detection time in its scan, and every message in time order."""
+    out: list[RadarPlot | GpsFix] = []
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            azimuth = (math.pi / 2 - m.bearing_rad) % (2 * math.pi)
+            out.append(m.model_copy(update={"t_s": m.t_s + azimuth / (2 * math.pi) * period_s}))
+        elif isinstance(m, GpsFix):
+            out.append(m)
+    return sorted(out, key=lambda m: m.t_s)
+
+
+class Run:
+    """The engine fed each message at its own time, ticked between and after them."""
+
+    def __init__(self, max_wait_s: float | None = None) -> None:
+        s = scenario(PERIOD_S, 8)
+        extra = {} if max_wait_s is None else {"max_wait_s": max_wait_s}
+        self.engine = CorrectionEngine(CorrectionSettings.from_scenario(s, **extra).engine_config())
+        self.out: dict[tuple[int, int], tuple[float, CorrectedPlot]] = {}
+        self.refused: dict[tuple[int, int], str] = {}
+        self.now = 0.0
+
+    def tick(self, now: float) -> None:
+        self.now = now
+        for p in self.engine.on_tick(now):
+            assert (p.scan, p.plot_id) not in self.out
+            self.out[(p.scan, p.plot_id)] = (now, p)
+
+    def until(self, t: float) -> None:
+        """Ticks up to (not at) t."""
+        k = math.floor(self.now / TICK_S) + 1
+        while k * TICK_S < t:
+            self.tick(k * TICK_S)
+            k += 1
+
+    def send(self, m: RadarPlot | GpsFix) -> None:
+        self.until(m.t_s)
+        if isinstance(m, GpsFix):
+            self.engine.take_gps(m, m.t_s)
+        else:
+            try:
+                self.engine.take_plot(m, m.t_s)
+            except Refused as exc:
+                self.refused[(m.scan, m.plot_id)] = exc.reason
+        self.tick(m.t_s)
+
+
+def twelve_s_feed() -> tuple[list[RadarPlot | GpsFix], list[RadarPlot]]:
+    """Scans 0-6 of the 12 s radar (the GPS goes on a scan further) and their GPS."""
+    messages = [
+        m
+        for m in rotating(feed(scenario(PERIOD_S, 8), seed=11), PERIOD_S)
+        if not (isinstance(m, RadarPlot) and m.scan == 7)
+    ]
+    return messages, [m for m in messages if isinstance(m, RadarPlot)]
+
+
+def test_a_12_s_radar_sending_plot_by_plot_loses_no_plot_with_the_defaults():
+    messages, plots = twelve_s_feed()
+    # a rotating radar's feed: a scan's plots 3 s apart, across 9 of its 12 s (the bias and
+    # noise in the bearings move them by milliseconds)
+    scan1 = sorted(p.t_s - 112.0 for p in plots if p.scan == 1)
+    np.testing.assert_allclose(scan1, [20 / 30, 110 / 30, 200 / 30, 290 / 30], atol=0.01)
+    run = Run()
+    for m in messages:
+        run.send(m)
+    run.until(1e4)
+    late = {k: why for k, why in run.refused.items() if k[0] >= 1}
+    assert late == {}  # the base closed each scan 1 s in: 3 plots of every 4 were `late`
+    assert {k[0] for k in run.refused} <= {0}  # the first scan's, before a period was learned
+    got = {k: p for k, (_, p) in run.out.items() if k[0] >= 1}
+    assert len(got) == 3 * 6  # every target's plot but the reference's own
+    assert {p.status for p in got.values()} == {"corrected"}
+    # each goes out with its scan's calibration: once its reference's plot (the third of the
+    # scan) has the GPS fix after it, at once after that
+    fixes = [m.t_s for m in messages if isinstance(m, GpsFix)]
+    for (scan, _), (when, p) in run.out.items():
+        if scan >= 1:
+            ref_t = next(m.t_s for m in plots if m.scan == scan and m.target_id == "T1")
+            assert when == max(min(t for t in fixes if t > ref_t), p.t_s)
+
+
+def test_a_scan_without_its_reference_goes_out_bias_only_when_the_next_scan_begins():
+    messages, plots = twelve_s_feed()
+    gone = next(p for p in plots if p.scan == 4 and p.target_id == "T1")
+    run = Run()
+    for m in messages:
+        if m is not gone:
+            run.send(m)
+    run.until(1e4)
+    assert {k for k in run.refused if k[0] >= 1} == set()
+    next_scan = min(p.t_s for p in plots if p.scan == 5)
+    four = [(when, p) for (scan, _), (when, p) in run.out.items() if scan == 4]
+    assert len(four) == 3
+    for when, p in four:
+        assert when == next_scan  # the first plot of scan 5 completes it
+        assert p.status == "bias_only"
+        assert p.reason is not None and "no plot of reference T1 in scan 4" in p.reason
+    later = [p for (scan, _), (_, p) in run.out.items() if scan >= 5]
+    assert len(later) == 6 and {p.status for p in later} == {"corrected"}
+
+
+def test_a_feed_that_stops_has_its_last_scan_time_out_after_its_due_time():
+    """The last scan, without its reference, waits for the next scan's due time (its opening
+    plus the period) and `max_wait_s` more, then goes out `bias_only`."""
+    messages, plots = twelve_s_feed()
+    last = max(p.scan for p in plots)
+    gone = next(p for p in plots if p.scan == last and p.target_id == "T1")
+    run = Run()
+    for m in messages:
+        if m is not gone:
+            run.send(m)
+    opened = min(p.t_s for p in plots if p.scan == last)
+    due = opened + PERIOD_S
+    assert max(p.t_s for p in plots if p.scan == last) < due
+    run.until(due + 1.0 - 1e-9)
+    assert not [k for k in run.out if k[0] == last]  # it waits: its radar may still turn
+    run.tick(due + 1.0)
+    out = [p for (scan, _), (_, p) in run.out.items() if scan == last]
+    assert len(out) == 3 and {p.status for p in out} == {"bias_only"}
+    assert last not in run.engine.sensors["R1"].open
+
+
+def test_a_scan_still_receiving_plots_is_not_over():
+    """A scan's plots that come after its due time (a radar slower than its recent scans, or
+    plots delayed) keep it open until `max_wait_s` after the last."""
+    messages, plots = twelve_s_feed()
+    run = Run()
+    for m in messages:
+        if not (isinstance(m, RadarPlot) and m.scan >= 3):
+            run.send(m)
+    three = sorted((p for p in plots if p.scan == 3), key=lambda p: p.t_s)
+    opened = three[0].t_s
+    run.until(opened)
+    run.engine.take_plot(three[0], opened)
+    run.tick(opened)
+    for i, p in enumerate(three[1:]):  # each 0.9 s after the one before, the last after its due
+        t = opened + PERIOD_S + 0.9 * i
+        run.until(t)
+        run.engine.take_plot(p, t)  # never late
+        run.tick(t)
+    run.until(t + 1.0)
+    assert 3 in run.engine.sensors["R1"].open
+    run.tick(t + 1.0)
+    assert 3 not in run.engine.sensors["R1"].open
+
+
+def test_the_first_scan_before_a_period_is_known_times_out_after_its_last_plot():
+    """A radar's first scan has no period to wait for: it times out `max_wait_s` after its last
+    plot (here 3 s before the next, so that the rest of it is late); the second scan, opened
+    once a period is known (12 s, from scan 0's first plot to scan 1's), loses none."""
+    messages, plots = twelve_s_feed()
+    run = Run()
+    for m in messages:
+        run.send(m)
+    run.until(1e4)
+    first = sorted((p for p in plots if p.scan == 0), key=lambda p: p.t_s)
+    assert run.refused == {(0, p.plot_id): "late" for p in first[1:]}
+    when = run.out[(0, first[0].plot_id)][0]
+    assert 1.0 <= when - first[0].t_s < 1.0 + TICK_S  # timed out, at the first tick 1 s after it
+    rec = run.engine.sensors["R1"]
+    assert rec.source.period_s == pytest.approx(PERIOD_S, abs=0.01)  # (the bearings' noise)
+    # with a max_wait_s beyond the gaps, the first scan too keeps every plot
+    wide = Run(max_wait_s=3.5)
+    for m in messages:
+        wide.send(m)
+    wide.until(1e4)
+    assert wide.refused == {}
+
+
+def test_a_1_s_radar_plot_by_plot_is_corrected_as_if_its_scans_came_whole():
+    """A 1 s radar (plots at the scan's time, one per message) as before: each scan completed
+    by the next, every plot out with the same numbers as when its scans come as one message."""
+    still = scenario(1.0, 40)
+    moving = [t.model_copy(update={"velocity_mps": (-150.0, 0.0)}) for t in still.targets]
+    s = still.model_copy(update={"targets": moving})
+    messages = [m for m in feed(s, seed=3) if isinstance(m, RadarPlot | GpsFix)]
+    config = CorrectionSettings.from_scenario(s).engine_config()
+    one, whole = CorrectionEngine(config), CorrectionEngine(config)
+    got: dict[tuple[int, int], CorrectedPlot] = {}
+    want: dict[tuple[int, int], CorrectedPlot] = {}
+    by_scan: dict[int, list[RadarPlot]] = {}
+    for m in messages:
+        if isinstance(m, RadarPlot):
+            by_scan.setdefault(m.scan, []).append(m)
+    sent: set[int] = set()
+    for m in messages:
+        now = m.t_s + 0.05
+        if isinstance(m, GpsFix):
+            one.take_gps(m, now)
+            whole.take_gps(m, now)
+        else:
+            one.take_plot(m, now)  # never late
+            if m.scan not in sent:
+                sent.add(m.scan)
+                plots = by_scan[m.scan]
+                assert whole.take_scan(of_rows(RadarScanColumns, "R1", m.scan, plots), now) == []
+        got.update({(p.scan, p.plot_id): p for p in one.on_tick(now)})
+        want.update({(p.scan, p.plot_id): p for p in whole.on_tick(now)})
+    assert len(got) == len(want) == 3 * 40
+    for key, w in want.items():
+        g = got[key]
+        assert g.status == w.status
+        assert g.range_m == pytest.approx(w.range_m, abs=1e-9)
+        assert g.bearing_rad == pytest.approx(w.bearing_rad, abs=1e-12)
+    assert {p.status for k, p in got.items() if k[0] >= 2} == {"corrected"}
