@@ -210,8 +210,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--max-wait",
         type=float,
         metavar="S",
-        help="a scan times out S after its last plot or its next scan's due time (its first"
-        " plot plus the radar's period), whichever is later, s",
+        help="a scan times out S after its last plot or, until the next scan begins, after"
+        " that one's due time (its first plot plus the radar's period) if later, s",
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     setting(

@@ -85,7 +85,7 @@ class Epoch:
     sigma_m: float = 0.0
     count: int = 1
     first_recv_s: float = 0.0  # a candidate's first sample's receive time
-    scan_t_s: float = math.nan  # the data time of the first plot of its highest scan
+    scan_t_s: float = 0.0  # the data time of the first plot of its highest scan (`of` sets it)
 
     @classmethod
     def of(cls, s: Sample) -> Epoch:
@@ -123,9 +123,8 @@ class Epoch:
         scan_t_s = self.scan_t_s
         if s.scan is not None and s.scan > self.scan:
             scan_t_s = s.t_s
-            start = self.t_s if math.isnan(self.scan_t_s) else self.scan_t_s  # (an old snapshot's)
-            if self.scan >= 0 and s.t_s > start:
-                periods = (*periods, (s.t_s - start) / (s.scan - self.scan))[-PERIODS_KEPT:]
+            if self.scan >= 0 and s.t_s > self.scan_t_s:
+                periods = (*periods, (s.t_s - self.scan_t_s) / (s.scan - self.scan))[-PERIODS_KEPT:]
         return Epoch(  # (built directly, by position: this runs for every sample)
             s.t_s if s.t_s > self.t_s else self.t_s,  # max(), as it takes the first of ties
             s.recv_s,

@@ -5,21 +5,23 @@ against the radar's recent plots, which also give the service's number of its sc
 refused as `late` when its scan is closed already, as a `duplicate` when its plot_id is in its
 scan already. A scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots
 of a scan that arrive after later scans began, within that window, are filed as if in order), or
-at once for a scan that came as one message. Otherwise it times out `max_wait_s` after the later
-of its last plot's arrival and its next scan's due time, on the service's clock:
+at once for a scan that came as one message. It times out (what it waits for, a reference's
+GPS, waited for no more) `max_wait_s` after the later of its last plot's arrival and, while it
+is not complete, its next scan's due time, on the service's clock:
 
-    timed out  <=>  now - max(r_last, r_open + P) >= max_wait_s
+    timed out  <=>  now - max(r_last, r_open + P) >= max_wait_s     (not complete)
+                    now - r_last >= max_wait_s                      (complete)
 
 with r_open, r_last the arrival of its first and its latest plot and P the radar's scan period
 when its first plot came (`Source.period_s`: the median of its recent periods on the data clock;
-unknown on a radar's first scan: then its last plot alone). A scan still receiving plots is not
+unknown on a radar's first scan: its last plot alone). A scan still receiving plots is not
 over, nor is one whose radar is still turning through it: a rotating radar that sends each plot
 at its own detection time spreads a scan over its period P, a plot after every target it passes,
 with gaps between two that can be most of P; a time-out from the scan's first plot alone closed
-a 12 s radar's scans a second in, and refused the rest of each as `late`. A feed that stops has
-its last scan time out `max_wait_s` after its last plot or its due time; a radar that sends
-whole scans, or one plot per message on a 1 s radar, has its scans completed by the next one,
-as before.
+a 12 s radar's scans a second in, and refused the rest of each as `late`. Once a later scan
+began, no plot of it is due any more: it waits `max_wait_s` after its last (a 1 s radar's scan
+of plots stamped and sent at the scan's time, after its first, as before). A feed that stops
+has its last scan time out `max_wait_s` after its due time (or its last plot, if later).
 Scans are settled in order, the oldest first, and close in order: a scan closes once it is
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
@@ -309,14 +311,15 @@ class SensorRecord:
         self, now: float, max_wait_s: float, skipped: list[tuple[str, int, int]]
     ) -> Iterator[OpenScan]:
         """The open scans, the oldest first, each with `timed_out` set (`max_wait_s` after
-        the later of its last plot and its next scan's due time, and no earlier scan open), for
-        the caller to settle (its calibration set, its pending plots corrected) or to stop at.
+        the later of its last plot and, unless complete, its next scan's due time, and no
+        earlier scan open), for the caller to settle (its calibration set, its pending plots
+        corrected) or to stop at.
         A settled scan then closes, unless an earlier one is still open; numbers skipped before
         it are counted and go in `skipped` (sensor, first, last)."""
         earlier_open = False
         for k in sorted(self.open):
             scan = self.open[k]
-            waited = now - max(scan.last_at, scan.due_at)
+            waited = now - (scan.last_at if scan.complete else max(scan.last_at, scan.due_at))
             scan.timed_out = not earlier_open and waited >= max_wait_s
             yield scan
             scan.pending = Plots()

@@ -120,9 +120,9 @@ class CorrectionSettings(Sites, StrictSettings):
     max_wait_s: float = Field(
         default=1.0,
         ge=0,
-        description="a scan not completed by the next one's plot times out this long after the"
-        " later of its last plot and its next scan's due time (its first plot plus the radar's"
-        " scan period, once known), its plots waiting for their reference till then",
+        description="a scan's plots wait for their reference until this long after its last"
+        " plot, or, until the next scan's first plot comes, after that scan's due time (its"
+        " first plot plus the radar's scan period, once known) if later; then it times out",
     )
     reorder_scans: int = Field(
         default=0,

@@ -130,7 +130,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             channels=s["channels"],
             closed_through=s["closed_through"],
             last_reference=s["last_reference"],
-            source=Source([from_plain(Epoch, e) for e in s.get("epochs", [])]),
+            source=Source([_epoch(e) for e in s.get("epochs", [])]),
         )
         rec.counters.update(s["counters"])
         if doc["format"] == 1:  # one level for the sensor: each reference's
@@ -152,7 +152,13 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
             history.add(from_plain(Fix, f))
     for ref, epochs in doc.get("gps_epochs", {}).items():
         if ref in engine.gps.histories:
-            engine.gps.sources[ref] = Source([from_plain(Epoch, e) for e in epochs])
+            engine.gps.sources[ref] = Source([_epoch(e) for e in epochs])
+
+
+def _epoch(data: dict[str, Any]) -> Epoch:
+    """A clock epoch; one of a snapshot before `scan_t_s` takes its latest data time for it (its
+    periods were measured from that)."""
+    return from_plain(Epoch, {"scan_t_s": data["t_s"], **data})
 
 
 def _finite(data: Any) -> bool:
