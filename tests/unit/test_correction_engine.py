@@ -386,7 +386,8 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
     """A snapshot file as the engine wrote it before its split into roles (format 1: a 3-D bias
     model with its `in_use` flags, ECEF fixes, a trust level and clock epochs, after scans 0..7)
     restores into today's engine, is written back the same in format 2 (its trust level as its
-    one reference's, each clock epoch's scan start its latest data time), and corrects scans 8.. exactly as an engine that ran the whole feed."""
+    one reference's, each clock epoch's scan start its latest data time), and corrects scans 8..
+    exactly as an engine that ran the whole feed."""
     import json
     from pathlib import Path
 
