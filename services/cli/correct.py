@@ -231,7 +231,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--max-wait",
         type=float,
         metavar="S",
-        help="longest a plot waits for its reference, s",
+        help="a scan times out S after its last plot or, until the next scan begins, after"
+        " that one's due time (its first plot plus the radar's period) if later, s",
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     setting(

@@ -14,13 +14,14 @@ state and its snapshot (`snapshot`):
   each with its own scan's calibration.
 
 Without a usable reference the scan's plots go out `bias_only` (or `uncorrected` before any
-calibration) with the reason; none of them waits longer than `max_wait_s` (on the service's
-clock) for its reference. A sensor without plots for `stale_after_s` is stale; its state is
-kept. The table's cost follows the active sensors (`_sensor`): a tick visits only the sensors
-with an open scan, and a sensor never calibrated, with nothing open and no plot for
-`evict_after_s`, leaves it (logged, counted), so that a flood of made-up ids passes. A scan
-whose calibration or correction raises is contained: its plots go out with the reason, the plot
-that caused it is rejected (`rejected`, for the service to answer), and later scans flow.
+calibration) with the reason; none of them waits for its reference longer than its scan's
+time-out (`max_wait_s` after its last plot or its next scan's due time, on the service's clock:
+`scans`). A sensor without plots for `stale_after_s` is stale; its state is kept. The table's
+cost follows the active sensors (`_sensor`): a tick visits only the sensors with an open scan,
+and a sensor never calibrated, with nothing open and no plot for `evict_after_s`, leaves it
+(logged, counted), so that a flood of made-up ids passes. A scan whose calibration or correction
+raises is contained: its plots go out with the reason, the plot that caused it is rejected
+(`rejected`, for the service to answer), and later scans flow.
 """
 
 from __future__ import annotations

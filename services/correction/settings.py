@@ -137,7 +137,11 @@ class CorrectionSettings(Sites, StrictSettings):
         default=1.0, gt=0, description="GPS fixes used within this of a plot"
     )
     max_wait_s: float = Field(
-        default=1.0, ge=0, description="longest a plot waits for its reference (one scan period)"
+        default=1.0,
+        ge=0,
+        description="a scan's plots wait for their reference until this long after its last"
+        " plot, or, until the next scan's first plot comes, after that scan's due time (its"
+        " first plot plus the radar's scan period, once known) if later; then it times out",
     )
     reorder_scans: int = Field(
         default=0,
