@@ -29,7 +29,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cache
-from typing import ClassVar, Generic, TypeVar
+from typing import ClassVar, Generic, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,16 +39,14 @@ from errxfer.services.core.geometry import per_channel
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
-class Prior:
+class Prior(NamedTuple):
     """What one update did: P⁻ (variance of δ̄⁻; inf with no earlier sample) and the weight a."""
 
     variance: Array
     weight: Array
 
 
-@dataclass(frozen=True, slots=True)
-class Geometry:
+class Geometry(NamedTuple):
     """Where plots are: z (..., n) polar, and their polar rates ż (..., n) when known (the
     reference's, from its GPS velocity; None for other targets)."""
 

@@ -190,8 +190,7 @@ class Scan:
     sigma: Array
 
 
-@dataclass(frozen=True, slots=True)
-class Correction:
+class Correction(NamedTuple):
     """Corrected plots (*B, N, 2) and what was subtracted; rho is NaN where no ρ was used;
     `nearest` (*B, N) each plot's nearest reference (its index on the scan's reference axis),
     where the scan had references."""
@@ -207,8 +206,7 @@ class Correction:
     nearest: NDArray[np.intp] | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class RandomTransfer:
+class RandomTransfer(NamedTuple):
     """A scan's references, once used: the stacked `reference` (*B, M, ...), ε₁ⁱ (6) and var vᵢ
     (*B, M, n), Σ_v (*B, n, M, M) (`reference_covariance`), and the update's P⁻ (*B, n) and
     weights aᵢ (*B, M, n) (`calibration.Calibrator.update_many`)."""
@@ -245,8 +243,7 @@ class ScanArrays(NamedTuple):
     variance: Array | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class Prepared:
+class Prepared(NamedTuple):
     """What a calibrated scan gives each of its plots whatever the plot, made once when the scan
     is calibrated (`prepare`), for the transfer `config`: δ̄₂ = C·δ̄₁ and its variance C²·var δ̄₁
     (*B, 1, n) where the calibrator's own C is I (`Calibrator.uniform`; else None, each plot's

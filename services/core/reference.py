@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,8 +13,7 @@ from errxfer.services.core.geometry import wrap_angle
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
-class Reference:
+class Reference(NamedTuple):
     """The reference target in one scan: its radar plot and its GPS fix, time- and space-registered.
 
     z: (..., n) plot (range m, bearing rad[, elevation rad]), n = 2 or 3; sigma: (..., n) the

@@ -21,6 +21,7 @@ from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,8 +47,7 @@ class Verdict(StrEnum):
     NONE = "none"  # the history starts after t
 
 
-@dataclass(frozen=True, slots=True)
-class Registered:
+class Registered(NamedTuple):
     """A position (3,) in the fixes' frame (z NaN when they had none), its horizontal and
     vertical sigmas, and the velocity (3,) around t (none from a single fix)."""
 

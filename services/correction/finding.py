@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -75,8 +75,7 @@ class Trust:
         return ForgettingState(level.weight_sum, level.variance_sum, mean, level.n)
 
 
-@dataclass(frozen=True, slots=True)
-class Used:
+class Used(NamedTuple):
     """A reference the scan calibrates with: its id, its plot, and the trust gate's verdict on
     it."""
 

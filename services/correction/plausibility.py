@@ -40,6 +40,7 @@ import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from statistics import median
+from typing import NamedTuple
 
 import numpy as np
 
@@ -61,8 +62,7 @@ class Bounds:
 UNBOUNDED = Bounds(math.inf, 2**62, math.inf, 1, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
+class Sample(NamedTuple):
     """What the guard needs of a plot or a fix."""
 
     t_s: float

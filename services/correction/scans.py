@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -87,8 +88,7 @@ class Plots:
         return batch.select(keep)
 
 
-@dataclass(frozen=True, slots=True)
-class ReferencePlot:
+class ReferencePlot(NamedTuple):
     """A reference's plot in its scan: row `row` of a batch of the scan's columns, as reference
     `target_id`'s (its own label, or the reference the gate found it to be). Its numbers are
     read from the columns; its `RadarPlot` is built only where a message needs one."""
