@@ -19,7 +19,6 @@ import bisect
 import math
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from enum import StrEnum
 from typing import NamedTuple
 
@@ -64,8 +63,7 @@ class Registered(NamedTuple):
         return None if self.position_m is None else self.position_m[:2]
 
 
-@dataclass(frozen=True, slots=True)
-class Fix:
+class Fix(NamedTuple):
     """One fix: x, y, z in its frame (local, or ECEF for a geodetic fix; z NaN if unknown)."""
 
     t_s: float

@@ -3,8 +3,8 @@
 The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
 reference, counters, trust level per reference, clock epochs and α fit, and each reference's GPS
 history and epochs; scans still open are not kept (a graceful stop flushes them first). Every
-piece of it is a frozen dataclass of arrays, numbers and enums, written and read by one codec
-(`plain`, `from_plain`) that the dataclass's own field types drive. The document is format 2;
+piece of it is a frozen dataclass or a named tuple of arrays, numbers and enums, written and
+read by one codec (`plain`, `from_plain`) that its own field types drive. The document is format 2;
 format 1 (one trust level per sensor, before several references) is read too, its level taken
 as each reference's.
 
@@ -41,11 +41,14 @@ FORMAT = 2
 READS = (1, 2)
 
 
-# one codec for frozen dataclasses of arrays, numbers and enums ---------------------------------
+# one codec for frozen dataclasses and named tuples of arrays, numbers and enums ----------------
 def plain(obj: Any) -> Any:
-    """A dataclass as JSON-able data: arrays and tuples as lists, enums as their values."""
+    """A dataclass (or a named tuple) as JSON-able data, its fields by name: arrays and tuples
+    as lists, enums as their values."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if _named(type(obj)):
+        return {k: plain(v) for k, v in zip(obj._fields, obj, strict=True)}
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, Enum):
@@ -55,8 +58,14 @@ def plain(obj: Any) -> Any:
     return obj
 
 
+def _named(cls: Any) -> bool:
+    """Whether `cls` is a named tuple (its fields named, `_fields`)."""
+    return isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields")
+
+
 def from_plain(cls: type, data: dict[str, Any]) -> Any:
-    """The dataclass `cls` back from `plain` data, each field rebuilt as its type says."""
+    """The dataclass (or named tuple) `cls` back from `plain` data, each field rebuilt as its
+    type says."""
     hints = typing.get_type_hints(cls)
     return cls(**{k: _value(hints.get(k, Any), v) for k, v in data.items()})
 
@@ -71,7 +80,7 @@ def _value(hint: Any, v: Any) -> Any:
         return tuple(v)
     if isinstance(hint, type) and issubclass(hint, Enum):
         return hint(v)
-    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and (dataclasses.is_dataclass(hint) or _named(hint)):
         return from_plain(hint, v)
     if isinstance(v, list):  # an array (whatever its annotation says)
         a = np.asarray(v)
