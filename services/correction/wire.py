@@ -47,7 +47,7 @@ def corrected(
     at = _layout(channels, altitude is not None)
     tau = float(corr.time_offset_s)
     block = np.zeros((at.rows, n))  # (the covariance off its diagonal)
-    np.subtract(plots.data["t_s"], tau, out=block[at.t])
+    np.subtract(plots.data["t_s"], corr.time_offset_s, out=block[at.t])  # (0-d: no float's cost)
     block[at.z] = corr.z.T
     range_m = block[at.z.start]
     np.maximum(range_m, 0.0, out=range_m)  # a range is never negative
