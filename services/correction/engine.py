@@ -390,7 +390,7 @@ class CorrectionEngine:
             self.rejected += [(ref.plot(), refusal) for ref in scan.references.values()]
         try:
             if scan.calibration is None:
-                self._calibrate(rec, scan, Found(scan.t_s, reason))
+                self._calibrate(rec, scan, Found(scan.t_s, reason, (), {}))
             if not plots:
                 return []
             one = Queued(scan, plots, scan.reference_ids or (rec.last_reference,), [])

@@ -26,7 +26,6 @@ reference's GPS at the radar's site).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
@@ -89,18 +88,18 @@ class Used(NamedTuple):
         return self.row.plot()
 
 
-@dataclass(frozen=True)
-class Found:
+class Found(NamedTuple):
     """What a scan calibrates with: its references (`used`, configured order) at t_s (the latest
-    of their plots' times), the configured references not used and why (`dropped`), and the
-    plots to reject; `reason` says why there is none when `used` is empty. `references` are the
-    used ones stacked (M, n) for `calibrate`, and `error` their errors δ₁ⁱ and var vᵢ (M, n)
-    (eq. (4), `reference_error`), as the trust gate computed them (None without one)."""
+    of their plots' times), the configured references not used and why (`dropped`, a dict of
+    its own), and the plots to reject; `reason` says why there is none when `used` is empty.
+    `references` are the used ones stacked (M, n) for `calibrate`, and `error` their errors δ₁ⁱ
+    and var vᵢ (M, n) (eq. (4), `reference_error`), as the trust gate computed them (None
+    without one)."""
 
     t_s: float
-    reason: str = ""
-    used: tuple[Used, ...] = ()
-    dropped: dict[str, str] = dataclasses.field(default_factory=dict)
+    reason: str
+    used: tuple[Used, ...]
+    dropped: dict[str, str]
     refused: tuple[tuple[RadarPlot, Refused], ...] = ()
     references: Reference | None = None
     error: tuple[np.ndarray, np.ndarray] | None = None
