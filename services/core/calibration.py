@@ -29,26 +29,25 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cache
-from typing import ClassVar, Generic, TypeVar
+from typing import ClassVar, Generic, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from errxfer.services.core.geometry import per_channel
+from errxfer.services.core.geometry import constant, per_channel
 
 Array = NDArray[np.float64]
+_ONE = constant(1.0)  # (`geometry.constant`)
 
 
-@dataclass(frozen=True, slots=True)
-class Prior:
+class Prior(NamedTuple):
     """What one update did: P⁻ (variance of δ̄⁻; inf with no earlier sample) and the weight a."""
 
     variance: Array
     weight: Array
 
 
-@dataclass(frozen=True, slots=True)
-class Geometry:
+class Geometry(NamedTuple):
     """Where plots are: z (..., n) polar, and their polar rates ż (..., n) when known (the
     reference's, from its GPS velocity; None for other targets)."""
 
@@ -188,8 +187,8 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
         a, b = state.weight_sum, state.variance_sum
         if lam != 1.0:  # (λ = 1, the cumulative mean: λ·A and λ²·B are A and B)
             a, b = lam * a, lam**2 * b
-        weight_sum = a + 1.0
-        weight = 1.0 / weight_sum
+        weight_sum = a + _ONE
+        weight = _ONE / weight_sum
         mean = state.mean + weight * (delta - state.mean)
         variance_sum = b + variance
         new = ForgettingState(weight_sum, variance_sum, mean, state.n + 1)
@@ -347,7 +346,7 @@ class RandomWalkKalman(Calibrator[KalmanState]):
         p_prior = state.variance + self.process_variance(dt_s, state.variance.shape[-1])
         gain = p_prior / (p_prior + variance)
         bias = state.bias + gain * (delta - state.bias)
-        new = KalmanState(bias=bias, variance=(1.0 - gain) * p_prior, n=state.n + 1)
+        new = KalmanState(bias=bias, variance=(_ONE - gain) * p_prior, n=state.n + 1)
         return new, Prior(variance=p_prior, weight=gain)
 
     def estimate(self, state: KalmanState) -> tuple[Array, Array]:

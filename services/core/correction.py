@@ -36,11 +36,17 @@ from numpy.typing import NDArray
 
 from errxfer.services.core import transfer as tr
 from errxfer.services.core.calibration import Calibrator, Geometry
-from errxfer.services.core.geometry import cartesian_to_polar, per_channel, plot_to_cartesian
+from errxfer.services.core.geometry import (
+    cartesian_to_polar,
+    constant,
+    per_channel,
+    plot_to_cartesian,
+)
 from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
 S = TypeVar("S")
+_TWO = constant(2.0)  # (`geometry.constant`)
 
 
 class Status(StrEnum):
@@ -190,8 +196,7 @@ class Scan:
     sigma: Array
 
 
-@dataclass(frozen=True, slots=True)
-class Correction:
+class Correction(NamedTuple):
     """Corrected plots (*B, N, 2) and what was subtracted; rho is NaN where no ρ was used;
     `nearest` (*B, N) each plot's nearest reference (its index on the scan's reference axis),
     where the scan had references."""
@@ -207,8 +212,7 @@ class Correction:
     nearest: NDArray[np.intp] | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class RandomTransfer:
+class RandomTransfer(NamedTuple):
     """A scan's references, once used: the stacked `reference` (*B, M, ...), ε₁ⁱ (6) and var vᵢ
     (*B, M, n), Σ_v (*B, n, M, M) (`reference_covariance`), and the update's P⁻ (*B, n) and
     weights aᵢ (*B, M, n) (`calibration.Calibrator.update_many`)."""
@@ -245,8 +249,7 @@ class ScanArrays(NamedTuple):
     variance: Array | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class Prepared:
+class Prepared(NamedTuple):
     """What a calibrated scan gives each of its plots whatever the plot, made once when the scan
     is calibrated (`prepare`), for the transfer `config`: δ̄₂ = C·δ̄₁ and its variance C²·var δ̄₁
     (*B, 1, n) where the calibrator's own C is I (`Calibrator.uniform`; else None, each plot's
@@ -598,7 +601,7 @@ def _transferred(
     if scan.random is not None and scan.cross is not None and scan.variance is not None:
         random = _take(scan.random, index)  # the nearest reference's gains alone: `prepare`
         cross, variance = _take(scan.cross, index, False), _take(scan.variance, index, False)
-        var = var2 - 2.0 * sigma * cross + variance
+        var = var2 - _TWO * sigma * cross + variance
         rho_nearest = _full(config.rho_at(None, n), z.shape)
     else:
         assert scan.ref_sigma is not None

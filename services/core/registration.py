@@ -19,8 +19,8 @@ import bisect
 import math
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from enum import StrEnum
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,8 +46,7 @@ class Verdict(StrEnum):
     NONE = "none"  # the history starts after t
 
 
-@dataclass(frozen=True, slots=True)
-class Registered:
+class Registered(NamedTuple):
     """A position (3,) in the fixes' frame (z NaN when they had none), its horizontal and
     vertical sigmas, and the velocity (3,) around t (none from a single fix)."""
 
@@ -64,8 +63,7 @@ class Registered:
         return None if self.position_m is None else self.position_m[:2]
 
 
-@dataclass(frozen=True, slots=True)
-class Fix:
+class Fix(NamedTuple):
     """One fix: x, y, z in its frame (local, or ECEF for a geodetic fix; z NaN if unknown)."""
 
     t_s: float
