@@ -34,10 +34,9 @@ from typing import ClassVar, Generic, NamedTuple, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from errxfer.services.core.geometry import constant, per_channel
+from errxfer.services.core.geometry import per_channel
 
 Array = NDArray[np.float64]
-_ONE = constant(1.0)  # (`geometry.constant`)
 
 
 class Prior(NamedTuple):
@@ -187,8 +186,8 @@ class ExponentialForgetting(Calibrator[ForgettingState]):
         a, b = state.weight_sum, state.variance_sum
         if lam != 1.0:  # (λ = 1, the cumulative mean: λ·A and λ²·B are A and B)
             a, b = lam * a, lam**2 * b
-        weight_sum = a + _ONE
-        weight = _ONE / weight_sum
+        weight_sum = a + 1.0
+        weight = 1.0 / weight_sum
         mean = state.mean + weight * (delta - state.mean)
         variance_sum = b + variance
         new = ForgettingState(weight_sum, variance_sum, mean, state.n + 1)
@@ -346,7 +345,7 @@ class RandomWalkKalman(Calibrator[KalmanState]):
         p_prior = state.variance + self.process_variance(dt_s, state.variance.shape[-1])
         gain = p_prior / (p_prior + variance)
         bias = state.bias + gain * (delta - state.bias)
-        new = KalmanState(bias=bias, variance=(_ONE - gain) * p_prior, n=state.n + 1)
+        new = KalmanState(bias=bias, variance=(1.0 - gain) * p_prior, n=state.n + 1)
         return new, Prior(variance=p_prior, weight=gain)
 
     def estimate(self, state: KalmanState) -> tuple[Array, Array]:

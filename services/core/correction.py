@@ -36,17 +36,11 @@ from numpy.typing import NDArray
 
 from errxfer.services.core import transfer as tr
 from errxfer.services.core.calibration import Calibrator, Geometry
-from errxfer.services.core.geometry import (
-    cartesian_to_polar,
-    constant,
-    per_channel,
-    plot_to_cartesian,
-)
+from errxfer.services.core.geometry import cartesian_to_polar, per_channel, plot_to_cartesian
 from errxfer.services.core.reference import Reference, reference_error
 
 Array = NDArray[np.float64]
 S = TypeVar("S")
-_TWO = constant(2.0)  # (`geometry.constant`)
 
 
 class Status(StrEnum):
@@ -601,7 +595,7 @@ def _transferred(
     if scan.random is not None and scan.cross is not None and scan.variance is not None:
         random = _take(scan.random, index)  # the nearest reference's gains alone: `prepare`
         cross, variance = _take(scan.cross, index, False), _take(scan.variance, index, False)
-        var = var2 - _TWO * sigma * cross + variance
+        var = var2 - 2.0 * sigma * cross + variance
         rho_nearest = _full(config.rho_at(None, n), z.shape)
     else:
         assert scan.ref_sigma is not None

@@ -17,26 +17,13 @@ Array = NDArray[np.float64]
 TWO_PI = 2.0 * np.pi
 
 
-def constant(value: float) -> Array:
-    """A float as a read-only 0-d array, an operand for the ufuncs on a scan's few numbers:
-    NumPy 2 converts and promotes a Python float at every call, and takes an array in about
-    half the time (on a few numbers, most of an operation's cost); the numbers are the same
-    (float64 either way)."""
-    a = np.array(value, dtype=np.float64)
-    a.flags.writeable = False
-    return a
-
-
-_PI, _TWO_PI = constant(np.pi), constant(TWO_PI)
-
-
 def wrap_angle(angle_rad: ArrayLike) -> Array:
     """Wrap an angle or an angle difference to (-π, π].
 
     a - 2π·ceil((a - π) / 2π): π stays π, and -π maps to π.
     """
     a = np.asarray(angle_rad, dtype=np.float64)
-    return a - _TWO_PI * np.ceil((a - _PI) / _TWO_PI)
+    return a - TWO_PI * np.ceil((a - np.pi) / TWO_PI)
 
 
 def polar_to_cartesian(

@@ -43,12 +43,11 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from errxfer.services.core.geometry import constant, wrap_angle
+from errxfer.services.core.geometry import wrap_angle
 
 Array = NDArray[np.float64]
 
 RANGE, BEARING = 0, 1
-_ONE, _TWO, _TINY = constant(1.0), constant(2.0), constant(1e-12)  # (`geometry.constant`)
 
 
 class Gain(StrEnum):
@@ -132,8 +131,8 @@ def paper_gain(rho: ArrayLike, c: ArrayLike) -> Array:
 def prior_share(weight: ArrayLike) -> Array:
     """1 - a, a = Σ aᵢ over the last axis: the prior's share in δ̄; 0 where a is 1 to rounding
     (1e-12: the GLS weights of a first sample sum to 1 only so), no earlier sample in δ̄."""
-    rest = _ONE - sum_last(np.asarray(weight, dtype=np.float64))
-    return np.where(rest > _TINY, rest, 0.0)
+    rest = 1.0 - sum_last(np.asarray(weight, dtype=np.float64))
+    return np.where(rest > 1e-12, rest, 0.0)
 
 
 def optimal_total_gain(
@@ -294,4 +293,4 @@ def corrected_variance(
         return np.asarray(quad + calib)
     assert var_target is not None
     cross = np.asarray(cross_cov, dtype=np.float64)
-    return np.asarray(np.asarray(var_target) - _TWO * sum_last(t * cross) + quad + calib)
+    return np.asarray(np.asarray(var_target) - 2.0 * sum_last(t * cross) + quad + calib)
