@@ -9,7 +9,6 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import TYPE_CHECKING
 
@@ -91,9 +90,7 @@ class GpsIntake:
         v = np.nan_to_num(reg.v_mps)
         speed = float(np.linalg.norm(v))
         position = reg.position_m - lever * v / speed if speed > 0 else reg.position_m
-        return dataclasses.replace(
-            reg, position_m=position, v_mps=reg.v_mps if self._rates else None
-        )
+        return reg._replace(position_m=position, v_mps=reg.v_mps if self._rates else None)
 
     def silent(self, reference_id: str, at_s: float) -> bool:
         """The reference's GPS has stopped: a fix of it came once, but none in the
