@@ -389,22 +389,24 @@ class Columns:
         the others one each. An optional number the first row leaves out is left out: the
         rows give the same optional numbers (the caller's grouping); a string may be None."""
         dicts = [r.__dict__ for r in rows]
+        n = len(dicts)
         numbers, rest = _one_row_plan(model)
-        flat = [d[n] for n in numbers for d in dicts]  # column by column
-        table = np.fromiter(flat, np.float64, len(flat)).reshape(len(numbers), len(dicts))
-        data = {name: table[k] for k, name in enumerate(numbers)}  # (an index: cheaper views)
+        flat = [d[k] for k in numbers for d in dicts]  # column by column
+        table = np.fromiter(flat, np.float64, len(flat)).reshape(len(numbers), n)
+        data = dict(zip(numbers, table, strict=True))  # (its rows: views)
         first = dicts[0]
         for c in rest:
+            name = c.name
             if c.kind == "str":
-                values = [d[c.name] for d in dicts]
-                if any(v is not None for v in values):
-                    data[c.name] = np.array(values, dtype=object)
-            elif first[c.name] is None:
+                values = [d[name] for d in dicts]
+                if values.count(None) != n:
+                    data[name] = np.array(values, dtype=object)
+            elif first[name] is None:
                 continue
             elif c.kind == "matrix":
-                data[c.name] = np.array([[x for r in d[c.name] for x in r] for d in dicts])
+                data[name] = np.array([[x for r in d[name] for x in r] for d in dicts])
             else:
-                data[c.name] = np.array([d[c.name] for d in dicts])
+                data[name] = np.array([d[name] for d in dicts])
         return cls(model, first["sensor_id"], first["scan"], data)
 
     def rows(self, tuples: bool = True) -> list[dict[str, Any]]:
