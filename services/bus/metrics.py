@@ -45,9 +45,26 @@ LABELLED = (
     ("rejected.", "rejected", "reason", "samples rejected, by reason"),
     ("announced.", "lost", "cause", "samples announced lost, by cause"),
 )
-#: Latency buckets, s: a plot goes out in milliseconds, or waits up to `max_wait_s` (1 s) for
-#: its reference.
-LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
+#: Latency buckets, s: a plot goes out in milliseconds, or waits for its reference: up to
+#: `max_wait_s` (1 s) on a radar whose scan comes at once, up to a scan period more (10-12 s on a
+#: long-range radar) on one whose plots come as it turns.
+LATENCY_BUCKETS_S = (
+    0.001,
+    0.0025,
+    0.005,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+    5.0,
+    10.0,
+    20.0,
+    30.0,
+)
 FEW_LATENCIES = 16  # fewer latencies than this are bucketed in Python (numpy's cost per call)
 
 

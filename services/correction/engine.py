@@ -240,6 +240,14 @@ class CorrectionEngine:
                 del self._due[rec.sensor_id]
         return out
 
+    def longest_wait_s(self, sensor_id: str) -> float:
+        """How long after its scan's latest plot a plot of the sensor may still wait to go out,
+        a tick aside: till its next scan is due (a period on, once one is known) and
+        `max_wait_s` beyond (`scans`)."""
+        rec = self.sensors.get(sensor_id)
+        period = math.inf if rec is None else rec.source.period_s
+        return self.config.max_wait_s + (period if period < math.inf else 0.0)
+
     def idle(self) -> bool:
         """No plot is waiting for its reference."""
         return not any(self.sensors[s].waiting() for s in self._due)

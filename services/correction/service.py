@@ -266,22 +266,23 @@ class CorrectionService(Service):
         self, sensor_id: str, scan: int, plot_ids: Iterable[int], t_recv: Iterable[float]
     ) -> None:
         """Remember when plots came in (each plot's receive time, s), until they go out
-        (`_publish`) or never will."""
+        (`_publish`) or never will (`_forget_received`)."""
         key = (sensor_id, scan)
         entry = self._received.pop(key, None)
         times = {} if entry is None else entry[1]
         times.update(zip(plot_ids, t_recv, strict=True))
         if times:
-            self._received[key] = (max(times.values()), times)
+            wait = self.engine.longest_wait_s(sensor_id)
+            self._received[key] = (max(times.values()) + 2 * wait + 1.0, times)
 
     def _forget_received(self, now: float) -> None:
-        """A plot goes out within `max_wait_s` of its arrival, a tick later at most; one that
-        has not within twice that and a second never will (a reference's own plot, a plot
-        refused when its scan was calibrated): forgotten with its scan, once no plot has been
-        filed into it for that long, the oldest first."""
-        horizon = now - (2 * self.settings.max_wait_s + 1.0)
+        """A plot goes out at most the engine's `longest_wait_s` after its scan's latest plot,
+        a tick later; one that has not within twice that and a second never will (a
+        reference's own plot, a plot refused when its scan was calibrated): forgotten with its
+        scan, the oldest first. (With `max_wait_s` alone, a 12 s radar's plots that waited
+        for the next scan went out unmeasured.)"""
         received = self._received
-        while received and next(iter(received.values()))[0] < horizon:
+        while received and next(iter(received.values()))[0] < now:
             del received[next(iter(received))]
 
     def tick(self, now: float) -> None:

@@ -17,7 +17,9 @@ import pytest
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import RadarScanColumns, of_rows
+from errxfer.services.bus.settings import BusSettings
 from errxfer.services.correction.engine import CorrectionEngine
+from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
 
@@ -63,13 +65,16 @@ def rotating(messages: list, period_s: float) -> list[RadarPlot | GpsFix]:
     return sorted(out, key=lambda m: m.t_s)
 
 
+def settings(max_wait_s: float | None = None) -> CorrectionSettings:
+    extra = {} if max_wait_s is None else {"max_wait_s": max_wait_s}
+    return CorrectionSettings.from_scenario(scenario(PERIOD_S, 8), **extra)
+
+
 class Run:
     """The engine fed each message at its own time, ticked between and after them."""
 
-    def __init__(self, max_wait_s: float | None = None) -> None:
-        s = scenario(PERIOD_S, 8)
-        extra = {} if max_wait_s is None else {"max_wait_s": max_wait_s}
-        self.engine = CorrectionEngine(CorrectionSettings.from_scenario(s, **extra).engine_config())
+    def __init__(self, max_wait_s: float | None = None, engine: CorrectionEngine | None = None):
+        self.engine = engine or CorrectionEngine(settings(max_wait_s).engine_config())
         self.out: dict[tuple[int, int], tuple[float, CorrectedPlot]] = {}
         self.refused: dict[tuple[int, int], str] = {}
         self.now = 0.0
@@ -258,3 +263,22 @@ def test_a_1_s_radar_plot_by_plot_is_corrected_as_if_its_scans_came_whole():
         assert g.range_m == pytest.approx(w.range_m, abs=1e-9)
         assert g.bearing_rad == pytest.approx(w.bearing_rad, abs=1e-12)
     assert {p.status for k, p in got.items() if k[0] >= 2} == {"corrected"}
+
+
+def test_a_plot_that_waits_for_the_next_scan_is_remembered_for_its_latency():
+    """The service keeps a plot's arrival time till the plot goes out (its latency, in the
+    metrics): on the 12 s radar, twice its longest wait (its period and `max_wait_s`) and a
+    second beyond its scan's latest plot. Before, it kept it 2·max_wait_s + 1 s (3 s), and a
+    plot that waited for the next scan, a period on, went out unmeasured."""
+    service = CorrectionService(settings(), BusSettings(mode="peer", listen=[], connect=[]))
+    run = Run(engine=service.engine)
+    for m in twelve_s_feed()[0]:
+        run.send(m)
+    wait = service.engine.longest_wait_s("R1")
+    assert wait == pytest.approx(1.0 + PERIOD_S, abs=0.01)  # the period learned
+    t0 = run.now
+    service._filed("R1", 99, [1], [t0])
+    service._forget_received(t0 + 2 * wait + 0.99)
+    assert ("R1", 99) in service._received
+    service._forget_received(t0 + 2 * wait + 1.01)
+    assert ("R1", 99) not in service._received
