@@ -60,15 +60,17 @@ class TrendState:
         return cls(t_s, np.array([weight_sum, 0.0, 0.0]), sums, noise, n)
 
 
-def _moved(state: TrendState, t_s: float) -> tuple[Array, Array, Array]:
-    """The sums about `t_s` instead of `state.t_s` (u' = u - d, d = t_s - state.t_s)."""
+def _moved(state: TrendState, t_s: float) -> tuple[list[float], Array, Array]:
+    """The sums about `t_s` instead of `state.t_s` (u' = u - d, d = t_s - state.t_s), new
+    arrays (the state's are left as they are)."""
     d = t_s - state.t_s
     s0, s1, s2 = state.moments.tolist()
-    moments = np.array([s0, s1 - d * s0, s2 - 2.0 * d * s1 + d * d * s0])
-    y0, y1 = state.sums
-    sums = np.stack([y0, y1 - d * y0])
-    v0, v1, v2 = state.noise
-    noise = np.stack([v0, v1 - d * v0, v2 - 2.0 * d * v1 + d * d * v0])
+    moments = [s0, s1 - d * s0, s2 - 2.0 * d * s1 + d * d * s0]
+    sums, noise = state.sums.copy(), state.noise.copy()
+    if d:
+        sums[1] -= d * sums[0]
+        noise[2] += d * (d * noise[0] - 2.0 * noise[1])  # (from the old Σw²·var·u)
+        noise[1] -= d * noise[0]
     return moments, sums, noise
 
 
@@ -78,21 +80,26 @@ def update(
     """The sample `value` (of `variance`) at `t_s` taken in, the older ones' weights times λ
     (`factor`), the origin moved to `t_s` (a sample earlier than the latest keeps the origin)."""
     origin = max(t_s, state.t_s) if state.n else t_s
-    moments, sums, noise = (
-        _moved(state, origin) if state.n else (state.moments, state.sums, state.noise)
-    )
-    u = t_s - origin
-    lam = factor
-    moments = lam * moments + np.array([1.0, u, u * u])
-    sums = lam * sums + np.stack([value, u * value])
-    noise = lam * lam * noise + np.stack([variance, u * variance, u * u * variance])
-    return TrendState(origin, moments, sums, noise, state.n + 1)
+    moments, sums, noise = _moved(state, origin)
+    u, lam = t_s - origin, factor
+    s0, s1, s2 = moments
+    sums *= lam
+    sums[0] += value
+    sums[1] += u * value
+    noise *= lam * lam
+    noise[0] += variance
+    noise[1] += u * variance
+    noise[2] += u * u * variance
+    moments_now = np.array([lam * s0 + 1.0, lam * s1 + u, lam * s2 + u * u])
+    return TrendState(origin, moments_now, sums, noise, state.n + 1)
 
 
 def shifted(state: TrendState, offset: Array) -> TrendState:
     """Every sample less `offset` (per channel): the line moved down by it."""
     s0, s1, _ = state.moments.tolist()
-    sums = state.sums - np.stack([s0 * offset, s1 * offset])
+    sums = state.sums.copy()
+    sums[0] -= s0 * offset
+    sums[1] -= s1 * offset
     return TrendState(state.t_s, state.moments, sums, state.noise, state.n)
 
 
