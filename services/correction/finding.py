@@ -119,10 +119,6 @@ class ReferenceFinder:
         self._new_level_var = {
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
         }
-        # (sensor, reference) -> the errors δ and var v of its gated plots that agree so far,
-        # before the sensor's first calibration (`_acquired`; not in the snapshot: a restart
-        # before the first calibration acquires anew)
-        self._acquiring: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray]]] = {}
 
     def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
@@ -503,7 +499,7 @@ class ReferenceFinder:
                 if calibrated or self._acquired(rec, ref_id, delta[j], var_v[j]):
                     chosen[ref_id] = (ok[j], regs[ok[j]])
                     continue
-                agree = len(self._acquiring[(rec.sensor_id, ref_id)])
+                agree = len(rec.acquiring[ref_id])
                 dropped[ref_id] = (
                     f"reference {ref_id} acquiring: its gated plots of {agree} of the"
                     f" {self.config.acquire_scans} scans it needs agree"
@@ -548,8 +544,7 @@ class ReferenceFinder:
         reference came into the gate). A scan whose gate held no plot, or an ambiguous one,
         leaves them as they are (Pd < 1). Two clutter plots of independent scans agreeing in
         a gate of the radar's covariance, out of the prior's, is rare; three, rarer still."""
-        key = (rec.sensor_id, ref_id)
-        kept = self._acquiring.get(key, [])
+        kept = rec.acquiring.get(ref_id, [])
         if kept:
             first = kept[0][0]
             weights = np.array([1.0 / v for _, v in kept])
@@ -561,7 +556,7 @@ class ReferenceFinder:
                 kept = []
         kept = [*kept, (np.asarray(delta, dtype=np.float64), np.asarray(var, dtype=np.float64))]
         if len(kept) >= self.config.acquire_scans:
-            self._acquiring.pop(key, None)
+            rec.acquiring.pop(ref_id, None)
             return True
-        self._acquiring[key] = kept
+        rec.acquiring[ref_id] = kept
         return False

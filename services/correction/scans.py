@@ -185,6 +185,10 @@ class SensorRecord:
     trust: dict[str, TrendState] = field(default_factory=dict)
     # per reference without a level yet: its consecutive samples the trust gate refused
     untrusted: dict[str, int] = field(default_factory=dict)
+    # per reference, before the sensor's first calibration: the errors δ and var v of its
+    # gated plots that agree so far (`ReferenceFinder._acquired`; not in the snapshot: a
+    # restart before the first calibration acquires anew), gone with the sensor
+    acquiring: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     # per reference with one: its consecutive samples refused, and the time of the first
     refused: dict[str, tuple[int, float]] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
