@@ -8,13 +8,16 @@ one place a scenario's sites become settings.
 A site is given in the common local frame (x, y[, z]: east, north, up, m), geodetically
 (lat, lon, alt, WGS-84), or both. The map is the common local frame; a geodetic site without a
 local position, and a geodetic GPS fix, are placed on it through `gps_origin`, the map origin's
-WGS-84 position (`services.core.frames.geodetic_to_local`: the tangent plane at the origin).
+WGS-84 position (`services.core.frames.geodetic_to_map`: east, north of the footprint in the
+tangent plane at the origin, heights above the ellipsoid less the origin's).
 A plot's map position is its site plus `services.core.geometry.ground_position` of the plot: a
 3-D plot by its elevation, a 2-D plot of a sensor in `ground_range` as it is, and any other 2-D
 plot as a slant range, projected to the ground with the target's height above the antenna: its
 Mode C `altitude_m` (known to `sigma_altitude_m`) when the plot carries one, else
 `default_altitude_m` (known to `sigma_default_altitude_m`), minus the site's height. The
-covariance carries that height's uncertainty.
+covariance carries that height's uncertainty. A radar with a geodetic site on a map with a
+`gps_origin` is projected exactly instead (`services.core.frames.plot_on_map`: its own ENU, the
+ellipsoid, the heights above it), as the flat projection is 100 m to km off at 400 km.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import CorrectedPlot, GpsFix, Identifier, RadarPlot
 from errxfer.schemas.scenario import Scenario, SensorSpec
-from errxfer.services.core.frames import Site, geodetic_to_local, local_to_geodetic
+from errxfer.services.core.frames import Site, geodetic_to_map, map_to_geodetic, plot_on_map
 from errxfer.services.core.geometry import diagonal_covariance, ground_position
 
 Latitude = Annotated[float, Field(ge=-90, le=90)]
@@ -89,14 +92,14 @@ class Sites(BaseSettings):
     )
 
     def local_site(self, sensor_id: str) -> tuple[float, ...] | None:
-        """The site in the common frame: as given, else its geodetic position on the tangent
-        plane at `gps_origin`, else None (unknown locally)."""
+        """The site in the common frame: as given, else its geodetic position on the map of
+        `gps_origin`, else None (unknown locally)."""
         if sensor_id in self.sites:
             return self.sites[sensor_id]
         geodetic = self.geodetic_sites.get(sensor_id)
         if geodetic is None or self.gps_origin is None:
             return None
-        return tuple(geodetic_to_local(*geodetic, self.gps_origin).tolist())
+        return tuple(geodetic_to_map(*geodetic, self.gps_origin).tolist())
 
     def site(self, sensor_id: str) -> Site:
         """The core's site of a sensor (the common frame's origin when nothing is given)."""
@@ -123,7 +126,7 @@ class Sites(BaseSettings):
         assert fix.lat_deg is not None
         assert fix.lon_deg is not None
         assert fix.alt_m is not None
-        east, north, _ = geodetic_to_local(fix.lat_deg, fix.lon_deg, fix.alt_m, self.gps_origin)
+        east, north, _ = geodetic_to_map(fix.lat_deg, fix.lon_deg, fix.alt_m, self.gps_origin)
         return float(east), float(north)
 
 
@@ -155,7 +158,21 @@ class MapSites(Sites):
             altitude, sigma = self.default_altitude_m, self.sigma_default_altitude_m
         else:
             altitude, sigma = plot.altitude_m, self.sigma_altitude_m
+        geodetic = self.geodetic_sites.get(plot.sensor_id)
+        slant = plot.sensor_id not in self.ground_range
         try:
+            if geodetic is not None and self.gps_origin is not None:
+                return plot_on_map(
+                    geodetic,
+                    self.gps_origin,
+                    plot.range_m,
+                    plot.bearing_rad,
+                    plot.elevation_rad,
+                    cov,
+                    height_m=altitude,
+                    sigma_height_m=sigma,
+                    slant=slant,
+                )
             xy, cov_xy = ground_position(
                 plot.range_m,
                 plot.bearing_rad,
@@ -163,7 +180,7 @@ class MapSites(Sites):
                 cov,
                 height_m=altitude - site[2],
                 sigma_height_m=sigma,
-                slant=plot.sensor_id not in self.ground_range,
+                slant=slant,
             )
         except ValueError as exc:
             raise Refused("out_of_range", str(exc)) from None
@@ -184,8 +201,8 @@ def scenario_sites(scenario: Scenario) -> dict[str, object]:
 
 
 def geodetic_site(scenario: Scenario, sensor: SensorSpec) -> tuple[float, float, float]:
-    """A radar's WGS-84 position, its local site placed on the tangent plane at `gps_origin`."""
+    """A radar's WGS-84 position, its local site read on the map of `gps_origin`."""
     assert scenario.feed.gps_origin is not None
     s = sensor.site
-    lat, lon, alt = local_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
+    lat, lon, alt = map_to_geodetic([s.x_m, s.y_m, s.z_m], scenario.feed.gps_origin).tolist()
     return (lat, lon, alt)

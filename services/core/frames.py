@@ -6,6 +6,16 @@ site is then a point of that frame, its axes the frame's) or as WGS-84 latitude,
 height, which `geodetic_to_ecef` puts in Earth-centred Earth-fixed coordinates (linear, so fixes
 interpolate there) and `Site.local` turns into the site's own ENU. The geodesy is pymap3d's.
 
+The map: with a geodetic origin (lat₀, lon₀, h₀), the common frame is the map of `geodetic_to_map`:
+a point's (x, y) are the east and north, in the tangent plane at the origin, of its footprint (the
+point of its own latitude and longitude at the origin's height h₀), and its height is h - h₀ above
+the ellipsoid. Near the origin it is the tangent plane's ENU; far out a height is a height above
+the ellipsoid at every range (the tangent plane rises d²/2R above it, 12.5 km at 400 km) and a
+target's map position does not move with its height (its own east-north in the tangent plane moves
+out by h·d/R, 670 m at 10.7 km and 400 km). `map_to_geodetic` is the inverse, and `plot_on_map`
+puts a radar's plot there exactly (straight-line propagation: no refraction model, see its
+docstring).
+
 Angles: the core's bearing is counter-clockwise from east, in radians, in (-π, π]; elevation is
 up from the horizontal plane. Radar feeds often give azimuth clockwise from north, often in
 degrees: `to_bearing` and `from_bearing` convert either way for each `AzimuthConvention`.
@@ -48,6 +58,185 @@ def local_to_geodetic(enu_m: ArrayLike, origin: tuple[float, float, float]) -> A
     p = np.asarray(enu_m, dtype=np.float64)
     out = pymap3d.enu2geodetic(p[..., 0], p[..., 1], p[..., 2], *origin)
     return np.stack(out, axis=-1).astype(np.float64)
+
+
+NEWTON_STEPS = 5  # `_at_height`: from the tangent plane, 12.5 km off at 400 km, to below 1e-6 m
+
+
+def _normal(lat_deg: ArrayLike, lon_deg: ArrayLike) -> Array:
+    """The ellipsoid's outward unit normal (..., 3) in ECEF at a geodetic latitude, longitude."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    return np.stack(
+        [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat) + 0 * lon], axis=-1
+    )
+
+
+def _enu_axes(lat_deg: float, lon_deg: float) -> Array:
+    """Rows: the east, north and up unit vectors in ECEF at a geodetic latitude, longitude."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    return np.array(
+        [
+            [-np.sin(lon), np.cos(lon), 0.0],
+            [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)],
+            [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)],
+        ]
+    )
+
+
+def _at_height(point, tangent, start: Array, height: ArrayLike) -> Array:  # type: ignore[no-untyped-def]
+    """The point (..., 3), ECEF, of a curve `point`(s) at the ellipsoidal `height`: Newton on
+    f(s) = h(point(s)) - height, f'(s) = n·tangent(s) (n the ellipsoid's normal there, as the
+    height's gradient is), from `start`. f is nearly linear (f' the cosine of the small angle
+    between the curve and the normal), so each step squares a relative error of about d/R: from
+    12.5 km off at 400 km, 5e-7 m after three steps. Raises ValueError where the curve does not
+    reach the height."""
+    s = np.asarray(start, dtype=np.float64)
+    for _ in range(NEWTON_STEPS):
+        p = point(s)
+        lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
+        slope = np.sum(_normal(lat, lon) * tangent(s), axis=-1)
+        s = s - (alt - height) / slope
+    p = point(s)
+    miss = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])[2] - height
+    if not np.all(np.abs(miss) < 1e-3):
+        raise ValueError(f"no point of the line of sight at height {np.max(height):.0f} m")
+    return p
+
+
+def geodetic_to_map(
+    lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike, origin: tuple[float, float, float]
+) -> Array:
+    """WGS-84 (lat, lon in degrees, height in m) -> the map (x, y, h) (..., 3) of a geodetic
+    origin (module docstring): (x, y) the east, north of the footprint (lat, lon, h₀) in the
+    tangent plane at the origin, h the height above the origin's, h - h₀."""
+    lat, lon, alt = np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (lat_deg, lon_deg, alt_m))
+    )
+    out = geodetic_to_local(lat, lon, np.full(alt.shape, origin[2]), origin)
+    out[..., 2] = alt - origin[2]
+    return out
+
+
+def map_to_geodetic(xyh_m: ArrayLike, origin: tuple[float, float, float]) -> Array:
+    """The map (x, y, h) (..., 3) of a geodetic origin -> WGS-84 (lat, lon, alt) (..., 3): the
+    footprint is the point of the tangent plane's vertical at (x, y) at the origin's height h₀
+    (`_at_height` along that vertical), and the point is h above it, at h₀ + h."""
+    p = np.asarray(xyh_m, dtype=np.float64)
+    axes, o = _enu_axes(origin[0], origin[1]), geodetic_to_ecef(*origin)
+    plane = o + p[..., :1] * axes[0] + p[..., 1:2] * axes[1]
+
+    def vertical(z: Array) -> Array:
+        return plane + z[..., None] * axes[2]
+
+    foot = _at_height(vertical, lambda z: axes[2], np.zeros(p.shape[:-1]), origin[2])
+    lat, lon, _ = pymap3d.ecef2geodetic(foot[..., 0], foot[..., 1], foot[..., 2])
+    return np.stack([lat, lon, origin[2] + p[..., 2]], axis=-1).astype(np.float64)
+
+
+# central-difference steps of a plot's (range m, bearing rad, elevation rad or height m): their
+# truncation errors (the step² times a third derivative) and rounding (1e-9 m over the step) both
+# below 1e-6 of the derivative at 1 km to 1000 km
+STEPS = np.array([1.0, 1e-6, 1e-6])
+STEPS_2D = np.array([1.0, 1e-6, 1.0])
+
+
+def _plot_points(
+    site: tuple[float, float, float],
+    origin: tuple[float, float, float],
+    q: Array,
+    mode: str,
+) -> Array:
+    """Plots q (..., 3) of a radar at a geodetic site -> their map (x, y) (..., 2). q is
+    (r, θ, φ) for `mode` "3d", else (r, θ, h) with h the target's map height: "slant" r the
+    slant range (the elevation φ solved for: `_at_height` along the circle of radius r in the
+    vertical plane of bearing θ), "ground" r the site's horizontal range (the height solved for
+    along the site's vertical at that ground point)."""
+    axes, s = _enu_axes(site[0], site[1]), geodetic_to_ecef(*site)
+    r, theta = q[..., 0], q[..., 1]
+    c, si = np.cos(theta)[..., None], np.sin(theta)[..., None]
+    level = c * axes[0] + si * axes[1]  # the bearing's horizontal unit vector, ECEF
+    if mode == "3d":
+        phi = q[..., 2][..., None]
+        p = s + r[..., None] * (np.cos(phi) * level + np.sin(phi) * axes[2])
+    else:
+        height = origin[2] + q[..., 2]
+        if mode == "slant":
+            radius = 6378137.0 + site[2]  # a sphere's elevation to start Newton from
+            sin_phi = ((radius + height - site[2]) ** 2 - radius**2 - r**2) / (2 * r * radius)
+            if not np.all(np.abs(sin_phi) < 1.0):
+                raise ValueError(f"slant range {r.max()} m does not reach the height {height} m")
+
+            def circle(phi: Array) -> Array:
+                ph = phi[..., None]
+                return s + r[..., None] * (np.cos(ph) * level + np.sin(ph) * axes[2])
+
+            def along(phi: Array) -> Array:
+                ph = phi[..., None]
+                return r[..., None] * (np.cos(ph) * axes[2] - np.sin(ph) * level)
+
+            p = _at_height(circle, along, np.arcsin(sin_phi), height)
+        else:
+            ground = s + r[..., None] * level
+            p = _at_height(
+                lambda z: ground + z[..., None] * axes[2],
+                lambda z: axes[2],
+                height - site[2] - r**2 / (2 * 6378137.0),
+                height,
+            )
+    lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
+    return geodetic_to_map(lat, lon, alt, origin)[..., :2]
+
+
+def plot_on_map(
+    site: tuple[float, float, float],
+    origin: tuple[float, float, float],
+    range_m: float,
+    bearing_rad: float,
+    elevation_rad: float | None,
+    covariance: ArrayLike,
+    height_m: float = 0.0,
+    sigma_height_m: float = 0.0,
+    slant: bool = True,
+) -> tuple[Array, Array]:
+    """A plot of a radar at a geodetic `site` -> its map position (x, y) and covariance, exactly:
+    the geodetic counterpart of `geometry.ground_position` (same arguments, but `height_m` the
+    target's map height, above the origin's, not above the antenna).
+
+    The point: a 3-D plot's is the site's ENU r·(cos φ cos θ, cos φ sin θ, sin φ); a 2-D plot's is
+    the point of its bearing's vertical half-plane at its slant range (or the site's horizontal
+    range, `slant` False) and at the target's height above the ellipsoid (`_plot_points`). The
+    covariance: P = J·P_q·Jᵀ + 2·b·bᵀ·σ_h⁴ for q = (r, θ, φ), or (r, θ, h) with σ_h² beside the
+    plot's 2x2, J = ∂(x, y)/∂q and b = ½·∂²(x, y)/∂h² by central differences (the maps are
+    implicit; `STEPS`); the last term is the second order of the ground range in the height, as in
+    `ground_position`.
+
+    The line of sight is straight. The 4/3-Earth refraction model would bend it: it changes a
+    3-D radar's elevation of a target by about d/(8R) (8 mrad at 400 km, 3 km of height) but a
+    slant range's length only by d³/(24·(4R)²), 4 m at 400 km, below any radar's range sigma, so
+    a 2-D radar's ground position, all the tracker and viewer take, holds without it; the
+    simulated radars and the correction's expected plot of a GPS fix are straight-line too, so
+    an elevation measured through a refracting atmosphere is a bias the references carry.
+    """
+    p = np.asarray(covariance, dtype=np.float64)
+    if elevation_rad is not None:
+        q0, steps, mode = np.array([range_m, bearing_rad, elevation_rad]), STEPS, "3d"
+        p_q = p
+    else:
+        q0, steps, mode = (
+            np.array([range_m, bearing_rad, height_m]),
+            STEPS_2D,
+            "slant" if slant else "ground",
+        )
+        p_q = np.zeros((3, 3))
+        p_q[:2, :2], p_q[2, 2] = p, sigma_height_m**2
+    q = np.concatenate([q0[None], q0 + np.diag(steps), q0 - np.diag(steps)])
+    xy = _plot_points(site, origin, q, mode)
+    j = (xy[1:4] - xy[4:7]).T / (2 * steps)
+    cov = j @ p_q @ j.T
+    if elevation_rad is None:
+        b = (xy[3] + xy[6] - 2 * xy[0]) / (2 * steps[2] ** 2)
+        cov = cov + 2 * np.outer(b, b) * sigma_height_m**4
+    return xy[0], cov
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import numpy as np
 
 from errxfer.schemas.messages import GpsFix, RadarPlot, TruthState
 from errxfer.schemas.scenario import Scenario, SensorSpec
-from errxfer.services.core.frames import local_to_geodetic
+from errxfer.services.core.frames import map_to_geodetic
 from errxfer.services.core.transfer import wrap_channels
 from errxfer.services.simulator.scenario import (
     Measurements,
@@ -145,7 +145,7 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
     geodetic = (
         None
         if origin is None
-        else local_to_geodetic(np.concatenate([pos, heights[..., None]], axis=-1), origin)
+        else map_to_geodetic(np.concatenate([pos, heights[..., None]], axis=-1), origin)
     )
     for i, t_rel in enumerate(t_gps):
         for j, target in enumerate(scenario.references):

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from errxfer.schemas.scenario import Scenario, SensorSpec, TargetSpec
-from errxfer.services.core.frames import geodetic_to_local, local_to_geodetic
+from errxfer.services.core.frames import geodetic_to_local, map_to_geodetic
 from errxfer.services.core.geometry import cartesian_to_polar, per_channel
 from errxfer.services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
 from errxfer.services.sites import geodetic_site
@@ -246,9 +246,10 @@ def positions_at(scenario: Scenario, t_s: Array) -> Array:
 
 def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Array:
     """Common-frame positions (..., 3) in the radar's own east-north-up frame: the site
-    subtracted, or, with a geodetic origin, through WGS-84 into the site's tangent plane."""
+    subtracted, or, with a geodetic origin, from the map (`frames.map_to_geodetic`: heights above
+    the ellipsoid) through WGS-84 into the site's tangent plane."""
     s = sensor.site
     if scenario.feed.gps_origin is None:
         return p_m - np.array([s.x_m, s.y_m, s.z_m])
-    lat, lon, alt = np.moveaxis(local_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0)
+    lat, lon, alt = np.moveaxis(map_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0)
     return geodetic_to_local(lat, lon, alt, geodetic_site(scenario, sensor))

@@ -69,7 +69,7 @@ from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings, StrictSettings
-from errxfer.services.core.frames import local_to_geodetic
+from errxfer.services.core.frames import map_to_geodetic
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
     Channel,
@@ -438,7 +438,7 @@ class ViewerService(Service):
                 self._label(name, kind, xy[-1])
             if origin is not None:
                 ground = np.column_stack([xy, np.zeros(len(xy))])
-                lat_lon = local_to_geodetic(ground, origin)[:, :2]
+                lat_lon = map_to_geodetic(ground, origin)[:, :2]
                 rec.log(
                     f"geo/{kind}/{name}",
                     rr.GeoPoints(lat_lon=lat_lon, radii=POINT, colors=COLOURS.get(kind)),

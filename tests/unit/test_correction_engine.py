@@ -398,9 +398,18 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
 
     path = Path(__file__).parent / "data" / "snapshot-format1-bias-model.json"
     scenario = GEODETIC_3D.model_copy(update={"steps": 12})
-    messages = [m for m in feed(scenario, seed=5) if isinstance(m, RadarPlot | GpsFix)]
+    # the feed the file was written from (the simulator's of then, its heights above the origin's
+    # tangent plane), kept beside it, and its site (then 1e-9 m from today's): today's simulator
+    # puts heights above the ellipsoid
+    kinds: dict[str, type[RadarPlot] | type[GpsFix]] = {"RadarPlot": RadarPlot, "GpsFix": GpsFix}
+    lines = (path.parent / "snapshot-format1-feed.jsonl").read_text().splitlines()
+    messages = [kinds[m.pop("type")].model_validate(m) for m in map(json.loads, lines)]
     cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.scan == 8)
-    settings = CorrectionSettings.from_scenario(scenario)
+    settings = CorrectionSettings.from_scenario(scenario).model_copy(
+        update={
+            "geodetic_sites": {"R1": (48.00000000000001, 10.999999999999998, 500.0000000012299)}
+        }
+    )
     _, whole = run_engine(scenario, messages, settings)
 
     restored = CorrectionEngine(settings.engine_config())

@@ -1,6 +1,7 @@
 """Feeds as they arrive: 3-D radars and geodetic GPS, through the correction engine."""
 
 import numpy as np
+import pymap3d
 import pytest
 
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot, Scenario
@@ -89,13 +90,28 @@ def test_a_2d_plot_of_a_3d_radar_is_refused():
 
 
 def test_geodetic_gps_gives_the_corrections_of_local_gps():
+    """The same plots and fixes, the fixes once geodetic and once in the radar's own ENU (the
+    geodetic scenario's radar stands at the origin: its ENU is the common frame)."""
     local = Scenario.model_validate({**BASE, "sensors": [{"id": "R1", "bias": {"range_m": 80}}]})
+    origin = (52.0, 4.5, 0.0)
     geodetic = local.model_copy(
-        update={"feed": local.feed.model_copy(update={"gps_origin": (52.0, 4.5, 0.0)})}
+        update={"feed": local.feed.model_copy(update={"gps_origin": origin})}
     )
-    assert next(m for m in feed(geodetic, 4) if isinstance(m, GpsFix)).lat_deg is not None
-    _, a, _ = run(local)
-    _, b, _ = run(geodetic)
+    messages = [m for m in feed(geodetic, 4) if isinstance(m, RadarPlot | GpsFix)]
+    assert next(m for m in messages if isinstance(m, GpsFix)).lat_deg is not None
+
+    def as_local(m: RadarPlot | GpsFix) -> RadarPlot | GpsFix:
+        if isinstance(m, RadarPlot):
+            return m
+        x, y, z = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m, *origin)
+        return GpsFix(target_id=m.target_id, t_s=m.t_s, sigma_m=m.sigma_m, x_m=x, y_m=y, z_m=z)
+
+    def corrections(scenario: Scenario, stream: list) -> list[CorrectedPlot]:
+        engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+        return [p for m in stream for p in take(engine, m, 0.0)] + engine.on_tick(1e9)
+
+    a = corrections(local, [as_local(m) for m in messages])
+    b = corrections(geodetic, messages)
     assert [(p.scan, p.plot_id, p.status) for p in a] == [(p.scan, p.plot_id, p.status) for p in b]
     np.testing.assert_allclose(
         [[p.range_m, p.bearing_rad] for p in a],

@@ -38,16 +38,36 @@ def _plot(sensor: str, range_m: float, bearing_rad: float) -> RadarPlot:
     )
 
 
+def on_map(lat: float, lon: float, alt: float) -> np.ndarray:
+    """The map of ORIGIN (independent of services.core.frames): east, north of the footprint at
+    the origin's height in its tangent plane, the height above the origin's."""
+    east, north, _ = pymap3d.geodetic2enu(lat, lon, ORIGIN[2], *ORIGIN)
+    return np.array([east, north, alt - ORIGIN[2]])
+
+
+def r1_ground_point(ground_m: float, bearing_rad: float, height_m: float) -> np.ndarray:
+    """The map position of the point `ground_m` from R1 across its own tangent plane, at the
+    bearing, at a height above the ellipsoid: the site's up solved for by fixed point."""
+    up = 0.0
+    for _ in range(6):
+        point = pymap3d.enu2geodetic(
+            ground_m * np.cos(bearing_rad), ground_m * np.sin(bearing_rad), up, *R1
+        )
+        up -= point[2] - height_m
+    return on_map(*point)[:2]
+
+
 def test_the_correction_tracker_and_viewer_agree_on_a_plot_s_map_position():
-    r1_enu = np.array(pymap3d.geodetic2enu(*R1, *ORIGIN))  # independent of services.core.frames
     correction = CorrectionSettings(**SITES).engine_config()
     tracker, viewer = TrackerSettings(**SITES), ViewerSettings(**SITES)
-    for sensor, site in (("R1", r1_enu), ("R2", np.array(R2))):
+    for sensor, site in (("R1", on_map(*R1)), ("R2", np.array(R2))):
         engine_site = correction.site(sensor).local_m
         assert engine_site is not None
         np.testing.assert_allclose(engine_site, site, atol=1e-6)
         plot = _plot(sensor, 8000.0, 0.7)
         want = site[:2] + 8000.0 * np.array([np.cos(0.7), np.sin(0.7)])  # ground range
+        if sensor == "R1":  # in its own axes, 1.4 mrad from the map's, at the origin's height
+            want = r1_ground_point(8000.0, 0.7, ORIGIN[2])
         for settings in (tracker, viewer):
             np.testing.assert_allclose(settings.measurement(plot)[0], want, atol=1e-6)
     assert correction.site("R1").geodetic == R1
@@ -56,7 +76,8 @@ def test_the_correction_tracker_and_viewer_agree_on_a_plot_s_map_position():
 def test_a_geodetic_fix_is_drawn_through_the_origin_and_refused_without_one():
     lat, lon, alt = pymap3d.enu2geodetic(1200.0, -800.0, 300.0, *ORIGIN)
     fix = GpsFix(target_id="T1", t_s=0.0, sigma_m=5.0, lat_deg=lat, lon_deg=lon, alt_m=alt)
-    assert ViewerSettings(**SITES).fix_xy(fix) == pytest.approx((1200.0, -800.0), abs=1e-6)
+    xy = tuple(on_map(lat, lon, alt)[:2])  # its footprint's: 7 cm in from the tangent plane's
+    assert ViewerSettings(**SITES).fix_xy(fix) == pytest.approx(xy, abs=1e-6)
     with pytest.raises(Exception, match="no_origin"):
         ViewerSettings().fix_xy(fix)
 
