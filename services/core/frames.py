@@ -239,6 +239,40 @@ def plot_on_map(
     return xy[0], cov
 
 
+REFRACTION_K = 4.0 / 3.0  # the standard atmosphere's rays: straight over an Earth 4/3 as large
+MEAN_RADIUS_M = 6_371_008.8  # WGS-84's mean radius
+
+
+def beyond_horizon(
+    site: tuple[float, float, float],
+    lat_deg: ArrayLike,
+    lon_deg: ArrayLike,
+    alt_m: ArrayLike,
+    k: float = REFRACTION_K,
+) -> NDArray[np.bool_]:
+    """Whether points are hidden from a radar at a geodetic site by the Earth's bulge. On the
+    effective sphere of radius kR (the 4/3 Earth: the atmosphere bends a ray down by 1/4 of the
+    Earth's curvature, the same as straight rays over an Earth 4/3 as large) a point a central
+    angle γ from the site (between their normals; the ground distance Rγ is kept, so the
+    effective sphere's angle is γ/k) is seen while
+
+        γ/k ≤ acos(kR/(kR + h_s)) + acos(kR/(kR + h_t)),
+
+    each term a height's horizon: a 40 m antenna sees FL350 out to 451 km and 3 km to 251 km
+    (straight rays, k = 1: 391 and 218 km). Heights above the ellipsoid (below 0 taken as 0)."""
+    radius = k * MEAN_RADIUS_M
+    lat, lon, alt = np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (lat_deg, lon_deg, alt_m))
+    )
+    cos_gamma = np.sum(_normal(lat, lon) * _normal(site[0], site[1]), axis=-1)
+    gamma = np.arccos(np.clip(cos_gamma, -1.0, 1.0))
+
+    def reach(h: ArrayLike) -> Array:
+        return np.arccos(radius / (radius + np.maximum(h, 0.0)))
+
+    return np.asarray(gamma / k > reach(site[2]) + reach(alt))
+
+
 @dataclass(frozen=True)
 class Site:
     """Where a radar stands: in the common local frame, geodetically, or both.

@@ -3,7 +3,8 @@
 Per sensor and scan k at t_k = start + k·Δt: one RadarPlot per target (the core's measurement
 model, `scenario.simulate`), each present with probability `detection_probability` (Pd), and
 Poisson(`clutter_per_scan`) clutter plots without a target_id, uniformly within
-`clutter_radius_m` of a random target; the scan's plots in a random order. A `rotating` radar
+`clutter_radius_m` of a random target; the scan's plots in a random order. A geodetic
+scenario's target below the radar's horizon (the 4/3 Earth) has no plot. A `rotating` radar
 stamps each plot at its detection time within the scan, when its beam (clockwise from north)
 passes the plot, the target measured there (`detection_times`); else every plot at t_k. A 2-D
 radar's range is the slant range when the scenario has heights (the GPS fixes then carry one),
@@ -28,6 +29,7 @@ from errxfer.services.simulator.scenario import (
     detection_times,
     has_height,
     heights_at,
+    hidden,
     positions_at,
     radar_polar,
     reference_indices,
@@ -66,10 +68,10 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         if scenario.feed.rotating:
             t_plot, z_all, height = _rotated(scenario, sensor, m, n, slant)
         pd = scenario.feed.detection_probability
-        detected = np.ones(height.shape, dtype=bool)
+        detected = ~hidden(scenario, sensor, t_plot - sensor.bias.time_offset_s)
         if pd < 1.0:  # its own draws: a feed with Pd = 1 stays as it was
             pd_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1 << 20, j)))
-            detected = pd_rng.uniform(size=height.shape) < pd
+            detected &= pd_rng.uniform(size=height.shape) < pd
         for k, t_rel in enumerate(m.t_s):
             plots: list[tuple[np.ndarray, str | None, float | None, float]] = [
                 (z_all[k, i], tg.id, float(height[k, i]) if mode_c else None, t_plot[k, i])

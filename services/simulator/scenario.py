@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from errxfer.schemas.scenario import Scenario, SensorSpec, TargetSpec
-from errxfer.services.core.frames import geodetic_to_local, map_to_geodetic
+from errxfer.services.core.frames import beyond_horizon, geodetic_to_local, map_to_geodetic
 from errxfer.services.core.geometry import cartesian_to_polar, per_channel
 from errxfer.services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
 from errxfer.services.sites import geodetic_site
@@ -253,3 +253,12 @@ def relative_to_site(scenario: Scenario, sensor: SensorSpec, p_m: Array) -> Arra
         return p_m - np.array([s.x_m, s.y_m, s.z_m])
     lat, lon, alt = np.moveaxis(map_to_geodetic(p_m, scenario.feed.gps_origin), -1, 0)
     return geodetic_to_local(lat, lon, alt, geodetic_site(scenario, sensor))
+
+
+def hidden(scenario: Scenario, sensor: SensorSpec, t_s: Array) -> NDArray[np.bool_]:
+    """(K, T): whether each target, at its own times t[:, i], is below the radar's horizon (the
+    4/3 Earth, `frames.beyond_horizon`): never on a flat scenario's map, which has no Earth."""
+    if scenario.feed.gps_origin is None:
+        return np.zeros(np.shape(t_s), dtype=bool)
+    where = map_to_geodetic(positions_at(scenario, t_s), scenario.feed.gps_origin)
+    return beyond_horizon(geodetic_site(scenario, sensor), *np.moveaxis(where, -1, 0))

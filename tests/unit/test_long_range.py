@@ -301,3 +301,35 @@ def test_the_tracker_s_tracks_at_long_range_are_where_their_targets_fly_and_as_s
             )
             nees.append(float(err @ np.linalg.solve(np.asarray(state.covariance), err)))
     assert 2.8 < np.mean(nees) < 5.2
+
+
+def test_a_target_below_the_radar_s_horizon_has_no_plot():
+    """A target at 3 km (above the ellipsoid; the origin is at 500 m) flying out from 200 to
+    300 km of a 40 m antenna: seen to its 4/3-Earth
+    horizon, √(2kR·40) + √(2kR·3000) = 251 km, and not beyond (the simulator plotted it through
+    the Earth); one at FL350 beside it, its horizon 451 km, is seen throughout."""
+    radius = 4 / 3 * 6_371_008.8
+    horizon = np.sqrt(2 * radius * 40.0) + np.sqrt(2 * radius * 3000.0)
+    scenario = Scenario.model_validate(
+        {
+            "steps": 60,
+            "dt_s": 10.0,
+            "targets": [
+                {"id": "T1", "reference": True, "start_m": [0, 150e3], "altitude_m": 3000.0},
+                {"id": "LOW", "start_m": [2e5, 0], "velocity_mps": [170, 0], "altitude_m": 2500.0},
+                {
+                    "id": "HIGH",
+                    "start_m": [0, 2e5],
+                    "velocity_mps": [0, 170],
+                    "altitude_m": FL350 - 500,
+                },
+            ],
+            "sensors": [{"id": "R1", "site": {"z_m": 40.0 - ORIGIN[2]}}],
+            "feed": {"gps_origin": ORIGIN},
+        }
+    )
+    plots = [m for m in feed(scenario, seed=2) if isinstance(m, RadarPlot)]
+    low = [2e5 + 170 * p.t_s for p in plots if p.target_id == "LOW"]
+    assert horizon == pytest.approx(251e3, abs=1e3)
+    assert max(low) < horizon and max(low) > horizon - 2e3
+    assert len([p for p in plots if p.target_id == "HIGH"]) == 60
