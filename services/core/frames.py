@@ -60,7 +60,8 @@ def local_to_geodetic(enu_m: ArrayLike, origin: tuple[float, float, float]) -> A
     return np.stack(out, axis=-1).astype(np.float64)
 
 
-NEWTON_STEPS = 5  # `_at_height`: from the tangent plane, 12.5 km off at 400 km, to below 1e-6 m
+NEWTON_STEPS = 2  # `_at_height`, from a sphere's answer (40 m off at 400 km) to 1e-9 m
+MEAN_RADIUS_M = 6_371_008.8  # WGS-84's mean radius
 
 
 def _normal(lat_deg: ArrayLike, lon_deg: ArrayLike) -> Array:
@@ -83,24 +84,29 @@ def _enu_axes(lat_deg: float, lon_deg: float) -> Array:
     )
 
 
-def _at_height(point, tangent, start: Array, height: ArrayLike) -> Array:  # type: ignore[no-untyped-def]
-    """The point (..., 3), ECEF, of a curve `point`(s) at the ellipsoidal `height`: Newton on
-    f(s) = h(point(s)) - height, f'(s) = n·tangent(s) (n the ellipsoid's normal there, as the
-    height's gradient is), from `start`. f is nearly linear (f' the cosine of the small angle
-    between the curve and the normal), so each step squares a relative error of about d/R: from
-    12.5 km off at 400 km, 5e-7 m after three steps. Raises ValueError where the curve does not
-    reach the height."""
+def _at_height(point, tangent, start: Array, height: ArrayLike) -> tuple[Array, ...]:  # type: ignore[no-untyped-def]
+    """The point (..., 3), ECEF, of a curve `point`(s) at the ellipsoidal `height`, and its
+    latitude, longitude and height: Newton on f(s) = h(point(s)) - height, f'(s) = n·tangent(s)
+    (n the ellipsoid's normal there, the height's gradient), from `start`. f is nearly linear
+    (f' the cosine of the small angle between the curve and the normal; f'' about γ/R, γ the
+    angle from the curve's start), so each step takes an error e to about γe²/R: from 40 m
+    at 400 km, 5e-8 m after one step and rounding (1e-9 m) after two, to 1200 km. Raises
+    ValueError where the curve does not reach the height."""
     s = np.asarray(start, dtype=np.float64)
-    for _ in range(NEWTON_STEPS):
+    for step in range(NEWTON_STEPS + 1):
         p = point(s)
         lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
-        slope = np.sum(_normal(lat, lon) * tangent(s), axis=-1)
-        s = s - (alt - height) / slope
-    p = point(s)
-    miss = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])[2] - height
-    if not np.all(np.abs(miss) < 1e-3):
+        if step < NEWTON_STEPS:
+            s = s - (alt - height) / np.sum(_normal(lat, lon) * tangent(s), axis=-1)
+    if not np.all(np.abs(alt - height) < 1e-3):
         raise ValueError(f"no point of the line of sight at height {np.max(height):.0f} m")
-    return p
+    return p, lat, lon, alt
+
+
+def _footprint_on_map(foot_ecef: Array, origin: tuple[float, float, float]) -> Array:
+    """A footprint (a point at the origin's height), ECEF (..., 3) -> its map (x, y) (..., 2):
+    its east and north in the tangent plane at the origin."""
+    return (foot_ecef - geodetic_to_ecef(*origin)) @ _enu_axes(origin[0], origin[1])[:2].T
 
 
 def geodetic_to_map(
@@ -112,24 +118,25 @@ def geodetic_to_map(
     lat, lon, alt = np.broadcast_arrays(
         *(np.asarray(v, dtype=np.float64) for v in (lat_deg, lon_deg, alt_m))
     )
-    out = geodetic_to_local(lat, lon, np.full(alt.shape, origin[2]), origin)
-    out[..., 2] = alt - origin[2]
-    return out
+    foot = geodetic_to_ecef(lat, lon, np.full(alt.shape, origin[2]))
+    return np.concatenate([_footprint_on_map(foot, origin), (alt - origin[2])[..., None]], axis=-1)
 
 
 def map_to_geodetic(xyh_m: ArrayLike, origin: tuple[float, float, float]) -> Array:
     """The map (x, y, h) (..., 3) of a geodetic origin -> WGS-84 (lat, lon, alt) (..., 3): the
     footprint is the point of the tangent plane's vertical at (x, y) at the origin's height h₀
-    (`_at_height` along that vertical), and the point is h above it, at h₀ + h."""
+    (`_at_height` along that vertical, from where a sphere of the mean radius meets it), and the
+    point is h above it, at h₀ + h."""
     p = np.asarray(xyh_m, dtype=np.float64)
     axes, o = _enu_axes(origin[0], origin[1]), geodetic_to_ecef(*origin)
     plane = o + p[..., :1] * axes[0] + p[..., 1:2] * axes[1]
+    radius = MEAN_RADIUS_M + origin[2]
+    drop = np.sqrt(np.maximum(radius**2 - p[..., 0] ** 2 - p[..., 1] ** 2, 0.0)) - radius
 
     def vertical(z: Array) -> Array:
         return plane + z[..., None] * axes[2]
 
-    foot = _at_height(vertical, lambda z: axes[2], np.zeros(p.shape[:-1]), origin[2])
-    lat, lon, _ = pymap3d.ecef2geodetic(foot[..., 0], foot[..., 1], foot[..., 2])
+    _, lat, lon, _ = _at_height(vertical, lambda z: axes[2], drop, origin[2])
     return np.stack([lat, lon, origin[2] + p[..., 2]], axis=-1).astype(np.float64)
 
 
@@ -152,6 +159,7 @@ def _plot_points(
     vertical plane of bearing θ), "ground" r the site's horizontal range (the height solved for
     along the site's vertical at that ground point)."""
     axes, s = _enu_axes(site[0], site[1]), geodetic_to_ecef(*site)
+    radius = MEAN_RADIUS_M + site[2]  # a sphere's answer to start Newton from
     r, theta = q[..., 0], q[..., 1]
     c, si = np.cos(theta)[..., None], np.sin(theta)[..., None]
     level = c * axes[0] + si * axes[1]  # the bearing's horizontal unit vector, ECEF
@@ -161,10 +169,9 @@ def _plot_points(
     else:
         height = origin[2] + q[..., 2]
         if mode == "slant":
-            radius = 6378137.0 + site[2]  # a sphere's elevation to start Newton from
             sin_phi = ((radius + height - site[2]) ** 2 - radius**2 - r**2) / (2 * r * radius)
             if not np.all(np.abs(sin_phi) < 1.0):
-                raise ValueError(f"slant range {r.max()} m does not reach the height {height} m")
+                raise ValueError(f"slant range {r[0]:.0f} m does not reach {height[0]:.0f} m up")
 
             def circle(phi: Array) -> Array:
                 ph = phi[..., None]
@@ -174,17 +181,19 @@ def _plot_points(
                 ph = phi[..., None]
                 return r[..., None] * (np.cos(ph) * axes[2] - np.sin(ph) * level)
 
-            p = _at_height(circle, along, np.arcsin(sin_phi), height)
+            p, lat, lon, alt = _at_height(circle, along, np.arcsin(sin_phi), height)
         else:
             ground = s + r[..., None] * level
-            p = _at_height(
+            p, lat, lon, alt = _at_height(
                 lambda z: ground + z[..., None] * axes[2],
                 lambda z: axes[2],
-                height - site[2] - r**2 / (2 * 6378137.0),
+                height - site[2] - r**2 / (2 * radius),
                 height,
             )
-    lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
-    return geodetic_to_map(lat, lon, alt, origin)[..., :2]
+    if mode == "3d":
+        lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
+    # a height is along the normal: the footprint is that far below the point
+    return _footprint_on_map(p - (alt - origin[2])[..., None] * _normal(lat, lon), origin)
 
 
 def plot_on_map(
@@ -240,7 +249,6 @@ def plot_on_map(
 
 
 REFRACTION_K = 4.0 / 3.0  # the standard atmosphere's rays: straight over an Earth 4/3 as large
-MEAN_RADIUS_M = 6_371_008.8  # WGS-84's mean radius
 
 
 def beyond_horizon(

@@ -333,3 +333,25 @@ def test_a_target_below_the_radar_s_horizon_has_no_plot():
     assert horizon == pytest.approx(251e3, abs=1e3)
     assert max(low) < horizon and max(low) > horizon - 2e3
     assert len([p for p in plots if p.target_id == "HIGH"]) == 60
+
+
+def test_a_slant_range_that_cannot_meet_its_height_is_refused():
+    """5 km of slant range cannot climb to 10 km: refused `out_of_range`, as the flat
+    projection refuses a slant range shorter than the height."""
+    from errxfer.schemas.codec import Refused
+
+    sites = MapSites(geodetic_sites={"R1": SITES[1]}, gps_origin=ORIGIN)
+    plot = RadarPlot(
+        sensor_id="R1",
+        scan=0,
+        plot_id=0,
+        t_s=0.0,
+        range_m=5e3,
+        bearing_rad=0.3,
+        sigma_range_m=50.0,
+        sigma_bearing_rad=1e-3,
+        altitude_m=10_000.0,
+    )
+    with pytest.raises(Refused) as exc:
+        sites.measurement(plot)
+    assert exc.value.reason == "out_of_range"
