@@ -102,9 +102,19 @@ class Sites(BaseSettings):
         return tuple(geodetic_to_map(*geodetic, self.gps_origin).tolist())
 
     def site(self, sensor_id: str) -> Site:
-        """The core's site of a sensor (the common frame's origin when nothing is given)."""
+        """The core's site of a sensor (the common frame's origin when nothing is given). With a
+        `gps_origin` the common frame is its map: a site given only locally stands where the map
+        says (`map_to_geodetic`), and every site takes the map's fixes through WGS-84."""
         local, geodetic = self.local_site(sensor_id), self.geodetic_sites.get(sensor_id)
-        return Site() if local is None and geodetic is None else Site(local, geodetic)
+        origin = self.gps_origin
+        if origin is None:
+            return Site() if local is None and geodetic is None else Site(local, geodetic)
+        if geodetic is None:
+            given = np.zeros(3)
+            given[: len(local or ())] = local or ()
+            lat, lon, alt = map_to_geodetic(given, origin).tolist()
+            geodetic = (lat, lon, alt)
+        return Site(local or (0.0, 0.0, 0.0), geodetic, origin)
 
     def core_sites(self) -> dict[str, Site]:
         """Every sensor given a site, as the core's sites."""
@@ -158,7 +168,7 @@ class MapSites(Sites):
             altitude, sigma = self.default_altitude_m, self.sigma_default_altitude_m
         else:
             altitude, sigma = plot.altitude_m, self.sigma_altitude_m
-        geodetic = self.geodetic_sites.get(plot.sensor_id)
+        geodetic = self.site(plot.sensor_id).geodetic
         slant = plot.sensor_id not in self.ground_range
         try:
             if geodetic is not None and self.gps_origin is not None:

@@ -286,11 +286,16 @@ class Site:
     """Where a radar stands: in the common local frame, geodetically, or both.
 
     `local_m` is (x, y) or (x, y, z) in the common frame; `geodetic` is (lat_deg, lon_deg, alt_m).
-    A fix is usable for the site only in a frame the site is given in.
+    A fix is usable for the site only in a frame the site is given in. With `map_origin` (the
+    common frame's geodetic origin: the common frame is then its map, `geodetic_to_map`) and
+    `geodetic`, a local fix reaches the site's ENU through the map and WGS-84, not by
+    subtracting `local_m`: the site's north is Δλ·sin φ from the map's (3.5 mrad 20 km east of an
+    origin at 48°N) and its horizontal plane tilts from the map's by its distance over R.
     """
 
     local_m: tuple[float, ...] | None = (0.0, 0.0, 0.0)
     geodetic: tuple[float, float, float] | None = None
+    map_origin: tuple[float, float, float] | None = None
     # local_m as (x, y, z), z 0 when not given: what `local` subtracts, made once
     _origin: Array | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -314,15 +319,31 @@ class Site:
             lat, lon, alt = self.geodetic
             enu = pymap3d.ecef2enu(p[..., 0], p[..., 1], p[..., 2], lat, lon, alt)
             return np.stack(enu, axis=-1).astype(np.float64)
+        if self.map_origin is not None and self.geodetic is not None:
+            # an unknown height (NaN) stays unknown: the point taken at the origin's height
+            known = np.isfinite(p[..., 2])
+            ground = p.copy()
+            ground[..., 2] = np.where(known, p[..., 2], 0.0)
+            ecef = geodetic_to_ecef(*np.moveaxis(map_to_geodetic(ground, self.map_origin), -1, 0))
+            enu = Site(geodetic=self.geodetic).local(ecef, Frame.ECEF)
+            enu[..., 2] = np.where(known, enu[..., 2], np.nan)
+            return enu
         if self._origin is None:
             raise ValueError("a fix in the local frame needs the site's local position")
         return p - self._origin
 
-    def local_velocity(self, v: ArrayLike, frame: Frame) -> Array:
-        """A velocity (..., 3) in `frame` -> the site's ENU axes."""
+    def local_velocity(self, v: ArrayLike, frame: Frame, at: ArrayLike | None = None) -> Array:
+        """A velocity (..., 3) in `frame` -> the site's ENU axes; a local velocity of a site on
+        a map (`map_origin`) at its position `at` (..., 3), the map's axes turning from place to
+        place: (local(at + v·τ) - local(at - v·τ))/2τ, τ = 1 s (its error v³τ²/R², µm/s)."""
         u = np.asarray(v, dtype=np.float64)
         if frame is not Frame.ECEF:
-            return u
+            if self.map_origin is None or self.geodetic is None:
+                return u
+            if at is None:
+                raise ValueError("a local velocity on a geodetic map needs its position")
+            here = np.asarray(at, dtype=np.float64)
+            return (self.local(here + u, frame) - self.local(here - u, frame)) / 2.0
         if self.geodetic is None:
             raise ValueError("a geodetic fix needs the site's geodetic position")
         lat, lon, _ = self.geodetic

@@ -290,7 +290,7 @@ class ReferenceFinder:
             for j, i in enumerate(kept):
                 vi = velocities[i]
                 if vi is not None:
-                    v[j] = site.local_velocity(vi, frames[i])
+                    v[j] = site.local_velocity(vi, frames[i], table[j, :3])
             rate = polar_rate(p, v[:, :dims])[:, :channels]
             rate[[velocities[i] is None for i in kept]] = 0.0
         reference = Reference(z, sigma, p, table[:, 3], rate, table[:, 4])

@@ -355,3 +355,27 @@ def test_a_slant_range_that_cannot_meet_its_height_is_refused():
     with pytest.raises(Refused) as exc:
         sites.measurement(plot)
     assert exc.value.reason == "out_of_range"
+
+
+@pytest.mark.parametrize("given", ["geodetic", "local"])
+def test_a_local_fix_on_a_geodetic_map_reaches_a_site_s_own_frame(given):
+    """A fix in the common frame of a `gps_origin` (its map) seen from a site 20 km east of the
+    origin, given geodetically or by its map position: its ENU is the closed forms' (subtracting
+    the site's map position put it in the map's axes, 3.5 mrad from the site's: 81 m of range,
+    3.5 mrad of bearing and 7.9 mrad of elevation at 100 km), its velocity turned with it."""
+    from errxfer.services.correction.settings import CorrectionSettings
+
+    lat, lon = off_map(20e3, 0.0)
+    site = (lat, lon, ORIGIN[2] + 40.0)
+    where: dict[str, object] = {"gps_origin": ORIGIN}
+    if given == "geodetic":
+        where["geodetic_sites"] = {"R1": site}
+    else:
+        where["sites"] = {"R1": (20e3, 0.0, 40.0)}
+    core = CorrectionSettings.model_validate(where).engine_config().site("R1")
+    fix = np.array([20e3, 100e3, 10_000.0])
+    point = ecef(*off_map(*fix[:2]), ORIGIN[2] + fix[2])
+    np.testing.assert_allclose(core.local(fix, Frame.LOCAL), enu(point, site), rtol=0, atol=1e-6)
+    ahead, behind = (ecef(*off_map(fix[0] + d, fix[1]), ORIGIN[2] + fix[2]) for d in (200, -200))
+    v = core.local_velocity(np.array([200.0, 0.0, 0.0]), Frame.LOCAL, fix)
+    np.testing.assert_allclose(v, (enu(ahead, site) - enu(behind, site)) / 2, rtol=0, atol=1e-4)

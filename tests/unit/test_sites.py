@@ -45,13 +45,25 @@ def on_map(lat: float, lon: float, alt: float) -> np.ndarray:
     return np.array([east, north, alt - ORIGIN[2]])
 
 
-def r1_ground_point(ground_m: float, bearing_rad: float, height_m: float) -> np.ndarray:
-    """The map position of the point `ground_m` from R1 across its own tangent plane, at the
-    bearing, at a height above the ellipsoid: the site's up solved for by fixed point."""
+def off_map(x: float, y: float, h: float) -> tuple[float, float, float]:
+    """The WGS-84 point of a map position, by fixed point on `on_map`."""
+    lat, lon, _ = pymap3d.enu2geodetic(x, y, 0.0, *ORIGIN)
+    for _ in range(8):
+        east, north, _ = on_map(lat, lon, 0.0)
+        lat, lon, _ = pymap3d.enu2geodetic(x - east, y - north, 0.0, lat, lon, ORIGIN[2])
+        lat, lon = float(lat), float(lon)
+    return lat, lon, ORIGIN[2] + h
+
+
+def ground_point(
+    site: tuple[float, float, float], ground_m: float, bearing_rad: float, height_m: float
+) -> np.ndarray:
+    """The map position of the point `ground_m` from a site across its own tangent plane, at
+    the bearing, at a height above the ellipsoid: the site's up solved for by fixed point."""
     up = 0.0
     for _ in range(6):
         point = pymap3d.enu2geodetic(
-            ground_m * np.cos(bearing_rad), ground_m * np.sin(bearing_rad), up, *R1
+            ground_m * np.cos(bearing_rad), ground_m * np.sin(bearing_rad), up, *site
         )
         up -= point[2] - height_m
     return on_map(*point)[:2]
@@ -65,9 +77,9 @@ def test_the_correction_tracker_and_viewer_agree_on_a_plot_s_map_position():
         assert engine_site is not None
         np.testing.assert_allclose(engine_site, site, atol=1e-6)
         plot = _plot(sensor, 8000.0, 0.7)
-        want = site[:2] + 8000.0 * np.array([np.cos(0.7), np.sin(0.7)])  # ground range
-        if sensor == "R1":  # in its own axes, 1.4 mrad from the map's, at the origin's height
-            want = r1_ground_point(8000.0, 0.7, ORIGIN[2])
+        # in its own axes (R1's 1.4 mrad from the map's), at the origin's height
+        where = R1 if sensor == "R1" else off_map(*R2)
+        want = ground_point(where, 8000.0, 0.7, ORIGIN[2])
         for settings in (tracker, viewer):
             np.testing.assert_allclose(settings.measurement(plot)[0], want, atol=1e-6)
     assert correction.site("R1").geodetic == R1
