@@ -264,10 +264,10 @@ def test_a_projected_plot_s_covariance_covers_its_error_at_400_km():
 
 def test_the_tracker_s_tracks_at_long_range_are_where_their_targets_fly_and_as_sure_as_they_say():
     """Raw plots of a 2-D radar 150 km from the map's origin (40 m, 0.5 mrad, Mode C) at
-    110-310 km through the map and the tracker: each track's NEES (x, vx, y, vy) against the
-    truth, over 8 seeds and the scans after the first five, is near 4 (3.7 over 48 seeds, as a
-    flat scenario's; the flat projection in the site's axes, 1.1° from the map's, made it
-    thousands)."""
+    200-365 km through the map and the tracker: each track's NEES (x, vx, y, vy) against the
+    truth, over 8 seeds and the scans after the first five, is near 4 (3.6-3.8 over 48 seeds,
+    as a flat scenario's; the flat projection in the site's axes, 1.0° from the map's, made it
+    15 000-16 700, the tracks 3-6 km off)."""
     nees: list[float] = []
     for seed in range(8):
         scenario = long_range(
