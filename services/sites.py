@@ -22,6 +22,7 @@ ellipsoid, the heights above it), as the flat projection is 100 m to km off at 4
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated
 
 import numpy as np
@@ -110,10 +111,7 @@ class Sites(BaseSettings):
         if origin is None:
             return Site() if local is None and geodetic is None else Site(local, geodetic)
         if geodetic is None:
-            given = np.zeros(3)
-            given[: len(local or ())] = local or ()
-            lat, lon, alt = map_to_geodetic(given, origin).tolist()
-            geodetic = (lat, lon, alt)
+            geodetic = _on_the_earth(local or (0.0, 0.0, 0.0), origin)
         return Site(local or (0.0, 0.0, 0.0), geodetic, origin)
 
     def core_sites(self) -> dict[str, Site]:
@@ -138,6 +136,18 @@ class Sites(BaseSettings):
         assert fix.alt_m is not None
         east, north, _ = geodetic_to_map(fix.lat_deg, fix.lon_deg, fix.alt_m, self.gps_origin)
         return float(east), float(north)
+
+
+@functools.lru_cache(maxsize=4096)
+def _on_the_earth(
+    local: tuple[float, ...], origin: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """A site's map position (x, y[, z]) -> its WGS-84 position (`map_to_geodetic`), made once
+    for each site (a plot's projection asks for it)."""
+    given = np.zeros(3)
+    given[: len(local)] = local
+    lat, lon, alt = map_to_geodetic(given, origin).tolist()
+    return (lat, lon, alt)
 
 
 class MapSites(Sites):
