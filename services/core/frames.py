@@ -23,6 +23,7 @@ degrees: `to_bearing` and `from_bearing` convert either way for each `AzimuthCon
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -84,7 +85,12 @@ def _enu_axes(lat_deg: float, lon_deg: float) -> Array:
     )
 
 
-def _at_height(point, tangent, start: Array, height: ArrayLike) -> tuple[Array, ...]:  # type: ignore[no-untyped-def]
+def _at_height(
+    point: Callable[[Array], Array],
+    tangent: Callable[[Array], Array],
+    start: Array,
+    height: ArrayLike,
+) -> tuple[Array, Array, Array, Array]:
     """The point (..., 3), ECEF, of a curve `point`(s) at the ellipsoidal `height`, and its
     latitude, longitude and height: Newton on f(s) = h(point(s)) - height, f'(s) = n·tangent(s)
     (n the ellipsoid's normal there, the height's gradient), from `start`. f is nearly linear
