@@ -1,13 +1,14 @@
 """The correction's state on disk: written atomically, read back at start-up.
 
 The state worth keeping across a restart is each sensor's calibration, last update, closed scans,
-reference, counters, trust level per reference, clock epochs and α fit, and each reference's GPS
-history and epochs; scans still open are not kept (a graceful stop flushes them first). Every
-piece of it is a frozen dataclass or a named tuple of arrays, numbers and enums, written and
-read by one codec (`plain`, `from_plain`) that its own field types drive. The document is format 2;
-format 1 (one trust level per sensor, before several references) is read too, its level taken
-as each reference's; a trust level from before it had a trend (a forgotten mean) is read as a
-level with no trend.
+reference, counters, trust gate per reference (its level, its run of refusals in progress: a
+restart during a spoof must not take the spoofed reference back), clock epochs and α fit, and
+each reference's GPS history and epochs; scans still open are not kept (a graceful stop flushes
+them first). Every piece of it is a frozen dataclass or a named tuple of arrays, numbers and
+enums, written and read by one codec (`plain`, `from_plain`) that its own field types drive. The
+document is format 2; format 1 (one trust level per sensor, before several references) is read
+too, its level taken as each reference's; a trust level from before it had a trend (a forgotten
+mean) is read as a level with no trend.
 
 The file is `{state_dir}/correction-{instance}.json`; it is written to a temporary file beside it,
 flushed to disk, and renamed over the old one, so that a crash (even SIGKILL) leaves either the
@@ -106,6 +107,8 @@ def export_state(engine: CorrectionEngine) -> dict[str, Any]:
                 "last_reference": rec.last_reference,
                 "counters": dict(rec.counters),
                 "trust": {ref: plain(level) for ref, level in rec.trust.items()},
+                "refused": {ref: list(run) for ref, run in rec.refused.items()},
+                "untrusted": dict(rec.untrusted),
                 "epochs": plain(rec.source.epochs),
                 "alpha_fit": None if rec.alpha_fit is None else plain(rec.alpha_fit),
             }
@@ -129,7 +132,7 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
         raise ValueError(f"snapshot of references {got}, not {wanted}")
     template = type(cal.init((2,)))
     for sid, s in doc["sensors"].items():
-        _check_sensor(sid, s, cal)
+        _check_sensor(sid, s, cal, doc["format"])
         state = SensorState(from_plain(template, s["calibration"]), s["last_update_s"])
         trust = s.get("trust")
         if not _finite([s["calibration"], trust]):
@@ -149,6 +152,9 @@ def import_state(engine: CorrectionEngine, doc: dict[str, Any]) -> None:
         if doc["format"] == 1:  # one level for the sensor: each reference's
             trust = {} if trust is None else dict.fromkeys(config.references, trust)
         rec.trust = {ref: _level(t, s["last_update_s"]) for ref, t in (trust or {}).items()}
+        if trust is not None:  # a run of refusals goes with the level it is judged by
+            rec.refused = {ref: (n, float(t)) for ref, (n, t) in s.get("refused", {}).items()}
+            rec.untrusted = dict(s.get("untrusted", {}))
         if config.fit_alpha:  # the fit kept (its pair counts are integers), or a new one
             kept = s.get("alpha_fit")
             fit = from_plain(AlphaFit, kept) if kept is not None else None
@@ -174,7 +180,7 @@ def _epoch(data: dict[str, Any]) -> Epoch:
     return from_plain(Epoch, {"scan_t_s": data["t_s"], **data})
 
 
-def _check_sensor(sid: str, s: dict[str, Any], cal: Any) -> None:
+def _check_sensor(sid: str, s: dict[str, Any], cal: Any, fmt: int) -> None:
     """A sensor's entry as `export_state` writes it, or ValueError: 2 or 3 channels, a
     calibration of the shapes a new one of the calibrator `cal` has with those channels, whole
     numbers where they are counted. A hand-edited value that is not would otherwise be taken,
@@ -195,6 +201,41 @@ def _check_sensor(sid: str, s: dict[str, Any], cal: Any) -> None:
     last = s.get("last_update_s")
     if last is not None and not isinstance(last, int | float):
         raise ValueError(f"sensor {sid}: last_update_s {last!r}, not a time")
+    _check_trust(sid, s, channels, fmt)
+
+
+def _check_trust(sid: str, s: dict[str, Any], channels: int, fmt: int) -> None:
+    """The trust gate's state as `export_state` writes it, or ValueError: each level of the
+    sensor's channels (`TrendState`'s shapes), each run of refusals a count >= 1 and the time it
+    began, each new reference's refusals a count >= 1 (format 1: one level, the sensor's). A
+    level or a run that is not would make the gate judge every later sample of the reference
+    by it."""
+    trust, refused, untrusted = s.get("trust"), s.get("refused", {}), s.get("untrusted", {})
+    if trust is not None and not isinstance(trust, dict):
+        raise ValueError(f"sensor {sid}: trust levels not by reference")
+    level = plain(TrendState.empty(channels))
+    levels = {} if trust is None else {"": trust} if fmt == 1 else trust
+    for ref, t in levels.items():
+        # (a forgotten mean's, from before the level had a trend, is read as it was)
+        if not isinstance(t, dict) or ("weight_sum" not in t and not _same_shape(t, level)):
+            raise ValueError(
+                f"sensor {sid}: reference {ref}'s trust level not of {channels} channels"
+            )
+    if not isinstance(refused, dict) or not all(
+        isinstance(run, list)
+        and len(run) == 2
+        and _count(run[0])
+        and _number(run[1])
+        and math.isfinite(run[1])
+        for run in refused.values()
+    ):
+        raise ValueError(f"sensor {sid}: runs of refusals not [count, since t_s]")
+    if not isinstance(untrusted, dict) or not all(_count(n) for n in untrusted.values()):
+        raise ValueError(f"sensor {sid}: refusals of new references not counts")
+
+
+def _count(v: Any) -> bool:
+    return type(v) is int and 1 <= v < 2**62
 
 
 def _same_shape(got: Any, want: Any) -> bool:

@@ -416,6 +416,8 @@ def test_a_format_1_snapshot_file_of_the_unsplit_engine_loads_and_continues_exac
         assert var.tolist() == pytest.approx((b / a**2).tolist(), rel=1e-12)
         assert trend.n == level["n"]
         del written["sensors"][sid]["trust"]
+        assert written["sensors"][sid].pop("refused") == {}  # (no run of refusals in format 1)
+        assert written["sensors"][sid].pop("untrusted") == {}
         sensor["alpha_fit"] = None
     for epoch in [e for s in old["sensors"].values() for e in s["epochs"]] + [
         e for epochs in old["gps_epochs"].values() for e in epochs

@@ -81,6 +81,12 @@ CASES = {
     ),
     "a count of 1.5": lambda text, doc: edited(doc, counters={"plots": 1.5}),
     "a time in words": lambda text, doc: edited(doc, last_update_s="noon"),
+    "a trust level cut short": lambda text, doc: edited(
+        doc, trust={"T1": {"t_s": 0.0, "moments": [1.0], "sums": [[0.0]], "noise": [[0.0]], "n": 1}}
+    ),
+    "a run of refusals in words": lambda text, doc: edited(doc, refused={"T1": ["3", 40.0]}),
+    "a run of refusals since never": lambda text, doc: edited(doc, refused={"T1": [3, None]}),
+    "a new reference refused 0 times": lambda text, doc: edited(doc, untrusted={"T1": 0}),
 }
 
 

@@ -114,6 +114,17 @@ def test_an_unmodelled_clock_offset_is_followed_not_locked_out(kind):
     assert "reference_untrusted" not in engine.bias_state("R1").counters
 
 
+def _jumped(scenario: Scenario, jump_m: float) -> list[RadarPlot | GpsFix]:
+    """The scenario's feed (seed 3), T1's fixes `jump_m` east from t = 40 s on."""
+    return [
+        m.model_copy(update={"x_m": (m.x_m or 0.0) + jump_m})
+        if isinstance(m, GpsFix) and m.t_s >= 40
+        else m
+        for m in feed(scenario, seed=3)
+        if isinstance(m, RadarPlot | GpsFix)
+    ]
+
+
 @pytest.mark.parametrize("jump_m", [200.0, 1000.0])
 def test_a_gps_jump_that_persists_stays_out_and_is_said(jump_m, caplog):
     """T1's fixes 200 m (10 σ of the range) or 1 km east from t = 40 s on, 160 scans: never taken
@@ -121,10 +132,7 @@ def test_a_gps_jump_that_persists_stays_out_and_is_said(jump_m, caplog):
     held out once it has been refused `trust_after` (10) times in a row: counted once, a
     warning once, and the reason says since when."""
     scenario = _clock("cumulative", offset_s=0.0, steps=200)
-    messages = [
-        m.model_copy(update={"x_m": m.x_m + jump_m}) if isinstance(m, GpsFix) and m.t_s >= 40 else m
-        for m in feed(scenario, seed=3)
-    ]
+    messages = _jumped(scenario, jump_m)
     with caplog.at_level("WARNING", logger="errxfer.services.correction.finding"):
         engine, out = _run(scenario, messages)
     after = Counter(p.status for p in out if p.t_s >= 41.0)  # (at 40 the fix before it serves)
@@ -134,3 +142,33 @@ def test_a_gps_jump_that_persists_stays_out_and_is_said(jump_m, caplog):
     assert re.search(r"1(59|60) samples in a row since t=4[01].000 s", state.dropped["T1"])
     held = [r for r in caplog.records if "in a row since" in r.getMessage()]
     assert len(held) == 1 and "10 samples in a row" in held[0].getMessage()
+
+
+def test_a_restart_during_a_gps_jump_keeps_its_run_of_refusals(tmp_path):
+    """The 200 m step of the test above, the service restarted 20 s into it (its snapshot
+    written and read back): the run of refusals, and with it the level's variance frozen at its
+    first, come back with the level, so the step stays out and the run goes on counting from
+    t=40 s, said once. Before, the snapshot kept the level but not the run: the restored gate
+    judged the step with the line's variance grown over those 20 s, took it back, and 135 of
+    the 159 plots went out corrected by it."""
+    import json
+
+    from errxfer.services.correction import snapshot
+
+    scenario = _clock("cumulative", offset_s=0.0, steps=200)
+    messages = _jumped(scenario, 200.0)
+    cut = next(i for i, m in enumerate(messages) if isinstance(m, RadarPlot) and m.t_s >= 60)
+    first, out = _run(scenario, messages[:cut])
+    doc = json.loads(json.dumps(snapshot.export_state(first)))
+    second = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+    snapshot.import_state(second, doc)
+    assert second.sensors["R1"].refused == first.sensors["R1"].refused
+    for m in messages[cut:]:
+        with contextlib.suppress(Refused):
+            out += take(second, m, now=m.t_s)
+    out += second.on_tick(now=1e9)
+    after = Counter(p.status for p in out if p.t_s >= 41.0)
+    assert after == {"bias_only": 159}
+    state = second.bias_state("R1")
+    assert re.search(r"1(59|60) samples in a row since t=4[01].000 s", state.dropped["T1"])
+    assert state.counters["reference_held_out"] == 1  # said once, not again after the restart
