@@ -360,6 +360,13 @@ class BiasState(Message):
         default_factory=dict,
         description="configured references the last scan did not use, and why",
     )
+    noise: dict[Identifier, Annotated[str, Field(max_length=500)]] = Field(
+        default_factory=dict,
+        description=(
+            "references whose errors scatter beyond (or well within) their declared sigmas,"
+            " and by how much: a declared sigma_range_m, sigma_bearing_rad or GPS sigma_m wrong"
+        ),
+    )
     alpha: Alpha | None = Field(default=None, description="α of eq. (1) in use; none: ρ fixed")
     quality: Quality | None = Field(
         default=None, description="the leave-one-out accuracy; none before a scan with two"

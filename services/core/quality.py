@@ -29,7 +29,7 @@ from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.stats import beta, chi2
 
 from errxfer.services.core.correction import (
     Correction,
@@ -38,7 +38,7 @@ from errxfer.services.core.correction import (
     Status,
     TransferConfig,
 )
-from errxfer.services.core.transfer import wrap_channels
+from errxfer.services.core.transfer import separate, wrap_channels
 
 Array = NDArray[np.float64]
 S = TypeVar("S")
@@ -185,3 +185,76 @@ def own_correction(
         nearest=loo.nearest,
     )
     return correction, loo.nearest
+
+
+# -- a reference's scatter against its declared noise -----------------------------------------
+# A feed may declare a sigma far from its real noise yet within the contract's bounds (σ_r = 5 m
+# on a radar of 50 m; a GPS of 1 m that is 20 m). The leave-one-out above needs two references;
+# one reference's own errors tell it too. Its errors δₖ (eq. (4), `reference_error`: plot less
+# GPS, of declared variance vₖ, the radar's and the GPS's) are its radar's bias plus noise; the
+# bias is the same, or slowly moving, from one sample to the next, so the successive difference
+# cancels it, and under the declared noise
+#
+#     rₖ = (δₖ - δₖ₋₁)² / (vₖ + vₖ₋₁)  ~  χ²₁   per channel            (von Neumann's)
+#
+# whatever the bias, the calibrator and its estimate (nothing here depends on them). Their
+# median over the last W samples, over the median of χ²₁, is the scale ŝ of the real variance
+# to the declared (ŝ = 100: the declared σ is ten times too small). The median, not the mean:
+# a GPS jump or a spoofed step is one large rₖ (and a persistent offset none after it), and
+# moves a median of 21 by one place; only a scatter of most of the window moves it. Its band:
+# the j-th of W order statistics of a distribution F has F(X₍ⱼ₎) ~ Beta(j, W + 1 - j), so the
+# median (j = (W + 1) / 2) lies in
+#
+#     [F⁻¹(B⁻¹((1 - p) / 2)), F⁻¹(B⁻¹((1 + p) / 2))] / F⁻¹(1/2)   (F = χ²₁, B = Beta(j, W+1-j))
+#
+# with probability p when the declared noise is right (consecutive rₖ share a sample, which
+# widens it a little: at W = 21, p = 0.99999, 5e-5 a judgement out of it instead of 1e-5,
+# Monte-Carlo). W = 21 and that p give [0.045, 5.5]: a σ off by more than a factor ~2.3 up, or
+# ~4.7 down, is seen within W + 1 samples of its start (half as many when it changes midway).
+
+
+CHI2_1_MEDIAN = 0.45493642311957283  # χ²₁'s median: erf(√(m/2)) = 1/2
+
+
+@dataclass(frozen=True, slots=True)
+class ScatterState:
+    """A reference's last error δ (n,) and its declared var v (None before one), and the
+    ratios rₖ of its last successive differences (k, n), oldest first."""
+
+    last: Array | None = None
+    last_var: Array | None = None
+    ratios: Array | None = None
+
+
+def scatter_update(state: ScatterState, delta: Array, var: Array, window: int) -> ScatterState:
+    """The reference's sample δ (n,) of declared var v (n,) taken in: rₖ of its difference from
+    the last (wrapped), the window kept to its last `window` ratios."""
+    delta = np.asarray(delta, dtype=np.float64)
+    var = np.asarray(var, dtype=np.float64)
+    if state.last is None or state.last_var is None:
+        return ScatterState(delta, var, state.ratios)
+    r = np.square(separate(delta, state.last)) / (var + state.last_var)
+    if state.ratios is None or not state.ratios.size:
+        return ScatterState(delta, var, r[None, :])
+    return ScatterState(delta, var, np.concatenate((state.ratios[-(window - 1) :], r[None, :])))
+
+
+def scatter_band(window: int, probability: float) -> tuple[float, float]:
+    """The band of ŝ (the median of `window` χ²₁ over χ²₁'s median) with `probability`, the
+    declared noise right (see above)."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"the scatter window needs an odd number of samples, got {window}")
+    j = (window + 1) // 2
+    ends = beta.ppf([(1 - probability) / 2, (1 + probability) / 2], j, window + 1 - j)
+    lo, hi = chi2.ppf(ends, 1) / CHI2_1_MEDIAN
+    return float(lo), float(hi)
+
+
+def scatter_scale(state: ScatterState, window: int) -> Array | None:
+    """ŝ per channel: the median of the last `window` (odd) ratios over χ²₁'s median; None
+    until there are that many."""
+    r = state.ratios
+    if r is None or r.shape[0] < window:
+        return None
+    mid = window // 2
+    return np.partition(r[-window:], mid, axis=0)[mid] / CHI2_1_MEDIAN

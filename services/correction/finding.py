@@ -38,6 +38,7 @@ from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
+from errxfer.services.core.quality import ScatterState, scatter_band, scatter_scale, scatter_update
 from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import separate
@@ -50,6 +51,8 @@ if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
 
 log = logging.getLogger(__name__)
+SCATTER_WINDOW = 21  # samples a reference's scatter is judged over (`quality.scatter_scale`)
+CHANNELS = ("range", "bearing", "elevation")
 
 
 def summary(reasons: list[str], most: int = 3) -> str:
@@ -115,6 +118,8 @@ class ReferenceFinder:
         # γ of the trust gate and of the association gate, per number of channels
         self._trust_gate = {n: gate_threshold(config.trust_gate_probability, n) for n in (2, 3)}
         self._gate_threshold = {n: gate_threshold(config.gate_probability, n) for n in (2, 3)}
+        # ŝ's band, its declared noise right (`quality.scatter_band`)
+        self._scatter_band = scatter_band(SCATTER_WINDOW, config.trust_gate_probability)
         # a new reference's level before its first sample: 0, of the bias prior's variance
         self._new_level_var = {
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
@@ -318,6 +323,7 @@ class ReferenceFinder:
         out: list[Used | tuple[str, str]] = []
         for i, plot in enumerate(plots):
             ref_id, t_s = plot.target_id, plot.t_s
+            self._scatter(rec, ref_id, delta[i], var_v[i])
             trust = self._trust(rec, ref_id, (innovation[i], var[i]), est[i], t_s)
             if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
@@ -416,18 +422,65 @@ class ReferenceFinder:
             return taken
         return Trust(self._held_out(rec, ref_id, t_s, d2, gate), level, est)
 
+    def _scatter(self, rec: SensorRecord, ref_id: str, delta: np.ndarray, var: np.ndarray) -> None:
+        """A reference's error δ (eq. (4)) of declared var v, taken or not, into the scatter of
+        its successive differences (`quality.scatter_update`); while the scale ŝ of its last
+        `SCATTER_WINDOW` is out of its band in a channel, the declared noise is wrong there,
+        and it is said: a warning and a counter when it goes out (`reference_noise_above_declared`
+        : the declared sigma too small, `..._below_declared`: too large), and the reason, with
+        the factor √ŝ, in the sensor's state (`SensorRecord.noise`) while it stays out.
+
+        What is done about it is to say it, not to use ŝ: the gate's and the published
+        covariance stay the declared ones. ŝ is learned from the very samples the trust gate
+        judges, so a gate widened by it is a gate a spoofer widens (add noise to a GPS, then
+        step it); and one reference's errors mix its radar's noise with its GPS's, so a scale
+        put on the radar's covariance because a GPS under-declares would make every target's
+        covariance wrong (the radar's is wrong when every reference of the sensor says so).
+        The operator corrects the feed's declaration; `quality`'s NEES, with two references,
+        says the same of the published covariance."""
+        state = scatter_update(rec.scatter.get(ref_id, ScatterState()), delta, var, SCATTER_WINDOW)
+        rec.scatter[ref_id] = state
+        scale = scatter_scale(state, SCATTER_WINDOW)
+        if scale is None:
+            return
+        lo, hi = self._scatter_band
+        out = [(CHANNELS[c], float(s)) for c, s in enumerate(scale.tolist()) if not lo <= s <= hi]
+        if not out:
+            rec.noise.pop(ref_id, None)
+            return
+        high = any(s > hi for _, s in out)
+        factors = ", ".join(f"{name} {math.sqrt(s):.3g}" for name, s in out)
+        reason = (
+            f"its errors scatter {factors} times their declared sigmas (out of"
+            f" {math.sqrt(lo):.2f}-{math.sqrt(hi):.2f} over {SCATTER_WINDOW} samples): a declared"
+            f" sigma too {'small' if high else 'large'} (the radar's if every reference says so,"
+            " else its GPS)"
+        )
+        if ref_id not in rec.noise:
+            rec.counters[f"reference_noise_{'above' if high else 'below'}_declared"] += 1
+            log.warning("sensor %s: reference %s: %s", rec.sensor_id, ref_id, reason)
+        rec.noise[ref_id] = reason
+
     def _held_out(self, rec: SensorRecord, ref_id: str, t_s: float, d2: float, gate: float) -> str:
         """Why a known reference's sample is refused; its run of refusals counted, and said once
-        it reaches `trust_after` (a warning, `reference_held_out`)."""
+        it reaches `trust_after` (a warning, `reference_held_out`). While its errors scatter
+        beyond their declared sigmas (`_scatter`) the reason says that, not a jump."""
         n, since = rec.refused.get(ref_id, (0, t_s))
         rec.refused[ref_id] = (n := n + 1, since)
-        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
+        noise = rec.noise.get(ref_id)
+        cause = "GPS jump?" if noise is None else "its declared noise?"
+        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: {cause}"
         if n < self.config.trust_after:
-            return f"{reason} not used"
+            return f"{reason} not used" + ("" if noise is None else f": {noise}")
         held = (
-            f"{reason} not used, {n} samples in a row since t={since:.3f} s: a GPS jump that"
-            " persists, or a bias the calibrator does not model (a radar clock, a range gain)"
-            " moving faster than the level follows; not taken back on its own"
+            f"{reason} not used, {n} samples in a row since t={since:.3f} s: "
+            + (
+                "a GPS jump that persists, or a bias the calibrator does not model (a radar"
+                " clock, a range gain) moving faster than the level follows"
+                if noise is None
+                else noise
+            )
+            + "; not taken back on its own"
         )
         if n == self.config.trust_after:
             rec.counters["reference_held_out"] += 1

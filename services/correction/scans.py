@@ -47,7 +47,7 @@ from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import Columns, concat
 from errxfer.schemas.messages import Quality, RadarPlot
 from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
-from errxfer.services.core.quality import QualityState
+from errxfer.services.core.quality import QualityState, ScatterState
 from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.core.trend import TrendState
 from errxfer.services.correction.plausibility import Bounds, Sample, Source
@@ -191,6 +191,11 @@ class SensorRecord:
     acquiring: dict[str, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     # per reference with one: its consecutive samples refused, and the time of the first
     refused: dict[str, tuple[int, float]] = field(default_factory=dict)
+    # per reference: its errors' successive differences against their declared variance, and
+    # while their scatter is out of its band, why (`ReferenceFinder._scatter`; not in the
+    # snapshot: W samples after a restart judge it anew)
+    scatter: dict[str, ScatterState] = field(default_factory=dict)
+    noise: dict[str, str] = field(default_factory=dict)
     source: Source = field(default_factory=Source)  # its recent clock and scan counter
     references: tuple[str, ...] = ()  # the references of its last calibrated scan
     dropped: dict[str, str] = field(default_factory=dict)  # the others of that scan, and why

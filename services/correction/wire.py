@@ -201,6 +201,7 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         parameters=parameters,
         references=list(rec.references),
         dropped=dict(rec.dropped),
+        noise=dict(rec.noise),
         alpha=alpha,
         quality=rec.quality,
     )

@@ -9,10 +9,15 @@ import pytest
 from scipy.optimize import brentq
 
 from errxfer.services.core.quality import (
+    CHI2_1_MEDIAN,
     QualityConfig,
     QualityState,
+    ScatterState,
     nees_band,
     scan_residuals,
+    scatter_band,
+    scatter_scale,
+    scatter_update,
     update,
 )
 
@@ -121,3 +126,54 @@ def test_bad_shapes_and_settings_are_refused() -> None:
         QualityConfig(window_scans=0)
     with pytest.raises(ValueError, match="probability"):
         QualityConfig(probability=1.0)
+
+
+# -- a reference's scatter against its declared noise -----------------------------------------
+def test_scatter_band_is_where_the_median_of_w_chi2_1_is_with_probability_p() -> None:
+    """P(median <= x) = P(at least j of W below x) = P(Bin(W, F(x)) >= j), F the χ²₁ CDF
+    1 - 2Q(√x) = erf(√(x/2)): at the band's ends (times χ²₁'s median) it is (1 ∓ p)/2."""
+    from scipy.stats import binom
+
+    for window, p in [(21, 0.99999), (11, 0.99), (31, 0.9999)]:
+        j, median = (window + 1) // 2, CHI2_1_MEDIAN
+        assert math.erf(math.sqrt(median / 2)) == pytest.approx(0.5, abs=1e-15)
+        for end, want in zip(scatter_band(window, p), ((1 - p) / 2, (1 + p) / 2), strict=True):
+            f = math.erf(math.sqrt(end * median / 2))
+            assert binom.sf(j - 1, window, f) == pytest.approx(want, rel=1e-9)
+    with pytest.raises(ValueError, match="odd"):
+        scatter_band(20, 0.99)
+
+
+def _scatter(errors: np.ndarray, declared: np.ndarray, window: int = 21) -> np.ndarray | None:
+    state = ScatterState()
+    for delta in errors:
+        state = scatter_update(state, delta, np.square(declared), window)
+    return scatter_scale(state, window)
+
+
+def test_scatter_is_the_real_variance_over_the_declared_whatever_the_bias() -> None:
+    """Errors of a bias (a constant, a slow ramp) plus noise 10 times the declared σ in range,
+    the declared in bearing: ŝ near 100 in range and 1 in bearing, out of the band and in it;
+    a GPS step of 50 σ in the window, and a bearing across ±π, leave ŝ in the band (the median
+    moves one place, the difference is wrapped). None until 21 differences are in."""
+    rng = np.random.default_rng(11)
+    declared = np.array([5.0, 2e-4])
+    k = np.arange(200)[:, None]
+    bias = np.array([150.0, math.pi - 1e-4]) + k * np.array([0.5, 0.0])  # 0.1 σ a sample
+    real = np.array([50.0, 2e-4])
+    errors = bias + rng.standard_normal((200, 2)) * real
+    errors[:, 1] = (errors[:, 1] + math.pi) % (2 * math.pi) - math.pi  # across ±π
+    lo, hi = scatter_band(21, 0.99999)
+    assert _scatter(errors[:21], declared) is None
+    scale = _scatter(errors, declared)
+    assert scale is not None
+    assert scale[0] > hi and 40 < scale[0] < 250  # ~100: the median of 21 is within ±60 %
+    assert lo < scale[1] < hi
+    right = bias + rng.standard_normal((200, 2)) * declared
+    right[150:, 0] += 50 * declared[0]  # a step: one large difference, then none
+    right[:, 1] = (right[:, 1] + math.pi) % (2 * math.pi) - math.pi
+    scale = _scatter(right[:160], declared)
+    assert scale is not None and np.all((lo < scale) & (scale < hi))
+    too_large = bias + rng.standard_normal((200, 2)) * declared / 10  # declared 10 times real
+    scale = _scatter(too_large, declared)
+    assert scale is not None and np.all(scale < lo)
