@@ -451,10 +451,10 @@ class ReferenceFinder:
         high = any(s > hi for _, s in out)
         factors = ", ".join(f"{name} {math.sqrt(s):.3g}" for name, s in out)
         reason = (
-            f"its errors scatter {factors} times their declared sigmas (out of"
-            f" {math.sqrt(lo):.2f}-{math.sqrt(hi):.2f} over {SCATTER_WINDOW} samples): a declared"
-            f" sigma too {'small' if high else 'large'} (the radar's if every reference says so,"
-            " else its GPS)"
+            f"its errors scatter {factors} times their declared sigmas (band"
+            f" {math.sqrt(lo):.2f}-{math.sqrt(hi):.2f}, {SCATTER_WINDOW} samples): a declared sigma"
+            f" too {'small' if high else 'large'} (the radar's if all references say so, else its"
+            " GPS)" + (", or a bias moving a sigma a scan" if high else "")
         )
         if ref_id not in rec.noise:
             rec.counters[f"reference_noise_{'above' if high else 'below'}_declared"] += 1
@@ -464,7 +464,15 @@ class ReferenceFinder:
     def _held_out(self, rec: SensorRecord, ref_id: str, t_s: float, d2: float, gate: float) -> str:
         """Why a known reference's sample is refused; its run of refusals counted, and said once
         it reaches `trust_after` (a warning, `reference_held_out`). While its errors scatter
-        beyond their declared sigmas (`_scatter`) the reason says that, not a jump."""
+        beyond their declared sigmas (`_scatter`) the reason says that, not a jump; otherwise it
+        names the calibrator that models a drift the level cannot follow.
+
+        A drift is not followed past the level's memory: the line tells a step from a drift by
+        how far the samples leave it within `trust_memory`, and a drift that curves off it as
+        far in that time (a 3 s radar clock on a reference at 10 km) is, to the innovations
+        alone, a step. A shorter memory follows it (4: the whole pass taken) and lets a 200 m
+        GPS step back in after 13 s (6: 23 s; 10: never): the protection is what is given up.
+        What follows such a drift is a model of it, not a wider gate."""
         n, since = rec.refused.get(ref_id, (0, t_s))
         rec.refused[ref_id] = (n := n + 1, since)
         noise = rec.noise.get(ref_id)
@@ -472,13 +480,18 @@ class ReferenceFinder:
         reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: {cause}"
         if n < self.config.trust_after:
             return f"{reason} not used" + ("" if noise is None else f": {noise}")
+        modelled = self.config.transfer.calibrator.needs_rates  # (a time offset in its model)
         held = (
             f"{reason} not used, {n} samples in a row since t={since:.3f} s: "
             + (
-                "a GPS jump that persists, or a bias the calibrator does not model (a radar"
+                noise
+                or "a GPS jump that persists, or a bias the calibrator does not model (a radar"
                 " clock, a range gain) moving faster than the level follows"
-                if noise is None
-                else noise
+            )
+            + (
+                " (its model's time offset not converged yet?)"
+                if modelled
+                else " (`bias_model` with time_offset_s, range_gain models them)"
             )
             + "; not taken back on its own"
         )

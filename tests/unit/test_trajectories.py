@@ -64,10 +64,13 @@ def test_a_reference_whose_gps_stops_among_several_keeps_its_plots_out():
     assert engine.bias_state("R1").references == ["T1", "T3", "T4"]
 
 
-def _clock(kind: str, offset_s: float = 2.0, steps: int = 145) -> Scenario:
-    """A reference passing 20 km from the radar at 200 m/s (closest at scan 72), a target
-    beside it, a radar clock `offset_s` ahead of GPS: a bias `cumulative` does not model, whose
-    reference error drifts over the pass (the bearing's by up to τ·v/d = 0.02 rad)."""
+def _clock(
+    kind: str, offset_s: float = 2.0, steps: int = 145, distance_m: float = 20000.0
+) -> Scenario:
+    """A reference passing 20 km (`distance_m`) from the radar at 200 m/s (closest at scan 72),
+    a target beside it, a radar clock `offset_s` ahead of GPS: a bias `cumulative` does not
+    model, whose reference error drifts over the pass (the bearing's by up to τ·v/d = 0.02
+    rad)."""
     return Scenario.model_validate(
         {
             "steps": steps,
@@ -77,10 +80,10 @@ def _clock(kind: str, offset_s: float = 2.0, steps: int = 145) -> Scenario:
                 {
                     "id": "T1",
                     "reference": True,
-                    "start_m": [20000, 14500],
+                    "start_m": [distance_m, 14500],
                     "velocity_mps": [0, -200],
                 },
-                {"id": "T2", "start_m": [21000, 14000], "velocity_mps": [0, -200]},
+                {"id": "T2", "start_m": [distance_m + 1000, 14000], "velocity_mps": [0, -200]},
             ],
             "sensors": [
                 {
@@ -112,6 +115,23 @@ def test_an_unmodelled_clock_offset_is_followed_not_locked_out(kind):
     engine, out = _run(scenario, feed(scenario, seed=3))
     assert Counter(p.status for p in out) == {"uncorrected": 1, "corrected": 144}
     assert "reference_untrusted" not in engine.bias_state("R1").counters
+
+
+def test_a_clock_offset_curving_faster_than_the_level_is_said_with_the_calibrator_for_it(caplog):
+    """A 3 s radar clock on a reference passing 10 km off: under `cumulative` its error curves
+    off the level's line within its memory (the bearing's by up to τ·v/d = 0.06 rad), the gate
+    refuses it as it would a step, and holds it out from t = 66 s (as it must: the memory that
+    would follow it, 4, lets a 200 m GPS step back in after 13 s). Said once, with the
+    calibrator that models it; before, the reason named none."""
+    scenario = _clock("cumulative", offset_s=3.0, distance_m=10000.0)
+    with caplog.at_level("WARNING", logger="errxfer.services.correction.finding"):
+        engine, _ = _run(scenario, list(feed(scenario, seed=3)))
+    state = engine.bias_state("R1")
+    assert state.counters["reference_held_out"] == 1
+    held = [r.getMessage() for r in caplog.records if "in a row since" in r.getMessage()]
+    assert len(held) == 1 and "since t=66.000 s" in held[0]
+    assert "`bias_model` with time_offset_s, range_gain models them" in held[0]
+    assert "`bias_model`" in state.dropped["T1"]
 
 
 def _jumped(scenario: Scenario, jump_m: float) -> list[RadarPlot | GpsFix]:
