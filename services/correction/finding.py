@@ -426,9 +426,10 @@ class ReferenceFinder:
         """A reference's error δ (eq. (4)) of declared var v, taken or not, into the scatter of
         its successive differences (`quality.scatter_update`); while the scale ŝ of its last
         `SCATTER_WINDOW` is out of its band in a channel, the declared noise is wrong there,
-        and it is said: a warning and a counter when it goes out (`reference_noise_above_declared`
-        : the declared sigma too small, `..._below_declared`: too large), and the reason, with
-        the factor √ŝ, in the sensor's state (`SensorRecord.noise`) while it stays out.
+        and it is said: a warning and a counter when it goes out (the declared sigma too small:
+        `reference_noise_above_declared`; too large: `..._below_declared`), and the reason, with
+        the factor √ŝ, in the sensor's state (`SensorRecord.noise`) while it stays out. A bias
+        moving by a sigma from one scan to the next (a 3 s clock at 10 km) scatters them too.
 
         What is done about it is to say it, not to use ŝ: the gate's and the published
         covariance stay the declared ones. ŝ is learned from the very samples the trust gate
