@@ -97,3 +97,39 @@ def test_sigmas_declared_right_are_never_said(seed, kind):
     engine, said, _ = _declared(1.0, 1.0, seed=seed, kind=kind)
     assert said is None
     assert not [c for c in engine.bias_state("R1").counters if c.startswith("reference_noise")]
+
+
+def test_a_spoofer_who_adds_noise_is_said_and_does_not_widen_the_gate():
+    """T1's GPS given 60 m of extra noise from t = 40 s (three times the radar's σ_r), then
+    stepped 300 m from t = 80 s: the noise is said (`reference_noise_above_declared`), and the
+    step is refused as it is without the noise before it, every sample after it: the scatter
+    only says, the gate stays the declared one. (A guard of the decision, not of a fault.)"""
+    import numpy as np
+
+    scenario = _clock("cumulative", offset_s=0.0, steps=160)
+    rng = np.random.default_rng(7)
+
+    def spoofed(noisy: bool) -> list[RadarPlot | GpsFix]:
+        out: list[RadarPlot | GpsFix] = []
+        for m in feed(scenario, seed=3):
+            if isinstance(m, GpsFix) and m.t_s >= 40:
+                x = (m.x_m or 0.0) + (300.0 if m.t_s >= 80 else 0.0)
+                y = m.y_m or 0.0
+                if noisy:
+                    x, y = x + 60.0 * rng.standard_normal(), y + 60.0 * rng.standard_normal()
+                m = m.model_copy(update={"x_m": x, "y_m": y})
+            if isinstance(m, RadarPlot | GpsFix):
+                out.append(m)
+        return out
+
+    for noisy in (True, False):
+        engine = CorrectionEngine(CorrectionSettings.from_scenario(scenario).engine_config())
+        used_after = 0
+        for m in spoofed(noisy):
+            out = []
+            with contextlib.suppress(Refused):
+                out = take(engine, m, now=m.t_s)
+            used_after += sum(1 for p in out if p.t_s >= 81.0 and p.status == "corrected")
+        counters = engine.bias_state("R1").counters
+        assert used_after == 0
+        assert ("reference_noise_above_declared" in counters) is noisy
