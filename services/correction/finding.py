@@ -38,6 +38,7 @@ from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from errxfer.services.core.correction import at_reference
 from errxfer.services.core.geometry import diagonal_covariance, per_channel
+from errxfer.services.core.quality import ScatterState, scatter_band, scatter_scale, scatter_update
 from errxfer.services.core.reference import Reference, polar_rate, reference_error, select
 from errxfer.services.core.registration import Registered, Verdict
 from errxfer.services.core.transfer import separate
@@ -50,6 +51,8 @@ if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
 
 log = logging.getLogger(__name__)
+SCATTER_WINDOW = 21  # samples a reference's scatter is judged over (`quality.scatter_scale`)
+CHANNELS = ("range", "bearing", "elevation")
 
 
 def summary(reasons: list[str], most: int = 3) -> str:
@@ -115,6 +118,8 @@ class ReferenceFinder:
         # γ of the trust gate and of the association gate, per number of channels
         self._trust_gate = {n: gate_threshold(config.trust_gate_probability, n) for n in (2, 3)}
         self._gate_threshold = {n: gate_threshold(config.gate_probability, n) for n in (2, 3)}
+        # ŝ's band, its declared noise right (`quality.scatter_band`)
+        self._scatter_band = scatter_band(SCATTER_WINDOW, config.trust_gate_probability)
         # a new reference's level before its first sample: 0, of the bias prior's variance
         self._new_level_var = {
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
@@ -318,6 +323,7 @@ class ReferenceFinder:
         out: list[Used | tuple[str, str]] = []
         for i, plot in enumerate(plots):
             ref_id, t_s = plot.target_id, plot.t_s
+            self._scatter(rec, ref_id, delta[i], var_v[i])
             trust = self._trust(rec, ref_id, (innovation[i], var[i]), est[i], t_s)
             if trust.reason is not None:
                 rec.counters["reference_untrusted"] += 1
@@ -416,18 +422,79 @@ class ReferenceFinder:
             return taken
         return Trust(self._held_out(rec, ref_id, t_s, d2, gate), level, est)
 
+    def _scatter(self, rec: SensorRecord, ref_id: str, delta: np.ndarray, var: np.ndarray) -> None:
+        """A reference's error δ (eq. (4)) of declared var v, taken or not, into the scatter of
+        its successive differences (`quality.scatter_update`); while the scale ŝ of its last
+        `SCATTER_WINDOW` is out of its band in a channel, the declared noise is wrong there,
+        and it is said: a warning and a counter when it goes out (the declared sigma too small:
+        `reference_noise_above_declared`; too large: `..._below_declared`), and the reason, with
+        the factor √ŝ, in the sensor's state (`SensorRecord.noise`) while it stays out. A bias
+        moving by a sigma from one scan to the next (a 3 s clock at 10 km) scatters them too.
+
+        What is done about it is to say it, not to use ŝ: the gate's and the published
+        covariance stay the declared ones. ŝ is learned from the very samples the trust gate
+        judges, so a gate widened by it is a gate a spoofer widens (add noise to a GPS, then
+        step it); and one reference's errors mix its radar's noise with its GPS's, so a scale
+        put on the radar's covariance because a GPS under-declares would make every target's
+        covariance wrong (the radar's is wrong when every reference of the sensor says so).
+        The operator corrects the feed's declaration; `quality`'s NEES, with two references,
+        says the same of the published covariance."""
+        state = scatter_update(rec.scatter.get(ref_id, ScatterState()), delta, var, SCATTER_WINDOW)
+        rec.scatter[ref_id] = state
+        scale = scatter_scale(state, SCATTER_WINDOW)
+        if scale is None:
+            return
+        lo, hi = self._scatter_band
+        out = [(CHANNELS[c], float(s)) for c, s in enumerate(scale.tolist()) if not lo <= s <= hi]
+        if not out:
+            rec.noise.pop(ref_id, None)
+            return
+        high = any(s > hi for _, s in out)
+        factors = ", ".join(f"{name} {math.sqrt(s):.3g}" for name, s in out)
+        reason = (
+            f"its errors scatter {factors} times their declared sigmas (band"
+            f" {math.sqrt(lo):.2f}-{math.sqrt(hi):.2f}, {SCATTER_WINDOW} samples): a declared sigma"
+            f" too {'small' if high else 'large'} (the radar's if all references say so, else its"
+            " GPS)" + (", or a bias moving a sigma a scan" if high else "")
+        )
+        if ref_id not in rec.noise:
+            rec.counters[f"reference_noise_{'above' if high else 'below'}_declared"] += 1
+            log.warning("sensor %s: reference %s: %s", rec.sensor_id, ref_id, reason)
+        rec.noise[ref_id] = reason
+
     def _held_out(self, rec: SensorRecord, ref_id: str, t_s: float, d2: float, gate: float) -> str:
         """Why a known reference's sample is refused; its run of refusals counted, and said once
-        it reaches `trust_after` (a warning, `reference_held_out`)."""
+        it reaches `trust_after` (a warning, `reference_held_out`). While its errors scatter
+        beyond their declared sigmas (`_scatter`) the reason says that, not a jump; otherwise it
+        names the calibrator that models a drift the level cannot follow.
+
+        A drift is not followed past the level's memory: the line tells a step from a drift by
+        how far the samples leave it within `trust_memory`, and a drift that curves off it as
+        far in that time (a 3 s radar clock on a reference at 10 km) is, to the innovations
+        alone, a step. A shorter memory follows it (4: the whole pass taken) and lets a 200 m
+        GPS step back in after 13 s (6: 23 s; 10: never): the protection is what is given up.
+        What follows such a drift is a model of it, not a wider gate."""
         n, since = rec.refused.get(ref_id, (0, t_s))
         rec.refused[ref_id] = (n := n + 1, since)
-        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: GPS jump?"
+        noise = rec.noise.get(ref_id)
+        cause = "GPS jump?" if noise is None else "its declared noise?"
+        reason = f"reference error {d2:.1f} > {gate:.1f} (d2) off its recent level: {cause}"
         if n < self.config.trust_after:
-            return f"{reason} not used"
+            return f"{reason} not used" + ("" if noise is None else f": {noise}")
+        modelled = self.config.transfer.calibrator.needs_rates  # (a time offset in its model)
         held = (
-            f"{reason} not used, {n} samples in a row since t={since:.3f} s: a GPS jump that"
-            " persists, or a bias the calibrator does not model (a radar clock, a range gain)"
-            " moving faster than the level follows; not taken back on its own"
+            f"{reason} not used, {n} samples in a row since t={since:.3f} s: "
+            + (
+                noise
+                or "a GPS jump that persists, or a bias the calibrator does not model (a radar"
+                " clock, a range gain) moving faster than the level follows"
+            )
+            + (
+                " (its model's time offset not converged yet?)"
+                if modelled
+                else " (`bias_model` with time_offset_s, range_gain models them)"
+            )
+            + "; not taken back on its own"
         )
         if n == self.config.trust_after:
             rec.counters["reference_held_out"] += 1
