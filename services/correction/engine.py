@@ -57,6 +57,7 @@ from errxfer.services.core.correction import (
 )
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
 from errxfer.services.core.quality import QualityConfig
+from errxfer.services.core.registration import Verdict
 from errxfer.services.core.spatial import (
     alpha_estimate,
     alpha_fit_init,
@@ -153,6 +154,9 @@ class CorrectionEngine:
         # it (the latest `now` so far: never decreasing along the dict), all of them and those
         # never calibrated (the ones that may be evicted); the engine's own counters
         self._due: dict[str, None] = {}
+        # the sensors whose latest closed scan timed out waiting for a reference's GPS, which
+        # a fix of it reopens (`take_gps`)
+        self._closed: dict[str, None] = {}
         self._recent: dict[str, float] = {}
         self._unproven: dict[str, float] = {}
         self._clock = -math.inf  # the latest `now` a batch came at
@@ -167,8 +171,20 @@ class CorrectionEngine:
     # then corrected together, in one vectorised `apply`.
 
     def take_gps(self, fix: GpsFix, now: float) -> None:
-        """File a fix of a reference, or refuse it (`GpsIntake.take`)."""
+        """File a fix of a reference, or refuse it (`GpsIntake.take`). A scan that timed out
+        waiting for this fix, its reference's plot in it and no later scan begun, opens again
+        to be calibrated with it (`SensorRecord.reopen`): its plots went out `bias_only`, but
+        the sample enters the state for the scans after (GPS later than `max_wait_s`, behind a
+        reference late in its scan, would otherwise never calibrate the radar)."""
         self.gps.take(fix, now, self._sites_in_use())
+        for sensor_id in list(self._closed):
+            rec = self.sensors.get(sensor_id)
+            if rec is None or rec.last_closed is None:
+                del self._closed[sensor_id]
+            elif rec.waits_for(fix.target_id, fix.t_s):
+                rec.reopen(rec.last_closed)
+                self._due[sensor_id] = None
+                del self._closed[sensor_id]
 
     def take_plot(self, plot: RadarPlot, now: float) -> int:
         """File one plot, a batch of one row (`take_scan`), or refuse it; returns the
@@ -231,6 +247,8 @@ class CorrectionEngine:
                 if settled is None:
                     break  # it waits, and so do the scans after it
                 parts.append(settled)
+                if scan.timed_out and scan.labelled and not scan.reference_ids:
+                    self._gps_late(rec, scan)
                 if scan.calibration is not None and scan.pending:
                     ids = scan.reference_ids or (rec.last_reference,)
                     queued.append(Queued(scan, scan.pending, ids, parts[-1]))
@@ -240,12 +258,22 @@ class CorrectionEngine:
                 del self._due[rec.sensor_id]
         return out
 
+    def _gps_late(self, rec: SensorRecord, scan: OpenScan) -> None:
+        """A scan that timed out without a reference: the references whose GPS it stopped
+        waiting for (no fix after their plots: `Verdict.WAIT`), for a fix of one to reopen it
+        (`take_gps`)."""
+        scan.gps_late = tuple(
+            r for r, p in scan.references.items() if self.gps.at(r, p.t_s).verdict is Verdict.WAIT
+        )
+        if scan.gps_late:
+            self._closed[rec.sensor_id] = None
+
     def longest_wait_s(self, sensor_id: str) -> float:
         """How long after its scan's latest plot a plot of the sensor may still wait to go out,
         a tick aside: till its next scan is due (a period on, once one is known) and
         `max_wait_s` beyond (`scans`)."""
         rec = self.sensors.get(sensor_id)
-        period = math.inf if rec is None else rec.source.period_s
+        period = math.inf if rec is None else rec.source.longest_period_s
         return self.config.max_wait_s + (period if period < math.inf else 0.0)
 
     def idle(self) -> bool:
@@ -337,6 +365,7 @@ class CorrectionEngine:
             ref = scan.references.get(ref_id)
             if ref is not None and ref_id not in refused:
                 scan.pending.add(ref.batch.select(slice(ref.row, ref.row + 1)))
+                del scan.references[ref_id]  # a target now: its plot is out (`reopen`)
 
     def _leave_one_out(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[Columns]:
         """Each reference's plot corrected from the scan's other references (`leave_one_out`),

@@ -234,6 +234,15 @@ class Source:
         data clock; inf while unknown)."""
         return _period(self.epochs[0]) if self.epochs else math.inf
 
+    @property
+    def longest_period_s(self) -> float:
+        """The longest of its current epoch's recent scan periods (inf while unknown): the
+        period a scan is waited for (`scans`). A radar that slows (4 s to 12 s a scan) is
+        waited for at once, where the median would follow after half the periods kept; one
+        that speeds up completes each scan with the next's first plot, and waiting longer
+        costs nothing while it turns."""
+        return max(self.epochs[0].periods_s, default=math.inf) if self.epochs else math.inf
+
     def scan_of(self, a: Admission) -> int:
         """The service's scan number of an admitted plot."""
         assert a.sample.scan is not None

@@ -157,6 +157,8 @@ class OpenScan:
     calibration: ScanCalibration | None = None
     reference_ids: tuple[str, ...] = ()  # the references its calibration used
     transfer: TransferConfig | None = None  # the transfer it was calibrated with
+    # the references whose GPS it timed out waiting for (no fix after their plots), unused
+    gps_late: tuple[str, ...] = ()
 
     def repeats(self, ids: list[int]) -> bool:
         """Whether one of these plot ids is in the scan already. The ids filed are put in
@@ -198,6 +200,7 @@ class SensorRecord:
     quality: Quality | None = None  # its wire message after its last scan with a leave-one-out
     alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
     ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
+    last_closed: OpenScan | None = None  # its latest closed scan, which may reopen (`reopen`)
 
     @property
     def next_scan(self) -> int:
@@ -228,13 +231,13 @@ class SensorRecord:
                 sample = Sample(float(t_s[0]), now, batch.scan)
                 admission = source.admit(sample, bounds, self.next_scan)
             k = source.scan_of(admission)
-            if k <= self.closed_through:
+            scan = self.open.get(k) if k > self.closed_through else self._reopenable(k)
+            if k <= self.closed_through and scan is None:
                 raise Refused(
                     "late",
                     f"scan {batch.scan} of {batch.sensor_id} is closed"
                     f" (through {self.closed_through})",
                 )
-            scan = self.open.get(k)
             ids = batch.data["plot_id"]
             if scan is not None and scan.repeats(ids.tolist()):
                 if n > 1:
@@ -246,11 +249,13 @@ class SensorRecord:
         except Refused as exc:
             return set(), [(row, exc) for row in range(n)]
         source.commit(admission)
+        if scan is not None and k not in self.open:
+            self.reopen(scan)
         for j, open_scan in self.open.items():
             if j < k - reorder_scans:
                 open_scan.complete = True
         if scan is None:
-            period = source.period_s
+            period = source.longest_period_s
             due = now + period if period < math.inf else now
             scan = self.open[k] = OpenScan(k, now, float(t_s[0]), due, now)
         scan.last_at = now
@@ -308,6 +313,45 @@ class SensorRecord:
             refused += [(row, exc) for _, exc in why]
         return filed, refused
 
+    def _reopenable(self, k: int) -> OpenScan | None:
+        """Closed scan k, if a plot of it may open it again (`reopen`: the latest closed, by
+        its time-out before a later scan began, and none has), or None (the plot is `late`)."""
+        scan = self.last_closed
+        if scan is None or scan.scan != k or scan.complete or self.open:
+            return None
+        return scan
+
+    def reopen(self, scan: OpenScan) -> None:
+        """The latest closed scan open again, for a plot of it (`_reopenable`) or its
+        reference's GPS (`waits_for`) that came after it timed out. A plot's radar was not done
+        with it: a rotating radar's first scan (no period known, it timed out `max_wait_s`
+        after its latest plot, in the gap between two targets), a scan when the radar slows
+        (its period, 4 s, waited for, then 12 s taken), a sector scan that comes back
+        irregularly. A fix: GPS later than `max_wait_s` behind a reference late in its scan
+        (`CorrectionEngine.take_gps`). What the scan held went out; what comes now is filed in
+        it: with its calibration, if that used a reference, else (a labelled scan: its
+        reference's plot may come, or its GPS did) settled again, the state unchanged by the
+        first settling (`calibrate` with no reference changes none). It times out as before,
+        `max_wait_s` after its latest plot (its due time passed): no scan is held for ever, and
+        it closes before the later scans open (their numbers are higher)."""
+        assert scan is self.last_closed
+        if not scan.reference_ids and scan.labelled:
+            scan.calibration, scan.transfer = None, None
+        scan.timed_out, scan.gps_late = False, ()
+        self.open[scan.scan] = scan
+        self.counters["scans_reopened"] += 1
+
+    def waits_for(self, reference_id: str, t_s: float) -> bool:
+        """Whether a fix of the reference at t_s reopens the latest closed scan (`reopen`): one
+        that timed out waiting for the reference's GPS (`gps_late`), its plot at or before t_s,
+        and no later scan calibrated yet (the state's samples go in scan order)."""
+        scan = self.last_closed
+        if scan is None or reference_id not in scan.gps_late:
+            return False
+        if any(s.calibration is not None for s in self.open.values()):
+            return False
+        return scan.references[reference_id].t_s <= t_s
+
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""
         return any(
@@ -333,6 +377,7 @@ class SensorRecord:
             earlier_open |= not (scan.complete or scan.timed_out)
             if not earlier_open:
                 del self.open[k]
+                self.last_closed = scan
                 if self.closed_through >= 0 and k > self.closed_through + 1:
                     # Scan numbers never seen: lost in transit (e.g. beyond the publishers'
                     # history across a restart), or scans without a plot. Reported, never silent.

@@ -133,8 +133,13 @@ def test_no_plot_waits_longer_than_the_bound():
     assert out.plot_id == other.plot_id
     assert out.status == "uncorrected"
     assert out.reason == "not calibrated yet; no plot of reference T1 in scan 3"
-    with pytest.raises(Refused, match="closed"):
+    with pytest.raises(Refused, match="again"):  # (the scan, timed out, opens for a new plot)
         take(engine, other, now=10.6)
+    nxt = next(p for p in feed(SCENARIO, seed=5) if isinstance(p, RadarPlot) and p.scan == 4)
+    take(engine, nxt, now=10.7)
+    late = next(p for p in plots if p.plot_id != other.plot_id)
+    with pytest.raises(Refused, match="closed"):  # a later scan began: scan 3 is over
+        take(engine, late, now=10.8)
 
 
 def test_gps_of_a_non_reference_and_repeated_fixes_are_refused_and_late_ones_kept_in_order():

@@ -92,16 +92,18 @@ class Run:
             self.tick(k * TICK_S)
             k += 1
 
-    def send(self, m: RadarPlot | GpsFix) -> None:
-        self.until(m.t_s)
+    def send(self, m: RadarPlot | GpsFix, now: float | None = None) -> None:
+        """The message at `now` (its own time unless given)."""
+        now = m.t_s if now is None else now
+        self.until(now)
         if isinstance(m, GpsFix):
-            self.engine.take_gps(m, m.t_s)
+            self.engine.take_gps(m, now)
         else:
             try:
-                self.engine.take_plot(m, m.t_s)
+                self.engine.take_plot(m, now)
             except Refused as exc:
                 self.refused[(m.scan, m.plot_id)] = exc.reason
-        self.tick(m.t_s)
+        self.tick(now)
 
 
 def twelve_s_feed() -> tuple[list[RadarPlot | GpsFix], list[RadarPlot]]:
@@ -170,7 +172,8 @@ def test_a_feed_that_stops_has_its_last_scan_time_out_after_its_due_time():
         if m is not gone:
             run.send(m)
     opened = min(p.t_s for p in plots if p.scan == last)
-    due = opened + PERIOD_S
+    due = opened + run.engine.sensors["R1"].source.longest_period_s  # 12 s (and the noise's ms)
+    assert due == pytest.approx(opened + PERIOD_S, abs=0.01)
     assert max(p.t_s for p in plots if p.scan == last) < due
     run.until(due + 1.0 - 1e-9)
     assert not [k for k in run.out if k[0] == last]  # it waits: its radar may still turn
@@ -204,27 +207,142 @@ def test_a_scan_still_receiving_plots_is_not_over():
     assert 3 not in run.engine.sensors["R1"].open
 
 
-def test_the_first_scan_before_a_period_is_known_times_out_after_its_last_plot():
-    """A radar's first scan has no period to wait for: it times out `max_wait_s` after its last
-    plot (here 3 s before the next, so that the rest of it is late); the second scan, opened
-    once a period is known (12 s, from scan 0's first plot to scan 1's), loses none."""
+def test_the_first_scan_before_a_period_is_known_loses_no_plot():
+    """A radar's first scan has no period to wait for: it times out `max_wait_s` after its
+    latest plot, 3 s before the next (the base refused the rest of it as `late`, for good). A
+    plot of it that comes then opens it again, no later scan having begun: T2 and T3 (before
+    the reference) go out `uncorrected` as each times out, the reference T1 calibrates the scan
+    when its GPS comes, T4 after it is corrected at once. T4 and every later plot have the
+    numbers of a run whose `max_wait_s` spans the gaps (3.5 s: the scan never timed out)."""
     messages, plots = twelve_s_feed()
     run = Run()
     for m in messages:
         run.send(m)
     run.until(1e4)
+    assert run.refused == {}
     first = sorted((p for p in plots if p.scan == 0), key=lambda p: p.t_s)
-    assert run.refused == {(0, p.plot_id): "late" for p in first[1:]}
-    when = run.out[(0, first[0].plot_id)][0]
-    assert 1.0 <= when - first[0].t_s < 1.0 + TICK_S  # timed out, at the first tick 1 s after it
+    assert [p.target_id for p in first] == ["T2", "T3", "T1", "T4"]
+    for p in first[:2]:
+        when, out = run.out[(0, p.plot_id)]
+        assert 1.0 <= when - p.t_s < 1.0 + TICK_S  # timed out, at the first tick 1 s after it
+        assert out.status == "uncorrected"
+        assert out.reason == "not calibrated yet; no plot of reference T1 in scan 0"
+    assert run.engine.sensors["R1"].counters["scans_reopened"] == 3  # by T3, T1, T4
     rec = run.engine.sensors["R1"]
     assert rec.source.period_s == pytest.approx(PERIOD_S, abs=0.01)  # (the bearings' noise)
-    # with a max_wait_s beyond the gaps, the first scan too keeps every plot
     wide = Run(max_wait_s=3.5)
     for m in messages:
         wide.send(m)
     wide.until(1e4)
     assert wide.refused == {}
+    assert wide.engine.sensors["R1"].counters["scans_reopened"] == 0
+    assert set(wide.out) == set(run.out)
+    for key, (_, want) in wide.out.items():
+        got = run.out[key][1]
+        if key in {(0, p.plot_id) for p in first[:2]}:
+            assert want.status == "corrected"  # it waited for T1
+            continue
+        assert got.status == want.status == "corrected"
+        assert got.range_m == pytest.approx(want.range_m, abs=1e-9)
+        assert got.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+
+
+def test_a_radar_that_slows_from_4_to_12_s_a_scan_loses_no_plot():
+    """Five 4 s scans, then 12 s ones (a mode switch): the first 12 s scan is opened with the
+    4 s period learned, and times out 1 s after its due time, 4 s in; its plots 6.7 s and
+    9.7 s in (T1, T4) open it again (the base refused them as `late`). Every plot goes out,
+    `corrected` once the radar has a calibration but the two that timed out in scan 5 before
+    its reference came (`bias_only`)."""
+    messages, plots = twelve_s_feed()
+    fast = 4.0
+
+    def start(k: int) -> float:  # scan k's start: 4 s apart up to scan 5, 12 s after
+        return 100.0 + fast * min(k, 5) + PERIOD_S * max(k - 5, 0)
+
+    def retimed(p: RadarPlot) -> RadarPlot:
+        period = fast if p.scan < 5 else PERIOD_S
+        into = (p.t_s - 100.0 - PERIOD_S * p.scan) / PERIOD_S  # the fraction of its scan
+        return p.model_copy(update={"t_s": start(p.scan) + into * period})
+
+    fixes = [m for m in messages if isinstance(m, GpsFix)]
+    feed_: list[RadarPlot | GpsFix] = [retimed(p) for p in plots]
+    feed_ = sorted([*feed_, *fixes], key=lambda m: m.t_s)
+    assert max(p.t_s for p in feed_ if isinstance(p, RadarPlot)) < fixes[-1].t_s
+    run = Run()
+    for m in feed_:
+        run.send(m)
+    run.until(1e4)
+    assert run.refused == {}
+    assert len(run.out) == 3 * len({p.scan for p in plots})
+    out = {(scan, p.target_id): p for (scan, _), (_, p) in run.out.items()}
+    for key, p in out.items():
+        if key in {(5, "T2"), (5, "T3")}:  # out at its time-out, before T1 came
+            assert p.status == "bias_only"
+            assert p.reason == "no plot of reference T1 in scan 5"
+        elif key[0] >= 1:
+            assert p.status == "corrected", (key, p.reason)
+    assert run.engine.sensors["R1"].counters["scans_reopened"] > 0
+
+
+def test_gps_later_than_the_wait_behind_a_reference_late_in_its_scan_still_calibrates():
+    """The reference the last target the beam passes (290°, 9.7 s into the 12 s scan), its
+    GPS 3 s late: the fix after its plot comes 3.3 s after it, once the next scan began and
+    the scan timed out (`max_wait_s` after its latest plot, the reference's). Its targets went
+    out then without it; the fix, when it comes, opens the scan again and calibrates it (the
+    base dropped it: the radar was never calibrated, every plot `uncorrected`). So each scan's
+    targets go out `bias_only`, with the estimate of the scans before, and the state has every
+    sample: the numbers of a run that waits 12 s for each fix, a scan later."""
+    swapped = scenario(PERIOD_S, 8)
+    t1, t2, t3, t4 = swapped.targets
+    swapped = swapped.model_copy(
+        update={
+            "targets": [
+                t1.model_copy(update={"start_m": t4.start_m}),
+                t2,
+                t3,
+                t4.model_copy(update={"start_m": t1.start_m}),
+            ]
+        }
+    )
+    messages = [
+        m
+        for m in rotating(feed(swapped, seed=11), PERIOD_S)
+        if not (isinstance(m, RadarPlot) and m.scan == 7)
+    ]
+    latency = 3.0
+    arrivals = sorted(
+        ((m.t_s + (latency if isinstance(m, GpsFix) else 0.0), m) for m in messages),
+        key=lambda e: e[0],
+    )
+    config = CorrectionSettings.from_scenario(swapped)
+    late = Run(engine=CorrectionEngine(config.engine_config()))
+    waits = Run(
+        engine=CorrectionEngine(config.model_copy(update={"max_wait_s": 12.0}).engine_config())
+    )
+    for run in (late, waits):
+        for now, m in arrivals:
+            run.send(m, now)
+        run.until(1e4)
+        assert run.refused == {}
+    state, want = late.engine.bias_state("R1"), waits.engine.bias_state("R1")
+    assert state.samples == want.samples == 7  # scans 0-6, each with its reference
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+    by_target = {(scan, p.target_id): p for (scan, _), (_, p) in waits.out.items()}
+    for (scan, _), (_, p) in late.out.items():
+        assert p.target_id != "T1"
+        if scan == 0:
+            assert p.status == "uncorrected"
+            continue
+        if scan == 6:  # the last: no next scan completes it, it waits till its due time
+            assert p.status == "corrected"
+            continue
+        assert p.status == "bias_only"
+        assert p.reason is not None and p.reason.startswith("reference T1: no GPS fix after")
+        before = by_target[(scan - 1, p.target_id)]  # corrected with the estimate after scan-1
+        assert before.status == "corrected"
+        assert p.systematic_range_m == pytest.approx(before.systematic_range_m, abs=1e-9)
+        assert p.systematic_bearing_rad == pytest.approx(before.systematic_bearing_rad, abs=1e-12)
 
 
 def test_a_1_s_radar_plot_by_plot_is_corrected_as_if_its_scans_came_whole():
