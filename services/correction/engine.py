@@ -68,7 +68,7 @@ from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
 from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
-from errxfer.services.correction.scans import OpenScan, Plots, SensorRecord
+from errxfer.services.correction.scans import OpenScan, Plots, ReferencePlot, SensorRecord
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +181,7 @@ class CorrectionEngine:
             rec = self.sensors.get(sensor_id)
             if rec is None or rec.last_closed is None:
                 del self._closed[sensor_id]
-            elif rec.waits_for(fix.target_id, fix.t_s):
+            elif self._registers(rec.late_reference(fix.target_id)):
                 rec.reopen(rec.last_closed)
                 self._due[sensor_id] = None
                 del self._closed[sensor_id]
@@ -260,13 +260,19 @@ class CorrectionEngine:
 
     def _gps_late(self, rec: SensorRecord, scan: OpenScan) -> None:
         """A scan that timed out without a reference: the references whose GPS it stopped
-        waiting for (no fix after their plots: `Verdict.WAIT`), for a fix of one to reopen it
+        waiting for (no fix after their plots, `Verdict.WAIT`, or none within `max_gps_age_s`
+        of them, `STALE`), for a fix of one that registers its plot to reopen it
         (`take_gps`)."""
+        late = (Verdict.WAIT, Verdict.STALE)
         scan.gps_late = tuple(
-            r for r, p in scan.references.items() if self.gps.at(r, p.t_s).verdict is Verdict.WAIT
+            r for r, p in scan.references.items() if self.gps.at(r, p.t_s).verdict in late
         )
         if scan.gps_late:
             self._closed[rec.sensor_id] = None
+
+    def _registers(self, plot: ReferencePlot | None) -> bool:
+        """The reference's GPS registers its plot now."""
+        return plot is not None and self.gps.at(plot.target_id, plot.t_s).verdict is Verdict.OK
 
     def longest_wait_s(self, sensor_id: str) -> float:
         """How long after its scan's latest plot a plot of the sensor may still wait to go out,

@@ -194,11 +194,12 @@ class ReferenceFinder:
 
     def _waits(self, ref_id: str, reg: Registered, scan: OpenScan) -> bool:
         """Whether the scan waits for a later fix of the reference: while its GPS has none after
-        the plot yet, the scan has not timed out, and its GPS has not stopped before the scan
+        the plot yet (or none within `max_gps_age_s` of it, `STALE`: a fix out of order may
+        fill the gap), the scan has not timed out, and its GPS has not stopped before the scan
         opened (`GpsIntake.silent`: a reference whose GPS went quiet does not hold up every
         scan for `max_wait_s`; it is dropped from them at once, with the reason)."""
         return (
-            reg.verdict is Verdict.WAIT
+            reg.verdict in (Verdict.WAIT, Verdict.STALE)
             and not scan.timed_out
             and not self.gps.silent(ref_id, scan.opened_at)
         )

@@ -2,23 +2,25 @@
 
 A plot enters when it is plausible for its radar (`plausibility`: its time and scan number
 against the radar's recent plots, which also give the service's number of its scan). It is
-refused as `late` when its scan is closed already, as a `duplicate` when its plot_id is in its
-scan already. A scan is complete when a plot of a scan `reorder_scans` + 1 later arrives (plots
-of a scan that arrive after later scans began, within that window, are filed as if in order), or
-at once for a scan that came as one message. It times out (what it waits for, a reference's
-GPS, waited for no more) `max_wait_s` after the later of its last plot's arrival and, while it
-is not complete, its next scan's due time, on the service's clock:
+refused as `late` when its scan is closed already (unless it reopens it, below), as a
+`duplicate` when its plot_id is in its scan already. A scan is complete when a plot of a scan
+`reorder_scans` + 1 later arrives (plots of a scan that arrive after later scans began, within
+that window, are filed as if in order), or at once for a scan that came as one message. It
+times out (what it waits for, a reference's GPS, waited for no more) `max_wait_s` after the
+later of its last plot's arrival and, while it is not complete, its next scan's due time, on
+the service's clock:
 
     timed out  <=>  now - max(r_last, r_open + P) >= max_wait_s     (not complete)
                     now - r_last >= max_wait_s                      (complete)
 
 with r_open, r_last the arrival of its first and its latest plot and P the radar's scan period
-when its first plot came (`Source.period_s`: the median of its recent periods on the data clock;
-unknown on a radar's first scan: its last plot alone). A scan still receiving plots is not
-over, nor is one whose radar is still turning through it: a rotating radar that sends each plot
-at its own detection time spreads a scan over its period P, a plot after every target it passes,
-with gaps between two that can be most of P; a time-out from the scan's first plot alone closed
-a 12 s radar's scans a second in, and refused the rest of each as `late`. Once a later scan
+when its first plot came (`Source.longest_period_s`: the longest of its recent periods on the
+data clock, so that a radar that slows is waited for at once; unknown on a radar's first scan:
+its last plot alone). A scan still receiving plots is not over, nor is one whose radar is
+still turning through it: a rotating radar that sends each plot at its own detection time
+spreads a scan over its period P, a plot after every target it passes, with gaps between two
+that can be most of P; a time-out from the scan's first plot alone closed a 12 s radar's scans
+a second in, and refused the rest of each as `late`. Once a later scan
 began, no plot of it is due any more: it waits `max_wait_s` after its last (a 1 s radar's scan
 of plots stamped and sent at the scan's time, after its first, as before). A feed that stops
 has its last scan time out `max_wait_s` after its due time (or its last plot, if later).
@@ -26,6 +28,15 @@ Scans are settled in order, the oldest first, and close in order: a scan closes 
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
 late. Scan numbers skipped between two closed scans are counted (`scans_skipped`) and reported.
+
+A time-out is a guess that the scan is over, and can be wrong: a radar's first scan (its plots
+more than `max_wait_s` apart, no period known yet), a radar that slowed, a sector scan that came
+back late; or the reference's GPS came later than `max_wait_s` behind its plot. So the latest
+closed scan opens again (`SensorRecord.reopen`, counted `scans_reopened`) for a plot of it while
+no later scan has begun, and for its reference's fix that registers the plot while no later
+scan is calibrated (the state's samples go in scan order); what it held went out, and what
+comes now is filed in it and settled (a plot is never lost to a wrong guess; a late fix still
+calibrates the radar for the scans after).
 
 Plots are filed as columns (`Columns` of `RadarScanColumns`): a scan that came as one message is
 one batch, a plot that came alone a batch of one row, and both take the same way. A batch is
@@ -157,7 +168,8 @@ class OpenScan:
     calibration: ScanCalibration | None = None
     reference_ids: tuple[str, ...] = ()  # the references its calibration used
     transfer: TransferConfig | None = None  # the transfer it was calibrated with
-    # the references whose GPS it timed out waiting for (no fix after their plots), unused
+    # the references whose GPS it timed out waiting for (no fix after their plots, or none
+    # near them: a fix out of order may fill the gap), unused
     gps_late: tuple[str, ...] = ()
 
     def repeats(self, ids: list[int]) -> bool:
@@ -341,16 +353,16 @@ class SensorRecord:
         self.open[scan.scan] = scan
         self.counters["scans_reopened"] += 1
 
-    def waits_for(self, reference_id: str, t_s: float) -> bool:
-        """Whether a fix of the reference at t_s reopens the latest closed scan (`reopen`): one
-        that timed out waiting for the reference's GPS (`gps_late`), its plot at or before t_s,
-        and no later scan calibrated yet (the state's samples go in scan order)."""
+    def late_reference(self, reference_id: str) -> ReferencePlot | None:
+        """The reference's plot in the latest closed scan, if that scan timed out waiting for
+        the reference's GPS (`gps_late`) and no later scan is calibrated yet (the state's
+        samples go in scan order), for a fix that now registers it to reopen it (`reopen`)."""
         scan = self.last_closed
         if scan is None or reference_id not in scan.gps_late:
-            return False
+            return None
         if any(s.calibration is not None for s in self.open.values()):
-            return False
-        return scan.references[reference_id].t_s <= t_s
+            return None
+        return scan.references[reference_id]
 
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""

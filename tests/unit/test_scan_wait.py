@@ -345,6 +345,37 @@ def test_gps_later_than_the_wait_behind_a_reference_late_in_its_scan_still_calib
         assert p.systematic_bearing_rad == pytest.approx(before.systematic_bearing_rad, abs=1e-12)
 
 
+def test_gps_fixes_out_of_order_are_waited_for_in_the_gap_they_leave():
+    """Each pair of fixes swapped (t + 1 s comes first, t a second later): a plot between them
+    has, for a second, fixes 2 s apart around it, beyond `max_gps_age_s` (1 s). The scan waits
+    for the gap to fill, as it waits for a fix after the plot, till its time-out (the base took
+    the gap as final: every scan `bias_only`, the radar never calibrated); every plot has the
+    numbers of the feed in order."""
+    messages, _ = twelve_s_feed()
+    fixes = [m for m in messages if isinstance(m, GpsFix)]
+    arrivals: list[tuple[float, RadarPlot | GpsFix]] = [
+        (m.t_s, m) for m in messages if isinstance(m, RadarPlot)
+    ]
+    for a, b in zip(fixes[::2], fixes[1::2], strict=False):
+        arrivals += [(a.t_s, b), (b.t_s, a)]
+    arrivals.sort(key=lambda e: e[0])
+    swapped, in_order = Run(), Run()
+    for now, m in arrivals:
+        swapped.send(m, now)
+    for m in messages:
+        in_order.send(m)
+    for run in (swapped, in_order):
+        run.until(1e4)
+        assert run.refused == {}
+    assert set(swapped.out) == set(in_order.out)
+    for key, (_, want) in in_order.out.items():
+        got = swapped.out[key][1]
+        assert got.status == want.status
+        assert got.range_m == pytest.approx(want.range_m, abs=1e-9)
+        assert got.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+    assert {p.status for (scan, _), (_, p) in swapped.out.items() if scan >= 1} == {"corrected"}
+
+
 def test_a_1_s_radar_plot_by_plot_is_corrected_as_if_its_scans_came_whole():
     """A 1 s radar (plots at the scan's time, one per message) as before: each scan completed
     by the next, every plot out with the same numbers as when its scans come as one message."""
