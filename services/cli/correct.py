@@ -232,7 +232,8 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         type=float,
         metavar="S",
         help="a scan times out S after its last plot or, until the next scan begins, after"
-        " that one's due time (its first plot plus the radar's period) if later, s",
+        " that one's due time (its first plot plus the radar's longest recent period) if later,"
+        " s; a plot of it before the next scan's, or its reference's fix, opens it again",
     )
     p.add_argument("--instance", help="instance name in alive/correction/{instance}")
     setting(

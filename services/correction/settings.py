@@ -141,7 +141,9 @@ class CorrectionSettings(Sites, StrictSettings):
         ge=0,
         description="a scan's plots wait for their reference until this long after its last"
         " plot, or, until the next scan's first plot comes, after that scan's due time (its"
-        " first plot plus the radar's scan period, once known) if later; then it times out",
+        " first plot plus the radar's longest recent scan period, once known) if later; then it"
+        " times out, and opens again for a plot of it before the next scan's, or for its"
+        " reference's fix that came too late",
     )
     reorder_scans: int = Field(
         default=0,
