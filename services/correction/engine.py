@@ -172,15 +172,15 @@ class CorrectionEngine:
 
     def take_gps(self, fix: GpsFix, now: float) -> None:
         """File a fix of a reference, or refuse it (`GpsIntake.take`). A scan that timed out
-        waiting for this fix, its reference's plot in it and no later scan begun, opens again
-        to be calibrated with it (`SensorRecord.reopen`): its plots went out `bias_only`, but
+        waiting for this fix, its reference's plot in it and no later scan calibrated, opens
+        again to be calibrated with it (`SensorRecord.reopen`): its plots went out `bias_only`, but
         the sample enters the state for the scans after (GPS later than `max_wait_s`, behind a
         reference late in its scan, would otherwise never calibrate the radar)."""
         self.gps.take(fix, now, self._sites_in_use())
         for sensor_id in list(self._closed):
             rec = self.sensors.get(sensor_id)
-            if rec is None or rec.last_closed is None:
-                del self._closed[sensor_id]
+            if rec is None or rec.last_closed is None or not rec.last_closed.gps_late:
+                del self._closed[sensor_id]  # evicted, or a later scan closed since
             elif self._registers(rec.late_reference(fix.target_id)):
                 rec.reopen(rec.last_closed)
                 self._due[sensor_id] = None

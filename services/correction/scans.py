@@ -335,7 +335,7 @@ class SensorRecord:
 
     def reopen(self, scan: OpenScan) -> None:
         """The latest closed scan open again, for a plot of it (`_reopenable`) or its
-        reference's GPS (`waits_for`) that came after it timed out. A plot's radar was not done
+        reference's GPS (`late_reference`) that came after it timed out. A plot's radar was not done
         with it: a rotating radar's first scan (no period known, it timed out `max_wait_s`
         after its latest plot, in the gap between two targets), a scan when the radar slows
         (its period, 4 s, waited for, then 12 s taken), a sector scan that comes back
