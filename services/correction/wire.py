@@ -4,6 +4,7 @@ leave-one-out quality as `Quality`."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -11,11 +12,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns, filled, stack_rows
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, filled, spec, stack_rows
 from errxfer.schemas.messages import (
     Alpha,
     BiasParameter,
     BiasState,
+    CorrectedPlot,
     Quality,
     RadarPlot,
 )
@@ -49,8 +51,9 @@ def corrected(
     block = np.zeros((at.rows, n))  # (the covariance off its diagonal)
     np.subtract(plots.data["t_s"], corr.time_offset_s, out=block[at.t])  # (0-d: no float's cost)
     block[at.z] = corr.z.T
-    range_m = block[at.z.start]
-    np.maximum(range_m, 0.0, out=range_m)  # a range is never negative
+    for k, low, high in _closed_bounds(channels):  # a range is never negative, ...
+        row = block[at.z.start + k]
+        np.clip(row, low, high, out=row, where=np.isfinite(row))  # (a bad number: refused)
     if altitude is not None:
         block[at.altitude] = altitude
     block[at.covariance][:: channels + 1] = corr.variance.T
@@ -136,6 +139,23 @@ def _layout(channels: int, altitude: bool) -> _Layout:
 
 
 _CHANNELS = (("range", "m"), ("bearing", "rad"), ("elevation", "rad"))
+
+
+@cache
+def _closed_bounds(channels: int) -> tuple[tuple[int, float, float], ...]:
+    """(channel, low, high) of each measurement channel whose CorrectedPlot field is a closed
+    interval: range in [0, 1e8] m, elevation in [-π/2, π/2] (the bearing is wrapped into (-π, π]
+    by the core). z = z_raw - systematic - random leaves it for a plot nearer than the range bias
+    or nearer the zenith than the elevation bias; the nearest value the field holds is the
+    corrected one there (its error is less than the part subtracted, so within the plot's
+    uncertainty), and the wire's check passes: else the plot failed it and took its scan along."""
+    fields = {c.name: c for c in spec(CorrectedPlot)}
+    out = []
+    for k, name in enumerate(Z[channels]):
+        c = fields[name]
+        if (c.gt, c.lt) == (-math.inf, math.inf) and math.isfinite(c.ge) and math.isfinite(c.le):
+            out.append((k, c.ge, c.le))
+    return tuple(out)
 
 
 Z = {2: ("range_m", "bearing_rad"), 3: ("range_m", "bearing_rad", "elevation_rad")}

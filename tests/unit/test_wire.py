@@ -48,6 +48,11 @@ def _correction(**bad: tuple[int, int, float]) -> tuple[Correction, float]:
     return corr, tau
 
 
+def _within(value: float, low: float, high: float) -> float:
+    """A finite corrected range kept in CorrectedPlot's [0, 1e8] m (a bad number left as is)."""
+    return min(max(value, low), high) if np.isfinite(value) else value
+
+
 def _row_model_refuses(corr: Correction, tau: float) -> bool:
     """Whether some plot fails the row model, each validated alone (the independent check)."""
     for i, plot in enumerate(ROWS):
@@ -60,7 +65,7 @@ def _row_model_refuses(corr: Correction, tau: float) -> bool:
                 plot_id=plot.plot_id,
                 t_s=plot.t_s - tau,
                 target_id=plot.target_id,
-                range_m=max(float(corr.z[i, 0]), 0.0),
+                range_m=_within(float(corr.z[i, 0]), 0.0, 1e8),
                 bearing_rad=float(corr.z[i, 1]),
                 covariance=tuple(map(tuple, cov.tolist())),
                 systematic_range_m=float(corr.systematic[i, 0]),
@@ -83,7 +88,7 @@ CASES = [
     {"z": (1, 0, np.nan)},
     {"z": (2, 0, np.inf)},
     {"z": (0, 0, -5.0)},  # a negative range is clipped to 0: fine
-    {"z": (0, 0, 2e8)},
+    {"z": (0, 0, 2e8)},  # clipped to the field's maximum, 1e8: fine
     {"z": (1, 1, np.pi)},
     {"z": (1, 1, -np.pi)},
     {"z": (2, 1, 4.0)},
