@@ -1203,9 +1203,18 @@ def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan:
     )
 
 
+def _is_text(t: pa.DataType) -> bool:
+    """Arrow's forms of text: string, large_string (pandas', polars'), string_view (polars'),
+    and a dictionary of one of them (a pandas category)."""
+    if pa.types.is_dictionary(t):
+        return _is_text(t.value_type)
+    return pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t)
+
+
 def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
     """The batch with every column of its column's type (a number cast to the column's number
-    type); DecodeError for a column that is not one, or of a type that is not its own."""
+    type, a text to string: the forms the writers of Arrow use); DecodeError for a column that
+    is not one, or of a type that is not its own."""
     columns = {c.name: c for c in spec(ROWS[model])}
     arrays = []
     for i, name in enumerate(batch.schema.names):
@@ -1215,7 +1224,8 @@ def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
         col, want = batch.column(i), c.arrow_type()
         if col.type != want:
             numeric = pa.types.is_floating(col.type) or pa.types.is_integer(col.type)
-            if not (numeric and c.kind in ("float", "int")):
+            text = _is_text(col.type) and c.kind == "str"
+            if not (numeric and c.kind in ("float", "int")) and not text:
                 raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
             try:
                 col = col.cast(want)  # safe: a value the column's type cannot hold is refused

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema  # type: ignore[import-untyped]
+import pyarrow as pa
 import pytest
 import zenoh
 
@@ -22,7 +23,8 @@ from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from tests.integration.conftest import TIMEOUT_S, running
 
-SCHEMAS = Path(__file__).resolve().parents[2] / "schemas" / "json"
+SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
+ARROW = "application/vnd.apache.arrow.stream"
 ROOT = "errxfer"
 BIAS = (150.0, 0.002, -0.002)  # the radar's range (m), bearing and elevation (rad) offsets
 TARGET = (30_000.0, 10_000.0, 5_000.0)  # the reference, still, m
@@ -31,7 +33,9 @@ SCANS = 5
 
 
 def _validator(name: str) -> jsonschema.Draft202012Validator:
-    return jsonschema.Draft202012Validator(json.loads((SCHEMAS / f"{name}.json").read_text()))
+    return jsonschema.Draft202012Validator(
+        json.loads((SCHEMAS / "json" / f"{name}.json").read_text())
+    )
 
 
 class Client:
@@ -43,17 +47,25 @@ class Client:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
         conf.insert_json5("scouting/multicast/enabled", "false")
         self.session = zenoh.open(conf)
-        self.got: dict[str, list[dict[str, Any]]] = {"corrected": [], "rejected": []}
+        self.got: dict[str, list[Any]] = {"corrected": [], "corrected_scan": [], "rejected": []}
         self.changed = threading.Condition()
         self.subscribers = [  # kept: a subscriber dropped is undeclared
             self.session.declare_subscriber(f"{ROOT}/{kind}/**", self._on) for kind in self.got
         ]
 
     def _on(self, sample: zenoh.Sample) -> None:
-        kind = str(sample.key_expr).split("/")[1]
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        kind = key.split("/")[1]
+        if str(sample.encoding) == ARROW:
+            doc: Any = (key, pa.ipc.open_stream(payload).read_all())
+        else:
+            doc = json.loads(payload)
         with self.changed:
-            self.got[kind].append(json.loads(sample.payload.to_bytes()))
+            self.got[kind].append(doc)
             self.changed.notify_all()
+
+    def refused(self, key: str) -> list[dict[str, Any]]:
+        return [r for r in self.got["rejected"] if r["key"] == f"{ROOT}/{key}"]
 
     def put(self, key: str, doc: dict[str, Any], schema: str) -> None:
         self.session.put(f"{ROOT}/{key}", json.dumps(doc), encoding=f"application/json;{schema}")
@@ -94,28 +106,33 @@ def _reference(c: Client, scan: int, t: float) -> None:
 
 
 @pytest.fixture
-def calibrated(client):
-    """A correction of a 3-D radar R1 at the origin, calibrated by SCANS scans of the reference
-    T1 (its GPS at each scan's time, its plot offset by BIAS, without noise); yields the client
-    and the next scan's number and time, a scan that stays open until the client sends the one
-    after it."""
+def served(client):
+    """A correction of a 3-D radar R1 at the origin (reference T1) and a client, each
+    subscribed (a bad plot is answered)."""
     settings = CorrectionSettings(references=["T1"], sites={"R1": (0.0, 0.0, 0.0)})
-    endpoint = client.connect[0]
-    t0 = time.time() - PERIOD_S * SCANS  # t_s near the wall clock (Unix time, s)
     with running(CorrectionService(settings, client)):
-        c = Client(endpoint)
+        c = Client(client.connect[0])
         try:
-            probe = {"sensor_id": "probe"}  # answered once the correction and we are subscribed
+            probe = {"sensor_id": "probe"}
             deadline = time.monotonic() + TIMEOUT_S
             while not c.got["rejected"]:
                 assert time.monotonic() < deadline, "no Rejection of a bad plot"
                 c.put("radar/probe", probe, "RadarPlot")
                 c.wait(lambda: bool(c.got["rejected"]), 0.5)
-            for k in range(SCANS):
-                _reference(c, k, t0 + PERIOD_S * k)
-            yield c, SCANS, t0 + PERIOD_S * SCANS
+            yield c
         finally:
             c.session.close()
+
+
+@pytest.fixture
+def calibrated(served):
+    """The correction calibrated by SCANS scans of the reference T1 (its GPS at each scan's
+    time, its plot offset by BIAS, without noise); yields the client and the next scan's
+    number and time."""
+    t0 = time.time() - PERIOD_S * SCANS  # t_s near the wall clock (Unix time, s)
+    for k in range(SCANS):
+        _reference(served, k, t0 + PERIOD_S * k)
+    return served, SCANS, t0 + PERIOD_S * SCANS
 
 
 def test_a_valid_plot_is_corrected_within_the_bounds_of_corrected_plot(calibrated):
@@ -142,11 +159,8 @@ def test_a_valid_plot_is_corrected_within_the_bounds_of_corrected_plot(calibrate
     def back() -> dict[int, dict[str, Any]]:
         return {p["plot_id"]: p for p in c.got["corrected"] if p["scan"] == k}
 
-    def refused() -> list[dict[str, Any]]:
-        return [r for r in c.got["rejected"] if r["key"] == f"{ROOT}/radar/R1"]
-
-    assert c.wait(lambda: ids <= back().keys() or bool(refused()))
-    assert refused() == []
+    assert c.wait(lambda: ids <= back().keys() or bool(c.refused("radar/R1")))
+    assert c.refused("radar/R1") == []
     out = back()
     schema = _validator("CorrectedPlot")
     for plot_id, p in out.items():
@@ -163,3 +177,50 @@ def test_a_valid_plot_is_corrected_within_the_bounds_of_corrected_plot(calibrate
         p = out[plot_id]
         assert p["range_m"] + p["systematic_range_m"] + p["random_range_m"] == pytest.approx(raw)
     assert out[4]["elevation_rad"] == pytest.approx(0.1 - BIAS[2], abs=1e-9)
+
+
+TEXT = {  # the forms of text Arrow's writers use: string, pandas' and polars' large_string,
+    # polars' string_view, a pandas category (dictionary); binary is not text
+    "string": pa.string(),
+    "large_string": pa.large_string(),
+    "string_view": pa.string_view(),
+    "dictionary": pa.dictionary(pa.int32(), pa.string()),
+    "dictionary of large_string": pa.dictionary(pa.int8(), pa.large_string()),
+}
+
+
+def _arrow_scan(sensor: str, t: float, target_type: pa.DataType) -> bytes:
+    """A scan of two plots, every column of schemas/arrow/RadarScanColumns.arrow in its own
+    type but target_id in `target_type`."""
+    contract = pa.ipc.read_schema(pa.memory_map(str(SCHEMAS / "arrow" / "RadarScanColumns.arrow")))
+    plots = [_plot(0, i, t, (20_000.0 + i, 0.5, 0.1), target_id=f"X{i}") for i in range(2)]
+    fields = [f.with_type(target_type) if f.name == "target_id" else f for f in contract]
+    meta = {b"sensor_id": sensor.encode(), b"scan": b"0"}
+    arrays = [pa.array([p.get(f.name) for p in plots], f.type) for f in fields]
+    table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def test_an_arrow_scans_text_is_taken_in_each_of_arrows_string_types(served):
+    """A feed that writes its Arrow scans with pandas or polars gives its target_id as
+    large_string, string_view or a dictionary: each is text, taken as string (its plots come
+    back with their target_id); a binary column is `wrong_type`. Before, only string was."""
+    c, t = served, time.time()
+    sensors = {f"A{i}": text for i, text in enumerate(TEXT.values())}
+    for sensor, text in sensors.items():
+        c.session.put(f"{ROOT}/radar_scan/{sensor}", _arrow_scan(sensor, t, text), encoding=ARROW)
+    c.session.put(f"{ROOT}/radar_scan/B", _arrow_scan("B", t, pa.binary()), encoding=ARROW)
+
+    def back() -> dict[str, pa.Table]:
+        return {key.rsplit("/", 1)[1]: table for key, table in c.got["corrected_scan"]}
+
+    def refused() -> list[dict[str, Any]]:
+        return [r for s in [*sensors, "B"] for r in c.refused(f"radar_scan/{s}")]
+
+    assert c.wait(lambda: sensors.keys() <= back().keys() and bool(refused()))
+    assert [(r["key"], r["reason"]) for r in refused()] == [(f"{ROOT}/radar_scan/B", "wrong_type")]
+    for sensor in sensors:
+        assert back()[sensor].column("target_id").to_pylist() == ["X0", "X1"], sensor
