@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 import time
 from pathlib import Path
@@ -224,3 +225,42 @@ def test_an_arrow_scans_text_is_taken_in_each_of_arrows_string_types(served):
     assert [(r["key"], r["reason"]) for r in refused()] == [(f"{ROOT}/radar_scan/B", "wrong_type")]
     for sensor in sensors:
         assert back()[sensor].column("target_id").to_pylist() == ["X0", "X1"], sensor
+
+
+def _published_keys() -> list[re.Pattern[str]]:
+    """The key column of README's table under "Streaming over Zenoh", as patterns ({x}: one
+    chunk; {a|b}: a or b)."""
+    readme = (SCHEMAS.parent / "README.md").read_text(encoding="utf-8")
+    section = readme.split("## Streaming over Zenoh", 1)[1].split("\n#", 1)[0]
+    patterns = []
+    for key in re.findall(r"^\| `(.+?)` \|", section, re.M):
+        either = key.replace(r"\|", "|")  # (escaped in the table)
+        chunks = [
+            "[^/]+" if re.fullmatch(r"\{\w+\}", c) else f"({c.strip('{}')})"  # {a|b}: a or b
+            for c in either.split("/")
+        ]
+        patterns.append(re.compile("/".join([ROOT, *chunks])))
+    return patterns
+
+
+def test_every_key_a_client_sees_is_in_the_published_table(served):
+    """What a client subscribed to everything and asking for every liveliness token gets (a
+    per-plot feed's corrections, the Rejection of the probe, the correction's tokens and its
+    sensor's): each key is one of README's table."""
+    c, t = served, time.time()
+    seen: list[str] = []
+    everything = c.session.declare_subscriber(f"{ROOT}/**", lambda s: seen.append(str(s.key_expr)))
+    c.put("radar/R1", _plot(0, 0, t, (20_000.0, 0.5, 0.1)), "RadarPlot")
+    c.put("radar/R1", _plot(1, 0, t + PERIOD_S, (20_000.0, 0.5, 0.1)), "RadarPlot")
+    assert c.wait(lambda: any(p["sensor_id"] == "R1" for p in c.got["corrected"]))
+    alive: list[str] = []
+    deadline = time.monotonic() + TIMEOUT_S
+    while not any(k.endswith("/R1") for k in alive):
+        assert time.monotonic() < deadline, alive
+        alive = [str(r.ok.key_expr) for r in c.session.liveliness().get(f"{ROOT}/**") if r.ok]
+    everything.undeclare()
+    patterns = _published_keys()
+    assert len(patterns) >= 12
+    unknown = {k for k in [*seen, *alive] if "/@" not in k}
+    unknown = {k for k in unknown if not any(p.fullmatch(k) for p in patterns)}
+    assert unknown == set()
