@@ -264,3 +264,76 @@ def test_every_key_a_client_sees_is_in_the_published_table(served):
     unknown = {k for k in [*seen, *alive] if "/@" not in k}
     unknown = {k for k in unknown if not any(p.fullmatch(k) for p in patterns)}
     assert unknown == set()
+
+
+# WGS-84, written here from its definition (the contract's frame for geodetic fixes and sites)
+_A, _F = 6378137.0, 1 / 298.257223563
+_E2 = _F * (2 - _F)
+
+
+def _ecef(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    n = _A / math.sqrt(1 - _E2 * math.sin(lat) ** 2)
+    return (
+        (n + alt_m) * math.cos(lat) * math.cos(lon),
+        (n + alt_m) * math.cos(lat) * math.sin(lon),
+        (n * (1 - _E2) + alt_m) * math.sin(lat),
+    )
+
+
+def _geodetic_of_enu(site: tuple[float, float, float], enu: tuple[float, float, float]):
+    """(lat_deg, lon_deg, alt_m) of a point east, north and up of a geodetic site, m (the ECEF
+    offset of the site's east-north-up axes, then Bowring's iteration back)."""
+    lat, lon = math.radians(site[0]), math.radians(site[1])
+    e, n, u = enu
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    x0, y0, z0 = _ecef(*site)
+    x = x0 - so * e - sl * co * n + cl * co * u
+    y = y0 + co * e - sl * so * n + cl * so * u
+    z = z0 + cl * n + sl * u
+    p, lon_out = math.hypot(x, y), math.atan2(y, x)
+    phi = math.atan2(z, p * (1 - _E2))
+    for _ in range(10):
+        nn = _A / math.sqrt(1 - _E2 * math.sin(phi) ** 2)
+        h = p / math.cos(phi) - nn
+        phi = math.atan2(z, p * (1 - _E2 * nn / (nn + h)))
+    return math.degrees(phi), math.degrees(lon_out), h
+
+
+def test_a_geodetic_radar_and_reference_find_the_radars_bias(client):
+    """A 3-D radar given only geodetically (`geodetic_sites`) and a reference whose GPS is
+    WGS-84 (lat_deg, lon_deg, alt_m, sigma_z_m): its plots measured in the site's own
+    east-north-up frame (bearing counter-clockwise from east) with BIAS added. The state's bias
+    is BIAS, and the other plot of each scan comes back `corrected`, less it."""
+    site = (64.0, -22.0, 50.0)
+    settings = CorrectionSettings(references=["G1"], geodetic_sites={"R1": site})
+    enu = (20_000.0, 15_000.0, 6_000.0)
+    lat, lon, alt = _geodetic_of_enu(site, enu)
+    ground = math.hypot(enu[0], enu[1])
+    true = (math.hypot(ground, enu[2]), math.atan2(enu[1], enu[0]), math.atan2(enu[2], ground))
+    seen = (true[0] + BIAS[0], true[1] + BIAS[1], true[2] + BIAS[2])
+    other = (seen[0] - 1000.0, seen[1], seen[2])
+    t0 = time.time() - PERIOD_S * SCANS
+    with running(CorrectionService(settings, client)):
+        c = Client(client.connect[0])
+        try:
+            for k in range(SCANS + 1):
+                t = t0 + PERIOD_S * k
+                fix = {"target_id": "G1", "t_s": t, "lat_deg": lat, "lon_deg": lon, "alt_m": alt}
+                c.put("gps/G1", {**fix, "sigma_m": 2.0, "sigma_z_m": 4.0}, "GpsFix")
+                c.put("radar/R1", _plot(k, 0, t, seen, target_id="G1"), "RadarPlot")
+                c.put("radar/R1", _plot(k, 1, t, other), "RadarPlot")
+            assert c.wait(lambda: {p["scan"] for p in c.got["corrected"]} >= set(range(SCANS)))
+            (reply,) = list(c.session.get(f"{ROOT}/state/R1", timeout=5.0))
+            assert reply.ok is not None, reply.err
+            state = json.loads(reply.ok.payload.to_bytes())
+        finally:
+            c.session.close()
+    assert list(_validator("BiasState").iter_errors(state)) == []
+    bias = (state["range_m"], state["bearing_rad"], state["elevation_rad"])
+    assert bias == pytest.approx(BIAS, abs=1e-6)
+    assert state["samples"] >= SCANS
+    for p in c.got["corrected"]:
+        assert p["status"] == "corrected" and p["plot_id"] == 1
+        z = (p["range_m"], p["bearing_rad"], p["elevation_rad"])
+        assert z == pytest.approx((true[0] - 1000.0, true[1], true[2]), abs=1e-6)
