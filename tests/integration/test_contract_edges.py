@@ -190,12 +190,18 @@ TEXT = {  # the forms of text Arrow's writers use: string, pandas' and polars' l
 }
 
 
-def _arrow_scan(sensor: str, t: float, target_type: pa.DataType) -> bytes:
+def _arrow_scan(
+    sensor: str, t: float, target_type: pa.DataType, plot_ids: tuple[Any, Any] = (0, 1)
+) -> bytes:
     """A scan of two plots, every column of schemas/arrow/RadarScanColumns.arrow in its own
-    type but target_id in `target_type`."""
+    type but target_id in `target_type` (and plot_id a float column if `plot_ids` are)."""
     contract = pa.ipc.read_schema(pa.memory_map(str(SCHEMAS / "arrow" / "RadarScanColumns.arrow")))
-    plots = [_plot(0, i, t, (20_000.0 + i, 0.5, 0.1), target_id=f"X{i}") for i in range(2)]
+    plots = [
+        _plot(0, plot_ids[i], t, (20_000.0 + i, 0.5, 0.1), target_id=f"X{i}") for i in range(2)
+    ]
     fields = [f.with_type(target_type) if f.name == "target_id" else f for f in contract]
+    if isinstance(plot_ids[0], float):
+        fields = [f.with_type(pa.float64()) if f.name == "plot_id" else f for f in fields]
     meta = {b"sensor_id": sensor.encode(), b"scan": b"0"}
     arrays = [pa.array([p.get(f.name) for p in plots], f.type) for f in fields]
     table = pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
@@ -337,3 +343,21 @@ def test_a_geodetic_radar_and_reference_find_the_radars_bias(client):
         assert p["status"] == "corrected" and p["plot_id"] == 1
         z = (p["range_m"], p["bearing_rad"], p["elevation_rad"])
         assert z == pytest.approx((true[0] - 1000.0, true[1], true[2]), abs=1e-6)
+
+
+def test_an_arrow_scans_integer_column_as_floats(served):
+    """README: an integer column may come as floats whose every value is whole (pandas makes
+    them); one value the cast cannot keep refuses the scan whole, `wrong_type`."""
+    c, t = served, time.time()
+    c.session.put(
+        f"{ROOT}/radar_scan/W", _arrow_scan("W", t, pa.string(), (0.0, 1.0)), encoding=ARROW
+    )
+    c.session.put(
+        f"{ROOT}/radar_scan/H", _arrow_scan("H", t, pa.string(), (0.5, 1.0)), encoding=ARROW
+    )
+    assert c.wait(lambda: bool(c.got["corrected_scan"]) and bool(c.refused("radar_scan/H")))
+    ((key, table),) = c.got["corrected_scan"]
+    assert key == f"{ROOT}/corrected_scan/W"
+    assert table.column("plot_id").to_pylist() == [0, 1]
+    assert table.schema.field("plot_id").type == pa.int64()
+    assert [r["reason"] for r in c.refused("radar_scan/H")] == ["wrong_type"]
