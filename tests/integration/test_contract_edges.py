@@ -23,6 +23,7 @@ import zenoh
 from errxfer.services.correction.service import CorrectionService
 from errxfer.services.correction.settings import CorrectionSettings
 from tests.integration.conftest import TIMEOUT_S, running
+from tests.integration.test_security import deployed, secured  # noqa: F401 (fixtures)
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
 ARROW = "application/vnd.apache.arrow.stream"
@@ -361,3 +362,90 @@ def test_an_arrow_scans_integer_column_as_floats(served):
     assert table.column("plot_id").to_pylist() == [0, 1]
     assert table.schema.field("plot_id").type == pa.int64()
     assert [r["reason"] for r in c.refused("radar_scan/H")] == ["wrong_type"]
+
+
+def test_a_remote_reader_gets_the_cached_past_through_the_shipped_acl(secured):  # noqa: F811
+    """README ("Recovery"): zenoh.ext's advanced subscriber with history gets the cached past.
+    Under the shipped router config and ACL, as the deployment's read-only `remote` identity,
+    with plain zenoh: correction-a's corrections published before the reader came are its
+    history; a put of its own, a queryable on state/R1 and a forged token get nowhere."""
+    from zenoh import ext as zx
+
+    from errxfer.schemas.messages import BiasState
+    from errxfer.services.bus.node import Node
+
+    passwords = secured.deployed.passwords
+    marks = [b'{"n": %d}' % i for i in range(3)]
+    with Node(secured.client("correction-a"), "correction", "a") as correction:
+        for mark in marks:
+            correction.publish_raw(f"{ROOT}/corrected/R1", mark, "application/json;CorrectedPlot")
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([secured.endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        auth = {"user": "remote", "password": passwords["remote"]}
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+        got: list[bytes] = []
+        arrived = threading.Condition()
+
+        def on(sample: zenoh.Sample) -> None:
+            with arrived:
+                got.append(sample.payload.to_bytes())
+                arrived.notify_all()
+
+        with zenoh.open(conf) as session:
+            history = zx.HistoryConfig(detect_late_publishers=True)
+            sub = zx.declare_advanced_subscriber(
+                session, f"{ROOT}/corrected/**", on, history=history
+            )
+            with arrived:
+                assert arrived.wait_for(lambda: len(got) >= len(marks), TIMEOUT_S), got
+            assert got == marks
+            # what the reader may not do: write, answer for a sensor, say a service is alive
+            queryable = session.declare_queryable(
+                f"{ROOT}/state/R1", lambda q: q.reply(q.key_expr, b"forged")
+            )
+            token = session.liveliness().declare_token(f"{ROOT}/alive/correction/x")
+            state = BiasState(
+                sensor_id="R1",
+                calibrator="cumulative",
+                range_m=1.0,
+                bearing_rad=0.0,
+                variance_range_m2=1.0,
+                variance_bearing_rad2=1e-8,
+                samples=1,
+            )
+            correction.answer(f"{ROOT}/state/*", lambda: {f"{ROOT}/state/R1": state})
+            with Node(secured.client("tracker"), "tracker") as tracker:
+                replies: list[tuple[str, bytes]] = []
+                deadline = time.monotonic() + TIMEOUT_S
+                while not replies and time.monotonic() < deadline:
+                    replies = tracker.query_now(f"{ROOT}/state/R1", timeout_s=0.5)
+                assert [json.loads(p)["range_m"] for _, p in replies] == [1.0]  # a's alone
+                assert tracker.alive(f"{ROOT}/alive/correction/*") == []  # a declared none
+            with zenoh.open(conf) as other:  # another reader: the put went nowhere
+                seen: list[bytes] = []
+                came = threading.Condition()
+
+                def saw(sample: zenoh.Sample) -> None:
+                    with came:
+                        seen.append(sample.payload.to_bytes())
+                        came.notify_all()
+
+                watch = other.declare_subscriber(f"{ROOT}/corrected/**", saw)
+                deadline = time.monotonic() + TIMEOUT_S
+                with came:  # until the reader's subscription is in place
+                    while b"fence" not in seen:
+                        assert time.monotonic() < deadline
+                        correction.publish_raw(f"{ROOT}/corrected/R1", b"fence", "application/json")
+                        came.wait(0.1)
+                session.put(f"{ROOT}/corrected/R1", b"forged")
+                correction.publish_raw(f"{ROOT}/corrected/R1", b"last", "application/json")
+                with came:  # the forged put, had it gone, before "last" or just after
+                    assert came.wait_for(lambda: b"last" in seen, TIMEOUT_S)
+                    came.wait_for(lambda: b"forged" in seen, 0.5)
+                watch.undeclare()
+            assert b"forged" not in seen
+            token.undeclare()
+            queryable.undeclare()
+            sub.undeclare()
