@@ -53,7 +53,8 @@ def corrected(
     block[at.z] = corr.z.T
     for k, low, high in _closed_bounds(channels):  # a range is never negative, ...
         row = block[at.z.start + k]
-        np.clip(row, low, high, out=row, where=np.isfinite(row))  # (a bad number: refused)
+        if n and not (low <= row.min() and row.max() <= high):  # (rare: asked first, cheaper)
+            np.clip(row, low, high, out=row, where=np.isfinite(row))  # (a bad number: refused)
     if altitude is not None:
         block[at.altitude] = altitude
     block[at.covariance][:: channels + 1] = corr.variance.T
