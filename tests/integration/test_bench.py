@@ -1,5 +1,7 @@
 """The benchmark scripts run (small), so that they do not rot; their figures are not checked."""
 
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -18,11 +20,24 @@ ROOT = Path(__file__).resolve().parents[2]
     ],
 )
 def test_benchmark_runs(args):
-    done = subprocess.run(
-        [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=300
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "lost" in done.stdout or "KiB" in done.stdout
+    # In its own process group: a script that runs out of time takes its routers and relays
+    # with it, rather than leaving them to the rest of the suite.
+    with subprocess.Popen(
+        [sys.executable, "-m", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    ) as bench:
+        try:
+            stdout, stderr = bench.communicate(timeout=300)
+        except subprocess.TimeoutExpired:
+            os.killpg(bench.pid, signal.SIGKILL)
+            bench.communicate()
+            raise
+    assert bench.returncode == 0, stderr[-3000:]
+    assert "lost" in stdout or "KiB" in stdout
     # Every fault recovered, under the shipped ACL and after a poisoning attack too.
-    unrecovered = [line for line in done.stdout.splitlines() if "never" in line]
+    unrecovered = [line for line in stdout.splitlines() if "never" in line]
     assert not unrecovered
