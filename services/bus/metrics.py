@@ -17,10 +17,18 @@ What `errxfer state` holds, as metric families:
 | `errxfer_sensor_events_total` | `sensor`, `event` | a sensor's other counters (`references`) |
 | `errxfer_calibration_samples` | `sensor` | reference samples in the sensor's calibration |
 | `errxfer_latency_seconds` | | histogram, receive to publish of each corrected plot |
+
+A page is made again only once the last one (of its format) is older than `PAGE_REUSE` times
+what making it took, as the correction's `state/` answers are: a flood of scrapes (any reader
+of the port may ask) makes pages a tenth of the time at most, however many sensors it names,
+and holds the correction's lock (a 10,000-sensor page reads every sensor's state under it) as
+little. Before, each scrape made the page afresh: 0.6 s of CPU for 10,000 sensors, 0.23 s of
+it under the lock, and a few readers asking at once held the loop up all the time.
 """
 
 from __future__ import annotations
 
+import gzip
 import threading
 from bisect import bisect_left
 from collections.abc import Callable, Iterator, Mapping
@@ -30,10 +38,16 @@ from typing import Any, get_args
 import numpy as np
 from prometheus_client import CollectorRegistry, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.exposition import start_http_server
+from prometheus_client.exposition import (
+    choose_encoder,
+    gzip_accepted,
+    make_wsgi_app,
+    start_http_server,
+)
 from prometheus_client.registry import Collector
 
 from errxfer.schemas.messages import PlotStatus
+from errxfer.services.bus import clock
 
 STATUSES = frozenset(get_args(PlotStatus))
 # The node's counters that are sums of a labelled family (`rejected`), or counted there again
@@ -65,6 +79,7 @@ LATENCY_BUCKETS_S = (
     20.0,
     30.0,
 )
+PAGE_REUSE = 9.0  # a page is reused for this many times what making it took
 FEW_LATENCIES = 16  # fewer latencies than this are bucketed in Python (numpy's cost per call)
 
 
@@ -146,6 +161,55 @@ class _Reader(Collector):
         yield from (plots_in, plots_out, other, samples)
 
 
+@dataclass(frozen=True, slots=True)
+class _Page:
+    made_s: float  # when (the service's clock)
+    good_for_s: float
+    body: bytes
+    gzipped: list[bytes]  # its gzip, once asked for
+
+
+class _Pages:
+    """The endpoint's WSGI app: a GET answered with the whole page, in the format the scraper
+    accepts (text or OpenMetrics, gzip or not), made again only once the last one of that
+    format is older than `PAGE_REUSE` times what making it took; one made at a time (a
+    scraper that comes meanwhile waits for it, without CPU). A `name[]` filter is not honoured
+    (every filter would be a page of its own, made afresh): Prometheus asks for none. OPTIONS,
+    other methods and /favicon.ico are prometheus_client's answers."""
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.registry = registry
+        self.other = make_wsgi_app(registry)
+        self._lock = threading.Lock()
+        self._pages: dict[str, _Page] = {}  # by content type
+
+    def __call__(self, environ: dict[str, Any], start_response: Callable[..., Any]) -> list[bytes]:
+        if environ["REQUEST_METHOD"] != "GET" or environ.get("PATH_INFO") == "/favicon.ico":
+            result: list[bytes] = self.other(environ, start_response)
+            return result
+        encoder, content_type = choose_encoder(environ.get("HTTP_ACCEPT", ""))
+        zipped = gzip_accepted(environ.get("HTTP_ACCEPT_ENCODING", ""))
+        page = self.page(encoder, content_type)
+        headers = [("Content-Type", content_type)]
+        if zipped:
+            headers.append(("Content-Encoding", "gzip"))
+        start_response("200 OK", headers)
+        with self._lock:
+            if zipped and not page.gzipped:
+                page.gzipped.append(gzip.compress(page.body))
+        return [page.gzipped[0] if zipped else page.body]
+
+    def page(self, encoder: Callable[[CollectorRegistry], bytes], content_type: str) -> _Page:
+        with self._lock:
+            start = clock.now()
+            page = self._pages.get(content_type)
+            if page is None or start - page.made_s >= page.good_for_s:
+                body = encoder(self.registry)
+                page = _Page(start, PAGE_REUSE * (clock.now() - start), body, [])
+                self._pages[content_type] = page
+            return page
+
+
 class Metrics:
     """A registry per service instance, its latency histogram, and (`serve`) its endpoint."""
 
@@ -163,6 +227,7 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+        self.pages = _Pages(self.registry)
         self._bounds = np.array([*LATENCY_BUCKETS_S, np.inf])
         self._bound_list = self._bounds.tolist()
         self._server: Any = None
@@ -202,6 +267,7 @@ class Metrics:
                 f"cannot serve metrics on {host}:{port} (--metrics-host, --metrics-port;"
                 f" ERRXFER_METRICS_HOST, ERRXFER_METRICS_PORT): {exc.strerror or exc}"
             ) from None
+        self._server.set_app(self.pages)  # (a scrape before this one is prometheus_client's)
         return f"http://{host}:{self._server.server_port}/metrics"
 
     def close(self) -> None:
