@@ -105,8 +105,7 @@ class TrackerEngine:
                     "too_many_tracks",
                     f"{sensor_id} ({source}) has {len(picture.tracks)} tracks, all {self.tracks}",
                 )
-            tid = target_id if target_id is not None else f"{sensor_id}.{source}.{picture.next_id}"
-            picture.next_id += target_id is None
+            tid = target_id if target_id is not None else self._new_id(sensor_id, source, picture)
             track = Track(
                 tid, target_id is not None, CvTrack(self.config.model, z_xy, r_xy, t_s), scan
             )
@@ -143,6 +142,18 @@ class TrackerEngine:
         d2 = mahalanobis2(z - x @ H.T, H @ p @ H.T + r)
         i = nearest_in_gate(d2, self.config.gate_chi2)
         return None if i is None else free[i]
+
+    @staticmethod
+    def _new_id(sensor_id: str, source: str, picture: Picture) -> str:
+        """The next unlabelled track's id, `{sensor}.{source}.{n}`, past any a label took: a feed
+        may label a plot with it. Before, the new track replaced the labelled one under its
+        id, and stayed counted twice in `tracks` (one feed's labels drove the count to the
+        bound, and then every sensor's new track was refused)."""
+        while True:
+            tid = f"{sensor_id}.{source}.{picture.next_id}"
+            picture.next_id += 1
+            if tid not in picture.tracks:
+                return tid
 
     @staticmethod
     def _state(sensor_id: str, source: str, track: Track) -> TrackState:

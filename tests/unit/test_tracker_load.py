@@ -140,3 +140,22 @@ def test_a_feed_that_labels_each_plot_anew_fills_its_own_tracks_alone() -> None:
     assert engine.tracks == 51
     engine.on_measurement("R1", "raw", 10, 3.0, "REAL", np.array([2.0, 0.0]), r)
     assert engine.tracks == 2  # the scan moved on: R1's made-up tracks dropped, and counted out
+
+
+def test_a_label_that_is_the_trackers_own_name_keeps_its_track_and_the_count() -> None:
+    """A feed labels 50 plots `R1.raw.0`..`R1.raw.49`, the names the tracker gives unlabelled
+    tracks, then 50 unlabelled plots come: each starts a track of its own beside the labelled
+    ones, and the count is of the tracks held. Before, each new track replaced a labelled one
+    under its name and stayed counted twice: 100 counted, 50 held, and 50 more each round, till
+    the count reached `max_all_tracks` and every sensor's new track was refused."""
+    engine = TrackerEngine(TrackerSettings().engine_config())
+    r = np.eye(2) * 100.0
+    for i in range(50):
+        engine.on_measurement("R1", "raw", 0, 0.0, f"R1.raw.{i}", np.array([i * 1e4, 0.0]), r)
+    for i in range(50):
+        engine.on_measurement("R1", "raw", 0, 0.0, None, np.array([i * 1e4, 5e5]), r)
+    tracks = engine.pictures[("R1", "raw")].tracks
+    assert len(tracks) == engine.tracks == 100
+    assert sum(trk.labelled for trk in tracks.values()) == 50
+    engine.on_measurement("R1", "raw", 10, 40.0, None, np.array([0.0, 9e5]), r)
+    assert len(tracks) == engine.tracks == 1
