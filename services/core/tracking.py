@@ -128,6 +128,19 @@ def batch_predict(model: CvModel, x: Array, p: Array, dt_s: float | Array) -> tu
     return np.einsum("mij,mj->mi", f, x), f @ p @ ft + q
 
 
+def position_spread(model: CvModel, p: Array, dt_s: Array) -> Array:
+    """tr(H·P(t)·Hᵀ) of M filters predicted over their own Δt, without predicting them: per
+    axis, the position variance of F·P·Fᵀ + Q is P_pp + 2·Δt·P_pv + Δt²·P_vv + σ_a²·Δt⁴/4.
+    With R, tr(S) bounds the innovation covariance's largest eigenvalue, so that
+    d² = yᵀ·S⁻¹·y >= |y|² / tr(S): a filter whose |y|² exceeds γ·tr(S) is out of a gate γ."""
+    q = model.accel_sigma_mps2**2 * dt_s**4 / 2  # both axes
+    position = p[:, 0, 0] + p[:, 2, 2]
+    cross = p[:, 0, 1] + p[:, 2, 3]
+    velocity = p[:, 1, 1] + p[:, 3, 3]
+    out: Array = position + 2 * dt_s * cross + dt_s**2 * velocity + q
+    return out
+
+
 def batch_update(x: Array, p: Array, z_xy: Array, r_xy: Array) -> tuple[Array, Array]:
     """Kalman update of M filters with z (M, 2), R (M, 2, 2), Joseph form as filterpy does."""
     y = z_xy - x @ H.T

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import TrackState
 from errxfer.services.core.association import mahalanobis2, nearest_in_gate
-from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict
+from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict, position_spread
 
 Array = NDArray[np.float64]
 
@@ -51,6 +51,81 @@ class Track:
     filter: CvTrack
     last_scan: int
     missed_scans: int = 0  # scans without an update before the latest update
+    row: int = -1  # its row of its picture's `Stack`
+
+
+class Stack:
+    """A picture's tracks as arrays, a row each (on the arrays' last axis, so that a row's
+    numbers are contiguous across tracks), in the order of its `tracks` (rows of tracks dropped
+    are holes until they are half the rows): each one's state, covariance, time and last scan,
+    as its filter and `Track` hold them (written on each update). Gating a plot, or dropping
+    the tracks a scan has left, is then a few array operations over all tracks, not a Python
+    loop: a picture at its 10,000-track bound cost 27 ms a plot so (each track's state gathered
+    and predicted), however few tracks were near."""
+
+    FIELDS = ("x", "p", "t_s", "last_scan", "unlabelled", "there")
+
+    def __init__(self) -> None:
+        self.rows: list[Track | None] = []
+        self.x = np.zeros((4, 8))  # state, (4, rows)
+        self.p = np.zeros((4, 4, 8))  # covariance, (4, 4, rows)
+        self.t_s = np.zeros(8)
+        self.last_scan = np.zeros(8, dtype=np.int64)
+        self.unlabelled = np.zeros(8, dtype=bool)  # and there: False for a hole
+        self.there = np.zeros(8, dtype=bool)
+        self.holes = 0
+
+    def add(self, track: Track) -> None:
+        n = len(self.rows)
+        if n == len(self.t_s):
+            self._resize(np.arange(n), 2 * n)
+        track.row = n
+        self.rows.append(track)
+        self.unlabelled[n] = not track.labelled
+        self.there[n] = True
+        self.write(track)
+
+    def write(self, track: Track) -> None:
+        i = track.row
+        self.x[:, i], self.p[:, :, i] = track.filter.kf.x[:, 0], track.filter.kf.P
+        self.t_s[i], self.last_scan[i] = track.filter.t_s, track.last_scan
+
+    def left_by(self, scan: int, limit: int) -> list[Track]:
+        """The tracks more than `limit` scans from `scan` either way, taken out."""
+        n = len(self.rows)
+        off = np.abs(np.int64(scan) - self.last_scan[:n]) - 1 > limit
+        gone = [self.rows[i] for i in np.flatnonzero(off & self.there[:n]).tolist()]
+        out = []
+        for trk in gone:
+            assert trk is not None
+            self.rows[trk.row] = None
+            self.there[trk.row] = self.unlabelled[trk.row] = False
+            out.append(trk)
+        self.holes += len(out)
+        if self.holes > n // 2:
+            kept = np.flatnonzero(self.there[:n])
+            self._resize(kept, len(self.t_s))
+            self.rows = [self.rows[i] for i in kept.tolist()]
+            for i, trk in enumerate(self.rows):
+                assert trk is not None
+                trk.row = i
+            self.holes = 0
+        return out
+
+    def _resize(self, kept: NDArray[np.intp], size: int) -> None:
+        for name in self.FIELDS:
+            old = getattr(self, name)
+            new = np.zeros((*old.shape[:-1], size), dtype=old.dtype)
+            new[..., : len(kept)] = old[..., kept]
+            setattr(self, name, new)
+
+    def free(self, scan: int, t_s: float) -> NDArray[np.bool_]:
+        """Each row's: an unlabelled track not updated in `scan`, and not after `t_s`?"""
+        n = len(self.rows)
+        out: NDArray[np.bool_] = (
+            self.unlabelled[:n] & (self.last_scan[:n] < scan) & (self.t_s[:n] <= t_s)
+        )
+        return out
 
 
 @dataclass
@@ -60,6 +135,7 @@ class Picture:
     tracks: dict[str, Track] = field(default_factory=dict)
     scan: int = -1
     next_id: int = 0
+    stack: Stack = field(default_factory=Stack)
 
 
 class TrackerEngine:
@@ -91,10 +167,9 @@ class TrackerEngine:
             # or one plot's scan number was junk: tracking only newer scans, every track would
             # stay for good, and every unlabelled plot start one more)
             picture.scan = scan
-            limit = self.config.max_missed_scans
-            gone = [t for t, trk in picture.tracks.items() if abs(scan - trk.last_scan) - 1 > limit]
-            for tid in gone:
-                del picture.tracks[tid]
+            gone = picture.stack.left_by(scan, self.config.max_missed_scans)
+            for trk in gone:
+                del picture.tracks[trk.target_id]
             self.tracks -= len(gone)
         track = self._associate(picture, scan, t_s, target_id, z_xy, r_xy)
         if track is None:
@@ -110,6 +185,7 @@ class TrackerEngine:
                 tid, target_id is not None, CvTrack(self.config.model, z_xy, r_xy, t_s), scan
             )
             picture.tracks[tid] = track
+            picture.stack.add(track)
             self.tracks += 1
         else:
             if t_s < track.filter.t_s:
@@ -118,6 +194,7 @@ class TrackerEngine:
             track.filter.update(z_xy, r_xy)
             track.missed_scans = max(0, scan - track.last_scan - 1)
             track.last_scan = scan
+            picture.stack.write(track)
         if not track.labelled and track.filter.updates < self.config.confirm_updates:
             return None
         return self._state(sensor_id, source, track)
@@ -127,21 +204,23 @@ class TrackerEngine:
     ) -> Track | None:
         if target_id is not None:
             return picture.tracks.get(target_id)
-        free = [trk for trk in picture.tracks.values() if not trk.labelled and trk.last_scan < scan]
-        free = [trk for trk in free if trk.filter.t_s <= t_s]
-        if not free:
+        # the free tracks that can be in the gate (|y|² <= γ·tr(S), `position_spread`; a
+        # hair wider against rounding), then each of them predicted to t_s at once: the one of
+        # least d² of these is the one of all of them
+        stack, gate = picture.stack, self.config.gate_chi2
+        n = len(stack.rows)
+        dt = t_s - stack.t_s[:n]
+        x, p = stack.x[:, :n], np.moveaxis(stack.p[..., :n], -1, 0)  # (4, n), (n, 4, 4)
+        y = z[:, None] - (x[0::2] + x[1::2] * dt)
+        spread = position_spread(self.config.model, p, dt) + np.trace(r)
+        inside = y[0] ** 2 + y[1] ** 2 <= gate * spread * (1 + 1e-9)
+        near = np.flatnonzero(stack.free(scan, t_s) & inside)
+        if not len(near):
             return None
-        # every free track predicted to t_s at once (one by one, a scan of n unlabelled plots
-        # cost n² predictions at ~30 µs each: 300 plots, 9 s of CPU a scan)
-        x, p = batch_predict(
-            self.config.model,
-            np.array([trk.filter.kf.x[:, 0] for trk in free]),
-            np.array([trk.filter.kf.P for trk in free]),
-            np.array([t_s - trk.filter.t_s for trk in free]),
-        )
-        d2 = mahalanobis2(z - x @ H.T, H @ p @ H.T + r)
-        i = nearest_in_gate(d2, self.config.gate_chi2)
-        return None if i is None else free[i]
+        xs, ps = batch_predict(self.config.model, x[:, near].T, p[near], t_s - stack.t_s[near])
+        d2 = mahalanobis2(z - xs @ H.T, H @ ps @ H.T + r)
+        i = nearest_in_gate(d2, gate)
+        return None if i is None else stack.rows[int(near[i])]
 
     @staticmethod
     def _new_id(sensor_id: str, source: str, picture: Picture) -> str:
