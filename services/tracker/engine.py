@@ -67,12 +67,12 @@ class Stack:
 
     def __init__(self) -> None:
         self.rows: list[Track | None] = []
-        self.x = np.zeros((4, 8))  # state, (4, rows)
-        self.p = np.zeros((4, 4, 8))  # covariance, (4, 4, rows)
-        self.t_s = np.zeros(8)
-        self.last_scan = np.zeros(8, dtype=np.int64)
-        self.unlabelled = np.zeros(8, dtype=bool)  # and there: False for a hole
-        self.there = np.zeros(8, dtype=bool)
+        self.x = np.zeros((4, 1))  # state, (4, rows)
+        self.p = np.zeros((4, 4, 1))  # covariance, (4, 4, rows)
+        self.t_s = np.zeros(1)
+        self.last_scan = np.zeros(1, dtype=np.int64)
+        self.unlabelled = np.zeros(1, dtype=bool)  # and there: False for a hole
+        self.there = np.zeros(1, dtype=bool)
         self.holes = 0
 
     def add(self, track: Track) -> None:
@@ -104,7 +104,7 @@ class Stack:
         self.holes += len(out)
         if self.holes > n // 2:
             kept = np.flatnonzero(self.there[:n])
-            self._resize(kept, len(self.t_s))
+            self._resize(kept, max(1, 2 * len(kept)))  # room a flood made, given back
             self.rows = [self.rows[i] for i in kept.tolist()]
             for i, trk in enumerate(self.rows):
                 assert trk is not None
