@@ -8,13 +8,43 @@ that covers its time waits in a bounded queue. RMSE = √(Σ‖x̂ - x‖² / n)
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from errxfer.services.core.metrics import ESTIMATORS
 from errxfer.services.core.registration import Fix, GpsHistory, Verdict
+
+K = TypeVar("K")
+V = TypeVar("V")
+
+
+class Recent(OrderedDict[K, V]):
+    """A table of at most `limit` keys, for what the viewer keeps per target, track or sensor:
+    a key written becomes the newest, and a new key past the limit pushes the one written
+    longest ago out, so that made-up labels (each a target, a track) push each other out and
+    never grow the viewer; a real one, seen all the time, stays."""
+
+    def __init__(self, limit: int) -> None:
+        if limit < 1:
+            raise ValueError(f"a table needs room for one key at least, got {limit}")
+        super().__init__()
+        self.limit = limit
+
+    def __setitem__(self, key: K, value: V) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        if len(self) > self.limit:
+            self.popitem(last=False)
+
+    def touch(self, key: K, make: Callable[[], V]) -> V:
+        """The key's value, made the newest; one of `make` added for a key not there."""
+        value = self.pop(key) if key in self else make()
+        self[key] = value
+        return value
 
 
 @dataclass
@@ -25,22 +55,33 @@ class Sum:
 
 
 class Scoreboard:
-    def __init__(self, history: int = 2000, max_age_s: float = 5.0, pending: int = 10_000) -> None:
+    def __init__(
+        self,
+        history: int = 2000,
+        max_age_s: float = 5.0,
+        pending: int = 10_000,
+        targets: int = 10_000,
+    ) -> None:
+        """`targets`: the targets whose truth and GPS are kept, and the (target, estimator)
+        sums, each the most recently seen (`Recent`)."""
         self.history = history
         self.max_age_s = max_age_s
-        self.truth: dict[str, GpsHistory] = {}
-        self.gps: dict[str, GpsHistory] = {}
-        self.sums: dict[tuple[str, str], Sum] = {}
+        self.truth: Recent[str, GpsHistory] = Recent(targets)
+        self.gps: Recent[str, GpsHistory] = Recent(targets)
+        self.sums: Recent[tuple[str, str], Sum] = Recent(targets * len(ESTIMATORS))
         self._pending: deque[tuple[str, str, float, np.ndarray]] = deque(maxlen=pending)
         self.changed: set[tuple[str, str]] = set()
 
     def add_truth(self, target_id: str, t_s: float, x_m: float, y_m: float) -> None:
-        self.truth.setdefault(target_id, GpsHistory(self.history)).add(Fix(t_s, x_m, y_m, 0.0))
+        self.truth.touch(target_id, self._history).add(Fix(t_s, x_m, y_m, 0.0))
         self._retry()
 
     def add_gps(self, target_id: str, t_s: float, x_m: float, y_m: float, sigma_m: float) -> None:
-        self.gps.setdefault(target_id, GpsHistory(self.history)).add(Fix(t_s, x_m, y_m, sigma_m))
+        self.gps.touch(target_id, self._history).add(Fix(t_s, x_m, y_m, sigma_m))
         self._retry()
+
+    def _history(self) -> GpsHistory:
+        return GpsHistory(self.history)
 
     def score(self, target_id: str, estimator: str, t_s: float, xy_m: np.ndarray) -> None:
         if not self._try(target_id, estimator, t_s, xy_m):
@@ -78,7 +119,7 @@ class Scoreboard:
         if reg.verdict is Verdict.WAIT:
             return False
         if reg.verdict is Verdict.OK and reg.xy_m is not None:
-            s = self.sums.setdefault((target_id, estimator), Sum())
+            s = self.sums.touch((target_id, estimator), Sum)
             s.n += 1
             s.sse += float(np.sum((np.asarray(xy_m) - reg.xy_m) ** 2))
             s.t_s = max(s.t_s, t_s)

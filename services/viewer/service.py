@@ -81,7 +81,7 @@ from errxfer.services.viewer.scene import (
     fit,
     scale_bar,
 )
-from errxfer.services.viewer.scoring import Scoreboard
+from errxfer.services.viewer.scoring import Recent, Scoreboard
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +137,12 @@ class ViewerSettings(MapSites, StrictSettings):
     log_hz: float = Field(default=10.0, gt=0, le=1000, description="batches logged per second")
     state_hz: float = Field(default=2.0, gt=0, le=100, description="bias state queries per second")
     trail: int = Field(default=300, ge=2, description="points kept in a track's trail")
+    max_entities: int = Field(
+        default=10_000,
+        ge=1,
+        description="targets, tracks and sensors kept (trails, labels, scores, statuses); past"
+        " it the one seen longest ago goes",
+    )
     map_window_s: float = Field(
         default=60.0, gt=0, le=86_400, description="the map shows the plots of the last this, s"
     )
@@ -237,25 +243,27 @@ class ViewerService(Service):
         self.scene = scene or Scene()
         self._extent = None if self.scene.extent_m is None else fit(self.scene.extent_m)
         self._channels: dict[str, Channel] = {}
-        self._styled: set[str] = set()
-        self._label_rank: dict[str, int] = {}
-        self._references: set[str] = set()  # named as a corrected plot's reference
-        self._corrected: set[str] = set()  # targets with a corrected plot
+        # what is kept per target, track or sensor: the most recently seen `max_entities`
+        room = settings.max_entities
+        self._styled: Recent[str, None] = Recent(room * (len(SERIES) + len(BIAS_SERIES)))
+        self._label_rank: Recent[str, int] = Recent(room)
+        self._references: Recent[str, None] = Recent(room)  # named as a plot's reference
+        self._corrected: Recent[str, None] = Recent(room)  # targets with a corrected plot
         self._sinks = False
         self._ellipses: defaultdict[str, list[tuple[float, np.ndarray, np.ndarray]]] = defaultdict(
             list
         )
-        self.scores = Scoreboard()
+        self.scores = Scoreboard(targets=room)
         self.seen: defaultdict[str, int] = defaultdict(int)
         self.rec = rr.RecordingStream(settings.application_id)
         self._web = web
         self._own_web = False
         self._points: defaultdict[str, list[tuple[float, float, float]]] = defaultdict(list)
-        self._tracks: dict[str, tuple[float, np.ndarray]] = {}
-        self._trails: dict[str, deque[tuple[float, float]]] = {}
+        self._tracks: dict[str, tuple[float, np.ndarray, deque[tuple[float, float]]]] = {}
+        self._trails: Recent[str, deque[tuple[float, float]]] = Recent(room)
         self._bias: dict[str, BiasState] = {}
         self._events: list[tuple[float, str, str]] = []
-        self._status: dict[str, str] = {}
+        self._status: Recent[str, str] = Recent(room)
         self._latest_t = 0.0
         self._next_flush = 0.0
         self._next_query = 0.0
@@ -357,12 +365,12 @@ class ViewerService(Service):
             self._points[f"world/corrected/{message.sensor_id}"].append((message.t_s, *xy))
             self._ellipses[message.sensor_id].append((message.t_s, xy, cov))
             if message.reference_target_id is not None:
-                self._references.add(message.reference_target_id)
+                self._references[message.reference_target_id] = None
             target = message.target_id
             if target is not None:
                 if target not in self._corrected:  # shown from now: what it had so far too
-                    self._corrected.add(target)
                     self.scores.changed |= {k for k in self.scores.sums if k[0] == target}
+                self._corrected[target] = None
                 self.scores.score(target, "corrected", message.t_s, xy)
             self._status_change(message)
         elif isinstance(message, GpsFix):
@@ -377,10 +385,9 @@ class ViewerService(Service):
         elif isinstance(message, TrackState):
             entity = f"world/tracks/{message.sensor_id}/{message.source}/{message.target_id}"
             pos = np.array([message.x_m, message.y_m])
-            self._tracks[entity] = (message.t_s, pos)
-            self._trails.setdefault(entity, deque(maxlen=self.settings.trail)).append(
-                (message.x_m, message.y_m)
-            )
+            trail = self._trails.touch(entity, lambda: deque(maxlen=self.settings.trail))
+            trail.append((message.x_m, message.y_m))
+            self._tracks[entity] = (message.t_s, pos, trail)
             self.scores.score(message.target_id, f"kf_{message.source}", message.t_s, pos)
         elif isinstance(message, BiasState):
             self._bias[message.sensor_id] = message
@@ -414,7 +421,15 @@ class ViewerService(Service):
             self.flush()
 
     def flush(self) -> None:
-        """Log what arrived since the last flush, one batch per entity."""
+        """Log what arrived since the last flush, one batch per entity; with no sink, drop it
+        (a Rerun stream without a sink keeps all it is given, for good: `errxfer view` with no
+        sink grew by 32 MB a million points)."""
+        if not self._sinks:
+            for batch in (self._points, self._ellipses, self._tracks, self._bias):
+                batch.clear()
+            self._events.clear()
+            self.scores.changed.clear()
+            return
         self._flush_map()
         self._flush_rmse()
         self._flush_bias()
@@ -443,7 +458,6 @@ class ViewerService(Service):
                     f"geo/{kind}/{name}",
                     rr.GeoPoints(lat_lon=lat_lon, radii=POINT, colors=COLOURS.get(kind)),
                 )
-            pts.clear()
         for sensor, items in self._ellipses.items():
             if not items:
                 continue
@@ -457,23 +471,22 @@ class ViewerService(Service):
                     radii=rr.Radius.ui_points(0.75),
                 ),
             )
-            items.clear()
-        for entity, (t, pos) in self._tracks.items():
+        self._points.clear()  # (each entity's key too: made-up ones would stay for good)
+        self._ellipses.clear()
+        for entity, (t, pos, trail) in self._tracks.items():
             if "/corrected/" in entity:
                 self._label(entity.rsplit("/", 1)[1], "tracks", pos)
             rec.set_time("t", duration=t)
             colour = COLOURS["radar"] if "/raw/" in entity else COLOURS["corrected"]
             rec.log(entity, rr.Points2D([pos], radii=rr.Radius.ui_points(4.0), colors=colour))
-            rec.log(
-                f"{entity}/trail", rr.LineStrips2D([np.array(self._trails[entity])], colors=colour)
-            )
+            rec.log(f"{entity}/trail", rr.LineStrips2D([np.array(trail)], colors=colour))
         self._tracks.clear()
 
     def _label(self, target: str, source: str, xy_m: np.ndarray) -> None:
         """A target's label at its latest position (static: one label that moves), from its
         truth, else its GPS, else its corrected track."""
         rank = LABEL_SOURCES.index(source)
-        if self._label_rank.setdefault(target, rank) < rank:
+        if self._label_rank.touch(target, lambda: rank) < rank:
             return
         self._label_rank[target] = rank
         self.rec.log(
@@ -499,14 +512,14 @@ class ViewerService(Service):
     def _style(self, entity: str, name: str, colour: tuple[int, int, int]) -> None:
         """A series' name and colour, logged once (static)."""
         if entity not in self._styled:
-            self._styled.add(entity)
+            self._styled[entity] = None
             self.rec.log(entity, rr.SeriesLines(names=[name], colors=[colour]), static=True)
 
     def _flush_rmse(self) -> None:
         """Each target's running RMSE per estimator, and its floor: the scene's targets but its
         references; without a scene, each target once the correction has corrected a plot of
         it, but any with GPS or named a plot's reference."""
-        references = self.scene.references | self.scores.gps.keys() | self._references
+        references = self.scene.references | self.scores.gps.keys() | self._references.keys()
         shown = self._corrected if not self.scene.references else None
         targets: dict[str, float] = {}  # logged: the time of their latest
         for target, est in sorted(self.scores.changed):
