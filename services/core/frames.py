@@ -4,7 +4,8 @@ Positions: the core works in a radar's local frame, east-north-up (x east, y nor
 origin at the radar). A GPS fix arrives either in the range's common local frame (x, y[, z]; a
 site is then a point of that frame, its axes the frame's) or as WGS-84 latitude, longitude and
 height, which `geodetic_to_ecef` puts in Earth-centred Earth-fixed coordinates (linear, so fixes
-interpolate there) and `Site.local` turns into the site's own ENU. The geodesy is pymap3d's.
+interpolate there) and `Site.local` turns into the site's own ENU. The geodesy is pymap3d's, but for
+`ecef_to_geodetic`, in closed form.
 
 The map: with a geodetic origin (lat₀, lon₀, h₀), the common frame is the map of `geodetic_to_map`:
 a point's (x, y) are the east and north, in the tangent plane at the origin, of its footprint (the
@@ -44,6 +45,40 @@ class Frame(StrEnum):
 def geodetic_to_ecef(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> Array:
     """WGS-84 (latitude, longitude in degrees, height above the ellipsoid in m) -> ECEF (..., 3)."""
     return np.stack(pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m), axis=-1).astype(np.float64)
+
+
+WGS84_A_M = 6_378_137.0  # the ellipsoid's semi-major axis
+WGS84_E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)  # its eccentricity squared, f(2 - f)
+
+
+def ecef_to_geodetic(p_m: ArrayLike) -> tuple[Array, Array, Array]:
+    """ECEF (..., 3) -> WGS-84 latitude, longitude (degrees) and height above the ellipsoid (m),
+    in closed form (Vermeille 2002, "Direct transformation from geocentric coordinates to
+    geodetic coordinates", J. Geodesy 76): with ρ² = x² + y², p = ρ²/a², q = (1 - e²)z²/a²,
+    r = (p + q - e⁴)/6, s = e⁴pq/(4r³), t = ∛(1 + s + √(s(2 + s))), u = r(1 + t + 1/t),
+    v = √(u² + e⁴q), w = e²(u + v - q)/(2v), k = √(u + v + w²) - w, D = kρ/(k + e²):
+
+        φ = 2·atan2(z, D + √(D² + z²)),   h = (k + e² - 1)/k · √(D² + z²),   λ = atan2(y, x).
+
+    Exact for every point outside a small region about the Earth's centre (r > 0): about 1e-14°
+    and 1e-8 m here, where an iteration stopped early is centimetres off; and in some twenty array
+    operations, for the curves `_at_height` walks along."""
+    p = np.asarray(p_m, dtype=np.float64)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    rho2 = x * x + y * y
+    e4 = WGS84_E2 * WGS84_E2
+    pp, q = rho2 / WGS84_A_M**2, (1 - WGS84_E2) * z * z / WGS84_A_M**2
+    r = (pp + q - e4) / 6
+    s = e4 * pp * q / (4 * r**3)
+    t = np.cbrt(1 + s + np.sqrt(s * (2 + s)))
+    u = r * (1 + t + 1 / t)
+    v = np.sqrt(u * u + e4 * q)
+    w = WGS84_E2 * (u + v - q) / (2 * v)
+    k = np.sqrt(u + v + w * w) - w
+    d = k * np.sqrt(rho2) / (k + WGS84_E2)
+    hyp = np.sqrt(d * d + z * z)
+    lat = np.degrees(2 * np.arctan2(z, d + hyp))
+    return lat, np.degrees(np.arctan2(y, x)), (k + WGS84_E2 - 1) / k * hyp
 
 
 def geodetic_to_local(
@@ -98,10 +133,10 @@ def _at_height(
     angle from the curve's start), so each step takes an error e to about γe²/R: from 40 m
     at 400 km, 5e-8 m after one step and rounding (1e-9 m) after two, to 1200 km. Raises
     ValueError where the curve does not reach the height."""
-    s = np.asarray(start, dtype=np.float64)
+    s, height = np.asarray(start, dtype=np.float64), np.asarray(height, dtype=np.float64)
     for step in range(NEWTON_STEPS + 1):
         p = point(s)
-        lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
+        lat, lon, alt = ecef_to_geodetic(p)
         if step < NEWTON_STEPS:
             s = s - (alt - height) / np.sum(_normal(lat, lon) * tangent(s), axis=-1)
     if not np.all(np.abs(alt - height) < 1e-3):
@@ -197,7 +232,7 @@ def _plot_points(
                 height,
             )
     if mode == "3d":
-        lat, lon, alt = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2])
+        lat, lon, alt = ecef_to_geodetic(p)
     # a height is along the normal: the footprint is that far below the point
     return _footprint_on_map(p - (alt - origin[2])[..., None] * _normal(lat, lon), origin)
 

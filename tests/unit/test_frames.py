@@ -9,6 +9,7 @@ from errxfer.services.core.frames import (
     AzimuthConvention,
     Frame,
     Site,
+    ecef_to_geodetic,
     from_bearing,
     geodetic_to_ecef,
     local_to_geodetic,
@@ -46,6 +47,21 @@ def enu(p: np.ndarray, lat_deg: float, lon_deg: float, h: float) -> np.ndarray:
         ]
     )
     return rot @ (p - ecef(lat_deg, lon_deg, h))
+
+
+def test_ecef_to_geodetic_inverts_the_wgs84_definition_in_closed_form():
+    # points from 1 km below the ellipsoid to 1300 km above it, at every latitude, the poles too,
+    # taken back to the latitude, longitude and height `ecef` wrote them from
+    rng = np.random.default_rng(7)
+    lat = np.concatenate([[90.0, -90.0, 0.0, 89.999], rng.uniform(-90, 90, 2000)])
+    lon = rng.uniform(-180, 180, lat.size)
+    h = rng.uniform(-1000.0, 1.3e6, lat.size)
+    p = np.stack([ecef(*q) for q in zip(lat, lon, h, strict=True)])
+    got_lat, got_lon, got_h = ecef_to_geodetic(p)
+    assert np.max(np.abs(got_lat - lat)) < 1e-11  # degrees: 1 µm
+    off = np.abs(wrap_angle(np.radians(got_lon - lon)))[2:]  # (a pole's longitude is any)
+    assert np.max(off * np.cos(np.radians(lat[2:]))) < 1e-13
+    assert np.max(np.abs(got_h - h)) < 1e-6
 
 
 SITES = [(51.47, -0.45, 25.0), (-33.95, 151.18, 6.0), (64.13, -21.94, 50.0), (0.0, 179.9, 0.0)]
