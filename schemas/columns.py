@@ -374,7 +374,7 @@ class Columns:
         if v is not None:
             return v
         n = len(self)
-        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else filled(n, None)
+        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else constant(n, None)
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
@@ -614,6 +614,15 @@ def filled(n: int, value: Any) -> np.ndarray:
     column = np.empty(n, dtype=object)
     column.fill(value)
     return column
+
+
+def constant(n: int, value: Any) -> np.ndarray:
+    """A column of n rows of one object (a string, None), held once: its one slot seen n
+    times (stride 0, as `np.broadcast_to` makes it, at a seventh of the cost and as cheap as
+    `filled` on one row), so that a writer sees it is one value (`_strings`) and writes it
+    once instead of n times. To be read, not written into (a write would change every row):
+    a message's columns are."""
+    return np.ndarray((n,), object, np.array(value, dtype=object), 0, (0,))
 
 
 def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
@@ -1014,13 +1023,21 @@ def encode_arrow(columns: Columns) -> bytes:
         elif kind == "int":
             arrays.append(pa.array(v, type=pa.int64()))
         elif kind == "str":
-            arrays.append(pa.array(v, type=pa.string()))
+            arrays.append(_strings(v))
         else:
             offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
     batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
     head = _schema_message(columns.model, keys, columns.sensor_id, columns.scan)
     return b"".join((head, batch.serialize(), _END_OF_STREAM))
+
+
+def _strings(v: np.ndarray) -> pa.Array:
+    """A string column as Arrow: one value held once (`constant`) repeated by Arrow, without
+    reading each row's object (the same array, byte for byte); else each row's."""
+    if v.strides == (0,) and len(v):
+        return pa.repeat(pa.scalar(v[0], pa.string()), len(v))
+    return pa.array(v, type=pa.string())
 
 
 _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0

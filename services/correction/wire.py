@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from errxfer.schemas.columns import Columns, CorrectedScanColumns, filled, stack_rows
+from errxfer.schemas.columns import Columns, CorrectedScanColumns, constant, stack_rows
 from errxfer.schemas.messages import (
     Alpha,
     BiasParameter,
@@ -64,10 +64,10 @@ def corrected(
     data["plot_id"] = plots.data["plot_id"]
     data["target_id"] = plots.column("target_id")
     data["reference_target_id"] = (
-        filled(n, references[0]) if nearest is None else np.array(references, object)[nearest]
+        constant(n, references[0]) if nearest is None else np.array(references, object)[nearest]
     )
-    data["status"] = filled(n, corr.status.value)
-    data["reason"] = filled(n, corr.reason)
+    data["status"] = constant(n, corr.status.value)
+    data["reason"] = constant(n, corr.reason)
     no_rho = np.isnan(rho)  # rho: none without ε₂
     nulls = dict(zip(at.rho_names, no_rho, strict=True)) if np.count_nonzero(no_rho) else {}
     if altitude is not None:
