@@ -1116,7 +1116,8 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
         for name, col in zip(plan.float_names, floats.columns, strict=True):
             if col.null_count:
                 nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
-    data: dict[str, np.ndarray] = dict(zip(plan.float_names, tensor.to_numpy().T, strict=True))
+    block = tensor.to_numpy().T  # a row per float column
+    data: dict[str, np.ndarray] = dict(zip(plan.float_names, block, strict=True))
     for i, c in plan.others:
         col = batch.column(i)
         if col.null_count:
@@ -1127,7 +1128,8 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
             data[c.name] = col.to_numpy(zero_copy_only=False)
         else:
             data[c.name] = _arrow_matrix(c, col)
-    return Columns.checked(model, sensor_id, scan_no, data, nulls)
+    stacked = block if plan.stacked else None  # as `checked` stacks them: not copied again
+    return Columns.checked(model, sensor_id, scan_no, data, nulls, block=stacked)
 
 
 def _arrow_batch(payload: bytes) -> pa.RecordBatch:
@@ -1192,7 +1194,8 @@ class _ArrowPlan:
     """How to read a batch whose columns are `names` (each a known column): its schema as the
     contract's fields (`schema`) or all nullable (`nullable`, a writer's default) without
     metadata, the float columns' indices (read as one block) and names, the others by index,
-    and the first column the row model needs that is not there."""
+    and the first column the row model needs that is not there; whether the block is the one
+    `Columns.checked` judges (`stacked`: the float columns in the model's order, no matrix)."""
 
     schema: pa.Schema
     nullable: pa.Schema
@@ -1200,6 +1203,7 @@ class _ArrowPlan:
     float_names: tuple[str, ...]
     others: tuple[tuple[int, Column], ...]
     missing: str | None
+    stacked: bool
 
 
 @lru_cache(maxsize=_PLANS)
@@ -1210,13 +1214,16 @@ def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan:
     floats = [i for i, n in enumerate(names) if columns[n].kind == "float"]
     others = tuple((i, columns[n]) for i, n in enumerate(names) if columns[n].kind != "float")
     missing = [c.name for c in columns.values() if c.name not in names and not c.nullable]
+    float_names = tuple(names[i] for i in floats)
+    in_model_order = float_names == tuple(n for n in _plan(model).names if n in float_names)
     return _ArrowPlan(
         pa.schema(fields),
         pa.schema([f.with_nullable(True) for f in fields]),
         floats,
-        tuple(names[i] for i in floats),
+        float_names,
         others,
         missing[0] if missing else None,
+        in_model_order and not any(columns[n].kind == "matrix" for n in names),
     )
 
 
