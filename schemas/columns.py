@@ -374,7 +374,7 @@ class Columns:
         if v is not None:
             return v
         n = len(self)
-        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else filled(n, None)
+        return np.full(n, math.nan) if _kinds(self.model)[name] == "float" else constant(n, None)
 
     @classmethod
     def of(cls, model: type[Message], row: Message) -> Columns:
@@ -614,6 +614,15 @@ def filled(n: int, value: Any) -> np.ndarray:
     column = np.empty(n, dtype=object)
     column.fill(value)
     return column
+
+
+def constant(n: int, value: Any) -> np.ndarray:
+    """A column of n rows of one object (a string, None), held once: its one slot seen n
+    times (stride 0, as `np.broadcast_to` makes it, at a seventh of the cost and as cheap as
+    `filled` on one row), so that a writer sees it is one value (`_strings`) and writes it
+    once instead of n times. To be read, not written into (a write would change every row):
+    a message's columns are."""
+    return np.ndarray((n,), object, np.array(value, dtype=object), 0, (0,))
 
 
 def _stack(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
@@ -1014,13 +1023,21 @@ def encode_arrow(columns: Columns) -> bytes:
         elif kind == "int":
             arrays.append(pa.array(v, type=pa.int64()))
         elif kind == "str":
-            arrays.append(pa.array(v, type=pa.string()))
+            arrays.append(_strings(v))
         else:
             offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
     batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
     head = _schema_message(columns.model, keys, columns.sensor_id, columns.scan)
     return b"".join((head, batch.serialize(), _END_OF_STREAM))
+
+
+def _strings(v: np.ndarray) -> pa.Array:
+    """A string column as Arrow: one value held once (`constant`) repeated by Arrow, without
+    reading each row's object (the same array, byte for byte); else each row's."""
+    if v.strides == (0,) and len(v):
+        return pa.repeat(pa.scalar(v[0], pa.string()), len(v))
+    return pa.array(v, type=pa.string())
 
 
 _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
@@ -1099,7 +1116,8 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
         for name, col in zip(plan.float_names, floats.columns, strict=True):
             if col.null_count:
                 nulls[name] = col.is_null().to_numpy(zero_copy_only=False)
-    data: dict[str, np.ndarray] = dict(zip(plan.float_names, tensor.to_numpy().T, strict=True))
+    block = tensor.to_numpy().T  # a row per float column
+    data: dict[str, np.ndarray] = dict(zip(plan.float_names, block, strict=True))
     for i, c in plan.others:
         col = batch.column(i)
         if col.null_count:
@@ -1110,7 +1128,8 @@ def decode_arrow(model: type[Message], payload: bytes) -> Columns:
             data[c.name] = col.to_numpy(zero_copy_only=False)
         else:
             data[c.name] = _arrow_matrix(c, col)
-    return Columns.checked(model, sensor_id, scan_no, data, nulls)
+    stacked = block if plan.stacked else None  # as `checked` stacks them: not copied again
+    return Columns.checked(model, sensor_id, scan_no, data, nulls, block=stacked)
 
 
 def _arrow_batch(payload: bytes) -> pa.RecordBatch:
@@ -1175,7 +1194,8 @@ class _ArrowPlan:
     """How to read a batch whose columns are `names` (each a known column): its schema as the
     contract's fields (`schema`) or all nullable (`nullable`, a writer's default) without
     metadata, the float columns' indices (read as one block) and names, the others by index,
-    and the first column the row model needs that is not there."""
+    and the first column the row model needs that is not there; whether the block is the one
+    `Columns.checked` judges (`stacked`: the float columns in the model's order, no matrix)."""
 
     schema: pa.Schema
     nullable: pa.Schema
@@ -1183,6 +1203,7 @@ class _ArrowPlan:
     float_names: tuple[str, ...]
     others: tuple[tuple[int, Column], ...]
     missing: str | None
+    stacked: bool
 
 
 @lru_cache(maxsize=_PLANS)
@@ -1193,13 +1214,16 @@ def _arrow_plan(model: type[Message], names: tuple[str, ...]) -> _ArrowPlan:
     floats = [i for i, n in enumerate(names) if columns[n].kind == "float"]
     others = tuple((i, columns[n]) for i, n in enumerate(names) if columns[n].kind != "float")
     missing = [c.name for c in columns.values() if c.name not in names and not c.nullable]
+    float_names = tuple(names[i] for i in floats)
+    in_model_order = float_names == tuple(n for n in _plan(model).names if n in float_names)
     return _ArrowPlan(
         pa.schema(fields),
         pa.schema([f.with_nullable(True) for f in fields]),
         floats,
-        tuple(names[i] for i in floats),
+        float_names,
         others,
         missing[0] if missing else None,
+        in_model_order and not any(columns[n].kind == "matrix" for n in names),
     )
 
 
