@@ -18,8 +18,8 @@ smooth drift (a ramp is followed exactly, a curve to second order), while a step
 samples is as far off the line as off a constant.
 
 Moving the origin to a later sample's time (u' = u - d) is a linear map of the sums, and a
-shift of every sample by c (ν' = ν - c) takes c·Σw from Σw·ν and c·Σw·u from Σw·u·ν: so the
-state is the sums alone, updated in O(1) a sample.
+shift of every sample by c + e·u (ν' = ν - c - e·u) takes c·Σw + e·Σw·u from Σw·ν and
+c·Σw·u + e·Σw·u² from Σw·u·ν: so the state is the sums alone, updated in O(1) a sample.
 """
 
 from __future__ import annotations
@@ -94,12 +94,22 @@ def update(
     return TrendState(origin, moments_now, sums, noise, state.n + 1)
 
 
-def shifted(state: TrendState, offset: Array) -> TrendState:
-    """Every sample less `offset` (per channel): the line moved down by it."""
-    s0, s1, _ = state.moments.tolist()
+def shifted(
+    state: TrendState, offset: Array, slope: Array | None = None, at_s: float = 0.0
+) -> TrendState:
+    """Every sample less `offset` + `slope`·(t - `at_s`) (per channel): the line moved down by
+    a line (by a constant, `offset`, without a slope). With u = t - t₀ about the state's origin
+    that is c + e·u, c = offset + e·(t₀ - at_s), e = slope: Σw·ν less c·Σw + e·Σw·u, Σw·u·ν less
+    c·Σw·u + e·Σw·u²."""
+    s0, s1, s2 = state.moments.tolist()
     sums = state.sums.copy()
-    sums[0] -= s0 * offset
-    sums[1] -= s1 * offset
+    if slope is None:
+        sums[0] -= s0 * offset
+        sums[1] -= s1 * offset
+    else:
+        c = offset + slope * (state.t_s - at_s)
+        sums[0] -= s0 * c + s1 * slope
+        sums[1] -= s1 * c + s2 * slope
     return TrendState(state.t_s, state.moments, sums, state.noise, state.n)
 
 

@@ -51,6 +51,7 @@ from errxfer.services.core.correction import (
     ScanCalibration,
     TransferConfig,
     apply_scans,
+    at_reference,
     calibrate,
     initial_state,
     leave_one_out,
@@ -337,6 +338,7 @@ class CorrectionEngine:
         self.rejected += found.refused
         used = found.used
         scan.transfer = self._transfer(rec)
+        before = rec.state.calibration
         rec.state, scan.calibration = calibrate(  # δ₁ⁱ, var vᵢ (M, n) as the trust gate had them
             rec.state, found.references, found.t_s, scan.transfer, found.reason, found.error
         )
@@ -352,8 +354,19 @@ class CorrectionEngine:
         rec.last_reference = used[0].target_id
         rec.counters["references"] += 1
         self._unproven.pop(rec.sensor_id, None)  # calibrated: never evicted
+        refs, uniform = found.references, scan.transfer.calibrator.uniform
+        assert refs is not None
         for i, u in enumerate(used):
-            rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i])
+            earlier = rec.paths.get(u.target_id)
+            moved = None
+            if earlier is not None and not uniform:  # the update's move of δ̄₁ at its sample
+                # used before (the same at every geometry under a uniform calibrator)
+                t0, z0, rate0 = earlier
+                new = at_reference(scan.transfer, rec.state.calibration, z0, rate0)[0]
+                moved = (t0, new - at_reference(scan.transfer, before, z0, rate0)[0])
+            rec.trust[u.target_id] = u.trust.after(scan.calibration.estimate[i], u.row.t_s, moved)
+            rate = None if refs.rate is None else refs.rate[i]
+            rec.paths[u.target_id] = (u.row.t_s, refs.z[i], rate)
         if rec.alpha_fit is not None:
             rec.alpha_fit = alpha_fit_update(rec.alpha_fit, pair_samples(scan.calibration.random))
         return self._leave_one_out(rec, scan, found)

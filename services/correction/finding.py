@@ -71,12 +71,26 @@ class Trust:
     level: TrendState
     estimate: np.ndarray
 
-    def after(self, estimate: np.ndarray) -> TrendState:
-        """The level once the sample is used: shifted by what the update moved the estimate at
-        this geometry (`estimate`: δ̄₁ at this reference after the scan's update), so that it
-        stays the level of the innovations against the estimate in use (a parameter switched
-        on moves the estimate at once; the level moves with it)."""
-        return shifted(self.level, estimate - self.estimate)
+    def after(
+        self, estimate: np.ndarray, t_s: float, earlier: tuple[float, np.ndarray] | None = None
+    ) -> TrendState:
+        """The level once the sample (at `t_s`) is used, moved by what the update moved the
+        estimate along the reference's path, so that it stays the level of the innovations
+        against the estimate in use: `estimate` is δ̄₁ at this reference after the scan's
+        update, so Δ = estimate - `self.estimate` is the move here; `earlier`, the time of the
+        reference's sample used before this one and the move Δ₀ at its geometry. The samples
+        the level holds are moved by the line through the two, Δ + (Δ - Δ₀)/(t - t₀)·(t' - t):
+        a parameter switched on (a time offset, a gain) moves the estimate by what its geometry
+        makes of it, which the path changes (a clock offset's τ·θ̇ curves as the reference
+        passes), and a level moved by Δ alone kept the slope the innovations had before it,
+        and ran off them (a 3 s radar clock on a reference 10 km off, under `bias_model`: held
+        out from t = 20 s, 125 of 145 samples refused). Without an earlier sample (a new
+        reference, or after a restart: the path is not in the snapshot) by Δ alone."""
+        change = estimate - self.estimate
+        if earlier is None or earlier[0] >= t_s:
+            return shifted(self.level, change)
+        t0, change0 = earlier
+        return shifted(self.level, change, (change - change0) / (t_s - t0), t_s)
 
 
 class Used(NamedTuple):

@@ -197,6 +197,9 @@ class SensorRecord:
     counters: Counter[str] = field(default_factory=Counter)
     # per reference: the level of the innovations used, for its trust gate
     trust: dict[str, TrendState] = field(default_factory=dict)
+    # per reference with a level: its latest sample used, its time and geometry (z, rate), for
+    # the next update to move the level along its path (`Trust.after`; not in the snapshot)
+    paths: dict[str, tuple[float, np.ndarray, np.ndarray | None]] = field(default_factory=dict)
     # per reference without a level yet: its consecutive samples the trust gate refused
     untrusted: dict[str, int] = field(default_factory=dict)
     # per reference, before the sensor's first calibration: the errors δ and var v of its

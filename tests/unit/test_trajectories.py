@@ -134,6 +134,22 @@ def test_a_clock_offset_curving_faster_than_the_level_is_said_with_the_calibrato
     assert "`bias_model`" in state.dropped["T1"]
 
 
+def test_a_clock_offset_under_bias_model_is_followed_while_its_time_offset_converges():
+    """The same 3 s clock and pass under `bias_model`: each update moves the estimate at the
+    reference by τ̂·θ̇, which its path curves, and the trust gate's level moves with it as a line
+    (`Trust.after`), so the reference is never refused and the clock is found. Before, the level
+    moved by a constant kept the slope the innovations had before the time offset came in, ran
+    off them, and held the reference out from t = 20 s: 125 of 145 plots `bias_only`."""
+    scenario = _clock("bias_model", offset_s=3.0, distance_m=10000.0)
+    engine, out = _run(scenario, list(feed(scenario, seed=3)))
+    assert Counter(p.status for p in out) == {"uncorrected": 1, "corrected": 144}
+    state = engine.bias_state("R1")
+    assert "reference_untrusted" not in state.counters
+    assert state.parameters is not None
+    tau = state.parameters["time_offset_s"]
+    assert abs(tau.value - 3.0) < 4 * tau.variance**0.5
+
+
 def _jumped(scenario: Scenario, jump_m: float) -> list[RadarPlot | GpsFix]:
     """The scenario's feed (seed 3), T1's fixes `jump_m` east from t = 40 s on."""
     return [

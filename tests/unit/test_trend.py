@@ -37,6 +37,22 @@ def test_a_ramp_is_followed_with_no_lag_and_a_step_is_as_far_off_as_itself():
     )
 
 
+def test_a_shift_by_a_line_is_the_trend_of_the_samples_less_that_line():
+    """Every sample less c + e·(t - t_a): the same as the line fed the shifted samples, at any
+    time it is predicted (the sums are linear in the samples), whatever t_a."""
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.5, 1.5, 9)).tolist()
+    values = rng.normal(size=(9, 2))
+    variances = rng.uniform(0.5, 2.0, size=(9, 2))
+    c, e, t_a = np.array([2.0, -1e-3]), np.array([0.5, 2e-4]), times[-3]
+    moved = shifted(_fed(times, values, variances), c, e, t_a)
+    less = values - (c + e * (np.array(times)[:, None] - t_a))
+    want = _fed(times, less, variances)
+    for t in (times[-1], times[-1] + 2.0, times[0]):
+        assert predict(moved, t)[0] == pytest.approx(predict(want, t)[0], rel=1e-9, abs=1e-12)
+        assert predict(moved, t)[1] == pytest.approx(predict(want, t)[1], rel=1e-12)
+
+
 def test_the_prediction_and_its_variance_are_the_weighted_least_squares_ones():
     """Against numpy's solve of the weighted normal equations with the weights λ^(k-i) and
     the estimator's variance gᵀ (Xᵀ W Σ W X) g computed from the design matrix itself."""
