@@ -18,35 +18,7 @@ from errxfer.services.core.frames import (
 )
 from errxfer.services.core.geometry import cartesian_to_polar, polar_to_cartesian, wrap_angle
 from errxfer.services.core.reference import polar_rate
-
-A, F = 6378137.0, 1 / 298.257223563  # WGS-84
-E2 = F * (2 - F)
-
-
-def ecef(lat_deg: float, lon_deg: float, h: float) -> np.ndarray:
-    """Geodetic -> ECEF, written out from the WGS-84 definition."""
-    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    n = A / np.sqrt(1 - E2 * np.sin(lat) ** 2)
-    return np.array(
-        [
-            (n + h) * np.cos(lat) * np.cos(lon),
-            (n + h) * np.cos(lat) * np.sin(lon),
-            (n * (1 - E2) + h) * np.sin(lat),
-        ]
-    )
-
-
-def enu(p: np.ndarray, lat_deg: float, lon_deg: float, h: float) -> np.ndarray:
-    """ECEF -> east-north-up at a geodetic origin, by the rotation matrix."""
-    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    rot = np.array(
-        [
-            [-np.sin(lon), np.cos(lon), 0.0],
-            [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)],
-            [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)],
-        ]
-    )
-    return rot @ (p - ecef(lat_deg, lon_deg, h))
+from tests.geodesy import ecef, enu
 
 
 def test_ecef_to_geodetic_inverts_the_wgs84_definition_in_closed_form():
@@ -78,7 +50,7 @@ def test_geodetic_fixes_reach_the_site_frame_as_an_independent_computation_says(
         p = geodetic_to_ecef(lat, lon, h)
         np.testing.assert_allclose(p, ecef(lat, lon, h), rtol=0, atol=1e-6)
         got = Site(geodetic=site).local(p, Frame.ECEF)
-        np.testing.assert_allclose(got, enu(ecef(lat, lon, h), *site), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got, enu(ecef(lat, lon, h), site), rtol=0, atol=1e-6)
         back = geodetic_to_ecef(*local_to_geodetic(got, site))
         np.testing.assert_allclose(back, p, rtol=0, atol=1e-6)
 
@@ -87,7 +59,7 @@ def test_ecef_velocity_turns_with_the_site_axes():
     site = SITES[0]
     p, q = geodetic_to_ecef(51.5, -0.4, 1000.0), geodetic_to_ecef(51.5001, -0.4, 1000.0)
     v_enu = Site(geodetic=site).local_velocity(q - p, Frame.ECEF)
-    np.testing.assert_allclose(v_enu, enu(q, *site) - enu(p, *site), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(v_enu, enu(q, site) - enu(p, site), rtol=0, atol=1e-6)
 
 
 def test_a_local_fix_needs_a_local_site_and_a_geodetic_one_a_geodetic_site():

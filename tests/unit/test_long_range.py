@@ -1,6 +1,6 @@
-"""Positions at long range (to 400 km, geodetic sites) against closed forms written out here:
-WGS-84 by its definition, the ENU rotation, the map of a geodetic origin (east, north of the
-footprint in the origin's tangent plane, heights above the ellipsoid)."""
+"""Positions at long range (to 400 km, geodetic sites) against closed forms: WGS-84 by its
+definition and the ENU rotation (`tests.geodesy`), the map of a geodetic origin (east, north of
+the footprint in the origin's tangent plane, heights above the ellipsoid) written out here."""
 
 import numpy as np
 import pytest
@@ -18,35 +18,10 @@ from errxfer.services.simulator.feed import feed
 from errxfer.services.sites import MapSites
 from errxfer.services.tracker.engine import TrackerEngine
 from errxfer.services.tracker.service import TrackerSettings
+from tests.geodesy import ecef, enu
 
-A, F = 6378137.0, 1 / 298.257223563  # WGS-84
-E2 = F * (2 - F)
 ORIGIN = (48.0, 11.0, 500.0)
 FL350 = 10_668.0  # m above the ellipsoid (taking the geoid and the standard atmosphere as it)
-
-
-def ecef(lat_deg: float, lon_deg: float, h: float) -> np.ndarray:
-    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
-    n = A / np.sqrt(1 - E2 * np.sin(lat) ** 2)
-    return np.array(
-        [
-            (n + h) * np.cos(lat) * np.cos(lon),
-            (n + h) * np.cos(lat) * np.sin(lon),
-            (n * (1 - E2) + h) * np.sin(lat),
-        ]
-    )
-
-
-def enu(p: np.ndarray, site: tuple[float, float, float]) -> np.ndarray:
-    lat, lon = np.radians(site[0]), np.radians(site[1])
-    rot = np.array(
-        [
-            [-np.sin(lon), np.cos(lon), 0.0],
-            [-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)],
-            [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)],
-        ]
-    )
-    return rot @ (p - ecef(*site))
 
 
 def on_map(lat: float, lon: float, h: float) -> np.ndarray:
