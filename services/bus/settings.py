@@ -10,7 +10,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, StringConstraints, model_validator
+from pydantic import BeforeValidator, Field, SecretStr, StringConstraints, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Endpoint = Annotated[
@@ -18,6 +18,16 @@ Endpoint = Annotated[
     StringConstraints(pattern=r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$"),
     Field(description="a zenoh locator, e.g. tcp/127.0.0.1:7447"),
 ]
+
+
+def _off(value: object) -> object:
+    """`off` (a flag's or a variable's word for None) turns the clock-skew check off."""
+    return None if isinstance(value, str) and value.strip().lower() in ("off", "none") else value
+
+
+#: A service's clock-skew bound (`services.core.skew`), s, or None (`off`): data on its own
+#: clock (a simulation, a replay of an old recording).
+MaxClockSkewS = Annotated[float | None, BeforeValidator(_off)]
 
 #: Transmission queues deep enough for a service's bursts (a batch of corrected plots), so that
 #: data sent with congestion control DROP is dropped only for a consumer that stays slow, never for

@@ -7,8 +7,6 @@ import threading
 from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
-import numpy as np
-
 from errxfer.schemas import codec, columns
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import ARROW_ENCODING, Columns, RadarScanColumns, concat, of_rows
@@ -30,6 +28,7 @@ from errxfer.services.bus.metrics import SensorReading
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings
+from errxfer.services.core.skew import off_clock, skew_detail
 from errxfer.services.correction import snapshot
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.settings import CorrectionSettings
@@ -163,8 +162,8 @@ class CorrectionService(Service):
         if skew is not None:
             at = clock.wall(received.t_recv)  # (the senders' clock is a wall clock)
             t_s = getattr(message, "t_s", at)
-            if abs(t_s - at) > skew:
-                raise Refused("clock_skew", _skew(t_s, skew, at))
+            if off_clock(t_s, at, skew):
+                raise Refused("clock_skew", skew_detail(t_s, skew, at))
         self._file_plots()
         with self._lock:
             if isinstance(message, GpsFix):
@@ -177,8 +176,8 @@ class CorrectionService(Service):
         the same run (`_run`), the run before it filed first when this one starts another."""
         self._check_key(plot.sensor_id, "RadarPlot", parsed, received)
         skew = self.settings.max_clock_skew_s
-        if skew is not None and abs(plot.t_s - (at := clock.wall(received.t_recv))) > skew:
-            raise Refused("clock_skew", _skew(plot.t_s, skew, at))
+        if skew is not None and off_clock(plot.t_s, at := clock.wall(received.t_recv), skew):
+            raise Refused("clock_skew", skew_detail(plot.t_s, skew, at))
         run = _run(plot)
         if run != self._plots_run:
             self._file_plots()
@@ -235,14 +234,14 @@ class CorrectionService(Service):
         skew = self.settings.max_clock_skew_s
         if skew is not None:
             at = clock.wall(received.t_recv)
-            off = np.abs(batch.data["t_s"] - at) > skew
+            off = off_clock(batch.data["t_s"], at, skew)
             if off.any():
                 for plot_id, t_s in zip(
                     batch.data["plot_id"][off].tolist(),
                     batch.data["t_s"][off].tolist(),
                     strict=True,
                 ):
-                    detail = f"plot {plot_id}: {_skew(t_s, skew, at)}"
+                    detail = f"plot {plot_id}: {skew_detail(t_s, skew, at)}"
                     self.node.reject(received, "clock_skew", detail)
                 batch = batch.select(~off)
         with self._lock:
@@ -406,10 +405,6 @@ def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:
 def _wall(t: float | None) -> float | None:
     """A time of the service's clock as the wall clock's, for a message (`clock.wall`)."""
     return None if t is None else clock.wall(t)
-
-
-def _skew(t_s: float, skew: float, t_recv: float) -> str:
-    return f"t_s {t_s} is more than {skew} s from the receive time {t_recv:.3f}"
 
 
 def _pair(values: tuple[float, float] | None) -> str:

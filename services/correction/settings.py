@@ -17,7 +17,7 @@ from errxfer.schemas.scenario import (
     GainName,
     Scenario,
 )
-from errxfer.services.bus.settings import StrictSettings
+from errxfer.services.bus.settings import MaxClockSkewS, StrictSettings
 from errxfer.services.config import make_transfer_config
 from errxfer.services.core.frames import AzimuthConvention
 from errxfer.services.core.quality import QualityConfig
@@ -170,7 +170,7 @@ class CorrectionSettings(Sites, StrictSettings):
         ge=1,
         description="reference samples after which one outside the gate is not trusted (GPS jump)",
     )
-    max_clock_skew_s: float | None = Field(
+    max_clock_skew_s: MaxClockSkewS = Field(
         default=180.0,
         gt=0,
         description="refuse plots and fixes whose t_s is further than this from the receive time"
@@ -288,14 +288,6 @@ class CorrectionSettings(Sites, StrictSettings):
         description="a GPS fix within this of a radar site (in the fix's frame; the origin"
         " while some radar has no site) is refused (`at_site`): no reference error there, m",
     )
-
-    @field_validator("max_clock_skew_s", mode="before")
-    @classmethod
-    def _off(cls, value: object) -> object:
-        """`off` (a flag's or a variable's word for None) turns the clock-skew check off."""
-        return (
-            None if isinstance(value, str) and value.strip().lower() in ("off", "none") else value
-        )
 
     def engine_config(self) -> EngineConfig:
         return EngineConfig(
