@@ -144,7 +144,10 @@ def run_demo(
     start = time.monotonic()
     correction = CorrectionService(CorrectionSettings.from_scenario(scenario), client, "demo")
     tracker = TrackerService(TrackerSettings.from_scenario(scenario), client, "demo")
-    settings = (viewer or ViewerSettings()).model_copy(update=scenario_sites(scenario))
+    on_its_clock = {"max_clock_skew_s": None}  # the scenario's, as the correction's
+    settings = (viewer or ViewerSettings()).model_copy(
+        update=scenario_sites(scenario) | on_its_clock
+    )
     view = ViewerService(settings, client, "demo", scene(scenario), web)
     services: list[Service] = [correction, tracker, view]
     halts = [threading.Event() for _ in services]

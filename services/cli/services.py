@@ -115,6 +115,15 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         metavar="HZ",
         help="batches logged per second",
     )
+    setting(
+        p,
+        ViewerSettings,
+        "max_clock_skew_s",
+        "--max-clock-skew",
+        metavar="S|off",
+        help="refuse t_s further than S from the receive time; off for data on its own clock"
+        " (a replay of an old recording)",
+    )
     add_site_arguments(p, ViewerSettings)
     add_bus_arguments(p)
     add_metrics_arguments(p)

@@ -20,7 +20,8 @@ Entity paths mirror the keys:
 
 The bus is read through a bounded ring (a slow viewer drops its own oldest samples, never slows
 the pipeline) and logged in batches at `log_hz`; the bias comes from querying state/** at
-`state_hz`. Time is the timeline `t`, the data's own t_s as a duration in seconds.
+`state_hz`. Time is the timeline `t`, the data's own t_s as a duration in seconds: in a live
+view within `max_clock_skew_s` of the wall clock (`_check_time`), so that no stamp stretches it.
 
 The layout (`blueprint`): the map fitted to the scene's extent (or to the first data and the
 sites), showing the last `map_window_s`; a MapView of the WGS-84 positions when there is a map
@@ -65,11 +66,13 @@ from errxfer.schemas.messages import (
     TrackState,
     TruthState,
 )
+from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
-from errxfer.services.bus.settings import BusSettings, StrictSettings
+from errxfer.services.bus.settings import BusSettings, MaxClockSkewS, StrictSettings
 from errxfer.services.core.frames import map_to_geodetic
+from errxfer.services.core.skew import off_clock, skew_detail
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
     Channel,
@@ -111,6 +114,12 @@ POINT = rr.Radius.ui_points(2.5)
 # A 2-D view's y axis points down: `world` (east, north) is drawn mirrored, so north is up
 NORTH_UP = rr.Transform3D(scale=(1.0, -1.0, 1.0))
 LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first it has
+# What is drawn at its own time t_s (the timeline's); a BiasState is drawn at the time of the
+# scan it was calibrated on, a plot's the correction took, and a Rejection at the latest of these
+TIMED = (RadarPlot, CorrectedPlot, GpsFix, TruthState, TrackState, Quality)
+# The timeline holds a duration in int64 nanoseconds: up to 2^63 ns, 9.22e9 s (the contract
+# allows t_s up to 1e10 s; one past this made every later flush fail, and nothing more was drawn)
+TIMELINE_MAX_S = (2**63 - 1) / 1e9
 
 
 class ViewerSettings(MapSites, StrictSettings):
@@ -150,6 +159,14 @@ class ViewerSettings(MapSites, StrictSettings):
         default=20_000,
         ge=1,
         description="samples queued; when full, the oldest of the longest key drop",
+    )
+    max_clock_skew_s: MaxClockSkewS = Field(
+        default=180.0,
+        gt=0,
+        description="refuse plots, fixes, tracks and truth whose t_s is further than this from"
+        " the receive time (the wall clock), s (`clock_skew`): one such stamp would stretch the"
+        " live view's timeline for good; None (`--max-clock-skew off`) for data on its own"
+        " clock: simulations (the demo) and replays of old recordings",
     )
     application_id: str = "errxfer"
 
@@ -348,9 +365,14 @@ class ViewerService(Service):
             what = "/".join(subject(message))
             raise Refused("key_mismatch", f"{type(message).__name__} of {what} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
-            for plot in message.plots:
-                self.handle(plot, parsed, received, now)
+            for plot in message.plots:  # a bad plot costs itself, not its scan
+                try:
+                    self.handle(plot, parsed, received, now)
+                except Refused as exc:
+                    self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
+        if isinstance(message, TIMED):
+            self._check_time(message.t_s, received)
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):
@@ -401,6 +423,15 @@ class ViewerService(Service):
                     "WARN",
                 )
             )
+
+    def _check_time(self, t_s: float, received: Received) -> None:
+        """Refuse a time the timeline should not take: off the wall clock (`services.core.skew`)
+        in a live view, or past what the timeline holds (`TIMELINE_MAX_S`) in any."""
+        skew = self.settings.max_clock_skew_s
+        if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
+            raise Refused("clock_skew", skew_detail(t_s, skew, at))
+        if t_s > TIMELINE_MAX_S:
+            raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)

@@ -55,7 +55,8 @@ def test_a_plot_of_another_sensor_on_a_feeds_key_is_refused(client: BusSettings,
 def test_the_viewer_draws_no_plot_of_another_sensor_on_a_feeds_key(
     client: BusSettings, observe, tmp_path
 ) -> None:
-    viewer = ViewerService(ViewerSettings(save=tmp_path / "view.rrd"), client)
+    settings = ViewerSettings(save=tmp_path / "view.rrd", max_clock_skew_s=None)  # t_s 1 s
+    viewer = ViewerService(settings, client)
     watch = observe(KEYS.rejected("viewer"))
     with running(viewer), Node(client, "feed") as feed:
         feed.publish(KEYS.radar("R1"), plot("R2", "FORGED"))

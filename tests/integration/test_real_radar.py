@@ -241,7 +241,7 @@ def test_the_viewer_plots_the_bias_in_the_sensor_s_convention_beside_the_bus_s(
     # the viewer stops first, and its last state query is answered by the correction
     correction, viewer = (
         CorrectionService(settings, client),
-        ViewerService(ViewerSettings(save=path), client),
+        ViewerService(ViewerSettings(save=path, max_clock_skew_s=None), client),
     )
     with running(correction), running(viewer):
         publish_feed(scenario, 5, client, threading.Event(), wait_for=("correction",))

@@ -387,7 +387,9 @@ def test_a_viewer_without_a_scene_fits_its_map_to_the_sites_and_the_first_data(c
     from tests.integration.conftest import running
 
     path = tmp_path / "live.rrd"
-    viewer = ViewerService(ViewerSettings(save=path, sites={"R1": (0.0, 0.0)}), client)
+    viewer = ViewerService(
+        ViewerSettings(save=path, sites={"R1": (0.0, 0.0)}, max_clock_skew_s=None), client
+    )
     correction = CorrectionService(CorrectionSettings.from_scenario(SCENARIO), client)
     with running(correction, viewer):
         stop = threading.Event()

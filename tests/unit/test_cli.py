@@ -123,6 +123,20 @@ def test_the_clock_check_is_on_by_default_and_off_by_the_word(monkeypatch):
     assert correction_settings(parse(["correct"])).max_clock_skew_s is None
 
 
+def test_the_views_clock_check_likewise(monkeypatch):
+    """`errxfer view` checks a live feed's times against the wall clock; a replay turns it off
+    (the demo's viewer, on its scenario's clock, has it off: test_viewer's demos are drawn)."""
+    from errxfer.services.cli import build_parser, viewer_settings
+
+    monkeypatch.delenv("ERRXFER_VIEW_MAX_CLOCK_SKEW_S", raising=False)
+    parse = build_parser().parse_args
+    assert viewer_settings(parse(["view"])).max_clock_skew_s == 180.0
+    assert viewer_settings(parse(["view", "--max-clock-skew", "5"])).max_clock_skew_s == 5.0
+    assert viewer_settings(parse(["view", "--max-clock-skew", "off"])).max_clock_skew_s is None
+    monkeypatch.setenv("ERRXFER_VIEW_MAX_CLOCK_SKEW_S", "off")
+    assert viewer_settings(parse(["view"])).max_clock_skew_s is None
+
+
 @pytest.mark.parametrize(("speed", "centre_s"), [(1.0, 0.0), (None, 100.0), (5.0, 80.0)])
 def test_a_live_simulation_is_stamped_near_the_wall_clock(speed, centre_s):
     """Its data time runs at `speed` times the clock and is nearest it half-way: a 200 s

@@ -1,0 +1,140 @@
+"""The viewer's timeline under hostile times: a corrected plot, a GPS fix or a track stamped
+far off the wall clock (1e10, the epoch, a day back, an hour ahead), alone or in a scan beside
+good plots, is refused (`clock_skew`, counted, answered with a Rejection) and drawn nowhere,
+and the recording read back spans only the good times, each good plot drawn. Before, the
+viewer took any time the contract allows, and one such stamp stretched the timeline to
+centuries for good. With the check off (`max_clock_skew_s` None: a replay, a simulation),
+a feed on its own clock is drawn as it comes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from errxfer.schemas import codec
+from errxfer.schemas.keys import Keys
+from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, GpsFix, Message, TrackState
+from errxfer.services.bus import clock
+from errxfer.services.bus.inbox import Received
+from errxfer.services.bus.settings import BusSettings
+from errxfer.services.viewer.service import ViewerService, ViewerSettings
+from tests.integration.test_viewer import read
+from tests.unit.test_fuzz import StandInNode
+
+KEYS = Keys()
+SKEW_S = 60.0
+GOOD_PLOTS = 40  # one a second, from the wall clock's now
+COV = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
+
+
+def plot(t_s: float, plot_id: int) -> CorrectedPlot:
+    return CorrectedPlot(
+        sensor_id="R1",
+        scan=plot_id,
+        plot_id=plot_id,
+        t_s=t_s,
+        target_id="T1",
+        range_m=10_000.0 + plot_id,
+        bearing_rad=0.5,
+        covariance=((25.0, 0.0), (0.0, 1e-6)),
+        systematic_range_m=0.0,
+        systematic_bearing_rad=0.0,
+        random_range_m=0.0,
+        random_bearing_rad=0.0,
+        status="bias_only",
+        reason="no reference plot in this scan",
+    )
+
+
+def track(t_s: float) -> TrackState:
+    return TrackState(
+        sensor_id="R1",
+        source="corrected",
+        target_id="T1",
+        t_s=t_s,
+        x_m=1_000.0,
+        y_m=2_000.0,
+        vx_mps=0.0,
+        vy_mps=0.0,
+        covariance=COV,
+        updates=5,
+        missed_scans=0,
+    )
+
+
+def fix(t_s: float) -> GpsFix:
+    return GpsFix(target_id="T2", t_s=t_s, x_m=500.0, y_m=0.0, sigma_m=5.0)
+
+
+def run(path: Path, skew_s: float | None) -> tuple[ViewerService, StandInNode, float, int]:
+    """Good corrected plots, one a second from now, each with a track and a GPS fix at its
+    time; beside them hostile times: alone, and one in a scan with a good plot. Returns the
+    viewer, its node, the good times' start and the hostile messages' count."""
+    viewer = ViewerService(ViewerSettings(save=path, max_clock_skew_s=skew_s), BusSettings())
+    node = StandInNode()
+    viewer._node = node  # type: ignore[assignment]
+    viewer.setup(node)  # type: ignore[arg-type]
+    recv = clock.now()
+    t0 = clock.wall(recv)
+    hostile = [1.0e10, 9.999e9, 0.0, t0 - 86_400.0, t0 + 3_600.0]
+    items: list[tuple[str, Message]] = []
+    for i in range(GOOD_PLOTS):
+        t = t0 + i
+        items += [
+            (KEYS.corrected("R1"), plot(t, i)),
+            (KEYS.tracks("R1", "corrected", "T1"), track(t)),
+        ]
+        items.append(
+            (KEYS.gps("T2"), GpsFix(target_id="T2", t_s=t, x_m=500.0, y_m=0.0, sigma_m=5.0))
+        )
+        if i % 8 == 4:  # a hostile time of each kind, then a scan of a good plot and a hostile
+            bad = hostile[i // 8]
+            items += [
+                (KEYS.corrected("R1"), plot(bad, 1000 + i)),
+                (KEYS.tracks("R1", "corrected", "T1"), track(bad)),
+                (KEYS.gps("T2"), fix(bad)),
+            ]
+            scan = [plot(t + 0.5, 2000 + i), plot(bad, 3000 + i)]
+            items.append(
+                (KEYS.corrected_scan("R1"), CorrectedScan(sensor_id="R1", scan=i, plots=scan))
+            )
+    for key, message in items:
+        viewer.take(Received(key, codec.encode(message), codec.DEFAULT_ENCODING, recv), recv)
+        viewer.flush()
+    viewer.close_sinks()
+    return viewer, node, t0, 4 * len(hostile)
+
+
+def test_hostile_times_are_refused_and_the_timeline_keeps_to_the_good_ones(tmp_path: Path) -> None:
+    viewer, node, t0, n_hostile = run(tmp_path / "view.rrd", SKEW_S)
+    assert sum(r.reason == "clock_skew" for r in node.rejections) == n_hostile
+    assert node.counters["rejected.clock_skew"] == n_hostile
+    assert {r.key for r in node.rejections} == {
+        KEYS.corrected("R1"),
+        KEYS.corrected_scan("R1"),
+        KEYS.tracks("R1", "corrected", "T1"),
+        KEYS.gps("T2"),
+    }
+    drawn = read(tmp_path / "view.rrd")
+    every = [
+        t / 1e9 for columns in drawn.values() for values in columns.values() for t, _ in values
+    ]
+    assert t0 - 1e-6 <= min(every) and max(every) <= t0 + GOOD_PLOTS  # (ns on the timeline)
+    corrected = drawn["world/corrected/R1"]["Points2D:positions"]
+    assert sum(len(xy) for _, xy in corrected) == GOOD_PLOTS + n_hostile // 4  # each good one
+    assert len(drawn["world/tracks/R1/corrected/T1"]["Points2D:positions"]) == GOOD_PLOTS
+    assert len(drawn["world/gps/T2"]["Points2D:positions"]) > 0
+    assert viewer.seen["gps"] == GOOD_PLOTS
+
+
+def test_with_the_check_off_a_feed_on_its_own_clock_is_drawn_but_past_the_timeline(
+    tmp_path: Path,
+) -> None:
+    """A replay's, a simulation's times are drawn as they come (the hostile ones too: nothing
+    to tell them by), but for those past what the timeline holds (1e10, 9.999e9 s: before,
+    the first of them made every later flush fail, and nothing more was drawn)."""
+    _, node, _, n_hostile = run(tmp_path / "view.rrd", None)
+    past = [r for r in node.rejections if r.reason == "off_timeline"]
+    assert len(past) == len(node.rejections) == 2 * 4  # two such times, four messages each
+    corrected = read(tmp_path / "view.rrd")["world/corrected/R1"]["Points2D:positions"]
+    in_range = n_hostile // 4 - 2
+    assert sum(len(xy) for _, xy in corrected) == GOOD_PLOTS + n_hostile // 4 + 2 * in_range
