@@ -56,6 +56,7 @@ from errxfer.services.core.correction import (
     leave_one_out,
 )
 from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.plausibility import UNBOUNDED, Bounds
 from errxfer.services.core.quality import QualityConfig
 from errxfer.services.core.registration import Verdict
 from errxfer.services.core.spatial import (
@@ -67,7 +68,6 @@ from errxfer.services.core.spatial import (
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
-from errxfer.services.correction.plausibility import UNBOUNDED, Bounds
 from errxfer.services.correction.scans import OpenScan, Plots, ReferencePlot, SensorRecord
 
 log = logging.getLogger(__name__)

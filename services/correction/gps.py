@@ -17,8 +17,8 @@ import numpy as np
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import GpsFix
 from errxfer.services.core.frames import Frame, Site, geodetic_to_ecef
+from errxfer.services.core.plausibility import Implausible, Sample, Source
 from errxfer.services.core.registration import Added, Fix, GpsHistory, Registered
-from errxfer.services.correction.plausibility import Sample, Source
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
@@ -139,7 +139,10 @@ class GpsIntake:
         if near is not None:
             raise Refused("at_site", f"GPS fix of {fix.target_id} {near}")
         source, bounds = self.sources.get(fix.target_id) or Source(), self.config.plausibility
-        admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
+        try:
+            admission = source.admit(Sample(fix.t_s, now, None, (x, y, z), fix.sigma_m), bounds)
+        except Implausible as exc:
+            raise Refused(exc.reason, exc.detail) from None
         added = history.add(Fix(fix.t_s, x, y, fix.sigma_m, z, fix.sigma_z_m, frame))
         if added is Added.DUPLICATE:
             raise Refused("duplicate", f"GPS fix of {fix.target_id} at {fix.t_s} s again")

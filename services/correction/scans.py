@@ -58,10 +58,10 @@ from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import Columns, concat
 from errxfer.schemas.messages import Quality, RadarPlot
 from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 from errxfer.services.core.quality import QualityState, ScatterState
 from errxfer.services.core.spatial import AlphaFit
 from errxfer.services.core.trend import TrendState
-from errxfer.services.correction.plausibility import Bounds, Sample, Source
 from errxfer.services.correction.wire import SIGMA, Z
 
 
@@ -263,6 +263,8 @@ class SensorRecord:
                     "duplicate",
                     f"plot {ids[0]} of scan {batch.scan} of {batch.sensor_id} again",
                 )
+        except Implausible as exc:
+            return set(), [(row, Refused(exc.reason, exc.detail)) for row in range(n)]
         except Refused as exc:
             return set(), [(row, exc) for row in range(n)]
         source.commit(admission)

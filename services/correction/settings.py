@@ -20,9 +20,9 @@ from errxfer.schemas.scenario import (
 from errxfer.services.bus.settings import MaxClockSkewS, StrictSettings
 from errxfer.services.config import make_transfer_config
 from errxfer.services.core.frames import AzimuthConvention
+from errxfer.services.core.plausibility import Bounds
 from errxfer.services.core.quality import QualityConfig
 from errxfer.services.correction.engine import EngineConfig
-from errxfer.services.correction.plausibility import Bounds
 from errxfer.services.sites import Sites, scenario_sites
 
 LIVE_RHO = 0.0  # a live correction's ρ unless given: bias correction only

@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 
 from errxfer.services.core.correction import SensorState, initial_state
+from errxfer.services.core.plausibility import Epoch, Source
 from errxfer.services.core.registration import Fix, GpsHistory
 from errxfer.services.core.spatial import AlphaFit, alpha_fit_init
 from errxfer.services.core.trend import TrendState
 from errxfer.services.correction.engine import CorrectionEngine
-from errxfer.services.correction.plausibility import Epoch, Source
 from errxfer.services.correction.scans import SensorRecord
 
 log = logging.getLogger(__name__)

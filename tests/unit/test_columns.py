@@ -23,7 +23,7 @@ from errxfer.schemas.columns import (
 )
 from errxfer.schemas.jsonschema import ARROW_DIR
 from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, RadarPlot, RadarScan
-from errxfer.services.correction.plausibility import Bounds, Sample, Source
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 
 GOOD = {
     "schema_version": 1,
@@ -242,7 +242,7 @@ def test_a_batch_is_admitted_exactly_when_its_plots_one_by_one_would_be(seed):
                 a = one.admit(Sample(float(s), recv, k), bounds)
                 one.commit(a)
                 verdicts.append(a.index)
-            except codec.Refused:
+            except Implausible:
                 verdicts.append(None)
         if admitted is not None:
             assert verdicts == [0] * len(times)  # all in the current epoch, one by one too

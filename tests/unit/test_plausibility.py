@@ -15,10 +15,10 @@ import pytest
 
 from errxfer.schemas import CorrectedPlot, GpsFix, RadarPlot
 from errxfer.schemas.codec import Refused
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 from errxfer.services.correction import snapshot
 from errxfer.services.correction.engine import CorrectionEngine
 from errxfer.services.correction.finding import ReferenceFinder
-from errxfer.services.correction.plausibility import Bounds, Sample, Source
 from errxfer.services.correction.settings import CorrectionSettings
 from errxfer.services.simulator.feed import feed
 from tests.offline import take
@@ -234,7 +234,7 @@ def test_a_relocation_confirmed_by_three_fixes_is_adopted():
     source.commit(source.admit(Sample(0.0, 0.0, None, (0.0, 0.0, float("nan")), 1.0), bounds))
     far = [Sample(0.6 * i, 0.6 * i, None, (50_000.0 + i, 0.0, float("nan")), 1.0) for i in (1, 2)]
     for s in far:  # the second is the second of three, but 0.6 s after the first, not 1 s
-        with pytest.raises(Refused, match="m/s"):
+        with pytest.raises(Implausible, match="m/s"):
             source.admit(s, bounds)
     third = Sample(1.8, 1.8, None, (50_003.0, 0.0, float("nan")), 1.0)
     source.commit(source.admit(third, bounds))

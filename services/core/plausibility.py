@@ -46,10 +46,18 @@ from typing import NamedTuple
 
 import numpy as np
 
-from errxfer.schemas.codec import Refused
-
 PERIODS_KEPT = 8  # recent scan periods of an epoch, for the median
 GPS_SIGMAS = 5.0  # GPS noise allowed on top of the speed bound, in sigmas
+
+
+class Implausible(ValueError):
+    """A sample that fits none of its source's epochs, with the reason (`time_jump`,
+    `scan_jump`, `implausible_speed`) and the detail a service's Rejection gives."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,7 +172,7 @@ class Source:
     candidate: Epoch | None = None
 
     def admit(self, s: Sample, b: Bounds, next_scan: int = 0) -> Admission:
-        """The sample's admission, or Refused. Nothing changes until `commit`, except the
+        """The sample's admission, or `Implausible`. Nothing changes until `commit`, except the
         candidate a refused sample confirms (or starts). `next_scan` is the service's scan
         number a new epoch's first scan takes."""
         if not self.epochs:
@@ -182,7 +190,7 @@ class Source:
             made = _renumbered(dataclasses.replace(c, count=1), s, next_scan)
             return Admission(-1, made, s)
         reason, detail = misfits[0]
-        raise Refused(reason, f"{detail}; not confirmed ({self.candidate.count}/{b.confirm})")
+        raise Implausible(reason, f"{detail}; not confirmed ({self.candidate.count}/{b.confirm})")
 
     def commit(self, a: Admission) -> None:
         """Keep an admitted sample (once the rest of the intake took it too)."""
