@@ -32,6 +32,7 @@ events beside it. A further panel is one more view in `blueprint`'s list.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import signal
@@ -72,6 +73,7 @@ from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings, MaxClockSkewS, StrictSettings
 from errxfer.services.core.frames import map_to_geodetic
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 from errxfer.services.core.skew import off_clock, skew_detail
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
@@ -117,6 +119,8 @@ LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first
 # What is drawn at its own time t_s (the timeline's); a BiasState is drawn at the time of the
 # scan it was calibrated on, a plot's the correction took, and a Rejection at the latest of these
 TIMED = (RadarPlot, CorrectedPlot, GpsFix, TruthState, TrackState, Quality)
+Timed = RadarPlot | CorrectedPlot | GpsFix | TruthState | TrackState | Quality
+CONFIRM, CONFIRM_S = 3, 1.0  # a clock change: 3 samples in a row, over 1 s (the correction's)
 # The timeline holds a duration in int64 nanoseconds: up to 2^63 ns, 9.22e9 s (the contract
 # allows t_s up to 1e10 s; one past this made every later flush fail, and nothing more was drawn)
 TIMELINE_MAX_S = (2**63 - 1) / 1e9
@@ -167,6 +171,15 @@ class ViewerSettings(MapSites, StrictSettings):
         " the receive time (the wall clock), s (`clock_skew`): one such stamp would stretch the"
         " live view's timeline for good; None (`--max-clock-skew off`) for data on its own"
         " clock: simulations (the demo) and replays of old recordings",
+    )
+    max_time_jump_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=86_400,
+        description="a plot, fix, track or truth whose t_s steps further than this from the"
+        " latest of its sensor's or target's (plus the time it was silent) is refused"
+        " (`time_jump`), unless 3 in a row over 1 s confirm a clock change, as the correction's"
+        " `max_time_jump_s`, s",
     )
     application_id: str = "errxfer"
 
@@ -240,6 +253,12 @@ def log_quality(rec: rr.RecordingStream, quality: Quality) -> None:
         rec.log(f"{base}/nees/{name}", rr.Scalars([value]))
 
 
+def on_timeline(t_s: float) -> None:
+    """Refuse a time past what the timeline holds (`off_timeline`)."""
+    if t_s > TIMELINE_MAX_S:
+        raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
+
+
 class ViewerService(Service):
     name = "viewer"
     policy = "ring"
@@ -281,6 +300,9 @@ class ViewerService(Service):
         self._bias: dict[str, BiasState] = {}
         self._events: list[tuple[float, str, str]] = []
         self._status: Recent[str, str] = Recent(room)
+        # each sensor's, target's and track's clock epochs (`services.core.plausibility`)
+        self._clocks: Recent[tuple[str, ...], Source] = Recent(room)
+        self._bounds = Bounds(settings.max_time_jump_s, 2**62, math.inf, CONFIRM, CONFIRM_S)
         self._latest_t = 0.0
         self._next_flush = 0.0
         self._next_query = 0.0
@@ -372,7 +394,7 @@ class ViewerService(Service):
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
         if isinstance(message, TIMED):
-            self._check_time(message.t_s, received)
+            self._check_time(message, received)
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):
@@ -412,6 +434,8 @@ class ViewerService(Service):
             self._tracks[entity] = (message.t_s, pos, trail)
             self.scores.score(message.target_id, f"kf_{message.source}", message.t_s, pos)
         elif isinstance(message, BiasState):
+            if message.last_update_t_s is not None:  # (drawn at it: a plot's the correction took)
+                on_timeline(message.last_update_t_s)
             self._bias[message.sensor_id] = message
         elif isinstance(message, Quality):
             log_quality(self.rec, message)
@@ -424,14 +448,22 @@ class ViewerService(Service):
                 )
             )
 
-    def _check_time(self, t_s: float, received: Received) -> None:
+    def _check_time(self, message: Timed, received: Received) -> None:
         """Refuse a time the timeline should not take: off the wall clock (`services.core.skew`)
-        in a live view, or past what the timeline holds (`TIMELINE_MAX_S`) in any."""
+        in a live view; in any, past what the timeline holds (`TIMELINE_MAX_S`), or a step from
+        the recent times of its sensor's, target's or track's (`services.core.plausibility`, its
+        time alone: the correction's `time_jump`, so that a replay's forged stamp is refused
+        too; a clock change, confirmed, is followed)."""
+        t_s = message.t_s
         skew = self.settings.max_clock_skew_s
         if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
             raise Refused("clock_skew", skew_detail(t_s, skew, at))
-        if t_s > TIMELINE_MAX_S:
-            raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
+        on_timeline(t_s)
+        source = self._clocks.touch((type(message).__name__, *subject(message)), Source)
+        try:
+            source.commit(source.admit(Sample(t_s, received.t_recv), self._bounds))
+        except Implausible as exc:
+            raise Refused(exc.reason, exc.detail) from None
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)

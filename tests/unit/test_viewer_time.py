@@ -10,9 +10,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from errxfer.schemas import codec
 from errxfer.schemas.keys import Keys
-from errxfer.schemas.messages import CorrectedPlot, CorrectedScan, GpsFix, Message, TrackState
+from errxfer.schemas.messages import (
+    BiasState,
+    CorrectedPlot,
+    CorrectedScan,
+    GpsFix,
+    Message,
+    TrackState,
+)
 from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.settings import BusSettings
@@ -104,10 +113,21 @@ def run(path: Path, skew_s: float | None) -> tuple[ViewerService, StandInNode, f
     return viewer, node, t0, 4 * len(hostile)
 
 
-def test_hostile_times_are_refused_and_the_timeline_keeps_to_the_good_ones(tmp_path: Path) -> None:
-    viewer, node, t0, n_hostile = run(tmp_path / "view.rrd", SKEW_S)
-    assert sum(r.reason == "clock_skew" for r in node.rejections) == n_hostile
-    assert node.counters["rejected.clock_skew"] == n_hostile
+@pytest.mark.parametrize(
+    ("skew_s", "reasons"),
+    [(SKEW_S, {"clock_skew"}), (None, {"off_timeline", "time_jump"})],
+    ids=["live", "replay"],
+)
+def test_hostile_times_are_refused_and_the_timeline_keeps_to_the_good_ones(
+    tmp_path: Path, skew_s: float | None, reasons: set[str]
+) -> None:
+    """Live: each off the wall clock. A replay (no wall clock to compare with): 1e10 and
+    9.999e9 past what the timeline holds, the others a step from their source's recent times
+    (before, the first of the former made every later flush fail, and nothing more was
+    drawn)."""
+    viewer, node, t0, n_hostile = run(tmp_path / "view.rrd", skew_s)
+    assert len(node.rejections) == node.counters["rejected"] == n_hostile
+    assert {r.reason for r in node.rejections} == reasons
     assert {r.key for r in node.rejections} == {
         KEYS.corrected("R1"),
         KEYS.corrected_scan("R1"),
@@ -115,9 +135,7 @@ def test_hostile_times_are_refused_and_the_timeline_keeps_to_the_good_ones(tmp_p
         KEYS.gps("T2"),
     }
     drawn = read(tmp_path / "view.rrd")
-    every = [
-        t / 1e9 for columns in drawn.values() for values in columns.values() for t, _ in values
-    ]
+    every = [t / 1e9 for cols in drawn.values() for values in cols.values() for t, _ in values]
     assert t0 - 1e-6 <= min(every) and max(every) <= t0 + GOOD_PLOTS  # (ns on the timeline)
     corrected = drawn["world/corrected/R1"]["Points2D:positions"]
     assert sum(len(xy) for _, xy in corrected) == GOOD_PLOTS + n_hostile // 4  # each good one
@@ -126,15 +144,49 @@ def test_hostile_times_are_refused_and_the_timeline_keeps_to_the_good_ones(tmp_p
     assert viewer.seen["gps"] == GOOD_PLOTS
 
 
-def test_with_the_check_off_a_feed_on_its_own_clock_is_drawn_but_past_the_timeline(
-    tmp_path: Path,
-) -> None:
-    """A replay's, a simulation's times are drawn as they come (the hostile ones too: nothing
-    to tell them by), but for those past what the timeline holds (1e10, 9.999e9 s: before,
-    the first of them made every later flush fail, and nothing more was drawn)."""
-    _, node, _, n_hostile = run(tmp_path / "view.rrd", None)
-    past = [r for r in node.rejections if r.reason == "off_timeline"]
-    assert len(past) == len(node.rejections) == 2 * 4  # two such times, four messages each
-    corrected = read(tmp_path / "view.rrd")["world/corrected/R1"]["Points2D:positions"]
-    in_range = n_hostile // 4 - 2
-    assert sum(len(xy) for _, xy in corrected) == GOOD_PLOTS + n_hostile // 4 + 2 * in_range
+def test_a_confirmed_clock_change_is_followed(tmp_path: Path) -> None:
+    """A replay whose feed restarts on another clock (three plots in a row, over a second, an
+    hour back): the new clock is taken from its third plot, as the correction takes it."""
+    viewer = ViewerService(
+        ViewerSettings(save=tmp_path / "v.rrd", max_clock_skew_s=None), BusSettings()
+    )
+    node = StandInNode()
+    viewer._node = node  # type: ignore[assignment]
+    viewer.setup(node)  # type: ignore[arg-type]
+    times = [(10_000.0 + i, float(i)) for i in range(5)] + [
+        (6_400.0 + i, 5.0 + i) for i in range(5)
+    ]
+    for i, (t, recv) in enumerate(times):
+        payload = codec.encode(plot(t, i))
+        viewer.take(Received(KEYS.corrected("R1"), payload, codec.DEFAULT_ENCODING, recv), recv)
+    assert [r.reason for r in node.rejections] == ["time_jump", "time_jump"]
+    assert viewer.seen["corrected"] == len(times) - 2
+
+
+def test_a_state_past_the_timeline_is_refused_and_the_bias_still_drawn(tmp_path: Path) -> None:
+    """A BiasState is drawn at its `last_update_t_s`: one past the timeline is refused, and the
+    next good one is drawn (before, the first made every later flush fail)."""
+    path = tmp_path / "v.rrd"
+    viewer = ViewerService(ViewerSettings(save=path), BusSettings())
+    node = StandInNode()
+    viewer._node = node  # type: ignore[assignment]
+    viewer.setup(node)  # type: ignore[arg-type]
+    recv = clock.now()
+    for t in (9.5e9, clock.wall(recv)):
+        state = BiasState(
+            sensor_id="R1",
+            calibrator="cumulative",
+            range_m=1.0,
+            bearing_rad=0.0,
+            variance_range_m2=1.0,
+            variance_bearing_rad2=1e-8,
+            samples=4,
+            last_update_t_s=t,
+        )
+        viewer.take(
+            Received(KEYS.state("R1"), codec.encode(state), codec.DEFAULT_ENCODING, recv), recv
+        )
+        viewer.flush()
+    viewer.close_sinks()
+    assert [r.reason for r in node.rejections] == ["off_timeline"]
+    assert len(read(path)["bias/range_m/R1/estimate"]["Scalars:scalars"]) == 1
