@@ -394,7 +394,7 @@ class ViewerService(Service):
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
         if isinstance(message, TIMED):
-            self._check_time(message, received)
+            self._check_time(message, parsed.chunks, received)
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):
@@ -448,18 +448,18 @@ class ViewerService(Service):
                 )
             )
 
-    def _check_time(self, message: Timed, received: Received) -> None:
+    def _check_time(self, message: Timed, chunks: tuple[str, ...], received: Received) -> None:
         """Refuse a time the timeline should not take: off the wall clock (`services.core.skew`)
         in a live view; in any, past what the timeline holds (`TIMELINE_MAX_S`), or a step from
         the recent times of its sensor's, target's or track's (`services.core.plausibility`, its
         time alone: the correction's `time_jump`, so that a replay's forged stamp is refused
-        too; a clock change, confirmed, is followed)."""
+        too; a clock change, confirmed, is followed). `chunks`: its key's, checked to be its own."""
         t_s = message.t_s
         skew = self.settings.max_clock_skew_s
         if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
             raise Refused("clock_skew", skew_detail(t_s, skew, at))
         on_timeline(t_s)
-        source = self._clocks.touch((type(message).__name__, *subject(message)), Source)
+        source = self._clocks.touch((type(message).__name__, *chunks), Source)
         try:
             source.commit(source.admit(Sample(t_s, received.t_recv), self._bounds))
         except Implausible as exc:
