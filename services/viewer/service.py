@@ -116,8 +116,9 @@ POINT = rr.Radius.ui_points(2.5)
 # A 2-D view's y axis points down: `world` (east, north) is drawn mirrored, so north is up
 NORTH_UP = rr.Transform3D(scale=(1.0, -1.0, 1.0))
 LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first it has
-# What is drawn at its own time t_s (the timeline's); a BiasState is drawn at the time of the
-# scan it was calibrated on, a plot's the correction took, and a Rejection at the latest of these
+# What is drawn at its own time t_s, checked (`_check_time`); a BiasState is drawn at the time of
+# the scan it was calibrated on (a plot's the correction took: old, for a silent sensor), checked
+# against the timeline alone, and a Rejection at the latest time drawn
 TIMED = (RadarPlot, CorrectedPlot, GpsFix, TruthState, TrackState, Quality)
 Timed = RadarPlot | CorrectedPlot | GpsFix | TruthState | TrackState | Quality
 CONFIRM, CONFIRM_S = 3, 1.0  # a clock change: 3 samples in a row, over 1 s (the correction's)
@@ -259,6 +260,22 @@ def on_timeline(t_s: float) -> None:
         raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
 
 
+def _clock_of(message: Timed) -> tuple[str, ...] | None:
+    """The clock whose recent times a message's time must fit (`time_jump`): its sensor's plots,
+    its sensor's corrected plots, its sensor's tracks of one source, its target's fixes, its
+    target's truth; each comes every scan or fix, so that a step between two is the clock's,
+    even in a replay faster than the wall clock (the bound's slack is the time between
+    receipts). A Quality comes at most once a second of the service's clock, however many
+    scans of data time that is: on the wall clock's rule and the timeline's alone (None)."""
+    if isinstance(message, Quality):
+        return None
+    if isinstance(message, TrackState):
+        return ("TrackState", message.sensor_id, message.source)
+    if isinstance(message, GpsFix | TruthState):
+        return (type(message).__name__, message.target_id)
+    return (type(message).__name__, message.sensor_id)
+
+
 class ViewerService(Service):
     name = "viewer"
     policy = "ring"
@@ -394,7 +411,7 @@ class ViewerService(Service):
                     self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
         if isinstance(message, TIMED):
-            self._check_time(message, parsed.chunks, received)
+            self._check_time(message, received)
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):
@@ -448,18 +465,21 @@ class ViewerService(Service):
                 )
             )
 
-    def _check_time(self, message: Timed, chunks: tuple[str, ...], received: Received) -> None:
+    def _check_time(self, message: Timed, received: Received) -> None:
         """Refuse a time the timeline should not take: off the wall clock (`services.core.skew`)
         in a live view; in any, past what the timeline holds (`TIMELINE_MAX_S`), or a step from
-        the recent times of its sensor's, target's or track's (`services.core.plausibility`, its
-        time alone: the correction's `time_jump`, so that a replay's forged stamp is refused
-        too; a clock change, confirmed, is followed). `chunks`: its key's, checked to be its own."""
+        the recent times of its clock's (`_clock_of`; `services.core.plausibility`, its time
+        alone: the correction's `time_jump`, so that a replay's forged stamp is refused too; a
+        clock change, confirmed, is followed)."""
         t_s = message.t_s
         skew = self.settings.max_clock_skew_s
         if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
             raise Refused("clock_skew", skew_detail(t_s, skew, at))
         on_timeline(t_s)
-        source = self._clocks.touch((type(message).__name__, *chunks), Source)
+        clock_of = _clock_of(message)
+        if clock_of is None:
+            return
+        source = self._clocks.touch(clock_of, Source)
         try:
             source.commit(source.admit(Sample(t_s, received.t_recv), self._bounds))
         except Implausible as exc:
