@@ -20,7 +20,8 @@ Entity paths mirror the keys:
 
 The bus is read through a bounded ring (a slow viewer drops its own oldest samples, never slows
 the pipeline) and logged in batches at `log_hz`; the bias comes from querying state/** at
-`state_hz`. Time is the timeline `t`, the data's own t_s as a duration in seconds.
+`state_hz`. Time is the timeline `t`, the data's own t_s as a duration in seconds: in a live
+view within `max_clock_skew_s` of the wall clock (`_check_time`), so that no stamp stretches it.
 
 The layout (`blueprint`): the map fitted to the scene's extent (or to the first data and the
 sites), showing the last `map_window_s`; a MapView of the WGS-84 positions when there is a map
@@ -31,6 +32,7 @@ events beside it. A further panel is one more view in `blueprint`'s list.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import signal
@@ -65,11 +67,14 @@ from errxfer.schemas.messages import (
     TrackState,
     TruthState,
 )
+from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Received
 from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
-from errxfer.services.bus.settings import BusSettings, StrictSettings
+from errxfer.services.bus.settings import BusSettings, MaxClockSkewS, StrictSettings
 from errxfer.services.core.frames import map_to_geodetic
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
+from errxfer.services.core.skew import off_clock, skew_detail
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
     Channel,
@@ -111,6 +116,15 @@ POINT = rr.Radius.ui_points(2.5)
 # A 2-D view's y axis points down: `world` (east, north) is drawn mirrored, so north is up
 NORTH_UP = rr.Transform3D(scale=(1.0, -1.0, 1.0))
 LABEL_SOURCES = ("truth", "gps", "tracks")  # a target's label follows the first it has
+# What is drawn at its own time t_s, checked (`_check_time`); a BiasState is drawn at the time of
+# the scan it was calibrated on (a plot's the correction took: old, for a silent sensor), checked
+# against the timeline alone, and a Rejection at the latest time drawn
+TIMED = (RadarPlot, CorrectedPlot, GpsFix, TruthState, TrackState, Quality)
+Timed = RadarPlot | CorrectedPlot | GpsFix | TruthState | TrackState | Quality
+CONFIRM, CONFIRM_S = 3, 1.0  # a clock change: 3 samples in a row, over 1 s (the correction's)
+# The timeline holds a duration in int64 nanoseconds: up to 2^63 ns, 9.22e9 s (the contract
+# allows t_s up to 1e10 s; one past this made every later flush fail, and nothing more was drawn)
+TIMELINE_MAX_S = (2**63 - 1) / 1e9
 
 
 class ViewerSettings(MapSites, StrictSettings):
@@ -150,6 +164,23 @@ class ViewerSettings(MapSites, StrictSettings):
         default=20_000,
         ge=1,
         description="samples queued; when full, the oldest of the longest key drop",
+    )
+    max_clock_skew_s: MaxClockSkewS = Field(
+        default=180.0,
+        gt=0,
+        description="refuse plots, fixes, tracks and truth whose t_s is further than this from"
+        " the receive time (the wall clock), s (`clock_skew`): one such stamp would stretch the"
+        " live view's timeline for good; None (`--max-clock-skew off`) for data on its own"
+        " clock: simulations (the demo) and replays of old recordings",
+    )
+    max_time_jump_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=86_400,
+        description="a plot, fix, track or truth whose t_s steps further than this from the"
+        " latest of its sensor's or target's (plus the time it was silent) is refused"
+        " (`time_jump`), unless 3 in a row over 1 s confirm a clock change, as the correction's"
+        " `max_time_jump_s`, s",
     )
     application_id: str = "errxfer"
 
@@ -223,6 +254,28 @@ def log_quality(rec: rr.RecordingStream, quality: Quality) -> None:
         rec.log(f"{base}/nees/{name}", rr.Scalars([value]))
 
 
+def on_timeline(t_s: float) -> None:
+    """Refuse a time past what the timeline holds (`off_timeline`)."""
+    if t_s > TIMELINE_MAX_S:
+        raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
+
+
+def _clock_of(message: Timed) -> tuple[str, ...] | None:
+    """The clock whose recent times a message's time must fit (`time_jump`): its sensor's plots,
+    its sensor's corrected plots, its sensor's tracks of one source, its target's fixes, its
+    target's truth; each comes every scan or fix, so that a step between two is the clock's,
+    even in a replay faster than the wall clock (the bound's slack is the time between
+    receipts). A Quality comes at most once a second of the service's clock, however many
+    scans of data time that is: on the wall clock's rule and the timeline's alone (None)."""
+    if isinstance(message, Quality):
+        return None
+    if isinstance(message, TrackState):
+        return ("TrackState", message.sensor_id, message.source)
+    if isinstance(message, GpsFix | TruthState):
+        return (type(message).__name__, message.target_id)
+    return (type(message).__name__, message.sensor_id)
+
+
 class ViewerService(Service):
     name = "viewer"
     policy = "ring"
@@ -264,6 +317,9 @@ class ViewerService(Service):
         self._bias: dict[str, BiasState] = {}
         self._events: list[tuple[float, str, str]] = []
         self._status: Recent[str, str] = Recent(room)
+        # each sensor's, target's and track's clock epochs (`services.core.plausibility`)
+        self._clocks: Recent[tuple[str, ...], Source] = Recent(room)
+        self._bounds = Bounds(settings.max_time_jump_s, 2**62, math.inf, CONFIRM, CONFIRM_S)
         self._latest_t = 0.0
         self._next_flush = 0.0
         self._next_query = 0.0
@@ -348,9 +404,14 @@ class ViewerService(Service):
             what = "/".join(subject(message))
             raise Refused("key_mismatch", f"{type(message).__name__} of {what} on {received.key}")
         if isinstance(message, RadarScan | CorrectedScan):
-            for plot in message.plots:
-                self.handle(plot, parsed, received, now)
+            for plot in message.plots:  # a bad plot costs itself, not its scan
+                try:
+                    self.handle(plot, parsed, received, now)
+                except Refused as exc:
+                    self.node.reject(received, exc.reason, f"plot {plot.plot_id}: {exc.detail}")
             return
+        if isinstance(message, TIMED):
+            self._check_time(message, received)
         self.seen[parsed.kind] += 1
         t = getattr(message, "t_s", None)
         if isinstance(t, float):
@@ -390,6 +451,8 @@ class ViewerService(Service):
             self._tracks[entity] = (message.t_s, pos, trail)
             self.scores.score(message.target_id, f"kf_{message.source}", message.t_s, pos)
         elif isinstance(message, BiasState):
+            if message.last_update_t_s is not None:  # (drawn at it: a plot's the correction took)
+                on_timeline(message.last_update_t_s)
             self._bias[message.sensor_id] = message
         elif isinstance(message, Quality):
             log_quality(self.rec, message)
@@ -401,6 +464,26 @@ class ViewerService(Service):
                     "WARN",
                 )
             )
+
+    def _check_time(self, message: Timed, received: Received) -> None:
+        """Refuse a time the timeline should not take: off the wall clock (`services.core.skew`)
+        in a live view; in any, past what the timeline holds (`TIMELINE_MAX_S`), or a step from
+        the recent times of its clock's (`_clock_of`; `services.core.plausibility`, its time
+        alone: the correction's `time_jump`, so that a replay's forged stamp is refused too; a
+        clock change, confirmed, is followed)."""
+        t_s = message.t_s
+        skew = self.settings.max_clock_skew_s
+        if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
+            raise Refused("clock_skew", skew_detail(t_s, skew, at))
+        on_timeline(t_s)
+        clock_of = _clock_of(message)
+        if clock_of is None:
+            return
+        source = self._clocks.touch(clock_of, Source)
+        try:
+            source.commit(source.admit(Sample(t_s, received.t_recv), self._bounds))
+        except Implausible as exc:
+            raise Refused(exc.reason, exc.detail) from None
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)
