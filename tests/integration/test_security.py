@@ -664,3 +664,108 @@ def test_the_whole_pipeline_runs_over_tls_with_the_generated_identities(tls_bus,
     finally:
         example.kill()
         example.wait(10)
+
+
+def _compose_env(bus: Bus, certs: Path, env_files: list[str], **overrides: str) -> dict[str, str]:
+    """A compose service's environment from its env files (the repository's and the generated
+    secrets'), with only what a container's network and mounts change written over it: the
+    router's endpoint and the CA's path."""
+    env: dict[str, str] = {}
+    for name in env_files:
+        path = bus.deployed.out / name.removeprefix("deploy/") if "secrets" in name else REPO / name
+        for line in path.read_text().splitlines():
+            if line.strip() and not line.startswith("#"):
+                key, value = line.split("=", 1)
+                env[key] = value
+    env |= {
+        "ERRXFER_CONNECT": json.dumps([bus.endpoint]),
+        "ERRXFER_TLS_ROOT_CA": str(certs / "ca.pem"),
+    }
+    return _env(**(env | overrides))
+
+
+def test_every_compose_healthcheck_passes_while_its_service_runs_and_fails_once_it_stops(
+    tmp_path, tls_bus, certs
+):
+    """Each long-running compose service, started as docker-compose starts it (its command, its
+    env files and generated identity, TLS, under the shipped ACL), makes its own healthcheck
+    (`errxfer alive ...` under the service's identity) exit 0 within the check's time-out; once
+    the services stop, every check fails. (No Docker engine here: the router is a Python router
+    of the shipped config, the services are processes.)"""
+    import yaml
+
+    def free_port() -> str:
+        return free_endpoint().rsplit(":", 1)[1]
+
+    compose = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
+    checked = {n: s for n, s in compose.items() if "build" in s and "healthcheck" in s}
+    assert sorted(checked) == ["correction-a", "correction-b", "tracker", "viewer"]
+    local = {  # a container's paths and binds, on this machine
+        "/var/lib/errxfer": str(tmp_path / "state"),
+        "/data/live.rrd": str(tmp_path / "live.rrd"),
+        "0.0.0.0": "127.0.0.1",
+    }
+    envs = {
+        name: _compose_env(
+            tls_bus,
+            certs,
+            svc["env_file"],
+            ERRXFER_CORRECT_STATE_DIR=local["/var/lib/errxfer"],
+            ERRXFER_VIEW_WEB_PORT=free_port(),
+            ERRXFER_VIEW_GRPC_PORT=free_port(),
+        )
+        for name, svc in checked.items()
+    }
+
+    def check(name: str) -> subprocess.Popen[str]:
+        test = checked[name]["healthcheck"]["test"]
+        assert test[:2] == ["CMD", "errxfer"]
+        return subprocess.Popen(
+            [*ERRXFER, *test[2:]], env=envs[name], stdout=subprocess.DEVNULL, text=True
+        )
+
+    def results(deadline_s: float) -> dict[str, int | None]:
+        """Every check run at once, each given its own time-out (a check that outlives it has
+        failed, as docker counts it)."""
+        running_checks = {name: check(name) for name in checked}
+        out: dict[str, int | None] = {}
+        for name, proc in running_checks.items():
+            try:
+                out[name] = proc.wait(deadline_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                out[name] = None
+        return out
+
+    services = {
+        name: subprocess.Popen(
+            [*ERRXFER, *(local.get(word, word) for word in svc["command"])],
+            env=envs[name],
+            stdout=subprocess.DEVNULL,
+            stderr=(tmp_path / f"{name}.log").open("w"),
+            start_new_session=True,
+        )
+        for name, svc in checked.items()
+    }
+    try:
+        with Node(tls_bus.client("remote"), "probe") as probe:
+            for name in checked:
+                key = KEYS.alive(*checked[name]["healthcheck"]["test"][3].split("/"))
+                alive = probe.wait_alive(key, 1, 60)
+                assert alive, (tmp_path / f"{name}.log").read_text()[-2000:]
+        timeout_s = {
+            n: float(s["healthcheck"]["timeout"].removesuffix("s")) for n, s in checked.items()
+        }
+        assert results(max(timeout_s.values()) + 10) == {name: 0 for name in checked}
+    finally:
+        for proc in services.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in services.values():
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    assert 0 not in results(30).values()
