@@ -69,6 +69,7 @@ Matrix4 = tuple[
 ]
 
 PlotStatus = Literal["corrected", "bias_only", "uncorrected"]
+AltitudeSource = Literal["corrected", "reported"]
 TrackSource = Literal["raw", "corrected"]
 
 
@@ -107,8 +108,10 @@ class RadarPlot(Message):
     altitude_m: AltitudeM | None = Field(
         default=None,
         description=(
-            "the target's own altitude report (SSR Mode C), m in the common frame's height: a"
-            " 2-D radar's slant range is projected to the ground with it"
+            "the target's own altitude report (SSR Mode C), m: a pressure altitude (flight"
+            " level x 30.48), which the correction turns into a height in the common frame when"
+            " the sensor's references report theirs too, else taken as that height; a 2-D"
+            " radar's slant range is projected to the ground with it"
         ),
     )
 
@@ -186,7 +189,19 @@ class CorrectedPlot(Message):
     bearing_rad: BearingRad
     elevation_rad: ElevationRad | None = Field(default=None, description="3-D radars only")
     altitude_m: AltitudeM | None = Field(
-        default=None, description="the plot's altitude report (Mode C), carried through"
+        default=None,
+        description=(
+            "the target's height for the ground projection, m in the common frame: its Mode C"
+            " corrected by the references' GPS heights (`altitude_source` corrected), or the"
+            " report carried through (reported)"
+        ),
+    )
+    altitude_source: AltitudeSource | None = Field(
+        default=None, description="`corrected` or `reported`: what altitude_m is (with it only)"
+    )
+    sigma_altitude_m: SigmaM | None = Field(
+        default=None,
+        description="1σ of a corrected altitude_m, m (none for a report carried through)",
     )
     covariance: Matrix2 | Matrix3 = Field(
         description=(
@@ -304,6 +319,22 @@ class Alpha(BaseModel):
     pairs: Count = Field(default=0, description="pairs of references the fit has taken")
 
 
+class AltitudeOffset(BaseModel):
+    """A sensor's Mode C against its references' GPS heights (`services.core.altitude`): a
+    report H_p (m) is at the geopotential height (1 + slope)·H_p + offset_m above mean sea
+    level, the geometric g(z) = R·z/(R - z) (R = 6 356 766 m), in the common frame less the map
+    origin's height; offset_m holds QNH and the geoid, slope the air's temperature off the
+    standard's (10 K: 0.035) and QNH's part."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    offset_m: float
+    slope: float
+    covariance: Matrix2 = Field(description="of (offset_m, slope): [[m², m], [m, 1]]")
+    samples: Count = Field(description="reference samples (a GPS height and a Mode C) taken")
+    t_s: TimeS | None = Field(description="the time of the latest; none: the prior (a QNH given)")
+
+
 class BiasState(Message):
     """A sensor's calibration state: the systematic error estimate δ̄₁, eq. (5)."""
 
@@ -370,6 +401,10 @@ class BiasState(Message):
     alpha: Alpha | None = Field(default=None, description="α of eq. (1) in use; none: ρ fixed")
     quality: Quality | None = Field(
         default=None, description="the leave-one-out accuracy; none before a scan with two"
+    )
+    altitude: AltitudeOffset | None = Field(
+        default=None,
+        description="the references' GPS heights against their Mode C; none before one has both",
     )
 
 

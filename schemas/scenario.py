@@ -257,6 +257,34 @@ class SensorSpec(_Model):
     elevation: bool = Field(default=False, description="a 3-D radar: plots carry elevation")
 
 
+class PressureAltitude(_Model):
+    """Mode C as a transponder reports it: the pressure altitude of the target's height
+    (`services.core.altitude.pressure_altitude_m`) in an atmosphere of sea-level pressure
+    `qnh_hpa` and `delta_t_k` off the ISA at sea level (its lapse rate the ISA's), above mean sea
+    level `geoid_m` over the ellipsoid, in steps of `step_ft`. A target's height above mean sea
+    level is its height (above the ellipsoid, less the map origin's: `feed.gps_origin`, else the
+    common frame's z taken above the ellipsoid) plus the origin's, less `geoid_m`."""
+
+    qnh_hpa: float = Field(
+        default=1013.25, ge=850, le=1100, description="sea-level pressure (QNH), hPa"
+    )
+    delta_t_k: float = Field(
+        default=0.0, ge=-60, le=60, description="the air's temperature off the ISA's, K"
+    )
+    geoid_m: float = Field(
+        default=0.0,
+        ge=-120,
+        le=100,
+        description="geoid undulation N: mean sea level above the ellipsoid, m",
+    )
+    step_ft: float = Field(
+        default=100.0,
+        ge=0,
+        le=1000,
+        description="reporting step, ft (Mode C 100, Mode S 25; 0: none)",
+    )
+
+
 class FeedSpec(_Model):
     """How the simulator streams the scenario, the way live feeds arrive."""
 
@@ -294,8 +322,16 @@ class FeedSpec(_Model):
     mode_c: bool = Field(
         default=False,
         description=(
-            "a 2-D radar's target plots carry the target's altitude (SSR Mode C; here its true"
-            " height), for the projection of their slant range to the ground"
+            "a 2-D radar's target plots carry the target's altitude (SSR Mode C: its true height,"
+            " or with `pressure_altitude` its pressure altitude), for the projection of their"
+            " slant range to the ground"
+        ),
+    )
+    pressure_altitude: PressureAltitude | None = Field(
+        default=None,
+        description=(
+            "Mode C as a real transponder gives it: the pressure altitude of the true height"
+            " (QNH, temperature, geoid, 100 ft steps); none: the true height"
         ),
     )
     start_s: float = Field(default=0.0, ge=0, description="clock time of the first scan, s")

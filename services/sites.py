@@ -13,7 +13,8 @@ tangent plane at the origin, heights above the ellipsoid less the origin's).
 A plot's map position is its site plus `services.core.geometry.ground_position` of the plot: a
 3-D plot by its elevation, a 2-D plot of a sensor in `ground_range` as it is, and any other 2-D
 plot as a slant range, projected to the ground with the target's height above the antenna: its
-Mode C `altitude_m` (known to `sigma_altitude_m`) when the plot carries one, else
+Mode C `altitude_m` (known to a corrected plot's own `sigma_altitude_m`, else to the setting
+`sigma_altitude_m`) when the plot carries one, else
 `default_altitude_m` (known to `sigma_default_altitude_m`), minus the site's height. The
 covariance carries that height's uncertainty. A radar with a geodetic site on a map with a
 `gps_origin` is projected exactly instead (`services.core.frames.plot_on_map`: its own ENU, the
@@ -176,8 +177,10 @@ class MapSites(Sites):
         site = self.map_site_m(plot.sensor_id)
         if plot.altitude_m is None:
             altitude, sigma = self.default_altitude_m, self.sigma_default_altitude_m
-        else:
-            altitude, sigma = plot.altitude_m, self.sigma_altitude_m
+        else:  # a corrected Mode C has its own sigma (`core.altitude`)
+            altitude = plot.altitude_m
+            own = plot.sigma_altitude_m if isinstance(plot, CorrectedPlot) else None
+            sigma = self.sigma_altitude_m if own is None else own
         geodetic = self.site(plot.sensor_id).geodetic
         slant = plot.sensor_id not in self.ground_range
         try:

@@ -275,6 +275,23 @@ def add_parsers(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     setting(
         p,
         S,
+        "mode_c_offset",
+        "--no-mode-c-offset",
+        action="store_const",
+        const=False,
+        help="carry Mode C through as reported, not as a height by the references' GPS heights",
+    )
+    for field, flag, metavar, text in (
+        ("qnh_hpa", "--qnh", "HPA", "the range's sea-level pressure, hPa: Mode C's datum"),
+        ("sigma_qnh_hpa", "--sigma-qnh", "HPA", "its sigma, hPa"),
+        ("delta_t_k", "--delta-t", "K", "the air's temperature off the ISA's, K"),
+        ("sigma_delta_t_k", "--sigma-delta-t", "K", "its sigma, K"),
+        ("geoid_m", "--geoid", "M", "the geoid's undulation at the range, m"),
+    ):
+        setting(p, S, field, flag, type=float, metavar=metavar, help=text)
+    setting(
+        p,
+        S,
         "fit_alpha",
         "--fit-alpha",
         action="store_const",

@@ -45,6 +45,12 @@ from errxfer.schemas.messages import (
     RadarScan,
 )
 from errxfer.services.core import quality
+from errxfer.services.core.altitude import (
+    AltitudeModel,
+    AltitudeState,
+    altitude_prior,
+    altitude_update,
+)
 from errxfer.services.core.association import gate_threshold
 from errxfer.services.core.correction import (
     Correction,
@@ -56,7 +62,7 @@ from errxfer.services.core.correction import (
     initial_state,
     leave_one_out,
 )
-from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Site
+from errxfer.services.core.frames import ORIGIN, AzimuthConvention, Frame, Site, ecef_to_geodetic
 from errxfer.services.core.plausibility import UNBOUNDED, Bounds
 from errxfer.services.core.quality import QualityConfig
 from errxfer.services.core.registration import Verdict
@@ -67,7 +73,7 @@ from errxfer.services.core.spatial import (
     pair_samples,
 )
 from errxfer.services.correction import wire
-from errxfer.services.correction.finding import Found, ReferenceFinder
+from errxfer.services.correction.finding import Found, ReferenceFinder, Used
 from errxfer.services.correction.gps import GpsIntake
 from errxfer.services.correction.scans import OpenScan, Plots, ReferencePlot, SensorRecord
 
@@ -83,6 +89,8 @@ class Queued:
     plots: Plots
     reference_ids: tuple[str | None, ...]
     out: list[Columns]
+    # the radar's Mode C offset after the scan's update, and its model (`CorrectionEngine.altitude`)
+    altitude: tuple[AltitudeState, AltitudeModel] | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +126,8 @@ class EngineConfig:
     max_references: int = 64
     acquire_scans: int = 3  # an unlabelled reference's first plots: this many must agree
     quality: QualityConfig = field(default_factory=QualityConfig)
+    # Mode C corrected by the references' GPS heights (`core.altitude`); None: carried through
+    altitude: AltitudeModel | None = field(default_factory=AltitudeModel)
 
     def __post_init__(self) -> None:
         if not (self.references or self.auto_references):
@@ -252,7 +262,7 @@ class CorrectionEngine:
                     self._gps_late(rec, scan)
                 if scan.calibration is not None and scan.pending:
                     ids = scan.reference_ids or (rec.last_reference,)
-                    queued.append(Queued(scan, scan.pending, ids, parts[-1]))
+                    queued.append(Queued(scan, scan.pending, ids, parts[-1], self.altitude(rec)))
             self._emit(rec, queued)
             out += [batch for part in parts for batch in part]
             if not rec.open:
@@ -310,7 +320,9 @@ class CorrectionEngine:
 
     def bias_state(self, sensor_id: str, now: float | None = None) -> BiasState:
         stale = now is not None and self.stale(sensor_id, now)
-        return wire.bias_state(self.sensors[sensor_id], self.config, stale)
+        rec = self.sensors[sensor_id]
+        altitude = self.altitude(rec)
+        return wire.bias_state(rec, self.config, stale, None if altitude is None else altitude[0])
 
     # a scan's way ----------------------------------------------------------------------------
     def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[Columns] | None:
@@ -349,6 +361,7 @@ class CorrectionEngine:
         scan.reference_ids = rec.references = tuple(u.target_id for u in used)
         if not used:
             return []
+        self._altitude(rec, used)
         assert scan.calibration.estimate is not None
         assert scan.calibration.random is not None
         rec.last_reference = used[0].target_id
@@ -370,6 +383,47 @@ class CorrectionEngine:
         if rec.alpha_fit is not None:
             rec.alpha_fit = alpha_fit_update(rec.alpha_fit, pair_samples(scan.calibration.random))
         return self._leave_one_out(rec, scan, found)
+
+    def _altitude(self, rec: SensorRecord, used: tuple[Used, ...]) -> None:
+        """Each reference used whose plot reports Mode C and whose GPS has a height in the
+        common frame (a local fix's z; a geodetic one's above the ellipsoid, less the map
+        origin's), at the plot's time, into the radar's Mode C offset (`altitude_update`)."""
+        model, site = self.config.altitude, self.config.site(rec.sensor_id)
+        if model is None:
+            return
+        origin_height = 0.0 if site.map_origin is None else site.map_origin[2]
+        for u in used:
+            column = u.row.batch.data.get("altitude_m")
+            reported = math.nan if column is None else float(column[u.row.row])
+            reg = self.gps.at(u.target_id, u.row.t_s)
+            if math.isnan(reported) or reg.position_m is None or reg.sigma_m is None:
+                continue
+            if reg.frame is Frame.ECEF:
+                if site.map_origin is None:
+                    continue
+                height = float(ecef_to_geodetic(reg.position_m)[2]) - site.map_origin[2]
+            else:
+                height = float(reg.position_m[2])
+            if math.isnan(height):
+                continue
+            sigma_z = reg.sigma_m if reg.sigma_z_m is None else reg.sigma_z_m
+            state = rec.altitude or altitude_prior(model, origin_height)
+            rec.altitude = altitude_update(state, reported, height, sigma_z**2, u.row.t_s, model)
+
+    def altitude(self, rec: SensorRecord) -> tuple[AltitudeState, AltitudeModel] | None:
+        """The radar's Mode C offset its targets' reports are corrected by, and its model:
+        learned from its references, else the prior where the QNH is given (`altitude_prior`);
+        None: Mode C is carried through as reported."""
+        model = self.config.altitude
+        if model is None:
+            return None
+        if rec.altitude is not None:
+            return rec.altitude, model
+        if model.qnh_hpa is None:
+            return None
+        site = self.config.site(rec.sensor_id)
+        h0 = 0.0 if site.map_origin is None else site.map_origin[2]
+        return altitude_prior(model, h0), model
 
     def _as_targets(self, scan: OpenScan, found: Found) -> None:
         """With several references, one dropped from the scan (its GPS silent or jumping, its
@@ -407,7 +461,7 @@ class CorrectionEngine:
         plots = of_rows(
             RadarScanColumns, rec.sensor_id, found.used[0].row.scan, [u.plot for u in found.used]
         )
-        return [wire.corrected(plots, corr, ids, nearest)]
+        return [wire.corrected(plots, corr, ids, nearest, self.altitude(rec))]
 
     def _transfer(self, rec: SensorRecord) -> TransferConfig:
         """The transfer a scan of the sensor uses: the configured one, or with the α fitted
@@ -476,9 +530,11 @@ class CorrectionEngine:
 
     @staticmethod
     def _columns(queued: Queued, batch: Columns, corr: Correction) -> Columns:
-        """A scan's corrections as wire columns, each row naming its nearest reference."""
+        """A scan's corrections as wire columns, each row naming its nearest reference, its
+        Mode C by the radar's offset after the scan's update."""
         ids = queued.reference_ids
-        return wire.corrected(batch, corr, ids, None if len(ids) == 1 else corr.nearest)
+        nearest = None if len(ids) == 1 else corr.nearest
+        return wire.corrected(batch, corr, ids, nearest, queued.altitude)
 
     def _contain(
         self, rec: SensorRecord, scan: OpenScan, exc: Exception, plots: Plots
@@ -496,7 +552,9 @@ class CorrectionEngine:
                 self._calibrate(rec, scan, Found(scan.t_s, reason, (), {}))
             if not plots:
                 return []
-            one = Queued(scan, plots, scan.reference_ids or (rec.last_reference,), [])
+            one = Queued(
+                scan, plots, scan.reference_ids or (rec.last_reference,), [], self.altitude(rec)
+            )
             batch = plots.columns()
             return [self._out(rec, one, batch, self._corrections(rec, [one], [batch])[0])]
         except Exception:

@@ -57,6 +57,7 @@ import numpy as np
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.columns import Columns, concat
 from errxfer.schemas.messages import Quality, RadarPlot
+from errxfer.services.core.altitude import AltitudeState
 from errxfer.services.core.correction import ScanCalibration, SensorState, TransferConfig
 from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 from errxfer.services.core.quality import QualityState, ScatterState
@@ -221,6 +222,7 @@ class SensorRecord:
     alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
     ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
     last_closed: OpenScan | None = None  # its latest closed scan, which may reopen (`reopen`)
+    altitude: AltitudeState | None = None  # its Mode C offset (`core.altitude`; not in snapshot)
 
     @property
     def next_scan(self) -> int:

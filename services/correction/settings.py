@@ -19,6 +19,7 @@ from errxfer.schemas.scenario import (
 )
 from errxfer.services.bus.settings import MaxClockSkewS, StrictSettings
 from errxfer.services.config import make_transfer_config
+from errxfer.services.core.altitude import AltitudeModel
 from errxfer.services.core.frames import AzimuthConvention
 from errxfer.services.core.plausibility import Bounds
 from errxfer.services.core.quality import QualityConfig
@@ -246,6 +247,43 @@ class CorrectionSettings(Sites, StrictSettings):
         description="the samples confirming a new epoch must arrive over at least this long, s:"
         " a burst of forged samples is never taken for a clock change",
     )
+    mode_c_offset: bool = Field(
+        default=True,
+        description=(
+            "learn each radar's Mode C offset from its references' GPS heights against their"
+            " Mode C (QNH, the air's temperature, the geoid: `services.core.altitude`) and give"
+            " the targets' Mode C as heights by it; false: carried through as reported"
+        ),
+    )
+    qnh_hpa: float | None = Field(
+        default=None,
+        ge=800,
+        le=1100,
+        description=(
+            "the range's sea-level pressure (QNH), hPa, known to sigma_qnh_hpa: Mode C is then a"
+            " height before any reference reports (`services.core.altitude`), and a reference"
+            " at one height pins the temperature's slope too; none: the offset is learned from"
+            " the references alone (a local frame's heights taken above the ellipsoid)"
+        ),
+    )
+    sigma_qnh_hpa: float = Field(
+        default=1.0,
+        ge=0,
+        le=100,
+        description="sigma of qnh_hpa, hPa (a METAR's 1 hPa; the season's spread 10-15 hPa)",
+    )
+    delta_t_k: float = Field(
+        default=0.0, ge=-60, le=60, description="the air's temperature off the ISA's, K"
+    )
+    sigma_delta_t_k: float = Field(
+        default=10.0, ge=0, le=60, description="sigma of delta_t_k, K (10 K: 3.5 % of a height)"
+    )
+    geoid_m: float = Field(
+        default=0.0,
+        ge=-120,
+        le=100,
+        description="the geoid's undulation at the range (mean sea level above the ellipsoid), m",
+    )
     fit_alpha: bool = Field(
         default=False,
         description=(
@@ -323,6 +361,17 @@ class CorrectionSettings(Sites, StrictSettings):
             ),
             min_site_range_m=self.min_site_range_m,
             fit_alpha=self.fit_alpha,
+            altitude=(
+                AltitudeModel(
+                    qnh_hpa=self.qnh_hpa,
+                    sigma_qnh_hpa=self.sigma_qnh_hpa,
+                    delta_t_k=self.delta_t_k,
+                    sigma_delta_t_k=self.sigma_delta_t_k,
+                    geoid_m=self.geoid_m,
+                )
+                if self.mode_c_offset
+                else None
+            ),
             quality=QualityConfig(
                 window_scans=self.quality_window_scans, alarm_s=self.quality_alarm_s
             ),

@@ -15,6 +15,7 @@ import numpy as np
 from errxfer.schemas.columns import Columns, CorrectedScanColumns, constant, spec, stack_rows
 from errxfer.schemas.messages import (
     Alpha,
+    AltitudeOffset,
     BiasParameter,
     BiasState,
     CorrectedPlot,
@@ -22,6 +23,7 @@ from errxfer.schemas.messages import (
     RadarPlot,
 )
 from errxfer.services.core import quality
+from errxfer.services.core.altitude import AltitudeModel, AltitudeState, altitude_at
 from errxfer.services.core.correction import Correction
 from errxfer.services.core.frames import offset_from_bearing
 from errxfer.services.core.geometry import per_channel
@@ -37,10 +39,13 @@ def corrected(
     corr: Correction,
     references: Sequence[str | None],
     nearest: np.ndarray | None = None,
+    heights: tuple[AltitudeState, AltitudeModel] | None = None,
 ) -> Columns:
     """The wire columns (`CorrectedScanColumns`) of a batch's corrections, eq. (13), with the
     diagonal covariance (row-major), each row naming its reference, `references[nearest[row]]`
-    (`references[0]` for every row without `nearest`); checked as the per-plot model would
+    (`references[0]` for every row without `nearest`), a Mode C report as a height by the
+    radar's offset and its model, `heights` (`altitude_at`, with its sigma; `corrected`),
+    else as it came (`reported`); checked as the per-plot model would
     check each (`Columns.checked`: the guard against a bad number; a row that fails raises, and
     the engine contains its scan). The float columns are written once, into the block that the
     check judges (`_layout`), each column a view of its rows."""
@@ -55,8 +60,17 @@ def corrected(
         row = block[at.z.start + k]
         if n and not (low <= row.min() and row.max() <= high):  # (rare: asked first, cheaper)
             np.clip(row, low, high, out=row, where=np.isfinite(row))  # (a bad number: refused)
+    source = None
     if altitude is not None:
-        block[at.altitude] = altitude
+        given = ~np.isnan(altitude)
+        if heights is None:
+            block[at.altitude.start] = altitude
+            block[at.altitude.start + 1] = np.nan
+            source = "reported"
+        else:
+            height, var = altitude_at(*heights, altitude)
+            block[at.altitude.start], block[at.altitude.start + 1] = height, np.sqrt(var)
+            source = "corrected"
     block[at.covariance][:: channels + 1] = corr.variance.T
     block[at.systematic] = corr.systematic.T
     block[at.tau] = tau
@@ -71,11 +85,15 @@ def corrected(
         constant(n, references[0]) if nearest is None else np.array(references, object)[nearest]
     )
     data["status"] = constant(n, corr.status.value)
+    if source is not None:
+        labels = np.array([None, source], dtype=object)
+        data["altitude_source"] = constant(n, source) if given.all() else labels[given.astype(int)]
     data["reason"] = constant(n, corr.reason)
     no_rho = np.isnan(rho)  # rho: none without ε₂
     nulls = dict(zip(at.rho_names, no_rho, strict=True)) if np.count_nonzero(no_rho) else {}
     if altitude is not None:
-        nulls["altitude_m"] = np.isnan(altitude)  # NaN: none given
+        nulls["altitude_m"] = nulls["altitude_source"] = ~given  # NaN: none given
+        nulls["sigma_altitude_m"] = ~given if source == "corrected" else np.ones(n, bool)
     out = Columns.checked(
         CorrectedScanColumns, plots.sensor_id, plots.scan, data, nulls, block=block, valid=_VALID
     )
@@ -103,7 +121,7 @@ class _Layout:
     rho_names: tuple[str, ...]
     t: int
     z: slice
-    altitude: int
+    altitude: slice
     covariance: slice
     systematic: slice
     tau: int
@@ -118,7 +136,7 @@ def _layout(channels: int, altitude: bool) -> _Layout:
     groups: dict[str, list[str]] = {
         "t": ["t_s"],
         "z": z,
-        "altitude": ["altitude_m"] if altitude else [],
+        "altitude": ["altitude_m", "sigma_altitude_m"] if altitude else [],
         "covariance": ["covariance"],
         "systematic": [f"systematic_{k}" for k in z],
         "tau": ["systematic_time_s"],
@@ -133,7 +151,7 @@ def _layout(channels: int, altitude: bool) -> _Layout:
     for group, columns in groups.items():
         whole = slice(rows[columns[0]][0], rows[columns[-1]][1]) if columns else slice(0, 0)
         assert whole.stop - whole.start == sum(widths[k] for k in columns), group  # one run
-        at[group] = whole.start if group in ("t", "altitude", "tau") else whole
+        at[group] = whole.start if group in ("t", "tau") else whole
     one = tuple((k, start) for k, (start, _) in rows.items() if k != "covariance")
     rows_in_all = max(stop for _, stop in rows.values())
     return _Layout(rows=rows_in_all, rows_of=one, rho_names=tuple(groups["rho"]), **at)
@@ -184,9 +202,11 @@ def _stacked(data: Mapping[str, np.ndarray], names: tuple[str, ...]) -> np.ndarr
     return out
 
 
-def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasState:
+def bias_state(
+    rec: SensorRecord, config: EngineConfig, stale: bool, altitude: AltitudeState | None = None
+) -> BiasState:
     """A sensor's state as its wire message (the queryable's answer); the parameters of a bias
-    model each, with the offsets in the message's own fields."""
+    model each, with the offsets in the message's own fields, and its Mode C offset in use."""
     sensor_id = rec.sensor_id
     cal = config.transfer.calibrator
     est, var = cal.offsets(rec.state.calibration)
@@ -225,6 +245,21 @@ def bias_state(rec: SensorRecord, config: EngineConfig, stale: bool) -> BiasStat
         noise=dict(rec.noise),
         alpha=alpha,
         quality=rec.quality,
+        altitude=altitude_offset(altitude),
+    )
+
+
+def altitude_offset(state: AltitudeState | None) -> AltitudeOffset | None:
+    """A radar's Mode C offset as its wire message (None before its first sample)."""
+    if state is None:
+        return None
+    p = state.p.tolist()
+    return AltitudeOffset(
+        offset_m=float(state.x[0]),
+        slope=float(state.x[1]),
+        covariance=((p[0][0], p[0][1]), (p[1][0], p[1][1])),
+        samples=state.samples,
+        t_s=state.t_s if state.samples else None,
     )
 
 

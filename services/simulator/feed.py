@@ -8,7 +8,8 @@ scenario's target below the radar's horizon (the 4/3 Earth) has no plot. A `rota
 stamps each plot at its detection time within the scan, when its beam (clockwise from north)
 passes the plot, the target measured there (`detection_times`); else every plot at t_k. A 2-D
 radar's range is the slant range when the scenario has heights (the GPS fixes then carry one),
-and its plots carry each target's true altitude with `feed.mode_c` (SSR Mode C). Target labels
+and its plots carry each target's altitude with `feed.mode_c` (SSR Mode C: its true height, or
+its pressure altitude with `feed.pressure_altitude`, `scenario.mode_c`). Target labels
 only when the feed labels them. GpsFix of every reference at the feed's rate and phase, from
 `start + phase` to one period past the last scan (its end, rotating), each with its own errors,
 its antenna `gps.lever_arm_m` ahead of the reflecting centre the radar sees, and each in the
@@ -30,6 +31,7 @@ from errxfer.services.simulator.scenario import (
     has_height,
     heights_at,
     hidden,
+    mode_c,
     positions_at,
     radar_polar,
     reference_indices,
@@ -62,19 +64,20 @@ def feed(scenario: Scenario, seed: int) -> list[RadarPlot | GpsFix | TruthState]
         sig = (sensor.noise.sigma_range_m, sensor.noise.sigma_bearing_rad)
         sig_el = sensor.noise.sigma_elevation_rad if sensor.elevation else None
         n = 3 if sensor.elevation else 2
-        mode_c = scenario.feed.mode_c and n == 2
+        with_mode_c = scenario.feed.mode_c and n == 2
         assert m.height is not None
         z_all, height, t_plot = m.z[0], m.height, np.repeat(m.t_s[:, None], len(m.height[0]), 1)
         if scenario.feed.rotating:
             t_plot, z_all, height = _rotated(scenario, sensor, m, n, slant)
         pd = scenario.feed.detection_probability
+        reported = mode_c(scenario, height)
         detected = ~hidden(scenario, sensor, t_plot - sensor.bias.time_offset_s)
         if pd < 1.0:  # its own draws: a feed with Pd = 1 stays as it was
             pd_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1 << 20, j)))
             detected &= pd_rng.uniform(size=height.shape) < pd
         for k, t_rel in enumerate(m.t_s):
             plots: list[tuple[np.ndarray, str | None, float | None, float]] = [
-                (z_all[k, i], tg.id, float(height[k, i]) if mode_c else None, t_plot[k, i])
+                (z_all[k, i], tg.id, float(reported[k, i]) if with_mode_c else None, t_plot[k, i])
                 for i, tg in enumerate(scenario.targets)
                 if detected[k, i]
             ]

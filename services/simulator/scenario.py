@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from errxfer.schemas.scenario import Scenario, SensorSpec, TargetSpec
+from errxfer.services.core.altitude import FOOT_M, pressure_altitude_m, quantised
 from errxfer.services.core.frames import beyond_horizon, geodetic_to_local, map_to_geodetic
 from errxfer.services.core.geometry import cartesian_to_polar, per_channel
 from errxfer.services.core.transfer import CorrelationModel, correlation_coefficient, wrap_channels
@@ -102,6 +103,19 @@ def heights_at(scenario: Scenario, t_s: Array) -> Array:
     h0 = np.array([tg.altitude_m for tg in scenario.targets])
     climb = np.array([tg.climb_mps for tg in scenario.targets])
     return h0[None] + np.asarray(t_s)[:, None] * climb[None]
+
+
+def mode_c(scenario: Scenario, height_m: Array) -> Array:
+    """What targets at heights (common frame) report as Mode C: the height itself, or with
+    `feed.pressure_altitude` its pressure altitude (above mean sea level: the height plus the
+    map origin's, less the geoid's undulation; `core.altitude.pressure_altitude_m`), quantised."""
+    spec = scenario.feed.pressure_altitude
+    if spec is None:
+        return np.asarray(height_m, dtype=np.float64)
+    origin = scenario.feed.gps_origin
+    msl = np.asarray(height_m) + (0.0 if origin is None else origin[2]) - spec.geoid_m
+    reported = pressure_altitude_m(msl, spec.qnh_hpa, spec.delta_t_k)
+    return quantised(reported, spec.step_ft * FOOT_M) if spec.step_ft else reported
 
 
 def has_height(scenario: Scenario) -> bool:

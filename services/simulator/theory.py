@@ -9,7 +9,11 @@ the random gains, T = G, and `transfer.corrected_variance` leaves a target, per 
 over the M references (the paper's G = √ρ·C from the nearest alone, or the minimum-variance
 G* = Σ_v⁻¹·c, simple kriging; one reference: c₁₂ / var v). Projected to the ground at the
 target's true position (`geometry.ground_position`, heights known), the trace of the position
-covariance is the expected squared position error of one corrected plot; the floor of a target is
+covariance is the expected squared position error of one corrected plot (a geodetic scenario's
+too: the tracker's exact projection, `frames.plot_on_map`, turns the covariance into the map's
+axes, which the trace does not see, and its ground range's slope in the slant range differs
+from the flat one's by under 0.2 %: the floor at 50-400 km from a site at the map's origin or
+150 km out moves by 0.02-0.16 %, for 6 times the CPU); the floor of a target is
 √(mean over scans and sensors of that trace). What remains above it on a live RMSE is the
 calibration's own error, largest in the first scans.
 """
