@@ -395,8 +395,10 @@ class CorrectionEngine:
         for u in used:
             column = u.row.batch.data.get("altitude_m")
             reported = math.nan if column is None else float(column[u.row.row])
-            reg = self.gps.at(u.target_id, u.row.t_s)
-            if math.isnan(reported) or reg.position_m is None or reg.sigma_m is None:
+            if math.isnan(reported):
+                continue
+            reg = self.gps.at(u.target_id, u.row.t_s)  # (registered: OK, as it was found)
+            if reg.position_m is None or reg.sigma_m is None:
                 continue
             if reg.frame is Frame.ECEF:
                 if site.map_origin is None:

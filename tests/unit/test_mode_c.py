@@ -283,8 +283,9 @@ def test_a_level_reference_with_the_qnh_given_corrects_every_height_and_without_
     """A reference level at 6 km: with the QNH given (`qnh_hpa`, `geoid_m`) its one height
     pins the temperature's slope, and both targets' tracks are as good as with true heights;
     without, the 10 km target's track is better than carried through (the offset at 6 km) but
-    the slope's 4 km is left, and each corrected altitude says so: its sigma, 3.5 % of the 4 km
-    (10 K), covers the error of 15 K, 230 m (within 2 sd), where the base took 30 m."""
+    the slope's 4 km is left, and each corrected altitude says so: its sigma, 3.5 % of the 3.9
+    km of pressure altitude between (10 K), 132 m, covers the error of 15 K, 211 m (within 2 sd),
+    where the base took 30 m."""
     truth, _ = tracked(tracked_range(0.0, None), 1)
     before, _ = tracked(tracked_range(0.0, WARM_LOW), 1, mode_c_offset=False)
     given, _ = tracked(tracked_range(0.0, WARM_LOW), 1, qnh_hpa=990.0, geoid_m=40.0)
