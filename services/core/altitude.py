@@ -49,6 +49,7 @@ of the height above it at 15 K), and the offset's change across the ground (a pr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -131,7 +132,8 @@ class AltitudeModel:
     sample). `delta_t_k` ± `sigma_delta_t_k`: the air's temperature off the ISA's (10 K: a
     slope of 3.5 %). `geoid_m`: the geoid's undulation N (mean sea level above the ellipsoid;
     EGM2008 at the range). The drifts are a random walk's sd over an hour (QNH 1 hPa, ΔT 1 K);
-    `step_m` the reports' quantisation."""
+    `step_m` the reports' quantisation. A sample `gate_sd` sd off is not taken, unless it is
+    the `gate_run`-th so in a row (`altitude_update`)."""
 
     qnh_hpa: float | None = None
     sigma_qnh_hpa: float = 1.0
@@ -142,6 +144,8 @@ class AltitudeModel:
     offset_drift_m_per_h: float = 10.0
     slope_drift_per_h: float = 1.0 / T0_K
     step_m: float = MODE_C_STEP_M
+    gate_sd: float = 5.0
+    gate_run: int = 5
 
     def __post_init__(self) -> None:
         sigmas = (
@@ -153,6 +157,8 @@ class AltitudeModel:
         )
         if not all(math.isfinite(v) and v >= 0 for v in sigmas) or not self.unknown_offset_m > 0:
             raise ValueError(f"an altitude model's sigmas must be finite and >= 0: {self}")
+        if not self.gate_sd > 0 or self.gate_run < 1:
+            raise ValueError(f"an altitude model's gate must be > 0 sd and >= 1 sample: {self}")
         if self.qnh_hpa is not None and not 800.0 <= self.qnh_hpa <= 1100.0:
             raise ValueError(f"QNH {self.qnh_hpa} hPa is not a sea-level pressure")
 
@@ -160,14 +166,15 @@ class AltitudeModel:
 @dataclass(frozen=True)
 class AltitudeState:
     """The offset's estimate x = (b, s), its covariance P (2, 2), the time of its last sample
-    (NaN: none yet, the prior), how many samples it has, and the common frame's h₀ (its heights
-    are above the ellipsoid less it)."""
+    (NaN: none yet, the prior), how many samples it has, the common frame's h₀ (its heights
+    are above the ellipsoid less it), and the samples refused in a row since the last taken."""
 
     x: Array
     p: Array
     t_s: float
     samples: int
     origin_height_m: float = 0.0
+    refused: int = 0
 
 
 def altitude_prior(model: AltitudeModel, origin_height_m: float = 0.0) -> AltitudeState:
@@ -207,7 +214,13 @@ def altitude_update(
     """One reference sample: its Mode C `pressure_altitude` (m) and its GPS height (common
     frame, of variance `var_height_m2`) at t_s. Predict from the last sample (P += Q·Δt, Q the
     drifts' per second; none from the prior), then the Kalman update with H = [1, H_p] on
-    g⁻¹(y + h₀) - H_p, of variance var + step²/12, in Joseph form."""
+    g⁻¹(y + h₀) - H_p, of variance var + step²/12, in Joseph form.
+
+    A sample whose innovation ν is beyond `gate_sd` of its sd √S (a garbled report: a Gillham
+    code's error jumps by 500 ft and more; a GPS jump) is not taken: the state as it was,
+    `refused` one more. The `gate_run`-th in a row is: the offset has moved (an altimeter
+    reset, another aircraft on the code), and the estimate starts again from its prior with
+    it, so that it is not held out for good."""
     p = state.p
     if state.samples:
         dt = max(t_s - state.t_s, 0.0) / 3600.0
@@ -215,8 +228,14 @@ def altitude_update(
     h = np.array([1.0, pressure_altitude])
     y = float(geopotential_m(height_m + state.origin_height_m)) - pressure_altitude
     r = var_height_m2 + model.step_m**2 / 12.0
-    k = p @ h / (float(h @ p @ h) + r)
-    x = state.x + k * (y - float(h @ state.x))
+    nu, s = y - float(h @ state.x), float(h @ p @ h) + r
+    if state.samples and nu * nu > model.gate_sd**2 * s:
+        if state.refused + 1 < model.gate_run:
+            return dataclasses.replace(state, refused=state.refused + 1)
+        state = altitude_prior(model, state.origin_height_m)
+        p, nu, s = state.p, y - float(h @ state.x), float(h @ state.p @ h) + r
+    k = p @ h / s
+    x = state.x + k * nu
     a = np.eye(2) - np.outer(k, h)
     p = a @ p @ a.T + r * np.outer(k, k)
     last = t_s if not state.samples else max(t_s, state.t_s)

@@ -411,6 +411,8 @@ class CorrectionEngine:
             sigma_z = reg.sigma_m if reg.sigma_z_m is None else reg.sigma_z_m
             state = rec.altitude or altitude_prior(model, origin_height)
             rec.altitude = altitude_update(state, reported, height, sigma_z**2, u.row.t_s, model)
+            if rec.altitude.refused:  # its Mode C (or its GPS height) off the offset
+                rec.counters["mode_c_refused"] += 1
 
     def altitude(self, rec: SensorRecord) -> tuple[AltitudeState, AltitudeModel] | None:
         """The radar's Mode C offset its targets' reports are corrected by, and its model:

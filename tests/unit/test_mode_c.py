@@ -354,3 +354,28 @@ def test_corrected_altitudes_cross_the_wire_with_a_plot_without_one_beside():
                 assert p.altitude_source == "corrected" and p.sigma_altitude_m is not None
         for decode, encode in ((decode_arrow, encode_arrow), (decode_json, encode_json)):
             assert decode(CorrectedScanColumns, encode(batch)).messages() == rows
+
+
+def test_a_garbled_report_is_not_taken_and_an_offset_that_moved_is_taken_anew():
+    """A level reference's 60 samples, one report garbled by 500 ft: not taken (the estimate
+    as without it); a step of 300 m that stays (another aircraft on the code, an altimeter
+    reset): the first 4 refused, the 5th taken, the estimate started again at the new offset."""
+    model = AltitudeModel()
+    rng = np.random.default_rng(4)
+    h_ref = 6000.0
+    mode_c = float(np.round(reads(np.array(h_ref), 990.0, 15.0) / (100 * FT)) * 100 * FT)
+    gps = h_ref + 40.0 + rng.normal(0.0, 3.0, 80)
+    clean = garbled = altitude_prior(model)
+    for k in range(60):
+        clean = altitude_update(clean, mode_c, gps[k], 9.0, 4.0 * k, model)
+        wrong = mode_c + (500 * FT if k == 30 else 0.0)
+        garbled = altitude_update(garbled, wrong, gps[k], 9.0, 4.0 * k, model)
+        assert garbled.refused == (1 if k == 30 else 0)
+    np.testing.assert_allclose(garbled.x, clean.x, rtol=0, atol=0.5)
+    state = clean
+    for k in range(60, 80):
+        state = altitude_update(state, mode_c, gps[k] + 300.0, 9.0, 4.0 * k, model)
+        assert state.refused == (k - 59 if k < 64 else 0)
+    height, var = altitude_at(state, model, [mode_c])
+    assert abs(height[0] - (h_ref + 40.0 + 300.0)) < 4 * np.sqrt(var[0])
+    assert state.samples == 80 - 64
