@@ -73,7 +73,7 @@ from errxfer.services.bus.node import Node
 from errxfer.services.bus.service import Service
 from errxfer.services.bus.settings import BusSettings, MaxClockSkewS, StrictSettings
 from errxfer.services.core.frames import map_to_geodetic
-from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
+from errxfer.services.core.plausibility import Bounds, Epoch, Implausible, Sample, Source
 from errxfer.services.core.skew import off_clock, skew_detail
 from errxfer.services.sites import MapSites
 from errxfer.services.viewer.scene import (
@@ -125,6 +125,7 @@ CONFIRM, CONFIRM_S = 3, 1.0  # a clock change: 3 samples in a row, over 1 s (the
 # The timeline holds a duration in int64 nanoseconds: up to 2^63 ns, 9.22e9 s (the contract
 # allows t_s up to 1e10 s; one past this made every later flush fail, and nothing more was drawn)
 TIMELINE_MAX_S = (2**63 - 1) / 1e9
+Clock = tuple[str, ...]  # a clock's name: its kind of message, then its sensor or target (...)
 
 
 class ViewerSettings(MapSites, StrictSettings):
@@ -260,15 +261,14 @@ def on_timeline(t_s: float) -> None:
         raise Refused("off_timeline", f"t_s {t_s} is past the timeline's {TIMELINE_MAX_S} s")
 
 
-def _clock_of(message: Timed) -> tuple[str, ...] | None:
+def _clock_of(message: RadarPlot | CorrectedPlot | GpsFix | TruthState | TrackState) -> Clock:
     """The clock whose recent times a message's time must fit (`time_jump`): its sensor's plots,
     its sensor's corrected plots, its sensor's tracks of one source, its target's fixes, its
     target's truth; each comes every scan or fix, so that a step between two is the clock's,
     even in a replay faster than the wall clock (the bound's slack is the time between
     receipts). A Quality comes at most once a second of the service's clock, however many
-    scans of data time that is: on the wall clock's rule and the timeline's alone (None)."""
-    if isinstance(message, Quality):
-        return None
+    scans of data time that is: it is judged by its sensor's corrected plots' clock, which
+    it does not move (`ViewerService._check_time`)."""
     if isinstance(message, TrackState):
         return ("TrackState", message.sensor_id, message.source)
     if isinstance(message, GpsFix | TruthState):
@@ -318,8 +318,10 @@ class ViewerService(Service):
         self._events: list[tuple[float, str, str]] = []
         self._status: Recent[str, str] = Recent(room)
         # each sensor's, target's and track's clock epochs (`services.core.plausibility`)
-        self._clocks: Recent[tuple[str, ...], Source] = Recent(room)
+        self._clocks: Recent[Clock, Source] = Recent(room)
         self._bounds = Bounds(settings.max_time_jump_s, 2**62, math.inf, CONFIRM, CONFIRM_S)
+        # the view's times in a replay (`_off_view`): the earliest, the latest and its receipt
+        self._span: tuple[float, float, float] | None = None
         self._latest_t = 0.0
         self._next_flush = 0.0
         self._next_query = 0.0
@@ -453,6 +455,12 @@ class ViewerService(Service):
         elif isinstance(message, BiasState):
             if message.last_update_t_s is not None:  # (drawn at it: a plot's the correction took)
                 on_timeline(message.last_update_t_s)
+            if message.quality is not None:  # drawn at its own time: judged as a Quality's
+                try:
+                    self._check_time(message.quality, received)
+                except Refused as exc:  # the state is drawn without it
+                    self.node.reject(received, exc.reason, f"its quality: {exc.detail}")
+                    message = message.model_copy(update={"quality": None})
             self._bias[message.sensor_id] = message
         elif isinstance(message, Quality):
             log_quality(self.rec, message)
@@ -470,20 +478,57 @@ class ViewerService(Service):
         in a live view; in any, past what the timeline holds (`TIMELINE_MAX_S`), or a step from
         the recent times of its clock's (`_clock_of`; `services.core.plausibility`, its time
         alone: the correction's `time_jump`, so that a replay's forged stamp is refused too; a
-        clock change, confirmed, is followed)."""
+        clock change, confirmed, is followed). A clock's first time must fit the view's times
+        (`_off_view`), not taken on its word; a Quality, which names a scan its sensor's
+        corrected plots had, is judged by their clock, and kept by none."""
         t_s = message.t_s
         skew = self.settings.max_clock_skew_s
         if skew is not None and off_clock(t_s, at := clock.wall(received.t_recv), skew):
             raise Refused("clock_skew", skew_detail(t_s, skew, at))
         on_timeline(t_s)
-        clock_of = _clock_of(message)
-        if clock_of is None:
+        sample = Sample(t_s, received.t_recv)
+        if isinstance(message, Quality):
+            corrected = self._clocks.get(("CorrectedPlot", message.sensor_id))
+            if corrected is not None and corrected.epochs:
+                epochs = corrected.epochs
+            else:
+                epochs = [off] if (off := self._off_view(sample)) is not None else []
+            misfits = [why for e in epochs if (why := e.misfit(sample, self._bounds)) is not None]
+            if epochs and len(misfits) == len(epochs):
+                raise Refused(*misfits[0])
             return
-        source = self._clocks.touch(clock_of, Source)
+        clock_of = _clock_of(message)
+        source = self._clocks.get(clock_of)
+        if source is None:  # a new clock: one it does not fit refuses it (and 3 confirm it)
+            off = self._off_view(sample)
+            source = Source() if off is None else Source([off])
+        self._clocks[clock_of] = source
         try:
-            source.commit(source.admit(Sample(t_s, received.t_recv), self._bounds))
+            admission = source.admit(sample, self._bounds)
         except Implausible as exc:
             raise Refused(exc.reason, exc.detail) from None
+        source.commit(admission)
+        if source.epochs[0].count > 1:  # two of its samples agree: the view's times hold it
+            lo, hi, hi_recv = self._span or (t_s, t_s, sample.recv_s)
+            self._span = (min(lo, t_s), *((t_s, sample.recv_s) if t_s > hi else (hi, hi_recv)))
+
+    def _off_view(self, s: Sample) -> Epoch | None:
+        """None if s fits the view's times, else the nearest of them (an epoch, that s does not
+        fit): in a live view the wall clock at its receipt; in a replay the times the view's
+        clocks agree on (each two of a clock's samples that agree), from the earliest to the
+        latest (and on while the view is silent), each within `max_time_jump_s` (a pipeline's
+        outputs lag its inputs, many scans in a replay faster than the wall clock); with none
+        yet (a replay's first clock), any. So a sensor's or target's forged first stamp no
+        longer sets its clock, the good ones after it refused until three confirm them."""
+        if self.settings.max_clock_skew_s is not None:
+            nearest = Sample(clock.wall(s.recv_s), s.recv_s)
+        elif self._span is None or self._span[0] <= s.t_s <= self._span[1]:
+            return None
+        else:
+            lo, hi, hi_recv = self._span
+            nearest = Sample(lo, hi_recv) if s.t_s < lo else Sample(hi, hi_recv)
+        epoch = Epoch.of(nearest)
+        return None if epoch.misfit(s, self._bounds) is None else epoch
 
     def _status_change(self, plot: CorrectedPlot) -> None:
         before = self._status.get(plot.sensor_id)

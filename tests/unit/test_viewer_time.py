@@ -20,6 +20,7 @@ from errxfer.schemas.messages import (
     CorrectedScan,
     GpsFix,
     Message,
+    Quality,
     TrackState,
 )
 from errxfer.services.bus import clock
@@ -190,3 +191,124 @@ def test_a_state_past_the_timeline_is_refused_and_the_bias_still_drawn(tmp_path:
     viewer.close_sinks()
     assert [r.reason for r in node.rejections] == ["off_timeline"]
     assert len(read(path)["bias/range_m/R1/estimate"]["Scalars:scalars"]) == 1
+
+
+def viewer_of(path: Path, skew_s: float | None) -> tuple[ViewerService, StandInNode]:
+    viewer = ViewerService(ViewerSettings(save=path, max_clock_skew_s=skew_s), BusSettings())
+    node = StandInNode()
+    viewer._node = node  # type: ignore[assignment]
+    viewer.setup(node)  # type: ignore[arg-type]
+    return viewer, node
+
+
+def quality(t_s: float) -> Quality:
+    return Quality(
+        sensor_id="R1",
+        t_s=t_s,
+        window_scans=10,
+        samples=10,
+        dof=2,
+        rmse_range_m=5.0,
+        rmse_bearing_rad=1e-4,
+        rmse_position_m=7.0,
+        nees=2.0,
+        nees_low=1.5,
+        nees_high=2.5,
+        alarm=False,
+    )
+
+
+def state(t_s: float, quality_t_s: float) -> BiasState:
+    return BiasState(
+        sensor_id="R1",
+        calibrator="cumulative",
+        range_m=1.0,
+        bearing_rad=0.0,
+        variance_range_m2=1.0,
+        variance_bearing_rad2=1e-8,
+        samples=4,
+        last_update_t_s=t_s,
+        quality=quality(quality_t_s),
+    )
+
+
+@pytest.mark.parametrize(
+    ("skew_s", "forged_s"),
+    [(SKEW_S, SKEW_S - 5.0), (None, -86_400.0), (None, 3_600.0)],
+    ids=["live", "replay-day-back", "replay-hour-ahead"],
+)
+def test_a_forged_first_time_does_not_set_a_clock(
+    tmp_path: Path, skew_s: float | None, forged_s: float
+) -> None:
+    """A sensor's corrected plots flow, one a second, received as they are stamped; a target
+    whose GPS starts later sends its first fix at a forged time (live: within the wall clock's
+    bound, `forged_s` from it; a replay: a day back, an hour ahead), then good fixes. The
+    forged one is refused (`time_jump`), each good one drawn, and the recording read back
+    spans the good times alone. Before, the first fix set the target's clock: the forged one
+    was drawn, stretching the timeline, and the next two good ones were refused."""
+    path = tmp_path / "v.rrd"
+    viewer, node = viewer_of(path, skew_s)
+    recv0 = clock.now()
+    t0 = clock.wall(recv0)
+    good_fixes = 0
+    for i in range(20):
+        recv, t = recv0 + i, t0 + i
+        items: list[tuple[str, Message]] = [(KEYS.corrected("R1"), plot(t, i))]
+        if i == 5:
+            items.append(
+                (
+                    KEYS.gps("T9"),
+                    GpsFix(target_id="T9", t_s=t + forged_s, x_m=1.0, y_m=2.0, sigma_m=5.0),
+                )
+            )
+        if i > 5:
+            items.append(
+                (KEYS.gps("T9"), GpsFix(target_id="T9", t_s=t, x_m=1.0, y_m=2.0, sigma_m=5.0))
+            )
+            good_fixes += 1
+        for key, message in items:
+            viewer.take(Received(key, codec.encode(message), codec.DEFAULT_ENCODING, recv), recv)
+        viewer.flush()
+    viewer.close_sinks()
+    assert [(r.key, r.reason) for r in node.rejections] == [(KEYS.gps("T9"), "time_jump")]
+    assert viewer.seen["gps"] == good_fixes
+    drawn = read(path)
+    every = [t / 1e9 for cols in drawn.values() for values in cols.values() for t, _ in values]
+    assert t0 - 1e-6 <= min(every) and max(every) <= t0 + 20
+    assert sum(len(xy) for _, xy in drawn["world/gps/T9"]["Points2D:positions"]) == good_fixes
+
+
+def test_a_quality_at_a_forged_time_is_refused_and_a_states_bad_quality_costs_itself(
+    tmp_path: Path,
+) -> None:
+    """A replay (no wall clock): a Quality is judged by its sensor's corrected plots' clock,
+    and a BiasState's quality as a Quality, each drawn at its own time: a Quality a day back,
+    a state whose quality is a day back, one whose quality is past the timeline, are refused
+    (`time_jump`, `off_timeline`), the states drawn without their quality, and the good ones
+    drawn; the recording spans the good times. Before, a Quality was checked against the
+    timeline alone and a state's quality not at all: the first stretched the timeline by a
+    day, and one of 1e10 made every later flush fail (Rerun's OverflowError)."""
+    path = tmp_path / "v.rrd"
+    viewer, node = viewer_of(path, None)
+    recv0 = clock.now()
+    t0 = clock.wall(recv0)
+    hostile = {4: quality(t0 - 86_400.0), 9: state(t0 + 9, t0 - 86_400.0), 13: state(t0 + 13, 1e10)}
+    for i in range(20):
+        recv, t = recv0 + i, t0 + i
+        items: list[tuple[str, Message]] = [(KEYS.corrected("R1"), plot(t, i))]
+        items.append((KEYS.quality("R1"), quality(t)) if i % 2 else (KEYS.state("R1"), state(t, t)))
+        if i in hostile:
+            bad = hostile[i]
+            items.append(
+                (KEYS.quality("R1") if isinstance(bad, Quality) else KEYS.state("R1"), bad)
+            )
+        for key, message in items:
+            viewer.take(Received(key, codec.encode(message), codec.DEFAULT_ENCODING, recv), recv)
+        viewer.flush()
+    viewer.close_sinks()
+    assert [r.reason for r in node.rejections] == ["time_jump", "time_jump", "off_timeline"]
+    drawn = read(path)
+    every = [t / 1e9 for cols in drawn.values() for values in cols.values() for t, _ in values]
+    assert t0 - 1e-6 <= min(every) and max(every) <= t0 + 20
+    assert len(drawn["quality/R1/rmse_position_m"]["Scalars:scalars"]) == 20  # each good one
+    assert len(drawn["bias/range_m/R1/estimate"]["Scalars:scalars"]) == 10 + 2
