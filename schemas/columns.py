@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cache, lru_cache
@@ -32,6 +33,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 import annotated_types as at
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pydantic_core
 from pydantic import Field, StringConstraints, TypeAdapter, ValidationError, create_model
 from pydantic.fields import FieldInfo
@@ -1145,10 +1147,12 @@ def _arrow_batch(payload: bytes) -> pa.RecordBatch:
             schema = pa.ipc.read_schema(head)
             body = pa.ipc.read_message(stream)
             if body.type == "record batch" and len(payload) - stream.tell() <= len(_END_OF_STREAM):
-                return _checked(pa.ipc.read_record_batch(body, schema))
+                return _checked(pa.ipc.read_record_batch(_uncompressed(body), schema))
     except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError):
         pass
     try:
+        for message in pa.ipc.MessageReader.open_stream(payload):
+            _uncompressed(message)
         batches = list(pa.ipc.open_stream(payload))
         if len(batches) > 1:
             table = pa.Table.from_batches(batches)
@@ -1163,6 +1167,33 @@ def _arrow_batch(payload: bytes) -> pa.RecordBatch:
     except (pa.ArrowException, OSError, EOFError, UnicodeDecodeError) as exc:
         why = str(exc)
     raise DecodeError("invalid_arrow", f"not an Arrow IPC stream of a batch: {why}"[:300])
+
+
+_U32, _I32, _U16 = (struct.Struct(f).unpack_from for f in ("<I", "<i", "<H"))  # flatbuffers'
+
+
+def _uncompressed(message: pa.ipc.Message) -> pa.ipc.Message:
+    """The message, unless its body is compressed (a record batch's or dictionary's flatbuffer
+    header has a `compression`, field 3 of RecordBatch): each compressed buffer declares its
+    decoded length, which pyarrow allocates as declared (40 KB of zstd held 10 million rows,
+    460 MB and 1.3 s of CPU before the rows were counted). pyarrow verified the flatbuffer."""
+    kind = message.type
+    if kind != "record batch" and kind != "dictionary":
+        return message
+    m = message.metadata.to_pybytes()  # (a few hundred bytes)
+
+    def field(t: int, i: int) -> int:  # where table t's field i is (t itself: absent)
+        vtable = t - _I32(m, t)[0]
+        return t + (_U16(m, vtable + 4 + 2 * i)[0] if 6 + 2 * i <= _U16(m, vtable)[0] else 0)
+
+    header = field(_U32(m, 0)[0], 2)  # Message.header (the root table at its offset)
+    batch = header + _U32(m, header)[0]
+    if kind == "dictionary":
+        data = field(batch, 1)  # DictionaryBatch.data
+        batch = data + _U32(m, data)[0]
+    if field(batch, 3) != batch:
+        raise DecodeError("invalid_arrow", "a compressed Arrow body is not taken")
+    return message
 
 
 def _checked(batch: pa.RecordBatch) -> pa.RecordBatch:
@@ -1235,6 +1266,21 @@ def _is_text(t: pa.DataType) -> bool:
     return pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t)
 
 
+def _text_bytes(col: pa.Array) -> int:
+    """The bytes a text column holds once cast to string. A dictionary's value, or a string
+    view's bytes, may be every row's: 600 KB of a dictionary's one value of 100 KB took 2 GB
+    and 3.8 s once cast, a payload of 4 MB would take 40 GB."""
+    if pa.types.is_dictionary(col.type):
+        if (size := _text_bytes(col.dictionary)) > codec.MAX_BATCH_BYTES:
+            return size
+        lengths = pc.binary_length(col.dictionary.cast(pa.large_string()))
+        return int(pc.sum(lengths.take(col.indices)).as_py() or 0)
+    if pa.types.is_string_view(col.type):  # a view: 16 bytes, its length the first 4
+        views = np.frombuffer(col.buffers()[1], np.int32).reshape(-1, 4)[:, 0]
+        return int(views[col.offset : col.offset + len(col)].sum(dtype=np.int64))
+    return col.nbytes
+
+
 def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
     """The batch with every column of its column's type (a number cast to the column's number
     type, a text to string: the forms the writers of Arrow use); DecodeError for a column that
@@ -1251,6 +1297,8 @@ def _arrow_typed(model: type[Message], batch: pa.RecordBatch) -> pa.RecordBatch:
             text = _is_text(col.type) and c.kind == "str"
             if not (numeric and c.kind in ("float", "int")) and not text:
                 raise DecodeError("wrong_type", f"{name}: {col.type}, not {want}")
+            if text and (size := _text_bytes(col)) > codec.MAX_BATCH_BYTES:
+                raise DecodeError("too_large", f"{name}: {size} bytes of text once cast")
             try:
                 col = col.cast(want)  # safe: a value the column's type cannot hold is refused
             except pa.ArrowInvalid as exc:

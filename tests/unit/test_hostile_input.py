@@ -83,10 +83,10 @@ def retyped(name: str, values: pa.Array) -> bytes:
     return stream(t.set_column(t.schema.get_field_index(name), name, values))
 
 
-def in_child(code: str) -> subprocess.CompletedProcess[str]:
+def in_child(code: str, *args: str) -> subprocess.CompletedProcess[str]:
     """Run code in a fresh interpreter (a crash there is its exit status, not ours)."""
     return subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(code)],
+        [sys.executable, "-c", textwrap.dedent(code), *args],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -393,3 +393,89 @@ def test_a_large_scan_is_answered_in_parts_each_one_decodes(form):
     ids = [i for _, got in answers for i in got if i >= 1000]
     assert sorted(ids) == list(range(1000, 1000 + 2 * n))
     assert len(answers) > 2 and max(size for size, _ in answers) <= codec.MAX_BATCH_BYTES
+
+
+# -- Arrow: a small payload that would decode into gigabytes -------------------------------------
+AMPLIFIED = """
+import sys
+from pathlib import Path
+import pyarrow as pa
+from errxfer.schemas.codec import DecodeError
+from errxfer.schemas.columns import ARROW_ENCODING, decode_sample
+from errxfer.schemas.messages import RadarScan
+
+for path in sorted(Path(sys.argv[1]).iterdir()):
+    try:
+        decode_sample(RadarScan, path.read_bytes(), ARROW_ENCODING)
+        reason = "ok"
+    except DecodeError as exc:
+        reason = exc.reason
+    print(path.name, reason, pa.default_memory_pool().max_memory())
+"""
+
+
+def amplified() -> dict[str, bytes]:
+    """Scans of a few KB that name gigabytes: a body compressed (zstd, lz4: each buffer
+    declares its decoded length) of 10 million rows; a `target_id` of 10,000 rows whose every
+    row is a dictionary's one value, or a string view of one region, of 100 KB."""
+    n, meta = 10_000_000, {"message": "RadarScanColumns", "sensor_id": "R1", "scan": "5"}
+    names = ["plot_id", "t_s", "range_m", "bearing_rad", "sigma_range_m", "sigma_bearing_rad"]
+    values = [np.zeros(n, np.int64)] + [np.ones(n) for _ in names[1:]]
+    big = pa.RecordBatch.from_arrays([pa.array(v) for v in values], names=names)
+    out = {}
+    for compression in ("zstd", "lz4"):
+        sink = pa.BufferOutputStream()
+        options = pa.ipc.IpcWriteOptions(compression=compression)
+        with pa.ipc.new_stream(sink, big.schema.with_metadata(meta), options=options) as w:
+            w.write_batch(big)
+        out[compression] = sink.getvalue().to_pybytes()
+    rows, length = 10_000, 100_000
+    shared = pa.DictionaryArray.from_arrays(pa.array(np.zeros(rows, np.int8)), ["T" * length])
+    views = np.zeros(
+        (rows, 4), np.int32
+    )  # each row's view: its length, its prefix, buffer 0, offset 0
+    views[:, 0], views[:, 1] = length, int.from_bytes(b"TTTT", "little")
+    data = pa.py_buffer(b"T" * length)
+    view = pa.Array.from_buffers(pa.string_view(), rows, [None, pa.py_buffer(views), data])
+    t = table()
+    t = pa.Table.from_batches([t.to_batches()[0]] * (rows // len(t))).combine_chunks()
+    for name, col in (("dictionary", shared), ("string_view", view)):
+        at = t.schema.get_field_index("target_id")
+        out[name] = stream(
+            t.set_column(at, "target_id", col).replace_schema_metadata(t.schema.metadata)
+        )
+    return out
+
+
+def test_a_scan_that_would_decode_into_gigabytes_is_refused_before(tmp_path: Path):
+    """Each refused (`invalid_arrow`: a compressed body; `too_large`: text whose cast form
+    would hold more than a payload may), the Arrow pool's peak in the decoding process a few
+    MB. Before, the 10 million rows were decoded before they were counted (460 MB, 1.3 s of
+    CPU from 40 KB of zstd), and the 10,000 rows of 100 KB each made 1 GB of text (a payload
+    of 4 MB would make 40 GB)."""
+    for name, payload in amplified().items():
+        assert len(payload) <= codec.MAX_BATCH_BYTES, name
+        (tmp_path / name).write_bytes(payload)
+    child = in_child(AMPLIFIED, str(tmp_path))
+    assert child.returncode == 0, child.stderr
+    found = {
+        name: (reason, int(peak))
+        for name, reason, peak in map(str.split, child.stdout.splitlines())
+    }
+    assert {name: reason for name, (reason, _) in found.items()} == {
+        "zstd": "invalid_arrow",
+        "lz4": "invalid_arrow",
+        "dictionary": "too_large",
+        "string_view": "too_large",
+    }
+    assert max(peak for _, peak in found.values()) < 64 * 2**20
+
+
+def test_amplified_scans_are_rejected_and_the_good_stream_goes_on():
+    key = GOOD_ITEMS[AT][0].replace("/radar/", "/radar_scan/")
+    payloads = amplified()
+    corrected, node = handled(
+        [(key, payloads[name], ARROW_ENCODING) for name in ("lz4", "dictionary")]
+    )
+    assert [c.model_dump() for c in corrected] == [c.model_dump() for c in CLEAN]
+    assert [r.reason for r in node.rejections] == ["invalid_arrow", "too_large"]
