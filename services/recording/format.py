@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,9 @@ from typing import IO
 
 FORMAT = 1
 MAX_T_S = 1.0e10  # the messages' times' bound (`TimeS`): a replay paced by a time beyond waits
+# a concrete key, as a sample's is: chunks, none empty, none with a wildcard (`*`, `$*`) or
+# what zenoh forbids in a key (`?`, `#`); a replayed wildcard would reach every key it matches
+CONCRETE_KEY = re.compile(r"[^/*$?#]+(?:/[^/*$?#]+)*")
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +62,10 @@ def from_line(text: str, where: str) -> Record:
         t_s = float(line["t_s"])
         if not 0.0 <= t_s <= MAX_T_S:  # (NaN too)
             raise ValueError(f"t_s {t_s} is not a time of 0..{MAX_T_S:g} s")
-        return Record(t_s, str(line["key"]), str(line["encoding"]), payload)
+        key = str(line["key"])
+        if not CONCRETE_KEY.fullmatch(key):
+            raise ValueError(f"key {key[:100]!r} is not a concrete key")
+        return Record(t_s, key, str(line["encoding"]), payload)
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise RecordingError(f"{where}: not a recorded sample ({exc!r})") from None
 
@@ -82,6 +89,8 @@ def read(path: Path) -> tuple[str, Iterator[Record]]:
         if head.get("errxfer_recording") != FORMAT:
             raise ValueError(f"format {head.get('errxfer_recording')!r}")
         root = str(head["root"])
+        if not CONCRETE_KEY.fullmatch(root):
+            raise ValueError(f"root {root[:100]!r} is not a concrete key")
     except (ValueError, KeyError, AttributeError) as exc:
         f.close()
         raise RecordingError(f"{path}:1: not an errxfer recording ({exc})") from None
@@ -90,6 +99,13 @@ def read(path: Path) -> tuple[str, Iterator[Record]]:
         with f:
             for number, text in enumerate(f, start=2):
                 if text.strip():
-                    yield from_line(text, f"{path}:{number}")
+                    record = from_line(text, where := f"{path}:{number}")
+                    if not record.key.startswith(root + "/"):  # (all that the recorder takes)
+                        key = record.key[:100]
+                        raise RecordingError(
+                            f"{where}: not a recorded sample (key {key!r} is"
+                            f" not under the recording's root {root!r})"
+                        )
+                    yield record
 
     return root, samples()
