@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from errxfer.schemas.codec import Refused
 from errxfer.schemas.messages import TrackState
 from errxfer.services.core.association import mahalanobis2, nearest_in_gate
+from errxfer.services.core.plausibility import Bounds, Implausible, Sample, Source
 from errxfer.services.core.tracking import CvModel, CvTrack, H, batch_predict, position_spread
 
 Array = NDArray[np.float64]
@@ -38,6 +39,14 @@ class TrackerConfig:
     max_tracks: int = 10_000
     max_all_tracks: int = 100_000
     max_pictures: int = 20_000
+    # a plot's time and scan against its picture's recent ones (`services.core.plausibility`,
+    # the correction's rules and defaults: `time_jump`, `scan_jump`; 3 over 1 s confirm a change)
+    max_time_jump_s: float = 30.0
+    max_scan_jump: int = 10
+
+    @property
+    def bounds(self) -> Bounds:
+        return Bounds(self.max_time_jump_s, self.max_scan_jump, float("inf"), 3, 1.0)
 
     def __post_init__(self) -> None:
         if self.gate_chi2 <= 0 or self.max_missed_scans < 0 or self.confirm_updates < 1:
@@ -136,6 +145,7 @@ class Picture:
     scan: int = -1
     next_id: int = 0
     stack: Stack = field(default_factory=Stack)
+    clock: Source = field(default_factory=Source)  # its plots' clock epochs and scans
 
 
 class TrackerEngine:
@@ -153,14 +163,25 @@ class TrackerEngine:
         target_id: str | None,
         z_xy: Array,
         r_xy: Array,
+        recv_s: float | None = None,
     ) -> TrackState | None:
         """Take one plot (position and covariance in the common frame); the updated track's state,
-        or None while the track is unconfirmed or the plot is out of time order."""
+        or None while the track is unconfirmed or the plot is out of time order. Received at
+        `recv_s` (the service's clock), its time and scan must fit its picture's recent ones
+        (else `time_jump`, `scan_jump`): one forged stamp an hour ahead was tracked, published
+        at it, and its target's next plots dropped (older than the track) until the track was
+        dropped and started anew; a forged scan number dropped every track of the picture."""
         picture = self.pictures.get((sensor_id, source))
         if picture is None:
             if len(self.pictures) >= self.config.max_pictures:
                 raise Refused("too_many_sensors", f"already {len(self.pictures)} (sensor, source)")
             picture = self.pictures[(sensor_id, source)] = Picture()
+        if recv_s is not None:
+            try:
+                admitted = picture.clock.admit(Sample(t_s, recv_s, scan), self.config.bounds)
+            except Implausible as exc:
+                raise Refused(exc.reason, exc.detail) from None
+            picture.clock.commit(admitted)
         if scan != picture.scan:
             # a track is dropped once the scan is more than `max_missed_scans` from its last
             # update either way: ahead (it coasted), or behind (the radar's counter was reset,

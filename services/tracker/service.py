@@ -45,6 +45,21 @@ class TrackerSettings(MapSites, StrictSettings):
         ge=1,
         description="samples queued; when full, the oldest of the longest key drop",
     )
+    max_time_jump_s: float = Field(
+        default=30.0,
+        gt=0,
+        le=86_400,
+        description="a plot whose t_s steps further than this from its sensor's (raw or"
+        " corrected) latest, plus the time it was silent, is refused (`time_jump`), unless 3 in a"
+        " row over 1 s confirm a clock change, as the correction's `max_time_jump_s`, s",
+    )
+    max_scan_jump: int = Field(
+        default=10,
+        ge=1,
+        description="a scan number further ahead of its sensor's latest than the time since allows"
+        " at its scan period, plus this, or one that goes back while time goes on, is refused"
+        " (`scan_jump`), as the correction's `max_scan_jump`",
+    )
 
     def engine_config(self) -> TrackerConfig:
         return TrackerConfig(
@@ -52,6 +67,8 @@ class TrackerSettings(MapSites, StrictSettings):
             gate_chi2=gate_threshold(self.gate_probability, 2),  # x, y
             max_missed_scans=self.max_missed_scans,
             confirm_updates=self.confirm_updates,
+            max_time_jump_s=self.max_time_jump_s,
+            max_scan_jump=self.max_scan_jump,
         )
 
     @classmethod
@@ -100,7 +117,14 @@ class TrackerService(Service):
         source = "raw" if isinstance(message, RadarPlot) else "corrected"
         z, r = self.settings.measurement(message)
         state = self.engine.on_measurement(
-            message.sensor_id, source, message.scan, message.t_s, message.target_id, z, r
+            message.sensor_id,
+            source,
+            message.scan,
+            message.t_s,
+            message.target_id,
+            z,
+            r,
+            received.t_recv,
         )
         if state is not None:
             self.node.publish(
