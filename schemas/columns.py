@@ -1276,8 +1276,10 @@ def _text_bytes(col: pa.Array) -> int:
         lengths = pc.binary_length(col.dictionary.cast(pa.large_string()))
         return int(pc.sum(lengths.take(col.indices)).as_py() or 0)
     if pa.types.is_string_view(col.type):  # a view: 16 bytes, its length the first 4
-        views = np.frombuffer(col.buffers()[1], np.int32).reshape(-1, 4)[:, 0]
-        return int(views[col.offset : col.offset + len(col)].sum(dtype=np.int64))
+        lengths = np.frombuffer(col.buffers()[1], np.int32)[::4][col.offset : col.offset + len(col)]
+        if col.null_count:  # (a null's view says nothing)
+            lengths = lengths[col.is_valid().to_numpy(zero_copy_only=False)]
+        return int(lengths.sum(dtype=np.int64))
     return col.nbytes
 
 
