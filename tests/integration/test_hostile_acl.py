@@ -171,6 +171,8 @@ def test_a_feeds_hostile_payloads_are_rejected_by_every_reader_and_no_good_plot_
         raw_t2 = f"{tracks_of}R1/raw/T2"
         good_t = {m.t_s for m in messages if isinstance(m, RadarPlot) and m.target_id == "T2"}
         assert watch.wait_for(lambda s: sum(r.key == raw_t2 for r in s) >= len(good_t))
+        plots = sum(isinstance(m, RadarPlot) for m in messages)
+        assert viewer.wait_until(lambda: viewer.seen["radar"] >= plots, TIMEOUT_S)
         got = watch.messages(KEYS.rejected(""), KEYS)
         corrected = [
             m for m in watch.messages(KEYS.corrected(""), KEYS) if isinstance(m, CorrectedPlot)
@@ -186,4 +188,4 @@ def test_a_feeds_hostile_payloads_are_rejected_by_every_reader_and_no_good_plot_
     assert sorted(p.scan for p in corrected) == list(range(STEPS))  # every good plot, once
     assert all(p.status == "corrected" for p in corrected[3:])
     assert {s.t_s for s in tracks if s.target_id == "T2"} == good_t  # none at the forged time
-    assert viewer.seen["radar"] == sum(isinstance(m, RadarPlot) for m in messages)
+    assert viewer.seen["radar"] == plots  # each good one drawn, none of the hostile
