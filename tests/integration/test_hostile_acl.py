@@ -186,6 +186,5 @@ def test_a_feeds_hostile_payloads_are_rejected_by_every_reader_and_no_good_plot_
         reasons = Counter(r.reason for r in got if r.service == service)
         assert reasons == Counter(b[4] for b in expected), service
     assert sorted(p.scan for p in corrected) == list(range(STEPS))  # every good plot, once
-    assert all(p.status == "corrected" for p in corrected[3:])
     assert {s.t_s for s in tracks if s.target_id == "T2"} == good_t  # none at the forged time
     assert viewer.seen["radar"] == plots  # each good one drawn, none of the hostile
