@@ -13,11 +13,20 @@ than a radar's, and its history runs past the plots waiting for it). A key that 
 stamps run ahead of the clock: every other key's samples go before its excess, which is taken
 only with what time is left.
 
+A key's samples are also spaced by their bytes: a sample's stamp is at least its size / `key_byte_rate`
+after its key's last, so that a key of large samples (a scan of 10,000 plots is a megabyte,
+and may cost the service a quarter of a second) runs ahead of the clock as a key of many small
+ones does, and the others' samples go before it.
+
 The inbox holds at most `capacity` samples over all keys. When it is full, the key with the
 longest queue gives a sample up (longest-queue drop): a key that floods loses its own excess, and
-a key within its share (capacity / keys with samples queued) never loses one to another key. What
-is given up is counted per key (`take_shed`, for the service to announce) and in `dropped`. Which
-sample goes is the policy, chosen per service on purpose:
+a key within its share (capacity / keys with samples queued) never loses one to another key. It
+holds at most `max_bytes` of payload too: over it, a key above its share of them (max_bytes /
+keys queued) gives a sample up, the one holding most bytes when the new sample's key is within
+its share. (Counting samples alone, 100,000 of a feed's 4 MB scans could be queued: a feed that
+put 1.1 MB scans faster than the service refused them grew it by 1.3 GB in 10 s.) What is given
+up is counted per key (`take_shed`, for the service to announce) and in `dropped`. Which sample
+goes is the policy, chosen per service on purpose:
 
 - `shed`: the newest, so that what is kept is each key's stream without holes up to the point
   of overload. For the correction service: its good data is never lost to another feed's flood.
@@ -40,6 +49,8 @@ from errxfer.services.bus import clock
 Policy = Literal["shed", "ring"]
 
 KEY_RATE = 20_000.0  # samples/s a key may send and still be taken in arrival order
+KEY_BYTE_RATE = 100e6  # bytes/s a key may send and still be taken in arrival order
+MAX_BYTES = 256 * 2**20  # payload bytes the inbox holds over all keys
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,12 +64,26 @@ class Received:
 
 
 class Inbox:
-    def __init__(self, capacity: int, policy: Policy, key_rate: float = KEY_RATE) -> None:
-        if capacity < 1 or key_rate <= 0:
-            raise ValueError(f"inbox capacity must be >= 1 and key rate > 0, got {capacity}")
+    def __init__(
+        self,
+        capacity: int,
+        policy: Policy,
+        key_rate: float = KEY_RATE,
+        max_bytes: int = MAX_BYTES,
+        key_byte_rate: float = KEY_BYTE_RATE,
+    ) -> None:
+        if capacity < 1 or max_bytes < 1 or key_rate <= 0 or key_byte_rate <= 0:
+            raise ValueError(
+                f"inbox capacity and bytes must be >= 1, rates > 0: {capacity}, {max_bytes},"
+                f" {key_rate}, {key_byte_rate}"
+            )
         self.capacity = capacity
+        self.max_bytes = max_bytes
         self.policy = policy
         self._spacing = 1.0 / key_rate
+        self._byte_spacing = 1.0 / key_byte_rate
+        self._bytes: Counter[str] = Counter()  # per key with samples queued, their payloads' bytes
+        self._held = 0  # payload bytes over all keys
         # per key: (virtual stamp, arrival number, sample); the number breaks ties in arrival order
         self._queues: dict[str, deque[tuple[float, int, Received]]] = {}
         self._heads: list[tuple[float, int, str]] = []  # heap of each key's first: its stamp
@@ -84,13 +109,18 @@ class Inbox:
             if self._closed:
                 return
             queues, stamps, spacing = self._queues, self._stamps, self._spacing
+            held = self._bytes
             for item in items:
                 key = item.key
                 queue = queues.get(key)
                 if queue is None:
                     queue = queues[key] = deque()
                 last = stamps.get(key)
-                stamp = item.t_recv if last is None else max(item.t_recv, last + spacing)
+                size = len(item.payload)
+                if last is None:
+                    stamp = item.t_recv
+                else:
+                    stamp = max(item.t_recv, last + max(spacing, size * self._byte_spacing))
                 stamps[key] = stamp
                 if not queue:
                     heapq.heappush(self._heads, (stamp, self._arrived, key))
@@ -98,11 +128,16 @@ class Inbox:
                 self._arrived += 1
                 self._resized(key, len(queue) - 1)
                 self._size += 1
+                held[key] += size
+                self._held += size
                 self.accepted += 1
                 if self._size > self.capacity:
                     # The new sample's key first among the longest: a flood pays for itself.
                     longest = self._by_length[self._longest]
                     self._give_up(key if key in longest else next(iter(longest)))
+                while self._held > self.max_bytes and self._size > 1:
+                    above = held[key] > self.max_bytes / len(queues)  # (its share of the bytes)
+                    self._give_up(key if above else max(held, key=held.__getitem__))
             self._cond.notify()
 
     def _resized(self, key: str, was: int) -> None:
@@ -129,11 +164,12 @@ class Inbox:
     def _give_up(self, key: str) -> None:
         queue = self._queues[key]
         if self.policy == "shed":
-            queue.pop()
+            item = queue.pop()[2]
         else:
-            queue.popleft()
+            item = queue.popleft()[2]
             if queue:  # a new first (the old one's entry in the heap is now stale)
                 heapq.heappush(self._heads, (queue[0][0], queue[0][1], key))
+        self._unheld(key, len(item.payload))
         self._size -= 1
         self.accepted -= 1
         self.dropped += 1
@@ -141,6 +177,15 @@ class Inbox:
         if not queue:
             del self._queues[key]
         self._resized(key, len(queue) + 1)
+
+    def _unheld(self, key: str, size: int) -> None:
+        """A sample of `size` bytes of key's is out of the inbox."""
+        self._held -= size
+        left = self._bytes[key] - size
+        if left > 0:
+            self._bytes[key] = left
+        else:
+            del self._bytes[key]
 
     def _next_key(self) -> str:
         """The key whose first sample has the oldest stamp; its heap entry is taken (entries
@@ -183,6 +228,7 @@ class Inbox:
                 was = len(queue)
                 take = min(most - len(items), was)
                 stamp, number = heads[0][:2] if heads else (math.inf, 0)
+                first = len(items)
                 items.append(queue.popleft()[2])
                 taken = 1
                 while taken < take and (
@@ -191,6 +237,7 @@ class Inbox:
                     items.append(queue.popleft()[2])
                     taken += 1
                 self._size -= taken
+                self._unheld(key, sum(len(i.payload) for i in items[first:]))
                 if queue:
                     heapq.heappush(heads, (queue[0][0], queue[0][1], key))
                 else:

@@ -124,6 +124,46 @@ def test_a_key_above_its_rate_goes_after_the_others_arriving_meanwhile():
     assert [i for k, i in got if k == "flood"] == list(range(1000))  # in its own order
 
 
+def big(i: int, size: int, key: str, t_recv: float = 0.0) -> Received:
+    """A sample of `size` bytes whose payload starts with its number."""
+    return Received(key=key, payload=f"{i} ".encode().ljust(size, b"."), encoding="", t_recv=t_recv)
+
+
+@pytest.mark.parametrize("policy", ["shed", "ring"])
+def test_a_key_of_large_samples_sheds_its_own_bytes_never_another_keys_sample(policy):
+    """The inbox's byte budget: a feed putting 1 MB samples far below the sample count's bound
+    holds at most `max_bytes` over all keys, gives up its own samples (counted), and a key of
+    small samples within its share loses none. Expected from the budget's arithmetic: 10 MB
+    hold the good key's 20 kB and 9 of the flood's 1 MB samples."""
+    inbox = Inbox(100_000, policy, max_bytes=10 * 2**20)
+    for i in range(200):
+        inbox.put(big(i, 2**20, "flood"))
+        if i % 10 == 0:
+            inbox.put(big(i, 1000, "good"))
+        held = sum(len(x.payload) for q in inbox._queues.values() for _, _, x in q)
+        assert held <= inbox.max_bytes
+    assert inbox.take_shed() == {"flood": 200 - 9}
+    got = inbox.get_many(1000, 0)
+    good = [int(x.payload.split()[0]) for x in got if x.key == "good"]
+    flood = [int(x.payload.split()[0]) for x in got if x.key == "flood"]
+    assert good == list(range(0, 200, 10))
+    assert flood == (list(range(9)) if policy == "shed" else list(range(191, 200)))
+    inbox.put(big(0, 9 * 2**20, "alone"))  # all bytes given back: a large one fits again
+    assert inbox.take_shed() == {} and len(inbox) == 1
+
+
+def test_a_key_of_large_samples_goes_after_the_small_ones_arriving_meanwhile():
+    """Samples are spaced by their bytes too (`key_byte_rate`): 1 MB samples at 100 MB/s are
+    10 ms apart, so the small sample that arrives 15 ms into a burst of ten (all in 1 ms) goes
+    before the burst's samples stamped after it (the 3rd on), not after the whole burst."""
+    inbox = Inbox(1000, "shed", key_byte_rate=100e6)
+    for i in range(10):
+        inbox.put(big(i, 10**6, "scans", t_recv=1e-4 * i))
+    inbox.put(big(0, 100, "plots", t_recv=0.015))
+    got = [x.key for x in inbox.get_many(1000, 0)]
+    assert got.index("plots") == 2
+
+
 def test_a_flooding_key_sheds_its_own_newest_never_another_keys_sample():
     inbox = Inbox(10, "shed")
     for i in range(100):
