@@ -13,10 +13,10 @@ than a radar's, and its history runs past the plots waiting for it). A key that 
 stamps run ahead of the clock: every other key's samples go before its excess, which is taken
 only with what time is left.
 
-A key's samples are also spaced by their bytes: a sample's stamp is at least its size / `key_byte_rate`
-after its key's last, so that a key of large samples (a scan of 10,000 plots is a megabyte,
-and may cost the service a quarter of a second) runs ahead of the clock as a key of many small
-ones does, and the others' samples go before it.
+A key's samples are also spaced by their bytes: a sample's stamp is at least its size /
+`key_byte_rate` after its key's last, so that a key of large samples (a scan of 10,000 plots is
+a megabyte, and may cost the service a quarter of a second) runs ahead of the clock as a key of
+many small ones does, and the others' samples go before it.
 
 The inbox holds at most `capacity` samples over all keys. When it is full, the key with the
 longest queue gives a sample up (longest-queue drop): a key that floods loses its own excess, and
