@@ -10,10 +10,11 @@ takes any JSON number.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import cache
-from typing import TypeVar
+from typing import Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import Json, TypeAdapter, ValidationError
 
 from errxfer.schemas.messages import Message
 
@@ -101,6 +102,51 @@ def decode(model: type[M], payload: bytes, encoding_text: str | None = None) -> 
         raise DecodeError(reason, f"{model.__name__}.{loc}: {first['msg']}{more}"[:500]) from None
     assert isinstance(message, model)
     return message
+
+
+@cache
+def _documents(model: type[Message]) -> TypeAdapter[list[Any]]:
+    """A list of payloads, each one JSON document of the schema (pydantic's `Json`): each
+    parsed and validated on its own, as `decode` does, in one call for all."""
+    return TypeAdapter(list[Json[model]])  # type: ignore[valid-type]
+
+
+def decode_many(
+    model: type[M], payloads: Sequence[bytes], encodings: Sequence[str | None]
+) -> list[M | DecodeError]:
+    """Each payload's message, or the DecodeError that `decode` raises for it, in order. The
+    payloads whose encoding and size pass are validated in one call, each as a document of its
+    own (no payload reaches into the next, as a joined array would let it); when some fail, the
+    others are validated again without them and each that failed is decoded alone for its
+    reason, so that a bad payload costs itself (and its pass a second call), not its
+    neighbours, and says what `decode` says."""
+    allowed = (encoding(model), "application/json", DEFAULT_ENCODING, None)
+    limit = _limit(model)
+    out: list[Any] = [None] * len(payloads)
+    todo = [
+        i
+        for i, (payload, enc) in enumerate(zip(payloads, encodings, strict=True))
+        if enc in allowed and len(payload) <= limit
+    ]
+    while todo:
+        try:
+            messages = _documents(model).validate_python([payloads[i] for i in todo], strict=True)
+        except ValidationError as exc:
+            failed = {e["loc"][0] for e in exc.errors(include_url=False) if e["loc"]}
+            if not failed or not failed <= set(range(len(todo))):  # (none named: none taken)
+                failed = set(range(len(todo)))
+            todo = [i for j, i in enumerate(todo) if j not in failed]
+            continue
+        for i, message in zip(todo, messages, strict=True):
+            out[i] = message
+        break
+    for i, message in enumerate(out):
+        if message is None:
+            try:
+                out[i] = decode(model, payloads[i], encodings[i])
+            except DecodeError as exc:
+                out[i] = exc
+    return out
 
 
 def prefix(payload: bytes) -> str:

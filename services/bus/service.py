@@ -47,6 +47,9 @@ class Service(ABC):
     # samples that came meanwhile, and a sample waits at most as long again as the work it
     # waits for (one that came during the last pass has waited already: none more)
     linger_s: float = 0.0
+    # schemas of messages that come one per sample and are taken a run at a time (`take_rows`):
+    # the samples in a row on one key decoded together and handled together
+    row_models: ClassVar[frozenset[type[Message]]] = frozenset()
 
     def __init__(self, bus: BusSettings, inbox_capacity: int, instance: str | None = None) -> None:
         self.bus = bus
@@ -149,12 +152,24 @@ class Service(ABC):
                 self._node = None
 
     def serve(self, items: list[Received]) -> None:
-        """One pass of the loop: each sample taken (`take`), then the tick, then what the pass
-        said and lost flushed. The service's clock (`clock.now`): a sample's own arrival time, or
+        """One pass of the loop: each sample taken (`take`; the samples in a row on one key of
+        a `row_models` schema together, `take_rows`), then the tick, then what the pass said
+        and lost flushed. The service's clock (`clock.now`): a sample's own arrival time, or
         the clock's time when there is none, so that a backlog is not mistaken for a silence."""
         node = self.node
-        for item in items:
-            self.take(item, item.t_recv)
+        n, i = len(items), 0
+        while i < n:
+            item = items[i]
+            parsed, model = self._known(item.key)
+            if parsed is None or model is None or model not in self.row_models:
+                self.take(item, item.t_recv)
+                i += 1
+                continue
+            key, j = item.key, i + 1
+            while j < n and items[j].key == key:
+                j += 1
+            self.take_rows(items[i:j], parsed, model)
+            i = j
         try:
             self.tick(items[-1].t_recv if items else clock.now())
         except Exception:  # a bug costs a tick, not the service
@@ -162,22 +177,30 @@ class Service(ABC):
             node.counters["internal_error"] += 1
         node.flush()
 
-    def take(self, item: Received, now: float) -> None:
-        """One raw sample: decoded by its key's schema, then `handle`d; refused ones rejected."""
-        node = self.node
-        node.counters["received"] += 1
-        known = self._keys.get(item.key)
+    def _known(self, key: str) -> tuple[Parsed | None, type[Message] | None]:
+        """A key's parse and schema (None: not a key of a known kind), remembered."""
+        known = self._keys.get(key)
         if known is None:
-            parsed = self.keys.parse(item.key)
+            parsed = self.keys.parse(key)
             kind = parsed.kind if parsed is not None else None
             known = (parsed, SCHEMAS[kind][0] if kind in SCHEMAS else None)
             if len(self._keys) >= KEY_CACHE:  # bounded, whatever keys arrive
                 self._keys.clear()
-            self._keys[item.key] = known
-        parsed, model = known
+            self._keys[key] = known
+        return known
+
+    def take(self, item: Received, now: float) -> None:
+        """One raw sample: decoded by its key's schema, then `handle`d; refused ones rejected
+        (one of a `row_models` schema: `take_rows` of it alone)."""
+        node = self.node
+        parsed, model = self._known(item.key)
         if parsed is None or model is None:
+            node.counters["received"] += 1
             node.reject(item, "unknown_key", f"{item.key} is not a key this service reads")
             return
+        if model in self.row_models:
+            return self.take_rows([item], parsed, model)
+        node.counters["received"] += 1
         try:
             message = columns.decode_sample(model, item.payload, item.encoding)
             if isinstance(message, Columns):
@@ -190,6 +213,42 @@ class Service(ABC):
             node.reject(item, exc.reason, exc.detail)
         except Exception as exc:  # a bug must cost one message, not the service
             node.reject(item, "internal_error", repr(exc), exc_info=True)
+
+    def take_rows(self, items: list[Received], parsed: Parsed, model: type[Message]) -> None:
+        """Samples in a row on one key of a `row_models` schema (plots that come one per
+        message), decoded together (`codec.decode_many`: each as `decode` would alone), each
+        that does not decode rejected alone, the others `handle_rows`d together."""
+        node = self.node
+        node.counters["received"] += len(items)
+        decoded = codec.decode_many(model, [i.payload for i in items], [i.encoding for i in items])
+        messages: list[Message] = []
+        came: list[Received] = []
+        for item, message in zip(items, decoded, strict=True):
+            if isinstance(message, codec.DecodeError):
+                node.reject(item, message.reason, message.detail)
+            else:
+                messages.append(message)
+                came.append(item)
+        if not messages:
+            return
+        try:
+            self.handle_rows(messages, parsed, came)
+        except Exception as exc:  # a bug must cost these messages, not the service
+            for item in came:
+                node.reject(item, "internal_error", repr(exc), exc_info=True)
+
+    def handle_rows(
+        self, messages: list[Message], parsed: Parsed, received: list[Received]
+    ) -> None:
+        """Act on messages of one key (`take_rows`); each refused rejects its own sample alone.
+        By default `handle` of each in turn, at its arrival."""
+        for message, item in zip(messages, received, strict=True):
+            try:
+                self.handle(message, parsed, item, item.t_recv)
+            except codec.Refused as exc:
+                self.node.reject(item, exc.reason, exc.detail)
+            except Exception as exc:  # a bug must cost one message, not the service
+                self.node.reject(item, "internal_error", repr(exc), exc_info=True)
 
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Wait (on the loop's progress, not a sleep) until predicate() holds; False on time-out."""

@@ -47,6 +47,7 @@ class CorrectionService(Service):
 
     name = "correction"
     policy = "shed"
+    row_models = frozenset({RadarPlot})
 
     def __init__(self, settings: CorrectionSettings, bus: BusSettings, instance: str | None = None):
         super().__init__(bus, settings.inbox_capacity, instance)
@@ -72,7 +73,7 @@ class CorrectionService(Service):
         # each one's sample
         self._plots: list[RadarPlot] = []
         self._plots_received: list[Received] = []
-        self._plots_run: tuple[str, int, bool, bool] | None = None  # what they share (`_run`)
+        self._plots_run: tuple[str, int, bool, bool] | None = None  # what they share
 
     def subscriptions(self) -> list[str]:
         owned = self.settings.sensors or ["*"]
@@ -148,11 +149,8 @@ class CorrectionService(Service):
         return states
 
     def handle(self, message: Message, parsed: Parsed, received: Received, now: float) -> None:
-        """File one message; `tick`, after the batch, corrects what can be corrected. A plot is
-        kept to be filed with the others of its run (`_take_plot`); a row-wise scan goes in as
-        its columns (`handle_columns`)."""
-        if isinstance(message, RadarPlot):
-            return self._take_plot(message, parsed, received)
+        """File one message; `tick`, after the batch, corrects what can be corrected. A row-wise
+        scan goes in as its columns (`handle_columns`); plots come in runs (`handle_rows`)."""
         if isinstance(message, RadarScan):
             batch = of_rows(RadarScanColumns, message.sensor_id, message.scan, message.plots)
             return self._take_scan(batch, parsed, received, now, "rows")
@@ -171,19 +169,32 @@ class CorrectionService(Service):
             else:
                 raise Refused("unexpected_schema", f"{type(message).__name__} on {received.key}")
 
-    def _take_plot(self, plot: RadarPlot, parsed: Parsed, received: Received) -> None:
-        """A plot that came alone, its key and clock checked, kept with the plots before it of
-        the same run (`_run`), the run before it filed first when this one starts another."""
-        self._check_key(plot.sensor_id, "RadarPlot", parsed, received)
+    def handle_rows(
+        self, messages: list[Message], parsed: Parsed, received: list[Received]
+    ) -> None:
+        """Plots that came alone, in a row on one key: each with its key and clock checked (a
+        plot refused is rejected alone), kept with the plots before it of the same run (what
+        they share: sensor, scan, and which optional numbers they give), the run before it
+        filed first when it starts another (`_file_plots`)."""
+        sender = parsed.chunks[0]
         skew = self.settings.max_clock_skew_s
-        if skew is not None and off_clock(plot.t_s, at := clock.wall(received.t_recv), skew):
-            raise Refused("clock_skew", skew_detail(plot.t_s, skew, at))
-        run = _run(plot)
-        if run != self._plots_run:
-            self._file_plots()
-            self._plots_run = run
-        self._plots.append(plot)
-        self._plots_received.append(received)
+        plots, came = self._plots, self._plots_received
+        for plot, item in zip(messages, received, strict=True):
+            assert isinstance(plot, RadarPlot)
+            if plot.sensor_id != sender:
+                detail = f"RadarPlot of {plot.sensor_id} on {item.key}"
+                self.node.reject(item, "key_mismatch", detail)
+                continue
+            if skew is not None and off_clock(plot.t_s, at := clock.wall(item.t_recv), skew):
+                self.node.reject(item, "clock_skew", skew_detail(plot.t_s, skew, at))
+                continue
+            run = (sender, plot.scan, plot.elevation_rad is None, plot.altitude_m is None)
+            if run != self._plots_run:
+                self._file_plots()
+                plots, came = self._plots, self._plots_received
+                self._plots_run = run
+            plots.append(plot)
+            came.append(item)
 
     def _file_plots(self) -> None:
         """File the plots taken one by one since the last call, of one scan, as one batch
@@ -395,11 +406,6 @@ def _answers(batch: Columns, form: ScanForm) -> list[tuple[bytes, str]]:
         return [(payload, encoding)]
     half = slice(0, n // 2), slice(n // 2, n)
     return [a for part in half for a in _answers(batch.select(part), form)]
-
-
-def _run(plot: RadarPlot) -> tuple[str, int, bool, bool]:
-    """What plots filed together share: sensor, scan, and which optional numbers they give."""
-    return plot.sensor_id, plot.scan, plot.elevation_rad is None, plot.altitude_m is None
 
 
 def _wall(t: float | None) -> float | None:
