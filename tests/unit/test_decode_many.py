@@ -117,9 +117,9 @@ def test_a_pass_rejects_and_corrects_what_one_sample_at_a_time_does(per_pass):
             ]
             items.append((key, rnd.choice(bad)))
             inserted += 1
-    svc, node = service()
-    svc._node = PassNode()  # type: ignore[assignment]
-    node = svc._node
+    svc, _ = service()
+    node = PassNode()
+    svc._node = node  # type: ignore[assignment]
     received = [
         Received(k, p, codec.DEFAULT_ENCODING, NOW + i * 1e-4) for i, (k, p) in enumerate(items)
     ]
@@ -135,7 +135,7 @@ def test_a_pass_rejects_and_corrects_what_one_sample_at_a_time_does(per_pass):
         one.tick(item.t_recv)
     one.tick(NOW + 1e6)
 
-    def said(n: StandInNode) -> Counter[tuple[str, str, str]]:
+    def said(n: StandInNode) -> Counter[tuple[str, str, str, str]]:
         return Counter((r.key, r.reason, r.detail, r.payload_prefix) for r in n.rejections)
 
     assert said(node) == said(one_node)
