@@ -113,21 +113,22 @@ def _documents(model: type[Message]) -> TypeAdapter[list[Any]]:
 
 def decode_many(
     model: type[M], payloads: Sequence[bytes], encodings: Sequence[str | None]
-) -> list[M | DecodeError]:
-    """Each payload's message, or the DecodeError that `decode` raises for it, in order. The
-    payloads whose encoding and size pass are validated in one call, each as a document of its
-    own (no payload reaches into the next, as a joined array would let it); when some fail, the
-    others are validated again without them and each that failed is decoded alone for its
-    reason, so that a bad payload costs itself (and its pass a second call), not its
-    neighbours, and says what `decode` says."""
+) -> tuple[list[M], list[tuple[int, DecodeError]]]:
+    """The messages of the payloads that decode, in order, and the index of each that does not
+    with the DecodeError that `decode` raises for it. The payloads whose encoding and size pass
+    are validated in one call, each as a document of its own (no payload reaches into the next,
+    as a joined array would let it); when some fail, the others are validated again without
+    them and each that failed is decoded alone for its reason, so that a bad payload costs
+    itself (and its pass a second call), not its neighbours, and says what `decode` says."""
     allowed = (encoding(model), "application/json", DEFAULT_ENCODING, None)
     limit = _limit(model)
-    out: list[Any] = [None] * len(payloads)
+    n = len(payloads)
     todo = [
         i
         for i, (payload, enc) in enumerate(zip(payloads, encodings, strict=True))
         if enc in allowed and len(payload) <= limit
     ]
+    alone = n - len(todo)
     while todo:
         try:
             messages = _documents(model).validate_python([payloads[i] for i in todo], strict=True)
@@ -136,17 +137,26 @@ def decode_many(
             if not failed or not failed <= set(range(len(todo))):  # (none named: none taken)
                 failed = set(range(len(todo)))
             todo = [i for j, i in enumerate(todo) if j not in failed]
+            alone = n - len(todo)
             continue
-        for i, message in zip(todo, messages, strict=True):
-            out[i] = message
+        if not alone:
+            return messages, []
         break
-    for i, message in enumerate(out):
+    else:
+        messages = []
+    out: list[M] = []
+    failures: list[tuple[int, DecodeError]] = []
+    taken = dict(zip(todo, messages, strict=True))
+    for i in range(n):
+        message = taken.get(i)
         if message is None:
             try:
-                out[i] = decode(model, payloads[i], encodings[i])
+                message = decode(model, payloads[i], encodings[i])
             except DecodeError as exc:
-                out[i] = exc
-    return out
+                failures.append((i, exc))
+                continue
+        out.append(message)
+    return out, failures
 
 
 def prefix(payload: bytes) -> str:

@@ -453,7 +453,11 @@ class Columns:
         pool = [written[k : k + n] for k in range(0, len(written), n)]  # a slot each
         known = _json_strings.get  # (looked up inline: a call per string costs more)
         for name, kind in row.others:
-            values = data[name].tolist()
+            v = data[name]
+            if kind == "str" and v.strides == (0,):  # one value held once (`constant`)
+                pool.append([_json_string(v[0])] * n)
+                continue
+            values = v.tolist()
             if kind == "str":
                 pool.append([known(s) or _json_string(s) for s in values])
             else:

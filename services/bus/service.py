@@ -220,15 +220,14 @@ class Service(ABC):
         that does not decode rejected alone, the others `handle_rows`d together."""
         node = self.node
         node.counters["received"] += len(items)
-        decoded = codec.decode_many(model, [i.payload for i in items], [i.encoding for i in items])
-        messages: list[Message] = []
-        came: list[Received] = []
-        for item, message in zip(items, decoded, strict=True):
-            if isinstance(message, codec.DecodeError):
-                node.reject(item, message.reason, message.detail)
-            else:
-                messages.append(message)
-                came.append(item)
+        payloads = [i.payload for i in items]
+        messages, failed = codec.decode_many(model, payloads, [i.encoding for i in items])
+        came = items
+        if failed:
+            for index, exc in failed:
+                node.reject(items[index], exc.reason, exc.detail)
+            out = {index for index, _ in failed}
+            came = [item for index, item in enumerate(items) if index not in out]
         if not messages:
             return
         try:

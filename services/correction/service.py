@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Iterable, Mapping
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from errxfer.schemas import codec, columns
 from errxfer.schemas.codec import Refused
@@ -179,8 +179,7 @@ class CorrectionService(Service):
         sender = parsed.chunks[0]
         skew = self.settings.max_clock_skew_s
         plots, came = self._plots, self._plots_received
-        for plot, item in zip(messages, received, strict=True):
-            assert isinstance(plot, RadarPlot)
+        for plot, item in zip(cast(list[RadarPlot], messages), received, strict=True):
             if plot.sensor_id != sender:
                 detail = f"RadarPlot of {plot.sensor_id} on {item.key}"
                 self.node.reject(item, "key_mismatch", detail)
@@ -369,15 +368,12 @@ class CorrectionService(Service):
         and row-wise to every other sensor with `scan_outputs`."""
         scans: dict[tuple[str, int], list[Columns]] = {}
         sent, received = clock.now(), self._received
-        waited: list[float] = []  # receive times of the plots going out
+        waited: list[float | None] = []  # receive times of the plots going out (None: not kept)
         for batch in batches:
             entry = received.get((batch.sensor_id, batch.scan))
             if entry is not None:
                 times = entry[1]
-                for plot_id in batch.data["plot_id"].tolist():
-                    t_recv = times.pop(plot_id, None)
-                    if t_recv is not None:
-                        waited.append(t_recv)
+                waited += [times.pop(i, None) for i in batch.data["plot_id"].tolist()]
                 if not times:
                     del received[(batch.sensor_id, batch.scan)]
             if self.settings.scan_outputs or batch.sensor_id in self.scan_form:
@@ -389,7 +385,7 @@ class CorrectionService(Service):
             for payload, encoding in _answers(concat(parts), self.scan_form.get(sensor, "rows")):
                 self.node.publish_raw(self.keys.corrected_scan(sensor), payload, encoding)
         if waited:
-            self.metrics.observe_latency([sent - t for t in waited])
+            self.metrics.observe_latency([sent - t for t in waited if t is not None])
 
 
 def _answers(batch: Columns, form: ScanForm) -> list[tuple[bytes, str]]:

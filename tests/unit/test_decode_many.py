@@ -71,11 +71,13 @@ def alone(payload: bytes, encoding: str | None) -> RadarPlot | tuple[str, str]:
 @pytest.mark.parametrize("seed", range(6))
 def test_each_payload_decodes_or_is_refused_as_it_is_alone(seed):
     payloads, encodings = corrupted(seed, 300)
-    together = codec.decode_many(RadarPlot, payloads, encodings)
-    got = [(m.reason, m.detail) if isinstance(m, DecodeError) else m for m in together]
+    messages, failed = codec.decode_many(RadarPlot, payloads, encodings)
+    got: list[RadarPlot | tuple[str, str]] = list(messages)
+    for i, exc in failed:
+        got.insert(i, (exc.reason, exc.detail))
     want = [alone(p, e) for p, e in zip(payloads, encodings, strict=True)]
     assert got == want
-    assert 50 < sum(isinstance(m, DecodeError) for m in together) < 150  # (both kinds there)
+    assert 50 < len(failed) < 150  # (both kinds there)
 
 
 def test_a_payload_never_reaches_into_its_neighbours():
@@ -84,10 +86,13 @@ def test_a_payload_never_reaches_into_its_neighbours():
     a, b = PLOTS[0], PLOTS[1]
     cut = a.index(b'"range_m"')
     payloads = [a[:cut] + b'"x":"', b'","' + a[cut + 1 :], b, a + b"," + b]
-    got = codec.decode_many(RadarPlot, payloads, [None] * 4)
-    assert [type(m) for m in got] == [DecodeError, DecodeError, RadarPlot, DecodeError]
-    assert [m.reason for m in got if isinstance(m, DecodeError)] == ["invalid_json"] * 3
-    assert got[2] == codec.decode(RadarPlot, b)
+    messages, failed = codec.decode_many(RadarPlot, payloads, [None] * 4)
+    assert [(i, exc.reason) for i, exc in failed] == [
+        (0, "invalid_json"),
+        (1, "invalid_json"),
+        (3, "invalid_json"),
+    ]
+    assert messages == [codec.decode(RadarPlot, b)]
 
 
 class PassNode(StandInNode):
