@@ -105,6 +105,12 @@ def decode(model: type[M], payload: bytes, encoding_text: str | None = None) -> 
 
 
 @cache
+def _allowed(model: type[Message]) -> frozenset[str | None]:
+    """The encodings a payload of the schema may declare (`decode`)."""
+    return frozenset((encoding(model), "application/json", DEFAULT_ENCODING, None))
+
+
+@cache
 def _documents(model: type[Message]) -> TypeAdapter[list[Any]]:
     """A list of payloads, each one JSON document of the schema (pydantic's `Json`): each
     parsed and validated on its own, as `decode` does, in one call for all."""
@@ -120,18 +126,25 @@ def decode_many(
     as a joined array would let it); when some fail, the others are validated again without
     them and each that failed is decoded alone for its reason, so that a bad payload costs
     itself (and its pass a second call), not its neighbours, and says what `decode` says."""
-    allowed = (encoding(model), "application/json", DEFAULT_ENCODING, None)
+    allowed = _allowed(model)
     limit = _limit(model)
     n = len(payloads)
-    todo = [
-        i
-        for i, (payload, enc) in enumerate(zip(payloads, encodings, strict=True))
-        if enc in allowed and len(payload) <= limit
-    ]
+    if len(encodings) != n:
+        raise ValueError(f"{n} payloads, {len(encodings)} encodings")
+    if allowed.issuperset(encodings) and max(map(len, payloads), default=0) <= limit:
+        todo = list(range(n))  # (the usual run: every one of them, judged at once)
+    else:
+        todo = [
+            i
+            for i, (payload, enc) in enumerate(zip(payloads, encodings, strict=True))
+            if enc in allowed and len(payload) <= limit
+        ]
     alone = n - len(todo)
     while todo:
+        whole = len(todo) == n and isinstance(payloads, list)
+        batch = payloads if whole else [payloads[i] for i in todo]
         try:
-            messages = _documents(model).validate_python([payloads[i] for i in todo], strict=True)
+            messages = _documents(model).validate_python(batch, strict=True)
         except ValidationError as exc:
             failed = {e["loc"][0] for e in exc.errors(include_url=False) if e["loc"]}
             if not failed or not failed <= set(range(len(todo))):  # (none named: none taken)
