@@ -111,10 +111,11 @@ def _allowed(model: type[Message]) -> frozenset[str | None]:
 
 
 @cache
-def _documents(model: type[Message]) -> TypeAdapter[list[Any]]:
-    """A list of payloads, each one JSON document of the schema (pydantic's `Json`): each
-    parsed and validated on its own, as `decode` does, in one call for all."""
-    return TypeAdapter(list[Json[model]])  # type: ignore[valid-type]
+def _documents(model: type[Message]) -> Any:
+    """The validator of a list of payloads, each one JSON document of the schema (pydantic's
+    `Json`): each parsed and validated on its own, as `decode` does, in one call for all (the
+    core's validator itself, as `decode` calls the model's)."""
+    return TypeAdapter(list[Json[model]]).validator  # type: ignore[valid-type]
 
 
 def decode_many(

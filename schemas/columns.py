@@ -455,7 +455,8 @@ class Columns:
         for name, kind in row.others:
             v = data[name]
             if kind == "str" and v.strides == (0,):  # one value held once (`constant`)
-                pool.append([_json_string(v[0])] * n)
+                one = v[0]
+                pool.append([known(one) or _json_string(one)] * n)
                 continue
             values = v.tolist()
             if kind == "str":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Iterable, Mapping
-from typing import Any, Literal, cast
+from typing import Any, Literal
 
 from errxfer.schemas import codec, columns
 from errxfer.schemas.codec import Refused
@@ -179,7 +179,9 @@ class CorrectionService(Service):
         sender = parsed.chunks[0]
         skew = self.settings.max_clock_skew_s
         plots, came = self._plots, self._plots_received
-        for plot, item in zip(cast(list[RadarPlot], messages), received, strict=True):
+        # (row_models: plots; a cast is a call a pass)
+        taken: list[RadarPlot] = messages  # type: ignore[assignment]
+        for plot, item in zip(taken, received, strict=True):
             if plot.sensor_id != sender:
                 detail = f"RadarPlot of {plot.sensor_id} on {item.key}"
                 self.node.reject(item, "key_mismatch", detail)
