@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import cache
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
-from pydantic import Json, TypeAdapter, ValidationError
+from pydantic import Field, Json, TypeAdapter, ValidationError
 
 from errxfer.schemas.messages import Message
 
@@ -114,8 +114,11 @@ def _allowed(model: type[Message]) -> frozenset[str | None]:
 def _documents(model: type[Message]) -> Any:
     """The validator of a list of payloads, each one JSON document of the schema (pydantic's
     `Json`): each parsed and validated on its own, as `decode` does, in one call for all (the
-    core's validator itself, as `decode` calls the model's)."""
-    return TypeAdapter(list[Json[model]]).validator  # type: ignore[valid-type]
+    core's validator itself, as `decode` calls the model's); a payload that is not one is
+    given back as it came (the union's second member, tried only after the first fails), so
+    that it costs only itself."""
+    document = Annotated[Json[model] | Any, Field(union_mode="left_to_right")]  # type: ignore[valid-type]
+    return TypeAdapter(list[document]).validator
 
 
 def decode_many(
@@ -124,52 +127,33 @@ def decode_many(
     """The messages of the payloads that decode, in order, and the index of each that does not
     with the DecodeError that `decode` raises for it. The payloads whose encoding and size pass
     are validated in one call, each as a document of its own (no payload reaches into the next,
-    as a joined array would let it); when some fail, the others are validated again without
-    them and each that failed is decoded alone for its reason, so that a bad payload costs
-    itself (and its pass a second call), not its neighbours, and says what `decode` says."""
+    as a joined array would let it); each that fails is decoded alone for its reason, so that a
+    bad payload costs itself, not its neighbours, and says what `decode` says."""
     allowed = _allowed(model)
     limit = _limit(model)
     n = len(payloads)
     if len(encodings) != n:
         raise ValueError(f"{n} payloads, {len(encodings)} encodings")
     if allowed.issuperset(encodings) and max(map(len, payloads), default=0) <= limit:
-        todo = list(range(n))  # (the usual run: every one of them, judged at once)
-    else:
-        todo = [
-            i
-            for i, (payload, enc) in enumerate(zip(payloads, encodings, strict=True))
-            if enc in allowed and len(payload) <= limit
+        batch = payloads if isinstance(payloads, list) else list(payloads)
+        taken = _documents(model).validate_python(batch, strict=True)
+    else:  # (one refused for its encoding or size is decoded alone: refused so)
+        taken = [
+            _documents(model).validate_python([p], strict=True)[0]
+            if e in allowed and len(p) <= limit
+            else p
+            for p, e in zip(payloads, encodings, strict=True)
         ]
-    alone = n - len(todo)
-    while todo:
-        whole = len(todo) == n and isinstance(payloads, list)
-        batch = payloads if whole else [payloads[i] for i in todo]
-        try:
-            messages = _documents(model).validate_python(batch, strict=True)
-        except ValidationError as exc:
-            failed = {e["loc"][0] for e in exc.errors(include_url=False) if e["loc"]}
-            if not failed or not failed <= set(range(len(todo))):  # (none named: none taken)
-                failed = set(range(len(todo)))
-            todo = [i for j, i in enumerate(todo) if j not in failed]
-            alone = n - len(todo)
-            continue
-        if not alone:
-            return messages, []
-        break
-    else:
-        messages = []
-    out: list[M] = []
+    if not n or set(map(type, taken)) == {model}:  # (the usual run, judged at once)
+        return taken, []
+    failed = [i for i, m in enumerate(taken) if type(m) is not model]
+    out = [m for m in taken if type(m) is model]
     failures: list[tuple[int, DecodeError]] = []
-    taken = dict(zip(todo, messages, strict=True))
-    for i in range(n):
-        message = taken.get(i)
-        if message is None:
-            try:
-                message = decode(model, payloads[i], encodings[i])
-            except DecodeError as exc:
-                failures.append((i, exc))
-                continue
-        out.append(message)
+    for i in failed:
+        try:  # (a bug's: taken alone after all)
+            out.insert(i - len(failures), decode(model, payloads[i], encodings[i]))
+        except DecodeError as exc:
+            failures.append((i, exc))
     return out, failures
 
 

@@ -454,7 +454,7 @@ class Columns:
         known = _json_strings.get  # (looked up inline: a call per string costs more)
         for name, kind in row.others:
             v = data[name]
-            if kind == "str" and v.strides == (0,):  # one value held once (`constant`)
+            if kind == "str" and n > 1 and v.strides == (0,):  # one value held once (`constant`)
                 one = v[0]
                 pool.append([known(one) or _json_string(one)] * n)
                 continue
