@@ -10,10 +10,11 @@ takes any JSON number.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import cache
-from typing import TypeVar
+from typing import Annotated, Any, TypeVar
 
-from pydantic import ValidationError
+from pydantic import Field, Json, TypeAdapter, ValidationError
 
 from errxfer.schemas.messages import Message
 
@@ -101,6 +102,59 @@ def decode(model: type[M], payload: bytes, encoding_text: str | None = None) -> 
         raise DecodeError(reason, f"{model.__name__}.{loc}: {first['msg']}{more}"[:500]) from None
     assert isinstance(message, model)
     return message
+
+
+@cache
+def _allowed(model: type[Message]) -> frozenset[str | None]:
+    """The encodings a payload of the schema may declare (`decode`)."""
+    return frozenset((encoding(model), "application/json", DEFAULT_ENCODING, None))
+
+
+@cache
+def _documents(model: type[Message]) -> Any:
+    """The validator of a list of payloads, each one JSON document of the schema (pydantic's
+    `Json`): each parsed and validated on its own, as `decode` does, in one call for all (the
+    core's validator itself, as `decode` calls the model's); a payload that is not one is
+    given back as it came (the union's second member, tried only after the first fails), so
+    that it costs only itself."""
+    document = Annotated[Json[model] | Any, Field(union_mode="left_to_right")]  # type: ignore[valid-type]
+    return TypeAdapter(list[document]).validator
+
+
+def decode_many(
+    model: type[M], payloads: Sequence[bytes], encodings: Sequence[str | None]
+) -> tuple[list[M], list[tuple[int, DecodeError]]]:
+    """The messages of the payloads that decode, in order, and the index of each that does not
+    with the DecodeError that `decode` raises for it. The payloads whose encoding and size pass
+    are validated in one call, each as a document of its own (no payload reaches into the next,
+    as a joined array would let it); each that fails is decoded alone for its reason, so that a
+    bad payload costs itself, not its neighbours, and says what `decode` says."""
+    allowed = _allowed(model)
+    limit = _limit(model)
+    n = len(payloads)
+    if len(encodings) != n:
+        raise ValueError(f"{n} payloads, {len(encodings)} encodings")
+    if allowed.issuperset(encodings) and max(map(len, payloads), default=0) <= limit:
+        batch = payloads if isinstance(payloads, list) else list(payloads)
+        taken = _documents(model).validate_python(batch, strict=True)
+    else:  # (one refused for its encoding or size is decoded alone: refused so)
+        taken = [
+            _documents(model).validate_python([p], strict=True)[0]
+            if e in allowed and len(p) <= limit
+            else p
+            for p, e in zip(payloads, encodings, strict=True)
+        ]
+    if not n or set(map(type, taken)) == {model}:  # (the usual run, judged at once)
+        return taken, []
+    failed = [i for i, m in enumerate(taken) if type(m) is not model]
+    out = [m for m in taken if type(m) is model]
+    failures: list[tuple[int, DecodeError]] = []
+    for i in failed:
+        try:  # (a bug's: taken alone after all)
+            out.insert(i - len(failures), decode(model, payloads[i], encodings[i]))
+        except DecodeError as exc:
+            failures.append((i, exc))
+    return out, failures
 
 
 def prefix(payload: bytes) -> str:

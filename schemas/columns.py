@@ -455,7 +455,12 @@ class Columns:
         pool = [written[k : k + n] for k in range(0, len(written), n)]  # a slot each
         known = _json_strings.get  # (looked up inline: a call per string costs more)
         for name, kind in row.others:
-            values = data[name].tolist()
+            v = data[name]
+            if kind == "str" and n > 1 and v.strides == (0,):  # one value held once (`constant`)
+                one = v[0]
+                pool.append([known(one) or _json_string(one)] * n)
+                continue
+            values = v.tolist()
             if kind == "str":
                 pool.append([known(s) or _json_string(s) for s in values])
             else:
