@@ -1021,7 +1021,7 @@ def encode_arrow(columns: Columns) -> bytes:
         if kind == "float":
             arrays.append(pa.array(v, from_pandas=nullable))
         elif kind == "int":
-            arrays.append(pa.array(v, type=pa.int64()))
+            arrays.append(pa.array(v, type=_INT64))
         elif kind == "str":
             arrays.append(_strings(v))
         else:
@@ -1036,8 +1036,19 @@ def _strings(v: np.ndarray) -> pa.Array:
     """A string column as Arrow: one value held once (`constant`) repeated by Arrow, without
     reading each row's object (the same array, byte for byte); else each row's."""
     if v.strides == (0,) and len(v):
-        return pa.repeat(pa.scalar(v[0], pa.string()), len(v))
-    return pa.array(v, type=pa.string())
+        return pa.repeat(_string_scalar(v[0]), len(v))
+    return pa.array(v, type=_STRING)
+
+
+_INT64, _STRING = pa.int64(), pa.string()  # (a type made per call costs a wrapper each)
+
+
+@lru_cache(maxsize=_JSON_STRINGS)
+def _string_scalar(value: str | None) -> pa.Scalar:
+    """A string (or null) as an Arrow scalar, kept: a column of one value is mostly a status,
+    a reason or a reference's id, the same few in scan after scan (a scalar costs about as
+    much to make as the column it is repeated into)."""
+    return pa.scalar(value, _STRING)
 
 
 _END_OF_STREAM = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # a continuation marker, length 0
