@@ -60,38 +60,32 @@ class TrendState:
         return cls(t_s, np.array([weight_sum, 0.0, 0.0]), sums, noise, n)
 
 
-def _moved(state: TrendState, t_s: float) -> tuple[list[float], Array, Array]:
-    """The sums about `t_s` instead of `state.t_s` (u' = u - d, d = t_s - state.t_s), new
-    arrays (the state's are left as they are)."""
-    d = t_s - state.t_s
-    s0, s1, s2 = state.moments.tolist()
-    moments = [s0, s1 - d * s0, s2 - 2.0 * d * s1 + d * d * s0]
-    sums, noise = state.sums.copy(), state.noise.copy()
-    if d:
-        sums[1] -= d * sums[0]
-        noise[2] += d * (d * noise[0] - 2.0 * noise[1])  # (from the old Σw²·var·u)
-        noise[1] -= d * noise[0]
-    return moments, sums, noise
-
-
 def update(
     state: TrendState, value: Array, variance: Array, t_s: float, factor: float
 ) -> TrendState:
     """The sample `value` (of `variance`) at `t_s` taken in, the older ones' weights times λ
-    (`factor`), the origin moved to `t_s` (a sample earlier than the latest keeps the origin)."""
+    (`factor`), the origin moved to `t_s` (a sample earlier than the latest keeps the origin).
+
+    Moving the origin by d (u' = u - d) maps [Σw, Σw·u, Σw·u²], and Σw²·var·[1, u, u²] alike,
+    by Q = [[1, 0, 0], [-d, 1, 0], [d², -2d, 1]], and [Σw·ν, Σw·u·ν] by its upper block
+    [[1, 0], [-d, 1]]; every older weight is then times λ (w² times λ²), and the sample adds
+    its own, w = 1 at u = t_s - origin: [1, u, u²] to the moments, [1, u]·ν to the sums,
+    [1, u, u²]·var to the noise. Each is one product of a small matrix and one outer product,
+    whatever the channels."""
     origin = max(t_s, state.t_s) if state.n else t_s
-    moments, sums, noise = _moved(state, origin)
-    u, lam = t_s - origin, factor
-    s0, s1, s2 = moments
-    sums *= lam
-    sums[0] += value
-    sums[1] += u * value
-    noise *= lam * lam
-    noise[0] += variance
-    noise[1] += u * variance
-    noise[2] += u * u * variance
-    moments_now = np.array([lam * s0 + 1.0, lam * s1 + u, lam * s2 + u * u])
-    return TrendState(origin, moments_now, sums, noise, state.n + 1)
+    d, u, lam = origin - state.t_s, t_s - origin, factor
+    s0, s1, s2 = state.moments.tolist()
+    m1, m2 = s1 - d * s0, s2 - 2.0 * d * s1 + d * d * s0  # Q [Σw, Σw·u, Σw·u²]
+    powers = (1.0, u, u * u)
+    moments = np.array([lam * s0 + 1.0, lam * m1 + u, lam * m2 + u * u])
+    sums = np.dot([[lam, 0.0], [-lam * d, lam]], state.sums)
+    sums += np.multiply.outer(powers[:2], value)
+    w2 = lam * lam
+    noise = np.dot(
+        [[w2, 0.0, 0.0], [-w2 * d, w2, 0.0], [w2 * d * d, -2.0 * w2 * d, w2]], state.noise
+    )
+    noise += np.multiply.outer(powers, variance)
+    return TrendState(origin, moments, sums, noise, state.n + 1)
 
 
 def shifted(
@@ -99,33 +93,29 @@ def shifted(
 ) -> TrendState:
     """Every sample less `offset` + `slope`·(t - `at_s`) (per channel): the line moved down by
     a line (by a constant, `offset`, without a slope). With u = t - t₀ about the state's origin
-    that is c + e·u, c = offset + e·(t₀ - at_s), e = slope: Σw·ν less c·Σw + e·Σw·u, Σw·u·ν less
-    c·Σw·u + e·Σw·u²."""
+    that is c + e·u, c = offset + e·(t₀ - at_s), e = slope: [Σw·ν, Σw·u·ν] less
+    [[Σw, Σw·u], [Σw·u, Σw·u²]] [c, e] (less [Σw, Σw·u] c without a slope)."""
     s0, s1, s2 = state.moments.tolist()
-    sums = state.sums.copy()
     if slope is None:
-        sums[0] -= s0 * offset
-        sums[1] -= s1 * offset
+        sums = state.sums - np.multiply.outer((s0, s1), offset)
     else:
         c = offset + slope * (state.t_s - at_s)
-        sums[0] -= s0 * c + s1 * slope
-        sums[1] -= s1 * c + s2 * slope
+        sums = state.sums - np.dot([[s0, s1], [s1, s2]], np.array([c, slope]))
     return TrendState(state.t_s, state.moments, sums, state.noise, state.n)
 
 
 def predict(state: TrendState, t_s: float) -> tuple[Array, Array]:
     """The line's value at `t_s` and its variance (per channel); before any sample, 0 and inf.
     S is taken as singular (the constant level instead) when its determinant is below 1e-9 of
-    Σw·Σw·u², the samples' times too close together to give a rate."""
+    Σw·Σw·u², the samples' times too close together to give a rate. The value is gᵀ Y and its
+    variance gᵀ V g = [g₀², 2·g₀·g₁, g₁²] · Σw²·var·[1, u, u²], each one product."""
     channels = state.sums.shape[1]
     if state.n == 0:
         return np.zeros(channels), np.full(channels, np.inf)
     s0, s1, s2 = state.moments.tolist()
-    y0, y1 = state.sums
-    v0, v1, v2 = state.noise
     det = s0 * s2 - s1 * s1
     if state.n < 2 or det <= 1e-9 * s0 * s2:
-        return y0 / s0, v0 / (s0 * s0)
+        return state.sums[0] / s0, state.noise[0] / (s0 * s0)
     u = t_s - state.t_s
     g0, g1 = (s2 - s1 * u) / det, (s0 * u - s1) / det
-    return g0 * y0 + g1 * y1, g0 * g0 * v0 + 2.0 * g0 * g1 * v1 + g1 * g1 * v2
+    return np.dot((g0, g1), state.sums), np.dot((g0 * g0, 2.0 * g0 * g1, g1 * g1), state.noise)
