@@ -1025,7 +1025,7 @@ def encode_arrow(columns: Columns) -> bytes:
         elif kind == "str":
             arrays.append(_strings(v))
         else:
-            offsets = np.arange(0, v.size + 1, max(v.shape[1], 1), dtype=np.int32)
+            offsets = _list_offsets(len(v), v.shape[1])
             arrays.append(pa.ListArray.from_arrays(offsets, pa.array(v.ravel())))
     batch = pa.RecordBatch.from_arrays(arrays, schema=plan.schema)
     head = _schema_message(columns.model, keys, columns.sensor_id, columns.scan)
@@ -1041,6 +1041,13 @@ def _strings(v: np.ndarray) -> pa.Array:
 
 
 _INT64, _STRING = pa.int64(), pa.string()  # (a type made per call costs a wrapper each)
+
+
+@lru_cache(maxsize=64)
+def _list_offsets(rows: int, k: int) -> pa.Array:
+    """The offsets 0, k, 2k, ... of a list column of `rows` rows of k numbers each, as Arrow
+    int32, kept: a scan's matrix column has the same few (rows, k) scan after scan."""
+    return pa.array(np.arange(0, rows * k + 1, max(k, 1), dtype=np.int32), type=pa.int32())
 
 
 @lru_cache(maxsize=_JSON_STRINGS)
