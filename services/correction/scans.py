@@ -251,8 +251,10 @@ class SensorRecord:
                 sample = Sample(float(t_s[0]), now, batch.scan)
                 admission = source.admit(sample, bounds, self.next_scan)
             k = source.scan_of(admission)
-            scan = self.open.get(k) if k > self.closed_through else self._reopenable(k)
-            if k <= self.closed_through and scan is None:
+            scan = self.open.get(k)  # (a closed scan open again, `reopen`, too)
+            if scan is None and k <= self.closed_through:
+                scan = self._reopenable(k)
+            if scan is None and k <= self.closed_through:
                 raise Refused(
                     "late",
                     f"scan {batch.scan} of {batch.sensor_id} is closed"

@@ -431,3 +431,41 @@ def test_a_plot_that_waits_for_the_next_scan_is_remembered_for_its_latency():
     assert ("R1", 99) in service._received
     service._forget_received(t0 + 2 * wait + 1.01)
     assert ("R1", 99) not in service._received
+
+
+def with_targets(extra: list[dict], **swap: str) -> Scenario:
+    """`scenario` (a 12 s radar, 8 scans) with the reference T1 at 290° (the last the beam
+    passes of the four) and more targets."""
+    base = scenario(PERIOD_S, 8)
+    t1, t2, t3, t4 = base.targets
+    targets = [
+        t1.model_copy(update={"start_m": t4.start_m}),
+        t2,
+        t3,
+        t4.model_copy(update={"start_m": t1.start_m}),
+    ]
+    targets += [t1.model_copy(update=e) for e in extra]
+    return base.model_copy(update={"targets": targets})
+
+
+def test_a_plot_of_a_scan_open_again_is_filed_in_it():
+    """The radar's first scan (no period known) times out 1 s after T4's plot (200°), before
+    T1's (290°, 3 s later), which opens it again; T5's plot, 0.5 s after T1's (305°), comes
+    while it is open: it is filed in it (the base refused it as `late`, the scan being
+    numbered closed, and lost it)."""
+    s = with_targets([{"id": "T5", "reference": False, "start_m": at(305.0, 45_000.0)}])
+    run = Run(engine=CorrectionEngine(CorrectionSettings.from_scenario(s).engine_config()))
+    plots = []
+    for m in rotating(feed(s, seed=11), PERIOD_S):
+        if isinstance(m, RadarPlot | GpsFix):
+            run.send(m)
+            plots += [(m.scan, m.plot_id)] if isinstance(m, RadarPlot) else []
+    run.until(1e4)
+    assert run.refused == {}
+    t1 = {
+        (p.scan, p.plot_id)
+        for p in feed(s, seed=11)
+        if isinstance(p, RadarPlot) and p.target_id == "T1"
+    }
+    assert set(run.out) == set(plots) - t1
+    assert run.engine.sensors["R1"].counters["scans_reopened"] >= 1
