@@ -69,7 +69,7 @@ from errxfer.services.core.spatial import (
 from errxfer.services.correction import wire
 from errxfer.services.correction.finding import Found, ReferenceFinder
 from errxfer.services.correction.gps import GpsIntake
-from errxfer.services.correction.scans import OpenScan, Plots, ReferencePlot, SensorRecord
+from errxfer.services.correction.scans import OpenScan, Plots, SensorRecord
 
 log = logging.getLogger(__name__)
 
@@ -173,16 +173,21 @@ class CorrectionEngine:
 
     def take_gps(self, fix: GpsFix, now: float) -> None:
         """File a fix of a reference, or refuse it (`GpsIntake.take`). A scan that timed out
-        waiting for this fix, its reference's plot in it and no later scan calibrated, opens
-        again to be calibrated with it (`SensorRecord.reopen`): its plots went out `bias_only`, but
-        the sample enters the state for the scans after (GPS later than `max_wait_s`, behind a
-        reference late in its scan, would otherwise never calibrate the radar)."""
+        waiting for this fix, its reference's plot in it (or, unlabelled, maybe in it) and no
+        later scan calibrated, opens again to be calibrated with it (`SensorRecord.reopen`)
+        once no other reference it timed out waiting for still waits (its fix not come yet, its
+        GPS not `silent`): its plots went out `bias_only`, but the samples enter the state for
+        the scans after (GPS later than `max_wait_s`, behind a reference late in its scan, would
+        otherwise never calibrate the radar)."""
         self.gps.take(fix, now, self._sites_in_use())
         for sensor_id in list(self._closed):
             rec = self.sensors.get(sensor_id)
             if rec is None or rec.last_closed is None or not rec.last_closed.gps_late:
                 del self._closed[sensor_id]  # evicted, or a later scan closed since
-            elif self._registers(rec.late_reference(fix.target_id)):
+            elif self._registers(fix.target_id, rec.late_times(fix.target_id)) and not any(
+                self._waited(r, rec.late_times(r)) and not self.gps.silent(r, now)
+                for r in rec.last_closed.gps_late
+            ):
                 rec.reopen(rec.last_closed)
                 self._due[sensor_id] = None
                 del self._closed[sensor_id]
@@ -248,7 +253,7 @@ class CorrectionEngine:
                 if settled is None:
                     break  # it waits, and so do the scans after it
                 parts.append(settled)
-                if scan.timed_out and scan.labelled and not scan.reference_ids:
+                if scan.timed_out and not scan.reference_ids:
                     self._gps_late(rec, scan)
                 if scan.calibration is not None and scan.pending:
                     ids = scan.reference_ids or (rec.last_reference,)
@@ -263,17 +268,39 @@ class CorrectionEngine:
         """A scan that timed out without a reference: the references whose GPS it stopped
         waiting for (no fix after their plots, `Verdict.WAIT`, or none within `max_gps_age_s`
         of them, `STALE`), for a fix of one that registers its plot to reopen it
-        (`take_gps`)."""
-        late = (Verdict.WAIT, Verdict.STALE)
-        scan.gps_late = tuple(
-            r for r, p in scan.references.items() if self.gps.at(r, p.t_s).verdict in late
-        )
+        (`take_gps`). A labelled scan's are those of its references' plots; an unlabelled
+        scan's, those not found in it whose GPS had not registered all its plots (its plot may
+        be one of those), which it keeps (`late_plots`: they go out now, as targets) to gate
+        them again then."""
+        if scan.labelled:
+            times = {r: [p.t_s] for r, p in scan.references.items()}
+        elif scan.pending:
+            batch = scan.pending.columns()
+            plot_times = list(dict.fromkeys(batch.data["t_s"].tolist()))
+            times = {r: plot_times for r in self.gps.references if r not in scan.references}
+        else:
+            return
+        scan.gps_late = tuple(r for r, ts in times.items() if self._waited(r, ts))
         if scan.gps_late:
             self._closed[rec.sensor_id] = None
+            if not scan.labelled:
+                scan.late_plots = batch
 
-    def _registers(self, plot: ReferencePlot | None) -> bool:
-        """The reference's GPS registers its plot now."""
-        return plot is not None and self.gps.at(plot.target_id, plot.t_s).verdict is Verdict.OK
+    def _waited(self, reference_id: str, times: list[float]) -> bool:
+        """The reference's GPS has not registered a plot at one of these times yet (no fix
+        after it, or none near it)."""
+        late = (Verdict.WAIT, Verdict.STALE)
+        return any(self.gps.at(reference_id, t).verdict in late for t in times)
+
+    def _registers(self, reference_id: str, times: list[float]) -> bool:
+        """The reference's GPS registers its plot now: it waits at none of these times (a
+        plot's that may be the reference's), and registers one."""
+        ok = Verdict.OK
+        return (
+            bool(times)
+            and not self._waited(reference_id, times)
+            and any(self.gps.at(reference_id, t).verdict is ok for t in times)
+        )
 
     def longest_wait_s(self, sensor_id: str) -> float:
         """How long after its scan's latest plot a plot of the sensor may still wait to go out,
@@ -382,9 +409,9 @@ class CorrectionEngine:
         refused = {plot.target_id for plot, _ in found.refused}
         for ref_id in found.dropped:
             ref = scan.references.get(ref_id)
-            if ref is not None and ref_id not in refused:
+            if ref is not None and ref_id not in refused | scan.published:
                 scan.pending.add(ref.batch.select(slice(ref.row, ref.row + 1)))
-                del scan.references[ref_id]  # a target now: its plot is out (`reopen`)
+                scan.published.add(ref_id)  # a target now: out once, if a reopen uses it
 
     def _leave_one_out(self, rec: SensorRecord, scan: OpenScan, found: Found) -> list[Columns]:
         """Each reference's plot corrected from the scan's other references (`leave_one_out`),
@@ -403,11 +430,15 @@ class CorrectionEngine:
             rec.sensor_id, ids, q, window
         )
         corr, nearest = quality.own_correction(scan.calibration, loo, scan.transfer)
-        rec.counters[str(corr.status)] += len(ids)
         plots = of_rows(
             RadarScanColumns, rec.sensor_id, found.used[0].row.scan, [u.plot for u in found.used]
         )
-        return [wire.corrected(plots, corr, ids, nearest)]
+        out = wire.corrected(plots, corr, ids, nearest)
+        if scan.published:  # (a reopened scan: those went out as its targets)
+            keep = np.array([r not in scan.published for r in ids])
+            out = out.select(keep)
+        rec.counters[str(corr.status)] += len(out)
+        return [out] if len(out) else []
 
     def _transfer(self, rec: SensorRecord) -> TransferConfig:
         """The transfer a scan of the sensor uses: the configured one, or with the α fitted

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import concat
 from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from errxfer.services.core.correction import at_reference
@@ -533,16 +534,23 @@ class ReferenceFinder:
         `acquire_scans` scans have given one whose errors agree (`_acquired`): the first gate is
         wide, and a bias beyond its prior leaves the reference out of it while a clutter plot
         may be alone in it. The reference's GPS is registered once to each distinct plot time
-        (a feed that stamps its plots with the scan's time needs one registration a scan)."""
+        (a feed that stamps its plots with the scan's time needs one registration a scan).
+
+        A scan that timed out while the reference's GPS had not registered some of its plots
+        (no fix after them yet) and none registered is in its gate drops it for that reason,
+        not as gated out: its plot may be one of those, and the scan's plots, gone out as
+        targets, are gated again with them (`late_plots`, first) when the fix comes."""
         if not (scan.complete or scan.timed_out):
             return None
-        plots = scan.pending
-        if not plots:
+        late, scan.late_plots = scan.late_plots, None
+        if not (scan.pending or late):
             reason = f"scan {scan.scan} has no plots to gate"
             return {}, {r: reason for r in self.config.references}
         cal = self.config.transfer.calibrator
         calibrated = cal.count(rec.state.calibration) > 0
-        batch = plots.columns()
+        parts = [b for b in (late, scan.pending.columns() if scan.pending else None) if b]
+        batch = parts[0] if len(parts) == 1 else concat(parts)
+        out = 0 if late is None else len(late)  # its first rows went out already (`late_plots`)
         times = batch.data["t_s"].tolist()
         z, sigma = plot_arrays(batch, rec.channels)
         chosen: dict[str, tuple[int, Registered]] = {}
@@ -588,6 +596,10 @@ class ReferenceFinder:
                 )
                 rec.counters["reference_acquiring"] += 1
                 continue
+            waiting = [r for r in regs if r.verdict in (Verdict.WAIT, Verdict.STALE)]
+            if waiting and not result.in_gate:  # its plot may be one not registered yet
+                dropped[ref_id] = f"reference {ref_id}: {waiting[0].detail}"
+                continue
             what = "ambiguous" if result.in_gate > 1 else "gated out"
             dropped[ref_id] = (
                 f"reference {ref_id} {what}: {result.in_gate} plots in its gate, none clearly"
@@ -605,10 +617,12 @@ class ReferenceFinder:
             del chosen[ref_id]
         found_plots = {}
         for ref_id, (i, reg) in chosen.items():
+            if i < out:
+                scan.published.add(ref_id)
             plot = ReferencePlot(batch, i, ref_id)
             scan.references[ref_id] = plot
             found_plots[ref_id] = (plot, reg)
-        taken = {i for i, _ in chosen.values()}
+        taken = {i - out for i, _ in chosen.values() if i >= out}
         scan.pending.drop(taken)
         return found_plots, dropped
 

@@ -34,9 +34,12 @@ more than `max_wait_s` apart, no period known yet), a radar that slowed, a secto
 back late; or the reference's GPS came later than `max_wait_s` behind its plot. So the latest
 closed scan opens again (`SensorRecord.reopen`, counted `scans_reopened`) for a plot of it while
 no later scan has begun, and for its reference's fix that registers the plot while no later
-scan is calibrated (the state's samples go in scan order); what it held went out, and what
-comes now is filed in it and settled (a plot is never lost to a wrong guess; a late fix still
-calibrates the radar for the scans after).
+scan is calibrated (the state's samples go in scan order), once no other reference it timed out
+for still waits; what it held went out, and what comes now is filed in it and settled (a plot
+is never lost to a wrong guess; a late fix still calibrates the radar for the scans after). An
+unlabelled scan keeps its plots for that (`late_plots`: the reference's may be one its GPS had
+not registered), gated when the fix comes; a reference plot that went out as a target is used
+then, not published again (`published`).
 
 Plots are filed as columns (`Columns` of `RadarScanColumns`): a scan that came as one message is
 one batch, a plot that came alone a batch of one row, and both take the same way. A batch is
@@ -171,6 +174,12 @@ class OpenScan:
     # the references whose GPS it timed out waiting for (no fix after their plots, or none
     # near them: a fix out of order may fill the gap), unused
     gps_late: tuple[str, ...] = ()
+    # an unlabelled scan's plots that went out while the GPS of a `gps_late` reference had not
+    # registered them all: one of them may be its plot, gated when the fix comes (`reopen`)
+    late_plots: Columns | None = None
+    # the references whose plots went out as targets (dropped from it, or found among
+    # `late_plots`): a reopen that uses them does not publish them again
+    published: set[str] = field(default_factory=set)
 
     def repeats(self, ids: list[int]) -> bool:
         """Whether one of these plot ids is in the scan already. The ids filed are put in
@@ -347,7 +356,7 @@ class SensorRecord:
 
     def reopen(self, scan: OpenScan) -> None:
         """The latest closed scan open again, for a plot of it (`_reopenable`) or its
-        reference's GPS (`late_reference`) that came after it timed out. A plot's radar was not done
+        reference's GPS (`late_times`) that came after it timed out. A plot's radar was not done
         with it: a rotating radar's first scan (no period known, it timed out `max_wait_s`
         after its latest plot, in the gap between two targets), a scan when the radar slows
         (its period, 4 s, waited for, then 12 s taken), a sector scan that comes back
@@ -359,22 +368,26 @@ class SensorRecord:
         `max_wait_s` after its latest plot (its due time passed): no scan is held for ever, and
         it closes before the later scans open (their numbers are higher)."""
         assert scan is self.last_closed
-        if not scan.reference_ids and scan.labelled:
+        if not scan.reference_ids and (scan.labelled or scan.late_plots is not None):
             scan.calibration, scan.transfer = None, None
         scan.timed_out, scan.gps_late = False, ()
         self.open[scan.scan] = scan
         self.counters["scans_reopened"] += 1
 
-    def late_reference(self, reference_id: str) -> ReferencePlot | None:
-        """The reference's plot in the latest closed scan, if that scan timed out waiting for
-        the reference's GPS (`gps_late`) and no later scan is calibrated yet (the state's
-        samples go in scan order), for a fix that now registers it to reopen it (`reopen`)."""
+    def late_times(self, reference_id: str) -> list[float]:
+        """The times of the plots in the latest closed scan that may be the reference's (its own
+        plot, or in an unlabelled scan every plot: `late_plots`), if that scan timed out
+        waiting for the reference's GPS (`gps_late`) and no later scan is calibrated yet (the
+        state's samples go in scan order), for a fix that now registers them to reopen it
+        (`reopen`); none otherwise."""
         scan = self.last_closed
         if scan is None or reference_id not in scan.gps_late:
-            return None
+            return []
         if any(s.calibration is not None for s in self.open.values()):
-            return None
-        return scan.references[reference_id]
+            return []
+        if scan.late_plots is not None:
+            return scan.late_plots.data["t_s"].tolist()
+        return [scan.references[reference_id].t_s]
 
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""

@@ -433,6 +433,75 @@ def test_a_plot_that_waits_for_the_next_scan_is_remembered_for_its_latency():
     assert ("R1", 99) not in service._received
 
 
+def test_an_unlabelled_feed_s_gps_later_than_the_wait_still_calibrates_its_scans():
+    """The case above with the plots unlabelled (`acquire_scans` 3, the reference found by its
+    GPS among them): the scan times out before the fix after the reference's plot, while its
+    GPS has not registered every plot (the reference's may be one of those), and its plots go
+    out as targets, `bias_only`; the fix opens it again, its plots are gated then, and the
+    reference found calibrates it (the base gated the registered plots alone at the time-out,
+    the reference's not among them: every scan `gated out`, the radar never calibrated, every
+    plot `uncorrected`). The state is that of a run that waits 12 s for each fix: scans 2-6
+    calibrated (0 and 1 acquire), each later scan's targets with the estimate after the one
+    before."""
+    swapped = scenario(PERIOD_S, 8)
+    t1, t2, t3, t4 = swapped.targets
+    swapped = swapped.model_copy(
+        update={
+            "targets": [
+                t1.model_copy(update={"start_m": t4.start_m}),
+                t2,
+                t3,
+                t4.model_copy(update={"start_m": t1.start_m}),
+            ]
+        }
+    )
+    truth: dict[tuple[int, int], str | None] = {}
+    arrivals: list[tuple[float, RadarPlot | GpsFix]] = []
+    for m in rotating(feed(swapped, seed=11), PERIOD_S):
+        if isinstance(m, RadarPlot) and m.scan < 7:
+            truth[(m.scan, m.plot_id)] = m.target_id
+            arrivals.append((m.t_s, m.model_copy(update={"target_id": None})))
+        elif isinstance(m, GpsFix):
+            arrivals.append((m.t_s + 3.0, m))
+    arrivals.sort(key=lambda e: e[0])
+    config = CorrectionSettings.from_scenario(swapped, acquire_scans=3)
+    late = Run(engine=CorrectionEngine(config.engine_config()))
+    waits = Run(
+        engine=CorrectionEngine(config.model_copy(update={"max_wait_s": 12.0}).engine_config())
+    )
+    for run, on_time in ((late, 6), (waits, 2)):
+        for now, m in arrivals:
+            run.send(m, now)
+        run.until(1e4)
+        assert run.refused == {}
+        # every plot once, the reference's as a target unless found in time (from scan 2 when
+        # waited for; in the last scan, not completed, when the beam has passed it)
+        assert set(run.out) == {k for k, t in truth.items() if t != "T1" or k[0] < on_time}
+    state, want = late.engine.bias_state("R1"), waits.engine.bias_state("R1")
+    assert state.samples == want.samples == 5
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+    assert late.engine.sensors["R1"].counters["reference_gated_out"] == 0
+    for (scan, plot_id), (_, p) in late.out.items():
+        if scan <= 2:
+            assert p.status == "uncorrected"  # acquiring, then the first calibrated scan
+            continue
+        if scan == 6:
+            assert p.status == "corrected"
+            continue
+        assert p.status == "bias_only"
+        assert p.reason is not None and p.reason.startswith("reference T1: no GPS fix after")
+        if truth[(scan, plot_id)] == "T1":
+            continue
+        target = truth[(scan, plot_id)]
+        before = next(
+            q for (k, i), (_, q) in waits.out.items() if k == scan - 1 and truth[(k, i)] == target
+        )
+        assert before.status == "corrected"
+        assert p.systematic_range_m == pytest.approx(before.systematic_range_m, abs=1e-9)
+        assert p.systematic_bearing_rad == pytest.approx(before.systematic_bearing_rad, abs=1e-12)
+
+
 def with_targets(extra: list[dict], **swap: str) -> Scenario:
     """`scenario` (a 12 s radar, 8 scans) with the reference T1 at 290° (the last the beam
     passes of the four) and more targets."""
@@ -469,3 +538,45 @@ def test_a_plot_of_a_scan_open_again_is_filed_in_it():
     }
     assert set(run.out) == set(plots) - t1
     assert run.engine.sensors["R1"].counters["scans_reopened"] >= 1
+
+
+@pytest.mark.parametrize("labelled", [True, False])
+def test_two_references_with_gps_later_than_the_wait_both_calibrate_each_scan(labelled: bool):
+    """Two references late in the scan (T1 at 290°, T5 at 320°), their GPS 3 s late: each scan
+    times out before either's fix after its plot. Labelled, the scan dropped both, put their
+    plots out as targets and forgot them (the base: one scan calibrated, 8 of 9 `uncorrected`);
+    unlabelled, it kept none. Now the scan opens again once both fixes are in (one's alone does
+    not: the other still waits), and calibrates with both: the state of a run that waits 12 s
+    for each fix, every plot out once (the references' went out as targets, and their
+    leave-one-out corrections are not published again). T5 has no plot in the last scan (whose
+    time-out, at its due time, would take T1's alone)."""
+    s = with_targets([{"id": "T5", "reference": True, "start_m": at(320.0, 45_000.0)}])
+    truth: dict[tuple[int, int], str | None] = {}
+    arrivals: list[tuple[float, RadarPlot | GpsFix]] = []
+    for m in rotating(feed(s, seed=11), PERIOD_S):
+        if isinstance(m, RadarPlot) and m.scan < 7 and (m.scan, m.target_id) != (6, "T5"):
+            truth[(m.scan, m.plot_id)] = m.target_id
+            arrivals.append((m.t_s, m if labelled else m.model_copy(update={"target_id": None})))
+        elif isinstance(m, GpsFix):
+            arrivals.append((m.t_s + 3.0, m))
+    arrivals.sort(key=lambda e: e[0])
+    config = CorrectionSettings.from_scenario(s, acquire_scans=1)
+    late = Run(engine=CorrectionEngine(config.engine_config()))
+    waits = Run(
+        engine=CorrectionEngine(config.model_copy(update={"max_wait_s": 12.0}).engine_config())
+    )
+    for run in (late, waits):
+        for now, m in arrivals:
+            run.send(m, now)
+        run.until(1e4)
+        assert run.refused == {}
+    refs = {k for k, t in truth.items() if t in ("T1", "T5")}
+    last = {k for k in refs if k[0] == 6}  # T1's, the one reference of the scan: not out
+    assert set(late.out) == set(waits.out) == set(truth) - last  # (Run: none twice)
+    state, want = late.engine.bias_state("R1"), waits.engine.bias_state("R1")
+    assert state.samples == want.samples == 7
+    assert late.engine.sensors["R1"].counters["references"] == 7
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+    statuses = {late.out[k][1].status for k in set(truth) - refs if 1 <= k[0] <= 5}
+    assert statuses == {"bias_only"}
