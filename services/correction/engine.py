@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from errxfer.schemas.codec import Refused
-from errxfer.schemas.columns import Columns, RadarScanColumns, of_rows
+from errxfer.schemas.columns import Columns, RadarScanColumns, concat, of_rows
 from errxfer.schemas.messages import (
     BiasState,
     CorrectedPlot,
@@ -182,15 +182,15 @@ class CorrectionEngine:
         self.gps.take(fix, now, self._sites_in_use())
         for sensor_id in list(self._closed):
             rec = self.sensors.get(sensor_id)
-            if rec is None or rec.last_closed is None or not rec.last_closed.gps_late:
-                del self._closed[sensor_id]  # evicted, or a later scan closed since
-            elif self._registers(fix.target_id, rec.late_times(fix.target_id)) and not any(
-                self._waited(r, rec.late_times(r)) and not self.gps.silent(r, now)
-                for r in rec.last_closed.gps_late
+            scan = None if rec is None else rec.late_scan()
+            if rec is None or scan is None:
+                del self._closed[sensor_id]  # evicted, or a later scan calibrated since
+            elif self._registers(fix.target_id, scan.late_times(fix.target_id)) and not any(
+                self._waited(r, scan.late_times(r)) and not self.gps.silent(r, now)
+                for r in scan.gps_late
             ):
-                rec.reopen(rec.last_closed)
+                rec.reopen(scan)  # (a later open scan may wait for a later fix still)
                 self._due[sensor_id] = None
-                del self._closed[sensor_id]
 
     def take_plot(self, plot: RadarPlot, now: float) -> int:
         """File one plot, a batch of one row (`take_scan`), or refuse it; returns the
@@ -249,11 +249,12 @@ class CorrectionEngine:
             parts: list[list[Columns]] = []
             queued: list[Queued] = []
             for scan in rec.in_order(now, self.config.max_wait_s, self.skipped):
-                settled = self._settle(rec, scan)
+                fresh = scan.calibration is None
+                settled = self._settle(rec, scan, now)
                 if settled is None:
                     break  # it waits, and so do the scans after it
                 parts.append(settled)
-                if scan.timed_out and not scan.reference_ids:
+                if not scan.reference_ids and (fresh or scan.pending or scan.timed_out):
                     self._gps_late(rec, scan)
                 if scan.calibration is not None and scan.pending:
                     ids = scan.reference_ids or (rec.last_reference,)
@@ -265,26 +266,29 @@ class CorrectionEngine:
         return out
 
     def _gps_late(self, rec: SensorRecord, scan: OpenScan) -> None:
-        """A scan that timed out without a reference: the references whose GPS it stopped
-        waiting for (no fix after their plots, `Verdict.WAIT`, or none within `max_gps_age_s`
-        of them, `STALE`), for a fix of one that registers its plot to reopen it
-        (`take_gps`). A labelled scan's are those of its references' plots; an unlabelled
-        scan's, those not found in it whose GPS had not registered all its plots (its plot may
-        be one of those), which it keeps (`late_plots`: they go out now, as targets) to gate
+        """A scan settled without a reference (its GPS in a dropout, `GpsIntake.silent`), or
+        timed out so: the references whose GPS it stopped waiting for (no fix after their
+        plots, `Verdict.WAIT`, or none within `max_gps_age_s` of them, `STALE`), for a fix of
+        one that registers its plot to settle it again (`take_gps`). A labelled scan's are
+        those of its references' plots; an unlabelled scan's, those not found in it whose GPS
+        had not registered all its plots (its plot may be one of those), which it keeps
+        (`late_plots`: they go out now, as targets, and so do those it files later) to gate
         them again then."""
         if scan.labelled:
             times = {r: [p.t_s] for r, p in scan.references.items()}
-        elif scan.pending:
-            batch = scan.pending.columns()
-            plot_times = list(dict.fromkeys(batch.data["t_s"].tolist()))
-            times = {r: plot_times for r in self.gps.references if r not in scan.references}
         else:
-            return
+            if scan.pending:
+                batch, kept = scan.pending.columns(), scan.late_plots
+                scan.late_plots = batch if kept is None else concat([kept, batch])
+            if scan.late_plots is None:
+                return
+            plot_times = list(dict.fromkeys(scan.late_plots.data["t_s"].tolist()))
+            times = {r: plot_times for r in self.gps.references if r not in scan.references}
         scan.gps_late = tuple(r for r, ts in times.items() if self._waited(r, ts))
         if scan.gps_late:
             self._closed[rec.sensor_id] = None
-            if not scan.labelled:
-                scan.late_plots = batch
+        else:
+            scan.late_plots = None
 
     def _waited(self, reference_id: str, times: list[float]) -> bool:
         """The reference's GPS has not registered a plot at one of these times yet (no fix
@@ -340,13 +344,13 @@ class CorrectionEngine:
         return wire.bias_state(self.sensors[sensor_id], self.config, stale)
 
     # a scan's way ----------------------------------------------------------------------------
-    def _settle(self, rec: SensorRecord, scan: OpenScan) -> list[Columns] | None:
+    def _settle(self, rec: SensorRecord, scan: OpenScan, now: float) -> list[Columns] | None:
         """The scan calibrated, once (None: it waits for more data), its references' own
         corrections returned; its pending plots are corrected after (`_emit`). A scan that
         raises (a bug, an input no check foresaw) is contained, and closes."""
         try:
             if scan.calibration is None:
-                found = self.finder.find(rec, scan)
+                found = self.finder.find(rec, scan, now)
                 if found is None:
                     return None
                 return self._calibrate(rec, scan, found)

@@ -140,11 +140,14 @@ class ReferenceFinder:
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
         }
 
-    def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
+    def find(self, rec: SensorRecord, scan: OpenScan, now: float) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
-        data (a reference's plot or GPS, or the rest of an unlabelled scan)."""
+        data (a reference's plot or GPS, or the rest of an unlabelled scan) at `now` (the
+        service's clock)."""
         candidates = (
-            self._labelled(scan) if scan.references or scan.labelled else self._gate(rec, scan)
+            self._labelled(scan, now)
+            if scan.references or scan.labelled
+            else self._gate(rec, scan, now)
         )
         if candidates is None:
             return None
@@ -184,7 +187,7 @@ class ReferenceFinder:
         return Found(t_s, reason, tuple(used), dropped, tuple(refused), refs, error)
 
     def _labelled(
-        self, scan: OpenScan
+        self, scan: OpenScan, now: float
     ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references' plots of a labelled scan with their GPS registered, and the ones
         without; None to wait (a configured reference's plot may still come, or a reference's
@@ -204,7 +207,7 @@ class ReferenceFinder:
         }
         for ref_id, plot in found.items():
             reg = self.gps.at(ref_id, plot.t_s)
-            if self._waits(ref_id, reg, scan):
+            if self._waits(ref_id, reg, scan, now):
                 return None
             if reg.verdict is Verdict.OK:
                 plots[ref_id] = (plot, reg)
@@ -212,16 +215,20 @@ class ReferenceFinder:
                 dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
         return plots, dropped
 
-    def _waits(self, ref_id: str, reg: Registered, scan: OpenScan) -> bool:
+    def _waits(self, ref_id: str, reg: Registered, scan: OpenScan, now: float) -> bool:
         """Whether the scan waits for a later fix of the reference: while its GPS has none after
         the plot yet (or none within `max_gps_age_s` of it, `STALE`: a fix out of order may
-        fill the gap), the scan has not timed out, and its GPS has not stopped before the scan
-        opened (`GpsIntake.silent`: a reference whose GPS went quiet does not hold up every
-        scan for `max_wait_s`; it is dropped from them at once, with the reason)."""
+        fill the gap), the scan has not timed out, and its GPS has not stopped (`GpsIntake.silent`
+        now: quiet for longer than its recent gaps allow, a dropout). A reference in a dropout
+        holds up no scan till its time-out: it is dropped from it with the reason, its plots go
+        out `bias_only` at once, and a fix that comes after all still calibrates the scan
+        (`CorrectionEngine.take_gps`). (The base asked whether it had stopped before the scan
+        opened: a dropout's first scan held its targets till its time-out, a 12 s radar's 10-12
+        s.)"""
         return (
             reg.verdict in (Verdict.WAIT, Verdict.STALE)
             and not scan.timed_out
-            and not self.gps.silent(ref_id, scan.opened_at)
+            and not self.gps.silent(ref_id, now)
         )
 
     def _built(
@@ -518,7 +525,7 @@ class ReferenceFinder:
         return held
 
     def _gate(
-        self, rec: SensorRecord, scan: OpenScan
+        self, rec: SensorRecord, scan: OpenScan, now: float
     ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references among an unlabelled scan's plots (taken out of its pending plots and
         labelled), and why the others have none; None to wait for GPS.
@@ -557,7 +564,7 @@ class ReferenceFinder:
         dropped: dict[str, str] = {}
         for ref_id in self.config.references:
             at = {t_s: self.gps.at(ref_id, t_s) for t_s in dict.fromkeys(times)}  # once a time
-            if any(self._waits(ref_id, r, scan) for r in at.values()):
+            if any(self._waits(ref_id, r, scan, now) for r in at.values()):
                 return None
             regs = [at[t_s] for t_s in times]
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]

@@ -10,6 +10,7 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -22,6 +23,8 @@ from errxfer.services.core.registration import Added, Fix, GpsHistory, Registere
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
+
+GAPS = 10  # a reference's recent gaps between fixes that tell its GPS's pace (`silent`)
 
 
 def at_site(
@@ -73,6 +76,8 @@ class GpsIntake:
         }
         self.sources: dict[str, Source] = {r: Source() for r in config.references}
         self.last_recv_s: dict[str, float] = {}  # when each reference's latest fix came
+        # each reference's recent gaps between two fixes' arrivals (`silent`)
+        self.gaps_s: dict[str, deque[float]] = {}
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = cal.needs_rates
@@ -93,14 +98,20 @@ class GpsIntake:
         return reg._replace(position_m=position, v_mps=reg.v_mps if self._rates else None)
 
     def silent(self, reference_id: str, at_s: float) -> bool:
-        """The reference's GPS has stopped: a fix of it came once, but none in the
-        `max_gps_age_s + max_wait_s` before `at_s` (on the service's clock). A feed that keeps
-        up with its plots, however late, brings a fix at least every `max_gps_age_s` (or its
-        plots could not be registered); one that has never sent is waited for (it may start
-        after its radar)."""
+        """The reference's GPS has stopped (a dropout): a fix of it came once, but none in the
+        g + `max_wait_s` before `at_s` (on the service's clock), g the longest of its recent
+        gaps between two fixes' arrivals (`GAPS` of them) or `max_gps_age_s` if longer. A feed
+        that keeps up with its plots, however late, brings a fix at least every
+        `max_gps_age_s` (or its plots could not be registered), and every g at the pace it has
+        shown (a feed that sends its fixes in bursts too); one that has never sent is waited
+        for (it may start after its radar). A dropout's own gap is learned too, and leaves the
+        window after `GAPS` fixes: a second dropout right after it is waited for longer."""
         last = self.last_recv_s.get(reference_id)
-        quiet = self.config.max_gps_age_s + self.config.max_wait_s
-        return last is not None and at_s - last > quiet
+        if last is None:
+            return False
+        gaps = self.gaps_s.get(reference_id, ())
+        quiet = max([self.config.max_gps_age_s, *gaps]) + self.config.max_wait_s
+        return at_s - last > quiet
 
     @property
     def references(self) -> tuple[str, ...]:
@@ -149,6 +160,9 @@ class GpsIntake:
         if added is Added.TOO_OLD:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
+        last = self.last_recv_s.get(fix.target_id)
+        if last is not None:
+            self.gaps_s.setdefault(fix.target_id, deque(maxlen=GAPS)).append(max(now - last, 0.0))
         self.last_recv_s[fix.target_id] = now
         self.histories.setdefault(fix.target_id, history)
         self.sources.setdefault(fix.target_id, source)

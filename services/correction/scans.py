@@ -181,6 +181,16 @@ class OpenScan:
     # `late_plots`): a reopen that uses them does not publish them again
     published: set[str] = field(default_factory=set)
 
+    def late_times(self, reference_id: str) -> list[float]:
+        """The times of its plots that may be the reference's (its own plot, or in an
+        unlabelled scan every plot: `late_plots`) if it stopped waiting for the reference's
+        GPS (`gps_late`), for a fix that registers them to settle it again; none otherwise."""
+        if reference_id not in self.gps_late:
+            return []
+        if self.late_plots is not None:
+            return self.late_plots.data["t_s"].tolist()
+        return [self.references[reference_id].t_s]
+
     def repeats(self, ids: list[int]) -> bool:
         """Whether one of these plot ids is in the scan already. The ids filed are put in
         `seen` only when a later batch of the scan asks (a scan that came whole never does)."""
@@ -367,27 +377,27 @@ class SensorRecord:
         first settling (`calibrate` with no reference changes none). It times out as before,
         `max_wait_s` after its latest plot (its due time passed): no scan is held for ever, and
         it closes before the later scans open (their numbers are higher)."""
-        assert scan is self.last_closed
         if not scan.reference_ids and (scan.labelled or scan.late_plots is not None):
             scan.calibration, scan.transfer = None, None
         scan.timed_out, scan.gps_late = False, ()
-        self.open[scan.scan] = scan
-        self.counters["scans_reopened"] += 1
+        if scan.scan not in self.open:
+            assert scan is self.last_closed
+            self.open[scan.scan] = scan
+            self.counters["scans_reopened"] += 1
 
-    def late_times(self, reference_id: str) -> list[float]:
-        """The times of the plots in the latest closed scan that may be the reference's (its own
-        plot, or in an unlabelled scan every plot: `late_plots`), if that scan timed out
-        waiting for the reference's GPS (`gps_late`) and no later scan is calibrated yet (the
-        state's samples go in scan order), for a fix that now registers them to reopen it
-        (`reopen`); none otherwise."""
-        scan = self.last_closed
-        if scan is None or reference_id not in scan.gps_late:
-            return []
-        if any(s.calibration is not None for s in self.open.values()):
-            return []
-        if scan.late_plots is not None:
-            return scan.late_plots.data["t_s"].tolist()
-        return [scan.references[reference_id].t_s]
+    def late_scan(self) -> OpenScan | None:
+        """The scan a reference's late fix may still calibrate (`reopen`): the earliest of the
+        latest closed scan and the open ones that stopped waiting for a reference's GPS
+        (`gps_late`), unless a later one is calibrated with a reference (the state's samples
+        go in scan order); or None."""
+        closed = self.last_closed
+        scans = [] if closed is None or closed.scan in self.open else [closed]
+        scans += [self.open[k] for k in sorted(self.open)]
+        for i, scan in enumerate(scans):
+            if scan.gps_late:
+                later = scans[i + 1 :]
+                return None if any(s.reference_ids for s in later) else scan
+        return None
 
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""

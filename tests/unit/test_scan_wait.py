@@ -580,3 +580,84 @@ def test_two_references_with_gps_later_than_the_wait_both_calibrate_each_scan(la
     assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
     statuses = {late.out[k][1].status for k in set(truth) - refs if 1 <= k[0] <= 5}
     assert statuses == {"bias_only"}
+
+
+def gps_held(lo: float, hi: float, until: float | None) -> list[tuple[float, RadarPlot | GpsFix]]:
+    """`twelve_s_feed` (scans 0-6, the reference T1 at 200°, its GPS at 1 Hz on time) with its
+    fixes of data times in [lo, hi) lost (`until` None: a dropout) or held till `until` and
+    then sent at once (a stall), each message with its arrival."""
+    messages, _ = twelve_s_feed()
+    out: list[tuple[float, RadarPlot | GpsFix]] = []
+    for m in messages:
+        if isinstance(m, GpsFix) and lo <= m.t_s < hi:
+            if until is not None:
+                out.append((until, m))
+        else:
+            out.append((m.t_s, m))
+    return sorted(out, key=lambda e: e[0])
+
+
+def test_a_gps_dropout_holds_no_scan_s_targets_till_its_time_out():
+    """The reference's GPS lost for 30 s (data times 140-170 s, scans 3-5 of the 12 s radar):
+    no scan waits for it once it has been silent longer than its recent gaps allow (1 s, plus
+    `max_wait_s`): each plot goes out once its scan has its reference's plot and 2 s after the
+    last fix came, `bias_only` with the estimate held (the base asked whether the GPS had
+    stopped before the scan opened: scan 3's targets waited for its time-out, up to 12 s).
+    Calibration is back with the first fix: scan 6 `corrected`. The state, every plot's status
+    and number are those of a run that waits 12 s for each fix (`max_wait_s`): none lost, none
+    twice."""
+    arrivals = gps_held(140.0, 170.0, None)
+    last_fix = max(t for t, m in arrivals if isinstance(m, GpsFix) and t < 140.0)
+    config = settings()
+    quick = Run(engine=CorrectionEngine(config.engine_config()))
+    waits = Run(
+        engine=CorrectionEngine(config.model_copy(update={"max_wait_s": 12.0}).engine_config())
+    )
+    for run in (quick, waits):
+        for now, m in arrivals:
+            run.send(m, now)
+        run.until(1e4)
+        assert run.refused == {}
+    assert set(quick.out) == set(waits.out)
+    state, want = quick.engine.bias_state("R1"), waits.engine.bias_state("R1")
+    assert state.samples == want.samples == 4  # scans 0-2 and 6
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    plots = {(m.scan, m.plot_id): (t, m) for t, m in arrivals if isinstance(m, RadarPlot)}
+    reference_at = {m.scan: t for t, m in plots.values() if m.target_id == "T1"}
+    longest = 0.0
+    for key, (out_at, p) in quick.out.items():
+        want_p = waits.out[key][1]
+        if p.scan == 0:
+            continue  # (the first scan, before a period is known, waits `max_wait_s`)
+        assert p.status == want_p.status, (key, p.reason, want_p.reason)
+        assert p.range_m == pytest.approx(want_p.range_m, abs=1e-9)
+        arrived, _ = plots[key]
+        if 3 <= p.scan <= 5:  # out once its scan has its reference's plot, and the GPS is silent
+            assert p.status == "bias_only"
+            assert out_at <= max(arrived, reference_at[p.scan], last_fix + 2.0) + TICK_S
+            longest = max(longest, out_at - arrived)
+    assert longest < 6.5  # (the reference's plot 6.0 s after the scan's first)
+    assert {p.status for (scan, _), (_, p) in quick.out.items() if scan == 6} == {"corrected"}
+
+
+def test_a_gps_stall_s_fixes_sent_at_once_still_calibrate_their_scans():
+    """The reference's fixes of data times 136-146 s held till 146.5 s and sent at once (a
+    link that stalls and catches up): scan 3 (its reference's plot at 142.7 s) stops waiting
+    2 s after the last fix came and sends its targets `bias_only`; the held fixes, when they
+    come, settle it again while it is still open, and the state has every sample: the state
+    of the feed without the stall (the base waited, and here no fix lost; a stall past the
+    scan's time-out reopens it, as a late fix does)."""
+    stalled = Run()
+    for now, m in gps_held(136.0, 146.0, 146.5):
+        stalled.send(m, now)
+    stalled.until(1e4)
+    steady = Run()
+    for now, m in gps_held(0.0, 0.0, None):
+        steady.send(m, now)
+    steady.until(1e4)
+    assert stalled.refused == steady.refused == {}
+    assert set(stalled.out) == set(steady.out)
+    state, want = stalled.engine.bias_state("R1"), steady.engine.bias_state("R1")
+    assert state.samples == want.samples == 7
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
