@@ -145,7 +145,7 @@ class ReferenceFinder:
         data (a reference's plot or GPS, or the rest of an unlabelled scan) at `now` (the
         service's clock)."""
         candidates = (
-            self._labelled(scan, now)
+            self._labelled(rec, scan, now)
             if scan.references or scan.labelled
             else self._gate(rec, scan, now)
         )
@@ -187,17 +187,21 @@ class ReferenceFinder:
         return Found(t_s, reason, tuple(used), dropped, tuple(refused), refs, error)
 
     def _labelled(
-        self, scan: OpenScan, now: float
+        self, rec: SensorRecord, scan: OpenScan, now: float
     ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references' plots of a labelled scan with their GPS registered, and the ones
         without; None to wait (a configured reference's plot may still come, or a reference's
         GPS). A reference taken as it came (`auto_references`) is used when its plot is in the
         scan, and not missed when it is not; with them the scan is settled at its end (any
-        target may still bring a reference's plot)."""
-        refs = self.config.references
+        target may still bring a reference's plot). A configured reference's plot is waited for
+        till the scan's end, or till it is `overdue` (a rotating radar's beam passed it: Pd < 1,
+        or a reference landed whose GPS goes on; the base held every target of such a scan of a
+        12 s radar till the next scan's first plot)."""
+        refs, wait = self.config.references, self.config.max_wait_s
         settled = scan.complete or scan.timed_out
         if not settled and (
-            self.config.auto_references or any(r not in scan.references for r in refs)
+            self.config.auto_references
+            or any(r not in scan.references and not rec.overdue(r, scan, now, wait) for r in refs)
         ):
             return None
         plots: dict[str, tuple[ReferencePlot, Registered]] = {}

@@ -24,6 +24,9 @@ a second in, and refused the rest of each as `late`. Once a later scan
 began, no plot of it is due any more: it waits `max_wait_s` after its last (a 1 s radar's scan
 of plots stamped and sent at the scan's time, after its first, as before). A feed that stops
 has its last scan time out `max_wait_s` after its due time (or its last plot, if later).
+A labelled scan is settled once every reference's plot is in it, or at its end; a reference
+whose plot is `overdue` (`max_wait_s` past the point of the scan where it came in its latest
+scan with it) holds it no longer, and a plot of it that comes after all settles it again.
 Scans are settled in order, the oldest first, and close in order: a scan closes once it is
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
@@ -240,6 +243,9 @@ class SensorRecord:
     alpha_fit: AlphaFit | None = None  # α of eq. (1) fitted online (`fit_alpha`), or not fitted
     ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
     last_closed: OpenScan | None = None  # its latest closed scan, which may reopen (`reopen`)
+    # per reference: its plot's arrival after its scan's first plot, in its latest scan with
+    # it (`overdue`; not in the snapshot)
+    phases_s: dict[str, float] = field(default_factory=dict)
 
     @property
     def next_scan(self) -> int:
@@ -311,8 +317,13 @@ class SensorRecord:
             names = set(labels)
             names.discard(None)
             scan.labelled |= bool(names)
+            if scan.calibration is not None and names and self._comes_late(scan, names, references):
+                scan.calibration, scan.transfer = None, None  # settled again, with it
             if scan.calibration is None and names:
+                known = len(scan.references)
                 batch = self._take_references(scan, batch, labels, names, references)
+                for ref_id in list(scan.references)[known:]:
+                    self.phases_s[ref_id] = now - scan.opened_at
         scan.pending.add(batch)
         return {k}, []
 
@@ -336,6 +347,24 @@ class SensorRecord:
             assert t is not None
             scan.references[t] = ReferencePlot(batch, i, t)
         return Plots.without(batch, rows)
+
+    def _comes_late(self, scan: OpenScan, names: set[str], references: Collection[str]) -> bool:
+        """A configured reference's plot comes into a scan settled without a reference (it was
+        `overdue`, or missing at the scan's end), no later scan calibrated with one yet (the
+        state's samples go in scan order): the scan is settled again, with it; what went out
+        went out `bias_only`."""
+        if scan.reference_ids or not names.intersection(references).difference(scan.references):
+            return False
+        return not any(s.reference_ids for k, s in self.open.items() if k > scan.scan)
+
+    def overdue(self, reference_id: str, scan: OpenScan, now: float, max_wait_s: float) -> bool:
+        """The reference's plot is not coming in this open scan, by `now`: `max_wait_s` past
+        its arrival after its scan's first plot in its latest scan with it (`phases_s`: a
+        rotating radar passes a reference at the same point of each scan, its azimuth moving
+        little from one scan to the next). Unknown before its first plot: waited for. A plot
+        that comes after all settles the scan again (`_comes_late`)."""
+        phase = self.phases_s.get(reference_id)
+        return phase is not None and now - scan.opened_at > phase + max_wait_s
 
     def _rows(
         self,

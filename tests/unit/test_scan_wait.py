@@ -141,7 +141,11 @@ def test_a_12_s_radar_sending_plot_by_plot_loses_no_plot_with_the_defaults():
             assert when == max(min(t for t in fixes if t > ref_t), p.t_s)
 
 
-def test_a_scan_without_its_reference_goes_out_bias_only_when_the_next_scan_begins():
+def test_a_scan_without_its_reference_goes_out_bias_only_once_the_beam_has_passed_it():
+    """The reference's plot missing from scan 4 (Pd < 1, or a reference landed whose GPS goes
+    on): the scan waits for it `max_wait_s` past the point of the scan it came at in scan 3
+    (6 s after the scan's first plot), not till the next scan's first plot completes it (the
+    base: 12 s after its first plot)."""
     messages, plots = twelve_s_feed()
     gone = next(p for p in plots if p.scan == 4 and p.target_id == "T1")
     run = Run()
@@ -150,11 +154,13 @@ def test_a_scan_without_its_reference_goes_out_bias_only_when_the_next_scan_begi
             run.send(m)
     run.until(1e4)
     assert {k for k in run.refused if k[0] >= 1} == set()
-    next_scan = min(p.t_s for p in plots if p.scan == 5)
+    first = {k: min(p.t_s for p in plots if p.scan == k) for k in (3, 4)}
+    phase = next(p.t_s for p in plots if p.scan == 3 and p.target_id == "T1") - first[3]
+    due = first[4] + phase + 1.0  # (`max_wait_s`)
     four = [(when, p) for (scan, _), (when, p) in run.out.items() if scan == 4]
     assert len(four) == 3
     for when, p in four:
-        assert when == next_scan  # the first plot of scan 5 completes it
+        assert when == max(math.floor(due / TICK_S) * TICK_S + TICK_S, p.t_s)
         assert p.status == "bias_only"
         assert p.reason is not None and "no plot of reference T1 in scan 4" in p.reason
     later = [p for (scan, _), (_, p) in run.out.items() if scan >= 5]
@@ -163,7 +169,9 @@ def test_a_scan_without_its_reference_goes_out_bias_only_when_the_next_scan_begi
 
 def test_a_feed_that_stops_has_its_last_scan_time_out_after_its_due_time():
     """The last scan, without its reference, waits for the next scan's due time (its opening
-    plus the period) and `max_wait_s` more, then goes out `bias_only`."""
+    plus the period) and `max_wait_s` more, then closes; its targets went out `bias_only` once
+    its reference was overdue (`max_wait_s` past the point of the scan it came at in the scan
+    before)."""
     messages, plots = twelve_s_feed()
     last = max(p.scan for p in plots)
     gone = next(p for p in plots if p.scan == last and p.target_id == "T1")
@@ -176,10 +184,10 @@ def test_a_feed_that_stops_has_its_last_scan_time_out_after_its_due_time():
     assert due == pytest.approx(opened + PERIOD_S, abs=0.01)
     assert max(p.t_s for p in plots if p.scan == last) < due
     run.until(due + 1.0 - 1e-9)
-    assert not [k for k in run.out if k[0] == last]  # it waits: its radar may still turn
-    run.tick(due + 1.0)
     out = [p for (scan, _), (_, p) in run.out.items() if scan == last]
     assert len(out) == 3 and {p.status for p in out} == {"bias_only"}
+    assert last in run.engine.sensors["R1"].open  # it waits: its radar may still turn
+    run.tick(due + 1.0)
     assert last not in run.engine.sensors["R1"].open
 
 
@@ -661,3 +669,31 @@ def test_a_gps_stall_s_fixes_sent_at_once_still_calibrate_their_scans():
     assert state.samples == want.samples == 7
     assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
     assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+
+
+def test_a_reference_s_plot_after_it_was_overdue_still_calibrates_its_scan():
+    """Scan 4's reference plot comes 2 s after its time, past the point it was due (1 s after
+    where it came in scan 3): the scan's targets before it went out `bias_only`; the plot, when
+    it comes, settles the scan again with it, and the state has every sample, the state of the
+    feed on time. (A guard for the rule that stops waiting for an overdue reference: the base
+    waited for the plot till the scan's end.)"""
+    messages, plots = twelve_s_feed()
+    ref = next(p for p in plots if p.scan == 4 and p.target_id == "T1")
+    arrivals = sorted(
+        ((m.t_s + (2.0 if m is ref else 0.0), m) for m in messages), key=lambda e: e[0]
+    )
+    late, on_time = Run(), Run()
+    for now, m in arrivals:
+        late.send(m, now)
+    for m in messages:
+        on_time.send(m)
+    for run in (late, on_time):
+        run.until(1e4)
+        assert run.refused == {}
+    assert set(late.out) == set(on_time.out)
+    state, want = late.engine.bias_state("R1"), on_time.engine.bias_state("R1")
+    assert state.samples == want.samples == 7
+    assert state.range_m == pytest.approx(want.range_m, abs=1e-9)
+    assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
+    four = {p.status for (scan, _), (_, p) in late.out.items() if scan == 4}
+    assert four == {"bias_only", "corrected"}  # before the plot came, and after
