@@ -144,11 +144,7 @@ class ReferenceFinder:
         """The scan's references, or the reason it has none; None while it should wait for more
         data (a reference's plot or GPS, or the rest of an unlabelled scan) at `now` (the
         service's clock)."""
-        candidates = (
-            self._labelled(rec, scan, now)
-            if scan.references or scan.labelled
-            else self._gate(rec, scan, now)
-        )
+        candidates = self._labelled(rec, scan, now) if scan.labelled else self._gate(rec, scan, now)
         if candidates is None:
             return None
         plots, dropped = candidates
@@ -551,7 +547,9 @@ class ReferenceFinder:
         (no fix after them yet) and none registered is in its gate drops it for that reason,
         not as gated out: its plot may be one of those, and the scan's plots, gone out as
         targets, are gated again with them (`late_plots`, first) when the fix comes."""
-        if not (scan.complete or scan.timed_out):
+        refs, wait = self.config.references, self.config.max_wait_s
+        passed = not self.config.auto_references and all(rec.passed(r, scan, wait) for r in refs)
+        if not (scan.complete or scan.timed_out or passed):
             return None
         late, scan.late_plots = scan.late_plots, None
         if not (scan.pending or late):
@@ -565,11 +563,19 @@ class ReferenceFinder:
         times = batch.data["t_s"].tolist()
         z, sigma = plot_arrays(batch, rec.channels)
         chosen: dict[str, tuple[int, Registered]] = {}
-        dropped: dict[str, str] = {}
-        for ref_id in self.config.references:
+        # a reference found in the scan already (settled again for another's late fix) keeps
+        # its verdict: its plot is gated once (`_acquired` counts it once)
+        taken = scan.gated.union(scan.references)
+        dropped = {r: rec.dropped.get(r, f"reference {r}: not used") for r in taken}
+        refs = tuple(r for r in refs if r not in taken)
+        registered = {}  # (each reference's waits first: `_acquired` takes a scan once)
+        for ref_id in refs:
             at = {t_s: self.gps.at(ref_id, t_s) for t_s in dict.fromkeys(times)}  # once a time
             if any(self._waits(ref_id, r, scan, now) for r in at.values()):
                 return None
+            registered[ref_id] = at
+        for ref_id in refs:
+            at = registered[ref_id]
             regs = [at[t_s] for t_s in times]
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
             candidates, kept, failed = self._built(
@@ -597,6 +603,7 @@ class ReferenceFinder:
             )
             if result.index is not None:
                 j = result.index
+                scan.gated.add(ref_id)
                 if calibrated or self._acquired(rec, ref_id, delta[j], var_v[j]):
                     chosen[ref_id] = (ok[j], regs[ok[j]])
                     continue
@@ -633,8 +640,8 @@ class ReferenceFinder:
             plot = ReferencePlot(batch, i, ref_id)
             scan.references[ref_id] = plot
             found_plots[ref_id] = (plot, reg)
-        taken = {i - out for i, _ in chosen.values() if i >= out}
-        scan.pending.drop(taken)
+            rec.phases_s[ref_id] = plot.t_s - scan.t_s  # (`passed`)
+        scan.pending.drop({i - out for i, _ in chosen.values() if i >= out})
         return found_plots, dropped
 
     def _acquired(self, rec: SensorRecord, ref_id: str, delta: np.ndarray, var: np.ndarray) -> bool:

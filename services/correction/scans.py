@@ -164,6 +164,7 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     due_at: float  # when its next scan is due: opened_at + the radar's period (if known)
     last_at: float  # when its latest plot was filed
+    t_last_s: float = -math.inf  # the latest data time of its plots
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)  # its plot ids (those `filed`, once asked)
     filed: list[np.ndarray] = field(default_factory=list)  # plot id columns not in `seen` yet
@@ -183,6 +184,9 @@ class OpenScan:
     # the references whose plots went out as targets (dropped from it, or found among
     # `late_plots`): a reopen that uses them does not publish them again
     published: set[str] = field(default_factory=set)
+    # the references an unlabelled scan's gate found a plot of (`ReferenceFinder._gate`): a
+    # gate again (for another's late fix, its later plots) leaves them as they were
+    gated: set[str] = field(default_factory=set)
 
     def late_times(self, reference_id: str) -> list[float]:
         """The times of its plots that may be the reference's (its own plot, or in an
@@ -244,7 +248,8 @@ class SensorRecord:
     ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
     last_closed: OpenScan | None = None  # its latest closed scan, which may reopen (`reopen`)
     # per reference: its plot's arrival after its scan's first plot, in its latest scan with
-    # it (`overdue`; not in the snapshot)
+    # it (`overdue`), or in an unlabelled feed its time after that plot's (`passed`); not in
+    # the snapshot
     phases_s: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -308,6 +313,7 @@ class SensorRecord:
             due = now + period if period < math.inf else now
             scan = self.open[k] = OpenScan(k, now, float(t_s[0]), due, now)
         scan.last_at = now
+        scan.t_last_s = max(scan.t_last_s, float(t_s.max()))
         scan.filed.append(ids)
         self.counters["plots"] += n
         self.last_plot_recv_s = now
@@ -365,6 +371,16 @@ class SensorRecord:
         that comes after all settles the scan again (`_comes_late`)."""
         phase = self.phases_s.get(reference_id)
         return phase is not None and now - scan.opened_at > phase + max_wait_s
+
+    def passed(self, reference_id: str, scan: OpenScan, max_wait_s: float) -> bool:
+        """An unlabelled scan's plots have passed the reference's: one of the scan's plots is
+        `max_wait_s` later in it, on the data clock, than the reference's was in its latest
+        scan found (`phases_s`, its time after its scan's first plot's; a rotating radar that
+        stamps each plot at its detection time: the beam passed it, and a plot of it or of
+        clutter beside it is in). A radar that stamps its plots with the scan's time never
+        passes: its scans are gated at their end."""
+        phase = self.phases_s.get(reference_id)
+        return phase is not None and scan.t_last_s - scan.t_s > phase + max_wait_s
 
     def _rows(
         self,

@@ -697,3 +697,72 @@ def test_a_reference_s_plot_after_it_was_overdue_still_calibrates_its_scan():
     assert state.bearing_rad == pytest.approx(want.bearing_rad, abs=1e-12)
     four = {p.status for (scan, _), (_, p) in late.out.items() if scan == 4}
     assert four == {"bias_only", "corrected"}  # before the plot came, and after
+
+
+def test_an_unlabelled_scan_is_gated_once_its_plots_have_passed_its_reference_s():
+    """An unlabelled 12 s radar (`acquire_scans` 1, GPS on time): once the reference has been
+    found, a scan is gated as soon as one of its plots is `max_wait_s` later in it than the
+    reference's was in the scan before (T4, at 290°, 3 s after T1 at 200°), its GPS in: each
+    plot out by T4's arrival and a fix later, not at the scan's end (the base: at the next
+    scan's first plot, 12 s after the scan's first). From scan 1 the numbers are those of the
+    scans sent whole once their GPS is in."""
+    messages, plots = twelve_s_feed()
+    truth = {(p.scan, p.plot_id): p.target_id for p in plots}
+    bare = [
+        m.model_copy(update={"target_id": None}) if isinstance(m, RadarPlot) else m
+        for m in messages
+    ]
+    config = CorrectionSettings.from_scenario(scenario(PERIOD_S, 8), acquire_scans=1)
+    run = Run(engine=CorrectionEngine(config.engine_config()))
+    for m in bare:
+        run.send(m)
+    run.until(1e4)
+    assert run.refused == {}
+    whole = CorrectionEngine(config.engine_config())
+    fixes = [m for m in messages if isinstance(m, GpsFix)]
+    want = {}
+    for k in range(7):
+        scan = [m for m in bare if isinstance(m, RadarPlot) and m.scan == k]
+        end = max(p.t_s for p in scan) + 2.0
+        for f in [f for f in fixes if f.t_s <= end]:
+            whole.take_gps(f, f.t_s)
+        fixes = [f for f in fixes if f.t_s > end]
+        whole.take_scan(of_rows(RadarScanColumns, "R1", k, scan), end)
+        want.update({(p.scan, p.plot_id): p for p in whole.on_tick(end)})
+    later = {k: v for k, v in run.out.items() if k[0] >= 1}  # (the first scan: no period yet)
+    assert set(later) == {k for k in want if k[0] >= 1}
+    arrived = {(p.scan, p.plot_id): p.t_s for p in plots}
+    for key, (out_at, p) in later.items():
+        assert p.status == want[key].status
+        assert p.range_m == pytest.approx(want[key].range_m, abs=1e-9)
+        assert p.bearing_rad == pytest.approx(want[key].bearing_rad, abs=1e-12)
+        if 2 <= p.scan <= 5:
+            t4 = next(arrived[k] for k, t in truth.items() if k[0] == p.scan and t == "T4")
+            assert p.status == "corrected"
+            assert out_at <= max(arrived[key], t4 + 1.0 + TICK_S)
+
+
+def test_an_unlabelled_scan_waiting_for_one_reference_s_gps_acquires_the_other_once():
+    """Two references, unlabelled (`acquire_scans` 3), T5's GPS 10 s late: the first scan,
+    settled without a reference, is settled again for T5's late fix, its plots gated again.
+    T1's plot of it, gated already, counts once towards T1's acquisition: the first
+    calibration is scan 2's (before, the second gate counted it again: scan 1 calibrated from
+    two scans' plots)."""
+    s = with_targets([{"id": "T5", "reference": True, "start_m": at(110.0, 45_000.0)}])
+    s = s.model_copy(update={"targets": [t for t in s.targets if t.id != "T3"]})
+    arrivals: list[tuple[float, RadarPlot | GpsFix]] = []
+    for m in rotating(feed(s, seed=11), PERIOD_S):
+        if isinstance(m, RadarPlot) and m.scan < 7:
+            arrivals.append((m.t_s, m.model_copy(update={"target_id": None})))
+        elif isinstance(m, GpsFix):
+            arrivals.append((m.t_s + (10.0 if m.target_id == "T5" else 0.0), m))
+    arrivals.sort(key=lambda e: e[0])
+    config = CorrectionSettings.from_scenario(s, acquire_scans=3)
+    run = Run(engine=CorrectionEngine(config.engine_config()))
+    for now, m in arrivals:
+        run.send(m, now)
+    run.until(1e4)
+    assert run.refused == {}
+    calibrated = sorted({k for (k, _), (_, p) in run.out.items() if p.status != "uncorrected"})
+    assert calibrated[0] == 2
+    assert run.engine.bias_state("R1").samples == 5  # scans 2-6
