@@ -313,7 +313,7 @@ class SensorRecord:
             due = now + period if period < math.inf else now
             scan = self.open[k] = OpenScan(k, now, float(t_s[0]), due, now)
         scan.last_at = now
-        scan.t_last_s = max(scan.t_last_s, float(t_s.max()))
+        scan.t_last_s = max(scan.t_last_s, float(t_s[0] if n == 1 else t_s.max()))
         scan.filed.append(ids)
         self.counters["plots"] += n
         self.last_plot_recv_s = now
