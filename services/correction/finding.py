@@ -224,12 +224,12 @@ class ReferenceFinder:
         out `bias_only` at once, and a fix that comes after all still calibrates the scan
         (`CorrectionEngine.take_gps`). (The base asked whether it had stopped before the scan
         opened: a dropout's first scan held its targets till its time-out, a 12 s radar's 10-12
-        s.)"""
-        return (
-            reg.verdict in (Verdict.WAIT, Verdict.STALE)
-            and not scan.timed_out
-            and not self.gps.silent(ref_id, now)
+        s.) A GPS whose fixes come further apart than `max_gps_age_s` (`GpsIntake.sparse`) is
+        not waited for in its gaps: none fills them."""
+        late = reg.verdict is Verdict.WAIT or (
+            reg.verdict is Verdict.STALE and not self.gps.sparse(ref_id)
         )
+        return late and not scan.timed_out and not self.gps.silent(ref_id, now)
 
     def _built(
         self,

@@ -9,6 +9,7 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from typing import TYPE_CHECKING
@@ -24,6 +25,7 @@ from errxfer.services.core.registration import Added, Fix, GpsHistory, Registere
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
 
+log = logging.getLogger(__name__)
 GAPS = 10  # a reference's recent gaps between fixes that tell its GPS's pace (`silent`)
 
 
@@ -78,6 +80,7 @@ class GpsIntake:
         self.last_recv_s: dict[str, float] = {}  # when each reference's latest fix came
         # each reference's recent gaps between two fixes' arrivals (`silent`)
         self.gaps_s: dict[str, deque[float]] = {}
+        self._said_sparse: set[str] = set()  # the references said `sparse`, until they are not
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = cal.needs_rates
@@ -112,6 +115,13 @@ class GpsIntake:
         gaps = self.gaps_s.get(reference_id, ())
         quiet = max([self.config.max_gps_age_s, *gaps]) + self.config.max_wait_s
         return at_s - last > quiet
+
+    def sparse(self, reference_id: str) -> bool:
+        """The reference's fixes have come further apart than `max_gps_age_s`, each of its
+        last `GAPS` (a GPS slower than the configuration allows, not a dropout): no plot
+        between two of them registers (`STALE`), and no fix out of order will fill the gap."""
+        gaps = self.gaps_s.get(reference_id, ())
+        return len(gaps) == GAPS and min(gaps) > self.config.max_gps_age_s
 
     @property
     def references(self) -> tuple[str, ...]:
@@ -164,6 +174,16 @@ class GpsIntake:
         if last is not None:
             self.gaps_s.setdefault(fix.target_id, deque(maxlen=GAPS)).append(max(now - last, 0.0))
         self.last_recv_s[fix.target_id] = now
+        if self.sparse(fix.target_id) != (fix.target_id in self._said_sparse):
+            self._said_sparse ^= {fix.target_id}
+            if fix.target_id in self._said_sparse:
+                log.warning(
+                    "reference %s: its fixes come %.1f s or more apart, beyond max_gps_age_s"
+                    " %.1f s: no plot between two of them can be registered (--max-gps-age)",
+                    fix.target_id,
+                    min(self.gaps_s[fix.target_id]),
+                    self.config.max_gps_age_s,
+                )
         self.histories.setdefault(fix.target_id, history)
         self.sources.setdefault(fix.target_id, source)
         if admission.index != 0 and len(source.epochs) > 1:

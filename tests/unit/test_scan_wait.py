@@ -766,3 +766,35 @@ def test_an_unlabelled_scan_waiting_for_one_reference_s_gps_acquires_the_other_o
     calibrated = sorted({k for (k, _), (_, p) in run.out.items() if p.status != "uncorrected"})
     assert calibrated[0] == 2
     assert run.engine.bias_state("R1").samples == 5  # scans 2-6
+
+
+def test_a_gps_slower_than_its_max_age_is_said_and_not_waited_for_in_its_gaps(
+    caplog: pytest.LogCaptureFixture,
+):
+    """GPS at 0.2 Hz with `max_gps_age_s` 1 s (the default): no plot between two fixes can be
+    registered (`STALE`), and no fix will fill the gap. It is said once (a warning naming
+    `--max-gps-age`), and a scan waits for its reference's next fix only (the base waited for
+    the gap to fill till the time-out: 9-12 s a plot); every plot `uncorrected`, saying why
+    (the radar's 7 scans)."""
+    s = scenario(PERIOD_S, 8)
+    s = s.model_copy(update={"feed": s.feed.model_copy(update={"gps_rate_hz": 0.2})})
+    run = Run(engine=CorrectionEngine(CorrectionSettings.from_scenario(s).engine_config()))
+    messages = [
+        m
+        for m in rotating(feed(s, seed=11), PERIOD_S)
+        if not (isinstance(m, RadarPlot) and m.scan == 7)
+    ]
+    with caplog.at_level("WARNING"):
+        for m in messages:
+            run.send(m)
+        run.until(1e4)
+    said = [r for r in caplog.records if "--max-gps-age" in r.getMessage()]
+    assert len(said) == 1
+    fixes = sorted(m.t_s for m in messages if isinstance(m, GpsFix))
+    ref_at = {m.scan: m.t_s for m in messages if isinstance(m, RadarPlot) and m.target_id == "T1"}
+    for (scan, _), (out_at, p) in run.out.items():
+        assert p.status == "uncorrected"
+        if scan >= 4:  # (10 gaps in, 50 s: its pace known)
+            assert "from the plot (max 1.0 s)" in str(p.reason)
+            next_fix = min(t for t in fixes if t > ref_at[scan])  # the reference's plot's
+            assert out_at <= max(p.t_s, next_fix) + TICK_S
