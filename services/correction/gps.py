@@ -123,6 +123,21 @@ class GpsIntake:
         gaps = self.gaps_s.get(reference_id, ())
         return len(gaps) == GAPS and min(gaps) > self.config.max_gps_age_s
 
+    def _say_sparse(self, reference_id: str) -> None:
+        """A warning once the reference's GPS has become `sparse`, and again only after it has
+        come back within `max_gps_age_s`."""
+        if self.sparse(reference_id) == (reference_id in self._said_sparse):
+            return
+        self._said_sparse ^= {reference_id}
+        if reference_id in self._said_sparse:
+            log.warning(
+                "reference %s: its fixes come %.1f s or more apart, beyond max_gps_age_s %.1f s:"
+                " no plot between two of them can be registered (--max-gps-age)",
+                reference_id,
+                min(self.gaps_s[reference_id]),
+                self.config.max_gps_age_s,
+            )
+
     @property
     def references(self) -> tuple[str, ...]:
         """The configured references, then (`auto_references`) every other target whose GPS
@@ -171,19 +186,13 @@ class GpsIntake:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
         last = self.last_recv_s.get(fix.target_id)
-        if last is not None:
-            self.gaps_s.setdefault(fix.target_id, deque(maxlen=GAPS)).append(max(now - last, 0.0))
         self.last_recv_s[fix.target_id] = now
-        if self.sparse(fix.target_id) != (fix.target_id in self._said_sparse):
-            self._said_sparse ^= {fix.target_id}
-            if fix.target_id in self._said_sparse:
-                log.warning(
-                    "reference %s: its fixes come %.1f s or more apart, beyond max_gps_age_s"
-                    " %.1f s: no plot between two of them can be registered (--max-gps-age)",
-                    fix.target_id,
-                    min(self.gaps_s[fix.target_id]),
-                    self.config.max_gps_age_s,
-                )
+        if last is not None:
+            gap = max(now - last, 0.0)
+            self.gaps_s.setdefault(fix.target_id, deque(maxlen=GAPS)).append(gap)
+            # (`sparse` changes only with a gap beyond max_gps_age_s, or back within it)
+            if (gap > self.config.max_gps_age_s) != (fix.target_id in self._said_sparse):
+                self._say_sparse(fix.target_id)
         self.histories.setdefault(fix.target_id, history)
         self.sources.setdefault(fix.target_id, source)
         if admission.index != 0 and len(source.epochs) > 1:
