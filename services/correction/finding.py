@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from errxfer.schemas.codec import Refused
+from errxfer.schemas.columns import concat
 from errxfer.schemas.messages import RadarPlot
 from errxfer.services.core.association import clearly_nearest, gate_threshold, mahalanobis2
 from errxfer.services.core.correction import at_reference
@@ -139,12 +140,11 @@ class ReferenceFinder:
             n: np.square(per_channel(config.gate_prior_sigma, n)) for n in (2, 3)
         }
 
-    def find(self, rec: SensorRecord, scan: OpenScan) -> Found | None:
+    def find(self, rec: SensorRecord, scan: OpenScan, now: float) -> Found | None:
         """The scan's references, or the reason it has none; None while it should wait for more
-        data (a reference's plot or GPS, or the rest of an unlabelled scan)."""
-        candidates = (
-            self._labelled(scan) if scan.references or scan.labelled else self._gate(rec, scan)
-        )
+        data (a reference's plot or GPS, or the rest of an unlabelled scan) at `now` (the
+        service's clock)."""
+        candidates = self._labelled(rec, scan, now) if scan.labelled else self._gate(rec, scan, now)
         if candidates is None:
             return None
         plots, dropped = candidates
@@ -183,17 +183,21 @@ class ReferenceFinder:
         return Found(t_s, reason, tuple(used), dropped, tuple(refused), refs, error)
 
     def _labelled(
-        self, scan: OpenScan
+        self, rec: SensorRecord, scan: OpenScan, now: float
     ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references' plots of a labelled scan with their GPS registered, and the ones
         without; None to wait (a configured reference's plot may still come, or a reference's
         GPS). A reference taken as it came (`auto_references`) is used when its plot is in the
         scan, and not missed when it is not; with them the scan is settled at its end (any
-        target may still bring a reference's plot)."""
-        refs = self.config.references
+        target may still bring a reference's plot). A configured reference's plot is waited for
+        till the scan's end, or till it is `overdue` (a rotating radar's beam passed it: Pd < 1,
+        or a reference landed whose GPS goes on; the base held every target of such a scan of a
+        12 s radar till the next scan's first plot)."""
+        refs, wait = self.config.references, self.config.max_wait_s
         settled = scan.complete or scan.timed_out
         if not settled and (
-            self.config.auto_references or any(r not in scan.references for r in refs)
+            self.config.auto_references
+            or any(r not in scan.references and not rec.overdue(r, scan, now, wait) for r in refs)
         ):
             return None
         plots: dict[str, tuple[ReferencePlot, Registered]] = {}
@@ -203,7 +207,7 @@ class ReferenceFinder:
         }
         for ref_id, plot in found.items():
             reg = self.gps.at(ref_id, plot.t_s)
-            if self._waits(ref_id, reg, scan):
+            if self._waits(ref_id, reg, scan, now):
                 return None
             if reg.verdict is Verdict.OK:
                 plots[ref_id] = (plot, reg)
@@ -211,17 +215,21 @@ class ReferenceFinder:
                 dropped[ref_id] = f"reference {ref_id}: {reg.detail}"
         return plots, dropped
 
-    def _waits(self, ref_id: str, reg: Registered, scan: OpenScan) -> bool:
+    def _waits(self, ref_id: str, reg: Registered, scan: OpenScan, now: float) -> bool:
         """Whether the scan waits for a later fix of the reference: while its GPS has none after
         the plot yet (or none within `max_gps_age_s` of it, `STALE`: a fix out of order may
-        fill the gap), the scan has not timed out, and its GPS has not stopped before the scan
-        opened (`GpsIntake.silent`: a reference whose GPS went quiet does not hold up every
-        scan for `max_wait_s`; it is dropped from them at once, with the reason)."""
-        return (
-            reg.verdict in (Verdict.WAIT, Verdict.STALE)
-            and not scan.timed_out
-            and not self.gps.silent(ref_id, scan.opened_at)
+        fill the gap), the scan has not timed out, and its GPS has not stopped (`GpsIntake.silent`
+        now: quiet for longer than its recent gaps allow, a dropout). A reference in a dropout
+        holds up no scan till its time-out: it is dropped from it with the reason, its plots go
+        out `bias_only` at once, and a fix that comes after all still calibrates the scan
+        (`CorrectionEngine.take_gps`). (The base asked whether it had stopped before the scan
+        opened: a dropout's first scan held its targets till its time-out, a 12 s radar's 10-12
+        s.) A GPS whose fixes come further apart than `max_gps_age_s` (`GpsIntake.sparse`) is
+        not waited for in its gaps: none fills them."""
+        late = reg.verdict is Verdict.WAIT or (
+            reg.verdict is Verdict.STALE and not self.gps.sparse(ref_id)
         )
+        return late and not scan.timed_out and not self.gps.silent(ref_id, now)
 
     def _built(
         self,
@@ -517,7 +525,7 @@ class ReferenceFinder:
         return held
 
     def _gate(
-        self, rec: SensorRecord, scan: OpenScan
+        self, rec: SensorRecord, scan: OpenScan, now: float
     ) -> tuple[dict[str, tuple[ReferencePlot, Registered]], dict[str, str]] | None:
         """The references among an unlabelled scan's plots (taken out of its pending plots and
         labelled), and why the others have none; None to wait for GPS.
@@ -533,24 +541,41 @@ class ReferenceFinder:
         `acquire_scans` scans have given one whose errors agree (`_acquired`): the first gate is
         wide, and a bias beyond its prior leaves the reference out of it while a clutter plot
         may be alone in it. The reference's GPS is registered once to each distinct plot time
-        (a feed that stamps its plots with the scan's time needs one registration a scan)."""
-        if not (scan.complete or scan.timed_out):
+        (a feed that stamps its plots with the scan's time needs one registration a scan).
+
+        A scan that timed out while the reference's GPS had not registered some of its plots
+        (no fix after them yet) and none registered is in its gate drops it for that reason,
+        not as gated out: its plot may be one of those, and the scan's plots, gone out as
+        targets, are gated again with them (`late_plots`, first) when the fix comes."""
+        refs, wait = self.config.references, self.config.max_wait_s
+        passed = not self.config.auto_references and all(rec.passed(r, scan, wait) for r in refs)
+        if not (scan.complete or scan.timed_out or passed):
             return None
-        plots = scan.pending
-        if not plots:
+        late, scan.late_plots = scan.late_plots, None
+        if not (scan.pending or late):
             reason = f"scan {scan.scan} has no plots to gate"
             return {}, {r: reason for r in self.config.references}
         cal = self.config.transfer.calibrator
         calibrated = cal.count(rec.state.calibration) > 0
-        batch = plots.columns()
+        parts = [b for b in (late, scan.pending.columns() if scan.pending else None) if b]
+        batch = parts[0] if len(parts) == 1 else concat(parts)
+        out = 0 if late is None else len(late)  # its first rows went out already (`late_plots`)
         times = batch.data["t_s"].tolist()
         z, sigma = plot_arrays(batch, rec.channels)
         chosen: dict[str, tuple[int, Registered]] = {}
-        dropped: dict[str, str] = {}
-        for ref_id in self.config.references:
+        # a reference found in the scan already (settled again for another's late fix) keeps
+        # its verdict: its plot is gated once (`_acquired` counts it once)
+        taken = scan.gated.union(scan.references)
+        dropped = {r: rec.dropped.get(r, f"reference {r}: not used") for r in taken}
+        refs = tuple(r for r in refs if r not in taken)
+        registered = {}  # (each reference's waits first: `_acquired` takes a scan once)
+        for ref_id in refs:
             at = {t_s: self.gps.at(ref_id, t_s) for t_s in dict.fromkeys(times)}  # once a time
-            if any(self._waits(ref_id, r, scan) for r in at.values()):
+            if any(self._waits(ref_id, r, scan, now) for r in at.values()):
                 return None
+            registered[ref_id] = at
+        for ref_id in refs:
+            at = registered[ref_id]
             regs = [at[t_s] for t_s in times]
             ok = [i for i, r in enumerate(regs) if r.verdict is Verdict.OK]
             candidates, kept, failed = self._built(
@@ -578,6 +603,7 @@ class ReferenceFinder:
             )
             if result.index is not None:
                 j = result.index
+                scan.gated.add(ref_id)
                 if calibrated or self._acquired(rec, ref_id, delta[j], var_v[j]):
                     chosen[ref_id] = (ok[j], regs[ok[j]])
                     continue
@@ -587,6 +613,10 @@ class ReferenceFinder:
                     f" {self.config.acquire_scans} scans it needs agree"
                 )
                 rec.counters["reference_acquiring"] += 1
+                continue
+            waiting = [r for r in regs if r.verdict in (Verdict.WAIT, Verdict.STALE)]
+            if waiting and not result.in_gate:  # its plot may be one not registered yet
+                dropped[ref_id] = f"reference {ref_id}: {waiting[0].detail}"
                 continue
             what = "ambiguous" if result.in_gate > 1 else "gated out"
             dropped[ref_id] = (
@@ -605,11 +635,13 @@ class ReferenceFinder:
             del chosen[ref_id]
         found_plots = {}
         for ref_id, (i, reg) in chosen.items():
+            if i < out:
+                scan.published.add(ref_id)
             plot = ReferencePlot(batch, i, ref_id)
             scan.references[ref_id] = plot
             found_plots[ref_id] = (plot, reg)
-        taken = {i for i, _ in chosen.values()}
-        scan.pending.drop(taken)
+            rec.phases_s[ref_id] = plot.t_s - scan.t_s  # (`passed`)
+        scan.pending.drop({i - out for i, _ in chosen.values() if i >= out})
         return found_plots, dropped
 
     def _acquired(self, rec: SensorRecord, ref_id: str, delta: np.ndarray, var: np.ndarray) -> bool:

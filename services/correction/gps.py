@@ -9,7 +9,9 @@ epochs (a confirmed clock change or relocation), the fixes of the other epoch le
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import deque
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -22,6 +24,9 @@ from errxfer.services.core.registration import Added, Fix, GpsHistory, Registere
 
 if TYPE_CHECKING:
     from errxfer.services.correction.engine import EngineConfig
+
+log = logging.getLogger(__name__)
+GAPS = 10  # a reference's recent gaps between fixes that tell its GPS's pace (`silent`)
 
 
 def at_site(
@@ -73,6 +78,9 @@ class GpsIntake:
         }
         self.sources: dict[str, Source] = {r: Source() for r in config.references}
         self.last_recv_s: dict[str, float] = {}  # when each reference's latest fix came
+        # each reference's recent gaps between two fixes' arrivals (`silent`)
+        self.gaps_s: dict[str, deque[float]] = {}
+        self._said_sparse: set[str] = set()  # the references said `sparse`, until they are not
         cal = config.transfer.calibrator
         # the reference's rates (from its GPS velocity) enter only a time offset's Jacobian
         self._rates = cal.needs_rates
@@ -93,14 +101,42 @@ class GpsIntake:
         return reg._replace(position_m=position, v_mps=reg.v_mps if self._rates else None)
 
     def silent(self, reference_id: str, at_s: float) -> bool:
-        """The reference's GPS has stopped: a fix of it came once, but none in the
-        `max_gps_age_s + max_wait_s` before `at_s` (on the service's clock). A feed that keeps
-        up with its plots, however late, brings a fix at least every `max_gps_age_s` (or its
-        plots could not be registered); one that has never sent is waited for (it may start
-        after its radar)."""
+        """The reference's GPS has stopped (a dropout): a fix of it came once, but none in the
+        g + `max_wait_s` before `at_s` (on the service's clock), g the longest of its recent
+        gaps between two fixes' arrivals (`GAPS` of them) or `max_gps_age_s` if longer. A feed
+        that keeps up with its plots, however late, brings a fix at least every
+        `max_gps_age_s` (or its plots could not be registered), and every g at the pace it has
+        shown (a feed that sends its fixes in bursts too); one that has never sent is waited
+        for (it may start after its radar). A dropout's own gap is learned too, and leaves the
+        window after `GAPS` fixes: a second dropout right after it is waited for longer."""
         last = self.last_recv_s.get(reference_id)
-        quiet = self.config.max_gps_age_s + self.config.max_wait_s
-        return last is not None and at_s - last > quiet
+        if last is None:
+            return False
+        gaps = self.gaps_s.get(reference_id, ())
+        quiet = max([self.config.max_gps_age_s, *gaps]) + self.config.max_wait_s
+        return at_s - last > quiet
+
+    def sparse(self, reference_id: str) -> bool:
+        """The reference's fixes have come further apart than `max_gps_age_s`, each of its
+        last `GAPS` (a GPS slower than the configuration allows, not a dropout): no plot
+        between two of them registers (`STALE`), and no fix out of order will fill the gap."""
+        gaps = self.gaps_s.get(reference_id, ())
+        return len(gaps) == GAPS and min(gaps) > self.config.max_gps_age_s
+
+    def _say_sparse(self, reference_id: str) -> None:
+        """A warning once the reference's GPS has become `sparse`, and again only after it has
+        come back within `max_gps_age_s`."""
+        if self.sparse(reference_id) == (reference_id in self._said_sparse):
+            return
+        self._said_sparse ^= {reference_id}
+        if reference_id in self._said_sparse:
+            log.warning(
+                "reference %s: its fixes come %.1f s or more apart, beyond max_gps_age_s %.1f s:"
+                " no plot between two of them can be registered (--max-gps-age)",
+                reference_id,
+                min(self.gaps_s[reference_id]),
+                self.config.max_gps_age_s,
+            )
 
     @property
     def references(self) -> tuple[str, ...]:
@@ -149,7 +185,14 @@ class GpsIntake:
         if added is Added.TOO_OLD:
             raise Refused("out_of_order", f"GPS fix at {fix.t_s} s is older than the history kept")
         source.commit(admission)
+        last = self.last_recv_s.get(fix.target_id)
         self.last_recv_s[fix.target_id] = now
+        if last is not None:
+            gap = max(now - last, 0.0)
+            self.gaps_s.setdefault(fix.target_id, deque(maxlen=GAPS)).append(gap)
+            # (`sparse` changes only with a gap beyond max_gps_age_s, or back within it)
+            if (gap > self.config.max_gps_age_s) != (fix.target_id in self._said_sparse):
+                self._say_sparse(fix.target_id)
         self.histories.setdefault(fix.target_id, history)
         self.sources.setdefault(fix.target_id, source)
         if admission.index != 0 and len(source.epochs) > 1:

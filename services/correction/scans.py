@@ -24,6 +24,9 @@ a second in, and refused the rest of each as `late`. Once a later scan
 began, no plot of it is due any more: it waits `max_wait_s` after its last (a 1 s radar's scan
 of plots stamped and sent at the scan's time, after its first, as before). A feed that stops
 has its last scan time out `max_wait_s` after its due time (or its last plot, if later).
+A labelled scan is settled once every reference's plot is in it, or at its end; a reference
+whose plot is `overdue` (`max_wait_s` past the point of the scan where it came in its latest
+scan with it) holds it no longer, and a plot of it that comes after all settles it again.
 Scans are settled in order, the oldest first, and close in order: a scan closes once it is
 settled and complete (or timed out) and no earlier scan is open, so that a scan number ahead
 of the others (forged, or a plot early) never closes before them, which would make their plots
@@ -34,9 +37,12 @@ more than `max_wait_s` apart, no period known yet), a radar that slowed, a secto
 back late; or the reference's GPS came later than `max_wait_s` behind its plot. So the latest
 closed scan opens again (`SensorRecord.reopen`, counted `scans_reopened`) for a plot of it while
 no later scan has begun, and for its reference's fix that registers the plot while no later
-scan is calibrated (the state's samples go in scan order); what it held went out, and what
-comes now is filed in it and settled (a plot is never lost to a wrong guess; a late fix still
-calibrates the radar for the scans after).
+scan is calibrated (the state's samples go in scan order), once no other reference it timed out
+for still waits; what it held went out, and what comes now is filed in it and settled (a plot
+is never lost to a wrong guess; a late fix still calibrates the radar for the scans after). An
+unlabelled scan keeps its plots for that (`late_plots`: the reference's may be one its GPS had
+not registered), gated when the fix comes; a reference plot that went out as a target is used
+then, not published again (`published`).
 
 Plots are filed as columns (`Columns` of `RadarScanColumns`): a scan that came as one message is
 one batch, a plot that came alone a batch of one row, and both take the same way. A batch is
@@ -159,6 +165,7 @@ class OpenScan:
     t_s: float  # the data time of its first plot
     due_at: float  # when its next scan is due: opened_at + the radar's period (if known)
     last_at: float  # when its latest plot was filed
+    t_last_s: float = -math.inf  # the latest data time of its plots
     pending: Plots = field(default_factory=Plots)
     seen: set[int] = field(default_factory=set)  # its plot ids (those `filed`, once asked)
     filed: list[np.ndarray] = field(default_factory=list)  # plot id columns not in `seen` yet
@@ -172,6 +179,25 @@ class OpenScan:
     # the references whose GPS it timed out waiting for (no fix after their plots, or none
     # near them: a fix out of order may fill the gap), unused
     gps_late: tuple[str, ...] = ()
+    # an unlabelled scan's plots that went out while the GPS of a `gps_late` reference had not
+    # registered them all: one of them may be its plot, gated when the fix comes (`reopen`)
+    late_plots: Columns | None = None
+    # the references whose plots went out as targets (dropped from it, or found among
+    # `late_plots`): a reopen that uses them does not publish them again
+    published: set[str] = field(default_factory=set)
+    # the references an unlabelled scan's gate found a plot of (`ReferenceFinder._gate`): a
+    # gate again (for another's late fix, its later plots) leaves them as they were
+    gated: set[str] = field(default_factory=set)
+
+    def late_times(self, reference_id: str) -> list[float]:
+        """The times of its plots that may be the reference's (its own plot, or in an
+        unlabelled scan every plot: `late_plots`) if it stopped waiting for the reference's
+        GPS (`gps_late`), for a fix that registers them to settle it again; none otherwise."""
+        if reference_id not in self.gps_late:
+            return []
+        if self.late_plots is not None:
+            return self.late_plots.data["t_s"].tolist()
+        return [self.references[reference_id].t_s]
 
     def repeats(self, ids: list[int]) -> bool:
         """Whether one of these plot ids is in the scan already. The ids filed are put in
@@ -223,6 +249,10 @@ class SensorRecord:
     ordinal: int = 0  # its place in the engine's table, the order a tick settles sensors in
     last_closed: OpenScan | None = None  # its latest closed scan, which may reopen (`reopen`)
     altitude: AltitudeState | None = None  # its Mode C offset (`core.altitude`; not in snapshot)
+    # per reference: its plot's arrival after its scan's first plot, in its latest scan with
+    # it (`overdue`), or in an unlabelled feed its time after that plot's (`passed`); not in
+    # the snapshot
+    phases_s: dict[str, float] = field(default_factory=dict)
 
     @property
     def next_scan(self) -> int:
@@ -253,8 +283,10 @@ class SensorRecord:
                 sample = Sample(float(t_s[0]), now, batch.scan)
                 admission = source.admit(sample, bounds, self.next_scan)
             k = source.scan_of(admission)
-            scan = self.open.get(k) if k > self.closed_through else self._reopenable(k)
-            if k <= self.closed_through and scan is None:
+            scan = self.open.get(k)  # (a closed scan open again, `reopen`, too)
+            if scan is None and k <= self.closed_through:
+                scan = self._reopenable(k)
+            if scan is None and k <= self.closed_through:
                 raise Refused(
                     "late",
                     f"scan {batch.scan} of {batch.sensor_id} is closed"
@@ -283,6 +315,7 @@ class SensorRecord:
             due = now + period if period < math.inf else now
             scan = self.open[k] = OpenScan(k, now, float(t_s[0]), due, now)
         scan.last_at = now
+        scan.t_last_s = max(scan.t_last_s, float(t_s[0] if n == 1 else t_s.max()))
         scan.filed.append(ids)
         self.counters["plots"] += n
         self.last_plot_recv_s = now
@@ -292,8 +325,13 @@ class SensorRecord:
             names = set(labels)
             names.discard(None)
             scan.labelled |= bool(names)
+            if scan.calibration is not None and names and self._comes_late(scan, names, references):
+                scan.calibration, scan.transfer = None, None  # settled again, with it
             if scan.calibration is None and names:
+                known = len(scan.references)
                 batch = self._take_references(scan, batch, labels, names, references)
+                for ref_id in list(scan.references)[known:]:
+                    self.phases_s[ref_id] = now - scan.opened_at
         scan.pending.add(batch)
         return {k}, []
 
@@ -317,6 +355,34 @@ class SensorRecord:
             assert t is not None
             scan.references[t] = ReferencePlot(batch, i, t)
         return Plots.without(batch, rows)
+
+    def _comes_late(self, scan: OpenScan, names: set[str], references: Collection[str]) -> bool:
+        """A configured reference's plot comes into a scan settled without a reference (it was
+        `overdue`, or missing at the scan's end), no later scan calibrated with one yet (the
+        state's samples go in scan order): the scan is settled again, with it; what went out
+        went out `bias_only`."""
+        if scan.reference_ids or not names.intersection(references).difference(scan.references):
+            return False
+        return not any(s.reference_ids for k, s in self.open.items() if k > scan.scan)
+
+    def overdue(self, reference_id: str, scan: OpenScan, now: float, max_wait_s: float) -> bool:
+        """The reference's plot is not coming in this open scan, by `now`: `max_wait_s` past
+        its arrival after its scan's first plot in its latest scan with it (`phases_s`: a
+        rotating radar passes a reference at the same point of each scan, its azimuth moving
+        little from one scan to the next). Unknown before its first plot: waited for. A plot
+        that comes after all settles the scan again (`_comes_late`)."""
+        phase = self.phases_s.get(reference_id)
+        return phase is not None and now - scan.opened_at > phase + max_wait_s
+
+    def passed(self, reference_id: str, scan: OpenScan, max_wait_s: float) -> bool:
+        """An unlabelled scan's plots have passed the reference's: one of the scan's plots is
+        `max_wait_s` later in it, on the data clock, than the reference's was in its latest
+        scan found (`phases_s`, its time after its scan's first plot's; a rotating radar that
+        stamps each plot at its detection time: the beam passed it, and a plot of it or of
+        clutter beside it is in). A radar that stamps its plots with the scan's time never
+        passes: its scans are gated at their end."""
+        phase = self.phases_s.get(reference_id)
+        return phase is not None and scan.t_last_s - scan.t_s > phase + max_wait_s
 
     def _rows(
         self,
@@ -347,7 +413,7 @@ class SensorRecord:
 
     def reopen(self, scan: OpenScan) -> None:
         """The latest closed scan open again, for a plot of it (`_reopenable`) or its
-        reference's GPS (`late_reference`) that came after it timed out. A plot's radar was not done
+        reference's GPS (`late_times`) that came after it timed out. A plot's radar was not done
         with it: a rotating radar's first scan (no period known, it timed out `max_wait_s`
         after its latest plot, in the gap between two targets), a scan when the radar slows
         (its period, 4 s, waited for, then 12 s taken), a sector scan that comes back
@@ -358,23 +424,27 @@ class SensorRecord:
         first settling (`calibrate` with no reference changes none). It times out as before,
         `max_wait_s` after its latest plot (its due time passed): no scan is held for ever, and
         it closes before the later scans open (their numbers are higher)."""
-        assert scan is self.last_closed
-        if not scan.reference_ids and scan.labelled:
+        if not scan.reference_ids and (scan.labelled or scan.late_plots is not None):
             scan.calibration, scan.transfer = None, None
         scan.timed_out, scan.gps_late = False, ()
-        self.open[scan.scan] = scan
-        self.counters["scans_reopened"] += 1
+        if scan.scan not in self.open:
+            assert scan is self.last_closed
+            self.open[scan.scan] = scan
+            self.counters["scans_reopened"] += 1
 
-    def late_reference(self, reference_id: str) -> ReferencePlot | None:
-        """The reference's plot in the latest closed scan, if that scan timed out waiting for
-        the reference's GPS (`gps_late`) and no later scan is calibrated yet (the state's
-        samples go in scan order), for a fix that now registers it to reopen it (`reopen`)."""
-        scan = self.last_closed
-        if scan is None or reference_id not in scan.gps_late:
-            return None
-        if any(s.calibration is not None for s in self.open.values()):
-            return None
-        return scan.references[reference_id]
+    def late_scan(self) -> OpenScan | None:
+        """The scan a reference's late fix may still calibrate (`reopen`): the earliest of the
+        latest closed scan and the open ones that stopped waiting for a reference's GPS
+        (`gps_late`), unless a later one is calibrated with a reference (the state's samples
+        go in scan order); or None."""
+        closed = self.last_closed
+        scans = [] if closed is None or closed.scan in self.open else [closed]
+        scans += [self.open[k] for k in sorted(self.open)]
+        for i, scan in enumerate(scans):
+            if scan.gps_late:
+                later = scans[i + 1 :]
+                return None if any(s.reference_ids for s in later) else scan
+        return None
 
     def waiting(self) -> bool:
         """Some plot waits for its scan's calibration."""
