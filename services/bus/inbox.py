@@ -163,14 +163,14 @@ class Inbox:
         with `linger`, once one is there and fewer than `most`, others may join it until the
         oldest has waited `linger` seconds since its arrival (its stamp; one sleep, not a
         wake-up per sample): fewer, larger batches downstream, and no sample held back for
-        company longer than `linger`, however long it already waited for the caller. It waits
+        company longer than `linger`, however long it already waited for the caller. It holds
         only when company is coming: when the samples there came, since the last take, at
-        least one per the time it would wait (a burst, a backlog). A sample alone in a take's
-        time or more is taken at once: at a steady 2,000 samples/s, 0.5 ms apart, and a pass
-        of 0.3 ms, a sample held as long as the pass found none, and its wait was added to
-        every sample's latency. (The rate is read after the wait for the first: samples that
-        came during the caller's pass are in only once it waits, their drain held off by the
-        GIL.)"""
+        least one per the time it would hold (a burst, a backlog). Slower, they are taken at
+        once (a sample alone since the last take always is): at a steady 2,000 samples/s,
+        0.5 ms apart, a hold as long as a 0.3 ms pass never found company, and added its length
+        and a timer's wake-up to every sample's latency. (The rate is read after the wait for
+        the first: samples that came during the caller's pass are in only once it waits, their
+        drain held off by the GIL meanwhile.)"""
         with self._cond:
             if not self._size:
                 self._cond.wait(timeout)
