@@ -97,7 +97,6 @@ class Inbox:
         self._shed: Counter[str] = Counter()  # per key, since the last `take_shed`
         self.dropped = 0
         self.accepted = 0
-        self._taken = -math.inf  # when `get_many` last took samples (the service's clock)
 
     def put(self, item: Received) -> None:
         """Queue a sample under its key, never waiting; when full, the longest queue sheds."""
@@ -208,23 +207,13 @@ class Inbox:
         with `linger`, once one is there and fewer than `most`, others may join it until the
         oldest has waited `linger` seconds since its arrival (its stamp; one sleep, not a
         wake-up per sample): fewer, larger batches downstream, and no sample held back for
-        company longer than `linger`, however long it already waited for the caller. It holds
-        only when company is coming: when the samples there came, since the last take, at
-        least one per the time it would hold (a burst, a backlog). Slower, they are taken at
-        once (a sample alone since the last take always is): at a steady 2,000 samples/s,
-        0.5 ms apart, a hold as long as a 0.3 ms pass never found company, and added its length
-        and a timer's wake-up to every sample's latency. (The rate is read after the wait for
-        the first: samples that came during the caller's pass are in only once it waits, their
-        drain held off by the GIL meanwhile.)"""
+        company longer than `linger`, however long it already waited for the caller."""
         with self._cond:
             if not self._size:
                 self._cond.wait(timeout)
-            now = clock.now()
             short = 0 < self._size < most
             # the oldest first's stamp (a stale one, left by a `ring` drop, is older: less wait)
-            hold = min(linger, linger - (now - self._heads[0][0])) if short else 0.0
-            if hold * self._size < now - self._taken:  # fewer than one a hold: none coming
-                hold = 0.0
+            hold = min(linger, linger - (clock.now() - self._heads[0][0])) if short else 0.0
         if hold > 0:
             time.sleep(hold)
         items: list[Received] = []
@@ -256,8 +245,6 @@ class Inbox:
                     if self._stamps[key] < items[-1].t_recv:  # caught up with the clock
                         del self._stamps[key]
                 self._resized(key, was)
-            if items:
-                self._taken = clock.now()
         return items
 
     def take_shed(self) -> dict[str, int]:

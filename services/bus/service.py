@@ -43,10 +43,9 @@ class Service(ABC):
     batch_max: ClassVar[int] = 256  # samples taken per loop: what is queued, never waited for
     outputs: ClassVar[Literal["block", "drop"]] = "drop"  # a slow consumer never slows a service
     # once a sample is in, let more join it (`Inbox.get_many`) until it has waited as long as
-    # the last pass took, at most this long, when they come faster than one in that time: a
-    # pass's fixed cost (a tick) is shared by the samples that came meanwhile, and a sample
-    # waits at most as long again as the work it waits for (one that came during the last pass
-    # has waited already: none more); a sample that comes alone goes at once
+    # the last pass took, at most this long: a pass's fixed cost (a tick) is shared by the
+    # samples that came meanwhile, and a sample waits at most as long again as the work it
+    # waits for (one that came during the last pass has waited already: none more)
     linger_s: float = 0.0
     # schemas of messages that come one per sample and are taken a run at a time (`take_rows`):
     # the samples in a row on one key decoded together and handled together

@@ -198,10 +198,9 @@ class CorrectionSettings(Sites, StrictSettings):
         ge=0,
         le=0.1,
         description=(
-            "when samples come faster than one in that time, wait for more before correcting"
-            " as long as the last batch took, at most this long: larger vectorised batches, at"
-            " most this much added latency (0: none); a sample that comes alone is corrected"
-            " at once"
+            "once a sample arrives, wait for more before correcting as long as the last batch"
+            " took, at most this long: larger vectorised batches, at most this much added"
+            " latency (0: none)"
         ),
     )
     inbox_capacity: int = Field(

@@ -10,7 +10,6 @@ import pytest
 
 from errxfer.schemas.keys import Keys
 from errxfer.schemas.messages import CorrectedPlot, TrackState
-from errxfer.services.bus import clock
 from errxfer.services.bus.inbox import Inbox, Received
 from errxfer.services.bus.ratelimit import Bounded, Summary
 from errxfer.services.bus.session import zenoh_config
@@ -109,34 +108,6 @@ def test_linger_holds_a_sample_only_until_it_has_waited_that_long_since_its_arri
     taker.join(10.0)
     assert not taker.is_alive()
     assert [payloads(g) for g in got] == [[("k", 0), ("k", 1)]]
-
-
-def test_linger_waits_for_company_only_when_samples_come_faster_than_one_a_linger():
-    """A sample that comes alone (none taken for longer than it would wait: a quiet spell, a
-    steady rate slower than one a pass) is taken at once, whatever the linger: holding it
-    would only add to its latency. Samples that came faster than one a linger since the last
-    take (a burst, a backlog) are held for company until the oldest is `linger` old (a
-    sleep's least length: a lower bound on the time taken)."""
-    inbox = Inbox(100, "shed")
-    got: list[list[Received]] = []
-    taken = threading.Event()
-
-    def take() -> None:
-        got.append(inbox.get_many(10, 30.0, linger=30.0))
-        taken.set()
-
-    taker = threading.Thread(target=take)
-    taker.start()
-    inbox.put(item(0, t_recv=clock.now()))  # the first in 30 s: taken at once, not 30 s later
-    assert taken.wait(10.0)
-    taker.join(10.0)
-    assert [payloads(g) for g in got] == [[("k", 0)]]
-
-    arrived = clock.now()  # two within ms of the take, faster than one a 0.2 s linger: held
-    inbox.put(item(1, t_recv=arrived))
-    inbox.put(item(2, t_recv=arrived))
-    assert payloads(inbox.get_many(10, 1.0, linger=0.2)) == [("k", 1), ("k", 2)]
-    assert clock.now() - arrived >= 0.2
 
 
 def test_a_key_above_its_rate_goes_after_the_others_arriving_meanwhile():
